@@ -1,0 +1,124 @@
+"""Model configurations: frozen dataclasses, named presets, and the context ablations.
+
+Presets (DESIGN.md §3):
+  tiny   CPU tests and the README demo (well under 1M parameters).
+  small  GPU experiments on the built-in MJX suite (tens of M parameters).
+  base   the paper's scale: Gemma-2B-shaped VLM (width 2048, 18 layers, 8 heads,
+         1 KV head, head dim 256) + SigLIP So400m/14 at 224 + a width-1024 action expert.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+Context = Literal["none", "O", "OA", "OAO'"]
+CONTEXTS: tuple[str, ...] = ("none", "O", "OA", "OAO'")
+ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas")
+EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  name: str = "tiny"
+  # Inputs.
+  cameras: tuple[str, ...] = ("third_person", "wrist")
+  image_size: int = 64
+  proprio_dim: int = 7          # EE position (3, m), rotation (3, axis-angle rad), gripper (1)
+  action_dim: int = 7           # absolute EE command, same layout as proprio
+  chunk: int = 10               # C: action-chunk horizon
+  num_action_tokens: int = 8    # an action chunk becomes this many prefix tokens
+  max_lang_tokens: int = 16
+  vocab_size: int = 512
+  max_episode_steps: int = 1024  # tau embedding table size
+  # Context.
+  context_frames: int = 8       # K
+  context: str = "OAO'"         # which parts of past frames enter the prefix
+  # Vision (SigLIP-style ViT, one per camera; weights shared across cameras).
+  patch_size: int = 16
+  vit_width: int = 64
+  vit_depth: int = 1
+  vit_heads: int = 2
+  vit_mlp_dim: int = 128
+  # VLM expert (Gemma-style decoder).
+  width: int = 64
+  depth: int = 2
+  num_heads: int = 2
+  num_kv_heads: int = 1
+  head_dim: int = 32
+  mlp_dim: int = 128
+  # Action expert: same depth and attention shape, narrower width.
+  expert_width: int = 32
+  expert_mlp_dim: int = 64
+  # Flow matching.
+  num_denoise_steps: int = 10
+  # Performance knobs.
+  attention: str = "xla"
+  dtype: str = "float32"        # compute dtype; params, softmax and norms stay float32
+  scan_layers: bool = True
+  remat: bool = False
+
+  def __post_init__(self):
+    if self.context not in CONTEXTS:
+      raise ValueError(f"ModelConfig.context={self.context!r}; valid: {CONTEXTS}")
+    if self.context == "none" and self.context_frames != 1:
+      raise ValueError("ModelConfig.context='none' is the reactive baseline and needs "
+                       f"context_frames=1, got {self.context_frames}")
+    if self.context_frames < 1:
+      raise ValueError(f"ModelConfig.context_frames must be >= 1, got {self.context_frames}")
+    if self.attention not in ATTENTION_BACKENDS:
+      raise ValueError(f"ModelConfig.attention={self.attention!r}; valid: {ATTENTION_BACKENDS}")
+    if self.image_size % self.patch_size:
+      raise ValueError(f"ModelConfig.image_size={self.image_size} is not divisible by "
+                       f"patch_size={self.patch_size}")
+    if self.num_heads % self.num_kv_heads:
+      raise ValueError(f"ModelConfig.num_heads={self.num_heads} must be a multiple of "
+                       f"num_kv_heads={self.num_kv_heads}")
+    if self.dtype not in ("float32", "bfloat16"):
+      raise ValueError(f"ModelConfig.dtype={self.dtype!r}; valid: ('float32', 'bfloat16')")
+
+  @property
+  def num_patches(self) -> int:
+    return (self.image_size // self.patch_size) ** 2
+
+  def replace(self, **overrides) -> "ModelConfig":
+    return dataclasses.replace(self, **overrides)
+
+
+_PRESETS: dict[str, ModelConfig] = {
+    "tiny": ModelConfig(),
+    "small": ModelConfig(
+        name="small", image_size=64, patch_size=8, vit_width=256, vit_depth=4, vit_heads=4,
+        vit_mlp_dim=1024, width=512, depth=6, num_heads=8, num_kv_heads=1, head_dim=64,
+        mlp_dim=2048, expert_width=256, expert_mlp_dim=1024, dtype="bfloat16"),
+    # Gemma-2B VLM + SigLIP So400m/14 @224 + a width-1024 action expert (~300M).
+    "base": ModelConfig(
+        name="base", image_size=224, patch_size=14, vit_width=1152, vit_depth=27, vit_heads=16,
+        vit_mlp_dim=4304, width=2048, depth=18, num_heads=8, num_kv_heads=1, head_dim=256,
+        mlp_dim=16384, expert_width=1024, expert_mlp_dim=4096, vocab_size=257152,
+        max_lang_tokens=48, dtype="bfloat16", remat=True),
+}
+
+
+def get_config(name: str, **overrides) -> ModelConfig:
+  """Returns preset ``name`` with ``overrides`` applied; unknown names list the valid ones."""
+  if name not in _PRESETS:
+    raise KeyError(f"unknown model config {name!r}; valid: {sorted(_PRESETS)}")
+  cfg = _PRESETS[name]
+  bad = set(overrides) - {f.name for f in dataclasses.fields(ModelConfig)}
+  if bad:
+    raise KeyError(f"unknown ModelConfig fields {sorted(bad)}; valid: "
+                   f"{sorted(f.name for f in dataclasses.fields(ModelConfig))}")
+  return dataclasses.replace(cfg, **overrides)
+
+
+def with_context(cfg: ModelConfig, context: str, context_frames: int | None = None) -> ModelConfig:
+  """The ablation ``context`` of ``cfg`` ('none' forces K=1)."""
+  if context not in CONTEXTS:
+    raise ValueError(f"unknown context ablation {context!r}; valid: {CONTEXTS}")
+  k = 1 if context == "none" else (context_frames or cfg.context_frames)
+  return dataclasses.replace(cfg, context=context, context_frames=k)
+
+
+def preset_names() -> tuple[str, ...]:
+  return tuple(_PRESETS)

@@ -1,0 +1,24 @@
+"""Test-wide JAX settings; must run before jax is imported anywhere.
+
+* 8 fake CPU devices for the sharding tests;
+* the CPU scheduler flag that avoids a jaxlib 0.10 deadlock (also set by the package);
+* a persistent compilation cache, since MJX functions take 20-30 s to compile on CPU.
+"""
+
+import os
+
+_flags = os.environ.get("XLA_FLAGS", "")
+for _flag in ("--xla_force_host_platform_device_count=8",
+              "--xla_cpu_enable_concurrency_optimized_scheduler=false"):
+  if _flag.split("=")[0] not in _flags:
+    _flags = f"{_flags} {_flag}".strip()
+os.environ["XLA_FLAGS"] = _flags
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+
+_CACHE = os.environ.get("REFLECTIVE_JAX_TEST_CACHE",
+                        os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
+jax.config.update("jax_compilation_cache_dir", os.path.abspath(_CACHE))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
