@@ -1,0 +1,44 @@
+"""The one entry point: ``reflective-jax COMMAND [--flag value ...]``.
+
+Each command lives in its own module as ``main(argv)`` and parses its own flags
+(tyro over a frozen dataclass), so ``reflective-jax COMMAND --help`` lists them.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("reflective_jax.demo:main", "tiny CPU run of the whole loop: generate, train, evaluate, report"),
+    "generate": ("reflective_jax.generate:main", "generate expert demonstrations in the MJX suite"),
+    "pictures": ("reflective_jax.envs.pictures:main", "contact sheets and GIFs of the suite"),
+    "stats": ("reflective_jax.data.stats:main", "compute a dataset's normalisation statistics"),
+    "import-libero": ("reflective_jax.data.libero:main", "import LIBERO HDF5 demonstrations"),
+    "train": ("reflective_jax.train.loop:main", "train a named experiment"),
+    "eval": ("reflective_jax.eval.run:main", "evaluate a checkpoint on a perturbation suite"),
+    "compare": ("reflective_jax.eval.report:compare_main", "compare several evaluations side by side"),
+}
+
+
+def _usage() -> str:
+  width = max(map(len, COMMANDS))
+  lines = ["usage: reflective-jax COMMAND [--flag value ...]", "", "commands:"]
+  lines += [f"  {name:<{width}}  {desc}" for name, (_, desc) in COMMANDS.items()]
+  return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+  argv = sys.argv[1:] if argv is None else list(argv)
+  if not argv or argv[0] in ("-h", "--help"):
+    print(_usage())
+    return
+  name, rest = argv[0], argv[1:]
+  if name not in COMMANDS:
+    raise SystemExit(f"unknown command {name!r}; valid: {', '.join(COMMANDS)}\n\n{_usage()}")
+  module_name, fn_name = COMMANDS[name][0].split(":")
+  getattr(importlib.import_module(module_name), fn_name)(rest)
+
+
+if __name__ == "__main__":
+  main()
