@@ -1,0 +1,360 @@
+"""Block-causal attention kernels side by side: XLA, cuDNN + dense mask, tokamax, ours.
+
+Goal (DESIGN.md §7): at K=8, ~300 tokens/frame, B=4, H=16, D=128, bf16, training
+fwd+bwd on an H100, ours >= 1.5x faster than cuDNN with the dense mask and >= 3x faster
+than XLA, within 5x of the physical limit.
+
+FLOP convention: a forward pass costs 4 * allowed_pairs * E per head (QK^T and PV, a
+multiply-add = 2 flops), forward+backward 3.5x that (the backward's 5 matmuls, of which
+one recomputes QK^T, = 2.5x the forward's 2). TFLOP/s are over *allowed* pairs only. The
+physical limit is allowed-pair FLOPs / the bf16 matmul rate measured in the same run
+(8192^3 jnp.dot); "x limit" = measured time / that limit.
+
+Layout per frame (range order): 16 LANG, 1 TIME, 130 OBS, 10 QUERY, 10 ACTION, 133 CONSEQ
+(300 tokens); the last frame has no ACTION/CONSEQ; PAD tokens fill up to a multiple of 128.
+
+  python benchmarks/mask_kernels.py                    # full table (GPU), writes JSON
+  python benchmarks/mask_kernels.py --check            # correctness on this device only
+  python benchmarks/mask_kernels.py --results benchmarks/RESULTS.md --from-json F.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import functools
+import json
+import os
+import platform
+import re
+import statistics
+import sys
+import time
+import traceback
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reflective_jax.kernels import block_sparse
+from reflective_jax.model import attention, masks
+
+R = masks.Role
+FRAME = ((R.LANG, 16), (R.TIME, 1), (R.OBS, 130), (R.QUERY, 10), (R.ACTION, 10),
+         (R.CONSEQ, 133))
+BEGIN, END = "<!-- mask_kernels:begin -->", "<!-- mask_kernels:end -->"
+
+
+def layout(num_frames: int, batch: int, multiple: int = 128, model_order: bool = False):
+  """(frame ids, roles) int32 [B, L], range order (or the model's [prefix | query])."""
+  frames, roles = [], []
+  for f in range(num_frames):
+    for role, n in FRAME:
+      if f == num_frames - 1 and role in (R.ACTION, R.CONSEQ):
+        continue
+      frames += [f] * n
+      roles += [int(role)] * n
+  frames, roles = np.array(frames), np.array(roles)
+  if model_order:
+    order = np.argsort(roles == R.QUERY, kind="stable")
+    frames, roles = frames[order], roles[order]
+  pad = -len(roles) % multiple
+  frames = np.concatenate([frames, np.zeros(pad, int)])
+  roles = np.concatenate([roles, np.full(pad, int(R.PAD))])
+  tile = lambda x: jnp.asarray(np.tile(x[None], (batch, 1)), jnp.int32)
+  return tile(frames), tile(roles)
+
+
+def timeit(fn, *args, samples: int = 7, inner: int = 3) -> float:
+  """Median ms per call over `samples` batches of `inner` back-to-back calls."""
+  jax.block_until_ready(fn(*args))
+  jax.block_until_ready(fn(*args))
+  times = []
+  for _ in range(samples):
+    t = time.perf_counter()
+    for _ in range(inner):
+      out = fn(*args)
+    jax.block_until_ready(out)
+    times.append((time.perf_counter() - t) / inner * 1e3)
+  return statistics.median(times)
+
+
+def matmul_tflops(n: int = 8192) -> float:
+  a, b = [jax.random.normal(k, (n, n), jnp.bfloat16) for k in jax.random.split(
+      jax.random.PRNGKey(1), 2)]
+  ms = timeit(jax.jit(jnp.dot), a, b, samples=9, inner=5)
+  return 2 * n ** 3 / (ms * 1e-3) / 1e12
+
+
+def _tokamax(q, k, v, q_layout, k_layout, num_frames):
+  from tokamax._src.ops.attention import base as tk_base  # pylint: disable=import-outside-toplevel
+  from tokamax._src.ops.attention import pallas_mosaic_gpu as tk_mgpu  # pylint: disable=import-outside-toplevel
+  del k_layout  # self-attention in range order: one range form serves both sides
+  k_end, q_start, q_end = masks.mask_ranges(*q_layout, num_frames)
+  mask = tk_base.Mask(q_start=q_start[:, None], q_end=q_end[:, None],
+                      k_end=k_end[:, None])
+  return tk_mgpu.PallasMosaicGpuFlashAttention()(q, k, v, mask=mask)
+
+
+def backend_fn(name: str, num_frames: int, blocks=None):
+  if name == "tokamax":
+    return functools.partial(_tokamax, num_frames=num_frames)
+  if name == "pallas":
+    return functools.partial(attention.attend, backend="pallas", block_sizes=blocks)
+  return functools.partial(attention.attend, backend=name)
+
+
+def make_fns(fn, q_layout, k_layout):
+  fwd = jax.jit(lambda q, k, v: fn(q, k, v, q_layout, k_layout))
+
+  @jax.jit
+  def fwdbwd(q, k, v, do):
+    out, vjp = jax.vjp(lambda a, b, c: fn(a, b, c, q_layout, k_layout), q, k, v)
+    return out, vjp(do)
+
+  return fwd, fwdbwd
+
+
+def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
+  ks = jax.random.split(jax.random.PRNGKey(seed), 4)
+  q = jax.random.normal(ks[0], (batch, length, heads, head_dim), jnp.bfloat16)
+  k = jax.random.normal(ks[1], (batch, length, kv_heads, head_dim), jnp.bfloat16)
+  v = jax.random.normal(ks[2], (batch, length, kv_heads, head_dim), jnp.bfloat16)
+  do = jax.random.normal(ks[3], q.shape, jnp.bfloat16)
+  return q, k, v, do
+
+
+# --------------------------------------------------------------------------- checks
+
+def check(log) -> bool:
+  """Ours vs the xla backend on this device (bf16 and f32), NaN-free PAD rows."""
+  ok = True
+  rel = lambda a, b: float(jnp.linalg.norm((a - b).astype(jnp.float32))
+                           / (jnp.linalg.norm(b.astype(jnp.float32)) + 1e-30))
+  cases = [("range order", 2, False, 16, 16), ("model order", 2, True, 16, 4),
+           ("range order K=3 GQA", 3, False, 8, 2)]
+  for name, kf, model_order, hq, hkv in cases:
+    for dtype, tol in ((jnp.bfloat16, 2e-2), (jnp.float32, 5e-3)):
+      for e in (128, 256):
+        lay = layout(kf, 2, model_order=model_order)
+        q, k, v, do = [x.astype(dtype) for x in inputs(2, lay[0].shape[1], hq, hkv, e, 3)]
+        outs = {}
+        for b in ("xla", "pallas"):
+          fwd, fb = make_fns(backend_fn(b, kf), lay, lay)
+          outs[b] = fb(q, k, v, do)
+        (o1, g1), (o2, g2) = outs["pallas"], outs["xla"]
+        errs = [rel(o1, o2)] + [rel(a, b_) for a, b_ in zip(g1, g2)]
+        pad_rows = lay[1] == R.PAD
+        finite = all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
+        pad_zero = bool(jnp.all(jnp.where(pad_rows[..., None, None], o1, 0) == 0))
+        good = finite and pad_zero and max(errs) < tol
+        ok &= good
+        log(f"check {name:20s} {jnp.dtype(dtype).name:8s} E={e} rel err o/dq/dk/dv "
+            + " ".join(f"{x:.1e}" for x in errs)
+            + f" finite={finite} pad_zero={pad_zero} {'OK' if good else 'FAIL'}")
+  # Lq != Lk: the last frame's query slot against the whole sequence as keys.
+  lay = layout(3, 2)
+  sel = np.nonzero((np.asarray(lay[1][0]) == R.QUERY) & (np.asarray(lay[0][0]) == 2))[0]
+  sel = np.concatenate([sel, np.arange(lay[0].shape[1] - 6, lay[0].shape[1])])  # + PADs
+  qlay = (lay[0][:, sel], lay[1][:, sel])
+  q, k, v, do = inputs(2, lay[0].shape[1], 8, 2, 128, 5)
+  q, do = q[:, sel], do[:, sel]
+  o1 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="pallas"))(q, k, v)
+  o2 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="xla"))(q, k, v)
+  err = rel(o1, o2)
+  ok &= err < 2e-2 and bool(jnp.all(jnp.isfinite(o1)))
+  log(f"check cache Lq={len(sel)} Lk={lay[0].shape[1]} bf16 rel err o {err:.1e}")
+  return ok
+
+
+# --------------------------------------------------------------------------- tuning
+
+CANDIDATES = {
+    128: [block_sparse.BlockSizes(),
+          block_sparse.BlockSizes(num_warps=4, num_warps_bwd=4),
+          block_sparse.BlockSizes(block_q=128, block_k=128, num_stages=2, block_q_dq=128,
+                                  block_k_dq=64, block_q_dkv=64, block_k_dkv=128),
+          block_sparse.BlockSizes(block_q=64, block_k=64, num_warps=4, block_q_dq=64,
+                                  block_k_dq=64, block_q_dkv=64, block_k_dkv=64,
+                                  num_warps_bwd=4, num_stages_bwd=3)],
+    256: [block_sparse.BlockSizes.for_head_dim(256),
+          block_sparse.BlockSizes(block_q=128, block_k=32, num_warps=8, num_stages=2,
+                                  block_q_dq=64, block_k_dq=32, block_q_dkv=32,
+                                  block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=2),
+          block_sparse.BlockSizes(block_q=64, block_k=32, num_warps=4, num_stages=3,
+                                  block_q_dq=32, block_k_dq=32, block_q_dkv=32,
+                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2)],
+}
+_FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
+
+
+def tune(head_dim, args, log):
+  """Best forward fields and best backward fields among the candidates, combined."""
+  lay = layout(8, args.batch)
+  q, k, v, do = inputs(args.batch, lay[0].shape[1], args.heads, args.heads, head_dim)
+  res = []
+  for c in CANDIDATES[head_dim]:
+    try:
+      fwd, fb = make_fns(backend_fn("pallas", 8, c), lay, lay)
+      t_f, t_fb = timeit(fwd, q, k, v), timeit(fb, q, k, v, do)
+      res.append((c, t_f, t_fb))
+      log(f"tune E={head_dim} {c}: fwd {t_f:.3f} ms fwd+bwd {t_fb:.3f} ms")
+    except Exception as e:  # pylint: disable=broad-except
+      log(f"tune E={head_dim} {c}: FAILED {type(e).__name__}: {str(e)[:300]}")
+  if not res:
+    return None
+  best_f = min(res, key=lambda r: r[1])[0]
+  best_b = min(res, key=lambda r: r[2] - r[1])[0]
+  import dataclasses  # pylint: disable=import-outside-toplevel
+  best = dataclasses.replace(best_b, **{f: getattr(best_f, f) for f in _FWD_FIELDS})
+  log(f"tune E={head_dim} chosen {best}")
+  return best
+
+
+# --------------------------------------------------------------------------- main
+
+def run(args, log):
+  rows = []
+  rate = matmul_tflops()
+  log(f"bf16 matmul 8192^3: {rate:.0f} TFLOP/s")
+  blocks = {e: (tune(e, args, log) if args.tune else None) for e in args.head_dims}
+  configs = []
+  for e in args.head_dims:
+    for kf in args.ks:
+      configs.append((kf, e, args.heads))
+      if kf == 8 and args.kv_heads:
+        configs.append((kf, e, args.kv_heads))
+  configs.sort(key=lambda c: (c != (8, 128, args.heads), c))  # the goal's shape first
+  for kf, e, hkv in configs:
+    for model_order in ((False, True) if (kf, e, hkv) == (8, 128, args.heads) else (False,)):
+      lay = layout(kf, args.batch, model_order=model_order)
+      length = lay[0].shape[1]
+      pairs = int(masks.allowed_pairs(lay[0][:1], lay[1][:1])[0]) * args.batch * args.heads
+      q, k, v, do = inputs(args.batch, length, args.heads, hkv, e)
+      names = ("pallas",) if model_order else args.backends
+      for name in names:
+        if name == "tokamax" and hkv != args.heads:
+          continue
+        row = dict(K=kf, L=length, E=e, Hq=args.heads, Hkv=hkv, backend=name
+                   + (" (model order)" if model_order else ""), pairs=pairs,
+                   density=pairs / (args.batch * args.heads * length ** 2))
+        try:
+          fwd, fb = make_fns(backend_fn(name, kf, blocks.get(e)), lay, lay)
+          row["fwd_ms"] = timeit(fwd, q, k, v)
+          row["fwdbwd_ms"] = timeit(fb, q, k, v, do)
+        except Exception as ex:  # pylint: disable=broad-except
+          row["error"] = f"{type(ex).__name__}: {str(ex).splitlines()[0][:200]}"
+          log(traceback.format_exc()[-1500:])
+        for mode, mult in (("fwd", 1.0), ("fwdbwd", 3.5)):
+          if f"{mode}_ms" in row:
+            flops = 4 * pairs * e * mult
+            row[f"{mode}_tflops"] = flops / (row[f"{mode}_ms"] * 1e-3) / 1e12
+            row[f"{mode}_limit_ms"] = flops / (rate * 1e12) * 1e3
+        rows.append(row)
+        log(json.dumps(row))
+  return dict(rows=rows, matmul_tflops=rate,
+              blocks={str(e): str(b) for e, b in blocks.items()})
+
+
+def section(data) -> str:
+  meta = data["meta"]
+  out = [BEGIN, "## Mask kernels (`benchmarks/mask_kernels.py`)", "",
+         f"{meta['date']} · {meta['device']} · jax {meta['jax']} · tokamax "
+         f"{meta['tokamax']} · bf16 matmul measured {data['matmul_tflops']:.0f} TFLOP/s",
+         f"Command: `{meta['command']}`", "",
+         "B=4, Hq=16, bf16, ~300 tokens/frame (16 LANG, 1 TIME, 130 OBS, 10 QUERY, "
+         "10 ACTION, 133 CONSEQ; last frame without ACTION/CONSEQ; PAD to a multiple of "
+         "128). TFLOP/s over allowed pairs: fwd 4·pairs·E, fwd+bwd ×3.5. "
+         "'×limit' = time ÷ (allowed-pair FLOPs ÷ measured matmul rate). "
+         "'(model order)': the model's [prefix | query] memory order, which our wrapper "
+         "permutes into range order and back.", "",
+         "| K | L | E | Hkv | backend | fwd ms | fwd TFLOP/s | fwd ×limit | fwd+bwd ms | "
+         "fwd+bwd TFLOP/s | fwd+bwd ×limit |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
+  for r in data["rows"]:
+    if "error" in r and "fwd_ms" not in r:
+      out.append(f"| {r['K']} | {r['L']} | {r['E']} | {r['Hkv']} | {r['backend']} | "
+                 f"not measured: {r['error'][:80]} | | | | | |")
+      continue
+    cells = []
+    for mode in ("fwd", "fwdbwd"):
+      if f"{mode}_ms" in r:
+        cells += [f"{r[mode + '_ms']:.3f}", f"{r[mode + '_tflops']:.0f}",
+                  f"{r[mode + '_ms'] / r[mode + '_limit_ms']:.1f}"]
+      else:
+        cells += ["—"] * 3
+    out.append(f"| {r['K']} | {r['L']} | {r['E']} | {r['Hkv']} | {r['backend']} | "
+               + " | ".join(cells) + " |")
+  out += ["", "Speed-ups of ours (fwd+bwd) at Hkv=16:", ""]
+  by = {(r["K"], r["E"], r["Hkv"], r["backend"]): r for r in data["rows"]}
+  for (kf, e, hkv, name), r in sorted(by.items()):
+    if name != "pallas" or "fwdbwd_ms" not in r or hkv != 16:
+      continue
+    parts = [f"{other} {by[(kf, e, hkv, other)]['fwdbwd_ms'] / r['fwdbwd_ms']:.2f}×"
+             for other in ("xla", "cudnn", "tokamax")
+             if "fwdbwd_ms" in by.get((kf, e, hkv, other), {})]
+    out.append(f"- K={kf}, E={e}: vs " + ", ".join(parts))
+  out += ["", f"Block sizes used: {data['blocks']}", END]
+  return "\n".join(out)
+
+
+def update_results(path: str, text: str):
+  old = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
+  if BEGIN in old and END in old:
+    new = re.sub(re.escape(BEGIN) + ".*?" + re.escape(END), lambda _: text, old,
+                 flags=re.S)
+  else:
+    new = old.rstrip("\n") + "\n\n" + text + "\n"
+  with open(path, "w") as f:
+    f.write(new)
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ints = lambda s: [int(x) for x in s.split(",") if x]
+  p.add_argument("--ks", type=ints, default=[1, 2, 4, 8, 16])
+  p.add_argument("--head-dims", type=ints, default=[128, 256])
+  p.add_argument("--batch", type=int, default=4)
+  p.add_argument("--heads", type=int, default=16)
+  p.add_argument("--kv-heads", type=int, default=2, help="GQA variant at K=8 (0: none)")
+  p.add_argument("--backends", type=lambda s: s.split(","),
+                 default=["pallas", "cudnn", "tokamax", "xla"])
+  p.add_argument("--tune", action=argparse.BooleanOptionalAction, default=True)
+  p.add_argument("--check", action="store_true", help="only the correctness checks")
+  p.add_argument("--checks", action=argparse.BooleanOptionalAction, default=True,
+                 help="run the correctness checks before timing")
+  p.add_argument("--json", default=None, help="write rows here")
+  p.add_argument("--results", default=None, help="update this RESULTS.md section")
+  p.add_argument("--from-json", default=None, help="render --results from a saved run")
+  args = p.parse_args(argv)
+  log = lambda s: print(s, flush=True)
+
+  if args.from_json:
+    update_results(args.results, section(json.load(open(args.from_json))))
+    return 0
+  ok = check(log) if (args.checks or args.check) else None
+  if args.check:
+    return 0 if ok else 1
+  try:
+    import tokamax  # pylint: disable=import-outside-toplevel
+    tk_version = tokamax.__version__
+  except Exception as e:  # pylint: disable=broad-except
+    tk_version = f"not installed ({type(e).__name__}: {str(e)[:80]})"
+    args.backends = [b for b in args.backends if b != "tokamax"]
+  data = run(args, log)
+  data["checks_ok"] = ok
+  data["meta"] = dict(
+      date=datetime.date.today().isoformat(), device=jax.devices()[0].device_kind,
+      jax=jax.__version__, tokamax=tk_version, python=platform.python_version(),
+      command="python benchmarks/mask_kernels.py " + " ".join(argv or sys.argv[1:]))
+  if args.json:
+    json.dump(data, open(args.json, "w"), indent=1)
+  text = section(data)
+  print(text)
+  if args.results:
+    update_results(args.results, text)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,163 @@
+"""A scripted expert on privileged state, and batched expert rollouts.
+
+The expert plans in *achieved* coordinates (where the TCP should really be) and
+issues the command that reaches them under the episode's hidden calibration bias:
+c_pos = g_pos - t_b, c_rot = R_b^T R_g, which is how its demonstrations compensate
+for the bias. It is a phase machine (``ExpertState``), rate-limited to 1.5 cm per step:
+
+  pick_place / stack: approach above the object (yaw aligned with its faces), descend,
+    close, lift, carry above the target, lower, release, retreat.
+  push: go behind the object on the line from the region, descend, push with the
+    fingers spread across its face (steering the line every step), retreat.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from reflective_jax import array_typing as at
+from reflective_jax.envs import scene, suite as suite_lib, tasks
+from reflective_jax.envs.suite import State, Suite
+
+HOVER_Z = 0.13
+XY_SPEED, Z_SPEED, YAW_SPEED, PUSH_SPEED = 0.015, 0.012, 0.12, 0.006   # per control step
+PHASE_TIMEOUT = 40
+_HALF = jnp.asarray([scene.OBJECT_HALF[n] for n in scene.OBJECTS])          # [N, 3]
+_RIM = jnp.asarray([scene.CONTAINER_RIM[n] for n in scene.FIXTURES])        # [F]
+(APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT) = range(8)
+_CLOSE_STEPS, _RELEASE_STEPS = 8, 6
+
+
+@struct.dataclass
+class ExpertState:
+  phase: at.Int[at.Array, ""]
+  timer: at.Int[at.Array, ""]
+  goal: at.Float[at.Array, "3"]     # achieved-frame TCP goal (rate-limited)
+  yaw: at.Float[at.Array, ""]
+  grip: at.Float[at.Array, ""]
+
+
+def init(su: Suite, state: State) -> ExpertState:
+  """Expert memory at the start of an episode: the goal is where the TCP is."""
+  pos, quat = su.ee_pose(state)
+  return ExpertState(phase=jnp.int32(0), timer=jnp.int32(0), goal=pos,
+                     yaw=_yaw(quat), grip=jnp.float32(1.0))
+
+
+def _yaw(q):
+  w, x, y, z = q
+  return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _face_yaw(q):
+  """An object's yaw folded to (-pi/4, pi/4]: any face pair can be grasped."""
+  return jnp.mod(_yaw(q) + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4
+
+
+def _wrap(a):
+  return jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi
+
+
+def act(su: Suite, state: State, es: ExpertState) -> tuple[at.Float[at.Array, "7"], ExpertState]:
+  """One expert command (float32[7], before the hidden bias) and the next memory."""
+  spec = state.task
+  objs = su.object_pos(state)
+  fixes = su.fixture_pos(state)
+  ee, quat = su.ee_pose(state)
+  o = objs[spec.obj]
+  half = _HALF[spec.obj]
+  oq = state.data.xquat[jnp.asarray(su.ids.object_bodies)][spec.obj]
+  is_stack, is_push = spec.kind == 2, spec.kind == 1
+  tgt_obj = objs[jnp.clip(spec.target, 0, len(scene.OBJECTS) - 1)]
+  tgt_fix = fixes[jnp.clip(spec.target, 0, len(scene.FIXTURES) - 1)]
+  tgt = jnp.where(is_stack, tgt_obj, tgt_fix)
+  tgt_half_z = _HALF[jnp.clip(spec.target, 0, len(scene.OBJECTS) - 1), 2]
+  place_bottom = jnp.where(is_stack, tgt_obj[2] + tgt_half_z + 0.008,
+                           0.008 + 0.0 * _RIM[jnp.clip(spec.target, 0, len(scene.FIXTURES) - 1)])
+  grasp_z = o[2] + 0.004
+  # Push geometry: the line from the object to the region.
+  to_tgt = tgt[:2] - o[:2]
+  dist_tgt = jnp.linalg.norm(to_tgt)
+  u = to_tgt / jnp.maximum(dist_tgt, 1e-6)
+  push_yaw = jnp.arctan2(u[1], u[0])
+  behind = o[:2] - u * (half[0] + scene.FINGER_HALF[0] + 0.025)
+  push_tcp = o[:2] - u * (half[0] + scene.FINGER_HALF[0] - 0.03)
+  u_frozen = jnp.stack([jnp.cos(es.yaw), jnp.sin(es.yaw)])
+  backoff = o[:2] - u_frozen * (half[0] + scene.FINGER_HALF[0] + 0.025)
+  push_z = scene.FINGER_HALF[2] - scene.FINGER_Z + 0.004
+
+  ph = es.phase
+  # Waypoints per phase (x, y, z, yaw, grip) for pick/stack and for push.
+  carry_xy = tgt[:2] + (ee[:2] - o[:2])
+  pick = [
+      (o[:2], HOVER_Z, _face_yaw(oq), 1.0),                         # APPROACH
+      (o[:2], grasp_z, _face_yaw(oq), 1.0),                         # DESCEND
+      (es.goal[:2], es.goal[2], es.yaw, 0.0),                       # CLOSE
+      (es.goal[:2], HOVER_Z, es.yaw, 0.0),                          # LIFT
+      (carry_xy, HOVER_Z, es.yaw, 0.0),                             # CARRY
+      (carry_xy, place_bottom + half[2] + (ee[2] - o[2]), es.yaw, 0.0),  # LOWER
+      (es.goal[:2], es.goal[2], es.yaw, 1.0),                       # RELEASE
+      (es.goal[:2], HOVER_Z, es.yaw, 1.0),                          # RETREAT
+  ]
+  push = [
+      (behind, HOVER_Z - 0.03, push_yaw, 0.35),                     # APPROACH
+      (behind, push_z, push_yaw, 0.35),                             # DESCEND
+      (push_tcp, push_z, push_yaw, 0.35),                           # CLOSE (= push)
+      (backoff, push_z, es.yaw, 0.35),                              # LIFT (= back off)
+  ] + [(es.goal[:2], HOVER_Z - 0.03, es.yaw, 0.35)] * 4             # CARRY.. (= retreat)
+  sel = lambda table, k: jnp.stack([jnp.asarray(w[k], jnp.float32) for w in table])[ph]
+  wp_xy = jnp.where(is_push, jnp.stack([w[0] for w in push])[ph], jnp.stack([w[0] for w in pick])[ph])
+  wp_z = jnp.where(is_push, sel(push, 1), sel(pick, 1))
+  wp_yaw = jnp.where(is_push, sel(push, 2), sel(pick, 2))
+  wp_grip = jnp.where(is_push, sel(push, 3), sel(pick, 3))
+  wp = jnp.concatenate([wp_xy, wp_z[None]])
+  # Rate-limited goal.
+  delta = wp - es.goal
+  dxy = delta[:2]
+  nxy = jnp.linalg.norm(dxy)
+  speed = jnp.where(is_push & (ph == CLOSE), PUSH_SPEED, XY_SPEED)
+  dxy = dxy * jnp.minimum(1.0, speed / jnp.maximum(nxy, 1e-9))
+  dz = jnp.clip(delta[2], -Z_SPEED, Z_SPEED)
+  goal = es.goal + jnp.concatenate([dxy, dz[None]])
+  yaw = es.yaw + jnp.clip(_wrap(wp_yaw - es.yaw), -YAW_SPEED, YAW_SPEED)
+  # Phase transitions.
+  reached = (jnp.linalg.norm(wp - goal) < 1e-3) & (jnp.linalg.norm(ee - goal) < 0.006) & (
+      jnp.abs(_wrap(wp_yaw - yaw)) < 0.02)
+  timer = es.timer + 1
+  hold_done = jnp.where(ph == CLOSE, timer >= _CLOSE_STEPS, timer >= _RELEASE_STEPS)
+  pick_next = jnp.where((ph == CLOSE) | (ph == RELEASE), hold_done, reached) & (ph < RETREAT)
+  push_next = jnp.where(ph == CLOSE, dist_tgt < 0.012, reached) & (ph < CARRY)
+  timeout = timer > jnp.where(is_push & (ph == CLOSE), 2 * PHASE_TIMEOUT, PHASE_TIMEOUT)
+  advance = jnp.where(is_push, push_next, pick_next) | timeout & (ph < RETREAT)
+  new = ExpertState(phase=ph + advance.astype(jnp.int32), timer=jnp.where(advance, 0, timer),
+                    goal=goal, yaw=yaw, grip=jnp.asarray(wp_grip, jnp.float32))
+  return command_for(state, goal, yaw, wp_grip), new
+
+
+def command_for(state: State, goal, yaw, grip) -> at.Float[at.Array, "7"]:
+  """The command whose biased execution puts the TCP at ``goal`` with ``yaw``."""
+  p = state.perturbation
+  q_goal = suite_lib.yaw_quat(yaw)
+  q_cmd = suite_lib.quat_mul(suite_lib.quat_conj(suite_lib.rotvec_to_quat(p.bias_rot)), q_goal)
+  return jnp.concatenate([goal - p.bias_pos, suite_lib.quat_to_rotvec(q_cmd),
+                          jnp.reshape(grip, (1,))]).astype(jnp.float32)
+
+
+def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturbation,
+            num_steps: int, render: bool = True):
+  """One expert episode (vmap it for batches). Returns per-step observations (before
+  each action), actions f32[T, 7], success bool[T] (after each action), final State."""
+
+  def body(carry, _):
+    state, es = carry
+    obs = su.observe(state) if render else {"proprio": su.proprio(state)}
+    action, es = act(su, state, es)
+    state = su.step(state, action)
+    return (state, es), (obs, action, state.success)
+
+  state = su.reset(rng, task, perturbation)
+  (state, _), (obs, actions, success) = jax.lax.scan(body, (state, init(su, state)), None,
+                                                     length=num_steps)
+  return obs, actions, success, state

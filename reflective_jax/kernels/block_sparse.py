@@ -1,0 +1,528 @@
+"""Block-sparse flash attention for the block-causal mask, driven by its range form.
+
+``attend(q, k, v, q_layout, k_layout)`` is the ``pallas`` backend of
+``reflective_jax.model.attention.attend``. Steps (shapes: q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E]):
+
+1. **Range order.** Tokens are stably sorted by ``(frame, group)`` (group 0 LANG/TIME/OBS,
+   1 QUERY, 2 ACTION, 3 CONSEQ; a PAD token keeps the key of the token before it, so a
+   layout already in range order is left as it is and the gathers are skipped by a
+   ``lax.cond``). Queries and keys are sorted separately, so this also covers Lq != Lk
+   (new tokens against a KV cache): no dense fallback is needed.
+2. **Ranges.** In sorted order the mask is exactly
+   ``mask[q, k] = k < k_end[q] and q_start[k] <= q < q_end[k]`` (DESIGN.md §2), with
+   ``k_end[q]`` = #keys whose sort key <= q's, ``q_start[k]`` = first query whose sort key
+   >= k's, ``q_end[k]`` = Lq for prefix keys and the end of k's own query slot for QUERY
+   keys; PAD rows and columns get empty ranges. Built with ``searchsorted``: O(L log L).
+3. **Tile lists.** XLA reduces the ranges per tile to a small ``[B, n_row_tiles,
+   1 + n_col_tiles]`` int32 table: a count, then the active tile indices in ascending
+   order (a conservative test: a listed tile may still be partly or fully masked, an
+   unlisted one is surely empty). Kernels loop over their list only.
+4. **Kernels** (Triton via ``pl.pallas_call``; ``interpret=True`` on CPU), FlashAttention-2
+   style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
+   ``block_sparse_fwd`` grid (q tiles, B, Hq) loops over active k tiles and writes o and
+   the log-sum-exp; the backward runs ``block_sparse_dq`` (grid over q tiles, same lists)
+   and ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
+   GQA partials are summed by XLA). Inside a tile the exact mask is recomputed from the
+   ranges (``bq + 2*bk`` ints), never read from a dense L x L array.
+
+Rows with no allowed key (PAD) get exact zeros and zero gradients. TPU is not supported
+here (a splash-attention path with a static mask is future work): use the ``xla`` or
+``chunked`` backend there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+from reflective_jax import array_typing as at
+from reflective_jax.model import masks
+
+Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]
+_NEG = -1e30              # finite "minus infinity" for masked logits
+_LOG2E = math.log2(math.e)
+# sort group of each role (index = Role value); PAD's entry is unused.
+_GROUP = (0, 0, 0, 0, 2, 3, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class BlockSizes:
+  """Tile shapes (powers of two, >= 16) and Triton launch parameters per kernel.
+
+  fwd: (block_q x block_k) tiles; dq: (block_q_dq x block_k_dq); dkv: (block_q_dkv x
+  block_k_dkv). Sequences are padded to a multiple of the largest block.
+  """
+  block_q: int = 128
+  block_k: int = 64
+  block_q_dq: int = 128
+  block_k_dq: int = 32
+  block_q_dkv: int = 32
+  block_k_dkv: int = 128
+  num_warps: int = 8
+  num_warps_bwd: int = 8
+  num_stages: int = 3
+  num_stages_bwd: int = 2
+
+  @classmethod
+  def for_head_dim(cls, head_dim: int) -> "BlockSizes":
+    if head_dim <= 128:
+      return cls()
+    return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=32, block_q_dkv=32,
+               block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=2)
+
+  @property
+  def multiple(self) -> int:
+    return max(dataclasses.astuple(self)[:6])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Config:
+  blocks: BlockSizes
+  scale: float
+  groups: int          # Hq // Hkv
+  interpret: bool
+  backward: str        # "pallas" or "xla" (differentiate the dense range reference)
+
+
+# ----------------------------------------------------------------------------- ranges
+
+def _sort_keys(frame_ids, roles):
+  """int32 [B, L] range-order key; PAD inherits the key of the previous token."""
+  group = jnp.asarray(_GROUP, jnp.int32)[roles]
+  key = frame_ids.astype(jnp.int32) * 4 + group
+  pad = roles == masks.Role.PAD
+  low = jnp.iinfo(jnp.int32).min
+  inherited = lax.cummax(jnp.where(pad, low, key), axis=1)
+  return jnp.where(pad, inherited, key), pad
+
+
+def range_form(q_layout: Layout, k_layout: Layout):
+  """Permutations into range order and the range form of the sorted tokens.
+
+  Returns ``(q_perm, k_perm, k_end, q_start, q_end)``: ``q_perm[b, i]`` is the original
+  index of sorted query i; the ranges index sorted positions.
+  """
+  qkey, qpad = _sort_keys(*q_layout)
+  kkey, kpad = _sort_keys(*k_layout)
+  q_perm = jnp.argsort(qkey, axis=1, stable=True).astype(jnp.int32)
+  k_perm = jnp.argsort(kkey, axis=1, stable=True).astype(jnp.int32)
+  take = lambda x, p: jnp.take_along_axis(x, p, axis=1)
+  qkey, qpad = take(qkey, q_perm), take(qpad, q_perm)
+  kkey, kpad, krole = take(kkey, k_perm), take(kpad, k_perm), take(k_layout[1], k_perm)
+  search = lambda a, x, side: jax.vmap(functools.partial(jnp.searchsorted, side=side))(a, x)
+  lq = qkey.shape[1]
+  k_end = jnp.where(qpad, 0, search(kkey, qkey, "right"))
+  q_start = jnp.where(kpad, 0, search(qkey, kkey, "left"))
+  q_end = jnp.where(krole == masks.Role.QUERY, search(qkey, kkey, "right"), lq)
+  q_end = jnp.where(kpad, 0, q_end)
+  return q_perm, k_perm, k_end.astype(jnp.int32), q_start.astype(jnp.int32), \
+      q_end.astype(jnp.int32)
+
+
+def _tile_lists(k_end, q_start, q_end, bq: int, bk: int):
+  """Active tiles of a (bq x bk) tiling: ``(rows [B, nq, 1+nk], cols [B, nk, 1+nq])``.
+
+  ``rows[b, i] = [count, j_0, j_1, ...]`` lists the k tiles that q tile i must visit;
+  ``cols`` is the same for k tiles (the dK/dV loop). Conservative: a pair of tiles is
+  active if some row of the q tile may see past the k tile's start and the union of the
+  k tile's query ranges meets the q tile.
+  """
+  b, lq = k_end.shape
+  lk = q_start.shape[1]
+  nq, nk = lq // bq, lk // bk
+  kmax = k_end.reshape(b, nq, bq).max(-1)                                  # [B, nq]
+  valid = q_end > q_start
+  qmin = jnp.where(valid, q_start, lq).reshape(b, nk, bk).min(-1)          # [B, nk]
+  qmax = jnp.where(valid, q_end, 0).reshape(b, nk, bk).max(-1)
+  i0 = (jnp.arange(nq) * bq)[:, None]
+  j0 = (jnp.arange(nk) * bk)[None, :]
+  active = ((kmax[:, :, None] > j0) & (qmin[:, None, :] < i0 + bq)
+            & (qmax[:, None, :] > i0))                                     # [B, nq, nk]
+
+  def compact(a):
+    order = jnp.argsort(~a, axis=-1, stable=True)     # active indices first, ascending
+    return jnp.concatenate([a.sum(-1, keepdims=True), order], -1).astype(jnp.int32)
+
+  return compact(active), compact(jnp.swapaxes(active, 1, 2))
+
+
+def _tile_mask(rows, cols, k_end, q_start, q_end):
+  return ((cols[None, :] < k_end[:, None]) & (q_start[None, :] <= rows[:, None])
+          & (rows[:, None] < q_end[None, :]))
+
+
+def _dot(a, b, contract):
+  dims = {"nt": ((1,), (1,)), "nn": ((1,), (0,)), "tn": ((0,), (0,))}[contract]
+  return lax.dot_general(a, b, (dims, ((), ())), preferred_element_type=jnp.float32)
+
+
+# ----------------------------------------------------------------------------- kernels
+
+def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
+                o_ref, lse_ref, *, scale: float, bq: int, bk: int):
+  # q/o tiles [bq, E]; k/v the whole [Lk, E] of this (batch, kv head); lse [bq].
+  i = pl.program_id(0)
+  q = q_ref[...]
+  k_end = k_end_ref[...]
+  rows = i * bq + jnp.arange(bq)
+  qk_scale = scale * _LOG2E
+
+  def body(t, carry):
+    o, m, l = carry
+    j = list_ref[t + 1]
+    start = pl.multiple_of(j * bk, bk)
+    cols = pl.ds(start, bk)
+    s = _dot(q, k_ref[cols, :], "nt") * qk_scale                  # [bq, bk]
+    mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
+                      q_end_ref[cols])
+    s = jnp.where(mask, s, _NEG)
+    m_new = jnp.maximum(m, s.max(axis=1))
+    alpha = jnp.exp2(m - m_new)
+    p = jnp.exp2(s - m_new[:, None])
+    l = alpha * l + p.sum(axis=1)
+    o = alpha[:, None] * o + _dot(p.astype(v_ref.dtype), v_ref[cols, :], "nn")
+    return o, m_new, l
+
+  init = (jnp.zeros(q.shape, jnp.float32), jnp.full((bq,), -jnp.inf, jnp.float32),
+          jnp.zeros((bq,), jnp.float32))
+  o, m, l = lax.fori_loop(0, list_ref[0], body, init)
+  # A row that saw no allowed key keeps m <= _NEG: zero output, lse 0 (so p = 0 in bwd).
+  empty = m <= 0.5 * _NEG
+  l = jnp.where(empty, 1.0, l)
+  o_ref[...] = jnp.where(empty[:, None], 0.0, o / l[:, None]).astype(o_ref.dtype)
+  lse_ref[...] = jnp.where(empty, 0.0, m + jnp.log2(l))
+
+
+def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
+               lse_ref, delta_ref, dq_ref, *, scale: float, bq: int, bk: int):
+  i = pl.program_id(0)
+  q, do = q_ref[...], do_ref[...]
+  lse, delta, k_end = lse_ref[...], delta_ref[...], k_end_ref[...]
+  rows = i * bq + jnp.arange(bq)
+  qk_scale = scale * _LOG2E
+
+  def body(t, dq):
+    j = list_ref[t + 1]
+    start = pl.multiple_of(j * bk, bk)
+    cols = pl.ds(start, bk)
+    k = k_ref[cols, :]
+    s = _dot(q, k, "nt") * qk_scale
+    mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
+                      q_end_ref[cols])
+    p = jnp.exp2(jnp.where(mask, s, _NEG) - lse[:, None])
+    ds = p * (_dot(do, v_ref[cols, :], "nt") - delta[:, None])
+    return dq + _dot(ds.astype(k.dtype), k, "nn")
+
+  dq = lax.fori_loop(0, list_ref[0], body, jnp.zeros(q.shape, jnp.float32))
+  dq_ref[...] = (dq * scale).astype(dq_ref.dtype)
+
+
+def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
+                lse_ref, delta_ref, dk_ref, dv_ref, *, scale: float, bq: int, bk: int):
+  j = pl.program_id(0)
+  k, v = k_ref[...], v_ref[...]
+  q_start, q_end = q_start_ref[...], q_end_ref[...]
+  cols = j * bk + jnp.arange(bk)
+  qk_scale = scale * _LOG2E
+
+  def body(t, carry):
+    dk, dv = carry
+    i = list_ref[t + 1]
+    start = pl.multiple_of(i * bq, bq)
+    rows = pl.ds(start, bq)
+    q, do = q_ref[rows, :], do_ref[rows, :]
+    s = _dot(q, k, "nt") * qk_scale                                  # [bq, bk]
+    mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end)
+    p = jnp.exp2(jnp.where(mask, s, _NEG) - lse_ref[rows][:, None])
+    dv = dv + _dot(p.astype(do.dtype), do, "tn")
+    ds = p * (_dot(do, v, "nt") - delta_ref[rows][:, None])
+    dk = dk + _dot(ds.astype(q.dtype), q, "tn")
+    return dk, dv
+
+  zeros = jnp.zeros(k.shape, jnp.float32)
+  dk, dv = lax.fori_loop(0, list_ref[0], body, (zeros, zeros))
+  dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
+  dv_ref[...] = dv.astype(dv_ref.dtype)
+
+
+def _params(num_warps, num_stages):
+  return plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)
+
+
+def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end):
+  bs = cfg.blocks
+  b, lq, hq, e = q.shape
+  lk = k.shape[1]
+  bq, bk, g = bs.block_q, bs.block_k, cfg.groups
+  rows, _ = _tile_lists(k_end, q_start, q_end, bq, bk)
+  nk1 = rows.shape[-1]
+  return pl.pallas_call(
+      functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk),
+      grid=(lq // bq, b, hq),
+      in_specs=[
+          pl.BlockSpec((None, None, nk1), lambda i, z, h: (z, i, 0)),
+          pl.BlockSpec((None, bq), lambda i, z, h: (z, i)),
+          pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
+          pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
+          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, h // g, 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, h // g, 0)),
+      ],
+      out_specs=[
+          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+          pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i)),
+      ],
+      out_shape=[jax.ShapeDtypeStruct(q.shape, q.dtype),
+                 jax.ShapeDtypeStruct((b, hq, lq), jnp.float32)],
+      compiler_params=_params(bs.num_warps, bs.num_stages),
+      interpret=cfg.interpret,
+      name="block_sparse_fwd",
+  )(rows, k_end, q_start, q_end, q, k, v)
+
+
+def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, o, lse, do):
+  bs = cfg.blocks
+  b, lq, hq, e = q.shape
+  lk, hkv = k.shape[1], k.shape[2]
+  g = cfg.groups
+  # delta_i = sum_e o_ie do_ie (FlashAttention-2, Alg. 2 line 4), as [B, Hq, Lq] like lse.
+  delta = jnp.einsum("BQHE,BQHE->BHQ", o.astype(jnp.float32), do.astype(jnp.float32))
+  common = dict(interpret=cfg.interpret,
+                compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd))
+
+  bq, bk = bs.block_q_dq, bs.block_k_dq
+  rows, _ = _tile_lists(k_end, q_start, q_end, bq, bk)
+  dq = pl.pallas_call(
+      functools.partial(_dq_kernel, scale=cfg.scale, bq=bq, bk=bk),
+      grid=(lq // bq, b, hq),
+      in_specs=[
+          pl.BlockSpec((None, None, rows.shape[-1]), lambda i, z, h: (z, i, 0)),
+          pl.BlockSpec((None, bq), lambda i, z, h: (z, i)),
+          pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
+          pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
+          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, h // g, 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, h // g, 0)),
+          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+          pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i)),
+          pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i)),
+      ],
+      out_specs=pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+      out_shape=jax.ShapeDtypeStruct(q.shape, q.dtype),
+      name="block_sparse_dq",
+      **common,
+  )(rows, k_end, q_start, q_end, q, k, v, do, lse, delta)
+
+  bq, bk = bs.block_q_dkv, bs.block_k_dkv
+  _, cols = _tile_lists(k_end, q_start, q_end, bq, bk)
+  # One program per (k tile, batch, q head); with GQA each writes its own partial sum.
+  part = jnp.float32 if g > 1 else k.dtype
+  dk, dv = pl.pallas_call(
+      functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk),
+      grid=(lk // bk, b, hq),
+      in_specs=[
+          pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
+          pl.BlockSpec((None, lq), lambda j, z, h: (z, 0)),
+          pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
+          pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
+          pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, h, 0)),
+          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h // g, 0)),
+          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h // g, 0)),
+          pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, h, 0)),
+          pl.BlockSpec((None, None, lq), lambda j, z, h: (z, h, 0)),
+          pl.BlockSpec((None, None, lq), lambda j, z, h: (z, h, 0)),
+      ],
+      out_specs=[pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h, 0))] * 2,
+      out_shape=[jax.ShapeDtypeStruct((b, lk, hq, e), part)] * 2,
+      name="block_sparse_dkv",
+      **common,
+  )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta)
+  if g > 1:
+    dk = dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
+    dv = dv.reshape(b, lk, hkv, g, e).sum(3).astype(v.dtype)
+  return dq, dk, dv
+
+
+def ranges_reference(q, k, v, k_end, q_start, q_end, *, scale: float):
+  """Dense jnp attention under a range-form mask (sorted tokens); f32 softmax."""
+  lq, lk = q.shape[1], k.shape[1]
+  rows = jnp.arange(lq)[:, None]
+  cols = jnp.arange(lk)[None, :]
+  mask = ((cols < k_end[:, :, None]) & (q_start[:, None, :] <= rows)
+          & (rows < q_end[:, None, :]))                                   # [B, Lq, Lk]
+  return _dense(q, k, v, mask, scale)
+
+
+def _dense(q, k, v, mask, scale):
+  b, lq, hq, e = q.shape
+  hkv = k.shape[2]
+  qg = q.reshape(b, lq, hkv, hq // hkv, e)
+  s = jnp.einsum("BQKGE,BSKE->BKGQS", qg, k, preferred_element_type=jnp.float32) * scale
+  s = jnp.where(mask[:, None, None], s, _NEG)
+  p = jnp.where(mask[:, None, None], jax.nn.softmax(s, axis=-1), 0.0)
+  o = jnp.einsum("BKGQS,BSKE->BQKGE", p.astype(v.dtype), v,
+                 preferred_element_type=jnp.float32)
+  return o.reshape(b, lq, hq, e).astype(q.dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _flash(cfg: _Config, q, k, v, k_end, q_start, q_end):
+  return _fwd_call(cfg, q, k, v, k_end, q_start, q_end)[0]
+
+
+def _flash_fwd(cfg, q, k, v, k_end, q_start, q_end):
+  o, lse = _fwd_call(cfg, q, k, v, k_end, q_start, q_end)
+  return o, (q, k, v, k_end, q_start, q_end, o, lse)
+
+
+def _flash_bwd(cfg, res, do):
+  q, k, v, k_end, q_start, q_end, o, lse = res
+  if cfg.backward == "xla":
+    ref = functools.partial(ranges_reference, scale=cfg.scale)
+    dq, dk, dv = jax.vjp(lambda a, b_, c: ref(a, b_, c, k_end, q_start, q_end),
+                         q, k, v)[1](do)
+  else:
+    dq, dk, dv = _bwd_call(cfg, q, k, v, k_end, q_start, q_end, o, lse, do)
+  return dq, dk, dv, None, None, None
+
+
+_flash.defvjp(_flash_fwd, _flash_bwd)
+
+
+# ----------------------------------------------------------------------------- wrapper
+
+@jax.custom_vjp
+def _gather_rows(x, perm, inv):
+  """x[b, perm[b, i]] along axis 1; its transpose is the gather by ``inv`` (no scatter)."""
+  return jnp.take_along_axis(x, perm[:, :, None, None], axis=1)
+
+
+def _gather_rows_fwd(x, perm, inv):
+  return _gather_rows(x, perm, inv), (perm, inv)
+
+
+def _gather_rows_bwd(res, g):
+  perm, inv = res
+  return _gather_rows(g, inv, perm), None, None
+
+
+_gather_rows.defvjp(_gather_rows_fwd, _gather_rows_bwd)
+
+
+def _permute(x, perm, inv, identity):
+  return lax.cond(identity, lambda a: a, lambda a: _gather_rows(a, perm, inv), x)
+
+
+def _pad_to(x, axis, size):
+  if x.shape[axis] == size:
+    return x
+  widths = [(0, 0)] * x.ndim
+  widths[axis] = (0, size - x.shape[axis])
+  return jnp.pad(x, widths)
+
+
+def _check_inputs(q, k, v, q_layout, k_layout, blocks):
+  if q.ndim != 4 or k.ndim != 4 or k.shape != v.shape:
+    raise ValueError(f"block_sparse.attend: q {q.shape}, k {k.shape}, v {v.shape} must be "
+                     "[B,Lq,Hq,E], [B,Lk,Hkv,E], [B,Lk,Hkv,E]")
+  b, lq, hq, e = q.shape
+  _, lk, hkv, ek = k.shape
+  if k.shape[0] != b or ek != e or hq % hkv:
+    raise ValueError(f"block_sparse.attend: q {q.shape} and k {k.shape} need the same batch "
+                     f"and head dim and Hq={hq} a multiple of Hkv={hkv}")
+  if not q.dtype == k.dtype == v.dtype or q.dtype not in (jnp.bfloat16, jnp.float16,
+                                                          jnp.float32):
+    raise ValueError(f"block_sparse.attend: q/k/v dtypes {q.dtype}/{k.dtype}/{v.dtype} must "
+                     "be one of bfloat16, float16, float32 and all equal")
+  for name, (f, r), n in (("q_layout", q_layout, lq), ("k_layout", k_layout, lk)):
+    if f.shape != (b, n) or r.shape != (b, n):
+      raise ValueError(f"block_sparse.attend: {name} arrays {f.shape}, {r.shape} must be "
+                       f"[B, L] = {(b, n)}")
+    if not (jnp.issubdtype(f.dtype, jnp.integer) and jnp.issubdtype(r.dtype, jnp.integer)):
+      raise ValueError(f"block_sparse.attend: {name} dtypes {f.dtype}, {r.dtype} must be "
+                       "integer (frame ids, roles)")
+  sizes = dataclasses.astuple(blocks)[:6]
+  if any(s < 16 or s & (s - 1) for s in sizes):
+    raise ValueError(f"block_sparse.attend: block sizes {sizes} must be powers of two >= 16")
+
+
+def attend(
+    q: at.Float[at.Array, "B Lq Hq E"],
+    k: at.Float[at.Array, "B Lk Hkv E"],
+    v: at.Float[at.Array, "B Lk Hkv E"],
+    q_layout: Layout,
+    k_layout: Layout,
+    *,
+    block_sizes: BlockSizes | None = None,
+    scale: float | None = None,
+    interpret: bool | None = None,
+    backward: str = "pallas",
+) -> at.Float[at.Array, "B Lq Hq E"]:
+  """Block-causal GQA attention of ``q`` over ``k, v`` with the block-sparse kernel.
+
+  Any memory order and any Lq, Lk (the tokens are sorted into range order and back).
+  ``interpret`` defaults to True off GPU; ``backward="xla"`` differentiates the dense
+  range reference instead of the Pallas backward kernels (a debugging oracle).
+  """
+  platform = jax.default_backend()
+  if platform == "tpu":
+    raise NotImplementedError(
+        "block_sparse.attend has no TPU path yet (splash attention with a static mask from "
+        "the layout is future work); use attention backend 'xla' or 'chunked' on TPU")
+  if backward not in ("pallas", "xla"):
+    raise ValueError(f"block_sparse.attend: backward={backward!r}, valid: 'pallas', 'xla'")
+  q_layout = tuple(jnp.asarray(a) for a in q_layout)
+  k_layout = tuple(jnp.asarray(a) for a in k_layout)
+  e = q.shape[-1]
+  blocks = block_sizes or BlockSizes.for_head_dim(e)
+  _check_inputs(q, k, v, q_layout, k_layout, blocks)
+  interpret = platform != "gpu" if interpret is None else interpret
+  b, lq, hq, _ = q.shape
+  lk, hkv = k.shape[1], k.shape[2]
+  cfg = _Config(blocks=blocks, scale=float(e ** -0.5 if scale is None else scale),
+                groups=hq // hkv, interpret=bool(interpret), backward=backward)
+
+  q_perm, k_perm, k_end, q_start, q_end = range_form(q_layout, k_layout)
+  iota = lambda n: jnp.arange(n, dtype=jnp.int32)[None]
+  q_inv = jnp.argsort(q_perm, axis=1).astype(jnp.int32)
+  k_inv = jnp.argsort(k_perm, axis=1).astype(jnp.int32)
+  q_id = jnp.all(q_perm == iota(lq))
+  k_id = jnp.all(k_perm == iota(lk))
+  qs = _permute(q, q_perm, q_inv, q_id)
+  ks = _permute(k, k_perm, k_inv, k_id)
+  vs = _permute(v, k_perm, k_inv, k_id)
+
+  # Pad lengths to whole tiles (padded tokens have empty ranges) and E to a power of two.
+  m = blocks.multiple
+  lq_p, lk_p = -(-lq // m) * m, -(-lk // m) * m
+  e_p = max(16, 1 << (e - 1).bit_length())
+  qs = _pad_to(_pad_to(qs, 1, lq_p), 3, e_p)
+  ks = _pad_to(_pad_to(ks, 1, lk_p), 3, e_p)
+  vs = _pad_to(_pad_to(vs, 1, lk_p), 3, e_p)
+  k_end = _pad_to(k_end, 1, lq_p)
+  q_start, q_end = _pad_to(q_start, 1, lk_p), _pad_to(q_end, 1, lk_p)
+
+  o = _flash(cfg, qs, ks, vs, k_end, q_start, q_end)[:, :lq, :, :e]
+  return _permute(o, q_inv, q_perm, q_id)
+
+
+def attend_reference(
+    q: at.Float[at.Array, "B Lq Hq E"],
+    k: at.Float[at.Array, "B Lk Hkv E"],
+    v: at.Float[at.Array, "B Lk Hkv E"],
+    q_layout: Layout,
+    k_layout: Layout,
+    *,
+    scale: float | None = None,
+) -> at.Float[at.Array, "B Lq Hq E"]:
+  """Plain jnp oracle: dense block-causal mask from the rule table, f32 softmax."""
+  scale = q.shape[-1] ** -0.5 if scale is None else scale
+  mask = masks.block_causal_mask(*q_layout, *k_layout)
+  return _dense(q, k, v, mask, scale)

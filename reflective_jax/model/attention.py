@@ -1,0 +1,122 @@
+"""One attention entry point over token layouts, with backends chosen by config.
+
+``attend(q, k, v, q_layout, k_layout, backend=...)``: grouped-query attention whose
+mask is the block-causal rule table of ``masks.block_causal_mask`` evaluated on the
+(frame id, role) layouts of the queries and keys. Backends:
+
+  xla      dense [B, Lq, Lk] mask, f32 softmax (the reference).
+  cudnn    ``jax.nn.dot_product_attention(..., implementation="cudnn")`` with the dense
+           mask (GPU, bf16/fp16 only).
+  chunked  scans over query blocks and builds each block's [bq, Lk] mask tile from the
+           layouts on the fly: never an Lq x Lk mask.
+  pallas   the block-sparse kernel of ``reflective_jax.kernels`` (range form).
+
+Every backend returns exact zeros for rows that may attend to nothing (PAD rows).
+Softmax always runs in float32; outputs have q's dtype.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from reflective_jax import array_typing as at
+from reflective_jax.model import masks
+
+Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]  # (frame ids, roles)
+_NEG = -1e30
+
+
+def apply_rope(x: at.Float[at.Array, "B L H E"], pos: at.Int[at.Array, "B L"],
+               max_wavelength: float = 10_000.0) -> at.Float[at.Array, "B L H E"]:
+  """Rotary embedding (half-split convention, as Gemma), computed in float32."""
+  half = x.shape[-1] // 2
+  freq = max_wavelength ** (-jnp.arange(half, dtype=jnp.float32) / half)
+  angle = pos[..., None, None].astype(jnp.float32) * freq              # [B, L, 1, half]
+  sin, cos = jnp.sin(angle), jnp.cos(angle)
+  x1, x2 = jnp.split(x.astype(jnp.float32), 2, axis=-1)
+  return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], -1).astype(x.dtype)
+
+
+def _dense(q, k, v, mask):
+  """q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E], mask [B,Lq,Lk] -> [B,Lq,Hq,E]."""
+  b, lq, hq, e = q.shape
+  hkv = k.shape[2]
+  qg = q.reshape(b, lq, hkv, hq // hkv, e)
+  logits = jnp.einsum("BQKGE,BSKE->BKGQS", qg, k, preferred_element_type=jnp.float32)
+  logits = logits * (e ** -0.5)
+  logits = jnp.where(mask[:, None, None], logits, _NEG)
+  probs = jax.nn.softmax(logits, axis=-1)
+  probs = jnp.where(mask[:, None, None], probs, 0.0)  # rows with no keys -> zeros
+  out = jnp.einsum("BKGQS,BSKE->BQKGE", probs.astype(v.dtype), v,
+                   preferred_element_type=jnp.float32)
+  return out.reshape(b, lq, hq, e).astype(q.dtype)
+
+
+def _xla(q, k, v, q_layout, k_layout, **_):
+  return _dense(q, k, v, masks.block_causal_mask(*q_layout, *k_layout))
+
+
+def _cudnn(q, k, v, q_layout, k_layout, **_):
+  if jax.default_backend() != "gpu":
+    raise ValueError("attention backend 'cudnn' needs a GPU; use 'xla' or 'chunked' on "
+                     f"{jax.default_backend()!r}")
+  if q.dtype not in (jnp.bfloat16, jnp.float16):
+    raise ValueError(f"attention backend 'cudnn' needs bf16/fp16 inputs, got {q.dtype}; "
+                     "set ModelConfig.dtype='bfloat16'")
+  mask = masks.block_causal_mask(*q_layout, *k_layout)
+  out = jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], implementation="cudnn")
+  return jnp.where(jnp.any(mask, -1)[..., None, None], out, 0).astype(q.dtype)
+
+
+def _chunked(q, k, v, q_layout, k_layout, *, block_q: int = 128, **_):
+  b, lq = q.shape[:2]
+  block_q = min(block_q, lq)
+  n_blocks = -(-lq // block_q)
+  pad = n_blocks * block_q - lq
+  qf, qr = q_layout
+  if pad:  # padded rows get role PAD: they attend to nothing and are cut off below.
+    q = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0)))
+    qf = jnp.pad(qf, ((0, 0), (0, pad)))
+    qr = jnp.pad(qr, ((0, 0), (0, pad)))
+  split = lambda x: jnp.moveaxis(x.reshape(b, n_blocks, block_q, *x.shape[2:]), 1, 0)
+
+  def one_block(args):
+    qb, fb, rb = args
+    return _dense(qb, k, v, masks.block_causal_mask(fb, rb, *k_layout))
+
+  out = jax.lax.map(one_block, (split(q), split(qf), split(qr)))
+  return jnp.moveaxis(out, 0, 1).reshape(b, n_blocks * block_q, *q.shape[2:])[:, :lq]
+
+
+def _pallas(q, k, v, q_layout, k_layout, **kw):
+  try:
+    from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
+  except ImportError as e:
+    raise ValueError("attention backend 'pallas' is not available in this build: "
+                     f"{e}; use 'xla', 'cudnn' or 'chunked'") from e
+  return block_sparse.attend(q, k, v, q_layout, k_layout, **kw)
+
+
+BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas}
+
+
+def attend(
+    q: at.Float[at.Array, "B Lq Hq E"],
+    k: at.Float[at.Array, "B Lk Hkv E"],
+    v: at.Float[at.Array, "B Lk Hkv E"],
+    q_layout: Layout,
+    k_layout: Layout,
+    *,
+    backend: str = "xla",
+    **backend_kwargs,
+) -> at.Float[at.Array, "B Lq Hq E"]:
+  """Block-causal grouped-query attention; ``Hq`` must be a multiple of ``Hkv``."""
+  if backend not in BACKENDS:
+    raise ValueError(f"unknown attention backend {backend!r}; valid: {tuple(BACKENDS)}")
+  if q.shape[-1] != k.shape[-1] or k.shape != v.shape or q.shape[2] % k.shape[2]:
+    raise ValueError(f"attend: q {q.shape}, k {k.shape}, v {v.shape} are not [B,Lq,Hq,E], "
+                     "[B,Lk,Hkv,E], [B,Lk,Hkv,E] with Hq a multiple of Hkv")
+  return BACKENDS[backend](q, k, v, q_layout, k_layout, **backend_kwargs)

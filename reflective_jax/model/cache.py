@@ -1,0 +1,160 @@
+"""Inference with the KV cache carried as explicit state (DESIGN.md §4).
+
+One episode: ``reset`` -> repeat { ``observe`` (encode L, tau_t, O_t into the current
+slot) -> ``act`` (denoise the chunk against the cache; only the action expert runs per
+step) -> execute -> ``commit`` (encode A_t and O_{t+C} into the same slot, making a
+triplet) }. The cache has K slots with the past-frame layout; the current frame is
+slot K-1. ``observe`` first shifts the window left by one slot (FIFO): slot 0 is
+evicted. Eviction ``exact`` recomputes the remaining window from the stored input
+embeddings (equals full recomputation); ``fast`` keeps the cached keys/values, whose
+RoPE rotation follows the new positions because keys are stored before RoPE.
+
+Every function is pure and jittable with static shapes; the cache goes in and out.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from reflective_jax import array_typing as at
+from reflective_jax.model import layout as layout_lib
+from reflective_jax.model import masks, policy, transformer
+from reflective_jax.model.configs import EVICTION_MODES, ModelConfig
+from reflective_jax.model.masks import Role
+
+
+@struct.dataclass
+class KVCache:
+  """k, v: [X, B, K*F, Hkv, E] (keys before RoPE); roles int32[B, K*F] (PAD = empty);
+  embeds [B, K*F, D]: the layer-0 inputs, kept for exact eviction."""
+  k: at.Float[at.Array, "X B S Hkv E"]
+  v: at.Float[at.Array, "X B S Hkv E"]
+  roles: at.Int[at.Array, "B S"]
+  embeds: at.Float[at.Array, "B S D"]
+
+
+def reset(cfg: ModelConfig, batch_size: int) -> KVCache:
+  """An empty cache for ``batch_size`` episodes."""
+  lay = layout_lib.make_layout(cfg)
+  s = lay.K * lay.F
+  dtype = jnp.dtype(cfg.dtype)
+  kv = jnp.zeros((cfg.depth, batch_size, s, cfg.num_kv_heads, cfg.head_dim), dtype)
+  return KVCache(k=kv, v=kv, roles=jnp.zeros((batch_size, s), jnp.int32),
+                 embeds=jnp.zeros((batch_size, s, cfg.width), dtype))
+
+
+def _cache_tokens(cfg: ModelConfig, roles) -> transformer.Tokens:
+  lay = layout_lib.make_layout(cfg)
+  frame = jnp.broadcast_to(jnp.asarray(lay.cache[0]), roles.shape)
+  return transformer.Tokens(frame, roles, masks.positions(frame, roles, lay.K))
+
+
+def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCache:
+  """Encodes tokens ``embeds [B, n, D]`` into cache positions [start, start + n)."""
+  n = embeds.shape[1]
+  roles_after = jax.lax.dynamic_update_slice_in_dim(cache.roles, roles_new, start, axis=1)
+  full = _cache_tokens(cfg, roles_after)
+  # The cache part still shows the new positions as PAD, so nothing is seen twice.
+  ext = transformer.Tokens(full.frame, cache.roles, full.pos)
+  new = transformer.Tokens(*(a[:, start:start + n] for a in full))
+  tokens = transformer.concat_tokens(ext, new)
+  _, _, kv = transformer.decode(cfg, params["decoder"], embeds, None, None, tokens,
+                                ext_kv=(cache.k, cache.v))
+  k = jax.lax.dynamic_update_slice_in_dim(cache.k, kv[0].astype(cache.k.dtype), start, axis=2)
+  v = jax.lax.dynamic_update_slice_in_dim(cache.v, kv[1].astype(cache.v.dtype), start, axis=2)
+  emb = jax.lax.dynamic_update_slice_in_dim(cache.embeds, embeds.astype(cache.embeds.dtype), start, axis=1)
+  return KVCache(k=k, v=v, roles=roles_after, embeds=emb)
+
+
+def recompute(cfg: ModelConfig, params, cache: KVCache) -> KVCache:
+  """Recomputes every key/value of the window from the stored embeddings."""
+  tokens = _cache_tokens(cfg, cache.roles)
+  _, _, kv = transformer.decode(cfg, params["decoder"], cache.embeds, None, None, tokens)
+  return cache.replace(k=kv[0].astype(cache.k.dtype), v=kv[1].astype(cache.v.dtype))
+
+
+def _shift(cfg: ModelConfig, params, cache: KVCache, eviction: str) -> KVCache:
+  """Drops slot 0 and frees slot K-1 (FIFO); ``exact`` re-encodes the window if a real
+  triplet was evicted."""
+  if eviction not in EVICTION_MODES:
+    raise ValueError(f"unknown eviction mode {eviction!r}; valid: {EVICTION_MODES}")
+  f = layout_lib.make_layout(cfg).F
+  evicted = jnp.any(cache.roles[:, :f] != Role.PAD)
+  roll = lambda a, axis: jnp.concatenate(
+      [jax.lax.slice_in_dim(a, f, a.shape[axis], axis=axis),
+       jnp.zeros_like(jax.lax.slice_in_dim(a, 0, f, axis=axis))], axis=axis)
+  shifted = KVCache(k=roll(cache.k, 2), v=roll(cache.v, 2), roles=roll(cache.roles, 1),
+                    embeds=roll(cache.embeds, 1))
+  if eviction == "exact" and cfg.context_frames > 1:
+    shifted = jax.lax.cond(evicted, lambda c: recompute(cfg, params, c), lambda c: c, shifted)
+  return shifted
+
+
+def observe(cfg: ModelConfig, params, cache: KVCache, obs_tokens, tokens: at.Int[at.Array, "B T"],
+            token_mask: at.Bool[at.Array, "B T"], frame_step: at.Int[at.Array, "B"],
+            eviction: str = "fast") -> KVCache:
+  """Shifts the window, then encodes (L, tau_t, O_t) into slot K-1.
+
+  obs_tokens: ``policy.encode_observation`` of the current images and proprio.
+  """
+  lay = layout_lib.make_layout(cfg)
+  cache = _shift(cfg, params, cache, eviction)
+  parts = policy.level0_parts(cfg, params, obs_tokens, tokens, frame_step)
+  embeds = layout_lib.assemble(lay, parts, past=False)                  # [B, F0, D]
+  role0, lang0 = lay._frame_arrays(lay.level0)                          # pylint: disable=protected-access
+  b = tokens.shape[0]
+  roles_new = layout_lib.dynamic_roles(role0, np.zeros_like(role0), lang0, token_mask,
+                                       jnp.ones((b, 1), bool))
+  return _write(cfg, params, cache, embeds, roles_new, (lay.K - 1) * lay.F)
+
+
+def commit(cfg: ModelConfig, params, cache: KVCache, actions: at.Float[at.Array, "B C A"],
+           conseq_tokens) -> KVCache:
+  """Encodes the executed chunk A_t (normalised) and its consequence O_{t+C} into slot
+  K-1, completing the triplet. A no-op for contexts that keep only O (and for K=1)."""
+  lay = layout_lib.make_layout(cfg)
+  if lay.F == lay.F0 or cfg.context_frames == 1:
+    return cache
+  parts = policy.triplet_parts(cfg, params, actions,
+                               conseq_tokens if cfg.context == "OAO'" else None)
+  segs = lay.past[len(lay.level0):]
+  embeds = jnp.concatenate([parts[s.name] for s in segs], axis=1)
+  roles_new = jnp.broadcast_to(
+      np.concatenate([np.full(s.length, int(s.role), np.int32) for s in segs]),
+      embeds.shape[:2])
+  return _write(cfg, params, cache, embeds, roles_new, (lay.K - 1) * lay.F + lay.F0)
+
+
+def _query_tokens(cfg: ModelConfig, cache: KVCache) -> transformer.Tokens:
+  lay = layout_lib.make_layout(cfg)
+  b = cache.roles.shape[0]
+  frame = jnp.concatenate([jnp.broadcast_to(jnp.asarray(lay.cache[0]), cache.roles.shape),
+                           jnp.full((b, cfg.chunk), lay.K - 1, jnp.int32)], axis=1)
+  role = jnp.concatenate([cache.roles, jnp.full((b, cfg.chunk), int(Role.QUERY), jnp.int32)], axis=1)
+  return transformer.Tokens(frame, role, masks.positions(frame, role, lay.K))
+
+
+def velocity(cfg: ModelConfig, params, cache: KVCache, x: at.Float[at.Array, "B C A"],
+             t: at.Float[at.Array, "B"]) -> at.Float[at.Array, "B C A"]:
+  """One action-expert evaluation of the current slot's query against the cache."""
+  xq, cond = policy.query_stream(cfg, params, x, t)
+  _, yq, _ = transformer.decode(cfg, params["decoder"], None, xq, cond, _query_tokens(cfg, cache),
+                                ext_kv=(cache.k, cache.v))
+  return policy.velocity_head(params, yq)
+
+
+def act(cfg: ModelConfig, params, cache: KVCache, noise: at.Float[at.Array, "B C A"],
+        num_steps: int | None = None) -> at.Float[at.Array, "B C A"]:
+  """Denoises the current frame's chunk from ``noise`` (t=1) to actions (t=0) in
+  ``num_steps`` Euler steps (default ``cfg.num_denoise_steps``); normalised actions."""
+  num_steps = num_steps or cfg.num_denoise_steps
+  b = noise.shape[0]
+
+  def step(i, x):
+    t = jnp.full((b,), 1.0 - i / num_steps, jnp.float32)
+    return x - velocity(cfg, params, cache, x, t) / num_steps
+
+  return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32))

@@ -1,0 +1,202 @@
+"""The Reflective VLA policy: parameters, packed K-frame forward, flow-matching loss.
+
+Flow matching follows openpi's convention: x_t = t * eps + (1 - t) * A, target velocity
+u = eps - A, t ~ Beta(1.5, 1) * 0.999 + 0.001; sampling integrates dx/dt = v from
+t = 1 (noise) to t = 0 (actions) with Euler steps (``cache.act``).
+
+All K targets of an example are supervised in one forward pass under the
+block-causal mask; the loss sums the per-target losses over valid frames (averaged
+over the batch), ignoring padded action dims.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reflective_jax import array_typing as at
+from reflective_jax.model import layout as layout_lib
+from reflective_jax.model import masks
+from reflective_jax.model import params as P
+from reflective_jax.model import transformer, vision
+from reflective_jax.model.batch import Batch, check_batch
+from reflective_jax.model.configs import ModelConfig
+from reflective_jax.model.masks import Role
+
+
+def policy_spec(cfg: ModelConfig):
+  d, dq = cfg.width, cfg.expert_width
+  return {
+      "vit": vision.vit_spec(cfg),
+      "lang_embed": P.ParamSpec((cfg.vocab_size, d), (P.VOCAB, P.EMBED), std=d ** -0.5),
+      "special": P.ParamSpec((len(layout_lib.SPECIAL_TOKENS), d), (None, P.EMBED), std=0.02),
+      "time_token": vision.mlp_spec(d, d, d),
+      "proprio_proj": vision.mlp_spec(cfg.proprio_dim, d, d),
+      "action_proj": vision.mlp_spec(cfg.chunk * cfg.action_dim, d, cfg.num_action_tokens * d),
+      "decoder": transformer.decoder_spec(cfg),
+      "action_in": P.dense(cfg.action_dim, (cfg.action_dim, dq), (None, None)),
+      "query_pos": P.ParamSpec((cfg.chunk, dq), (None, None), std=0.02),
+      "flow_time": vision.mlp_spec(dq, dq, dq),
+      "action_out": P.dense(dq, (dq, cfg.action_dim), (None, None)),
+  }
+
+
+def init(cfg: ModelConfig, key: jax.Array):
+  """Parameters of ``cfg`` (float32 master weights)."""
+  return P.init_params(policy_spec(cfg), key)
+
+
+def param_count(cfg: ModelConfig) -> int:
+  return P.count(policy_spec(cfg))
+
+
+def sinusoidal(x: at.Float[at.Array, "*b"], dim: int, max_period: float = 10_000.0):
+  """[..., dim] sin/cos features of a scalar per element."""
+  half = dim // 2
+  freq = jnp.exp(-jnp.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+  ang = x.astype(jnp.float32)[..., None] * freq
+  return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], -1)
+
+
+# ---------------------------------------------------------------------------- embeddings
+
+
+def encode_observation(cfg: ModelConfig, params, images, proprio):
+  """Observation tokens: images uint8[..., N, H, W, 3] -> [..., N*Np, D] and proprio
+  f32[..., P] -> [..., 1, D]. Encoded once per image and reused (e.g. as consequence)."""
+  if proprio.shape[-1] != cfg.proprio_dim:
+    raise ValueError(f"proprio: expected last dim {cfg.proprio_dim} for config {cfg.name!r}, "
+                     f"got shape {tuple(proprio.shape)}")
+  dtype = jnp.dtype(cfg.dtype)
+  img = vision.encode_images(cfg, params["vit"], images)
+  prop = vision.mlp(params["proprio_proj"], proprio.astype(dtype))[..., None, :]
+  return img, prop
+
+
+def _special(cfg, params, name, lead):
+  tok = params["special"][layout_lib.SPECIAL_TOKENS.index(name)].astype(jnp.dtype(cfg.dtype))
+  return jnp.broadcast_to(tok, (*lead, 1, tok.shape[-1]))
+
+
+def level0_parts(cfg: ModelConfig, params, obs_tokens, tokens, frame_step):
+  """Embeddings of (L, tau, O): tokens int32[B, T] (shared by all frames of an example),
+  frame_step int32[B, ...]; obs_tokens from ``encode_observation`` with the same lead."""
+  dtype = jnp.dtype(cfg.dtype)
+  img, prop = obs_tokens
+  lead = img.shape[:-2]
+  lang = jnp.take(params["lang_embed"], tokens, axis=0).astype(dtype) * np.sqrt(cfg.width)
+  lang = jnp.broadcast_to(lang.reshape(lang.shape[0], *([1] * (len(lead) - 1)), *lang.shape[1:]),
+                          (*lead, *lang.shape[1:]))
+  time = vision.mlp(params["time_token"], sinusoidal(frame_step, cfg.width).astype(dtype))
+  return {"lang": lang, "time": time[..., None, :], "frame_start": _special(cfg, params, "frame_start", lead),
+          "obs_images": img, "obs_proprio": prop}
+
+
+def triplet_parts(cfg: ModelConfig, params, actions, conseq_tokens):
+  """Embeddings of (A, O', closing tokens): actions f32[..., C, A]."""
+  dtype = jnp.dtype(cfg.dtype)
+  lead = actions.shape[:-2]
+  a = vision.mlp(params["action_proj"], actions.reshape(*lead, -1).astype(dtype))
+  parts = {"action_start": _special(cfg, params, "action_start", lead),
+           "action": a.reshape(*lead, cfg.num_action_tokens, cfg.width),
+           "action_end": _special(cfg, params, "action_end", lead),
+           "frame_end": _special(cfg, params, "frame_end", lead),
+           "frame_sep": _special(cfg, params, "frame_sep", lead)}
+  if conseq_tokens is not None:
+    parts["conseq_images"], parts["conseq_proprio"] = conseq_tokens
+  return parts
+
+
+def query_stream(cfg: ModelConfig, params, noisy_actions, t):
+  """Query-slot inputs and time condition: noisy_actions f32[..., C, A], t f32[...]
+  -> x [..., C, Dq], cond [..., C, Dq]."""
+  dtype = jnp.dtype(cfg.dtype)
+  x = noisy_actions.astype(dtype) @ params["action_in"].astype(dtype) + params["query_pos"].astype(dtype)
+  cond = vision.mlp(params["flow_time"], sinusoidal(t * 1000.0, cfg.expert_width).astype(dtype))
+  cond = jax.nn.silu(cond)
+  return x, jnp.broadcast_to(cond[..., None, :], x.shape)
+
+
+def velocity_head(params, yq):
+  return (yq.astype(jnp.float32) @ params["action_out"]).astype(jnp.float32)
+
+
+# ---------------------------------------------------------------------------- packed forward
+
+
+def predict_velocity(cfg: ModelConfig, params, batch: Batch,
+                     noisy_actions: at.Float[at.Array, "B K C A"],
+                     t: at.Float[at.Array, "B K"]) -> at.Float[at.Array, "B K C A"]:
+  """Velocity for every frame's query slot in one block-causal forward pass."""
+  lay = layout_lib.make_layout(cfg)
+  b, k = batch.frame_valid.shape
+  obs = encode_observation(cfg, params, batch.images, batch.proprio)
+  parts = level0_parts(cfg, params, obs, batch.tokens, batch.frame_step)
+  blocks0 = layout_lib.assemble(lay, parts, past=False)                 # [B, K, F0, D]
+  if k > 1:
+    past = jax.tree.map(lambda a: a[:, :k - 1], parts)
+    conseq = None
+    if cfg.context == "OAO'":
+      conseq = encode_observation(cfg, params, batch.conseq_images[:, :k - 1],
+                                  batch.conseq_proprio[:, :k - 1])
+    past.update(triplet_parts(cfg, params, batch.actions[:, :k - 1], conseq))
+    blocks = layout_lib.assemble(lay, past, past=True)                  # [B, K-1, F, D]
+    xp = jnp.concatenate([blocks.reshape(b, -1, cfg.width), blocks0[:, -1]], axis=1)
+  else:
+    xp = blocks0[:, -1]
+  frame_p, role_p, lang_p = lay.train_prefix
+  roles_p = layout_lib.dynamic_roles(role_p, frame_p, lang_p, batch.token_mask, batch.frame_valid)
+  xq, cond = query_stream(cfg, params, noisy_actions, t)
+  xq, cond = xq.reshape(b, k * cfg.chunk, -1), cond.reshape(b, k * cfg.chunk, -1)
+  frame_q = lay.query_frame
+  roles_q = jnp.where(jnp.take(batch.frame_valid, frame_q, axis=1), int(Role.QUERY), int(Role.PAD))
+  frame = jnp.broadcast_to(jnp.concatenate([frame_p, frame_q]), (b, frame_p.size + frame_q.size))
+  role = jnp.concatenate([roles_p, roles_q.astype(jnp.int32)], axis=1)
+  tokens = transformer.Tokens(frame, role, masks.positions(frame, role, k))
+  _, yq, _ = transformer.decode(cfg, params["decoder"], xp, xq, cond, tokens)
+  return velocity_head(params, yq).reshape(b, k, cfg.chunk, cfg.action_dim)
+
+
+def sample_time(key: jax.Array, shape) -> jax.Array:
+  return jax.random.beta(key, 1.5, 1.0, shape) * 0.999 + 0.001
+
+
+def loss(cfg: ModelConfig, params, batch: Batch, rng: jax.Array):
+  """Flow-matching loss summed over the K targets; returns (scalar, metrics).
+
+  metrics: ``loss`` (the total), ``loss_k{i}`` (mean over examples where frame i is
+  valid), ``valid_frames`` (mean count per example).
+  """
+  check_batch(cfg, batch)
+  noise_key, time_key = jax.random.split(rng)
+  actions = batch.actions.astype(jnp.float32)
+  noise = jax.random.normal(noise_key, actions.shape, jnp.float32)
+  t = sample_time(time_key, batch.frame_valid.shape)
+  x_t = t[..., None, None] * noise + (1 - t[..., None, None]) * actions
+  u = noise - actions
+  v = predict_velocity(cfg, params, batch, x_t, t)
+  dim_mask = batch.action_dim_mask[:, None, None, :].astype(jnp.float32)
+  per_frame = jnp.sum((v - u) ** 2 * dim_mask, axis=(-1, -2)) / (
+      cfg.chunk * jnp.maximum(jnp.sum(dim_mask, axis=(-1, -2)), 1.0))     # [B, K]
+  valid = batch.frame_valid.astype(jnp.float32)
+  total = jnp.mean(jnp.sum(per_frame * valid, axis=1))
+  per_k = jnp.sum(per_frame * valid, axis=0) / jnp.maximum(jnp.sum(valid, axis=0), 1.0)
+  metrics = {"loss": total, "valid_frames": jnp.mean(jnp.sum(valid, axis=1))}
+  metrics.update({f"loss_k{i}": per_k[i] for i in range(per_k.shape[0])})
+  return total, metrics
+
+
+def sample_actions_uncached(cfg: ModelConfig, params, batch: Batch, noise: at.Float[at.Array, "B C A"],
+                            num_steps: int) -> at.Float[at.Array, "B C A"]:
+  """Euler sampling of the last frame's chunk by full recomputation of the packed
+  sequence at every step (the reference for the cached path)."""
+  b, k = batch.frame_valid.shape
+
+  def step(i, x):
+    t = 1.0 - i / num_steps
+    noisy = jnp.zeros(batch.actions.shape, jnp.float32).at[:, -1].set(x)
+    v = predict_velocity(cfg, params, batch, noisy, jnp.full((b, k), t, jnp.float32))
+    return x - v[:, -1] / num_steps
+
+  return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32))

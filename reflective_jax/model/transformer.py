@@ -1,0 +1,185 @@
+"""Gemma-style Mixture-of-Transformers decoder: two experts, one attention per layer.
+
+Prefix tokens (language, time, images, proprio, past actions, consequences) run
+through the VLM expert's weights; query tokens (the noisy action chunk being
+denoised) through the action expert's weights, which are narrower and carry
+adaRMSNorm time conditioning (pi0.5). In every layer both streams' queries, keys
+and values are concatenated and attend jointly under the block-causal mask, after
+the keys/values of an optional external cache (the KV cache at inference).
+
+Shapes: prefix stream xp [B, Lp, D], query stream xq [B, Lq, Dq], cond [B, Lq, Dq],
+external cache keys/values [X, B, S, Hkv, E] stored *before* RoPE, so that a cache
+window can be re-positioned without recomputation. RMSNorm, RoPE and softmax run in
+float32; matmuls in ``cfg.dtype``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from reflective_jax import array_typing as at
+from reflective_jax.model import attention
+from reflective_jax.model import params as P
+from reflective_jax.model.configs import ModelConfig
+
+
+class Tokens(NamedTuple):
+  """Layout of a group of tokens: frame ids, roles and RoPE positions, each int32[B, n]."""
+  frame: at.Int[at.Array, "B n"]
+  role: at.Int[at.Array, "B n"]
+  pos: at.Int[at.Array, "B n"]
+
+
+def concat_tokens(*groups: Tokens | None) -> Tokens:
+  groups = [g for g in groups if g is not None]
+  return Tokens(*(jnp.concatenate(parts, axis=1) for parts in zip(*groups)))
+
+
+# ----------------------------------------------------------------------------- specs
+
+
+def _expert_layer_spec(cfg: ModelConfig, width: int, mlp_dim: int, ada: bool):
+  h, kv, e = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+  spec = {
+      "attn_norm": P.zeros((width,), (P.EMBED,)),
+      "q": P.dense(width, (width, h, e), (P.EMBED, P.HEADS, P.HEAD_DIM)),
+      "kv": P.dense(width, (2, width, kv, e), (None, P.EMBED, P.KV_HEADS, P.HEAD_DIM)),
+      "o": P.dense(h * e, (h, e, width), (P.HEADS, P.HEAD_DIM, P.EMBED)),
+      "mlp_norm": P.zeros((width,), (P.EMBED,)),
+      "gate_up": P.dense(width, (2, width, mlp_dim), (None, P.EMBED, P.MLP)),
+      "down": P.dense(mlp_dim, (mlp_dim, width), (P.MLP, P.EMBED)),
+  }
+  if ada:  # scale, shift, gate for attention and MLP, from the time condition; zero init.
+    spec["ada_attn"] = P.zeros((width, 3, width), (None, None, P.EMBED))
+    spec["ada_mlp"] = P.zeros((width, 3, width), (None, None, P.EMBED))
+  return spec
+
+
+def decoder_spec(cfg: ModelConfig):
+  layer = {"vlm": _expert_layer_spec(cfg, cfg.width, cfg.mlp_dim, ada=False),
+           "expert": _expert_layer_spec(cfg, cfg.expert_width, cfg.expert_mlp_dim, ada=True)}
+  return {"layers": P.stacked(layer, cfg.depth),
+          "vlm_final_norm": P.zeros((cfg.width,), (P.EMBED,)),
+          "expert_final_norm": P.zeros((cfg.expert_width,), (None,)),
+          "expert_final_ada": P.zeros((cfg.expert_width, 2, cfg.expert_width), (None, None, None))}
+
+
+# ----------------------------------------------------------------------------- pieces
+
+
+def rms_norm(x, scale, eps: float = 1e-6):
+  """Gemma RMSNorm with a (1 + scale) gain, in float32."""
+  x32 = x.astype(jnp.float32)
+  y = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + eps)
+  return (y * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
+
+
+def ada_rms_norm(x, cond, w):
+  """adaRMSNorm: RMSNorm without gain, modulated by ``cond``; returns (y, residual gate).
+
+  The modulation is zero-initialised, so at init y is a plain RMSNorm and the gate is 1.
+  """
+  mod = jnp.einsum("BLD,DSE->BLSE", cond.astype(jnp.float32), w.astype(jnp.float32))
+  scale, shift, gate = mod[..., 0, :], mod[..., 1, :], mod[..., 2, :]
+  y = rms_norm(x, jnp.zeros(x.shape[-1], jnp.float32)).astype(jnp.float32)
+  return (y * (1.0 + scale) + shift).astype(x.dtype), 1.0 + gate
+
+
+def _qkv(p, x, dtype):
+  q = jnp.einsum("BLD,DHE->BLHE", x, p["q"].astype(dtype))
+  k, v = jnp.einsum("BLD,SDKE->SBLKE", x, p["kv"].astype(dtype))
+  return q, k, v
+
+
+def _geglu(p, x, dtype):
+  gate, up = jnp.einsum("BLD,SDM->SBLM", x, p["gate_up"].astype(dtype))
+  return jnp.einsum("BLM,MD->BLD", jax.nn.gelu(gate, approximate=True) * up,
+                    p["down"].astype(dtype))
+
+
+# ----------------------------------------------------------------------------- layer
+
+
+def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int):
+  """One MoT layer. ``tokens`` lays out [ext (n_ext) | prefix | query]; returns the new
+  streams and the prefix stream's (pre-RoPE keys, values) for writing into a cache."""
+  dtype = jnp.dtype(cfg.dtype)
+  qs, ks, vs, gates = [], [], [], {}
+  if xp is not None:
+    hp = rms_norm(xp, p["vlm"]["attn_norm"])
+    q, k, v = _qkv(p["vlm"], hp, dtype)
+    qs.append(q), ks.append(k), vs.append(v)
+  if xq is not None:
+    hq, gates["attn"] = ada_rms_norm(xq, cond, p["expert"]["ada_attn"])
+    q, k, v = _qkv(p["expert"], hq, dtype)
+    qs.append(q), ks.append(k), vs.append(v)
+  new_prefix_kv = (ks[0], vs[0]) if xp is not None else None
+  if ext_kv is not None:
+    ks.insert(0, ext_kv[0].astype(dtype)), vs.insert(0, ext_kv[1].astype(dtype))
+  q = jnp.concatenate(qs, axis=1)
+  k = jnp.concatenate(ks, axis=1)
+  v = jnp.concatenate(vs, axis=1)
+  q_tok = Tokens(*(a[:, n_ext:] for a in tokens))
+  q = attention.apply_rope(q, q_tok.pos)
+  k = attention.apply_rope(k, tokens.pos)
+  out = attention.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role),
+                         backend=cfg.attention)
+  lp = 0 if xp is None else xp.shape[1]
+  if xp is not None:
+    xp = xp + jnp.einsum("BLHE,HED->BLD", out[:, :lp], p["vlm"]["o"].astype(dtype))
+    xp = xp + _geglu(p["vlm"], rms_norm(xp, p["vlm"]["mlp_norm"]), dtype)
+  if xq is not None:
+    attn_q = jnp.einsum("BLHE,HED->BLD", out[:, lp:], p["expert"]["o"].astype(dtype))
+    xq = xq + (gates["attn"] * attn_q).astype(xq.dtype)
+    hq, gate = ada_rms_norm(xq, cond, p["expert"]["ada_mlp"])
+    xq = xq + (gate * _geglu(p["expert"], hq, dtype)).astype(xq.dtype)
+  return xp, xq, new_prefix_kv
+
+
+def decode(
+    cfg: ModelConfig,
+    params,
+    xp: at.Float[at.Array, "B Lp D"] | None,
+    xq: at.Float[at.Array, "B Lq Dq"] | None,
+    cond: at.Float[at.Array, "B Lq Dq"] | None,
+    tokens: Tokens,
+    ext_kv: tuple[at.Float[at.Array, "X B S Hkv E"], at.Float[at.Array, "X B S Hkv E"]] | None = None,
+):
+  """Runs all layers. ``tokens`` covers [ext cache (S) | prefix (Lp) | query (Lq)].
+
+  Returns (final-normed prefix stream or None, final-normed query stream or None,
+  prefix keys/values per layer [X, B, Lp, Hkv, E] (pre-RoPE) or None).
+  """
+  n_ext = 0 if ext_kv is None else ext_kv[0].shape[2]
+  dtype = jnp.dtype(cfg.dtype)
+  xp = None if xp is None else xp.astype(dtype)
+  xq = None if xq is None else xq.astype(dtype)
+
+  def body(carry, layer_in):
+    xp_, xq_ = carry
+    p, ext = layer_in
+    xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext)
+    return (xp_, xq_), kv
+
+  if cfg.remat:
+    body = jax.checkpoint(body, policy=jax.checkpoint_policies.nothing_saveable)
+  if cfg.scan_layers:
+    (xp, xq), kv = jax.lax.scan(body, (xp, xq), (params["layers"], ext_kv))
+  else:
+    kvs = []
+    for i in range(cfg.depth):
+      layer_in = jax.tree.map(lambda a: a[i], (params["layers"], ext_kv))
+      (xp, xq), kv_i = body((xp, xq), layer_in)
+      kvs.append(kv_i)
+    kv = None if xp is None else jax.tree.map(lambda *a: jnp.stack(a), *kvs)
+  if xp is not None:
+    xp = rms_norm(xp, params["vlm_final_norm"])
+  if xq is not None:
+    mod = jnp.einsum("BLD,DSE->BLSE", cond.astype(jnp.float32),
+                     params["expert_final_ada"].astype(jnp.float32))
+    y = rms_norm(xq, params["expert_final_norm"]).astype(jnp.float32)
+    xq = (y * (1.0 + mod[..., 0, :]) + mod[..., 1, :]).astype(xq.dtype)
+  return xp, xq, kv

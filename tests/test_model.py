@@ -1,0 +1,338 @@
+"""Model-core invariants (DESIGN.md §2-4) on the `tiny` config, float32."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reflective_jax.model import attention, batch as batch_lib, cache as cache_lib
+from reflective_jax.model import configs, layout as layout_lib, masks, policy
+from reflective_jax.model.masks import Role
+
+K = 3
+CFG = configs.get_config("tiny", context_frames=K, max_lang_tokens=6, image_size=32, patch_size=16)
+
+
+# ----------------------------------------------------------------------------- masks
+
+
+def _brute_mask(f, r):
+  lvl = {1: 0, 2: 0, 3: 0, 4: 1, 5: 2}
+  n = len(f)
+  m = np.zeros((n, n), bool)
+  for i in range(n):
+    for j in range(n):
+      if r[i] == Role.PAD or r[j] == Role.PAD:
+        continue
+      k_prefix = r[j] != Role.QUERY
+      if r[i] != Role.QUERY:
+        m[i, j] = k_prefix and (f[j] < f[i] or (f[j] == f[i] and lvl[r[j]] <= lvl[r[i]]))
+      else:
+        m[i, j] = ((k_prefix and (f[j] < f[i] or (f[j] == f[i] and lvl[r[j]] == 0)))
+                   or (r[j] == Role.QUERY and f[j] == f[i]))
+  return m
+
+
+def _random_layout(rng, queries_last: bool):
+  k = int(rng.integers(1, 5))
+  groups = [(0, [Role.LANG, Role.TIME, Role.OBS]), (1, [Role.QUERY]), (2, [Role.ACTION]),
+            (3, [Role.CONSEQ])]
+  frames, roles, qf, qr = [], [], [], []
+  for fr in range(k):
+    for g, choices in groups:
+      for _ in range(int(rng.integers(0, 4))):
+        role = Role.PAD if rng.random() < 0.2 else choices[int(rng.integers(len(choices)))]
+        if g == 1 and queries_last:
+          qf.append(fr), qr.append(role)
+        else:
+          frames.append(fr), roles.append(role)
+  return np.array(frames + qf, np.int32), np.array(roles + qr, np.int32), k
+
+
+@pytest.mark.parametrize("queries_last", [False, True])
+def test_mask_equals_rule_table(queries_last):
+  rng = np.random.default_rng(0)
+  for _ in range(30):
+    f, r, k = _random_layout(rng, queries_last)
+    want = _brute_mask(f, r)
+    np.testing.assert_array_equal(np.asarray(masks.block_causal_mask(f, r)), want)
+    if not queries_last:  # the range form holds for range-ordered layouts
+      ranges = masks.mask_ranges(f, r, k)
+      np.testing.assert_array_equal(np.asarray(masks.ranges_to_mask(*ranges)), want)
+
+
+def test_mask_batched_and_rectangular():
+  rng = np.random.default_rng(1)
+  f1, r1, _ = _random_layout(rng, False)
+  r2 = r1.copy()
+  r2[::2] = Role.PAD
+  f, r = np.stack([f1, f1]), np.stack([r1, r2])
+  m = np.asarray(masks.block_causal_mask(f, r))
+  np.testing.assert_array_equal(m[1], _brute_mask(f1, r2))
+  rect = np.asarray(masks.block_causal_mask(f[:, :3], r[:, :3], f, r))
+  np.testing.assert_array_equal(rect, m[:, :3])
+
+
+def test_role_values_and_positions():
+  assert [(x.name, x.value) for x in Role] == [
+      ("PAD", 0), ("LANG", 1), ("TIME", 2), ("OBS", 3), ("ACTION", 4), ("CONSEQ", 5), ("QUERY", 6)]
+  f = np.array([0, 0, 0, 0, 0, 1, 1, 1])
+  r = np.array([Role.OBS, Role.PAD, Role.QUERY, Role.ACTION, Role.CONSEQ, Role.OBS, Role.QUERY,
+                Role.QUERY])
+  # PAD does not advance; Q_0 and A_0 both continue from the end of O_0.
+  np.testing.assert_array_equal(np.asarray(masks.positions(f, r, 2)), [0, 0, 1, 1, 2, 3, 4, 5])
+
+
+def test_layout_training_and_cache_agree():
+  lay = layout_lib.make_layout(CFG)
+  frame, role, _ = lay.train_prefix
+  assert frame.size == (K - 1) * lay.F + lay.F0
+  assert set(role[frame == K - 1]) <= {Role.LANG, Role.TIME, Role.OBS}
+  cframe, crole, _ = lay.cache
+  np.testing.assert_array_equal(crole[:frame.size - lay.F0], role[:frame.size - lay.F0])
+  ablated = layout_lib.make_layout(configs.with_context(CFG, "O"))
+  assert ablated.F == ablated.F0
+
+
+# ----------------------------------------------------------------------------- packed forward
+
+
+@pytest.fixture(scope="module")
+def params():
+  return policy.init(CFG, jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def velocity_fn():
+  return jax.jit(lambda p, b, x, t: policy.predict_velocity(CFG, p, b, x, t))
+
+
+def _noise(batch, seed=1):
+  rng = np.random.default_rng(seed)
+  x = rng.normal(size=batch.actions.shape).astype(np.float32)
+  t = rng.uniform(0.1, 0.9, size=batch.frame_valid.shape).astype(np.float32)
+  return x, t
+
+
+def test_no_leakage(params, velocity_fn):
+  batch = batch_lib.fake_batch(CFG, 2, seed=3)
+  x, t = _noise(batch)
+  base = np.asarray(velocity_fn(params, batch, x, t))
+  k = 1  # the middle frame
+  changes = {
+      "own action": dict(actions=batch.actions.copy()),
+      "own consequence": dict(conseq_images=batch.conseq_images.copy(),
+                              conseq_proprio=batch.conseq_proprio.copy()),
+      "later frame": dict(images=batch.images.copy(), proprio=batch.proprio.copy()),
+  }
+  changes["own action"]["actions"][:, k] += 1.0
+  changes["own consequence"]["conseq_images"][:, k] = 255 - batch.conseq_images[:, k]
+  changes["own consequence"]["conseq_proprio"][:, k] += 1.0
+  changes["later frame"]["images"][:, k + 1] = 255 - batch.images[:, k + 1]
+  changes["later frame"]["proprio"][:, k + 1] += 1.0
+  for name, fields in changes.items():
+    out = np.asarray(velocity_fn(params, batch.replace(**fields), x, t))
+    np.testing.assert_allclose(out[:, k], base[:, k], atol=1e-6, err_msg=name)
+  # Another frame's query slot (its noisy actions and time).
+  x2, t2 = x.copy(), t.copy()
+  x2[:, k + 1] += 1.0
+  x2[:, k - 1] -= 1.0
+  t2[:, k + 1] = 0.5
+  out = np.asarray(velocity_fn(params, batch, x2, t2))
+  np.testing.assert_allclose(out[:, k], base[:, k], atol=1e-6, err_msg="sibling query")
+  # A token of an earlier frame *does* change Q_k.
+  imgs = batch.images.copy()
+  imgs[:, k - 1] = 255 - imgs[:, k - 1]
+  out = np.asarray(velocity_fn(params, batch.replace(images=imgs), x, t))
+  assert np.max(np.abs(out[:, k] - base[:, k])) > 1e-4
+
+
+def _truncate(batch, k):
+  return batch.replace(**{f: getattr(batch, f)[:, :k] for f in (
+      "images", "proprio", "actions", "conseq_images", "conseq_proprio", "frame_valid", "frame_step")})
+
+
+def test_packed_equals_separate_passes(params, velocity_fn):
+  batch = batch_lib.fake_batch(CFG, 2, seed=4)
+  x, t = _noise(batch)
+  packed = np.asarray(velocity_fn(params, batch, x, t))
+  for k in range(1, K):
+    cfg_k = dataclasses.replace(CFG, context_frames=k)
+    sep = np.asarray(jax.jit(lambda p, b, x_, t_: policy.predict_velocity(cfg_k, p, b, x_, t_))(
+        params, _truncate(batch, k), x[:, :k], t[:, :k]))
+    np.testing.assert_allclose(packed[:, k - 1], sep[:, k - 1], atol=1e-5)
+
+
+def test_invalid_frames_are_ignored(params, velocity_fn):
+  batch = batch_lib.fake_batch(CFG, 2, seed=5)
+  valid = batch.frame_valid.copy()
+  valid[:, 0] = False
+  x, t = _noise(batch)
+  a = np.asarray(velocity_fn(params, batch.replace(frame_valid=valid), x, t))
+  imgs = batch.images.copy()
+  imgs[:, 0] = 0
+  b = np.asarray(velocity_fn(params, batch.replace(frame_valid=valid, images=imgs), x, t))
+  np.testing.assert_allclose(a[:, 1:], b[:, 1:], atol=1e-6)
+  assert np.all(np.isfinite(a))
+  # And an example whose first frame is invalid equals the same frames packed with K-1.
+  cfg2 = dataclasses.replace(CFG, context_frames=K - 1)
+  sub = batch.replace(**{f: getattr(batch, f)[:, 1:] for f in (
+      "images", "proprio", "actions", "conseq_images", "conseq_proprio", "frame_valid", "frame_step")})
+  c = np.asarray(jax.jit(lambda p, bb, x_, t_: policy.predict_velocity(cfg2, p, bb, x_, t_))(
+      params, sub, x[:, 1:], t[:, 1:]))
+  np.testing.assert_allclose(a[:, 1:], c, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- KV cache
+
+
+def _episode(cfg, n_steps, batch_size=2, seed=6):
+  rng = np.random.default_rng(seed)
+  s, n = cfg.image_size, len(cfg.cameras)
+  return dict(
+      images=rng.integers(0, 256, (n_steps + 1, batch_size, n, s, s, 3), dtype=np.uint8),
+      proprio=rng.normal(size=(n_steps + 1, batch_size, cfg.proprio_dim)).astype(np.float32),
+      actions=rng.normal(size=(n_steps, batch_size, cfg.chunk, cfg.action_dim)).astype(np.float32),
+      noise=rng.normal(size=(batch_size, cfg.chunk, cfg.action_dim)).astype(np.float32),
+      t=np.full((batch_size,), 0.7, np.float32),
+      **dict(zip(("tokens", "token_mask"), (lambda tm: (
+          np.where(tm, rng.integers(1, cfg.vocab_size, tm.shape), 0).astype(np.int32), tm))(
+              np.arange(cfg.max_lang_tokens)[None] < np.array([[4], [6]])[:batch_size])))
+  )
+
+
+def _packed_batch(cfg, ep, i):
+  """The training example whose last frame is step i (stride C, consequence = next obs)."""
+  k = cfg.context_frames
+  steps = [i - (k - 1 - j) for j in range(k)]
+  idx = [max(s, 0) for s in steps]
+  take = lambda a, off=0: np.stack([a[j + off] for j in idx], axis=1)
+  return batch_lib.Batch(
+      images=take(ep["images"]), proprio=take(ep["proprio"]),
+      actions=np.stack([ep["actions"][j] for j in idx], axis=1),
+      conseq_images=take(ep["images"], 1), conseq_proprio=take(ep["proprio"], 1),
+      frame_valid=np.broadcast_to(np.array(steps) >= 0, (ep["noise"].shape[0], k)).copy(),
+      frame_step=np.broadcast_to(np.array(idx, np.int32) * cfg.chunk, (ep["noise"].shape[0], k)).copy(),
+      tokens=ep["tokens"], token_mask=ep["token_mask"],
+      action_dim_mask=np.ones((ep["noise"].shape[0], cfg.action_dim), bool))
+
+
+@pytest.fixture(scope="module")
+def cache_fns():
+  cfg = CFG
+  enc = jax.jit(lambda p, im, pr: policy.encode_observation(cfg, p, im, pr))
+  obs = {m: jax.jit(lambda p, c, o, tk, tm, st, m=m: cache_lib.observe(cfg, p, c, o, tk, tm, st, m))
+         for m in ("exact", "fast")}
+  com = jax.jit(lambda p, c, a, o: cache_lib.commit(cfg, p, c, a, o))
+  vel = jax.jit(lambda p, c, x, t: cache_lib.velocity(cfg, p, c, x, t))
+  return enc, obs, com, vel
+
+
+def test_cached_equals_uncached_and_training(params, velocity_fn, cache_fns):
+  enc, obs, com, vel = cache_fns
+  n_steps = K + 2  # two evictions
+  ep = _episode(CFG, n_steps)
+  caches = {m: cache_lib.reset(CFG, 2) for m in ("exact", "fast")}
+  for i in range(n_steps):
+    tokens_i = enc(params, ep["images"][i], ep["proprio"][i])
+    step = np.full((2,), i * CFG.chunk, np.int32)
+    caches = {m: obs[m](params, c, tokens_i, ep["tokens"], ep["token_mask"], step)
+              for m, c in caches.items()}
+    v = {m: np.asarray(vel(params, c, ep["noise"], ep["t"])) for m, c in caches.items()}
+    batch = _packed_batch(CFG, ep, i)
+    x = np.zeros(batch.actions.shape, np.float32)
+    x[:, -1] = ep["noise"]
+    t = np.broadcast_to(ep["t"][:, None], (2, K)).copy()
+    ref = np.asarray(velocity_fn(params, batch, x, t))[:, -1]
+    np.testing.assert_allclose(v["exact"], ref, atol=1e-5, err_msg=f"exact, step {i}")
+    if i < K:  # no eviction yet
+      np.testing.assert_allclose(v["fast"], v["exact"], atol=1e-6, err_msg=f"fast, step {i}")
+    nxt = enc(params, ep["images"][i + 1], ep["proprio"][i + 1])
+    caches = {m: com(params, c, ep["actions"][i], nxt) for m, c in caches.items()}
+  assert np.max(np.abs(v["fast"] - v["exact"])) > 0  # fast drifts after eviction
+
+
+def test_act_equals_uncached_sampling(params, cache_fns):
+  enc, obs, com, _ = cache_fns
+  ep = _episode(CFG, 2)
+  c = cache_lib.reset(CFG, 2)
+  for i in range(2):
+    tok = enc(params, ep["images"][i], ep["proprio"][i])
+    c = obs["exact"](params, c, tok, ep["tokens"], ep["token_mask"], np.full((2,), i * CFG.chunk, np.int32))
+    if i == 0:
+      c = com(params, c, ep["actions"][0], enc(params, ep["images"][1], ep["proprio"][1]))
+  cached = jax.jit(lambda p, c_, n: cache_lib.act(CFG, p, c_, n, num_steps=3))(params, c, ep["noise"])
+  ref = jax.jit(lambda p, b, n: policy.sample_actions_uncached(CFG, p, b, n, 3))(
+      params, _packed_batch(CFG, ep, 1), ep["noise"])
+  np.testing.assert_allclose(np.asarray(cached), np.asarray(ref), atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- backends, training
+
+
+def test_attention_backends_agree():
+  rng = np.random.default_rng(7)
+  f, r, _ = _random_layout(rng, queries_last=True)
+  n = f.size
+  q = jnp.asarray(rng.normal(size=(2, n, 4, 16)), jnp.float32)
+  k = jnp.asarray(rng.normal(size=(2, n, 2, 16)), jnp.float32)
+  v = jnp.asarray(rng.normal(size=(2, n, 2, 16)), jnp.float32)
+  lay = (jnp.asarray(np.stack([f, f])), jnp.asarray(np.stack([r, r])))
+  ref = attention.attend(q, k, v, lay, lay, backend="xla")
+  pad_rows = np.asarray(r == Role.PAD)
+  assert np.all(np.asarray(ref)[:, pad_rows] == 0) and np.all(np.isfinite(np.asarray(ref)))
+  backends = ["chunked"]
+  if jax.default_backend() == "gpu":
+    backends.append("cudnn")
+  for name in backends:
+    out = attention.attend(q, k, v, lay, lay, backend=name, **({"block_q": 5} if name == "chunked" else {}))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-5, err_msg=name)
+  with pytest.raises(ValueError, match="valid"):
+    attention.attend(q, k, v, lay, lay, backend="nope")
+
+
+def test_training_lowers_loss(params):
+  import optax  # pylint: disable=import-outside-toplevel
+  batch = batch_lib.fake_batch(CFG, 2, seed=8)
+  tx = optax.adam(3e-3)
+  loss_fn = lambda p, r: policy.loss(CFG, p, batch, r)[0]
+
+  @jax.jit
+  def step(p, s, r):
+    l, g = jax.value_and_grad(loss_fn)(p, r)
+    u, s = tx.update(g, s, p)
+    return optax.apply_updates(p, u), s, l, optax.tree.norm(g)
+
+  p, s = params, tx.init(params)
+  losses = []
+  for _ in range(8):
+    p, s, l, gn = step(p, s, jax.random.key(0))  # fixed rng: a fixed objective
+    assert np.isfinite(float(gn))
+    losses.append(float(l))
+  assert losses[-1] < 0.8 * losses[0], losses
+
+
+# ----------------------------------------------------------------------------- configs
+
+
+def test_config_errors_and_base_param_count():
+  with pytest.raises(KeyError, match="valid"):
+    configs.get_config("huge")
+  with pytest.raises(KeyError, match="valid"):
+    configs.get_config("tiny", widht=3)
+  with pytest.raises(ValueError, match="context"):
+    configs.with_context(CFG, "OAX")
+  with pytest.raises(ValueError, match="images"):
+    bad = batch_lib.fake_batch(dataclasses.replace(CFG, image_size=48, patch_size=16), 1)
+    policy.loss(CFG, None, bad, jax.random.key(0))
+  with pytest.raises(ValueError, match="actions"):
+    bad = batch_lib.fake_batch(dataclasses.replace(CFG, action_dim=5), 1)
+    policy.loss(CFG, None, bad, jax.random.key(0))
+  base = configs.get_config("base")
+  shapes = jax.eval_shape(lambda: policy.init(base, jax.random.key(0)))
+  n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
+  assert n == policy.param_count(base)
+  assert 3.0e9 < n < 3.6e9, n
+  assert policy.param_count(configs.get_config("tiny")) < 1_000_000
