@@ -215,8 +215,8 @@ def tune(head_dim, args, log):
 
 def run(args, log):
   rows = []
-  rate = matmul_tflops()
-  log(f"bf16 matmul 8192^3: {rate:.0f} TFLOP/s")
+  rate = matmul_tflops(args.matmul_n)
+  log(f"bf16 matmul {args.matmul_n}^3: {rate:.0f} TFLOP/s")
   blocks = {e: (tune(e, args, log) if args.tune else None) for e in args.head_dims}
   configs = []
   for e in args.head_dims:
@@ -323,6 +323,7 @@ def main(argv=None):
   p.add_argument("--check", action="store_true", help="only the correctness checks")
   p.add_argument("--checks", action=argparse.BooleanOptionalAction, default=True,
                  help="run the correctness checks before timing")
+  p.add_argument("--matmul-n", type=int, default=8192, help="size of the rate probe")
   p.add_argument("--json", default=None, help="write rows here")
   p.add_argument("--results", default=None, help="update this RESULTS.md section")
   p.add_argument("--from-json", default=None, help="render --results from a saved run")

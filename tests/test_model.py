@@ -336,3 +336,18 @@ def test_config_errors_and_base_param_count():
   assert n == policy.param_count(base)
   assert 3.0e9 < n < 3.6e9, n
   assert policy.param_count(configs.get_config("tiny")) < 1_000_000
+
+
+def test_prefill_equals_incremental(params, cache_fns):
+  enc, obs, com, vel = cache_fns
+  ep = _episode(CFG, K + 1)
+  c = cache_lib.reset(CFG, 2)
+  for i in range(K + 1):  # one eviction, exact
+    tok = enc(params, ep["images"][i], ep["proprio"][i])
+    c = obs["exact"](params, c, tok, ep["tokens"], ep["token_mask"], np.full((2,), i * CFG.chunk, np.int32))
+    if i < K:
+      c = com(params, c, ep["actions"][i], enc(params, ep["images"][i + 1], ep["proprio"][i + 1]))
+  pre = jax.jit(lambda p, b: cache_lib.prefill(CFG, p, b))(params, _packed_batch(CFG, ep, K))
+  np.testing.assert_array_equal(np.asarray(pre.roles), np.asarray(c.roles))
+  np.testing.assert_allclose(np.asarray(vel(params, pre, ep["noise"], ep["t"])),
+                             np.asarray(vel(params, c, ep["noise"], ep["t"])), atol=1e-5)

@@ -41,8 +41,8 @@ def reset(cfg: ModelConfig, batch_size: int) -> KVCache:
   lay = layout_lib.make_layout(cfg)
   s = lay.K * lay.F
   dtype = jnp.dtype(cfg.dtype)
-  kv = jnp.zeros((cfg.depth, batch_size, s, cfg.num_kv_heads, cfg.head_dim), dtype)
-  return KVCache(k=kv, v=kv, roles=jnp.zeros((batch_size, s), jnp.int32),
+  shape = (cfg.depth, batch_size, s, cfg.num_kv_heads, cfg.head_dim)
+  return KVCache(k=jnp.zeros(shape, dtype), v=jnp.zeros(shape, dtype), roles=jnp.zeros((batch_size, s), jnp.int32),
                  embeds=jnp.zeros((batch_size, s, cfg.width), dtype))
 
 
@@ -74,6 +74,24 @@ def recompute(cfg: ModelConfig, params, cache: KVCache) -> KVCache:
   tokens = _cache_tokens(cfg, cache.roles)
   _, _, kv = transformer.decode(cfg, params["decoder"], cache.embeds, None, None, tokens)
   return cache.replace(k=kv[0].astype(cache.k.dtype), v=kv[1].astype(cache.v.dtype))
+
+
+def prefill(cfg: ModelConfig, params, batch) -> KVCache:
+  """The cache after observing a packed history in one prefix pass: slots 0..K-2 hold
+  the batch's first K-1 frames as triplets, slot K-1 its last frame's (L, tau, O)
+  (``batch`` as for training; invalid frames stay empty). Equals the incremental
+  observe/commit sequence with exact eviction."""
+  lay = layout_lib.make_layout(cfg)
+  b = batch.frame_valid.shape[0]
+  past, current = policy.prefix_embeddings(cfg, params, batch)
+  tail = jnp.zeros((b, lay.F - lay.F0, cfg.width), current.dtype)
+  embeds = jnp.concatenate(([] if past is None else [past.reshape(b, -1, cfg.width)])
+                           + [current, tail], axis=1)
+  frame, role, lang = lay.cache
+  roles = layout_lib.dynamic_roles(role, frame, lang, batch.token_mask, batch.frame_valid)
+  roles = roles.at[:, (lay.K - 1) * lay.F + lay.F0:].set(int(Role.PAD))
+  empty = reset(cfg, b)
+  return recompute(cfg, params, empty.replace(roles=roles, embeds=embeds.astype(empty.embeds.dtype)))
 
 
 def _shift(cfg: ModelConfig, params, cache: KVCache, eviction: str) -> KVCache:

@@ -125,26 +125,33 @@ def velocity_head(params, yq):
 # ---------------------------------------------------------------------------- packed forward
 
 
+def prefix_embeddings(cfg: ModelConfig, params, batch: Batch):
+  """Prefix embeddings of a packed example: past triplets [B, K-1, F, D] (None for K=1)
+  and the last frame's level 0 (L, tau, O) [B, F0, D]."""
+  lay = layout_lib.make_layout(cfg)
+  k = batch.frame_valid.shape[1]
+  obs = encode_observation(cfg, params, batch.images, batch.proprio)
+  parts = level0_parts(cfg, params, obs, batch.tokens, batch.frame_step)
+  current = layout_lib.assemble(lay, jax.tree.map(lambda a: a[:, -1], parts), past=False)
+  if k == 1:
+    return None, current
+  past = jax.tree.map(lambda a: a[:, :k - 1], parts)
+  conseq = None
+  if cfg.context == "OAO'":
+    conseq = encode_observation(cfg, params, batch.conseq_images[:, :k - 1],
+                                batch.conseq_proprio[:, :k - 1])
+  past.update(triplet_parts(cfg, params, batch.actions[:, :k - 1], conseq))
+  return layout_lib.assemble(lay, past, past=True), current
+
+
 def predict_velocity(cfg: ModelConfig, params, batch: Batch,
                      noisy_actions: at.Float[at.Array, "B K C A"],
                      t: at.Float[at.Array, "B K"]) -> at.Float[at.Array, "B K C A"]:
   """Velocity for every frame's query slot in one block-causal forward pass."""
   lay = layout_lib.make_layout(cfg)
   b, k = batch.frame_valid.shape
-  obs = encode_observation(cfg, params, batch.images, batch.proprio)
-  parts = level0_parts(cfg, params, obs, batch.tokens, batch.frame_step)
-  blocks0 = layout_lib.assemble(lay, parts, past=False)                 # [B, K, F0, D]
-  if k > 1:
-    past = jax.tree.map(lambda a: a[:, :k - 1], parts)
-    conseq = None
-    if cfg.context == "OAO'":
-      conseq = encode_observation(cfg, params, batch.conseq_images[:, :k - 1],
-                                  batch.conseq_proprio[:, :k - 1])
-    past.update(triplet_parts(cfg, params, batch.actions[:, :k - 1], conseq))
-    blocks = layout_lib.assemble(lay, past, past=True)                  # [B, K-1, F, D]
-    xp = jnp.concatenate([blocks.reshape(b, -1, cfg.width), blocks0[:, -1]], axis=1)
-  else:
-    xp = blocks0[:, -1]
+  past, current = prefix_embeddings(cfg, params, batch)
+  xp = current if past is None else jnp.concatenate([past.reshape(b, -1, cfg.width), current], 1)
   frame_p, role_p, lang_p = lay.train_prefix
   roles_p = layout_lib.dynamic_roles(role_p, frame_p, lang_p, batch.token_mask, batch.frame_valid)
   xq, cond = query_stream(cfg, params, noisy_actions, t)

@@ -1,0 +1,67 @@
+"""Shared benchmark plumbing: timing, device/version description, RESULTS.md sections."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import re
+import statistics
+import time
+
+import jax
+
+RESULTS = os.path.join(os.path.dirname(__file__), "RESULTS.md")
+
+
+def timeit_ms(fn, *args, warmup: int = 2, iters: int = 5) -> float:
+  """Median wall time of ``fn(*args)`` in ms, blocking on the result (compile excluded)."""
+  for _ in range(warmup):
+    jax.block_until_ready(fn(*args))
+  times = []
+  for _ in range(iters):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    times.append((time.perf_counter() - t0) * 1e3)
+  return statistics.median(times)
+
+
+def device_description() -> str:
+  d = jax.devices()[0]
+  if d.platform == "cpu":
+    name = platform.processor() or "CPU"
+    try:
+      with open("/proc/cpuinfo") as f:
+        name = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+      pass
+    return f"{name}, {os.cpu_count()} cores (CPU)"
+  return f"{jax.device_count()} x {d.device_kind}"
+
+
+def versions(*extra: str) -> str:
+  import importlib.metadata as md  # pylint: disable=import-outside-toplevel
+  names = ("jax", "jaxlib", "flax", *extra)
+  out = [f"python {platform.python_version()}"]
+  for n in names:
+    try:
+      out.append(f"{n} {md.version(n)}")
+    except md.PackageNotFoundError:
+      pass
+  return ", ".join(out)
+
+
+def header(command: str, *extra_versions: str) -> str:
+  return (f"- date: {datetime.date.today().isoformat()}\n- device: {device_description()}\n"
+          f"- versions: {versions(*extra_versions)}\n- command: `{command}`\n")
+
+
+def update_results(section: str, text: str, path: str = RESULTS) -> None:
+  """Replaces (or appends) the block between ``<!-- section:begin/end -->`` markers."""
+  begin, end = f"<!-- {section}:begin -->", f"<!-- {section}:end -->"
+  block = f"{begin}\n{text.rstrip()}\n{end}"
+  old = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
+  pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.S)
+  new = pattern.sub(lambda _: block, old) if pattern.search(old) else old.rstrip() + "\n\n" + block + "\n"
+  with open(path, "w") as f:
+    f.write(new)

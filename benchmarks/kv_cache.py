@@ -1,0 +1,145 @@
+"""Per-step policy latency vs context length K: cached (exact and fast eviction) vs
+no cache, batch 1 (one robot), 10 denoising steps.
+
+A cached step, in steady state (window full, so every step evicts):
+  encode O_t once -> commit(A_{t-1}, O_t) -> observe(O_t) -> act (10 Euler steps).
+No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
+once per chunk and then denoises against it; "full" recomputes the whole packed
+sequence at every denoising step.
+
+  python benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --write
+
+Goal (DESIGN.md §7): fast cached latency at K=8 <= 1.15x that at K=1 (paper: 1.43x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+import reflective_jax  # noqa: E402,F401
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import common  # noqa: E402
+from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
+
+MODES = ("fast", "exact", "prefix per chunk", "full")
+
+
+def cached_step(cfg, eviction, num_steps):
+  def step(params, kv, prev_actions, images, proprio, tokens, mask, frame_step, noise):
+    obs = policy.encode_observation(cfg, params, images, proprio)
+    kv = cache.commit(cfg, params, kv, prev_actions, obs)
+    kv = cache.observe(cfg, params, kv, obs, tokens, mask, frame_step, eviction)
+    return kv, cache.act(cfg, params, kv, noise, num_steps)
+  return jax.jit(step, donate_argnums=(1,))
+
+
+def measure(cfg, params, mode, num_steps, iters):
+  b = 1
+  ex = batch_lib.fake_batch(cfg, b)
+  noise = jnp.asarray(np.random.default_rng(0).normal(size=(b, cfg.chunk, cfg.action_dim)), jnp.float32)
+  if mode == "prefix per chunk":
+    fn = jax.jit(lambda p, bt, n: cache.act(cfg, p, cache.prefill(cfg, p, bt), n, num_steps))
+    return common.timeit_ms(fn, params, ex, noise, iters=iters)
+  if mode == "full":
+    fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
+    return common.timeit_ms(fn, params, ex, noise, iters=iters)
+  step = cached_step(cfg, mode, num_steps)
+  args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
+          np.zeros((b,), np.int32), noise)
+  kv = cache.reset(cfg, b)
+  for _ in range(cfg.context_frames + 1):  # fill the window: steady state evicts each step
+    kv, out = step(params, kv, *args)
+  jax.block_until_ready(out)
+  import time  # pylint: disable=import-outside-toplevel
+  times = []
+  for _ in range(iters):
+    t0 = time.perf_counter()
+    kv, out = step(params, kv, *args)
+    jax.block_until_ready(out)
+    times.append((time.perf_counter() - t0) * 1e3)
+  return float(np.median(times))
+
+
+def plot(results, path):
+  """latency-vs-K lines, one panel per model (PIL; no plotting dependency)."""
+  from PIL import Image, ImageDraw  # pylint: disable=import-outside-toplevel
+  colours = {"fast": (31, 119, 180), "exact": (255, 127, 14), "prefix per chunk": (44, 160, 44),
+             "full": (214, 39, 40)}
+  models = sorted({m for m, _, _ in results})
+  w, h, pad = 420, 320, 50
+  img = Image.new("RGB", (w * len(models), h), "white")
+  d = ImageDraw.Draw(img)
+  for i, model in enumerate(models):
+    pts = {(mode, k): v for (m, mode, k), v in results.items() if m == model}
+    ks = sorted({k for _, k in pts})
+    vmax = max(pts.values()) * 1.1
+    x0 = i * w
+    sx = lambda k: x0 + pad + (w - 2 * pad) * (ks.index(k) / max(len(ks) - 1, 1))
+    sy = lambda v: h - pad - (h - 2 * pad) * v / vmax
+    d.line([(x0 + pad, h - pad), (x0 + w - pad, h - pad)], fill="black")
+    d.line([(x0 + pad, pad), (x0 + pad, h - pad)], fill="black")
+    d.text((x0 + pad, 10), f"{model}: per-step latency (ms) vs K", fill="black")
+    for k in ks:
+      d.text((sx(k) - 4, h - pad + 5), str(k), fill="black")
+    for frac in (0.5, 1.0):
+      d.text((x0 + 5, sy(vmax * frac / 1.1) - 5), f"{vmax * frac / 1.1:.0f}", fill="black")
+    for j, mode in enumerate(MODES):
+      line = [(sx(k), sy(pts[(mode, k)])) for k in ks if (mode, k) in pts]
+      if len(line) > 1:
+        d.line(line, fill=colours[mode], width=2)
+      for p in line:
+        d.ellipse([p[0] - 3, p[1] - 3, p[0] + 3, p[1] + 3], fill=colours[mode])
+      d.text((x0 + w - pad - 110, pad + 14 * j), mode, fill=colours[mode])
+  img.save(path)
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__)
+  ap.add_argument("--models", nargs="+", default=["small"])
+  ap.add_argument("--ks", type=int, nargs="+", default=[1, 2, 4, 8])
+  ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+  ap.add_argument("--num-steps", type=int, default=10)
+  ap.add_argument("--iters", type=int, default=10)
+  ap.add_argument("--plot", default=os.path.join(os.path.dirname(__file__), "kv_cache_latency.png"))
+  ap.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
+  args = ap.parse_args(argv)
+  results = {}
+  for model in args.models:
+    base = configs.get_config(model)
+    params = jax.jit(lambda k, c=base: policy.init(c, k))(jax.random.key(0))
+    if base.dtype == "bfloat16":  # inference weights in bf16
+      params = jax.tree.map(lambda x: x.astype(jnp.bfloat16), params)
+    for k in args.ks:
+      cfg = dataclasses.replace(base, context_frames=k, context="none" if k == 1 else base.context)
+      for mode in args.modes:
+        results[(model, mode, k)] = measure(cfg, params, mode, args.num_steps, args.iters)
+        print(f"{model} K={k} {mode}: {results[(model, mode, k)]:.2f} ms", flush=True)
+    del params
+  rows = []
+  for model in args.models:
+    for mode in args.modes:
+      vals = [results[(model, mode, k)] for k in args.ks]
+      ratio = (f"{vals[args.ks.index(8)] / vals[args.ks.index(1)]:.2f}x"
+               if 1 in args.ks and 8 in args.ks else "n/a")
+      rows.append(f"| {model} | {mode} | " + " | ".join(f"{v:.1f}" for v in vals) + f" | {ratio} |")
+  plot(results, args.plot)
+  cmd = "python benchmarks/kv_cache.py " + " ".join(argv if argv is not None else sys.argv[1:])
+  text = ("## KV-cache policy latency (`benchmarks/kv_cache.py`)\n\n" + common.header(cmd) +
+          f"- batch 1, {args.num_steps} denoising steps, median of {args.iters} steady-state steps "
+          "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`\n\n"
+          "| model | mode | " + " | ".join(f"K={k} (ms)" for k in args.ks) + " | K=8 / K=1 |\n"
+          "|---|---|" + "---:|" * (len(args.ks) + 1) + "\n" + "\n".join(rows))
+  print(text)
+  if args.write:
+    common.update_results("kv_cache", text)
+
+
+if __name__ == "__main__":
+  main()

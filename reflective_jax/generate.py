@@ -1,0 +1,136 @@
+"""``reflective-jax generate``: expert demonstrations in the MJX tabletop suite.
+
+N episodes per task; episode r of task t runs under perturbation family
+``perturbations[r % len(perturbations)]`` at ``level``, sampled from (suite, t, r), so
+every run of the same arguments writes the same data. Episodes run in batches (one
+jitted, vmapped expert rollout per shard); only successful ones are kept, each cut
+``post_success_steps`` after its first success (it must still be a success there).
+Shards are written atomically and skipped when present, so an interrupted run
+resumes; an existing finalized dataset is refused unless ``--overwrite``.
+
+  reflective-jax generate --out data/tabletop --episodes-per-task 20 \
+      --perturbations none robot_calib_dagger camera_dagger
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import reflective_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tqdm
+import tyro
+
+from reflective_jax.data import store
+from reflective_jax.data.episode import Episode
+from reflective_jax.envs import expert, perturb, suite as suite_lib, tasks
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateArgs:
+  out: Path = Path("data/tabletop")
+  """dataset root directory"""
+  episodes_per_task: int = 10
+  tasks: tuple[str, ...] = ()
+  """task names (default: all 12)"""
+  perturbations: tuple[str, ...] = ("none",)
+  """perturbation mix, cycled over rollout ids: none or any of envs.perturb.FAMILIES"""
+  level: str = "train"
+  """train or heldout ranges"""
+  suite: str = "tabletop"
+  """suite name; part of every episode's random key"""
+  rollout_offset: int = 0
+  """first rollout id (use a different one for evaluation seeds)"""
+  image_size: int = 64
+  max_steps: int = 160
+  post_success_steps: int = 10
+  batch_size: int = 16
+  """episodes per jitted call, and per shard"""
+  overwrite: bool = False
+
+
+def _plan(args: GenerateArgs) -> list[tuple[int, int, str]]:
+  """(task id, rollout id, family) of every attempted episode, in shard order."""
+  for fam in args.perturbations:
+    perturb.check_name(fam, args.level)
+  ids = [tasks.TASK_NAMES.index(tasks.get_task(n).name) for n in args.tasks] or range(len(tasks.TASKS))
+  mix = args.perturbations
+  return [(t, r, mix[(r - args.rollout_offset) % len(mix)]) for t in ids
+          for r in range(args.rollout_offset, args.rollout_offset + args.episodes_per_task)]
+
+
+def _perturbation(args, task_id, rollout_id, family):
+  if family == "none":
+    return perturb.nominal()
+  return perturb.for_episode(args.suite, task_id, rollout_id, family, args.level)
+
+
+def _episodes(args, plan, obs, actions, success) -> list[Episode]:
+  out = []
+  obs = jax.tree.map(np.asarray, obs)
+  actions, success = np.asarray(actions), np.asarray(success)
+  for b, (t, r, fam) in enumerate(plan):
+    if not success[b].any():
+      continue
+    n = min(int(success[b].argmax()) + 1 + args.post_success_steps, args.max_steps)
+    if not success[b, n - 1]:
+      continue
+    p = _perturbation(args, t, r, fam)
+    task = tasks.get_task(t)
+    out.append(Episode(
+        images={c: obs[c][b, :n] for c in ("third_person", "wrist")},
+        proprio=obs["proprio"][b, :n].astype(np.float32), actions=actions[b, :n].astype(np.float32),
+        instruction=task.instruction(int(p.paraphrase)), task_id=t, task_name=task.name,
+        perturbation=perturb.to_dict(p, fam, args.level) | {"rollout_id": r}, success=True))
+  return out
+
+
+def generate(args: GenerateArgs) -> Path:
+  """Writes the dataset and returns its root."""
+  if args.level not in perturb.LEVELS:
+    raise ValueError(f"unknown level {args.level!r}; valid: {perturb.LEVELS}")
+  plan = _plan(args)
+  writer = store.DatasetWriter(str(args.out), overwrite=args.overwrite)
+  shards = [plan[i:i + args.batch_size] for i in range(0, len(plan), args.batch_size)]
+  su = suite_lib.make(args.image_size, max_steps=args.max_steps)
+  run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, args.max_steps)))
+  kept = attempted = skipped = 0
+  t0 = time.time()
+  for i, shard in enumerate(tqdm.tqdm(shards, desc="generate", unit="shard")):
+    if writer.has_shard(i):
+      skipped += 1
+      continue
+    padded = shard + [shard[-1]] * (args.batch_size - len(shard))  # one compiled shape
+    keys = jnp.stack([jax.random.fold_in(perturb.episode_key(args.suite, t, r), 0)
+                      for t, r, _ in padded])
+    specs = tasks.stack_specs([tasks.get_task(t) for t, _, _ in padded])
+    perts = jax.tree.map(lambda *a: jnp.stack(a), *[_perturbation(args, *x) for x in padded])
+    obs, actions, success, _ = run(keys, specs, perts)
+    episodes = _episodes(args, shard, obs, actions, success)
+    attempted += len(shard)
+    kept += len(episodes)
+    if not episodes:
+      raise RuntimeError(f"shard {i}: the expert failed all {len(shard)} episodes {shard}")
+    writer.write_shard(i, episodes)
+  print(f"generate: kept {kept} of {attempted} episodes run now, dropped {attempted - kept} "
+        f"failed ones; {skipped} shards already present; {time.time() - t0:.1f} s")
+  dataset = writer.finalize({"generator": "reflective_jax.generate", "num_shards": len(shards),
+                             "args": {k: (str(v) if isinstance(v, Path) else v)
+                                      for k, v in dataclasses.asdict(args).items()},
+                             "attempted_episodes": len(plan), "action": "absolute EE: pos(3, m), "
+                             "axis-angle(3, rad), gripper(1, 0 closed..1 open)"})
+  print(f"generate: {len(dataset)} episodes of {len(plan)} attempted in {args.out} "
+        f"(dropped {len(plan) - len(dataset)} in all)")
+  return Path(args.out)
+
+
+def main(argv: list[str] | None = None) -> None:
+  args = tyro.cli(GenerateArgs, args=argv, description=__doc__)
+  try:
+    generate(args)
+  except FileExistsError as e:
+    raise SystemExit(str(e)) from None

@@ -1,0 +1,127 @@
+"""``TrainConfig``: the one frozen dataclass a training run is a function of.
+
+Nested configs keep their own modules' meaning: ``model`` (``model.configs.ModelConfig``),
+``data`` (``data.pipeline.DataConfig``; ``data.path == ""`` trains on synthetic
+``fake_batch`` batches, for smoke runs and benchmarks), ``optim`` (``train.optim``).
+On the command line they are ``--model.FIELD``, ``--data.FIELD``, ``--optim.FIELD``.
+
+``to_dict``/``from_dict`` round-trip through JSON (the checkpoint stores the resolved
+config); ``diff`` names the fields in which two configs differ, ignoring those in
+``RESUMABLE`` (logging, checkpoint cadence, launch and I/O knobs), which a resumed run
+may change without changing the computation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+
+from reflective_jax.data.pipeline import DataConfig
+from reflective_jax.model.configs import ModelConfig
+from reflective_jax.train.optim import OptimConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  name: str = "tiny_demo"          # experiment name (also the default run directory)
+  model: ModelConfig = ModelConfig()
+  data: DataConfig = DataConfig()
+  optim: OptimConfig = OptimConfig()
+  steps: int = 1000
+  seed: int = 0                    # parameters and per-step noise (data has data.seed)
+  mesh: tuple[int, int] = (-1, 1)  # (data, fsdp) devices; one -1 = all remaining devices
+  fsdp_min_bytes: int = 4 * 2 ** 20  # arrays smaller than this stay replicated
+  grad_accum: int = 1              # micro-batches per step (scan; batch_size must divide)
+  ema_decay: float = 0.0           # 0 = no EMA of the parameters
+  # Logging and checkpoints.
+  run_dir: str = ""                # "" = runs/<name>
+  log_every: int = 10
+  ckpt_every: int = 1000
+  keep: int = 3                    # checkpoints kept (the newest)
+  async_checkpoints: bool = True
+  progress: bool = True            # tqdm progress bar on process 0
+  resume: bool = False             # continue from the latest checkpoint in run_dir
+  overwrite: bool = False          # delete a previous run in run_dir and start over
+  # Multi-host: jax.distributed.initialize(); empty/None values are auto-detected
+  # (SLURM, Open MPI, TPU pods, GKE) or read from the launcher's environment.
+  distributed: bool = False
+  coordinator_address: str = ""
+  num_processes: int | None = None
+  process_id: int | None = None
+
+  @property
+  def resolved_run_dir(self) -> str:
+    return self.run_dir or f"runs/{self.name}"
+
+  def replace(self, **kw) -> "TrainConfig":
+    return dataclasses.replace(self, **kw)
+
+
+RESUMABLE = frozenset({
+    "run_dir", "log_every", "ckpt_every", "keep", "async_checkpoints", "progress", "resume",
+    "overwrite", "distributed", "coordinator_address", "num_processes", "process_id",
+    "data.num_workers", "data.read_threads", "data.prefetch_batches"})
+
+
+def to_dict(cfg) -> dict:
+  return dataclasses.asdict(cfg)
+
+
+def _coerce(tp, value):
+  """JSON value -> the annotated type (nested dataclasses, tuples; Optional allowed)."""
+  origin = typing.get_origin(tp)
+  if value is None:
+    return None
+  if origin in (typing.Union, types.UnionType):
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    return _coerce(args[0], value) if len(args) == 1 else value
+  if dataclasses.is_dataclass(tp):
+    return from_dict(tp, value)
+  if origin is tuple:
+    return tuple(value)
+  return value
+
+
+def from_dict(cls, d: dict):
+  hints = typing.get_type_hints(cls)
+  names = {f.name for f in dataclasses.fields(cls)}
+  unknown = set(d) - names
+  if unknown:
+    raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)} in a stored config; "
+                     f"valid: {sorted(names)}")
+  return cls(**{k: _coerce(hints[k], v) for k, v in d.items()})
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, dict):
+      out.update(_flatten(v, f"{prefix}{k}."))
+    else:
+      out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
+  return out
+
+
+def diff(a: dict, b: dict, ignore=RESUMABLE) -> list[str]:
+  """Dotted names of the fields where config dicts ``a`` and ``b`` differ: 'field: a -> b'."""
+  fa, fb = _flatten(a), _flatten(b)
+  out = []
+  for k in sorted(set(fa) | set(fb)):
+    if k in ignore:
+      continue
+    if fa.get(k, "<missing>") != fb.get(k, "<missing>"):
+      out.append(f"{k}: {fa.get(k, '<missing>')!r} -> {fb.get(k, '<missing>')!r}")
+  return out
+
+
+def field_names(cls=TrainConfig, prefix: str = "") -> list[str]:
+  """Every settable dotted field name (for error messages and flag checks)."""
+  out = []
+  hints = typing.get_type_hints(cls)
+  for f in dataclasses.fields(cls):
+    if dataclasses.is_dataclass(hints[f.name]):
+      out += field_names(hints[f.name], f"{prefix}{f.name}.")
+    else:
+      out.append(f"{prefix}{f.name}")
+  return out

@@ -1,0 +1,199 @@
+"""``reflective-jax train EXPERIMENT [--field value ...]``: the training loop as a staged script.
+
+Stages: distributed, mesh, input, model + optimizer, state (fresh and born sharded, or
+restored), step, loop (log, checkpoint, NaN check). ``train(cfg)`` runs one
+``TrainConfig`` and returns the last logged metrics; ``main(argv)`` parses the command
+line (an experiment from ``experiments/`` plus typed overrides, via tyro).
+
+Examples::
+
+  reflective-jax train --help                         # lists the experiments
+  reflective-jax train tiny_demo                      # CPU smoke run, synthetic data
+  reflective-jax train reflective_k8 --data.path data/suite --mesh -1 1
+  reflective-jax train base_pi05 --data.path D --mesh 1 -1 --resume
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+from reflective_jax.train import checkpoint as ckpt_lib
+from reflective_jax.train import config as config_lib
+from reflective_jax.train import inputs, metrics
+from reflective_jax.train import mesh as mesh_lib
+from reflective_jax.train import step as step_lib
+from reflective_jax.train.config import TrainConfig
+
+log = logging.getLogger(__name__)
+
+
+def _initialize_distributed(cfg: TrainConfig) -> None:
+  kwargs = {}
+  if cfg.coordinator_address:
+    kwargs["coordinator_address"] = cfg.coordinator_address
+  if cfg.num_processes is not None:
+    kwargs["num_processes"] = cfg.num_processes
+  if cfg.process_id is not None:
+    kwargs["process_id"] = cfg.process_id
+  jax.distributed.initialize(**kwargs)
+
+
+def _host_metrics(m) -> dict[str, float]:
+  return {k: float(v) for k, v in jax.device_get(m).items()}
+
+
+def train(cfg: TrainConfig) -> dict[str, float]:
+  """Runs (or resumes) ``cfg``; returns the metrics of the last logged step."""
+  # ---------------------------------------------------------------- distributed
+  if cfg.distributed and not jax.distributed.is_initialized():
+    _initialize_distributed(cfg)
+  is_main = jax.process_index() == 0
+  run_dir = cfg.resolved_run_dir
+  cfg_dict = config_lib.to_dict(cfg)
+
+  # ---------------------------------------------------------------- mesh
+  mesh = mesh_lib.make_mesh(cfg.mesh)
+  inputs.check_batch_size(cfg.data.batch_size, mesh, cfg.grad_accum)
+  ckpt_lib.prepare_run_dir(run_dir, resume=cfg.resume, overwrite=cfg.overwrite)
+  ckpt = ckpt_lib.Checkpointer(run_dir, keep=cfg.keep, async_save=cfg.async_checkpoints)
+  start = ckpt.latest_step() if cfg.resume else None
+  if start is not None:
+    ckpt_lib.check_compatible(ckpt.stored_config(start), cfg_dict, f"{run_dir} (step {start})")
+
+  # ---------------------------------------------------------------- input
+  data_iter, norm_stats = inputs.make_input(cfg, mesh)
+
+  # ---------------------------------------------------------------- model + optimizer
+  tx = step_lib.make_optimizer(cfg)
+  shapes = step_lib.policy_shapes(cfg)
+  shardings = step_lib.state_shardings(cfg, mesh, tx)
+  mesh_lib.assert_params_sufficiently_sharded(shapes, shardings.params, mesh)
+
+  # ---------------------------------------------------------------- state
+  if start is not None:
+    state = ckpt.restore(start, step_lib.abstract_state(cfg, mesh, tx), data_iter)
+    log.info("resumed %s from step %d", run_dir, start)
+  else:
+    state = step_lib.init_state(cfg, mesh, tx)
+    start = 0
+  ckpt_lib.write_run_files(run_dir, cfg_dict, norm_stats)
+
+  # ---------------------------------------------------------------- step
+  train_step = step_lib.make_train_step(cfg, mesh, tx)
+  per_example = metrics.train_flops_per_example(cfg.model)
+  log.info("%s: %d parameters, %.3g train GFLOPs/example, mesh %s", cfg.name,
+           sum(int(np.prod(s.shape)) for s in jax.tree.leaves(shapes)), per_example["total"] / 1e9,
+           dict(mesh.shape))
+
+  # ---------------------------------------------------------------- loop
+  logger = metrics.Logger(run_dir, cfg.steps, start, enabled=is_main, progress=cfg.progress)
+  last_saved = ckpt.latest_step()
+  pending, last = None, {}                 # (step, device metrics) awaiting a host check
+  t0, t0_step = time.perf_counter(), start
+  try:
+    for step in range(start + 1, cfg.steps + 1):
+      batch = inputs.to_device(next(data_iter), mesh)
+      with jax.transfer_guard("disallow"):
+        state, m = train_step(state, batch)
+      if pending is not None:              # checked one step late: no stall on dispatch
+        metrics.check_finite(pending[0], _host_metrics(pending[1]), last_saved, run_dir)
+      pending = (step, m)
+      logger.advance()
+      if step % cfg.log_every == 0 or step == cfg.steps or step % cfg.ckpt_every == 0:
+        host = _host_metrics(m)
+        metrics.check_finite(step, host, last_saved, run_dir)
+        pending = None
+        if step % cfg.log_every == 0 or step == cfg.steps:
+          dt = (time.perf_counter() - t0) / max(step - t0_step, 1)
+          rates = metrics.throughput(cfg.model, cfg.data.batch_size, dt, jax.devices())
+          last = {**host, "step_time_s": dt, **rates}
+          logger.log(step, last)
+          t0, t0_step = time.perf_counter(), step
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+          ckpt.save(step, state, data_iter, cfg_dict, norm_stats)
+          last_saved = step
+    if pending is not None:
+      metrics.check_finite(pending[0], _host_metrics(pending[1]), last_saved, run_dir)
+  finally:
+    logger.close()
+    ckpt.close()
+    if hasattr(data_iter, "close"):
+      data_iter.close()
+  return last
+
+
+# -------------------------------------------------------------------- command line
+
+
+def _experiments():
+  try:
+    return importlib.import_module("experiments")
+  except ImportError:
+    # Editable installs map only reflective_jax*; experiments/ sits beside it.
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    if os.path.isfile(os.path.join(root, "experiments", "__init__.py")):
+      sys.path.insert(0, root)
+      return importlib.import_module("experiments")
+    raise
+
+
+def _usage(registry) -> str:
+  width = max(map(len, registry.EXPERIMENTS))
+  lines = ["usage: reflective-jax train EXPERIMENT [--field value ...]", "",
+           "experiments:"]
+  lines += [f"  {n:<{width}}  {registry.summary(n)}" for n in registry.EXPERIMENTS]
+  lines += ["", "fields: reflective-jax train EXPERIMENT --help   (e.g. --steps 100 "
+            "--data.batch-size 64 --model.context-frames 4 --optim.lr 3e-4 --mesh -1 1)"]
+  return "\n".join(lines)
+
+
+def _check_flags(args: list[str]) -> None:
+  valid = set(config_lib.field_names())
+  for a in args:
+    if not a.startswith("--") or a in ("--help", "-h"):
+      continue
+    name = a[2:].split("=")[0].replace("-", "_")
+    for neg in ("no_", "no-"):
+      if name.startswith(neg.replace("-", "_")) and name[3:] in valid:
+        name = name[3:]
+    if name not in valid:
+      raise SystemExit(f"unknown field --{a[2:].split('=')[0]}; valid fields: "
+                       + ", ".join(f"--{n.replace('_', '-')}" for n in sorted(valid)))
+
+
+def parse(argv: list[str]) -> TrainConfig:
+  """``EXPERIMENT [--field value ...]`` -> the resolved TrainConfig."""
+  import tyro  # pylint: disable=import-outside-toplevel
+  registry = _experiments()
+  if not argv or argv[0] in ("-h", "--help"):
+    print(_usage(registry))
+    raise SystemExit(0)
+  name, rest = argv[0], argv[1:]
+  base = registry.get_experiment(name)()
+  _check_flags(rest)
+  return tyro.cli(TrainConfig, args=rest, default=base, prog=f"reflective-jax train {name}",
+                  description=registry.summary(name))
+
+
+def main(argv: list[str] | None = None) -> None:
+  argv = sys.argv[1:] if argv is None else list(argv)
+  logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+  try:
+    cfg = parse(argv)
+  except KeyError as e:
+    raise SystemExit(e.args[0]) from None
+  try:
+    train(cfg)
+  except (ValueError, FileExistsError, FloatingPointError) as e:
+    raise SystemExit(f"error: {e}") from None
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,284 @@
+"""Tests of the MJX tabletop suite (reflective_jax.envs) and of ``generate``.
+
+MJX compiles slowly on CPU, so every jitted function is built once per module
+(fixtures below) and batches stay small.
+"""
+
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's renderer as a reference, if it runs
+
+import reflective_jax  # noqa: F401  (sets XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from reflective_jax.envs import expert, perturb, render, scene, suite as suite_lib, tasks
+
+B = 3
+
+
+@pytest.fixture(scope="module")
+def su():
+  return suite_lib.make()
+
+
+@pytest.fixture(scope="module")
+def fns(su):
+  """Compiled single and batched functions, shared by all tests."""
+  return {
+      "reset": jax.jit(su.reset), "step": jax.jit(su.step), "observe": jax.jit(su.observe),
+      "vreset": jax.jit(jax.vmap(su.reset)), "vobserve": jax.jit(jax.vmap(su.observe)),
+      "vchunk": jax.jit(jax.vmap(su.step_chunk)),
+  }
+
+
+def _stack(xs):
+  return jax.tree.map(lambda *a: jnp.stack(a), *xs)
+
+
+def _key(i):
+  return jax.random.key(i)
+
+
+def _batch():
+  ts = [tasks.get_task(i) for i in (0, 6, 9)]
+  ps = [perturb.nominal(), perturb.for_episode("tabletop", 6, 0, "robot_calib_dagger", "heldout"),
+        perturb.for_episode("tabletop", 9, 0, "camera_dagger", "train")]
+  return jnp.stack([_key(i) for i in range(B)]), tasks.stack_specs(ts), _stack(ps)
+
+
+def _chunk(state_command, c=10, seed=0):
+  """A chunk of C commands moving smoothly from the current command."""
+  rng = np.random.default_rng(seed)
+  step = rng.uniform(-0.006, 0.006, size=(c, 7)).astype(np.float32)
+  step[:, 3:6] *= 2
+  step[:, 6] = -0.05
+  return jnp.asarray(state_command)[None] + jnp.cumsum(jnp.asarray(step), axis=0)
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_bad_names_and_ranges(su):
+  with pytest.raises(ValueError, match="valid tasks"):
+    tasks.get_task("put_unicorn_in_bowl")
+  with pytest.raises(ValueError, match="camera_dagger"):
+    perturb.sample(_key(0), "sunspots")
+  with pytest.raises(ValueError, match="heldout"):
+    perturb.sample(_key(0), "light", "extreme")
+  bad = perturb.nominal().replace(bias_pos=jnp.array([0.02, 0.0, 0.0]))
+  with pytest.raises(ValueError, match="bias_pos"):
+    su.reset(_key(0), tasks.get_task(0).spec(), bad)
+
+
+def test_bad_actions(su, fns):
+  state = fns["reset"](_key(0), tasks.get_task(0).spec(), perturb.nominal())
+  with pytest.raises(ValueError, match="shape"):
+    su.step(state, jnp.zeros(6))
+  with pytest.raises(ValueError, match="shape"):
+    fns["step"](state, jnp.zeros((2, 7)))
+  nan = state.command.at[2].set(jnp.nan)
+  with pytest.raises(ValueError, match="NaN"):
+    su.step(state, nan)
+  flagged = fns["step"](state, nan)  # under jit: flagged, previous command kept
+  assert bool(flagged.invalid_action) and not bool(state.invalid_action)
+  assert np.all(np.isfinite(np.asarray(flagged.data.qpos)))
+  np.testing.assert_array_equal(flagged.command, state.command)
+
+
+# ----------------------------------------------------------------------------- physics
+def test_determinism_and_batch_equals_loop(su, fns):
+  keys, specs, perts = _batch()
+  vs = fns["vreset"](keys, specs, perts)
+  chunks = jnp.stack([_chunk(vs.command[i], seed=i) for i in range(B)])
+  vs2 = fns["vchunk"](vs, chunks)
+  again = fns["vchunk"](fns["vreset"](keys, specs, perts), chunks)
+  np.testing.assert_array_equal(vs2.data.qpos, again.data.qpos)  # same seeds, same states
+  obs, obs_again = fns["vobserve"](vs2), fns["vobserve"](again)
+  for cam in ("third_person", "wrist"):
+    np.testing.assert_array_equal(obs[cam], obs_again[cam])
+  for i in range(B):  # a loop of single environments
+    s = fns["reset"](keys[i], jax.tree.map(lambda x: x[i], specs), jax.tree.map(lambda x: x[i], perts))
+    for a in chunks[i]:
+      s = fns["step"](s, a)
+    np.testing.assert_allclose(s.data.qpos, vs2.data.qpos[i], atol=2e-4)
+    o = fns["observe"](s)
+    for cam in ("third_person", "wrist"):
+      diff = np.abs(np.asarray(o[cam], int) - np.asarray(obs[cam][i], int))
+      assert (diff > 2).mean() < 0.01, cam
+  other = fns["vreset"](keys[::-1], specs, perts)
+  assert not np.allclose(other.data.qpos, vs.data.qpos)
+
+
+def _hold(fns, state, command, n):
+  for _ in range(n):
+    state = fns["step"](state, command)
+  return state
+
+
+def test_calibration_bias_moves_ee_by_bias_only(su, fns):
+  task = tasks.get_task(0).spec()
+  bias_p = jnp.array([0.008, -0.006, 0.005])
+  bias_r = jnp.array([0.02, -0.03, 0.03])  # 2.5 deg
+  pb = perturb.nominal().replace(bias_pos=bias_p, bias_rot=bias_r)
+  s0 = fns["reset"](_key(3), task, perturb.nominal())
+  s1 = fns["reset"](_key(3), task, pb)
+  cmd = s0.command.at[:3].add(jnp.array([0.03, 0.02, -0.05])).at[5].set(0.3)
+  s0, s1 = _hold(fns, s0, cmd, 30), _hold(fns, s1, cmd, 30)
+  (p0, q0), (p1, q1) = su.ee_pose(s0), su.ee_pose(s1)
+  np.testing.assert_allclose(p1 - p0, bias_p, atol=1e-3)
+  q_expected = suite_lib.quat_mul(suite_lib.rotvec_to_quat(bias_r), q0)
+  assert abs(float(jnp.dot(q_expected, q1))) > np.cos(np.deg2rad(0.3) / 2)
+  np.testing.assert_allclose(fns["observe"](s1)["proprio"], fns["observe"](s0)["proprio"], atol=3e-3)
+  np.testing.assert_allclose(su.object_pos(s1), su.object_pos(s0), atol=1e-4)
+  np.testing.assert_allclose(s1.command, s0.command)
+
+
+def test_camera_changes_pixels_not_physics(su, fns):
+  task = tasks.get_task(2).spec()
+  pc = perturb.for_episode("tabletop", 2, 0, "camera_dagger", "heldout")
+  s0 = fns["reset"](_key(5), task, perturb.nominal())
+  s1 = fns["reset"](_key(5), task, pc)
+  cmd = _chunk(s0.command, seed=5)
+  for a in cmd:
+    s0, s1 = fns["step"](s0, a), fns["step"](s1, a)
+  np.testing.assert_array_equal(s0.data.qpos, s1.data.qpos)
+  o0, o1 = fns["observe"](s0), fns["observe"](s1)
+  assert np.mean(np.asarray(o0["third_person"]) != np.asarray(o1["third_person"])) > 0.2
+  np.testing.assert_array_equal(o0["proprio"], o1["proprio"])
+
+
+def test_wrist_transforms_equal_flipped_images(su, fns):
+  s = fns["reset"](_key(7), tasks.get_task(1).spec(), perturb.nominal())
+  base = fns["observe"](s)
+  flips = {1: lambda x: x[:, ::-1], 2: lambda x: x[::-1], 3: lambda x: x[::-1, ::-1]}
+  for tf, flip in flips.items():
+    o = fns["observe"](s.replace(perturbation=s.perturbation.replace(wrist_transform=jnp.int32(tf))))
+    np.testing.assert_array_equal(o["wrist"], flip(np.asarray(base["wrist"])))
+    np.testing.assert_array_equal(o["third_person"], base["third_person"])
+
+
+# ----------------------------------------------------------------------------- renderer
+def test_renderer_matches_mujoco(su, fns):
+  """Geom-id silhouettes of our ray caster vs MuJoCo's own renderer (EGL) from the same
+  camera; where no GL context exists, vs mujoco.mj_ray on every pixel."""
+  s = fns["reset"](_key(11), tasks.get_task(0).spec(), perturb.nominal())
+  s = _hold(fns, s, s.command.at[2].set(0.08), 15)
+  d = mjx.get_data(su.mj_model, s.data)
+  pos, rot = render.third_person_camera(perturb.nominal())
+  size = 64
+  depth, ids = render.depth_and_ids(su.geoms, s.data.geom_xpos, s.data.geom_xmat, pos, rot,
+                                    jnp.deg2rad(render.THIRD_FOVY), size)
+  ids = np.asarray(ids)
+  xml = scene.scene_xml().replace(
+      "<worldbody>", f'<worldbody><camera name="check" pos="{" ".join(map(str, np.asarray(pos)))}" '
+      f'xyaxes="{" ".join(map(str, np.asarray(rot[:, 0])))} {" ".join(map(str, np.asarray(rot[:, 1])))}" '
+      f'fovy="{render.THIRD_FOVY}"/>', 1)
+  m = mujoco.MjModel.from_xml_string(xml)
+  md = mujoco.MjData(m)
+  md.qpos[:], md.mocap_pos[:], md.mocap_quat[:] = d.qpos, d.mocap_pos, d.mocap_quat
+  mujoco.mj_forward(m, md)
+  try:
+    r = mujoco.Renderer(m, size, size)
+    r.enable_segmentation_rendering()
+    r.update_scene(md, camera="check")
+    seg = r.render()
+    ref = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+    r.close()
+    reference = "mujoco.Renderer"
+  except Exception:  # no GL here: cast MuJoCo's rays (it skips no geom type)
+    ref = np.full((size, size), -1)
+    o_, d_ = render.camera_rays(pos, rot, jnp.deg2rad(render.THIRD_FOVY), size)
+    dirs = np.stack([np.asarray(x) for x in d_], -1)
+    geomid = np.zeros(1, np.int32)
+    group = np.array([1, 1, 1, 0, 0, 0], np.uint8)
+    for i, dv in enumerate(dirs):
+      mujoco.mj_ray(m, md, np.asarray(pos, np.float64), dv.astype(np.float64), group, 1, -1, geomid)
+      ref.flat[i] = geomid[0]
+    reference = "mujoco.mj_ray"
+  agree = np.mean(ids == ref)
+  print(f"renderer vs {reference}: {agree:.4%} of pixels agree")
+  assert agree > 0.97, (reference, agree)
+  for name in scene.OBJECTS + ("bowl_base", "palm"):  # every object is where MuJoCo draws it
+    g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+    a, b = ids == g, ref == g
+    assert b.sum() > 3 and (a & b).sum() / (a | b).sum() > 0.7, name
+
+
+# ----------------------------------------------------------------------------- tasks
+def test_success_tests_on_hand_built_states():
+  half = {n: scene.OBJECT_HALF[n][2] for n in scene.OBJECTS}
+  fix = jnp.array([[-0.13, -0.13, 0.0], [-0.13, 0.0, 0.0], [-0.13, 0.13, 0.0], [0.13, 0.0, 0.0]])
+  apart = jnp.array([[0.0, -0.13, half["red_cube"]], [0.0, 0.0, half["green_cube"]],
+                     [0.0, 0.13, half["blue_block"]]])
+  for t in tasks.TASKS:
+    spec, i = t.spec(), scene.OBJECTS.index(t.obj)
+    assert not bool(tasks.success(spec, apart, fix, jnp.float32(1.0))), t.name
+    if t.kind == "stack":
+      j = scene.OBJECTS.index(t.target)
+      good = apart.at[i].set(apart[j] + jnp.array([0.005, 0.0, half[t.obj] + half[t.target]]))
+      floating = good.at[i, 2].add(0.05)
+    else:
+      f = fix[scene.FIXTURES.index(t.target)]
+      good = apart.at[i].set(f + jnp.array([0.01, -0.01, half[t.obj]]))
+      floating = good.at[i, 2].add(0.08)
+    assert bool(tasks.success(spec, good, fix, jnp.float32(1.0))), t.name
+    assert not bool(tasks.success(spec, floating, fix, jnp.float32(1.0))), t.name
+    assert not bool(tasks.success(spec, good.at[i, :2].add(0.07), fix, jnp.float32(1.0))), t.name
+    if t.kind != "push":  # still held
+      assert not bool(tasks.success(spec, good, fix, jnp.float32(0.4))), t.name
+  assert len(tasks.TASKS) >= 10 and {t.kind for t in tasks.TASKS} == set(tasks.KINDS)
+  assert len({t.instruction(k) for t in tasks.TASKS[:1] for k in range(tasks.NUM_PARAPHRASES)}) == 9
+
+
+# ----------------------------------------------------------------------------- perturbations
+def test_perturbations_deterministic_disjoint_and_serialisable():
+  for fam in perturb.FAMILIES:
+    a = perturb.for_episode("tabletop", 3, 7, fam, "train")
+    b = perturb.for_episode("tabletop", 3, 7, fam, "train")
+    c = perturb.for_episode("tabletop", 3, 8, fam, "train")
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+    assert perturb.to_dict(a, fam) != perturb.to_dict(c, fam) or fam == "language"
+    json.dumps(perturb.to_dict(a, fam, "train"))
+    perturb.validate(a)
+    perturb.validate(perturb.for_episode("tabletop", 3, 7, fam, "heldout"))
+  # Train and held-out bands do not overlap.
+  keys = jax.random.split(_key(0), 16)
+  checks = {"camera_dagger": lambda p: jnp.abs(p.cam_azimuth), "robot_calib_dagger":
+            lambda p: jnp.max(jnp.abs(p.bias_pos)), "noise": lambda p: p.noise_std,
+            "light": lambda p: jnp.abs(p.light_intensity - 1), "layout": lambda p: p.layout,
+            "language": lambda p: p.paraphrase, "background": lambda p: p.checker}
+  for fam, f in checks.items():
+    tr = np.array([float(f(perturb.sample(k, fam, "train"))) for k in keys])
+    ho = np.array([float(f(perturb.sample(k, fam, "heldout"))) for k in keys])
+    assert tr.max() <= ho.min(), fam
+  rot = [float(jnp.linalg.norm(perturb.sample(k, "robot_calib_dagger", "heldout").bias_rot))
+         for k in keys]
+  assert max(rot) <= np.deg2rad(3) + 1e-6
+
+
+# ----------------------------------------------------------------------------- expert
+@pytest.fixture(scope="module")
+def expert_runs(su):
+  """All 12 tasks nominally plus 4 perturbed episodes, in one batched expert rollout."""
+  cases = [(i, "none", "train") for i in range(len(tasks.TASKS))]
+  cases += [(0, "robot_calib_dagger", "heldout"), (9, "robot_calib_dagger", "heldout"),
+            (6, "robot_init", "heldout"), (3, "layout", "train")]
+  keys = jnp.stack([jax.random.fold_in(perturb.episode_key("test", t, 0), 0) for t, _, _ in cases])
+  specs = tasks.stack_specs([tasks.get_task(t) for t, _, _ in cases])
+  perts = _stack([perturb.for_episode("test", t, 0, f, lv) if f != "none" else perturb.nominal()
+                  for t, f, lv in cases])
+  run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, 150, render=False)))
+  _, actions, success, final = run(keys, specs, perts)
+  return cases, np.asarray(success), np.asarray(actions)
+
+
+def test_expert_succeeds(expert_runs):
+  cases, success, actions = expert_runs
+  failed = [(tasks.get_task(t).name, f) for (t, f, _), s in zip(cases, success) if not s.any()]
+  assert not failed, failed
+  assert np.all(np.isfinite(actions))
+  assert np.all(np.abs(actions[:, 1:, :3] - actions[:, :-1, :3]) < 0.03)  # smooth commands

@@ -1,0 +1,161 @@
+"""The block-sparse kernel (Pallas interpret mode on CPU) against the dense references.
+
+Shapes are tiny (L <= 128) and 16x16 tiles make every case span several tiles, so tile
+skipping, partial tiles and padding are all exercised. Tolerances: float32 outputs and
+gradients within atol=rtol=2e-5 of the jnp reference (interpret mode computes in f32);
+bfloat16 within 3e-2 relative norm error of the f32 reference.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reflective_jax.kernels import block_sparse
+from reflective_jax.model import attention, masks
+
+R = masks.Role
+TILES = block_sparse.BlockSizes(16, 16, 16, 16, 16, 16)
+
+
+def random_layout(rng, num_frames, length, order="range"):
+  """(frames, roles) int32 [length]: random part sizes, PAD sprinkled in and at the end."""
+  frames, roles = [], []
+  sizes = {R.LANG: (1, 3), R.TIME: (1, 1), R.OBS: (1, 6), R.QUERY: (1, 4),
+           R.ACTION: (0, 3), R.CONSEQ: (0, 4)}
+  for f in range(num_frames):
+    for role, (lo, hi) in sizes.items():
+      for _ in range(rng.integers(lo, hi + 1)):
+        frames.append(f)
+        roles.append(int(R.PAD) if rng.random() < 0.1 else int(role))
+  frames, roles = np.array(frames[:length]), np.array(roles[:length])
+  if order == "shuffled":
+    p = rng.permutation(len(roles))
+    frames, roles = frames[p], roles[p]
+  elif order == "model":  # [all prefix | all query], as the model calls attention
+    p = np.argsort(roles == R.QUERY, kind="stable")
+    frames, roles = frames[p], roles[p]
+  pad = length - len(roles)
+  return (np.concatenate([frames, np.zeros(pad, int)]).astype(np.int32),
+          np.concatenate([roles, np.zeros(pad, int)]).astype(np.int32))
+
+
+def batch_layout(seed, batch, num_frames, length, order):
+  rng = np.random.default_rng(seed)
+  fr, ro = zip(*[random_layout(rng, num_frames, length, order) for _ in range(batch)])
+  return jnp.asarray(np.stack(fr)), jnp.asarray(np.stack(ro))
+
+
+@pytest.mark.parametrize("order", ["range", "shuffled", "model"])
+def test_range_form_is_the_rule_table(order):
+  """Sorting + ranges reproduce block_causal_mask exactly, also for Lq != Lk."""
+  lay = batch_layout(1, 16, 4, 80, order)
+  q_perm, k_perm, k_end, q_start, q_end = block_sparse.range_form(lay, lay)
+  dense = masks.block_causal_mask(*lay)
+  sorted_dense = jax.vmap(lambda m, p, s: m[p][:, s])(dense, q_perm, k_perm)
+  np.testing.assert_array_equal(masks.ranges_to_mask(k_end, q_start, q_end), sorted_dense)
+  # Cache attention: 20 arbitrary query tokens against all 80 keys.
+  sel = np.random.default_rng(2).permutation(80)[:20]
+  qlay = (lay[0][:, sel], lay[1][:, sel])
+  q_perm, k_perm, k_end, q_start, q_end = block_sparse.range_form(qlay, lay)
+  dense = masks.block_causal_mask(*qlay, *lay)
+  sorted_dense = jax.vmap(lambda m, p, s: m[p][:, s])(dense, q_perm, k_perm)
+  rows, cols = jnp.arange(20)[:, None], jnp.arange(80)[None, :]
+  ranged = ((cols < k_end[:, :, None]) & (q_start[:, None, :] <= rows)
+            & (rows < q_end[:, None, :]))
+  np.testing.assert_array_equal(ranged, sorted_dense)
+
+
+def test_tile_lists_cover_every_allowed_pair():
+  lay = batch_layout(3, 4, 4, 96, "range")
+  _, _, k_end, q_start, q_end = block_sparse.range_form(lay, lay)
+  rows, cols = block_sparse._tile_lists(k_end, q_start, q_end, 16, 32)  # pylint: disable=protected-access
+  dense = np.asarray(masks.ranges_to_mask(k_end, q_start, q_end))
+  needed = dense.reshape(4, 6, 16, 3, 32).any(axis=(2, 4))           # [B, nq, nk]
+  for b in range(4):
+    for i in range(6):
+      listed = set(np.asarray(rows[b, i, 1:1 + rows[b, i, 0]]).tolist())
+      assert set(np.nonzero(needed[b, i])[0].tolist()) <= listed
+    for j in range(3):
+      listed = set(np.asarray(cols[b, j, 1:1 + cols[b, j, 0]]).tolist())
+      assert set(np.nonzero(needed[b, :, j])[0].tolist()) <= listed
+  assert int(rows[..., 0].sum()) < 4 * 6 * 3  # some tiles really are skipped
+
+
+def _loss_and_grads(fn, q, k, v, ct):
+  out, vjp = jax.vjp(fn, q, k, v)
+  return out, vjp(ct)
+
+
+@pytest.mark.parametrize("order,hkv,e", [("range", 4, 32), ("model", 2, 24)])
+def test_matches_reference_f32(order, hkv, e):
+  """Forward and gradients in f32; the second case is GQA, non-range order, E=24."""
+  b, length, hq = 3, 72, 4
+  lay = batch_layout(4, b, 3, length, order)
+  # Example 2 is all PAD: every row attends to nothing.
+  lay = (lay[0], lay[1].at[2].set(R.PAD))
+  ks = jax.random.split(jax.random.PRNGKey(0), 4)
+  q = jax.random.normal(ks[0], (b, length, hq, e))
+  k = jax.random.normal(ks[1], (b, length, hkv, e))
+  v = jax.random.normal(ks[2], (b, length, hkv, e))
+  ct = jax.random.normal(ks[3], q.shape)
+  ours = jax.jit(lambda *a: _loss_and_grads(
+      lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=TILES),
+      *a))(q, k, v, ct)
+  ref = _loss_and_grads(lambda *a: block_sparse.attend_reference(*a, lay, lay),
+                        q, k, v, ct)
+  xla = attention.attend(q, k, v, lay, lay, backend="xla")
+  np.testing.assert_allclose(ours[0], ref[0], atol=2e-5, rtol=2e-5)
+  np.testing.assert_allclose(ours[0], xla, atol=2e-5, rtol=2e-5)
+  for got, want in zip(ours[1], ref[1]):
+    np.testing.assert_allclose(got, want, atol=2e-5, rtol=2e-5)
+  # PAD rows: exact zeros out, zero gradient into their queries; everything finite.
+  pad = np.asarray(lay[1] == R.PAD)
+  assert pad.any(axis=1).all()
+  np.testing.assert_array_equal(np.asarray(ours[0])[pad], 0.0)
+  np.testing.assert_array_equal(np.asarray(ours[1][0])[pad], 0.0)
+  np.testing.assert_array_equal(np.asarray(ours[1][1])[2], 0.0)
+  assert all(np.isfinite(np.asarray(x)).all() for x in (ours[0], *ours[1]))
+
+
+def test_cache_attention_bf16():
+  """Lq != Lk (new query tokens against a cache), bf16, against the f32 reference."""
+  b, length, hq, hkv, e = 2, 96, 4, 1, 64
+  lay = batch_layout(5, b, 4, length, "range")
+  last = np.asarray(lay[0]).max(axis=1, keepdims=True)
+  # The queries: the last frame's tokens in model order, plus two PAD rows.
+  idx = np.stack([np.concatenate([np.nonzero(np.asarray(lay[0][i]) == last[i])[0][:30],
+                                  [length - 1, length - 1]]) for i in range(b)])
+  qlay = tuple(jnp.take_along_axis(x, jnp.asarray(idx), 1) for x in lay)
+  qlay = (qlay[0], qlay[1].at[:, -2:].set(R.PAD))
+  ks = jax.random.split(jax.random.PRNGKey(1), 4)
+  q = jax.random.normal(ks[0], (b, idx.shape[1], hq, e), jnp.bfloat16)
+  k = jax.random.normal(ks[1], (b, length, hkv, e), jnp.bfloat16)
+  v = jax.random.normal(ks[2], (b, length, hkv, e), jnp.bfloat16)
+  ct = jax.random.normal(ks[3], q.shape, jnp.bfloat16)
+  ours = jax.jit(lambda *a: _loss_and_grads(
+      lambda q_, k_, v_: attention.attend(q_, k_, v_, qlay, lay, backend="pallas",
+                                          block_sizes=TILES), *a))(q, k, v, ct)
+  f32 = lambda x: x.astype(jnp.float32)
+  ref = _loss_and_grads(lambda *a: block_sparse.attend_reference(*a, qlay, lay),
+                        f32(q), f32(k), f32(v), f32(ct))
+  assert ours[0].dtype == jnp.bfloat16
+  for got, want in zip((ours[0], *ours[1]), (ref[0], *ref[1])):
+    got, want = np.asarray(f32(got)), np.asarray(want)
+    assert np.isfinite(got).all()
+    assert np.linalg.norm(got - want) <= 3e-2 * np.linalg.norm(want)
+  np.testing.assert_array_equal(np.asarray(f32(ours[0]))[:, -2:], 0.0)
+
+
+def test_errors_name_the_values():
+  lay = batch_layout(0, 1, 1, 16, "range")
+  q = jnp.zeros((1, 16, 3, 32))
+  with pytest.raises(ValueError, match="Hq=3 a multiple of Hkv=2"):
+    block_sparse.attend(q, jnp.zeros((1, 16, 2, 32)), jnp.zeros((1, 16, 2, 32)), lay, lay)
+  with pytest.raises(ValueError, match=r"q_layout arrays \(1, 16\).*\(1, 8\)"):
+    q = jnp.zeros((1, 8, 2, 32))
+    block_sparse.attend(q, jnp.zeros((1, 16, 2, 32)), jnp.zeros((1, 16, 2, 32)), lay, lay)
+  with pytest.raises(ValueError, match="powers of two"):
+    z = jnp.zeros((1, 16, 2, 32))
+    block_sparse.attend(z, z, z, lay, lay,
+                        block_sizes=block_sparse.BlockSizes(block_q=24))
