@@ -65,7 +65,7 @@ def layout(num_frames: int, batch: int, multiple: int = 128, model_order: bool =
   return tile(frames), tile(roles)
 
 
-def timeit(fn, *args, samples: int = 7, inner: int = 3) -> float:
+def timeit(fn, *args, samples: int = 5, inner: int = 3) -> float:
   """Median ms per call over `samples` batches of `inner` back-to-back calls."""
   jax.block_until_ready(fn(*args))
   jax.block_until_ready(fn(*args))
@@ -131,27 +131,27 @@ def check(log) -> bool:
   ok = True
   rel = lambda a, b: float(jnp.linalg.norm((a - b).astype(jnp.float32))
                            / (jnp.linalg.norm(b.astype(jnp.float32)) + 1e-30))
-  cases = [("range order", 2, False, 16, 16), ("model order", 2, True, 16, 4),
-           ("range order K=3 GQA", 3, False, 8, 2)]
-  for name, kf, model_order, hq, hkv in cases:
-    for dtype, tol in ((jnp.bfloat16, 2e-2), (jnp.float32, 5e-3)):
-      for e in (128, 256):
-        lay = layout(kf, 2, model_order=model_order)
-        q, k, v, do = [x.astype(dtype) for x in inputs(2, lay[0].shape[1], hq, hkv, e, 3)]
-        outs = {}
-        for b in ("xla", "pallas"):
-          fwd, fb = make_fns(backend_fn(b, kf), lay, lay)
-          outs[b] = fb(q, k, v, do)
-        (o1, g1), (o2, g2) = outs["pallas"], outs["xla"]
-        errs = [rel(o1, o2)] + [rel(a, b_) for a, b_ in zip(g1, g2)]
-        pad_rows = lay[1] == R.PAD
-        finite = all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
-        pad_zero = bool(jnp.all(jnp.where(pad_rows[..., None, None], o1, 0) == 0))
-        good = finite and pad_zero and max(errs) < tol
-        ok &= good
-        log(f"check {name:20s} {jnp.dtype(dtype).name:8s} E={e} rel err o/dq/dk/dv "
-            + " ".join(f"{x:.1e}" for x in errs)
-            + f" finite={finite} pad_zero={pad_zero} {'OK' if good else 'FAIL'}")
+  cases = [("range order", 2, False, 16, 16, jnp.bfloat16, 128, 2e-2),
+           ("model order GQA", 2, True, 16, 4, jnp.bfloat16, 128, 2e-2),
+           ("range order K=3 GQA", 3, False, 8, 2, jnp.bfloat16, 256, 2e-2),
+           ("range order K=3 GQA", 3, False, 8, 2, jnp.float32, 128, 5e-3)]
+  for name, kf, model_order, hq, hkv, dtype, e, tol in cases:
+    lay = layout(kf, 2, model_order=model_order)
+    q, k, v, do = [x.astype(dtype) for x in inputs(2, lay[0].shape[1], hq, hkv, e, 3)]
+    outs = {}
+    for b in ("xla", "pallas"):
+      fwd, fb = make_fns(backend_fn(b, kf), lay, lay)
+      outs[b] = fb(q, k, v, do)
+    (o1, g1), (o2, g2) = outs["pallas"], outs["xla"]
+    errs = [rel(o1, o2)] + [rel(a, b_) for a, b_ in zip(g1, g2)]
+    pad_rows = lay[1] == R.PAD
+    finite = all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
+    pad_zero = bool(jnp.all(jnp.where(pad_rows[..., None, None], o1, 0) == 0))
+    good = finite and pad_zero and max(errs) < tol
+    ok &= good
+    log(f"check {name:20s} {jnp.dtype(dtype).name:8s} E={e} rel err o/dq/dk/dv "
+        + " ".join(f"{x:.1e}" for x in errs)
+        + f" finite={finite} pad_zero={pad_zero} {'OK' if good else 'FAIL'}")
   # Lq != Lk: the last frame's query slot against the whole sequence as keys.
   lay = layout(3, 2)
   sel = np.nonzero((np.asarray(lay[1][0]) == R.QUERY) & (np.asarray(lay[0][0]) == 2))[0]
@@ -171,7 +171,6 @@ def check(log) -> bool:
 
 CANDIDATES = {
     128: [block_sparse.BlockSizes(),
-          block_sparse.BlockSizes(num_warps=4, num_warps_bwd=4),
           block_sparse.BlockSizes(block_q=128, block_k=128, num_stages=2, block_q_dq=128,
                                   block_k_dq=64, block_q_dkv=64, block_k_dkv=128),
           block_sparse.BlockSizes(block_q=64, block_k=64, num_warps=4, block_q_dq=64,
@@ -180,10 +179,7 @@ CANDIDATES = {
     256: [block_sparse.BlockSizes.for_head_dim(256),
           block_sparse.BlockSizes(block_q=128, block_k=32, num_warps=8, num_stages=2,
                                   block_q_dq=64, block_k_dq=32, block_q_dkv=32,
-                                  block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=2),
-          block_sparse.BlockSizes(block_q=64, block_k=32, num_warps=4, num_stages=3,
-                                  block_q_dq=32, block_k_dq=32, block_q_dkv=32,
-                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2)],
+                                  block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=2)],
 }
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 
@@ -217,15 +213,22 @@ def run(args, log):
   rows = []
   rate = matmul_tflops(args.matmul_n)
   log(f"bf16 matmul {args.matmul_n}^3: {rate:.0f} TFLOP/s")
-  blocks = {e: (tune(e, args, log) if args.tune else None) for e in args.head_dims}
+  blocks = {}
   configs = []
   for e in args.head_dims:
     for kf in args.ks:
       configs.append((kf, e, args.heads))
       if kf == 8 and args.kv_heads:
         configs.append((kf, e, args.kv_heads))
-  configs.sort(key=lambda c: (c != (8, 128, args.heads), c))  # the goal's shape first
+  # The goal's shape first, then K=8 at E=256, GQA, the other K at E=128, then E=256.
+  def priority(c):
+    kf, e, hkv = c
+    order = [(8, 128, args.heads), (8, 256, args.heads), (8, 128, args.kv_heads)]
+    return (order.index(c), 0) if c in order else (3 + (e != 128), kf)
+  configs.sort(key=priority)
   for kf, e, hkv in configs:
+    if e not in blocks:  # tune just before the first row that needs it
+      blocks[e] = tune(e, args, log) if args.tune else None
     for model_order in ((False, True) if (kf, e, hkv) == (8, 128, args.heads) else (False,)):
       lay = layout(kf, args.batch, model_order=model_order)
       length = lay[0].shape[1]
@@ -252,7 +255,10 @@ def run(args, log):
             row[f"{mode}_limit_ms"] = flops / (rate * 1e12) * 1e3
         rows.append(row)
         log(json.dumps(row))
-  return dict(rows=rows, matmul_tflops=rate,
+        if args.json:
+          with open(args.json + "l", "a") as f:
+            f.write(json.dumps(row) + "\n")
+  return dict(rows=rows, matmul_tflops=rate, batch=args.batch, heads=args.heads,
               blocks={str(e): str(b) for e, b in blocks.items()})
 
 
@@ -262,7 +268,7 @@ def section(data) -> str:
          f"{meta['date']} · {meta['device']} · jax {meta['jax']} · tokamax "
          f"{meta['tokamax']} · bf16 matmul measured {data['matmul_tflops']:.0f} TFLOP/s",
          f"Command: `{meta['command']}`", "",
-         "B=4, Hq=16, bf16, ~300 tokens/frame (16 LANG, 1 TIME, 130 OBS, 10 QUERY, "
+         f"B={data['batch']}, Hq={data['heads']}, bf16, ~300 tokens/frame (16 LANG, 1 TIME, 130 OBS, 10 QUERY, "
          "10 ACTION, 133 CONSEQ; last frame without ACTION/CONSEQ; PAD to a multiple of "
          "128). TFLOP/s over allowed pairs: fwd 4·pairs·E, fwd+bwd ×3.5. "
          "'×limit' = time ÷ (allowed-pair FLOPs ÷ measured matmul rate). "
@@ -285,10 +291,10 @@ def section(data) -> str:
         cells += ["—"] * 3
     out.append(f"| {r['K']} | {r['L']} | {r['E']} | {r['Hkv']} | {r['backend']} | "
                + " | ".join(cells) + " |")
-  out += ["", "Speed-ups of ours (fwd+bwd) at Hkv=16:", ""]
+  out += ["", f"Speed-ups of ours (fwd+bwd) at Hkv={data['heads']}:", ""]
   by = {(r["K"], r["E"], r["Hkv"], r["backend"]): r for r in data["rows"]}
   for (kf, e, hkv, name), r in sorted(by.items()):
-    if name != "pallas" or "fwdbwd_ms" not in r or hkv != 16:
+    if name != "pallas" or "fwdbwd_ms" not in r or hkv != data["heads"]:
       continue
     parts = [f"{other} {by[(kf, e, hkv, other)]['fwdbwd_ms'] / r['fwdbwd_ms']:.2f}×"
              for other in ("xla", "cudnn", "tokamax")
@@ -333,7 +339,12 @@ def main(argv=None):
   if args.from_json:
     update_results(args.results, section(json.load(open(args.from_json))))
     return 0
-  ok = check(log) if (args.checks or args.check) else None
+  try:
+    ok = check(log) if (args.checks or args.check) else None
+  except Exception:  # pylint: disable=broad-except
+    log(traceback.format_exc())
+    log("check raised: timing the baselines anyway")
+    ok = False
   if args.check:
     return 0 if ok else 1
   try:

@@ -97,7 +97,10 @@ def generate(args: GenerateArgs) -> Path:
   writer = store.DatasetWriter(str(args.out), overwrite=args.overwrite)
   shards = [plan[i:i + args.batch_size] for i in range(0, len(plan), args.batch_size)]
   su = suite_lib.make(args.image_size, max_steps=args.max_steps)
-  run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, args.max_steps)))
+  # Physics first (frames recorded), pixels after: two small programs compile faster
+  # than one scan with the renderer inside.
+  run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, args.max_steps, render=False)))
+  draw = jax.jit(jax.vmap(lambda frames, p, k: jax.lax.map(lambda f: su.render(f, p, k), frames)))
   kept = attempted = skipped = 0
   t0 = time.time()
   for i, shard in enumerate(tqdm.tqdm(shards, desc="generate", unit="shard")):
@@ -109,7 +112,8 @@ def generate(args: GenerateArgs) -> Path:
                       for t, r, _ in padded])
     specs = tasks.stack_specs([tasks.get_task(t) for t, _, _ in padded])
     perts = jax.tree.map(lambda *a: jnp.stack(a), *[_perturbation(args, *x) for x in padded])
-    obs, actions, success, _ = run(keys, specs, perts)
+    obs, actions, success, final = run(keys, specs, perts)
+    obs["third_person"], obs["wrist"] = draw(obs.pop("frame"), perts, final.noise_key)
     episodes = _episodes(args, shard, obs, actions, success)
     attempted += len(shard)
     kept += len(episodes)

@@ -10,6 +10,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's renderer as a reference, if it runs
 
 import reflective_jax  # noqa: F401  (sets XLA flags before jax)
+import reflective_jax.generate as generate_lib
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -271,7 +272,7 @@ def expert_runs(su):
   specs = tasks.stack_specs([tasks.get_task(t) for t, _, _ in cases])
   perts = _stack([perturb.for_episode("test", t, 0, f, lv) if f != "none" else perturb.nominal()
                   for t, f, lv in cases])
-  run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, 150, render=False)))
+  run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, 160, render=False)))
   _, actions, success, final = run(keys, specs, perts)
   return cases, np.asarray(success), np.asarray(actions)
 
@@ -282,3 +283,36 @@ def test_expert_succeeds(expert_runs):
   assert not failed, failed
   assert np.all(np.isfinite(actions))
   assert np.all(np.abs(actions[:, 1:, :3] - actions[:, :-1, :3]) < 0.03)  # smooth commands
+
+
+# ----------------------------------------------------------------------------- generate
+def test_generate_writes_resumes_and_refuses_overwrite(tmp_path, capsys):
+  store = pytest.importorskip("reflective_jax.data.store",
+                              reason="reflective_jax.data.store (dataset writer) is missing")
+  args = generate_lib.GenerateArgs(
+      out=tmp_path / "ds", episodes_per_task=8, batch_size=16, max_steps=160,
+      tasks=("push_green_cube_to_region", "put_green_cube_in_plate"),
+      perturbations=("none", "robot_calib_dagger", "camera_dagger", "language"))
+  generate_lib.generate(args)
+  assert "dropped" in capsys.readouterr().out
+  ds = store.Dataset(str(args.out))
+  assert 14 <= len(ds) <= 16
+  ep = ds.episode(0)
+  t = ep.num_steps
+  assert ep.images["third_person"].shape == (t, 64, 64, 3) and ep.images["wrist"].shape == (t, 64, 64, 3)
+  assert ep.proprio.shape == (t, 7) and ep.actions.shape == (t, 7) and ep.success
+  fams = {ds.episode(i).perturbation["family"] for i in range(len(ds))}
+  assert fams == {"none", "robot_calib_dagger", "camera_dagger", "language"}
+  # The recorded observation equals what the suite observes on the same state.
+  su = suite_lib.make()
+  p = generate_lib._perturbation(args, ep.task_id, 0, "none")
+  s0 = su.reset(jax.random.fold_in(perturb.episode_key("tabletop", ep.task_id, 0), 0),
+                tasks.get_task(ep.task_id).spec(), p)
+  np.testing.assert_array_equal(ep.proprio[0], su.proprio(s0))
+  np.testing.assert_array_equal(ep.images["wrist"][0], jax.jit(su.observe)(s0)["wrist"])
+  with pytest.raises(FileExistsError, match="--overwrite"):
+    generate_lib.generate(args)
+  os.remove(args.out / "index.json")  # interrupted before finalize: resume skips the shard
+  generate_lib.generate(args)
+  assert "1 shards already present" in capsys.readouterr().out
+  assert len(store.Dataset(str(args.out))) == len(ds)

@@ -18,16 +18,22 @@ R = masks.Role
 TILES = block_sparse.BlockSizes(16, 16, 16, 16, 16, 16)
 
 
-def random_layout(rng, num_frames, length, order="range"):
+SMALL = {R.LANG: (1, 3), R.TIME: (1, 1), R.OBS: (1, 6), R.QUERY: (1, 4),
+         R.ACTION: (0, 3), R.CONSEQ: (0, 4)}
+# Closer to the real layout (long OBS/CONSEQ runs), so some 16x16 tiles are fully allowed.
+BIG = {R.LANG: (2, 4), R.TIME: (1, 1), R.OBS: (12, 24), R.QUERY: (2, 5),
+       R.ACTION: (2, 5), R.CONSEQ: (12, 24)}
+
+
+def random_layout(rng, num_frames, length, order="range", sizes=SMALL):
   """(frames, roles) int32 [length]: random part sizes, PAD sprinkled in and at the end."""
   frames, roles = [], []
-  sizes = {R.LANG: (1, 3), R.TIME: (1, 1), R.OBS: (1, 6), R.QUERY: (1, 4),
-           R.ACTION: (0, 3), R.CONSEQ: (0, 4)}
   for f in range(num_frames):
     for role, (lo, hi) in sizes.items():
       for _ in range(rng.integers(lo, hi + 1)):
         frames.append(f)
-        roles.append(int(R.PAD) if rng.random() < 0.1 else int(role))
+        roles.append(int(R.PAD) if rng.random() < (0.1 if sizes is SMALL else 0.01)
+                     else int(role))
   frames, roles = np.array(frames[:length]), np.array(roles[:length])
   if order == "shuffled":
     p = rng.permutation(len(roles))
@@ -40,9 +46,10 @@ def random_layout(rng, num_frames, length, order="range"):
           np.concatenate([roles, np.zeros(pad, int)]).astype(np.int32))
 
 
-def batch_layout(seed, batch, num_frames, length, order):
+def batch_layout(seed, batch, num_frames, length, order, sizes=SMALL):
   rng = np.random.default_rng(seed)
-  fr, ro = zip(*[random_layout(rng, num_frames, length, order) for _ in range(batch)])
+  fr, ro = zip(*[random_layout(rng, num_frames, length, order, sizes)
+                 for _ in range(batch)])
   return jnp.asarray(np.stack(fr)), jnp.asarray(np.stack(ro))
 
 
@@ -67,19 +74,21 @@ def test_range_form_is_the_rule_table(order):
 
 
 def test_tile_lists_cover_every_allowed_pair():
-  lay = batch_layout(3, 4, 4, 96, "range")
+  lay = batch_layout(3, 4, 4, 96, "range", BIG)
   _, _, k_end, q_start, q_end = block_sparse.range_form(lay, lay)
   rows, cols = block_sparse._tile_lists(k_end, q_start, q_end, 16, 32)  # pylint: disable=protected-access
-  dense = np.asarray(masks.ranges_to_mask(k_end, q_start, q_end))
-  needed = dense.reshape(4, 6, 16, 3, 32).any(axis=(2, 4))           # [B, nq, nk]
-  for b in range(4):
-    for i in range(6):
-      listed = set(np.asarray(rows[b, i, 1:1 + rows[b, i, 0]]).tolist())
-      assert set(np.nonzero(needed[b, i])[0].tolist()) <= listed
-    for j in range(3):
-      listed = set(np.asarray(cols[b, j, 1:1 + cols[b, j, 0]]).tolist())
-      assert set(np.nonzero(needed[b, :, j])[0].tolist()) <= listed
+  dense = np.asarray(masks.ranges_to_mask(k_end, q_start, q_end)).reshape(4, 6, 16, 3, 32)
+  needed, full = dense.any(axis=(2, 4)), dense.all(axis=(2, 4))          # [B, nq, nk]
+  for lists, need, is_full in ((rows, needed, full),
+                               (cols, needed.transpose(0, 2, 1), full.transpose(0, 2, 1))):
+    lists = np.asarray(lists)
+    for b in range(4):
+      for i in range(lists.shape[1]):
+        n, n_partial = lists[b, i, :2]
+        assert set(np.nonzero(need[b, i])[0]) <= set(lists[b, i, 2:2 + n])
+        assert is_full[b, i, lists[b, i, 2 + n_partial:2 + n]].all()
   assert int(rows[..., 0].sum()) < 4 * 6 * 3  # some tiles really are skipped
+  assert int((rows[..., 0] - rows[..., 1]).sum()) > 0  # and some need no mask
 
 
 def _loss_and_grads(fn, q, k, v, ct):
@@ -87,11 +96,12 @@ def _loss_and_grads(fn, q, k, v, ct):
   return out, vjp(ct)
 
 
-@pytest.mark.parametrize("order,hkv,e", [("range", 4, 32), ("model", 2, 24)])
-def test_matches_reference_f32(order, hkv, e):
+@pytest.mark.parametrize("order,hkv,e,sizes,length", [("range", 4, 32, BIG, 128),
+                                                      ("model", 2, 24, SMALL, 72)])
+def test_matches_reference_f32(order, hkv, e, sizes, length):
   """Forward and gradients in f32; the second case is GQA, non-range order, E=24."""
-  b, length, hq = 3, 72, 4
-  lay = batch_layout(4, b, 3, length, order)
+  b, hq = 3, 4
+  lay = batch_layout(4, b, 3, length, order, sizes)
   # Example 2 is all PAD: every row attends to nothing.
   lay = (lay[0], lay[1].at[2].set(R.PAD))
   ks = jax.random.split(jax.random.PRNGKey(0), 4)
@@ -122,10 +132,8 @@ def test_cache_attention_bf16():
   """Lq != Lk (new query tokens against a cache), bf16, against the f32 reference."""
   b, length, hq, hkv, e = 2, 96, 4, 1, 64
   lay = batch_layout(5, b, 4, length, "range")
-  last = np.asarray(lay[0]).max(axis=1, keepdims=True)
-  # The queries: the last frame's tokens in model order, plus two PAD rows.
-  idx = np.stack([np.concatenate([np.nonzero(np.asarray(lay[0][i]) == last[i])[0][:30],
-                                  [length - 1, length - 1]]) for i in range(b)])
+  # The queries: 30 tokens from the middle (several frames, any roles) + two PAD rows.
+  idx = np.tile(np.concatenate([np.arange(40, 70), [length - 1] * 2])[None], (b, 1))
   qlay = tuple(jnp.take_along_axis(x, jnp.asarray(idx), 1) for x in lay)
   qlay = (qlay[0], qlay[1].at[:, -2:].set(R.PAD))
   ks = jax.random.split(jax.random.PRNGKey(1), 4)

@@ -83,7 +83,7 @@ def act(su: Suite, state: State, es: ExpertState) -> tuple[at.Float[at.Array, "7
   u = to_tgt / jnp.maximum(dist_tgt, 1e-6)
   push_yaw = jnp.arctan2(u[1], u[0])
   behind = o[:2] - u * (half[0] + scene.FINGER_HALF[0] + 0.025)
-  push_tcp = o[:2] - u * (half[0] + scene.FINGER_HALF[0] - 0.03)
+  push_tcp = o[:2] - u * (half[0] + scene.FINGER_HALF[0] - 0.02)
   u_frozen = jnp.stack([jnp.cos(es.yaw), jnp.sin(es.yaw)])
   backoff = o[:2] - u_frozen * (half[0] + scene.FINGER_HALF[0] + 0.025)
   push_z = scene.FINGER_HALF[2] - scene.FINGER_Z + 0.004
@@ -148,11 +148,13 @@ def command_for(state: State, goal, yaw, grip) -> at.Float[at.Array, "7"]:
 def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturbation,
             num_steps: int, render: bool = True):
   """One expert episode (vmap it for batches). Returns per-step observations (before
-  each action), actions f32[T, 7], success bool[T] (after each action), final State."""
+  each action), actions f32[T, 7], success bool[T] (after each action), final State.
+  With ``render=False`` the observations are {"proprio", "frame"}: the render inputs
+  (``suite.Frame``), to be rendered later with ``Suite.render`` (cheaper to compile)."""
 
   def body(carry, _):
     state, es = carry
-    obs = su.observe(state) if render else {"proprio": su.proprio(state)}
+    obs = su.observe(state) if render else {"proprio": su.proprio(state), "frame": su.frame(state)}
     action, es = act(su, state, es)
     state = su.step(state, action)
     return (state, es), (obs, action, state.success)

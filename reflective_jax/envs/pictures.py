@@ -50,9 +50,13 @@ def pictures(args: PicturesArgs) -> tuple[Path, Path]:
            perturb.for_episode("pictures", tid, args.rollout_id, f, args.level) for f in families]
   keys = jnp.stack([jax.random.fold_in(perturb.episode_key("pictures", tid, args.rollout_id), 0)] *
                    len(families))
-  run = jax.jit(jax.vmap(lambda k, p: expert.rollout(su, k, task.spec(), p, args.steps)))
-  obs, _, success, _ = run(keys, jax.tree.map(lambda *a: jnp.stack(a), *perts))
-  obs = jax.tree.map(np.asarray, obs)
+  run = jax.jit(jax.vmap(lambda k, p: expert.rollout(su, k, task.spec(), p, args.steps,
+                                                      render=False)))
+  draw = jax.jit(jax.vmap(lambda fr, p, k: jax.lax.map(lambda f: su.render(f, p, k), fr)))
+  perts = jax.tree.map(lambda *a: jnp.stack(a), *perts)
+  obs, _, success, final = run(keys, perts)
+  third, wrist = draw(obs["frame"], perts, final.noise_key)
+  obs = {"third_person": np.asarray(third), "wrist": np.asarray(wrist)}
   cols = []
   for i, fam in enumerate(families):
     t = min(args.sheet_step, args.steps - 1)

@@ -220,13 +220,33 @@ class Suite:
     return jnp.concatenate([pos - p.bias_pos, quat_to_rotvec(believed),
                             self.opening(state)[None]]).astype(jnp.float32)
 
+  def frame(self, state: State) -> "Frame":
+    """What the renderer needs of a state (record these to render later)."""
+    pos, quat = self.ee_pose(state)
+    return Frame(geom_xpos=state.data.geom_xpos, geom_xmat=state.data.geom_xmat, ee_pos=pos,
+                 ee_quat=quat, step=state.step)
+
+  def render(self, frame: "Frame", perturbation: Perturbation,
+             noise_key: at.Key[at.Array, ""]) -> tuple[at.UInt8[at.Array, "H W 3"], at.UInt8[at.Array, "H W 3"]]:
+    """(third_person, wrist) images of a recorded frame."""
+    key = jax.random.fold_in(noise_key, frame.step)
+    return render.render_cameras(self.geoms, frame.geom_xpos, frame.geom_xmat, frame.ee_pos,
+                                 frame.ee_quat, perturbation, key, self.config.image_size)
+
   def observe(self, state: State) -> dict[str, at.Array]:
     """{"third_person": uint8[H, W, 3], "wrist": uint8[H, W, 3], "proprio": f32[7]}."""
-    pos, quat = self.ee_pose(state)
-    key = jax.random.fold_in(state.noise_key, state.step)
-    third, wrist = render.render_cameras(self.geoms, state.data.geom_xpos, state.data.geom_xmat,
-                                         pos, quat, state.perturbation, key, self.config.image_size)
+    third, wrist = self.render(self.frame(state), state.perturbation, state.noise_key)
     return {"third_person": third, "wrist": wrist, "proprio": self.proprio(state)}
+
+
+@struct.dataclass
+class Frame:
+  """Render inputs of one state: geom poses [G, 3] / [G, 3, 3], TCP pose, step."""
+  geom_xpos: at.Float[at.Array, "G 3"]
+  geom_xmat: at.Float[at.Array, "G 3 3"]
+  ee_pos: at.Float[at.Array, "3"]
+  ee_quat: at.Float[at.Array, "4"]
+  step: at.Int[at.Array, ""]
 
 
 def make(image_size: int = 64, **kwargs) -> Suite:

@@ -5,7 +5,7 @@ Kinds:
   pick_place  put an object in (on) a container: its centre within the container's
               inner radius, its bottom below the rim, and the gripper released.
   push        push an object onto the orange region: centre within the region's
-              radius and resting on the table.
+              radius and on the table (not lifted; a tipped block counts).
   stack       put one cube on another: centres within 2 cm in xy, heights apart by
               the two half heights (+-1 cm), and the gripper released.
 
@@ -132,7 +132,7 @@ def success(spec: TaskSpec, obj_pos: at.Float[at.Array, "N 3"], fix_pos: at.Floa
   inner = jnp.asarray(_INNER)[jnp.clip(spec.target, 0, len(scene.FIXTURES) - 1)]
   rim = jnp.asarray(_RIM)[jnp.clip(spec.target, 0, len(scene.FIXTURES) - 1)]
   in_container = (dxy < inner) & (bottom < rim) & (bottom > -0.01) & released
-  on_region = (dxy < inner) & (bottom < 0.01) & (bottom > -0.01)
+  on_region = (dxy < inner) & (p[2] < half[2] + 0.01)  # on the table (upright or tipped)
   # stack: relative to another object.
   ti = jnp.clip(spec.target, 0, len(scene.OBJECTS) - 1)
   q = obj_pos[ti]

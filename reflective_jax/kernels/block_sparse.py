@@ -14,9 +14,10 @@
    >= k's, ``q_end[k]`` = Lq for prefix keys and the end of k's own query slot for QUERY
    keys; PAD rows and columns get empty ranges. Built with ``searchsorted``: O(L log L).
 3. **Tile lists.** XLA reduces the ranges per tile to a small ``[B, n_row_tiles,
-   1 + n_col_tiles]`` int32 table: a count, then the active tile indices in ascending
-   order (a conservative test: a listed tile may still be partly or fully masked, an
-   unlisted one is surely empty). Kernels loop over their list only.
+   2 + n_col_tiles]`` int32 table: counts, then the active tile indices, partially
+   masked tiles first (a conservative test: a listed partial tile may still be empty, an
+   unlisted one surely is), then fully allowed ones. Kernels loop over their list only,
+   and compute the mask only on the partial tiles.
 4. **Kernels** (Triton via ``pl.pallas_call``; ``interpret=True`` on CPU), FlashAttention-2
    style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
    ``block_sparse_fwd`` grid (q tiles, B, Hq) loops over active k tiles and writes o and
@@ -127,30 +128,37 @@ def range_form(q_layout: Layout, k_layout: Layout):
 
 
 def _tile_lists(k_end, q_start, q_end, bq: int, bk: int):
-  """Active tiles of a (bq x bk) tiling: ``(rows [B, nq, 1+nk], cols [B, nk, 1+nq])``.
+  """Active tiles of a (bq x bk) tiling: ``(rows [B, nq, 2+nk], cols [B, nk, 2+nq])``.
 
-  ``rows[b, i] = [count, j_0, j_1, ...]`` lists the k tiles that q tile i must visit;
-  ``cols`` is the same for k tiles (the dK/dV loop). Conservative: a pair of tiles is
-  active if some row of the q tile may see past the k tile's start and the union of the
-  k tile's query ranges meets the q tile.
+  ``rows[b, i] = [n_active, n_partial, j_0, j_1, ...]`` lists the k tiles that q tile i
+  must visit, partially masked ones first (ascending), then fully allowed ones, which
+  the kernels process without computing a mask; ``cols`` is the same for k tiles (the
+  dK/dV loop). Conservative: a pair of tiles is listed if some row of the q tile may see
+  past the k tile's start and the union of the k tile's query ranges meets the q tile.
   """
   b, lq = k_end.shape
   lk = q_start.shape[1]
   nq, nk = lq // bq, lk // bk
-  kmax = k_end.reshape(b, nq, bq).max(-1)                                  # [B, nq]
+  kmax = k_end.reshape(b, nq, bq).max(-1)[:, :, None]                      # [B, nq, 1]
+  kmin = k_end.reshape(b, nq, bq).min(-1)[:, :, None]
   valid = q_end > q_start
-  qmin = jnp.where(valid, q_start, lq).reshape(b, nk, bk).min(-1)          # [B, nk]
-  qmax = jnp.where(valid, q_end, 0).reshape(b, nk, bk).max(-1)
+  qmin = jnp.where(valid, q_start, lq).reshape(b, nk, bk).min(-1)[:, None]  # [B, 1, nk]
+  qmax = jnp.where(valid, q_end, 0).reshape(b, nk, bk).max(-1)[:, None]
+  start_max = q_start.reshape(b, nk, bk).max(-1)[:, None]
+  end_min = q_end.reshape(b, nk, bk).min(-1)[:, None]
   i0 = (jnp.arange(nq) * bq)[:, None]
   j0 = (jnp.arange(nk) * bk)[None, :]
-  active = ((kmax[:, :, None] > j0) & (qmin[:, None, :] < i0 + bq)
-            & (qmax[:, None, :] > i0))                                     # [B, nq, nk]
+  active = (kmax > j0) & (qmin < i0 + bq) & (qmax > i0)                    # [B, nq, nk]
+  full = (kmin >= j0 + bk) & (start_max <= i0) & (end_min >= i0 + bq)       # all allowed
 
-  def compact(a):
-    order = jnp.argsort(~a, axis=-1, stable=True)     # active indices first, ascending
-    return jnp.concatenate([a.sum(-1, keepdims=True), order], -1).astype(jnp.int32)
+  def compact(a, f):
+    rank = jnp.where(a, jnp.where(f, 1, 0), 2)       # partial, then full, then inactive
+    order = jnp.argsort(rank, axis=-1, stable=True)
+    counts = [a.sum(-1, keepdims=True), (a & ~f).sum(-1, keepdims=True)]
+    return jnp.concatenate(counts + [order], -1).astype(jnp.int32)
 
-  return compact(active), compact(jnp.swapaxes(active, 1, 2))
+  t = lambda x: jnp.swapaxes(x, 1, 2)
+  return compact(active, full), compact(t(active), t(full))
 
 
 def _tile_mask(rows, cols, k_end, q_start, q_end):
@@ -174,15 +182,16 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   rows = i * bq + jnp.arange(bq)
   qk_scale = scale * _LOG2E
 
-  def body(t, carry):
+  def body(t, carry, masked: bool):
     o, m, l = carry
-    j = list_ref[t + 1]
+    j = list_ref[t + 2]
     start = pl.multiple_of(j * bk, bk)
     cols = pl.ds(start, bk)
     s = _dot(q, k_ref[cols, :], "nt") * qk_scale                  # [bq, bk]
-    mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
-                      q_end_ref[cols])
-    s = jnp.where(mask, s, _NEG)
+    if masked:
+      mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
+                        q_end_ref[cols])
+      s = jnp.where(mask, s, _NEG)
     m_new = jnp.maximum(m, s.max(axis=1))
     alpha = jnp.exp2(m - m_new)
     p = jnp.exp2(s - m_new[:, None])
@@ -192,7 +201,10 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
 
   init = (jnp.zeros(q.shape, jnp.float32), jnp.full((bq,), -jnp.inf, jnp.float32),
           jnp.zeros((bq,), jnp.float32))
-  o, m, l = lax.fori_loop(0, list_ref[0], body, init)
+  n_partial = list_ref[1]
+  carry = lax.fori_loop(0, n_partial, functools.partial(body, masked=True), init)
+  o, m, l = lax.fori_loop(n_partial, list_ref[0], functools.partial(body, masked=False),
+                          carry)
   # A row that saw no allowed key keeps m <= _NEG: zero output, lse 0 (so p = 0 in bwd).
   empty = m <= 0.5 * _NEG
   l = jnp.where(empty, 1.0, l)
@@ -208,19 +220,24 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
   rows = i * bq + jnp.arange(bq)
   qk_scale = scale * _LOG2E
 
-  def body(t, dq):
-    j = list_ref[t + 1]
+  def body(t, dq, masked: bool):
+    j = list_ref[t + 2]
     start = pl.multiple_of(j * bk, bk)
     cols = pl.ds(start, bk)
     k = k_ref[cols, :]
     s = _dot(q, k, "nt") * qk_scale
-    mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
-                      q_end_ref[cols])
-    p = jnp.exp2(jnp.where(mask, s, _NEG) - lse[:, None])
+    if masked:
+      mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
+                        q_end_ref[cols])
+      s = jnp.where(mask, s, _NEG)
+    p = jnp.exp2(s - lse[:, None])
     ds = p * (_dot(do, v_ref[cols, :], "nt") - delta[:, None])
     return dq + _dot(ds.astype(k.dtype), k, "nn")
 
-  dq = lax.fori_loop(0, list_ref[0], body, jnp.zeros(q.shape, jnp.float32))
+  n_partial = list_ref[1]
+  dq = lax.fori_loop(0, n_partial, functools.partial(body, masked=True),
+                     jnp.zeros(q.shape, jnp.float32))
+  dq = lax.fori_loop(n_partial, list_ref[0], functools.partial(body, masked=False), dq)
   dq_ref[...] = (dq * scale).astype(dq_ref.dtype)
 
 
@@ -232,28 +249,34 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   cols = j * bk + jnp.arange(bk)
   qk_scale = scale * _LOG2E
 
-  def body(t, carry):
+  def body(t, carry, masked: bool):
     dk, dv = carry
-    i = list_ref[t + 1]
+    i = list_ref[t + 2]
     start = pl.multiple_of(i * bq, bq)
     rows = pl.ds(start, bq)
     q, do = q_ref[rows, :], do_ref[rows, :]
     s = _dot(q, k, "nt") * qk_scale                                  # [bq, bk]
-    mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end)
-    p = jnp.exp2(jnp.where(mask, s, _NEG) - lse_ref[rows][:, None])
+    if masked:
+      mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end)
+      s = jnp.where(mask, s, _NEG)
+    p = jnp.exp2(s - lse_ref[rows][:, None])
     dv = dv + _dot(p.astype(do.dtype), do, "tn")
     ds = p * (_dot(do, v, "nt") - delta_ref[rows][:, None])
     dk = dk + _dot(ds.astype(q.dtype), q, "tn")
     return dk, dv
 
   zeros = jnp.zeros(k.shape, jnp.float32)
-  dk, dv = lax.fori_loop(0, list_ref[0], body, (zeros, zeros))
+  n_partial = list_ref[1]
+  carry = lax.fori_loop(0, n_partial, functools.partial(body, masked=True), (zeros, zeros))
+  dk, dv = lax.fori_loop(n_partial, list_ref[0], functools.partial(body, masked=False),
+                         carry)
   dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
   dv_ref[...] = dv.astype(dv_ref.dtype)
 
 
 def _params(num_warps, num_stages):
-  return plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)
+  cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams")
+  return cls(num_warps=num_warps, num_stages=num_stages)
 
 
 def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end):
@@ -272,8 +295,8 @@ def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end):
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
-          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, h // g, 0)),
-          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, h // g, 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
       ],
       out_specs=[
           pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
@@ -308,8 +331,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, o, lse, do):
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
-          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, h // g, 0)),
-          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, h // g, 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
           pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
           pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i)),
           pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i)),
@@ -333,8 +356,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, o, lse, do):
           pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
           pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
           pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, h, 0)),
-          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h // g, 0)),
-          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h // g, 0)),
+          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, lax.div(h, g), 0)),
+          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, lax.div(h, g), 0)),
           pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, h, 0)),
           pl.BlockSpec((None, None, lq), lambda j, z, h: (z, h, 0)),
           pl.BlockSpec((None, None, lq), lambda j, z, h: (z, h, 0)),

@@ -122,7 +122,7 @@ def observe(cfg: ModelConfig, params, cache: KVCache, obs_tokens, tokens: at.Int
   cache = _shift(cfg, params, cache, eviction)
   parts = policy.level0_parts(cfg, params, obs_tokens, tokens, frame_step)
   embeds = layout_lib.assemble(lay, parts, past=False)                  # [B, F0, D]
-  role0, lang0 = lay._frame_arrays(lay.level0)                          # pylint: disable=protected-access
+  role0, lang0 = lay.frame_arrays(lay.level0)
   b = tokens.shape[0]
   roles_new = layout_lib.dynamic_roles(role0, np.zeros_like(role0), lang0, token_mask,
                                        jnp.ones((b, 1), bool))

@@ -74,7 +74,7 @@ class Layout:
   def K(self) -> int:
     return self.cfg.context_frames
 
-  def _frame_arrays(self, segs):
+  def frame_arrays(self, segs):
     roles = np.concatenate([np.full(s.length, int(s.role), np.int32) for s in segs])
     lang_index = np.concatenate([np.arange(s.length) if s.name == "lang"
                                  else np.full(s.length, -1) for s in segs]).astype(np.int32)
@@ -90,13 +90,13 @@ class Layout:
   @functools.cached_property
   def train_prefix(self):
     """(frame, static role, lang index) of the training prefix, each int32[(K-1)F + F0]."""
-    blocks = [self._frame_arrays(self.past)] * (self.K - 1) + [self._frame_arrays(self.level0)]
+    blocks = [self.frame_arrays(self.past)] * (self.K - 1) + [self.frame_arrays(self.level0)]
     return self._sequence(blocks)
 
   @functools.cached_property
   def cache(self):
     """(frame, static role, lang index) of the K cache slots, each int32[K*F]."""
-    return self._sequence([self._frame_arrays(self.past)] * self.K)
+    return self._sequence([self.frame_arrays(self.past)] * self.K)
 
   @functools.cached_property
   def query_frame(self) -> np.ndarray:

@@ -32,6 +32,11 @@ class TrainConfig:
   seed: int = 0                    # parameters and per-step noise (data has data.seed)
   mesh: tuple[int, int] = (-1, 1)  # (data, fsdp) devices; one -1 = all remaining devices
   fsdp_min_bytes: int = 4 * 2 ** 20  # arrays smaller than this stay replicated
+  # True: all-gather the (FSDP-split) parameters once per step before the forward pass
+  # (ZeRO-2-like compute, as the paper's DeepSpeed ZeRO-2; gradients reduce-scatter back);
+  # False: XLA places gathers per use (ZeRO-3-like, less memory, but XLA may re-shard
+  # activations along the parameters' split axis).
+  gather_params: bool = True
   grad_accum: int = 1              # micro-batches per step (scan; batch_size must divide)
   ema_decay: float = 0.0           # 0 = no EMA of the parameters
   # Logging and checkpoints.

@@ -106,13 +106,16 @@ def train(cfg: TrainConfig) -> dict[str, float]:
         metrics.check_finite(pending[0], _host_metrics(pending[1]), last_saved, run_dir)
       pending = (step, m)
       logger.advance()
+      if step == start + 1:                # exclude compilation from the timings
+        jax.block_until_ready(m)
+        t0, t0_step = time.perf_counter(), step
       if step % cfg.log_every == 0 or step == cfg.steps or step % cfg.ckpt_every == 0:
         host = _host_metrics(m)
         metrics.check_finite(step, host, last_saved, run_dir)
         pending = None
         if step % cfg.log_every == 0 or step == cfg.steps:
-          dt = (time.perf_counter() - t0) / max(step - t0_step, 1)
-          rates = metrics.throughput(cfg.model, cfg.data.batch_size, dt, jax.devices())
+          dt = (time.perf_counter() - t0) / (step - t0_step) if step > t0_step else None
+          rates = metrics.throughput(cfg.model, cfg.data.batch_size, dt, jax.devices()) if dt else {}
           last = {**host, "step_time_s": dt, **rates}
           logger.log(step, last)
           t0, t0_step = time.perf_counter(), step

@@ -48,6 +48,9 @@ class OptimConfig:
   weight_decay: float = 0.01
   clip_norm: float = 1.0           # global-norm gradient clipping (<= 0: off)
 
+  def replace(self, **kw) -> "OptimConfig":
+    return dataclasses.replace(self, **kw)
+
 
 def _is_vlm(path) -> bool:
   keys = [getattr(k, "key", getattr(k, "name", None)) for k in path]

@@ -67,6 +67,14 @@ def init_state(cfg: TrainConfig, mesh: jax.sharding.Mesh, tx) -> TrainState:
   sh = state_shardings(cfg, mesh, tx)
   key = jax.random.fold_in(jax.random.key(cfg.seed), 0)
   params = jax.jit(functools.partial(policy.init, cfg.model), out_shardings=sh.params)(key)
+  return state_from_params(cfg, mesh, tx, params)
+
+
+def state_from_params(cfg: TrainConfig, mesh: jax.sharding.Mesh, tx, params) -> TrainState:
+  """A step-0 state around existing parameters (e.g. pretrained ones), moved to their
+  shardings; the optimizer state (and EMA) is created in the parameters' shardings."""
+  sh = state_shardings(cfg, mesh, tx)
+  params = jax.device_put(params, sh.params)
   opt_state = jax.jit(tx.init, out_shardings=sh.opt_state)(params)
   ema = None
   if cfg.ema_decay > 0:
@@ -81,8 +89,16 @@ def _microbatches(batch: Batch, n: int) -> Batch:
                       batch)
 
 
-def _grads(cfg: TrainConfig, params, batch: Batch, rng):
-  loss_fn = lambda p, b, r: policy.loss(cfg.model, p, b, r)
+def global_norm(tree) -> jax.Array:
+  return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree.leaves(tree)))
+
+
+def _grads(cfg: TrainConfig, mesh, params, batch: Batch, rng):
+  def loss_fn(p, b, r):
+    if cfg.gather_params:            # one all-gather per step; grads reduce-scatter back
+      p = jax.lax.with_sharding_constraint(p, jax.tree.map(lambda _: mesh_lib.replicated(mesh), p))
+    return policy.loss(cfg.model, p, b, r)
+
   grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
   n = cfg.grad_accum
   if n == 1:
@@ -114,14 +130,14 @@ def make_train_step(cfg: TrainConfig, mesh: jax.sharding.Mesh, tx):
   def step(state: TrainState, batch: Batch):
     batch = mesh_lib.constrain_batch(batch, mesh)
     rng = jax.random.fold_in(jax.random.key(cfg.seed), state.step + 1)
-    grads, metrics = _grads(cfg, state.params, batch, rng)
+    grads, metrics = _grads(cfg, mesh, state.params, batch, rng)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     ema = state.ema_params
     if ema is not None:
       ema = optim.ema_update(ema, params, cfg.ema_decay)
-    metrics = dict(metrics, grad_norm=optax.global_norm(grads), param_norm=optax.global_norm(params),
-                   update_norm=optax.global_norm(updates),
+    metrics = dict(metrics, grad_norm=global_norm(grads), param_norm=global_norm(params),
+                   update_norm=global_norm(updates),
                    **optim.learning_rates(cfg.optim, cfg.steps, state.step))
     new = TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema)
     return new, jax.tree.map(lambda x: x.astype(jnp.float32), metrics)

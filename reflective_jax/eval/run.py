@@ -1,0 +1,189 @@
+"""``reflective-jax eval``: evaluate a checkpoint (or the scripted expert) on a suite.
+
+  reflective-jax eval --run-dir runs/reflective_k8 --suite plus-hard --episodes-per-task 50
+  reflective-jax eval --policy expert --suite nominal --episodes-per-task 5 --out runs/expert
+
+Episodes of all categories run in fixed-size batches (one compiled rollout; the last
+batch is padded), then the report (``results.json``, ``results.md``, GIFs) goes to
+``--out`` (default ``RUN_DIR/eval/SUITE``). Policy latency is measured after the
+rollouts by timing the same policy step jitted alone (``rollout.measure_latency``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import os
+import platform
+import sys
+import time
+
+import reflective_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import numpy as np
+import tqdm
+
+from reflective_jax.envs import suite as suite_lib
+from reflective_jax.envs import tasks as tasks_lib
+from reflective_jax.eval import policies, report, rollout, suites
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalArgs:
+  run_dir: str = ""
+  """training run directory (RUN/checkpoints); not needed for --policy expert"""
+  suite: str = "nominal"
+  """nominal, plus or plus-hard"""
+  episodes_per_task: int = 10
+  categories: tuple[str, ...] = ()
+  """restrict to these categories of the suite (default: all)"""
+  tasks: tuple[str, ...] = ()
+  """task names (default: all 12)"""
+  level: str | None = None
+  """override every category's perturbation level (train or heldout)"""
+  horizon: int | None = None
+  """environment steps per episode (default: the suite's)"""
+  first_rollout: int = 0
+  """first rollout id; instances are a function of (task, rollout id)"""
+  policy: str = "vla"
+  """vla (the checkpoint) or expert (the privileged scripted expert)"""
+  step: int | None = None
+  """checkpoint step (default: the latest)"""
+  eviction: str = "fast"
+  """KV-cache eviction: fast or exact"""
+  num_denoise_steps: int | None = None
+  """Euler steps (default: the model config's)"""
+  image_size: int = 64
+  """the suite's render size; must equal the checkpoint's"""
+  batch_size: int = 128
+  """episodes per compiled rollout call"""
+  gifs_per_category: int = 2
+  latency_repeats: int = 5
+  out: str = ""
+  label: str = ""
+  """row label in tables (default: from the checkpoint's config)"""
+  progress: bool = True
+
+
+def load_policy(args: EvalArgs, su: suite_lib.Suite):
+  """(policy, description dict) for ``args.policy``."""
+  if args.policy == "expert":
+    return policies.ExpertPolicy(su, chunk=10), {"kind": "expert", "chunk": 10, "context_frames": 1}
+  if args.policy != "vla":
+    raise ValueError(f"unknown --policy {args.policy!r}; valid: ('vla', 'expert')")
+  if not args.run_dir:
+    raise ValueError("--run-dir is required for --policy vla (or pass --policy expert)")
+  from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
+  tcfg, params, norm = checkpoint.load_for_inference(args.run_dir, args.step)
+  cfg = tcfg.model
+  policies.check_compatible(cfg, su.config.image_size)
+  pol = policies.VLAPolicy.create(cfg, params, norm, normalization=tcfg.data.normalization,
+                                  tokenizer=tcfg.data.tokenizer, eviction=args.eviction,
+                                  num_steps=args.num_denoise_steps)
+  steps = checkpoint.existing_steps(args.run_dir)
+  desc = {"kind": "vla", "experiment": tcfg.name, "model": cfg.name, "context": cfg.context,
+          "context_frames": cfg.context_frames, "chunk": cfg.chunk, "eviction": args.eviction,
+          "num_denoise_steps": args.num_denoise_steps or cfg.num_denoise_steps,
+          "checkpoint_step": args.step if args.step is not None else (steps[-1] if steps else None)}
+  return pol, desc
+
+
+def _label(desc: dict) -> str:
+  if desc["kind"] == "expert":
+    return "Scripted expert (privileged)"
+  return f"{desc['experiment']} ({desc['context']}, K={desc['context_frames']})"
+
+
+def _record(batch: list, wanted: set, r: int) -> np.ndarray:
+  idx = [i for i, inst in enumerate(batch) if (inst.category, inst.task_id, inst.rollout_id) in wanted]
+  return np.array((idx + [0] * r)[:r], np.int32)
+
+
+def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
+  """Runs the evaluation and writes the report; returns the results dict. Pass the same
+  ``su`` to several calls to reuse the compiled rollout."""
+  t_start = time.time()
+  ev = suites.get_suite(args.suite, args.categories or None, args.level, args.horizon)
+  task_ids = suites.resolve_tasks(args.tasks)
+  su = su or suite_lib.make(args.image_size)
+  if su.config.image_size != args.image_size:
+    raise ValueError(f"the suite renders {su.config.image_size}x{su.config.image_size}, --image-size is {args.image_size}")
+  pol, desc = load_policy(args, su)
+  insts = suites.instances(ev, task_ids, args.episodes_per_task, args.first_rollout)
+  bsz = min(args.batch_size, len(insts))
+  batches = [insts[i:i + bsz] for i in range(0, len(insts), bsz)]
+  # GIFs: the first episodes of each category (spread over tasks).
+  wanted = set()
+  for c in ev.categories:
+    ce = [i for i in insts if i.category == c.name]
+    step = max(1, len(ce) // max(args.gifs_per_category, 1))
+    wanted |= {(i.category, i.task_id, i.rollout_id) for i in ce[::step][:args.gifs_per_category]}
+  r = min(len(wanted), bsz)
+  out_dir = args.out or os.path.join(args.run_dir or "runs/expert", "eval", ev.name)
+  print(f"eval: {desc['kind']} on {ev.name} ({', '.join(ev.category_names)}): {len(insts)} "
+        f"episodes in {len(batches)} batch(es) of {bsz}, horizon {ev.horizon} -> {out_dir}")
+
+  episodes, gifs, walls, drawn = [], [], [], set()
+  bar = tqdm.tqdm(batches, desc=f"eval {ev.name}", unit="batch", disable=not args.progress)
+  for batch in bar:
+    padded = batch + [batch[-1]] * (bsz - len(batch))
+    eps = suites.make_episodes(ev, padded, pol)
+    record = _record(batch, wanted, r)
+    t0 = time.time()
+    res = jax.device_get(rollout.rollout(su, pol, eps, ev.horizon, record=record))
+    walls.append(time.time() - t0)
+    cut = np.asarray(eps.prepared.get("truncated", np.zeros(bsz, bool)))
+    for j, inst in enumerate(batch):
+      episodes.append({"category": inst.category, "task": tasks_lib.TASKS[inst.task_id].name,
+                       "task_id": inst.task_id, "rollout": inst.rollout_id,
+                       "instruction": inst.instruction, "success": bool(res.success[j]),
+                       "steps": int(res.steps[j]), "instruction_truncated": bool(cut[j])})
+    for k, j in enumerate(record.tolist()):
+      key = (batch[j].category, batch[j].task_id, batch[j].rollout_id)
+      if key in wanted and key not in drawn:
+        drawn.add(key)
+        gifs.append((batch[j], res.frames["third_person"][k], res.frames["wrist"][k],
+                     bool(res.success[j]), int(res.steps[j])))
+    done = sum(e["success"] for e in episodes)
+    bar.set_postfix(success=f"{done}/{len(episodes)}")
+  bar.close()
+
+  latency = rollout.measure_latency(su, pol, eps, desc["context_frames"], args.latency_repeats)
+  results = {
+      "format": 1, "label": args.label or _label(desc), "suite": ev.name, "title": ev.title,
+      "horizon": ev.horizon, "episodes_per_task": args.episodes_per_task,
+      "first_rollout": args.first_rollout, "tasks": [tasks_lib.TASKS[t].name for t in task_ids],
+      "run_dir": args.run_dir, "policy": desc, **report.summarize(ev, episodes),
+      "latency": latency,
+      "timing": {"batch_size": bsz, "batch_wall_s": walls, "total_s": time.time() - t_start,
+                 "episodes_per_s_steady": (bsz / float(np.median(walls[1:])) if len(walls) > 1
+                                           else None),
+                 "note": "the first batch's wall time includes compilation"},
+      "device": {"platform": jax.devices()[0].platform, "kind": jax.devices()[0].device_kind,
+                 "count": jax.device_count()},
+      "versions": {"python": platform.python_version(), "jax": jax.__version__},
+      "date": datetime.date.today().isoformat(),
+      "episodes": episodes,
+  }
+  js, md = report.write(results, out_dir)
+  for inst, third, wrist, ok, steps in gifs:
+    c = pol.chunk
+    n = min(third.shape[0], -(-steps // c) + 1)
+    status = [f"t={min(i * c, steps)}  {inst.category}  "
+              + (("success" if ok else "fail") if i == n - 1 else "") for i in range(n)]
+    frames = report.gif_frames(third[:n], wrist[:n], inst.instruction, status)
+    name = f"{inst.category}_{tasks_lib.TASKS[inst.task_id].name}_r{inst.rollout_id}.gif"
+    report.write_gif(os.path.join(out_dir, "gifs", name), frames)
+  print(report.markdown(results))
+  print(f"eval: wrote {js}, {md} and {len(gifs)} GIFs in {time.time() - t_start:.1f} s")
+  return results
+
+
+def main(argv: list[str] | None = None) -> None:
+  import tyro  # pylint: disable=import-outside-toplevel
+  args = tyro.cli(EvalArgs, args=sys.argv[1:] if argv is None else argv, prog="reflective-jax eval",
+                  description=__doc__)
+  try:
+    evaluate(args)
+  except (ValueError, FileNotFoundError) as e:
+    raise SystemExit(f"error: {e}") from None

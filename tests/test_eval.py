@@ -1,0 +1,197 @@
+"""Evaluation: the scanned rollout against the expert's own rollout and a Python loop,
+context isolation between episodes, suites, Wilson intervals, reports, bad input."""
+
+import json
+
+import reflective_jax  # noqa: F401
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reflective_jax.data import stats as stats_lib
+from reflective_jax.envs import expert, perturb, suite as suite_lib
+from reflective_jax.eval import policies, report, rollout, suites
+from reflective_jax.model import configs, policy as policy_lib
+
+CFG = configs.get_config("tiny", context_frames=3, num_denoise_steps=2)
+VLA_HORIZON = 40           # 4 chunks: the K=3 window fills and evicts once
+EXPERT_HORIZON = 80        # the expert succeeds within ~60 steps on these tasks
+VLA_TASKS, EXPERT_TASKS = (0, 6), (0, 6, 9)   # pick-place, push, stack
+
+
+@pytest.fixture(scope="module")
+def su():
+  return suite_lib.make(CFG.image_size)
+
+
+def _norm():
+  lo = np.array([-0.3, -0.3, 0.0, -0.5, -0.5, -1.0, 0.0], np.float32)
+  hi = np.array([0.3, 0.3, 0.3, 0.5, 0.5, 1.0, 1.0], np.float32)
+  d = stats_lib.DimStats((lo + hi) / 2, (hi - lo) / 4, lo, hi)
+  return stats_lib.NormStats(d, d)
+
+
+@pytest.fixture(scope="module")
+def vla():
+  return policies.VLAPolicy.create(CFG, policy_lib.init(CFG, jax.random.key(0)), _norm())
+
+
+@pytest.fixture(scope="module")
+def vla_run(su, vla):
+  ev = suites.get_suite("nominal", horizon=VLA_HORIZON)
+  eps = suites.make_episodes(ev, suites.instances(ev, VLA_TASKS, 1), vla)
+  return eps, jax.device_get(rollout.rollout(su, vla, eps, VLA_HORIZON, record=[1]))
+
+
+def test_expert_reaches_its_own_success_rate(su):
+  ev = suites.get_suite("plus-hard", categories=["robot_calib_dagger"], horizon=EXPERT_HORIZON)
+  pol = policies.ExpertPolicy(su, chunk=10)
+  eps = suites.make_episodes(ev, suites.instances(ev, EXPERT_TASKS, 1), pol)
+  res = rollout.rollout(su, pol, eps, EXPERT_HORIZON)
+  ref = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, EXPERT_HORIZON, render=False)[2]))(
+      eps.reset_key, eps.task, eps.perturbation)
+  ref = np.asarray(ref)
+  np.testing.assert_array_equal(np.asarray(res.success), ref.any(1))
+  assert np.asarray(res.success).all(), "the expert should solve these tasks under a calibration bias"
+  # The episode stops at its first success.
+  np.testing.assert_array_equal(np.asarray(res.steps), ref.argmax(1) + 1)
+
+
+def test_scan_equals_python_loop(su, vla, vla_run):
+  eps, res = vla_run
+  horizon, c = VLA_HORIZON, CFG.chunk
+  obs_fn = jax.jit(jax.vmap(lambda e: rollout.observation(su, e)))
+  step_fn = jax.jit(jax.vmap(su.step))
+  act_fn = jax.jit(jax.vmap(vla.act))
+  commit_fn = jax.jit(jax.vmap(vla.commit))
+  env = jax.jit(jax.vmap(su.reset))(eps.reset_key, eps.task, eps.perturbation)
+  obs = obs_fn(env)
+  pstate = jax.jit(jax.vmap(vla.init_state))(eps.prepared, obs, env)
+  done = np.zeros(2, bool)
+  actions_all = []
+  for t in range(rollout.num_chunks(horizon, c)):
+    rng = jax.vmap(lambda k: jax.random.fold_in(k, t))(eps.policy_key)
+    actions, pstate = act_fn(pstate, obs, env, rng)
+    actions_all.append(np.asarray(actions))
+    for i in range(c):
+      new = step_fn(env, actions[:, i])
+      env = jax.tree.map(lambda n, o: jnp.where(done.reshape((-1,) + (1,) * (n.ndim - 1)), o, n), new, env)
+      done |= np.asarray(env.success) | (np.asarray(env.step) >= horizon)
+    obs = obs_fn(env)
+    pstate = commit_fn(pstate, actions, obs)
+  np.testing.assert_allclose(np.asarray(res.actions), np.stack(actions_all, 1), atol=1e-5)
+  np.testing.assert_array_equal(np.asarray(res.success), np.asarray(env.success))
+  np.testing.assert_array_equal(np.asarray(res.steps), np.asarray(env.step))
+  # Frames of the recorded episode are its observations at chunk boundaries.
+  assert res.frames["wrist"].shape == (1, rollout.num_chunks(horizon, c) + 1, 64, 64, 3)
+  np.testing.assert_array_equal(res.frames["wrist"][0, -1], np.asarray(obs["wrist"][1]))
+
+
+def test_episodes_do_not_share_context(su, vla, vla_run):
+  eps, res = vla_run
+  # Change only episode 1's observations (a camera and pixel-noise shift it never sees).
+  pert = eps.perturbation.replace(
+      cam_azimuth=eps.perturbation.cam_azimuth.at[1].set(0.4),
+      noise_std=eps.perturbation.noise_std.at[1].set(0.06))
+  res2 = jax.device_get(rollout.rollout(su, vla, eps.replace(perturbation=pert), VLA_HORIZON, record=[1]))
+  np.testing.assert_array_equal(res2.actions[0], res.actions[0])
+  assert np.abs(res2.actions[1] - res.actions[1]).max() > 1e-3
+  # Episode 0's chunks after the first really depend on its own context.
+  assert np.abs(res.actions[0, 1] - res.actions[0, 0]).max() > 1e-4
+
+
+def test_latency_is_measured(su, vla, vla_run):
+  eps, _ = vla_run
+  lat = rollout.measure_latency(su, vla, eps, CFG.context_frames, repeats=2)
+  assert lat["batch"] == 2 and lat["context_frames"] == 3
+  assert 0 < lat["first_chunk_ms"] < 60_000 and 0 < lat["full_window_ms"] < 60_000
+
+
+def test_instances_are_deterministic(vla):
+  ev = suites.get_suite("plus", categories=["camera", "language"])
+  a = suites.instances(ev, (0, 3), 2)
+  assert len(a) == 8 and a == suites.instances(ev, (0, 3), 2)
+  assert {i.category for i in a} == {"camera", "language"}
+  # The same instance gets the same perturbation and keys in any batch.
+  e1 = suites.make_episodes(ev, a, vla)
+  e2 = suites.make_episodes(ev, [a[5], a[1]], vla)
+  for j, i in ((5, 0), (1, 1)):
+    for f in ("cam_azimuth", "paraphrase", "noise_std"):
+      assert np.asarray(getattr(e1.perturbation, f))[j] == np.asarray(getattr(e2.perturbation, f))[i]
+    np.testing.assert_array_equal(jax.random.key_data(e1.reset_key[j]), jax.random.key_data(e2.reset_key[i]))
+  cat = ev.categories[0]
+  ref = perturb.for_episode(suites.NAMESPACE, a[1].task_id, a[1].rollout_id, cat.family, cat.level)
+  np.testing.assert_allclose(np.asarray(e1.perturbation.cam_azimuth)[1], np.asarray(ref.cam_azimuth))
+  # Language instances carry their paraphrase; rollouts 0 and 1 of a task differ in layout jitter.
+  assert any(i.instruction != "put the red cube in the bowl" for i in a if i.category == "language")
+  assert not np.array_equal(jax.random.key_data(e1.reset_key[0]), jax.random.key_data(e1.reset_key[1]))
+
+
+def test_wilson_known_values():
+  np.testing.assert_allclose(report.wilson(8, 10), (0.490, 0.943), atol=5e-4)
+  np.testing.assert_allclose(report.wilson(0, 10), (0.0, 0.278), atol=5e-4)
+  np.testing.assert_allclose(report.wilson(10, 10), (0.722, 1.0), atol=5e-4)
+  np.testing.assert_allclose(report.wilson(50, 100), (0.404, 0.596), atol=5e-4)
+  with pytest.raises(ValueError, match="successes <= n"):
+    report.wilson(11, 10)
+
+
+def _fake_results(label, suite, rates, n=10):
+  ev = suites.get_suite(suite)
+  eps = [{"category": c.name, "task": "put_red_cube_in_bowl", "success": k < round(r * n), "steps": 50}
+         for c, r in zip(ev.categories, rates) for k in range(n)]
+  return {"label": label, "suite": suite, "title": ev.title, "horizon": ev.horizon,
+          "episodes_per_task": n, **report.summarize(ev, eps)}
+
+
+def test_report_tables_and_gif(tmp_path):
+  r = _fake_results("reflective", "plus-hard", [0.8, 0.6])
+  assert r["categories"][0]["ci95"] == pytest.approx(list(report.wilson(8, 10)))
+  assert r["average"]["rate"] == pytest.approx(0.7)
+  md = report.markdown(r)
+  assert "| Method | Camera† | Rob. Calib† | Avg |" in md and "| reflective | 80.0 | 60.0 | 70.0 |" in md
+  js, _ = report.write(r, str(tmp_path / "a"))
+  assert json.load(open(js))["average"]["successes"] == 14
+  runs = [[_fake_results("reactive", "plus-hard", [0.7, 0.5]), _fake_results("reactive", "nominal", [0.9])],
+          report.load_results(str(tmp_path / "a"))]
+  table = report.compare_table(runs, ["reactive", "reflective"])
+  assert table.splitlines()[0].startswith("| Method | Nominal | Avg (Nominal) | Camera† | Rob. Calib† |")
+  assert "| reactive | **90.0** | **90.0** | 70.0 | 50.0 | 60.0 |" in table
+  assert "| reflective | – | – | **80.0** | **60.0** | **70.0** |" in table
+  t3 = report.compare_table(runs, ["reactive", "reflective"], ["camera_dagger", "robot_calib_dagger"])
+  assert t3.splitlines()[0] == "| Method | Camera† | Rob. Calib† | Avg |"
+  with pytest.raises(ValueError, match="present"):
+    report.compare_table(runs, ["a", "b"], ["layout"])
+  frames = report.gif_frames(np.zeros((3, 64, 64, 3), np.uint8), np.full((3, 64, 64, 3), 200, np.uint8),
+                             "put the red cube in the bowl", ["t=0", "t=10", "t=20 success"])
+  assert frames[0].shape[1] == (64 * 2 + 2) * 3
+  report.write_gif(str(tmp_path / "g.gif"), frames)
+  assert (tmp_path / "g.gif").stat().st_size > 0
+  with pytest.raises(FileNotFoundError, match="reflective-jax eval"):
+    report.load_results(str(tmp_path / "nothing"))
+
+
+def test_bad_input(vla):
+  with pytest.raises(ValueError, match=r"valid: \['nominal', 'plus', 'plus-hard'\]"):
+    suites.get_suite("libero")
+  with pytest.raises(ValueError, match="valid: \\['camera_dagger', 'robot_calib_dagger'\\]"):
+    suites.get_suite("plus-hard", categories=["camera"])
+  with pytest.raises(ValueError, match="valid tasks"):
+    suites.resolve_tasks(["fly_to_the_moon"])
+  with pytest.raises(ValueError, match="image_size=64 but the suite renders 128x128"):
+    policies.check_compatible(CFG, 128)
+  with pytest.raises(ValueError, match="'left_wrist'"):
+    policies.check_compatible(CFG.replace(cameras=("third_person", "left_wrist")), 64)
+  with pytest.raises(ValueError, match="action_dim=8"):
+    policies.check_compatible(CFG.replace(action_dim=8), 64)
+  with pytest.raises(ValueError, match="eviction"):
+    policies.VLAPolicy.create(CFG, vla.params, _norm(), eviction="lazy")
+  d = stats_lib.DimStats(*(np.zeros(6, np.float32),) * 4)
+  with pytest.raises(ValueError, match="actions have 6 dims"):
+    policies.VLAPolicy.create(CFG, vla.params, stats_lib.NormStats(_norm().proprio, d))
+  with pytest.raises(ValueError, match="episodes_per_task"):
+    suites.instances(suites.get_suite("nominal"), (0,), 0)
+  # Over-long instructions are truncated and flagged, not refused.
+  prep = vla.prepare(["put the red cube in the bowl " * 4, "put the red cube in the bowl"])
+  assert prep["tokens"].shape == (2, CFG.max_lang_tokens) and prep["truncated"].tolist() == [True, False]

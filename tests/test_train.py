@@ -1,0 +1,250 @@
+"""Trainer: mesh and shardings, FSDP = single device, freeze and LR schedules, checkpoint
+resume in a fresh process (bit-exact), metrics files, and bad-input errors.
+
+Compiles are the cost on CPU, so the tests share one ``TrainConfig`` (``CFG``): the
+FSDP step compiled in one test is the same executable (persistent compilation cache)
+for the trainer run and the resumed subprocess of another.
+"""
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import reflective_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import numpy as np
+import optax
+import pytest
+
+from reflective_jax.data import store
+from reflective_jax.data.episode import Episode
+from reflective_jax.data.pipeline import DataConfig
+from reflective_jax.model.batch import fake_batch
+from reflective_jax.model.configs import get_config
+from reflective_jax.train import checkpoint as ckpt_lib
+from reflective_jax.train import config as config_lib
+from reflective_jax.train import inputs, loop, metrics, optim
+from reflective_jax.train import mesh as mesh_lib
+from reflective_jax.train import step as step_lib
+from reflective_jax.train.config import TrainConfig
+
+MODEL = get_config("tiny", image_size=32, patch_size=16, context_frames=2, max_lang_tokens=6)
+CFG = TrainConfig(
+    name="test", model=MODEL, data=DataConfig(path="", batch_size=16, max_gap=2),
+    optim=optim.OptimConfig(lr=1e-3, freeze_vlm_steps=1, warmup_steps=2),
+    steps=4, mesh=(2, 4), fsdp_min_bytes=0, grad_accum=2, ema_decay=0.9,
+    log_every=1, ckpt_every=2, keep=5, progress=False)
+
+
+def _leaves_with_paths(tree):
+  return {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def _host(tree):
+  return jax.tree.map(np.asarray, jax.device_get(tree))
+
+
+@pytest.fixture(scope="module")
+def fsdp():
+  mesh = mesh_lib.make_mesh(CFG.mesh)
+  tx = step_lib.make_optimizer(CFG)
+  return mesh, tx, step_lib.init_state(CFG, mesh, tx)
+
+
+# ---------------------------------------------------------------------------- shardings
+def test_born_sharded_and_optimizer_state_like_params(fsdp):
+  mesh, tx, state = fsdp
+  assert dict(mesh.shape) == {"data": 2, "fsdp": 4}
+  params = _leaves_with_paths(state.params)
+  big = params["['decoder']['layers']['vlm']['gate_up']"]          # [X, 2, D, M]
+  assert big.sharding.spec == jax.sharding.PartitionSpec(None, None, None, "fsdp")
+  assert big.addressable_shards[0].data.shape == (2, 2, 64, 32)    # born split: M / 4
+  shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state.params)
+  mesh_lib.assert_params_sufficiently_sharded(shapes, jax.tree.map(lambda x: x.sharding, state.params),
+                                              mesh)
+  # Adam's mu and nu (both groups) and the EMA are split exactly like their parameters.
+  adam = [s for s in jax.tree.leaves(state.opt_state, is_leaf=lambda x: isinstance(
+      x, optax.ScaleByAdamState)) if isinstance(s, optax.ScaleByAdamState)]
+  assert len(adam) == 2
+  seen = 0
+  for s in adam:
+    for moments in (s.mu, s.nu):
+      for path, x in _leaves_with_paths(moments).items():
+        assert x.sharding == params[path].sharding, path
+        seen += 1
+  assert seen == 2 * len(params)
+  for path, x in _leaves_with_paths(state.ema_params).items():
+    assert x.sharding == params[path].sharding, path
+  # With big_vision's 4 MiB threshold the tiny model stays replicated, and the check says so.
+  repl = mesh_lib.param_shardings(step_lib.policy.policy_spec(MODEL), mesh)
+  with pytest.raises(ValueError, match="replicated.*fsdp_min_bytes"):
+    mesh_lib.assert_params_sufficiently_sharded(shapes, repl, mesh)
+
+
+# ---------------------------------------------------------------------------- step
+def test_fsdp_step_equals_single_device_freeze_and_lr(fsdp):
+  mesh8, tx, state8 = fsdp
+  p0 = _host(state8.params)
+  mesh1 = mesh_lib.make_mesh((1, 1))
+  state1 = step_lib.state_from_params(CFG, mesh1, tx, p0)
+  step8 = step_lib.make_train_step(CFG, mesh8, tx)
+  step1 = step_lib.make_train_step(CFG, mesh1, tx)
+  labels = _leaves_with_paths(optim.param_labels(p0))
+  history = []
+  for s in range(3):
+    local = fake_batch(MODEL, CFG.data.batch_size, seed=s)
+    state8, m8 = step8(state8, inputs.to_device(local, mesh8))
+    state1, m1 = step1(state1, inputs.to_device(local, mesh1))
+    m8, m1 = _host(m8), _host(m1)
+    for k in ("loss", "loss_k0", "loss_k1", "grad_norm", "update_norm"):
+      np.testing.assert_allclose(m8[k], m1[k], rtol=2e-5, err_msg=k)
+    history.append((m8, _host(state8.params)))
+  p1 = _leaves_with_paths(state1.params)
+  for path, x in _leaves_with_paths(_host(state8.params)).items():
+    np.testing.assert_allclose(x, np.asarray(p1[path]), atol=1e-5, rtol=1e-5, err_msg=path)  # 1% of one lr step
+
+  # Freeze: after step 1 the VLM is bit-identical and the rest moved; after step 2 both moved.
+  init = _leaves_with_paths(p0)
+  after1, after2 = _leaves_with_paths(history[0][1]), _leaves_with_paths(history[1][1])
+  vlm = [p for p, g in labels.items() if g == "vlm"]
+  assert len(vlm) > 10 and any("['vit']" in p for p in vlm) and any("lang_embed" in p for p in vlm)
+  for p in vlm:
+    np.testing.assert_array_equal(after1[p], init[p], err_msg=p)
+  moved = lambda a, b: {p for p in labels if not np.array_equal(a[p], b[p])}
+  expert = {p for p, g in labels.items() if g == "expert"}
+  # (Not all: zero-initialised adaRMSNorm makes the time MLP's biases see no gradient at
+  # step 1, and the expert's attn_norm/mlp_norm are unused by adaRMSNorm.)
+  assert moved(after1, init) <= expert and len(moved(after1, init)) >= 0.8 * len(expert)
+  assert set(vlm) & set(moved(after2, after1))
+
+  # Per-group LR metrics follow the schedule: expert warm-up over 2 steps then cosine to 4;
+  # the VLM is 0 during the 1-step freeze, then warms up from the end of the freeze.
+  def expected(s, peak, start, total):
+    s -= start
+    if s < 0:
+      return 0.0
+    if s < 2:
+      return peak * (s + 1) / 2
+    return peak * 0.5 * (1 + math.cos(math.pi * min(1.0, (s - 2) / max(total - start - 2, 1))))
+  for s, (m, _) in enumerate(history):
+    np.testing.assert_allclose(m["lr/expert"], expected(s, 1e-3, 0, 4), rtol=1e-6)
+    np.testing.assert_allclose(m["lr/vlm"], expected(s, 1e-4, 1, 4), rtol=1e-6, atol=1e-12)
+  sched = optim.schedules(CFG.optim, 10)
+  assert float(sched["vlm"](0)) == 0.0 and float(sched["expert"](0)) == pytest.approx(5e-4)
+
+
+# ---------------------------------------------------------------------------- resume
+def _write_dataset(root):
+  rng = np.random.default_rng(0)
+  eps = []
+  for e, t in enumerate((40, 35, 30)):
+    eps.append(Episode(
+        images={c: rng.integers(0, 256, (t, 32, 32, 3), dtype=np.uint8) for c in MODEL.cameras},
+        proprio=rng.normal(size=(t, 7)).astype(np.float32),
+        actions=rng.normal(size=(t, 7)).astype(np.float32),
+        instruction=f"pick the cube {e}", task_id=e, task_name=f"t{e}", perturbation={}))
+  w = store.DatasetWriter(root)
+  w.write_shard(0, eps)
+  w.finalize({})
+
+
+def _jsonl(path):
+  with open(path) as f:
+    return {r["step"]: r for r in map(json.loads, f)}
+
+
+_RESUME = """
+import sys, json, jax
+jax.config.update("jax_compilation_cache_dir", sys.argv[2])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+from reflective_jax.train import config, loop
+cfg = config.from_dict(config.TrainConfig, json.load(open(sys.argv[1] + "/config.json")))
+loop.train(cfg.replace(resume=True, run_dir=sys.argv[1]))
+"""
+
+
+def test_resume_in_fresh_process_is_bit_exact(tmp_path):
+  data = str(tmp_path / "data")
+  _write_dataset(data)
+  run_a, run_b = str(tmp_path / "a"), str(tmp_path / "b")
+  cfg = CFG.replace(data=CFG.data.replace(path=data), run_dir=run_a)
+  last = loop.train(cfg)
+  a = _jsonl(os.path.join(run_a, "metrics.jsonl"))
+  assert sorted(a) == [1, 2, 3, 4] and last["loss"] == a[4]["loss"]
+  assert ckpt_lib.existing_steps(run_a) == [2, 4]
+  assert all(np.isfinite(a[s]["loss"]) for s in a) and a[2]["mfu"] is None and "mfu" not in a[1]  # step 1 compiles
+
+  # An interrupted copy: only the step-2 checkpoint; resumed in a fresh process.
+  shutil.copytree(run_a, run_b)
+  shutil.rmtree(os.path.join(run_b, "checkpoints", "4"))
+  os.remove(os.path.join(run_b, "metrics.jsonl"))
+  cache = jax.config.jax_compilation_cache_dir
+  proc = subprocess.run([sys.executable, "-c", _RESUME, run_b, cache], capture_output=True,
+                        text=True, env=os.environ.copy(), timeout=600)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  b = _jsonl(os.path.join(run_b, "metrics.jsonl"))
+  assert sorted(b) == [3, 4]
+  for s in (3, 4):
+    for k in ("loss", "loss_k0", "loss_k1", "grad_norm", "param_norm", "update_norm"):
+      assert a[s][k] == b[s][k], (s, k)                           # bit-exact
+  cfg_a, params_a, stats_a = ckpt_lib.load_for_inference(run_a)
+  cfg_b, params_b, _ = ckpt_lib.load_for_inference(run_b, step=4)
+  assert cfg_a.model == MODEL and cfg_b.data.path == data
+  jax.tree.map(np.testing.assert_array_equal, _host(params_a), _host(params_b))
+  np.testing.assert_array_equal(stats_a.actions.q99, store.Dataset(data).stats.actions.q99)
+
+  # TensorBoard events carry the same scalars.
+  tb = os.path.join(run_a, "tb")
+  events = metrics.read_events(os.path.join(tb, os.listdir(tb)[0]))
+  assert [s for s, _ in events] == [1, 2, 3, 4]
+  assert events[-1][1]["loss"] == pytest.approx(a[4]["loss"], rel=1e-6)
+
+  # A run dir holding a run is not reused by accident; a different config is refused.
+  with pytest.raises(FileExistsError, match="--resume.*--overwrite"):
+    loop.train(cfg)
+  with pytest.raises(ValueError, match=r"optim\.lr: 0\.001 -> 0\.002"):
+    loop.train(cfg.replace(resume=True, optim=cfg.optim.replace(lr=2e-3)))
+
+
+# ---------------------------------------------------------------------------- bad input
+def test_bad_input_and_cli():
+  with pytest.raises(ValueError, match="needs 16 devices but 8"):
+    mesh_lib.make_mesh((4, 4))
+  with pytest.raises(ValueError, match="not divisible"):
+    mesh_lib.make_mesh((3, -1))
+  with pytest.raises(ValueError, match="--data.batch-size 16"):
+    inputs.check_batch_size(10, mesh_lib.make_mesh((-1, 1)))
+  with pytest.raises(ValueError, match="grad_accum=2"):
+    inputs.check_batch_size(8, mesh_lib.make_mesh((-1, 1)), grad_accum=2)
+  with pytest.raises(FloatingPointError, match="at step 7.*step 5"):
+    metrics.check_finite(7, {"loss": float("nan"), "grad_norm": 1.0}, 5, "runs/x")
+  with pytest.raises(SystemExit, match="unknown experiment 'nope'; valid: tiny_demo"):
+    loop.main(["nope"])
+  with pytest.raises(SystemExit, match="unknown field --stepz; valid fields: .*--steps"):
+    loop.parse(["tiny_demo", "--stepz", "3"])
+  cfg = loop.parse(["reflective_k8", "--steps", "7", "--model.context-frames", "4",
+                    "--mesh", "2", "4", "--optim.lr", "3e-4", "--data.path", "/d"])
+  assert (cfg.steps, cfg.model.context_frames, cfg.mesh, cfg.optim.lr, cfg.data.path) == (
+      7, 4, (2, 4), 3e-4, "/d")
+  assert cfg.model.name == "small" and cfg.data.batch_size == 32
+  # The K family: same model, data and steps; batch x K constant.
+  from experiments import get_experiment
+  fam = {n: get_experiment(n)() for n in ("reactive_k1", "k2", "k4", "reflective_k8",
+                                           "ablation_O", "ablation_OA")}
+  assert {c.data.batch_size * c.model.context_frames for c in fam.values()} == {256}
+  assert len({(c.steps, c.data.path, c.model.replace(context="OAO'", context_frames=8))
+              for c in fam.values()}) == 1
+  assert fam["ablation_OA"].model.context == "OA" and fam["reactive_k1"].model.context == "none"
+  # Config round trip and diff.
+  d = config_lib.to_dict(cfg)
+  assert config_lib.from_dict(TrainConfig, json.loads(json.dumps(d))) == cfg
+  assert config_lib.diff(d, config_lib.to_dict(cfg.replace(log_every=3))) == []
+  assert config_lib.diff(d, config_lib.to_dict(cfg.replace(seed=3))) == ["seed: 0 -> 3"]
+  # FLOP accounting: attention counts only allowed pairs (< the dense L^2).
+  lengths = metrics.sequence_lengths(MODEL)
+  assert 0 < metrics.allowed_pairs(MODEL) < (lengths["prefix"] + lengths["query"]) ** 2
+  assert metrics.crc32c(b"123456789") == 0xE3069283
+  assert metrics.throughput(MODEL, 8, 1.0, jax.devices())["mfu"] is None
