@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import os
 import platform
 import re
 import sys
@@ -92,7 +93,7 @@ def _section(args: Args, rows: list[dict]) -> tuple[str, str]:
   cmd = "python benchmarks/env_throughput.py " + " ".join(sys.argv[1:])
   lines = [f"### Environment throughput — {name}", "",
            f"- date: {datetime.date.today().isoformat()}; host: {platform.processor() or platform.machine()}"
-           f", {len(jax.devices())} device(s)",
+           f", {len(jax.devices())} device(s); 1-min load average {os.getloadavg()[0]:.1f} at the end",
            f"- jax {jax.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {_mjx_version()}",
            f"- command: `{cmd}`",
            f"- scene: gripper (weld to mocap, 2 slide fingers) + 3 free cubes, 14 contact pairs; "

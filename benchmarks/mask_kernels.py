@@ -126,7 +126,7 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 
 # --------------------------------------------------------------------------- checks
 
-def check(log) -> bool:
+def check(log, num_cases: int = 4) -> bool:
   """Ours vs the xla backend on this device (bf16 and f32), NaN-free PAD rows."""
   ok = True
   rel = lambda a, b: float(jnp.linalg.norm((a - b).astype(jnp.float32))
@@ -135,7 +135,7 @@ def check(log) -> bool:
            ("model order GQA", 2, True, 16, 4, jnp.bfloat16, 128, 2e-2),
            ("range order K=3 GQA", 3, False, 8, 2, jnp.bfloat16, 256, 2e-2),
            ("range order K=3 GQA", 3, False, 8, 2, jnp.float32, 128, 5e-3)]
-  for name, kf, model_order, hq, hkv, dtype, e, tol in cases:
+  for name, kf, model_order, hq, hkv, dtype, e, tol in cases[:num_cases]:
     lay = layout(kf, 2, model_order=model_order)
     q, k, v, do = [x.astype(dtype) for x in inputs(2, lay[0].shape[1], hq, hkv, e, 3)]
     outs = {}
@@ -324,11 +324,12 @@ def main(argv=None):
   p.add_argument("--heads", type=int, default=16)
   p.add_argument("--kv-heads", type=int, default=2, help="GQA variant at K=8 (0: none)")
   p.add_argument("--backends", type=lambda s: s.split(","),
-                 default=["pallas", "cudnn", "tokamax", "xla"])
+                 default=["pallas", "cudnn", "xla", "tokamax"])
   p.add_argument("--tune", action=argparse.BooleanOptionalAction, default=True)
   p.add_argument("--check", action="store_true", help="only the correctness checks")
   p.add_argument("--checks", action=argparse.BooleanOptionalAction, default=True,
                  help="run the correctness checks before timing")
+  p.add_argument("--check-cases", type=int, default=4, help="how many dense checks")
   p.add_argument("--matmul-n", type=int, default=8192, help="size of the rate probe")
   p.add_argument("--json", default=None, help="write rows here")
   p.add_argument("--results", default=None, help="update this RESULTS.md section")
@@ -340,7 +341,7 @@ def main(argv=None):
     update_results(args.results, section(json.load(open(args.from_json))))
     return 0
   try:
-    ok = check(log) if (args.checks or args.check) else None
+    ok = check(log, args.check_cases) if (args.checks or args.check) else None
   except Exception:  # pylint: disable=broad-except
     log(traceback.format_exc())
     log("check raised: timing the baselines anyway")

@@ -58,6 +58,7 @@ def summarize(suite, episodes: Sequence[dict]) -> dict:
     cats.append({"name": c.name, "label": c.label, "family": c.family, "level": c.level,
                  **_rate(sum(e["success"] for e in eps), len(eps)),
                  "mean_steps_to_success": float(np.mean(ok)) if ok else None,
+                 "physics_diverged": sum(bool(e.get("physics_diverged")) for e in eps),
                  "per_task": per_task})
   n, k = sum(c["n"] for c in cats), sum(c["successes"] for c in cats)
   avg = {**_rate(k, n), "rate": float(np.mean([c["rate"] for c in cats])) if cats else float("nan")}
@@ -163,7 +164,7 @@ def load_results(path: str) -> list[dict]:
 def compare_table(runs: Sequence[Sequence[dict]], labels: Sequence[str],
                   categories: Sequence[str] | None = None) -> str:
   """One row per run. Without ``categories``: every category seen, grouped by suite in
-  the canonical order, each suite followed by its Avg (Table 2). With ``categories``:
+  the canonical order, each suite of several followed by its Avg (Table 2). With ``categories``:
   those columns and one Avg over them (Table 3)."""
   from reflective_jax.eval import suites as suites_lib  # pylint: disable=import-outside-toplevel
   per_run = [{c["name"]: (c, r["suite"]) for r in rs for c in r["categories"]} for rs in runs]
@@ -177,17 +178,20 @@ def compare_table(runs: Sequence[Sequence[dict]], labels: Sequence[str],
     groups = [(s, [n for n in suites_lib.CATEGORY_ORDER if n in seen and seen[n][1] == s])
               for s in suites_lib.SUITES]
     groups = [(s, ns) for s, ns in groups if ns]
+  with_avg = lambda names: len(names) > 1 or len(groups) == 1
   head = ["Method"]
   for suite, names in groups:
-    head += [seen[n][0]["label"] for n in names] + ([f"Avg ({suites_lib.SUITES[suite].title})"]
-                                                    if suite and len(groups) > 1 else ["Avg"])
+    head += [seen[n][0]["label"] for n in names]
+    if with_avg(names):
+      head.append(f"Avg ({suites_lib.SUITES[suite].title})" if suite and len(groups) > 1 else "Avg")
   rows = []
   for label, d in zip(labels, per_run):
     row = [label]
     for _, names in groups:
       rates = [d[n][0]["rate"] if n in d else None for n in names]
       row += [_pct(r) for r in rates]
-      row.append(_pct(float(np.mean(rates))) if rates and None not in rates else "–")
+      if with_avg(names):
+        row.append(_pct(float(np.mean(rates))) if rates and None not in rates else "–")
     rows.append(row)
   best = _bold_best(rows)
   ns = sorted({c["n"] for d in per_run for c, _ in d.values()})

@@ -45,16 +45,19 @@ class Carry:
   policy: Any
   obs: dict
   done: at.Bool[at.Array, "B"]
+  diverged: at.Bool[at.Array, "B"]    # the physics went non-finite (episode failed)
 
 
 @struct.dataclass
 class RolloutResult:
   """success bool[B]; steps int32[B]: environment steps executed (to success or the
-  horizon); actions f32[B, n_chunks, C, 7]: the policy's chunks (steps after done are
-  not executed); frames: camera -> uint8[R, n_chunks + 1, H, W, 3] at chunk boundaries
+  horizon); diverged bool[B]: stopped because the physics went non-finite (a failure);
+  actions f32[B, n_chunks, C, 7]: the policy's chunks (steps after done are not
+  executed); frames: camera -> uint8[R, n_chunks + 1, H, W, 3] at chunk boundaries
   for the episodes in ``record`` (empty dict if none)."""
   success: at.Bool[at.Array, "B"]
   steps: at.Int[at.Array, "B"]
+  diverged: at.Bool[at.Array, "B"]
   actions: at.Float[at.Array, "B n C 7"]
   frames: dict
 
@@ -72,16 +75,20 @@ def _where(mask, new, old):
 
 
 def execute_chunk(suite: Suite, env: State, actions: at.Float[at.Array, "C 7"],
-                  done: at.Bool[at.Array, ""], horizon: int) -> tuple[State, at.Bool[at.Array, ""]]:
-  """Runs the chunk's C steps of one episode, freezing it at success or the horizon."""
+                  done: at.Bool[at.Array, ""], horizon: int):
+  """Runs the chunk's C steps of one episode, freezing it at success, at the horizon, or
+  before a step whose physics turned non-finite (then ``diverged``; it counts as a
+  failure). Returns (state, done, diverged)."""
 
   def one(carry, a):
-    s, d = carry
+    s, d, bad = carry
     new = suite.step(s, a)
-    s = jax.tree.map(lambda n, o: jnp.where(d, o, n), new, s)
-    return (s, d | s.success | (s.step >= horizon)), None
+    blew = ~(jnp.all(jnp.isfinite(new.data.qpos)) & jnp.all(jnp.isfinite(new.data.qvel)))
+    s = jax.tree.map(lambda n, o: jnp.where(d | blew, o, n), new, s)
+    bad = bad | (blew & ~d)
+    return (s, d | bad | s.success | (s.step >= horizon), bad), None
 
-  return jax.lax.scan(one, (env, done), actions)[0]
+  return jax.lax.scan(one, (env, done, jnp.bool_(False)), actions)[0]
 
 
 def init_carry(suite: Suite, policy, episodes: Episodes, horizon: int) -> Carry:
@@ -89,18 +96,20 @@ def init_carry(suite: Suite, policy, episodes: Episodes, horizon: int) -> Carry:
   env = jax.vmap(suite.reset)(episodes.reset_key, episodes.task, episodes.perturbation)
   obs = jax.vmap(lambda e: observation(suite, e))(env)
   pstate = jax.vmap(policy.init_state)(episodes.prepared, obs, env)
-  return Carry(env=env, policy=pstate, obs=obs, done=env.success | (horizon <= 0))
+  b = env.step.shape[0]
+  return Carry(env=env, policy=pstate, obs=obs, done=env.success | (horizon <= 0),
+               diverged=jnp.zeros((b,), bool))
 
 
 def chunk_step(suite: Suite, policy, carry: Carry, policy_key, t, horizon: int):
   """One scan step for the whole batch: observe -> act -> execute C steps -> commit."""
   rng = jax.vmap(lambda k: jax.random.fold_in(k, t))(policy_key)
   actions, pstate = jax.vmap(policy.act)(carry.policy, carry.obs, carry.env, rng)
-  env, done = jax.vmap(lambda e, a, d: execute_chunk(suite, e, a, d, horizon))(
+  env, done, bad = jax.vmap(lambda e, a, d: execute_chunk(suite, e, a, d, horizon))(
       carry.env, actions, carry.done)
   obs = jax.vmap(lambda e: observation(suite, e))(env)
   pstate = jax.vmap(policy.commit)(pstate, actions, obs)
-  new = Carry(env=env, policy=pstate, obs=obs, done=done)
+  new = Carry(env=env, policy=pstate, obs=obs, done=done, diverged=carry.diverged | bad)
   return _where(carry.done, carry, new), actions
 
 
@@ -121,7 +130,8 @@ def _rollout(suite: Suite, policy, episodes: Episodes, record: at.Int[at.Array, 
   carry_out, (actions, frames) = jax.lax.scan(body, carry, jnp.arange(n))
   first = frame(carry.obs)
   frames = {k: jnp.concatenate([first[k][None], frames[k]], 0).swapaxes(0, 1) for k in first}
-  return RolloutResult(success=carry_out.env.success, steps=carry_out.env.step,
+  return RolloutResult(success=carry_out.env.success & ~carry_out.diverged,
+                       steps=carry_out.env.step, diverged=carry_out.diverged,
                        actions=actions.swapaxes(0, 1), frames=frames)
 
 

@@ -137,7 +137,8 @@ def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
       episodes.append({"category": inst.category, "task": tasks_lib.TASKS[inst.task_id].name,
                        "task_id": inst.task_id, "rollout": inst.rollout_id,
                        "instruction": inst.instruction, "success": bool(res.success[j]),
-                       "steps": int(res.steps[j]), "instruction_truncated": bool(cut[j])})
+                       "steps": int(res.steps[j]), "instruction_truncated": bool(cut[j]),
+                       "physics_diverged": bool(res.diverged[j])})
     for k, j in enumerate(record.tolist()):
       key = (batch[j].category, batch[j].task_id, batch[j].rollout_id)
       if key in wanted and key not in drawn:

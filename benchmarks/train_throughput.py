@@ -1,0 +1,179 @@
+"""Training throughput: step time, examples/s, tokens/s and MFU of the real train step.
+
+For each experiment (default ``reflective_k8`` = the ``small`` model at K=8, and
+``base_pi05``), with remat on, synthetic ``fake_batch`` batches, and FSDP over all
+devices when there are several (``--mesh``). FLOPs and MFU as ``train.metrics`` counts
+them (MaxText's convention; attention counts only the mask's allowed pairs). Prints a
+table and replaces the "Training throughput" section of benchmarks/RESULTS.md
+(``--no-write`` to skip).
+
+  python benchmarks/train_throughput.py                        # on the GPU machine
+  python benchmarks/train_throughput.py --smoke --no-write     # CPU check, tiny shapes
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import os
+import platform
+import sys
+import time
+
+import reflective_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import numpy as np
+import tyro
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from experiments import get_experiment  # noqa: E402
+from reflective_jax.model import policy  # noqa: E402
+from reflective_jax.model.batch import fake_batch  # noqa: E402
+from reflective_jax.model.configs import get_config  # noqa: E402
+from reflective_jax.train import inputs, metrics  # noqa: E402
+from reflective_jax.train import mesh as mesh_lib  # noqa: E402
+from reflective_jax.train import step as step_lib  # noqa: E402
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS.md")
+BEGIN, END = "<!-- train_throughput:begin -->", "<!-- train_throughput:end -->"
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+  experiments: tuple[str, ...] = ("reflective_k8", "base_pi05")
+  batch_sizes: tuple[int, ...] = (32, 4)  # global, one per experiment (paper: 4/GPU at K=8)
+  mesh: tuple[int, int] = (1, -1)         # (data, fsdp): FSDP over every device
+  steps: int = 10                         # timed steps after `warmup`
+  warmup: int = 2
+  remat: bool = True
+  attention: str = ""                     # "" = the experiment's ModelConfig.attention
+  smoke: bool = False                     # tiny shapes (CPU check of this script)
+  write: bool = True
+
+
+def _config(name: str, batch: int, args: Args):
+  cfg = get_experiment(name)()
+  model = cfg.model.replace(remat=args.remat)
+  if args.attention:
+    model = model.replace(attention=args.attention)
+  if args.smoke:
+    model = get_config("tiny", image_size=32, patch_size=16, context_frames=2,
+                       max_lang_tokens=6, remat=args.remat)
+  return cfg.replace(model=model, data=cfg.data.replace(path="", batch_size=batch), mesh=args.mesh,
+                     grad_accum=1, ema_decay=0.0, fsdp_min_bytes=0 if args.smoke else cfg.fsdp_min_bytes)
+
+
+def _peak_memory_gib(devices) -> float | None:
+  try:
+    stats = [d.memory_stats() or {} for d in devices]
+    peaks = [s.get("peak_bytes_in_use") for s in stats if s.get("peak_bytes_in_use")]
+    return max(peaks) / 2 ** 30 if peaks else None
+  except Exception:  # pylint: disable=broad-except  (CPU devices have no memory stats)
+    return None
+
+
+def run_one(name: str, batch: int, args: Args) -> dict:
+  cfg = _config(name, batch, args)
+  mesh = mesh_lib.make_mesh(cfg.mesh)
+  inputs.check_batch_size(batch, mesh)
+  tx = step_lib.make_optimizer(cfg)
+  t = time.perf_counter()
+  state = step_lib.init_state(cfg, mesh, tx)
+  train_step = step_lib.make_train_step(cfg, mesh, tx)
+  local = fake_batch(cfg.model, batch // jax.process_count(), seed=0)
+  device_batch = inputs.to_device(local, mesh)
+  state, m = train_step(state, device_batch)
+  jax.block_until_ready(m)
+  compile_s = time.perf_counter() - t
+  for _ in range(args.warmup - 1):
+    state, m = train_step(state, device_batch)
+  jax.block_until_ready(m)
+  times = []
+  for _ in range(args.steps):
+    t = time.perf_counter()
+    state, m = train_step(state, device_batch)
+    jax.block_until_ready(m)
+    times.append(time.perf_counter() - t)
+  dt = float(np.median(times))
+  rates = metrics.throughput(cfg.model, batch, dt, mesh.devices.flatten().tolist())
+  flops = metrics.train_flops_per_example(cfg.model)
+  return {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
+          "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
+          "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}",
+          "tokens_per_example": metrics.tokens_per_example(cfg.model),
+          "gflops_per_example": flops["total"] / 1e9, "attn_share": flops["attention"] / flops["total"],
+          "step_ms": 1e3 * dt, "step_ms_min": 1e3 * min(times), "compile_s": compile_s,
+          "peak_mem_gib": _peak_memory_gib(mesh.devices.flatten().tolist()),
+          "loss": float(m["loss"]), **rates}
+
+
+def _fmt(x, spec):
+  return "n/a" if x is None else format(x, spec)
+
+
+def table(rows: list[dict]) -> str:
+  head = ("| experiment | model | K | params (M) | batch | mesh | tokens/ex | GFLOP/ex (attn %) | "
+          "step (ms, median / min) | examples/s | tokens/s | TFLOP/s/dev | MFU | peak mem (GiB) |")
+  lines = [head, "|" + "---|" * 14]
+  for r in rows:
+    lines.append(
+        f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "
+        f"{r['mesh']} | {r['tokens_per_example']} | {r['gflops_per_example']:.1f} "
+        f"({100 * r['attn_share']:.0f}%) | {r['step_ms']:.1f} / {r['step_ms_min']:.1f} | "
+        f"{r['examples_per_s']:.1f} | {r['tokens_per_s']:.0f} | {r['tflops_per_device']:.2f} | "
+        f"{_fmt(None if r['mfu'] is None else 100 * r['mfu'], '.1f')}{'' if r['mfu'] is None else '%'} | "
+        f"{_fmt(r['peak_mem_gib'], '.1f')} |")
+  return "\n".join(lines)
+
+
+def section(rows: list[dict], args: Args, argv: list[str]) -> str:
+  dev = jax.devices()[0]
+  import flax  # pylint: disable=import-outside-toplevel
+  import optax  # pylint: disable=import-outside-toplevel
+  versions = (f"python {platform.python_version()}, jax {jax.__version__}, flax {flax.__version__}, "
+              f"optax {optax.__version__}")
+  cmd = " ".join(["python benchmarks/train_throughput.py", *argv])
+  note = (" **CPU smoke run with tiny shapes: checks the script, not a performance figure.**"
+          if args.smoke else "")
+  return "\n".join([
+      BEGIN, "## Training throughput (`benchmarks/train_throughput.py`)", "",
+      f"- date: {datetime.date.today().isoformat()}",
+      f"- device: {jax.device_count()} x {dev.device_kind} ({dev.platform}), "
+      f"{jax.process_count()} process(es){note}",
+      f"- versions: {versions}",
+      f"- command: `{cmd}`",
+      f"- setup: real train step (AdamW, bf16 compute per config, f32 master weights, remat="
+      f"{args.remat}), synthetic batches, {args.steps} timed steps after {args.warmup} warm-up; "
+      "MFU = MaxText-style FLOPs (6 x matmul params x tokens + attention over allowed mask pairs, "
+      "no remat recompute) / (devices x dense bf16 peak: H100/H200 989 TFLOP/s); n/a on CPU",
+      "", table(rows), END])
+
+
+def write_section(text: str) -> None:
+  old = open(RESULTS).read() if os.path.exists(RESULTS) else "# Benchmark results\n"
+  if BEGIN in old and END in old:
+    new = old[:old.index(BEGIN)] + text + old[old.index(END) + len(END):]
+  else:
+    new = old.rstrip("\n") + "\n\n" + text + "\n"
+  with open(RESULTS, "w") as f:
+    f.write(new)
+
+
+def main(argv: list[str] | None = None) -> None:
+  argv = sys.argv[1:] if argv is None else argv
+  args = tyro.cli(Args, args=argv)
+  if len(args.batch_sizes) != len(args.experiments):
+    raise SystemExit(f"--batch-sizes {args.batch_sizes} needs one entry per experiment "
+                     f"{args.experiments}")
+  rows = []
+  for name, batch in zip(args.experiments, args.batch_sizes):
+    r = run_one(name, batch, args)
+    print(r, flush=True)
+    rows.append(r)
+  print(table(rows))
+  if args.write and jax.process_index() == 0:
+    write_section(section(rows, args, argv))   # re-reads RESULTS.md right before writing
+
+
+if __name__ == "__main__":
+  main()
