@@ -118,7 +118,7 @@ def table(rows: list[dict]) -> str:
   for r in rows:
     lines.append(
         f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "
-        f"{r['mesh']} | {r['tokens_per_example']} | {r['gflops_per_example']:.1f} "
+        f"{r['mesh']} | {r['tokens_per_example']} | {r['gflops_per_example']:.4g} "
         f"({100 * r['attn_share']:.0f}%) | {r['step_ms']:.1f} / {r['step_ms_min']:.1f} | "
         f"{r['examples_per_s']:.1f} | {r['tokens_per_s']:.0f} | {r['tflops_per_device']:.2f} | "
         f"{_fmt(None if r['mfu'] is None else 100 * r['mfu'], '.1f')}{'' if r['mfu'] is None else '%'} | "

@@ -71,6 +71,9 @@ def prepare_run_dir(run_dir: str, *, resume: bool, overwrite: bool) -> None:
         shutil.rmtree(path)
       elif os.path.exists(path):
         os.remove(path)
+  if jax.process_count() > 1:          # nobody reads the directory before process 0 cleared it
+    from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+    multihost_utils.sync_global_devices("prepare_run_dir")
   os.makedirs(run_dir, exist_ok=True)
 
 

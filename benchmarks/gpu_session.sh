@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Runs benchmark stages on the GPU machine in one call (the device tool's image lacks
+# mujoco, grain and tyro: carry .whl/, made by ../shared/tools/gpu-wheels.sh plus
+# tyro/docstring-parser/typeguard/shtab/tokamax wheels). Usage:
+#   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
+# Stages: mask kv_small kv_base packed train env eval data. Logs and RESULTS.md go to $OUT.
+set -u
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+S=$(mktemp -d)
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$S" .whl/*.whl \
+  > "$OUT/pip.log" 2>&1 || { echo "wheel install failed"; tail "$OUT/pip.log"; }
+# tokamax imports xprof but never uses it here (a 30 MB wheel): stub it.
+mkdir -p "$S/xprof/cli"; touch "$S/xprof/__init__.py" "$S/xprof/cli/__init__.py"
+echo 'get_kernel_stats_tool = None' > "$S/xprof/cli/tools.py"
+export PYTHONPATH="$S:$PWD" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.9
+nvidia-smi -L | tee "$OUT/device.txt"
+for spec in "$@"; do
+  stage=${spec%%:*}; limit=${spec#*:}; [ "$limit" = "$spec" ] && limit=120
+  echo "=== $stage (limit ${limit}s) $(date +%T)"
+  case $stage in
+    mask) cmd="python3 benchmarks/mask_kernels.py --ks 1,2,4,8,16 --head-dims 128,256 --no-tune --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
+    kv_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --write --plot benchmarks/kv_cache_latency.png" ;;
+    kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
+    packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
+    train) cmd="python3 benchmarks/train_throughput.py" ;;
+    env) cmd="python3 benchmarks/env_throughput.py --batches 1 64 1024 4096 --out benchmarks/RESULTS.md" ;;
+    eval) cmd="python3 benchmarks/eval_throughput.py --batches 64 256 1024 2048" ;;
+    data) cmd="python3 benchmarks/data_throughput.py" ;;
+    *) echo "unknown stage $stage"; continue ;;
+  esac
+  eval timeout "$limit" $cmd > "$OUT/$stage.log" 2>&1; rc=$?
+  echo "--- $stage rc=$rc"; tail -n 25 "$OUT/$stage.log"
+done
+cp benchmarks/RESULTS.md "$OUT/RESULTS.md"
+[ -f benchmarks/kv_cache_latency.png ] && cp benchmarks/kv_cache_latency.png "$OUT/"
+exit 0
