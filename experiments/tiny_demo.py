@@ -2,9 +2,9 @@
 
 Goal: exercise the whole trainer (mesh, sharded state, step, metrics, checkpoints, resume)
   on a laptop or CI; the README demo trains it on a small generated dataset.
-Expected figure: none; the loss falls from ~2 (per frame, summed over K) within ~100 steps
-  on real data; on synthetic batches (no --data.path) it only checks the plumbing.
-Hardware: CPU, 2 cores: about 1-2 minutes for 100 steps at batch 8.
+Expected figure: none; on synthetic batches the total loss (summed over K=8 frames) falls
+  from ~20 to ~15 in 60 steps, which only checks the plumbing.
+Hardware: CPU, 2 cores: ~1 min to compile, then ~0.5-1.3 s per step at batch 8 (60 steps).
 Launch:
   reflective-jax train tiny_demo                                   # synthetic batches
   reflective-jax train tiny_demo --data.path data/tiny --overwrite # a generated dataset
@@ -23,5 +23,5 @@ def get_config(**overrides):
       name="tiny_demo", model=model_config("tiny", image_size=64, patch_size=16),
       data=DataConfig(path="", batch_size=8, max_gap=15),
       optim=OptimConfig(lr=1e-3, freeze_vlm_steps=20, warmup_steps=10),
-      steps=100, log_every=10, ckpt_every=50, keep=2)
+      steps=60, log_every=10, ckpt_every=30, keep=2)
   return common.apply_overrides(cfg, **overrides)

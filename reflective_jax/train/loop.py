@@ -188,6 +188,7 @@ def parse(argv: list[str]) -> TrainConfig:
 def main(argv: list[str] | None = None) -> None:
   argv = sys.argv[1:] if argv is None else list(argv)
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+  logging.getLogger("reflective_jax").setLevel(logging.INFO)
   try:
     cfg = parse(argv)
   except KeyError as e:
