@@ -85,6 +85,9 @@ def markdown(results: dict) -> str:
     out += ["", _table(["Task"] + [c["label"] for c in cats],
                        [[t] + [_pct(c["per_task"][t]["rate"]) if t in c["per_task"] else "–"
                                for c in cats] for t in tasks])]
+  div = sum(c.get("physics_diverged", 0) for c in cats)
+  if div:
+    out += ["", f"{div} episode(s) stopped because the physics went non-finite (counted as failures)."]
   lat = results.get("latency")
   if lat:
     out += ["", f"Policy latency (act + commit, jitted alone, batch {lat['batch']}, "

@@ -107,7 +107,8 @@ def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
   task_ids = suites.resolve_tasks(args.tasks)
   su = su or suite_lib.make(args.image_size)
   if su.config.image_size != args.image_size:
-    raise ValueError(f"the suite renders {su.config.image_size}x{su.config.image_size}, --image-size is {args.image_size}")
+    raise ValueError(f"the suite renders {su.config.image_size}x{su.config.image_size}, "
+                     f"--image-size is {args.image_size}")
   pol, desc = load_policy(args, su)
   insts = suites.instances(ev, task_ids, args.episodes_per_task, args.first_rollout)
   bsz = min(args.batch_size, len(insts))

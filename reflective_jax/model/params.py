@@ -56,26 +56,21 @@ def _is_spec(x) -> bool:
 
 
 def init_params(spec_tree, key: jax.Array, dtype=jnp.float32):
-  """Materialises a spec tree; each leaf gets a key folded from its path (order-free)."""
-  leaves, treedef = jax.tree_util.tree_flatten_with_path(spec_tree, is_leaf=_is_spec)
-
-  def one(path, spec: ParamSpec):
+  """Materialises a spec tree. All normal leaves come from one flat draw (one RNG op
+  compiles in a second; a draw per leaf takes tens of seconds on CPU)."""
+  leaves, treedef = jax.tree_util.tree_flatten(spec_tree, is_leaf=_is_spec)
+  sizes = [int(np.prod(s.shape)) if s.std > 0 and not s.ones else 0 for s in leaves]
+  flat = jax.random.normal(key, (max(sum(sizes), 1),), jnp.float32)
+  out, offset = [], 0
+  for spec, size in zip(leaves, sizes):
     if spec.ones:
-      return jnp.ones(spec.shape, dtype)
-    if spec.std == 0.0:
-      return jnp.zeros(spec.shape, dtype)
-    leaf_key = jax.random.fold_in(key, _path_hash(path))
-    return (spec.std * jax.random.normal(leaf_key, spec.shape, jnp.float32)).astype(dtype)
-
-  return jax.tree_util.tree_unflatten(treedef, [one(p, s) for p, s in leaves])
-
-
-def _path_hash(path) -> int:
-  name = jax.tree_util.keystr(path)
-  h = 2166136261
-  for ch in name.encode():
-    h = ((h ^ ch) * 16777619) % (1 << 31)
-  return h
+      out.append(jnp.ones(spec.shape, dtype))
+    elif size == 0:
+      out.append(jnp.zeros(spec.shape, dtype))
+    else:
+      out.append((spec.std * flat[offset:offset + size].reshape(spec.shape)).astype(dtype))
+    offset += size
+  return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def logical_axes(spec_tree):

@@ -44,17 +44,18 @@ def concat_tokens(*groups: Tokens | None) -> Tokens:
 def _expert_layer_spec(cfg: ModelConfig, width: int, mlp_dim: int, ada: bool):
   h, kv, e = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
   spec = {
-      "attn_norm": P.zeros((width,), (P.EMBED,)),
       "q": P.dense(width, (width, h, e), (P.EMBED, P.HEADS, P.HEAD_DIM)),
       "kv": P.dense(width, (2, width, kv, e), (None, P.EMBED, P.KV_HEADS, P.HEAD_DIM)),
       "o": P.dense(h * e, (h, e, width), (P.HEADS, P.HEAD_DIM, P.EMBED)),
-      "mlp_norm": P.zeros((width,), (P.EMBED,)),
       "gate_up": P.dense(width, (2, width, mlp_dim), (None, P.EMBED, P.MLP)),
       "down": P.dense(mlp_dim, (mlp_dim, width), (P.MLP, P.EMBED)),
   }
-  if ada:  # scale, shift, gate for attention and MLP, from the time condition; zero init.
+  if ada:  # adaRMSNorm: scale, shift, gate for attention and MLP from the time condition.
     spec["ada_attn"] = P.zeros((width, 3, width), (None, None, P.EMBED))
     spec["ada_mlp"] = P.zeros((width, 3, width), (None, None, P.EMBED))
+  else:  # RMSNorm gains
+    spec["attn_norm"] = P.zeros((width,), (P.EMBED,))
+    spec["mlp_norm"] = P.zeros((width,), (P.EMBED,))
   return spec
 
 
