@@ -116,7 +116,7 @@ def test_fsdp_step_equals_single_device_freeze_and_lr(fsdp):
   moved = lambda a, b: {p for p in labels if not np.array_equal(a[p], b[p])}
   expert = {p for p, g in labels.items() if g == "expert"}
   # (Not all: zero-initialised adaRMSNorm makes the time MLP's biases see no gradient at
-  # step 1, and the expert's attn_norm/mlp_norm are unused by adaRMSNorm.)
+  # step 1.)
   assert moved(after1, init) <= expert and len(moved(after1, init)) >= 0.8 * len(expert)
   assert set(vlm) & set(moved(after2, after1))
 
