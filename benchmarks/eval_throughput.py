@@ -78,7 +78,7 @@ def measure(su, name: str, batch: int, args: Args) -> dict:
   return row
 
 
-def section(args: Args, rows: list[dict]) -> str:
+def section(args: Args, rows: list[dict], load: float) -> str:
   cmd = "python benchmarks/eval_throughput.py " + " ".join(sys.argv[1:])
   lines = ["## Evaluation throughput (`benchmarks/eval_throughput.py`)", "",
            common.header(cmd.strip(), "mujoco", "mujoco-mjx").rstrip(),
@@ -86,7 +86,9 @@ def section(args: Args, rows: list[dict]) -> str:
            f"10 Euler steps), nominal suite, 64x64 x 2 cameras, horizon {args.horizon} env steps "
            f"= {rollout.num_chunks(args.horizon, 10)} chunks of C=10, one jitted scan-of-vmap per "
            "call, timed on the second call; latency: act + commit jitted alone at the same batch, "
-           "full window, median", "",
+           "full window, median",
+           f"- 1-min load average {load:.1f} at start (the cores may be shared); on CPU the "
+           "`small` preset computes in bfloat16, which XLA:CPU emulates (slow)", "",
            "| config | params (M) | batch | episodes/s | policy steps/s | env steps/s | "
            "batched policy step (ms) | first call incl. compile (s) |",
            "|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -98,9 +100,10 @@ def section(args: Args, rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
   args = tyro.cli(Args, args=argv)
+  load = os.getloadavg()[0]
   su = suite_lib.make(64)
   rows = [measure(su, name, b, args) for name in args.configs for b in args.batches]
-  text = section(args, rows)
+  text = section(args, rows, load)
   print(text)
   if args.write:
     common.update_results("eval_throughput", text)

@@ -3,7 +3,7 @@
 # mujoco, grain and tyro: carry .whl/, made by ../shared/tools/gpu-wheels.sh plus
 # tyro/docstring-parser/typeguard/shtab/tokamax wheels). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
-# Stages: mask kv_small kv_base packed train env eval data. Logs and RESULTS.md go to $OUT.
+# Stages: mask mask8 kv_small kv_base packed train env eval data. Logs and RESULTS.md go to $OUT.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 S=$(mktemp -d)
@@ -19,6 +19,7 @@ for spec in "$@"; do
   echo "=== $stage (limit ${limit}s) $(date +%T)"
   case $stage in
     mask) cmd="python3 benchmarks/mask_kernels.py --ks 1,2,4,8,16 --head-dims 128,256 --no-tune --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
+    mask8) cmd="python3 benchmarks/mask_kernels.py --ks 8 --head-dims 128 --no-tune --kv-heads 0 --check-cases 2 --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
     kv_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --write --plot benchmarks/kv_cache_latency.png" ;;
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;

@@ -19,6 +19,7 @@ import textwrap
 from typing import Sequence
 
 import numpy as np
+import tyro
 
 Z95 = 1.959963984540054
 
@@ -219,7 +220,7 @@ def _bold_best(rows: list[list[str]]) -> list[list[str]]:
 @dataclasses.dataclass(frozen=True)
 class CompareArgs:
   """Put several evaluations side by side (paper Tables 2 and 3)."""
-  runs: tuple[str, ...]
+  runs: tyro.conf.Positional[tuple[str, ...]]
   """run directories (RUN/eval/*/results.json) or results.json files"""
   labels: tuple[str, ...] = ()
   """row labels (default: each run's label)"""
@@ -230,7 +231,6 @@ class CompareArgs:
 
 
 def compare_main(argv: list[str] | None = None) -> None:
-  import tyro  # pylint: disable=import-outside-toplevel
   args = tyro.cli(CompareArgs, args=sys.argv[1:] if argv is None else argv,
                   prog="reflective-jax compare")
   try:

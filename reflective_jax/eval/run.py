@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import json
 import os
 import platform
 import sys
@@ -74,6 +75,12 @@ def load_policy(args: EvalArgs, su: suite_lib.Suite):
   if not args.run_dir:
     raise ValueError("--run-dir is required for --policy vla (or pass --policy expert)")
   from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
+  from reflective_jax.train import config as config_lib  # pylint: disable=import-outside-toplevel
+  run_cfg = os.path.join(args.run_dir, "config.json")
+  if os.path.exists(run_cfg):               # refuse a mismatch before restoring parameters
+    with open(run_cfg) as f:
+      policies.check_compatible(config_lib.from_dict(config_lib.TrainConfig, json.load(f)).model,
+                                su.config.image_size)
   tcfg, params, norm = checkpoint.load_for_inference(args.run_dir, args.step)
   cfg = tcfg.model
   policies.check_compatible(cfg, su.config.image_size)
