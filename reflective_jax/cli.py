@@ -7,7 +7,13 @@ Each command lives in its own module as ``main(argv)`` and parses its own flags
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+# Errors that mean "bad input": shown as one line naming the problem (their messages
+# say what to change); anything else is a bug and keeps its traceback.
+# REFLECTIVE_JAX_DEBUG=1 shows tracebacks for these too.
+USER_ERRORS = (ValueError, KeyError, FileExistsError, FileNotFoundError)
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("reflective_jax.demo:main", "tiny CPU run of the whole loop: generate, train, evaluate, report"),
@@ -37,7 +43,14 @@ def main(argv: list[str] | None = None) -> None:
   if name not in COMMANDS:
     raise SystemExit(f"unknown command {name!r}; valid: {', '.join(COMMANDS)}\n\n{_usage()}")
   module_name, fn_name = COMMANDS[name][0].split(":")
-  getattr(importlib.import_module(module_name), fn_name)(rest)
+  command = getattr(importlib.import_module(module_name), fn_name)
+  try:
+    command(rest)
+  except USER_ERRORS as e:
+    if os.environ.get("REFLECTIVE_JAX_DEBUG"):
+      raise
+    message = e.args[0] if isinstance(e, KeyError) and e.args else e
+    raise SystemExit(f"reflective-jax {name}: error: {message}") from None
 
 
 if __name__ == "__main__":

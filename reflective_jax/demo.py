@@ -105,7 +105,4 @@ def main(argv: list[str] | None = None) -> None:
   import tyro  # pylint: disable=import-outside-toplevel
   args = tyro.cli(DemoArgs, args=sys.argv[1:] if argv is None else argv, prog="reflective-jax demo",
                   description=__doc__)
-  try:
-    run(args)
-  except (ValueError, FileExistsError, FileNotFoundError) as e:
-    raise SystemExit(f"error: {e}") from None
+  run(args)

@@ -134,7 +134,4 @@ def generate(args: GenerateArgs) -> Path:
 
 def main(argv: list[str] | None = None) -> None:
   args = tyro.cli(GenerateArgs, args=argv, description=__doc__)
-  try:
-    generate(args)
-  except FileExistsError as e:
-    raise SystemExit(str(e)) from None
+  generate(args)

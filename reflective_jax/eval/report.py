@@ -233,14 +233,11 @@ class CompareArgs:
 def compare_main(argv: list[str] | None = None) -> None:
   args = tyro.cli(CompareArgs, args=sys.argv[1:] if argv is None else argv,
                   prog="reflective-jax compare")
-  try:
-    runs = [load_results(p) for p in args.runs]
-    if args.labels and len(args.labels) != len(runs):
-      raise ValueError(f"--labels has {len(args.labels)} entries for {len(runs)} runs")
-    labels = list(args.labels) or [rs[0].get("label", p) for rs, p in zip(runs, args.runs)]
-    table = compare_table(runs, labels, args.categories or None)
-  except (FileNotFoundError, ValueError) as e:
-    raise SystemExit(f"error: {e}") from None
+  runs = [load_results(p) for p in args.runs]
+  if args.labels and len(args.labels) != len(runs):
+    raise ValueError(f"--labels has {len(args.labels)} entries for {len(runs)} runs")
+  labels = list(args.labels) or [rs[0].get("label", p) for rs, p in zip(runs, args.runs)]
+  table = compare_table(runs, labels, args.categories or None)
   print(table)
   if args.out:
     with open(args.out, "w") as f:

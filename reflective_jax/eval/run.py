@@ -192,7 +192,4 @@ def main(argv: list[str] | None = None) -> None:
   import tyro  # pylint: disable=import-outside-toplevel
   args = tyro.cli(EvalArgs, args=sys.argv[1:] if argv is None else argv, prog="reflective-jax eval",
                   description=__doc__)
-  try:
-    evaluate(args)
-  except (ValueError, FileNotFoundError) as e:
-    raise SystemExit(f"error: {e}") from None
+  evaluate(args)
