@@ -26,16 +26,18 @@ def timeit_ms(fn, *args, warmup: int = 2, iters: int = 5) -> float:
   return statistics.median(times)
 
 
+def cpu_name() -> str:
+  try:
+    with open("/proc/cpuinfo") as f:
+      return next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+  except (OSError, StopIteration):
+    return platform.processor() or "CPU"
+
+
 def device_description() -> str:
   d = jax.devices()[0]
   if d.platform == "cpu":
-    name = platform.processor() or "CPU"
-    try:
-      with open("/proc/cpuinfo") as f:
-        name = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
-    except (OSError, StopIteration):
-      pass
-    return f"{name}, {os.cpu_count()} cores (CPU)"
+    return f"{cpu_name()}, {os.cpu_count()} cores (CPU)"
   return f"{jax.device_count()} x {d.device_kind}"
 
 

@@ -14,7 +14,6 @@ import dataclasses
 import datetime
 import os
 import platform
-import re
 import sys
 import tempfile
 import time
@@ -22,6 +21,9 @@ import time
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 import grain
 import jax
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402  (benchmarks/common.py)
 import numpy as np
 import tyro
 
@@ -29,8 +31,7 @@ from reflective_jax.data import pipeline, store
 from reflective_jax.data.episode import Episode
 from reflective_jax.model.configs import get_config
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS.md")
-BEGIN, END = "<!-- data_throughput:begin -->", "<!-- data_throughput:end -->"
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,26 +81,6 @@ def measure(dcfg, cfg, num_batches: int) -> dict:
           "batch_per_s": num_batches / dt, "mb_per_batch": pipeline.batch_nbytes(b) / 2**20}
 
 
-def cpu_name() -> str:
-  try:
-    with open("/proc/cpuinfo") as f:
-      m = re.search(r"model name\s*:\s*(.+)", f.read())
-    return m.group(1).strip() if m else platform.processor()
-  except OSError:
-    return platform.processor()
-
-
-def update_results(text: str) -> None:
-  old = open(RESULTS).read() if os.path.exists(RESULTS) else "# Benchmark results\n"
-  block = f"{BEGIN}\n{text.rstrip()}\n{END}"
-  if BEGIN in old and END in old:
-    new = old[:old.index(BEGIN)] + block + old[old.index(END) + len(END):]
-  else:
-    new = old.rstrip() + "\n\n" + block + "\n"
-  with open(RESULTS, "w") as f:
-    f.write(new)
-
-
 def main(argv=None) -> None:
   args = tyro.cli(Args, args=sys.argv[1:] if argv is None else argv)
   cfg = get_config("small")
@@ -125,7 +106,7 @@ def main(argv=None) -> None:
   text = "\n".join([
       "## Data pipeline throughput (`benchmarks/data_throughput.py`)", "",
       f"- date: {datetime.date.today().isoformat()}",
-      f"- device: {cpu_name()}, {os.cpu_count()} cores visible (host CPU; no accelerator used); "
+      f"- device: {common.cpu_name()}, {os.cpu_count()} cores visible (host CPU; no accelerator used); "
       f"1-min load average {load:.2f} at start (the cores are shared)",
       f"- versions: python {platform.python_version()}, jax {jax.__version__}, "
       f"grain {grain.__version__ if hasattr(grain, '__version__') else '0.2.18'}, "
@@ -139,8 +120,8 @@ def main(argv=None) -> None:
       *table, ""])
   print(text)
   if args.write:
-    update_results(text)
-    print(f"updated {RESULTS}")
+    common.update_results("data_throughput", text)
+    print(f"updated {common.RESULTS}")
 
 
 if __name__ == "__main__":

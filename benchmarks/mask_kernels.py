@@ -26,13 +26,15 @@ import functools
 import json
 import os
 import platform
-import re
 import statistics
 import sys
 import time
 import traceback
 
 import jax
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402  (benchmarks/common.py)
 import jax.numpy as jnp
 import numpy as np
 
@@ -42,7 +44,6 @@ from reflective_jax.model import attention, masks
 R = masks.Role
 FRAME = ((R.LANG, 16), (R.TIME, 1), (R.OBS, 130), (R.QUERY, 10), (R.ACTION, 10),
          (R.CONSEQ, 133))
-BEGIN, END = "<!-- mask_kernels:begin -->", "<!-- mask_kernels:end -->"
 
 
 def layout(num_frames: int, batch: int, multiple: int = 128, model_order: bool = False):
@@ -264,7 +265,7 @@ def run(args, log):
 
 def section(data) -> str:
   meta = data["meta"]
-  out = [BEGIN, "## Mask kernels (`benchmarks/mask_kernels.py`)", "",
+  out = ["## Mask kernels (`benchmarks/mask_kernels.py`)", "",
          f"{meta['date']} · {meta['device']} · jax {meta['jax']} · tokamax "
          f"{meta['tokamax']} · bf16 matmul measured {data['matmul_tflops']:.0f} TFLOP/s",
          f"Command: `{meta['command']}`", "",
@@ -300,19 +301,8 @@ def section(data) -> str:
              for other in ("xla", "cudnn", "tokamax")
              if "fwdbwd_ms" in by.get((kf, e, hkv, other), {})]
     out.append(f"- K={kf}, E={e}: vs " + ", ".join(parts))
-  out += ["", f"Block sizes used: {data['blocks']}", END]
+  out += ["", f"Block sizes used: {data['blocks']}"]
   return "\n".join(out)
-
-
-def update_results(path: str, text: str):
-  old = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
-  if BEGIN in old and END in old:
-    new = re.sub(re.escape(BEGIN) + ".*?" + re.escape(END), lambda _: text, old,
-                 flags=re.S)
-  else:
-    new = old.rstrip("\n") + "\n\n" + text + "\n"
-  with open(path, "w") as f:
-    f.write(new)
 
 
 def main(argv=None):
@@ -338,7 +328,7 @@ def main(argv=None):
   log = lambda s: print(s, flush=True)
 
   if args.from_json:
-    update_results(args.results, section(json.load(open(args.from_json))))
+    common.update_results("mask_kernels", section(json.load(open(args.from_json))), args.results)
     return 0
   try:
     ok = check(log, args.check_cases) if (args.checks or args.check) else None
@@ -365,7 +355,7 @@ def main(argv=None):
   text = section(data)
   print(text)
   if args.results:
-    update_results(args.results, text)
+    common.update_results("mask_kernels", text, args.results)
   return 0
 
 

@@ -59,7 +59,7 @@ def main(argv=None):
     separate = sum(times[k] for k in range(1, K + 1))
     rows.append(f"| {K} | {times[K]:.2f} | {separate:.2f} | {separate / times[K]:.2f}x |")
   cmd = "python benchmarks/packed_vs_separate.py " + " ".join(argv if argv is not None else sys.argv[1:])
-  text = (f"## Packed vs separate training passes (`benchmarks/packed_vs_separate.py`)\n\n"
+  text = ("## Packed vs separate training passes (`benchmarks/packed_vs_separate.py`)\n\n"
           + common.header(cmd) +
           f"- model: `{args.model}` {overrides or ''}, batch {args.batch}, dtype {base.dtype}, "
           f"fwd+bwd+SGD update, median of {args.iters}\n"

@@ -5,7 +5,6 @@ import json
 
 import reflective_jax  # noqa: F401
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

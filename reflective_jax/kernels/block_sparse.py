@@ -44,7 +44,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from reflective_jax import array_typing as at
-from reflective_jax.model import masks
+from reflective_jax.model import attention, masks
 
 Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]
 _NEG = -1e30              # finite "minus infinity" for masked logits
@@ -380,19 +380,7 @@ def ranges_reference(q, k, v, k_end, q_start, q_end, *, scale: float):
   cols = jnp.arange(lk)[None, :]
   mask = ((cols < k_end[:, :, None]) & (q_start[:, None, :] <= rows)
           & (rows < q_end[:, None, :]))                                   # [B, Lq, Lk]
-  return _dense(q, k, v, mask, scale)
-
-
-def _dense(q, k, v, mask, scale):
-  b, lq, hq, e = q.shape
-  hkv = k.shape[2]
-  qg = q.reshape(b, lq, hkv, hq // hkv, e)
-  s = jnp.einsum("BQKGE,BSKE->BKGQS", qg, k, preferred_element_type=jnp.float32) * scale
-  s = jnp.where(mask[:, None, None], s, _NEG)
-  p = jnp.where(mask[:, None, None], jax.nn.softmax(s, axis=-1), 0.0)
-  o = jnp.einsum("BKGQS,BSKE->BQKGE", p.astype(v.dtype), v,
-                 preferred_element_type=jnp.float32)
-  return o.reshape(b, lq, hq, e).astype(q.dtype)
+  return attention.dense_attention(q, k, v, mask, scale)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -548,4 +536,4 @@ def attend_reference(
   """Plain jnp oracle: dense block-causal mask from the rule table, f32 softmax."""
   scale = q.shape[-1] ** -0.5 if scale is None else scale
   mask = masks.block_causal_mask(*q_layout, *k_layout)
-  return _dense(q, k, v, mask, scale)
+  return attention.dense_attention(q, k, v, mask, scale)

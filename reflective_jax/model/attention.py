@@ -17,7 +17,6 @@ Softmax always runs in float32; outputs have q's dtype.
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -40,13 +39,15 @@ def apply_rope(x: at.Float[at.Array, "B L H E"], pos: at.Int[at.Array, "B L"],
   return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], -1).astype(x.dtype)
 
 
-def _dense(q, k, v, mask):
-  """q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E], mask [B,Lq,Lk] -> [B,Lq,Hq,E]."""
+def dense_attention(q, k, v, mask, scale: float | None = None):
+  """Masked GQA attention with a dense mask, f32 softmax; rows with no allowed key
+  give zeros. q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E], mask bool[B,Lq,Lk] -> [B,Lq,Hq,E]."""
   b, lq, hq, e = q.shape
+  scale = e ** -0.5 if scale is None else scale
   hkv = k.shape[2]
   qg = q.reshape(b, lq, hkv, hq // hkv, e)
   logits = jnp.einsum("BQKGE,BSKE->BKGQS", qg, k, preferred_element_type=jnp.float32)
-  logits = logits * (e ** -0.5)
+  logits = logits * scale
   logits = jnp.where(mask[:, None, None], logits, _NEG)
   probs = jax.nn.softmax(logits, axis=-1)
   probs = jnp.where(mask[:, None, None], probs, 0.0)  # rows with no keys -> zeros
@@ -56,7 +57,7 @@ def _dense(q, k, v, mask):
 
 
 def _xla(q, k, v, q_layout, k_layout, **_):
-  return _dense(q, k, v, masks.block_causal_mask(*q_layout, *k_layout))
+  return dense_attention(q, k, v, masks.block_causal_mask(*q_layout, *k_layout))
 
 
 def _cudnn(q, k, v, q_layout, k_layout, **_):
@@ -85,7 +86,7 @@ def _chunked(q, k, v, q_layout, k_layout, *, block_q: int = 128, **_):
 
   def one_block(args):
     qb, fb, rb = args
-    return _dense(qb, k, v, masks.block_causal_mask(fb, rb, *k_layout))
+    return dense_attention(qb, k, v, masks.block_causal_mask(fb, rb, *k_layout))
 
   out = jax.lax.map(one_block, (split(q), split(qf), split(qr)))
   return jnp.moveaxis(out, 0, 1).reshape(b, n_blocks * block_q, *q.shape[2:])[:, :lq]
