@@ -17,12 +17,13 @@ import dataclasses
 import datetime
 import os
 import platform
-import re
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402  (benchmarks/common.py)
 import reflective_jax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -117,10 +118,7 @@ def _mjx_version() -> str:
 def write_results(path: Path, args: Args, rows: list[dict]) -> None:
   """Replaces this device's section of ``path`` (or appends it)."""
   name, text = _section(args, rows)
-  old = path.read_text() if path.exists() else "# Benchmark results\n"
-  pat = re.compile(rf"### Environment throughput — {re.escape(name)}\n.*?(?=\n### |\n## |\Z)", re.S)
-  new = pat.sub(lambda _: text.rstrip("\n"), old) if pat.search(old) else old.rstrip("\n") + "\n\n" + text
-  path.write_text(new if new.endswith("\n") else new + "\n")
+  common.update_results("env_throughput " + name, text, str(path))
   print(f"wrote {path}")
 
 

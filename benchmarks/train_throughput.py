@@ -26,6 +26,8 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402  (benchmarks/common.py)
 from experiments import get_experiment  # noqa: E402
 from reflective_jax.model import policy  # noqa: E402
 from reflective_jax.model.batch import fake_batch  # noqa: E402
@@ -34,8 +36,6 @@ from reflective_jax.train import inputs, metrics  # noqa: E402
 from reflective_jax.train import mesh as mesh_lib  # noqa: E402
 from reflective_jax.train import step as step_lib  # noqa: E402
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS.md")
-BEGIN, END = "<!-- train_throughput:begin -->", "<!-- train_throughput:end -->"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +136,7 @@ def section(rows: list[dict], args: Args, argv: list[str]) -> str:
   note = (" **CPU smoke run with tiny shapes: checks the script, not a performance figure.**"
           if args.smoke else "")
   return "\n".join([
-      BEGIN, "## Training throughput (`benchmarks/train_throughput.py`)", "",
+      "## Training throughput (`benchmarks/train_throughput.py`)", "",
       f"- date: {datetime.date.today().isoformat()}",
       f"- device: {jax.device_count()} x {dev.device_kind} ({dev.platform}), "
       f"{jax.process_count()} process(es){note}",
@@ -146,17 +146,7 @@ def section(rows: list[dict], args: Args, argv: list[str]) -> str:
       f"{args.remat}), synthetic batches, {args.steps} timed steps after {args.warmup} warm-up; "
       "MFU = MaxText-style FLOPs (6 x matmul params x tokens + attention over allowed mask pairs, "
       "no remat recompute) / (devices x dense bf16 peak: H100/H200 989 TFLOP/s); n/a on CPU",
-      "", table(rows), END])
-
-
-def write_section(text: str) -> None:
-  old = open(RESULTS).read() if os.path.exists(RESULTS) else "# Benchmark results\n"
-  if BEGIN in old and END in old:
-    new = old[:old.index(BEGIN)] + text + old[old.index(END) + len(END):]
-  else:
-    new = old.rstrip("\n") + "\n\n" + text + "\n"
-  with open(RESULTS, "w") as f:
-    f.write(new)
+      "", table(rows)])
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -172,7 +162,7 @@ def main(argv: list[str] | None = None) -> None:
     rows.append(r)
   print(table(rows))
   if args.write and jax.process_index() == 0:
-    write_section(section(rows, args, argv))   # re-reads RESULTS.md right before writing
+    common.update_results("train_throughput", section(rows, args, argv))  # re-reads the file
 
 
 if __name__ == "__main__":
