@@ -118,7 +118,3 @@ def with_context(cfg: ModelConfig, context: str, context_frames: int | None = No
     raise ValueError(f"unknown context ablation {context!r}; valid: {CONTEXTS}")
   k = 1 if context == "none" else (context_frames or cfg.context_frames)
   return dataclasses.replace(cfg, context=context, context_frames=k)
-
-
-def preset_names() -> tuple[str, ...]:
-  return tuple(_PRESETS)

@@ -103,13 +103,6 @@ class Layout:
     """Frame id of each query token of a training example, int32[K*C]."""
     return np.repeat(np.arange(self.K, dtype=np.int32), self.cfg.chunk)
 
-  def offsets(self, past: bool = True) -> dict[str, tuple[int, int]]:
-    out, start = {}, 0
-    for s in (self.past if past else self.level0):
-      out[s.name] = (start, s.length)
-      start += s.length
-    return out
-
 
 @functools.lru_cache(maxsize=None)
 def make_layout(cfg: ModelConfig) -> Layout:
