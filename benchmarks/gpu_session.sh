@@ -3,7 +3,10 @@
 # mujoco, grain and tyro: carry .whl/, made by ../shared/tools/gpu-wheels.sh plus
 # tyro/docstring-parser/typeguard/shtab/tokamax wheels). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
-# Stages: mask mask8 kv_small kv_base packed train env eval data. Logs and RESULTS.md go to $OUT.
+# Stages: mask mask8 kv_small kv_base packed train env eval data paper. Logs and RESULTS.md go to $OUT.
+# paper: experiments/paper_tables.py with the arguments in $PAPER_ARGS, into /tmp/paper;
+#   its report, logs, curves and evaluation files (not data or checkpoints) come back
+#   as $OUT/paper.tar.gz.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 S=$(mktemp -d)
@@ -27,11 +30,17 @@ for spec in "$@"; do
     env) cmd="python3 benchmarks/env_throughput.py --batches 1 64 1024 4096 --out benchmarks/RESULTS.md" ;;
     eval) cmd="python3 benchmarks/eval_throughput.py --batches 64 256 1024 2048" ;;
     data) cmd="python3 benchmarks/data_throughput.py" ;;
+    paper) cmd="python3 -m experiments.paper_tables --out /tmp/paper ${PAPER_ARGS:-}" ;;
     *) echo "unknown stage $stage"; continue ;;
   esac
   eval timeout "$limit" $cmd > "$OUT/$stage.log" 2>&1; rc=$?
   echo "--- $stage rc=$rc"; tail -n 25 "$OUT/$stage.log"
 done
+if [ -d /tmp/paper ]; then
+  eval python3 -m experiments.paper_tables --out /tmp/paper ${PAPER_ARGS:-} --stages report \
+    > "$OUT/paper_report.log" 2>&1
+  tar czf "$OUT/paper.tar.gz" --exclude=data --exclude=checkpoints --exclude=.jax_cache -C /tmp paper
+fi
 cp benchmarks/RESULTS.md "$OUT/RESULTS.md"
 [ -f benchmarks/kv_cache_latency.png ] && cp benchmarks/kv_cache_latency.png "$OUT/"
 exit 0

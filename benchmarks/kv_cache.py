@@ -68,36 +68,15 @@ def measure(cfg, params, mode, num_steps, iters):
 
 
 def plot(results, path):
-  """latency-vs-K lines, one panel per model (PIL; no plotting dependency)."""
-  from PIL import Image, ImageDraw  # pylint: disable=import-outside-toplevel
-  colours = {"fast": (31, 119, 180), "exact": (255, 127, 14), "prefix per chunk": (44, 160, 44),
-             "full": (214, 39, 40)}
-  models = sorted({m for m, _, _ in results})
-  w, h, pad = 420, 320, 50
-  img = Image.new("RGB", (w * len(models), h), "white")
-  d = ImageDraw.Draw(img)
-  for i, model in enumerate(models):
-    pts = {(mode, k): v for (m, mode, k), v in results.items() if m == model}
-    ks = sorted({k for _, k in pts})
-    vmax = max(pts.values()) * 1.1
-    x0 = i * w
-    sx = lambda k: x0 + pad + (w - 2 * pad) * (ks.index(k) / max(len(ks) - 1, 1))
-    sy = lambda v: h - pad - (h - 2 * pad) * v / vmax
-    d.line([(x0 + pad, h - pad), (x0 + w - pad, h - pad)], fill="black")
-    d.line([(x0 + pad, pad), (x0 + pad, h - pad)], fill="black")
-    d.text((x0 + pad, 10), f"{model}: per-step latency (ms) vs K", fill="black")
-    for k in ks:
-      d.text((sx(k) - 4, h - pad + 5), str(k), fill="black")
-    for frac in (0.5, 1.0):
-      d.text((x0 + 5, sy(vmax * frac / 1.1) - 5), f"{vmax * frac / 1.1:.0f}", fill="black")
-    for j, mode in enumerate(MODES):
-      line = [(sx(k), sy(pts[(mode, k)])) for k in ks if (mode, k) in pts]
-      if len(line) > 1:
-        d.line(line, fill=colours[mode], width=2)
-      for p in line:
-        d.ellipse([p[0] - 3, p[1] - 3, p[0] + 3, p[1] + 3], fill=colours[mode])
-      d.text((x0 + w - pad - 110, pad + 14 * j), mode, fill=colours[mode])
-  img.save(path)
+  """Latency-vs-K lines, one panel per model (``results[(model, mode, k)] = ms``)."""
+  from reflective_jax.plots import Panel, line_panels  # pylint: disable=import-outside-toplevel
+  panels = []
+  for model in sorted({m for m, _, _ in results}):
+    series = {mode: sorted((k, v) for (m, md, k), v in results.items() if m == model and md == mode)
+              for mode in MODES}
+    ks = sorted({k for m, _, k in results if m == model})
+    panels.append(Panel(f"{model}: per-step latency (ms) vs K", series, x_ticks=ks, log_x=True))
+  line_panels(panels, path)
 
 
 def main(argv=None):

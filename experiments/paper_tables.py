@@ -1,0 +1,354 @@
+"""The paper's Tables 2 and 3 on the built-in MJX suite: reactive vs reflective, and the
+context-composition (O / OA / OAO') and context-length (K = 1, 2, 4, 8) ablations.
+
+  python -m experiments.paper_tables --out runs/paper                  # every stage
+  python -m experiments.paper_tables --out runs/paper --stages report  # tables again
+
+Stages (each skips what ``--out`` already holds, so a run can go on in a later job):
+  generate  scripted-expert demonstrations over all tasks, the rollout ids cycling through
+            nominal, train-range Camera-dagger and train-range Rob. Calib-dagger (the expert
+            compensates the bias, so demonstrations depend on the hidden perturbation);
+  train     every variant at one matched budget: the same data, steps, supervised frames
+            per batch (batch size x K), model and optimizer; ``--parallel`` variants at a
+            time, each in its own process (they share one GPU: compilation overlaps);
+  eval      each variant right after its training, in the same process: nominal, and
+            plus-hard at the held-out level (Camera-dagger, Rob. Calib-dagger), on the
+            evaluation instances every method shares (``eval.suites``);
+  report    ``OUT/RESULTS.md`` (tables with N and Wilson 95% intervals, the goal checks,
+            the commands), ``OUT/curves.png`` (training loss per variant) and
+            ``OUT/summary.json``.
+
+Everything a variant's training takes beyond ``experiments/<variant>.py`` is in
+``--train-flags`` (passed to ``reflective-jax train`` verbatim), so each run is
+reproducible with one ``reflective-jax train`` and two ``reflective-jax eval`` commands,
+which RESULTS.md lists.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import reflective_jax  # noqa: F401  (XLA flags before jax)
+
+# name -> (context, K); the K family of experiments/ (common.family).
+VARIANTS: dict[str, tuple[str, int]] = {
+    "reactive_k1": ("none", 1), "ablation_O": ("O", 8), "ablation_OA": ("OA", 8),
+    "k2": ("OAO'", 2), "k4": ("OAO'", 4), "reflective_k8": ("OAO'", 8)}
+TRAIN_MIX = ("none", "camera_dagger", "robot_calib_dagger")
+HARD = ("camera_dagger", "robot_calib_dagger")
+COLUMNS = (("camera_dagger", "Camera†"), ("robot_calib_dagger", "Rob. Calib†"), ("nominal", "Nominal"))
+STAGES = ("generate", "train", "report")
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperArgs:
+  out: str = "runs/paper"
+  """output root: data/, one run directory per variant, RESULTS.md, curves.png"""
+  variants: tuple[str, ...] = tuple(VARIANTS)
+  stages: tuple[str, ...] = STAGES
+  """generate, train (includes each variant's evaluation), report"""
+  tasks: tuple[str, ...] = ()
+  """task names for data and evaluation (default: all 12)"""
+  episodes_per_task: int = 60
+  """attempted expert episodes per task (12 tasks; one third per perturbation of the mix)"""
+  image_size: int = 64
+  max_steps: int = 160
+  """expert episode length limit"""
+  generate_batch: int = 256
+  frames_per_batch: int = 256
+  """batch size x K, equal across variants (K=1: 256 examples of 1 frame; K=8: 32 of 8)"""
+  train_flags: str = ("--steps 3000 --optim.freeze-vlm-steps 300 --optim.warmup-steps 200 "
+                       "--log-every 50 --ckpt-every 3000 --keep 1")
+  """extra ``reflective-jax train`` flags (one string), identical for every variant"""
+  eval_episodes_per_task: int = 25
+  """per category: x 12 tasks (300 episodes per cell at 25)"""
+  eval_batch: int = 300
+  horizon: int | None = None
+  """evaluation horizon (default: each suite's)"""
+  parallel: int = 3
+  """variants trained at once (processes); each gets 1/parallel of the GPU memory"""
+  seed: int = 0
+
+
+def _data_dir(args: PaperArgs) -> Path:
+  return Path(args.out) / "data"
+
+
+def _run_dir(args: PaperArgs, name: str) -> Path:
+  return Path(args.out) / name
+
+
+def _check(args: PaperArgs) -> None:
+  bad = [v for v in args.variants if v not in VARIANTS]
+  if bad:
+    raise ValueError(f"unknown variants {bad}; valid: {list(VARIANTS)}")
+  bad = [s for s in args.stages if s not in STAGES]
+  if bad:
+    raise ValueError(f"unknown stages {bad}; valid: {list(STAGES)}")
+  for name in args.variants:
+    k = VARIANTS[name][1]
+    if args.frames_per_batch % k:
+      raise ValueError(f"--frames-per-batch {args.frames_per_batch} is not divisible by K={k} "
+                       f"of {name}: pick a multiple of 8")
+
+
+# -------------------------------------------------------------------- commands
+
+
+def generate_argv(args: PaperArgs) -> list[str]:
+  return ["generate", "--out", str(_data_dir(args)), "--episodes-per-task",
+          str(args.episodes_per_task), "--perturbations", *TRAIN_MIX, "--level", "train",
+          "--image-size", str(args.image_size), "--max-steps", str(args.max_steps),
+          "--batch-size", str(args.generate_batch)] + (["--tasks", *args.tasks] if args.tasks else [])
+
+
+def train_argv(args: PaperArgs, name: str) -> list[str]:
+  k = VARIANTS[name][1]
+  return ["train", name, "--data.path", str(_data_dir(args)), "--run-dir", str(_run_dir(args, name)),
+          "--data.batch-size", str(args.frames_per_batch // k), "--model.image-size",
+          str(args.image_size), "--seed", str(args.seed), "--data.allow-short-episodes",
+          *shlex.split(args.train_flags)]
+
+
+def eval_argv(args: PaperArgs, name: str, suite: str) -> list[str]:
+  out = ["eval", "--run-dir", str(_run_dir(args, name)), "--suite", suite, "--episodes-per-task",
+         str(args.eval_episodes_per_task), "--batch-size", str(args.eval_batch), "--image-size",
+         str(args.image_size), "--gifs-per-category", "1"]
+  out += ["--tasks", *args.tasks] if args.tasks else []
+  return out + (["--horizon", str(args.horizon)] if args.horizon else [])
+
+
+def _shell(argv: list[str]) -> str:
+  return "reflective-jax " + " ".join(shlex.quote(a) for a in argv)
+
+
+# -------------------------------------------------------------------- stages
+
+
+def generate(args: PaperArgs) -> None:
+  from reflective_jax import generate as generate_lib  # pylint: disable=import-outside-toplevel
+  import tyro  # pylint: disable=import-outside-toplevel
+  gargs = tyro.cli(generate_lib.GenerateArgs, args=generate_argv(args)[1:])
+  generate_lib.generate(gargs)       # resumable: finished shards are skipped
+
+
+def _evaluated(args: PaperArgs, name: str) -> bool:
+  return all((_run_dir(args, name) / "eval" / s / "results.json").is_file()
+             for s in ("nominal", "plus-hard"))
+
+
+def train_and_eval_one(args: PaperArgs, name: str) -> None:
+  """Trains variant ``name`` (resuming if its run directory holds a checkpoint) and evaluates it."""
+  from reflective_jax.envs import suite as suite_lib  # pylint: disable=import-outside-toplevel
+  from reflective_jax.eval import run as eval_run  # pylint: disable=import-outside-toplevel
+  from reflective_jax.train import checkpoint, loop  # pylint: disable=import-outside-toplevel
+  import tyro  # pylint: disable=import-outside-toplevel
+  run_dir = _run_dir(args, name)
+  argv = train_argv(args, name)[1:]
+  cfg = loop.parse(argv)
+  steps = checkpoint.existing_steps(str(run_dir)) if run_dir.is_dir() else []
+  done = max(steps) if steps else None
+  if done is None or done < cfg.steps:
+    # A directory without a checkpoint holds a run that died before its first save.
+    cfg = cfg.replace(resume=done is not None, overwrite=done is None, progress=False)
+    print(f"[{name}] train: {_shell(['train'] + argv)}", flush=True)
+    loop.train(cfg)
+  su = suite_lib.make(args.image_size)
+  for suite in ("nominal", "plus-hard"):
+    if (run_dir / "eval" / suite / "results.json").is_file():
+      continue
+    eargs = tyro.cli(eval_run.EvalArgs, args=eval_argv(args, name, suite)[1:])
+    eval_run.evaluate(dataclasses.replace(eargs, label=name, progress=False), su=su)
+
+
+def train_all(args: PaperArgs) -> None:
+  """Runs ``--parallel`` variant processes at a time; a failing variant is reported, not hidden."""
+  todo = [v for v in args.variants if not _evaluated(args, v)]
+  env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / max(args.parallel, 1):.3f}",
+             XLA_PYTHON_CLIENT_PREALLOCATE="false")
+  running, failed = {}, []
+  logs = Path(args.out) / "logs"
+  logs.mkdir(parents=True, exist_ok=True)
+  spec = json.dumps(dataclasses.asdict(args))
+  while todo or running:
+    while todo and len(running) < max(args.parallel, 1):
+      name = todo.pop(0)
+      log = open(logs / f"{name}.log", "a")
+      cmd = [sys.executable, "-m", "experiments.paper_tables", "--one", name, "--spec", spec]
+      running[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log,
+                       time.time())
+      print(f"paper: started {name} (log {logs / (name + '.log')})", flush=True)
+    time.sleep(2)
+    for name, (proc, log, t0) in list(running.items()):
+      if proc.poll() is None:
+        continue
+      log.close()
+      del running[name]
+      status = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode})"
+      print(f"paper: {name} {status} after {time.time() - t0:.0f} s", flush=True)
+      if proc.returncode:
+        failed.append(name)
+  if failed:
+    raise RuntimeError(f"variants {failed} failed; see {logs}/<variant>.log")
+
+
+# -------------------------------------------------------------------- report
+
+
+def _load(args: PaperArgs, name: str) -> dict[str, dict]:
+  """category name -> category result dict (rate, n, ci95, ...), over nominal + plus-hard."""
+  out = {}
+  for suite in ("nominal", "plus-hard"):
+    path = _run_dir(args, name) / "eval" / suite / "results.json"
+    if path.is_file():
+      for c in json.loads(path.read_text())["categories"]:
+        out[c["name"]] = c
+  return out
+
+
+def _curve(args: PaperArgs, name: str) -> list[tuple[float, float]]:
+  path = _run_dir(args, name) / "metrics.jsonl"
+  if not path.is_file():
+    return []
+  rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+  k = VARIANTS[name][1]
+  # The loss is summed over the K frames of an example: per supervised frame it is loss/valid.
+  return [(r["step"], r["loss"] / max(r.get("valid_frames", k), 1e-6)) for r in rows if "loss" in r]
+
+
+def _cell(c: dict | None) -> str:
+  if c is None:
+    return "–"
+  lo, hi = c["ci95"]
+  return f"{100 * c['rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _table(rows: list[tuple[str, dict]]) -> str:
+  head = ["Method", "context", "K"] + [label for _, label in COLUMNS] + ["Avg (Camera†, Rob. Calib†)"]
+  lines = ["| " + " | ".join(head) + " |", "|---|---|---:|" + "---:|" * (len(head) - 3)]
+  for name, cats in rows:
+    ctx, k = VARIANTS[name]
+    hard = [cats[h]["rate"] for h in HARD if h in cats]
+    avg = f"{100 * sum(hard) / len(hard):.1f}" if len(hard) == len(HARD) else "–"
+    lines.append("| " + " | ".join([name, ctx, str(k)] + [_cell(cats.get(c)) for c, _ in COLUMNS]
+                                   + [avg]) + " |")
+  return "\n".join(lines)
+
+
+def goal_checks(res: dict[str, dict[str, dict]]) -> list[str]:
+  """The issue's goals, each as 'met' / 'not met' / 'not measured' with the numbers."""
+  out = []
+  r, f = res.get("reactive_k1", {}), res.get("reflective_k8", {})
+  if "robot_calib_dagger" in r and "robot_calib_dagger" in f:
+    a, b = r["robot_calib_dagger"], f["robot_calib_dagger"]
+    gap = 100 * (b["rate"] - a["rate"])
+    apart = b["ci95"][0] > a["ci95"][1]
+    out.append(f"- Reflective K=8 ≥ 10 points above reactive K=1 on Rob. Calib†, intervals apart: "
+               f"{'met' if gap >= 10 and apart else 'not met'} ({gap:+.1f} points; intervals "
+               f"{'do not overlap' if apart else 'overlap'}).")
+  else:
+    out.append("- Rob. Calib† gap: not measured.")
+  if "nominal" in r and "nominal" in f:
+    gap = 100 * (f["nominal"]["rate"] - r["nominal"]["rate"])
+    out.append(f"- Reflective no more than 2 points below reactive nominally: "
+               f"{'met' if gap >= -2 else 'not met'} ({gap:+.1f} points).")
+  else:
+    out.append("- Nominal gap: not measured.")
+  hard = lambda d: (sum(d[h]["rate"] for h in HARD) / len(HARD)) if all(h in d for h in HARD) else None
+  o, oa, oao = hard(res.get("ablation_O", {})), hard(res.get("ablation_OA", {})), hard(f)
+  if None not in (o, oa, oao):
+    out.append(f"- OAO' above both O and OA (average of Camera† and Rob. Calib†): "
+               f"{'met' if oao > max(o, oa) else 'not met'} (O {100 * o:.1f}, OA {100 * oa:.1f}, "
+               f"OAO' {100 * oao:.1f}).")
+  else:
+    out.append("- Context composition: not measured.")
+  return out
+
+
+def report(args: PaperArgs) -> str:
+  """Writes OUT/RESULTS.md, OUT/curves.png and OUT/summary.json; returns the Markdown."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from reflective_jax.plots import Panel, line_panels  # pylint: disable=import-outside-toplevel
+  out = Path(args.out)
+  res = {v: _load(args, v) for v in args.variants}
+  curves = {v: _curve(args, v) for v in args.variants}
+  line_panels([Panel("training loss per supervised frame vs step", curves)], str(out / "curves.png"),
+              size=(720, 400))
+  trained = {}
+  for v in args.variants:
+    metrics_path = _run_dir(args, v) / "metrics.jsonl"
+    if metrics_path.is_file():
+      rows = [json.loads(x) for x in metrics_path.read_text().splitlines() if x.strip()]
+      trained[v] = {"steps": rows[-1]["step"], "final_loss": rows[-1]["loss"],
+                    "step_time_s": rows[-1].get("step_time_s")}
+  table2 = [(v, res[v]) for v in ("reactive_k1", "reflective_k8") if v in res]
+  table3a = [(v, res[v]) for v in ("ablation_O", "ablation_OA", "reflective_k8") if v in res]
+  table3b = [(v, res[v]) for v in ("reactive_k1", "k2", "k4", "reflective_k8") if v in res]
+  dev = jax.devices()[0]
+  cmds = [_shell(generate_argv(args))] + [c for v in args.variants for c in (
+      _shell(train_argv(args, v)), _shell(eval_argv(args, v, "nominal")),
+      _shell(eval_argv(args, v, "plus-hard")))]
+  md = "\n".join([
+      "## Results", "",
+      f"- date: {time.strftime('%Y-%m-%d')}; device of the report: {dev.platform} ({dev.device_kind}); "
+      f"jax {jax.__version__}",
+      f"- data: {args.episodes_per_task} attempted expert episodes per task x "
+      f"{len(args.tasks) or 12} tasks, mix "
+      f"{', '.join(TRAIN_MIX)} (train ranges); {args.image_size}x{args.image_size} images",
+      f"- budget (every variant): {args.frames_per_batch} supervised frames per batch; "
+      f"flags `{args.train_flags}`",
+      f"- evaluation: {args.eval_episodes_per_task} episodes per task and category "
+      f"(N = {(len(args.tasks) or 12) * args.eval_episodes_per_task} per cell); plus-hard at the held-out level; "
+      "cells are success % [Wilson 95% interval]", "",
+      "### Table 2: reactive vs reflective", "", _table(table2), "",
+      "### Table 3a: context composition (K = 8)", "", _table(table3a), "",
+      "### Table 3b: context length (OAO')", "", _table(table3b), "",
+      "### Goals", "", *goal_checks(res), "",
+      "### Training", "", "![training curves](curves.png)", "",
+      "| variant | steps | final loss (sum over K frames) | step time (s) |", "|---|---:|---:|---:|",
+      *[f"| {v} | {t['steps']} | {t['final_loss']:.4f} | "
+        f"{t['step_time_s']:.4f} |" if t.get("step_time_s") else f"| {v} | {t['steps']} | "
+        f"{t['final_loss']:.4f} | – |" for v, t in trained.items()], "",
+      "### Commands", "", "```", f"python -m experiments.paper_tables --out {args.out}  # all of the below",
+      *cmds, "```", ""])
+  (out / "RESULTS.md").write_text(md)
+  (out / "summary.json").write_text(json.dumps(
+      {"args": dataclasses.asdict(args), "results": res, "trained": trained,
+       "goals": goal_checks(res)}, indent=1, default=float))
+  print(md)
+  return md
+
+
+def run(args: PaperArgs) -> None:
+  _check(args)
+  t0 = time.time()
+  if "generate" in args.stages:
+    generate(args)
+    print(f"paper: data ready at t = {time.time() - t0:.0f} s", flush=True)
+  if "train" in args.stages:
+    train_all(args)
+    print(f"paper: variants trained and evaluated at t = {time.time() - t0:.0f} s", flush=True)
+  if "report" in args.stages:
+    report(args)
+
+
+def main(argv: list[str] | None = None) -> None:
+  argv = sys.argv[1:] if argv is None else list(argv)
+  if argv[:1] == ["--one"]:          # a worker process of train_all
+    spec = json.loads(argv[argv.index("--spec") + 1])
+    args = PaperArgs(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()})
+    train_and_eval_one(args, argv[1])
+    return
+  import tyro  # pylint: disable=import-outside-toplevel
+  run(tyro.cli(PaperArgs, args=argv, prog="python -m experiments.paper_tables", description=__doc__))
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,67 @@
+"""The issue-8 experiment driver (experiments/paper_tables.py) without running it: every
+variant's commands parse to matched-budget configs, and the report computes its tables
+and goal checks from the evaluation files (synthetic here, with known counts)."""
+
+import dataclasses
+import json
+
+import pytest
+
+from experiments import paper_tables as pt
+from reflective_jax.eval import report
+from reflective_jax.train import loop
+
+
+def test_variants_share_one_budget():
+  args = pt.PaperArgs(out="/tmp/p", frames_per_batch=64, train_flags="--steps 12 --optim.lr 3e-4")
+  cfgs = {v: loop.parse(pt.train_argv(args, v)[1:]) for v in pt.VARIANTS}
+  for v, c in cfgs.items():
+    assert (c.model.context, c.model.context_frames) == pt.VARIANTS[v]
+    assert c.data.batch_size * c.model.context_frames == 64
+    assert c.run_dir == f"/tmp/p/{v}" and c.data.path == "/tmp/p/data"
+  # Apart from context, K and batch size the configs are identical.
+  norm = {dataclasses.replace(c, name="", run_dir="",
+                              model=c.model.replace(context="OAO'", context_frames=8),
+                              data=c.data.replace(batch_size=0)) for c in cfgs.values()}
+  assert len(norm) == 1 and next(iter(norm)).steps == 12 and next(iter(norm)).optim.lr == 3e-4
+  import tyro
+  from reflective_jax.eval import run as eval_run
+  e = tyro.cli(eval_run.EvalArgs, args=pt.eval_argv(args, "k4", "plus-hard")[1:])
+  assert (e.run_dir, e.suite, e.episodes_per_task) == ("/tmp/p/k4", "plus-hard", 25)
+  with pytest.raises(ValueError, match="unknown variants \\['k3'\\]"):
+    pt._check(dataclasses.replace(args, variants=("k3",)))
+  with pytest.raises(ValueError, match="not divisible by K=8"):
+    pt._check(dataclasses.replace(args, frames_per_batch=12))
+
+
+def _write_eval(run_dir, suite, counts, n):
+  cats = [{"name": name, "label": name, **report._rate(k, n)} for name, k in counts.items()]
+  path = run_dir / "eval" / suite
+  path.mkdir(parents=True)
+  (path / "results.json").write_text(json.dumps({"suite": suite, "categories": cats}))
+
+
+def test_report_tables_and_goals(tmp_path):
+  n = 300
+  successes = {  # variant -> (camera_dagger, robot_calib_dagger, nominal)
+      "reactive_k1": (120, 90, 240), "ablation_O": (130, 100, 240),
+      "ablation_OA": (125, 110, 238), "reflective_k8": (140, 150, 230)}
+  args = pt.PaperArgs(out=str(tmp_path), variants=tuple(successes))
+  for v, (cam, calib, nom) in successes.items():
+    run_dir = tmp_path / v
+    _write_eval(run_dir, "plus-hard", {"camera_dagger": cam, "robot_calib_dagger": calib}, n)
+    _write_eval(run_dir, "nominal", {"nominal": nom}, n)
+    (run_dir / "metrics.jsonl").write_text("\n".join(
+        json.dumps({"step": s, "loss": 4.0 / s, "valid_frames": 2.0}) for s in (10, 20, 30)))
+  md = pt.report(args)
+  lo, hi = report.wilson(150, n)
+  assert f"50.0 [{100 * lo:.1f}, {100 * hi:.1f}]" in md      # reflective_k8, Rob. Calib†
+  goals = pt.goal_checks({v: pt._load(args, v) for v in successes})
+  assert goals[0].startswith("- Reflective K=8 ≥ 10 points") and ": met (+20.0 points" in goals[0]
+  assert ": not met (-3.3 points)" in goals[1]                # 230 vs 240 of 300 nominally
+  assert ": met (O 38.3, OA 39.2, OAO' 48.3)" in goals[2]
+  assert (tmp_path / "curves.png").stat().st_size > 0
+  summary = json.loads((tmp_path / "summary.json").read_text())
+  assert summary["trained"]["reactive_k1"]["steps"] == 30
+  # A missing variant is reported as not measured, not as a number.
+  assert pt.goal_checks({})[0] == "- Rob. Calib† gap: not measured."
