@@ -67,6 +67,9 @@ class PaperArgs:
   train_flags: str = ("--steps 3000 --optim.freeze-vlm-steps 300 --optim.warmup-steps 200 "
                        "--log-every 50 --ckpt-every 3000 --keep 1")
   """extra ``reflective-jax train`` flags (one string), identical for every variant"""
+  train_seconds: float = 0.0
+  """> 0: each variant stops training after this many seconds (then evaluates what it
+  reached; the report says when the variants' step counts differ)"""
   eval_episodes_per_task: int = 25
   """per category: x 12 tasks (300 episodes per cell at 25)"""
   eval_batch: int = 300
@@ -114,7 +117,8 @@ def train_argv(args: PaperArgs, name: str) -> list[str]:
   return ["train", name, "--data.path", str(_data_dir(args)), "--run-dir", str(_run_dir(args, name)),
           "--data.batch-size", str(args.frames_per_batch // k), "--model.image-size",
           str(args.image_size), "--seed", str(args.seed), "--data.allow-short-episodes",
-          *shlex.split(args.train_flags)]
+          *shlex.split(args.train_flags)] + (
+              ["--time-limit-s", str(args.train_seconds)] if args.train_seconds > 0 else [])
 
 
 def eval_argv(args: PaperArgs, name: str, suite: str) -> list[str]:
@@ -272,6 +276,14 @@ def goal_checks(res: dict[str, dict[str, dict]]) -> list[str]:
   return out
 
 
+def _budget_line(trained: dict[str, dict]) -> str:
+  steps = {v: t["steps"] for v, t in trained.items()}
+  if len(set(steps.values())) <= 1:
+    return f"Matched budget: every variant trained {next(iter(steps.values()), 0)} steps."
+  return ("**Budgets not matched**: the time limit stopped the variants at different steps ("
+          + ", ".join(f"{v} {n}" for v, n in steps.items()) + ").")
+
+
 def report(args: PaperArgs) -> str:
   """Writes OUT/RESULTS.md, OUT/curves.png and OUT/summary.json; returns the Markdown."""
   import jax  # pylint: disable=import-outside-toplevel
@@ -311,7 +323,7 @@ def report(args: PaperArgs) -> str:
       "### Table 3a: context composition (K = 8)", "", _table(table3a), "",
       "### Table 3b: context length (OAO')", "", _table(table3b), "",
       "### Goals", "", *goal_checks(res), "",
-      "### Training", "", "![training curves](curves.png)", "",
+      "### Training", "", _budget_line(trained), "", "![training curves](curves.png)", "",
       "| variant | steps | final loss (sum over K frames) | step time (s) |", "|---|---:|---:|---:|",
       *[f"| {v} | {t['steps']} | {t['final_loss']:.4f} | "
         f"{t['step_time_s']:.4f} |" if t.get("step_time_s") else f"| {v} | {t['steps']} | "

@@ -63,5 +63,6 @@ def test_report_tables_and_goals(tmp_path):
   assert (tmp_path / "curves.png").stat().st_size > 0
   summary = json.loads((tmp_path / "summary.json").read_text())
   assert summary["trained"]["reactive_k1"]["steps"] == 30
+  assert "Matched budget: every variant trained 30 steps." in md
   # A missing variant is reported as not measured, not as a number.
   assert pt.goal_checks({})[0] == "- Rob. Calib† gap: not measured."

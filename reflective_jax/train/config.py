@@ -47,6 +47,9 @@ class TrainConfig:
   async_checkpoints: bool = True
   progress: bool = True            # tqdm progress bar on process 0
   resume: bool = False             # continue from the latest checkpoint in run_dir
+  # > 0: stop after this many seconds in the training loop (compilation included), saving a
+  # checkpoint at the step reached; a later --resume continues to ``steps``.
+  time_limit_s: float = 0.0
   overwrite: bool = False          # delete a previous run in run_dir and start over
   # Multi-host: jax.distributed.initialize(); empty/None values are auto-detected
   # (SLURM, Open MPI, TPU pods, GKE) or read from the launcher's environment.
@@ -65,6 +68,7 @@ class TrainConfig:
 
 RESUMABLE = frozenset({
     "run_dir", "log_every", "ckpt_every", "keep", "async_checkpoints", "progress", "resume",
+    "time_limit_s",
     "overwrite", "distributed", "coordinator_address", "num_processes", "process_id",
     "data.num_workers", "data.read_threads", "data.prefetch_batches"})
 

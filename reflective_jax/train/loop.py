@@ -97,8 +97,10 @@ def train(cfg: TrainConfig) -> dict[str, float]:
   last_saved = ckpt.latest_step()
   pending, last = None, {}                 # (step, device metrics) awaiting a host check
   t0, t0_step = time.perf_counter(), start
+  t_loop = t0
   try:
     for step in range(start + 1, cfg.steps + 1):
+      out_of_time = cfg.time_limit_s > 0 and time.perf_counter() - t_loop > cfg.time_limit_s
       batch = inputs.to_device(next(data_iter), mesh)
       with jax.transfer_guard("disallow"):
         state, m = train_step(state, batch)
@@ -109,19 +111,25 @@ def train(cfg: TrainConfig) -> dict[str, float]:
       if step == start + 1:                # exclude compilation from the timings
         jax.block_until_ready(m)
         t0, t0_step = time.perf_counter(), step
-      if step % cfg.log_every == 0 or step == cfg.steps or step % cfg.ckpt_every == 0:
+      final = step == cfg.steps or out_of_time
+      log_now, save_now = step % cfg.log_every == 0 or final, step % cfg.ckpt_every == 0 or final
+      if log_now or save_now:
         host = _host_metrics(m)
         metrics.check_finite(step, host, last_saved, run_dir)
         pending = None
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        if log_now:
           dt = (time.perf_counter() - t0) / (step - t0_step) if step > t0_step else None
           rates = metrics.throughput(cfg.model, cfg.data.batch_size, dt, jax.devices()) if dt else {}
           last = {**host, "step_time_s": dt, **rates}
           logger.log(step, last)
           t0, t0_step = time.perf_counter(), step
-        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+        if save_now:
           ckpt.save(step, state, data_iter, cfg_dict, norm_stats)
           last_saved = step
+      if out_of_time:
+        log.info("%s: time limit of %.0f s reached at step %d of %d; checkpoint saved (--resume "
+                 "continues)", cfg.name, cfg.time_limit_s, step, cfg.steps)
+        break
     if pending is not None:
       metrics.check_finite(pending[0], _host_metrics(pending[1]), last_saved, run_dir)
   finally:
