@@ -194,6 +194,10 @@ def test_resume_in_fresh_process_is_bit_exact(tmp_path):
   cfg_b, params_b, _ = ckpt_lib.load_for_inference(run_b, step=4)
   assert cfg_a.model == MODEL and cfg_b.data.path == data
   jax.tree.map(np.testing.assert_array_equal, _host(params_a), _host(params_b))
+  # CFG keeps an EMA: inference loads it by default; ema=False gives the raw parameters.
+  _, raw_a, _ = ckpt_lib.load_for_inference(run_a, ema=False)
+  assert any(not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(_host(raw_a)),
+                                                       jax.tree.leaves(_host(params_a))))
   np.testing.assert_array_equal(stats_a.actions.q99, store.Dataset(data).stats.actions.q99)
 
   # TensorBoard events carry the same scalars.

@@ -5,12 +5,12 @@ Run directory::
   RUN_DIR/config.json           the resolved TrainConfig (also inside every checkpoint)
   RUN_DIR/norm_stats.json       the normalisation statistics the policy is trained with
   RUN_DIR/metrics.jsonl, tb/    metrics (train.metrics)
-  RUN_DIR/checkpoints/STEP/     items: params, train_state (step, opt_state, ema_params),
-                                data (iterator state), config, norm_stats
+  RUN_DIR/checkpoints/STEP/     items: params, train_state (step, opt_state), ema_params
+                                (with EMA only), data (iterator state), config, norm_stats
 
 Saves are asynchronous (``wait`` before reading them) and keep the newest ``keep``.
-Params are their own item, so ``load_for_inference`` restores them without building the
-optimizer. A resumed run must have the same config as the checkpoint's, up to
+Params and their EMA are items of their own, so ``load_for_inference`` restores either
+without building the optimizer (the EMA by default when the run keeps one). A resumed run must have the same config as the checkpoint's, up to
 ``config.RESUMABLE`` fields; otherwise it is refused, naming the fields.
 """
 
@@ -29,7 +29,7 @@ from reflective_jax.model import policy
 from reflective_jax.train import config as config_lib
 
 CKPT_DIR = "checkpoints"
-ITEMS = ("params", "train_state", "data", "config", "norm_stats")
+ITEMS = ("params", "train_state", "ema_params", "data", "config", "norm_stats")
 _RUN_FILES = ("config.json", "norm_stats.json", "metrics.jsonl", "tb", CKPT_DIR)
 
 
@@ -105,12 +105,13 @@ class Checkpointer:
     return self.mngr.latest_step()
 
   def save(self, step: int, state, data_iter, cfg_dict: dict, norm_stats) -> None:
+    ema = {} if state.ema_params is None else {"ema_params": ocp.args.StandardSave(state.ema_params)}
     self.mngr.save(step, args=ocp.args.Composite(
         params=ocp.args.StandardSave(state.params),
-        train_state=ocp.args.StandardSave(state.replace(params=None)),
+        train_state=ocp.args.StandardSave(state.replace(params=None, ema_params=None)),
         data=_data_save(data_iter),
         config=ocp.args.JsonSave(cfg_dict),
-        norm_stats=ocp.args.JsonSave(norm_stats.to_dict())))
+        norm_stats=ocp.args.JsonSave(norm_stats.to_dict()), **ema))
 
   def stored_config(self, step: int) -> dict:
     return self.mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
@@ -120,13 +121,16 @@ class Checkpointer:
     ``data_iter`` to the position it had when the checkpoint was saved."""
     import grain  # pylint: disable=import-outside-toplevel
     grain_it = _is_grain_iterator(data_iter)
+    ema = abstract_state.ema_params
     out = self.mngr.restore(step, args=ocp.args.Composite(
         params=ocp.args.StandardRestore(abstract_state.params),
-        train_state=ocp.args.StandardRestore(abstract_state.replace(params=None)),
-        data=grain.checkpoint.CheckpointRestore(data_iter) if grain_it else ocp.args.JsonRestore()))
+        train_state=ocp.args.StandardRestore(abstract_state.replace(params=None, ema_params=None)),
+        data=grain.checkpoint.CheckpointRestore(data_iter) if grain_it else ocp.args.JsonRestore(),
+        **({} if ema is None else {"ema_params": ocp.args.StandardRestore(ema)})))
     if not grain_it:
       data_iter.set_state(out.data)
-    return out.train_state.replace(params=out.params)
+    return out.train_state.replace(params=out.params,
+                                   ema_params=None if ema is None else out.ema_params)
 
   def wait(self) -> None:
     self.mngr.wait_until_finished()
@@ -144,8 +148,12 @@ def write_run_files(run_dir: str, cfg_dict: dict, norm_stats) -> None:
   norm_stats.save(os.path.join(run_dir, "norm_stats.json"))
 
 
-def load_for_inference(run_dir: str, step: int | None = None, *, shardings=None):
+def load_for_inference(run_dir: str, step: int | None = None, *, shardings=None,
+                       ema: bool | None = None):
   """(TrainConfig, params, NormStats) of checkpoint ``step`` (default: the latest) of a run.
+
+  ``ema``: restore the EMA of the parameters instead of the parameters (default: when the
+  run keeps one, ``ema_decay > 0``); asking for it from a run without EMA is an error.
 
   ``params`` are float32 arrays in ``shardings`` (a tree like the params, or one sharding;
   default: the first local device). ``TrainConfig.model`` is the ``ModelConfig`` to
@@ -171,6 +179,10 @@ def load_for_inference(run_dir: str, step: int | None = None, *, shardings=None)
     else:
       target = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=shardings),
                             shapes)
+    use_ema = cfg.ema_decay > 0 if ema is None else ema
+    if use_ema and cfg.ema_decay <= 0:
+      raise ValueError(f"{run_dir} was trained without EMA (ema_decay=0): load it with ema=False")
+    item = "ema_params" if use_ema else "params"
     params = mngr.restore(step, args=ocp.args.Composite(
-        params=ocp.args.StandardRestore(target))).params
+        **{item: ocp.args.StandardRestore(target)}))[item]
   return cfg, params, stats_lib.NormStats.from_dict(meta.norm_stats)
