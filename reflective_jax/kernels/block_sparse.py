@@ -73,8 +73,11 @@ class BlockSizes:
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
+    """Defaults per head dim. E <= 128: the fastest of the tuner's candidates on an H100 at
+    K=8, L=2304 (fwd+bwd 1.78 ms against 2.46 ms for the class defaults; benchmarks/RESULTS.md)."""
     if head_dim <= 128:
-      return cls()
+      return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
+                 block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3)
     return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=32, block_q_dkv=32,
                block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=2)
 
