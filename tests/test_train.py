@@ -222,6 +222,53 @@ def test_resume_in_fresh_process_is_bit_exact(tmp_path):
   assert sorted(c) == [1, 2, 3, 4] and c[4]["loss"] == a[4]["loss"]
 
 
+# ---------------------------------------------------------------------------- multi-host
+_PROCESS = """
+import os, sys, json
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+import jax
+jax.config.update("jax_compilation_cache_dir", sys.argv[3])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+from reflective_jax.train import config, loop
+cfg = config.from_dict(config.TrainConfig, json.loads(sys.argv[1]))
+loop.train(cfg.replace(process_id=int(sys.argv[2])))
+"""
+
+
+def test_two_processes_train_like_one_process(tmp_path):
+  """jax.distributed over two local CPU processes of one device each (data axis across
+  processes, each feeding its half of the batch) gives the losses of one process that
+  feeds the same global batch to two devices."""
+  import socket
+  with socket.socket() as sock:
+    sock.bind(("localhost", 0))
+    port = sock.getsockname()[1]
+  run = str(tmp_path / "run")
+  cfg = CFG.replace(mesh=(2, 1), grad_accum=1, ema_decay=0.0, steps=2, ckpt_every=2,
+                    data=CFG.data.replace(path="", batch_size=4), run_dir=run, distributed=True,
+                    coordinator_address=f"localhost:{port}", num_processes=2)
+  spec = json.dumps(config_lib.to_dict(cfg))
+  cache = jax.config.jax_compilation_cache_dir
+  procs = [subprocess.Popen([sys.executable, "-c", _PROCESS, spec, str(i), cache],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+           for i in range(2)]
+  logs = [p.communicate(timeout=600)[0] for p in procs]
+  assert [p.returncode for p in procs] == [0, 0], "\n----\n".join(x[-2000:] for x in logs)
+  got = _jsonl(os.path.join(run, "metrics.jsonl"))     # written by process 0 alone
+  assert sorted(got) == [1, 2] and ckpt_lib.existing_steps(run) == [2]
+
+  ref = cfg.replace(distributed=False, coordinator_address="", num_processes=None, run_dir="")
+  mesh = mesh_lib.make_mesh(ref.mesh)                    # 2 of this process's 8 devices
+  tx = step_lib.make_optimizer(ref)
+  state = step_lib.init_state(ref, mesh, tx)
+  train_step = step_lib.make_train_step(ref, mesh, tx)
+  shards = [inputs.SyntheticIterator(MODEL, 2, ref.data.seed, p) for p in range(2)]
+  for s in (1, 2):
+    batch = jax.tree.map(lambda *x: np.concatenate(x), *[next(it) for it in shards])
+    state, m = train_step(state, inputs.to_device(batch, mesh))
+    assert float(m["loss"]) == pytest.approx(got[s]["loss"], rel=1e-5), s
+
+
 # ---------------------------------------------------------------------------- bad input
 def test_bad_input_and_cli():
   with pytest.raises(ValueError, match="needs 16 devices but 8"):
