@@ -7,6 +7,11 @@
 # paper: experiments/paper_tables.py with the arguments in $PAPER_ARGS, into /tmp/paper;
 #   its report, logs, curves and evaluation files (not data or checkpoints) come back
 #   as $OUT/paper.tar.gz.
+# Measured on an H100 (2026-12-12), to size the limits: `train` compiles `small` in 51 s and
+# then needs ~10 s more; `base_pi05` was never reached in 100 s. `kv_small` measured all four
+# modes at K=1 and K=2 in ~55 s. `env` at batch 1024 + 4096 took ~80 s. `mask8` (checks + 5
+# backends) took 56 s. `packed` compiles K+1 steps per K: allow minutes. A stage cut by its
+# limit keeps only what it printed: every script prints each row as it is measured.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 S=$(mktemp -d)
@@ -18,7 +23,14 @@ echo 'get_kernel_stats_tool = None' > "$S/xprof/cli/tools.py"
 export PYTHONPATH="$S:$PWD" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.9
 nvidia-smi -L | tee "$OUT/device.txt"
 for spec in "$@"; do
-  stage=${spec%%:*}; limit=${spec#*:}; [ "$limit" = "$spec" ] && limit=120
+  stage=${spec%%:*}; limit=${spec#*:}
+  if [ "$limit" = "$spec" ]; then   # default limits, from H100 runs on 2026-12-12 (see header)
+    case $stage in
+      mask) limit=300 ;; mask8) limit=120 ;; kv_small) limit=150 ;; kv_base) limit=400 ;;
+      packed) limit=300 ;; train) limit=420 ;; env) limit=150 ;; eval) limit=300 ;;
+      data) limit=120 ;; paper) limit=540 ;; *) limit=120 ;;
+    esac
+  fi
   echo "=== $stage (limit ${limit}s) $(date +%T)"
   case $stage in
     mask) cmd="python3 benchmarks/mask_kernels.py --ks 1,2,4,8,16 --head-dims 128,256 --no-tune --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
