@@ -139,6 +139,11 @@ def _shell(argv: list[str]) -> str:
 def generate(args: PaperArgs) -> None:
   from reflective_jax import generate as generate_lib  # pylint: disable=import-outside-toplevel
   import tyro  # pylint: disable=import-outside-toplevel
+  from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
+  if (_data_dir(args) / store.INDEX_FILE).is_file():
+    print(f"paper: using the finished dataset in {_data_dir(args)} "
+          f"({len(store.Dataset(str(_data_dir(args))))} episodes); delete it to regenerate", flush=True)
+    return
   gargs = tyro.cli(generate_lib.GenerateArgs, args=generate_argv(args)[1:])
   generate_lib.generate(gargs)       # resumable: finished shards are skipped
 
