@@ -167,3 +167,47 @@ def test_errors_name_the_values():
     z = jnp.zeros((1, 16, 2, 32))
     block_sparse.attend(z, z, z, lay, lay,
                         block_sizes=block_sparse.BlockSizes(block_q=24))
+
+
+def test_splash_static_mask_with_dynamic_pad_equals_reference():
+  """TPU path (interpret mode here): the static layout's mask plus PAD as segment ids
+  equals the rule table on the dynamic roles, forward and gradients, with GQA, a length
+  that is not a block multiple, PAD frames, and a cache-shaped (Lq != Lk) call."""
+  from reflective_jax.kernels import splash
+  rng = np.random.default_rng(5)
+  frames, roles = random_layout(rng, 3, 10_000, "model", {r: (hi, hi) for r, (_, hi) in BIG.items()})
+  keep = roles != R.PAD
+  static = (frames[keep], roles[keep])                      # every frame valid, no PAD
+  L, b, hq, hkv, e = len(static[0]), 3, 4, 2, 16           # L = 189: two 128-blocks, padded
+  # Per example: frame 1 invalid in example 0, frames 0 and 2 partly PAD in example 2.
+  dyn = np.repeat(static[1][None], b, 0)
+  dyn[0, static[0] == 1] = R.PAD
+  dyn[2, rng.random(L) < 0.3] = R.PAD
+  dyn = jnp.asarray(dyn)
+  fr = jnp.asarray(np.repeat(static[0][None], b, 0))
+  ks = jax.random.split(jax.random.key(0), 3)
+  q = jax.random.normal(ks[0], (b, L, hq, e))
+  k = jax.random.normal(ks[1], (b, L, hkv, e))
+  v = jax.random.normal(ks[2], (b, L, hkv, e))
+
+  def ours(q, k, v):
+    return splash.attend(q, k, v, static, static, dyn, dyn)
+
+  def ref(q, k, v):
+    return attention.attend(q, k, v, (fr, dyn), (fr, dyn), backend="xla")
+
+  np.testing.assert_allclose(ours(q, k, v), ref(q, k, v), atol=2e-5, rtol=2e-5)
+  assert np.all(np.asarray(ours(q, k, v))[np.asarray(dyn == R.PAD)] == 0)
+  loss = lambda f: (lambda *a: jnp.sum(jnp.sin(f(*a))))
+  for g_ours, g_ref in zip(jax.grad(loss(ours), (0, 1, 2))(q, k, v),
+                           jax.grad(loss(ref), (0, 1, 2))(q, k, v)):
+    np.testing.assert_allclose(g_ours, g_ref, atol=2e-5, rtol=2e-5)
+  # Cache shape: the last 7 tokens (queries) against all keys.
+  sq = (static[0][-7:], static[1][-7:])
+  out = splash.attend(q[:, -7:], k, v, sq, static, dyn[:, -7:], dyn)
+  want = attention.attend(q[:, -7:], k, v, (fr[:, -7:], dyn[:, -7:]), (fr, dyn), backend="xla")
+  np.testing.assert_allclose(out, want, atol=2e-5, rtol=2e-5)
+  with pytest.raises(ValueError, match="multiple of 128"):
+    splash.attend(q, k, v, static, static, dyn, dyn, block=64)
+  with pytest.raises(ValueError, match="must hold no PAD"):
+    splash.attend(q, k, v, (frames[:L], roles[:L] * 0), static, dyn, dyn)
