@@ -351,3 +351,34 @@ def test_prefill_equals_incremental(params, cache_fns):
   np.testing.assert_array_equal(np.asarray(pre.roles), np.asarray(c.roles))
   np.testing.assert_allclose(np.asarray(vel(params, pre, ep["noise"], ep["t"])),
                              np.asarray(vel(params, c, ep["noise"], ep["t"])), atol=1e-5)
+
+
+def test_splash_backend_in_the_model(params):
+  """attention='splash' (TPU kernel, interpret mode here) gives the xla backend's packed
+  velocities, with invalid frames, and its cached velocities after observe/commit, with
+  one eviction (every decode call site passes its static layout)."""
+  sp = CFG.replace(attention="splash")
+  ep = _episode(CFG, K + 1)
+  batch = _packed_batch(CFG, ep, 1)               # frame 0 invalid: the episode starts at step 0
+  assert not np.asarray(batch.frame_valid).all()
+  x = np.asarray(jax.random.normal(jax.random.key(3), batch.actions.shape))
+  t = np.full(batch.frame_valid.shape, 0.4, np.float32)
+  vel = lambda cfg: jax.jit(lambda p, b, x, t: policy.predict_velocity(cfg, p, b, x, t))
+  np.testing.assert_allclose(vel(sp)(params, batch, x, t), vel(CFG)(params, batch, x, t), atol=1e-5)
+
+  def rollout(cfg):
+    @jax.jit
+    def run(p):
+      c = cache_lib.reset(cfg, 2)
+      out = []
+      for i in range(K + 1):                      # K+1 observations: one eviction
+        tok = policy.encode_observation(cfg, p, ep["images"][i], ep["proprio"][i])
+        c = cache_lib.observe(cfg, p, c, tok, ep["tokens"], ep["token_mask"],
+                              np.full((2,), i * cfg.chunk, np.int32), "exact")
+        out.append(cache_lib.velocity(cfg, p, c, ep["noise"], ep["t"]))
+        nxt = policy.encode_observation(cfg, p, ep["images"][i + 1], ep["proprio"][i + 1])
+        c = cache_lib.commit(cfg, p, c, ep["actions"][i], nxt)
+      return jnp.stack(out)
+    return run(params)
+
+  np.testing.assert_allclose(rollout(sp), rollout(CFG), atol=1e-5)

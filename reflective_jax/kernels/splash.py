@@ -37,8 +37,9 @@ def static_mask(q_layout: StaticLayout, k_layout: StaticLayout, lq_pad: int, lk_
   """bool [lq_pad, lk_pad]: the rule table on the static layouts, padded (see module doc)."""
   lq, lk = len(q_layout[0]), len(k_layout[0])
   out = np.zeros((lq_pad, lk_pad), bool)
-  out[:lq, :lk] = np.asarray(masks.block_causal_mask(*map(np.asarray, q_layout),
-                                                     *map(np.asarray, k_layout)))
+  with jax.ensure_compile_time_eval():   # concrete even while a caller is being traced
+    out[:lq, :lk] = np.asarray(masks.block_causal_mask(*map(np.asarray, q_layout),
+                                                       *map(np.asarray, k_layout)))
   out[lq:, :lk] = True
   return out
 
@@ -52,8 +53,10 @@ def _kernel(mask_bytes: bytes, shape: tuple[int, int], group: int, block: int, i
   bq = bk = block
   sizes = sk.BlockSizes(block_q=bq, block_kv=bk, block_kv_compute=bk, block_q_dkv=bq,
                         block_kv_dkv=bk, block_kv_dkv_compute=bk, block_q_dq=bq, block_kv_dq=bk)
-  return sk.make_splash_mqa(heads, head_shards=1, q_seq_shards=1, block_sizes=sizes,
-                            interpret=interpret), sk.SegmentIds
+  with jax.ensure_compile_time_eval():   # its block tables are concrete: safe to cache
+    kernel = sk.make_splash_mqa(heads, head_shards=1, q_seq_shards=1, block_sizes=sizes,
+                                interpret=interpret)
+  return kernel, sk.SegmentIds
 
 
 def attend(

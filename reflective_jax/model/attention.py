@@ -9,7 +9,11 @@ mask is the block-causal rule table of ``masks.block_causal_mask`` evaluated on 
            mask (GPU, bf16/fp16 only).
   chunked  scans over query blocks and builds each block's [bq, Lk] mask tile from the
            layouts on the fly: never an Lq x Lk mask.
-  pallas   the block-sparse kernel of ``reflective_jax.kernels`` (range form).
+  pallas   the block-sparse kernel of ``reflective_jax.kernels`` (range form; GPU, or
+           interpret mode elsewhere).
+  splash   TPU splash attention with a static mask from the layout and PAD as segment
+           ids (``kernels.splash``; interpret mode off TPU). Needs ``static_q_layout``
+           and ``static_k_layout``, which ``transformer.decode`` passes.
 
 Every backend returns exact zeros for rows that may attend to nothing (PAD rows).
 Softmax always runs in float32; outputs have q's dtype.
@@ -101,7 +105,15 @@ def _pallas(q, k, v, q_layout, k_layout, **kw):
   return block_sparse.attend(q, k, v, q_layout, k_layout, **kw)
 
 
-BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas}
+def _splash(q, k, v, q_layout, k_layout, *, static_q_layout=None, static_k_layout=None, **kw):
+  if static_q_layout is None or static_k_layout is None:
+    raise ValueError("attention backend 'splash' needs static_q_layout and static_k_layout "
+                     "(numpy frame ids and roles before PAD); the model passes them")
+  from reflective_jax.kernels import splash  # pylint: disable=import-outside-toplevel
+  return splash.attend(q, k, v, static_q_layout, static_k_layout, q_layout[1], k_layout[1], **kw)
+
+
+BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas, "splash": _splash}
 
 
 def attend(

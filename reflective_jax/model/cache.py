@@ -61,8 +61,10 @@ def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCach
   ext = transformer.Tokens(full.frame, cache.roles, full.pos)
   new = transformer.Tokens(*(a[:, start:start + n] for a in full))
   tokens = transformer.concat_tokens(ext, new)
+  lay = layout_lib.make_layout(cfg)
+  static = tuple(np.concatenate([a, a[start:start + n]]) for a in lay.cache[:2])
   _, _, kv = transformer.decode(cfg, params["decoder"], embeds, None, None, tokens,
-                                ext_kv=(cache.k, cache.v))
+                                ext_kv=(cache.k, cache.v), static=static)
   k = jax.lax.dynamic_update_slice_in_dim(cache.k, kv[0].astype(cache.k.dtype), start, axis=2)
   v = jax.lax.dynamic_update_slice_in_dim(cache.v, kv[1].astype(cache.v.dtype), start, axis=2)
   emb = jax.lax.dynamic_update_slice_in_dim(cache.embeds, embeds.astype(cache.embeds.dtype), start, axis=1)
@@ -72,7 +74,9 @@ def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCach
 def recompute(cfg: ModelConfig, params, cache: KVCache) -> KVCache:
   """Recomputes every key/value of the window from the stored embeddings."""
   tokens = _cache_tokens(cfg, cache.roles)
-  _, _, kv = transformer.decode(cfg, params["decoder"], cache.embeds, None, None, tokens)
+  static = layout_lib.make_layout(cfg).cache[:2]
+  _, _, kv = transformer.decode(cfg, params["decoder"], cache.embeds, None, None, tokens,
+                                static=static)
   return cache.replace(k=kv[0].astype(cache.k.dtype), v=kv[1].astype(cache.v.dtype))
 
 
@@ -159,8 +163,11 @@ def velocity(cfg: ModelConfig, params, cache: KVCache, x: at.Float[at.Array, "B 
              t: at.Float[at.Array, "B"]) -> at.Float[at.Array, "B C A"]:
   """One action-expert evaluation of the current slot's query against the cache."""
   xq, cond = policy.query_stream(cfg, params, x, t)
+  lay = layout_lib.make_layout(cfg)
+  static = (np.concatenate([lay.cache[0], np.full(cfg.chunk, lay.K - 1, np.int32)]),
+            np.concatenate([lay.cache[1], np.full(cfg.chunk, int(Role.QUERY), np.int32)]))
   _, yq, _ = transformer.decode(cfg, params["decoder"], None, xq, cond, _query_tokens(cfg, cache),
-                                ext_kv=(cache.k, cache.v))
+                                ext_kv=(cache.k, cache.v), static=static)
   return policy.velocity_head(params, yq)
 
 

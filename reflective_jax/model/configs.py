@@ -14,7 +14,7 @@ from typing import Literal
 
 Context = Literal["none", "O", "OA", "OAO'"]
 CONTEXTS: tuple[str, ...] = ("none", "O", "OA", "OAO'")
-ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas")
+ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas", "splash")
 EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
 
 

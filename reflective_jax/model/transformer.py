@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from reflective_jax import array_typing as at
 from reflective_jax.model import attention
@@ -104,9 +105,10 @@ def _geglu(p, x, dtype):
 # ----------------------------------------------------------------------------- layer
 
 
-def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int):
+def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int, static=None):
   """One MoT layer. ``tokens`` lays out [ext (n_ext) | prefix | query]; returns the new
-  streams and the prefix stream's (pre-RoPE keys, values) for writing into a cache."""
+  streams and the prefix stream's (pre-RoPE keys, values) for writing into a cache.
+  ``static``: numpy (frame ids, roles) of the same tokens with nothing PAD (``splash``)."""
   dtype = jnp.dtype(cfg.dtype)
   qs, ks, vs, gates = [], [], [], {}
   if xp is not None:
@@ -126,8 +128,13 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   q_tok = Tokens(*(a[:, n_ext:] for a in tokens))
   q = attention.apply_rope(q, q_tok.pos)
   k = attention.apply_rope(k, tokens.pos)
+  kw = {}
+  if cfg.attention == "splash":
+    if static is None:
+      raise ValueError("attention backend 'splash' needs the static layout of every decode call")
+    kw = {"static_q_layout": (static[0][n_ext:], static[1][n_ext:]), "static_k_layout": static}
   out = attention.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role),
-                         backend=cfg.attention)
+                         backend=cfg.attention, **kw)
   lp = 0 if xp is None else xp.shape[1]
   if xp is not None:
     xp = xp + jnp.einsum("BLHE,HED->BLD", out[:, :lp], p["vlm"]["o"].astype(dtype))
@@ -148,8 +155,10 @@ def decode(
     cond: at.Float[at.Array, "B Lq Dq"] | None,
     tokens: Tokens,
     ext_kv: tuple[at.Float[at.Array, "X B S Hkv E"], at.Float[at.Array, "X B S Hkv E"]] | None = None,
+    static: tuple[np.ndarray, np.ndarray] | None = None,
 ):
-  """Runs all layers. ``tokens`` covers [ext cache (S) | prefix (Lp) | query (Lq)].
+  """Runs all layers. ``tokens`` covers [ext cache (S) | prefix (Lp) | query (Lq)];
+  ``static`` is their numpy (frame ids, roles) before PAD is applied (read by ``splash``).
 
   Returns (final-normed prefix stream or None, final-normed query stream or None,
   prefix keys/values per layer [X, B, Lp, Hkv, E] (pre-RoPE) or None).
@@ -162,7 +171,7 @@ def decode(
   def body(carry, layer_in):
     xp_, xq_ = carry
     p, ext = layer_in
-    xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext)
+    xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext, static)
     return (xp_, xq_), kv
 
   if cfg.remat:
