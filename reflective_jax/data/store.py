@@ -30,12 +30,15 @@ import json
 import os
 import re
 import shutil
+import threading
 import uuid
 from typing import Any, Iterator
 
 import numpy as np
 
 from reflective_jax.data.episode import Episode
+
+_OPEN_LOCK = threading.Lock()   # serialises np.load of shard headers (see shard_arrays)
 
 FORMAT_VERSION = 1
 INDEX_FILE, STATS_FILE, SHARD_META = "index.json", "stats.json", "meta.json"
@@ -287,7 +290,16 @@ class Dataset:
     return self._stats
 
   def shard_arrays(self, shard: int) -> dict[str, np.ndarray]:
-    """Memmaps of shard ``shard``: 'actions', 'proprio', 'images.<camera>'."""
+    """Memmaps of shard ``shard``: 'actions', 'proprio', 'images.<camera>'. Thread-safe:
+    grain's read threads open shards concurrently, and ``np.load`` parses headers with
+    ``ast.literal_eval``, which CPython 3.11 does not allow from several threads at once
+    (it raises "AST constructor recursion depth mismatch")."""
+    if shard in self._arrays:
+      return self._arrays[shard]
+    with _OPEN_LOCK:
+      return self._open_shard(shard)
+
+  def _open_shard(self, shard: int) -> dict[str, np.ndarray]:
     if shard not in self._arrays:
       info = self._index["shards"][shard]
       arrays = {}
