@@ -222,14 +222,22 @@ def _load(args: PaperArgs, name: str) -> dict[str, dict]:
   return out
 
 
-def _curve(args: PaperArgs, name: str) -> list[tuple[float, float]]:
+def _metrics(args: PaperArgs, name: str) -> list[dict]:
+  """The logged rows of variant ``name``'s metrics.jsonl ([] before it trained)."""
   path = _run_dir(args, name) / "metrics.jsonl"
   if not path.is_file():
     return []
-  rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-  k = VARIANTS[name][1]
+  return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _curve(rows: list[dict], k: int) -> list[tuple[float, float]]:
   # The loss is summed over the K frames of an example: per supervised frame it is loss/valid.
   return [(r["step"], r["loss"] / max(r.get("valid_frames", k), 1e-6)) for r in rows if "loss" in r]
+
+
+def _hard_avg(cats: dict[str, dict]) -> float | None:
+  """Mean success over Camera-dagger and Rob. Calib-dagger; None if either is missing."""
+  return sum(cats[h]["rate"] for h in HARD) / len(HARD) if all(h in cats for h in HARD) else None
 
 
 def _cell(c: dict | None) -> str:
@@ -244,8 +252,8 @@ def _table(rows: list[tuple[str, dict]]) -> str:
   lines = ["| " + " | ".join(head) + " |", "|---|---|---:|" + "---:|" * (len(head) - 3)]
   for name, cats in rows:
     ctx, k = VARIANTS[name]
-    hard = [cats[h]["rate"] for h in HARD if h in cats]
-    avg = f"{100 * sum(hard) / len(hard):.1f}" if len(hard) == len(HARD) else "–"
+    hard = _hard_avg(cats)
+    avg = "–" if hard is None else f"{100 * hard:.1f}"
     lines.append("| " + " | ".join([name, ctx, str(k)] + [_cell(cats.get(c)) for c, _ in COLUMNS]
                                    + [avg]) + " |")
   return "\n".join(lines)
@@ -270,8 +278,7 @@ def goal_checks(res: dict[str, dict[str, dict]]) -> list[str]:
                f"{'met' if gap >= -2 else 'not met'} ({gap:+.1f} points).")
   else:
     out.append("- Nominal gap: not measured.")
-  hard = lambda d: (sum(d[h]["rate"] for h in HARD) / len(HARD)) if all(h in d for h in HARD) else None
-  o, oa, oao = hard(res.get("ablation_O", {})), hard(res.get("ablation_OA", {})), hard(f)
+  o, oa, oao = _hard_avg(res.get("ablation_O", {})), _hard_avg(res.get("ablation_OA", {})), _hard_avg(f)
   if None not in (o, oa, oao):
     out.append(f"- OAO' above both O and OA (average of Camera† and Rob. Calib†): "
                f"{'met' if oao > max(o, oa) else 'not met'} (O {100 * o:.1f}, OA {100 * oa:.1f}, "
@@ -295,16 +302,13 @@ def report(args: PaperArgs) -> str:
   from reflective_jax.plots import Panel, line_panels  # pylint: disable=import-outside-toplevel
   out = Path(args.out)
   res = {v: _load(args, v) for v in args.variants}
-  curves = {v: _curve(args, v) for v in args.variants}
+  logged = {v: _metrics(args, v) for v in args.variants}
+  curves = {v: _curve(rows, VARIANTS[v][1]) for v, rows in logged.items()}
   line_panels([Panel("training loss per supervised frame vs step", curves)], str(out / "curves.png"),
               size=(720, 400))
-  trained = {}
-  for v in args.variants:
-    metrics_path = _run_dir(args, v) / "metrics.jsonl"
-    if metrics_path.is_file():
-      rows = [json.loads(x) for x in metrics_path.read_text().splitlines() if x.strip()]
-      trained[v] = {"steps": rows[-1]["step"], "final_loss": rows[-1]["loss"],
-                    "step_time_s": rows[-1].get("step_time_s")}
+  trained = {v: {"steps": rows[-1]["step"], "final_loss": rows[-1]["loss"],
+                 "step_time_s": rows[-1].get("step_time_s")} for v, rows in logged.items() if rows}
+  goals = goal_checks(res)
   table2 = [(v, res[v]) for v in ("reactive_k1", "reflective_k8") if v in res]
   table3a = [(v, res[v]) for v in ("ablation_O", "ablation_OA", "reflective_k8") if v in res]
   table3b = [(v, res[v]) for v in ("reactive_k1", "k2", "k4", "reflective_k8") if v in res]
@@ -327,18 +331,17 @@ def report(args: PaperArgs) -> str:
       "### Table 2: reactive vs reflective", "", _table(table2), "",
       "### Table 3a: context composition (K = 8)", "", _table(table3a), "",
       "### Table 3b: context length (OAO')", "", _table(table3b), "",
-      "### Goals", "", *goal_checks(res), "",
+      "### Goals", "", *goals, "",
       "### Training", "", _budget_line(trained), "", "![training curves](curves.png)", "",
       "| variant | steps | final loss (sum over K frames) | step time (s) |", "|---|---:|---:|---:|",
       *[f"| {v} | {t['steps']} | {t['final_loss']:.4f} | "
-        f"{t['step_time_s']:.4f} |" if t.get("step_time_s") else f"| {v} | {t['steps']} | "
-        f"{t['final_loss']:.4f} | – |" for v, t in trained.items()], "",
+        + (f"{t['step_time_s']:.4f} |" if t.get("step_time_s") else "– |") for v, t in trained.items()], "",
       "### Commands", "", "```", f"python -m experiments.paper_tables --out {args.out}  # all of the below",
       *cmds, "```", ""])
   (out / "RESULTS.md").write_text(md)
   (out / "summary.json").write_text(json.dumps(
       {"args": dataclasses.asdict(args), "results": res, "trained": trained,
-       "goals": goal_checks(res)}, indent=1, default=float))
+       "goals": goals}, indent=1, default=float))
   print(md)
   return md
 

@@ -79,8 +79,7 @@ def attend(
   for name, lay, n in (("static_q_layout", static_q_layout, lq), ("static_k_layout", static_k_layout, lk)):
     if len(lay[0]) != n or len(lay[1]) != n:
       raise ValueError(f"splash.attend: {name} has {len(lay[0])} tokens, the sequence {n}")
-  bad = np.asarray(static_q_layout[1]) == Role.PAD
-  if bad.any() or (np.asarray(static_k_layout[1]) == Role.PAD).any():
+  if any((np.asarray(lay[1]) == Role.PAD).any() for lay in (static_q_layout, static_k_layout)):
     raise ValueError("splash.attend: the static layouts must hold no PAD role (PAD is dynamic: "
                      "pass it through q_role/k_role)")
   if block % 128:

@@ -150,24 +150,28 @@ def commit(cfg: ModelConfig, params, cache: KVCache, actions: at.Float[at.Array,
   return _write(cfg, params, cache, embeds, roles_new, (lay.K - 1) * lay.F + lay.F0)
 
 
-def _query_tokens(cfg: ModelConfig, cache: KVCache) -> transformer.Tokens:
+def _query_layout(cfg: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
+  """Static (frame ids, roles) of [cache slots | the current slot's C query tokens]."""
   lay = layout_lib.make_layout(cfg)
+  return (np.concatenate([lay.cache[0], np.full(cfg.chunk, lay.K - 1, np.int32)]),
+          np.concatenate([lay.cache[1], np.full(cfg.chunk, int(Role.QUERY), np.int32)]))
+
+
+def _query_tokens(cfg: ModelConfig, cache: KVCache) -> transformer.Tokens:
+  """``_query_layout`` with the cache part's roles as the cache holds them (PAD if empty)."""
+  static_frame, static_role = _query_layout(cfg)
   b = cache.roles.shape[0]
-  frame = jnp.concatenate([jnp.broadcast_to(jnp.asarray(lay.cache[0]), cache.roles.shape),
-                           jnp.full((b, cfg.chunk), lay.K - 1, jnp.int32)], axis=1)
-  role = jnp.concatenate([cache.roles, jnp.full((b, cfg.chunk), int(Role.QUERY), jnp.int32)], axis=1)
-  return transformer.Tokens(frame, role, masks.positions(frame, role, lay.K))
+  frame = jnp.broadcast_to(jnp.asarray(static_frame), (b, static_frame.size))
+  role = jnp.concatenate([cache.roles, jnp.broadcast_to(static_role[-cfg.chunk:], (b, cfg.chunk))], 1)
+  return transformer.Tokens(frame, role, masks.positions(frame, role, layout_lib.make_layout(cfg).K))
 
 
 def velocity(cfg: ModelConfig, params, cache: KVCache, x: at.Float[at.Array, "B C A"],
              t: at.Float[at.Array, "B"]) -> at.Float[at.Array, "B C A"]:
   """One action-expert evaluation of the current slot's query against the cache."""
   xq, cond = policy.query_stream(cfg, params, x, t)
-  lay = layout_lib.make_layout(cfg)
-  static = (np.concatenate([lay.cache[0], np.full(cfg.chunk, lay.K - 1, np.int32)]),
-            np.concatenate([lay.cache[1], np.full(cfg.chunk, int(Role.QUERY), np.int32)]))
   _, yq, _ = transformer.decode(cfg, params["decoder"], None, xq, cond, _query_tokens(cfg, cache),
-                                ext_kv=(cache.k, cache.v), static=static)
+                                ext_kv=(cache.k, cache.v), static=_query_layout(cfg))
   return policy.velocity_head(params, yq)
 
 

@@ -158,11 +158,11 @@ def predict_velocity(cfg: ModelConfig, params, batch: Batch,
   xq, cond = xq.reshape(b, k * cfg.chunk, -1), cond.reshape(b, k * cfg.chunk, -1)
   frame_q = lay.query_frame
   roles_q = jnp.where(jnp.take(batch.frame_valid, frame_q, axis=1), int(Role.QUERY), int(Role.PAD))
-  frame = jnp.broadcast_to(jnp.concatenate([frame_p, frame_q]), (b, frame_p.size + frame_q.size))
-  role = jnp.concatenate([roles_p, roles_q.astype(jnp.int32)], axis=1)
-  tokens = transformer.Tokens(frame, role, masks.positions(frame, role, k))
   static = (np.concatenate([frame_p, frame_q]),
             np.concatenate([role_p, np.full(frame_q.size, int(Role.QUERY), np.int32)]))
+  frame = jnp.broadcast_to(jnp.asarray(static[0]), (b, static[0].size))
+  role = jnp.concatenate([roles_p, roles_q.astype(jnp.int32)], axis=1)
+  tokens = transformer.Tokens(frame, role, masks.positions(frame, role, k))
   _, yq, _ = transformer.decode(cfg, params["decoder"], xp, xq, cond, tokens, static=static)
   return velocity_head(params, yq).reshape(b, k, cfg.chunk, cfg.action_dim)
 

@@ -129,9 +129,7 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   q = attention.apply_rope(q, q_tok.pos)
   k = attention.apply_rope(k, tokens.pos)
   kw = {}
-  if cfg.attention == "splash":
-    if static is None:
-      raise ValueError("attention backend 'splash' needs the static layout of every decode call")
+  if cfg.attention == "splash" and static is not None:   # attend refuses 'splash' without them
     kw = {"static_q_layout": (static[0][n_ext:], static[1][n_ext:]), "static_k_layout": static}
   out = attention.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role),
                          backend=cfg.attention, **kw)

@@ -10,8 +10,9 @@ Run directory::
 
 Saves are asynchronous (``wait`` before reading them) and keep the newest ``keep``.
 Params and their EMA are items of their own, so ``load_for_inference`` restores either
-without building the optimizer (the EMA by default when the run keeps one). A resumed run must have the same config as the checkpoint's, up to
-``config.RESUMABLE`` fields; otherwise it is refused, naming the fields.
+without building the optimizer (the EMA by default when the run keeps one). A resumed run
+must have the same config as the checkpoint's, up to ``config.RESUMABLE`` fields;
+otherwise it is refused, naming the fields.
 """
 
 from __future__ import annotations
