@@ -4,7 +4,9 @@
 # tyro/docstring-parser/typeguard/shtab/tokamax wheels). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
 # Stages: mask mask8 kv_small kv_base packed train env eval data paper. Logs and RESULTS.md go to $OUT.
-# paper: experiments/paper_tables.py with the arguments in $PAPER_ARGS, into /tmp/paper;
+# $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
+#   to a stage's command; each stage's full command is written to $OUT/STAGE.cmd.
+# paper: experiments/paper_tables.py (plus $PAPER_ARGS) into /tmp/paper;
 #   its report, logs, curves and evaluation files (not data or checkpoints) come back
 #   as $OUT/paper.tar.gz.
 # Measured on an H100 (2026-12-12), to size the limits: `train` compiles `small` in 51 s and
@@ -42,9 +44,11 @@ for spec in "$@"; do
     env) cmd="python3 benchmarks/env_throughput.py --batches 1 64 1024 4096 --out benchmarks/RESULTS.md" ;;
     eval) cmd="python3 benchmarks/eval_throughput.py --batches 64 256 1024 2048" ;;
     data) cmd="python3 benchmarks/data_throughput.py" ;;
-    paper) cmd="python3 -m experiments.paper_tables --out /tmp/paper ${PAPER_ARGS:-}" ;;
+    paper) cmd="python3 -m experiments.paper_tables --out /tmp/paper" ;;
     *) echo "unknown stage $stage"; continue ;;
   esac
+  extra_var="$(echo "$stage" | tr a-z A-Z)_ARGS"; cmd="$cmd ${!extra_var:-}"   # e.g. TRAIN_ARGS
+  echo "$cmd" > "$OUT/$stage.cmd"
   eval timeout "$limit" $cmd > "$OUT/$stage.log" 2>&1; rc=$?
   echo "--- $stage rc=$rc"; tail -n 25 "$OUT/$stage.log"
 done

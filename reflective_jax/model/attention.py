@@ -60,18 +60,22 @@ def dense_attention(q, k, v, mask, scale: float | None = None):
   return out.reshape(b, lq, hq, e).astype(q.dtype)
 
 
-def _xla(q, k, v, q_layout, k_layout, **_):
-  return dense_attention(q, k, v, masks.block_causal_mask(*q_layout, *k_layout))
+def _dense_mask(q_layout, k_layout, mask):
+  return masks.block_causal_mask(*q_layout, *k_layout) if mask is None else mask
 
 
-def _cudnn(q, k, v, q_layout, k_layout, **_):
+def _xla(q, k, v, q_layout, k_layout, *, mask=None, **_):
+  return dense_attention(q, k, v, _dense_mask(q_layout, k_layout, mask))
+
+
+def _cudnn(q, k, v, q_layout, k_layout, *, mask=None, **_):
   if jax.default_backend() != "gpu":
     raise ValueError("attention backend 'cudnn' needs a GPU; use 'xla' or 'chunked' on "
                      f"{jax.default_backend()!r}")
   if q.dtype not in (jnp.bfloat16, jnp.float16):
     raise ValueError(f"attention backend 'cudnn' needs bf16/fp16 inputs, got {q.dtype}; "
                      "set ModelConfig.dtype='bfloat16'")
-  mask = masks.block_causal_mask(*q_layout, *k_layout)
+  mask = _dense_mask(q_layout, k_layout, mask)
   out = jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], implementation="cudnn")
   return jnp.where(jnp.any(mask, -1)[..., None, None], out, 0).astype(q.dtype)
 
@@ -113,6 +117,7 @@ def _splash(q, k, v, q_layout, k_layout, *, static_q_layout=None, static_k_layou
   return splash.attend(q, k, v, static_q_layout, static_k_layout, q_layout[1], k_layout[1], **kw)
 
 
+DENSE_MASK_BACKENDS = ("xla", "cudnn")  # take ``mask=``: the layouts' dense mask, precomputed
 BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas, "splash": _splash}
 
 
@@ -126,7 +131,11 @@ def attend(
     backend: str = "xla",
     **backend_kwargs,
 ) -> at.Float[at.Array, "B Lq Hq E"]:
-  """Block-causal grouped-query attention; ``Hq`` must be a multiple of ``Hkv``."""
+  """Block-causal grouped-query attention; ``Hq`` must be a multiple of ``Hkv``.
+
+  ``DENSE_MASK_BACKENDS`` also take ``mask=``, ``masks.block_causal_mask`` of the two
+  layouts computed by the caller (``transformer.decode`` builds it once for all layers).
+  """
   if backend not in BACKENDS:
     raise ValueError(f"unknown attention backend {backend!r}; valid: {tuple(BACKENDS)}")
   if q.shape[-1] != k.shape[-1] or k.shape != v.shape or q.shape[2] % k.shape[2]:

@@ -169,21 +169,43 @@ def _query_tokens(cfg: ModelConfig, cache: KVCache) -> transformer.Tokens:
 def velocity(cfg: ModelConfig, params, cache: KVCache, x: at.Float[at.Array, "B C A"],
              t: at.Float[at.Array, "B"]) -> at.Float[at.Array, "B C A"]:
   """One action-expert evaluation of the current slot's query against the cache."""
+  return _query_velocity(cfg, params, _QueryContext.of(cfg, cache), x, t)
+
+
+@struct.dataclass
+class _QueryContext:
+  """What every denoising step of one ``act`` shares: the query layout and the cache's
+  keys already rotated to their positions (both depend on the cache only)."""
+  tokens: transformer.Tokens
+  k_rotated: at.Float[at.Array, "X B S Hkv E"]
+  v: at.Float[at.Array, "X B S Hkv E"]
+
+  @classmethod
+  def of(cls, cfg: ModelConfig, cache: KVCache) -> "_QueryContext":
+    tokens = _query_tokens(cfg, cache)
+    s = cache.k.shape[2]
+    return cls(tokens, transformer.rotate_cache_keys(cache.k, tokens.pos[:, :s]), cache.v)
+
+
+def _query_velocity(cfg: ModelConfig, params, ctx: _QueryContext, x, t):
   xq, cond = policy.query_stream(cfg, params, x, t)
-  _, yq, _ = transformer.decode(cfg, params["decoder"], None, xq, cond, _query_tokens(cfg, cache),
-                                ext_kv=(cache.k, cache.v), static=_query_layout(cfg))
+  _, yq, _ = transformer.decode(cfg, params["decoder"], None, xq, cond, ctx.tokens,
+                                ext_kv=(ctx.k_rotated, ctx.v), static=_query_layout(cfg),
+                                ext_rotated=True)
   return policy.velocity_head(params, yq)
 
 
 def act(cfg: ModelConfig, params, cache: KVCache, noise: at.Float[at.Array, "B C A"],
         num_steps: int | None = None) -> at.Float[at.Array, "B C A"]:
   """Denoises the current frame's chunk from ``noise`` (t=1) to actions (t=0) in
-  ``num_steps`` Euler steps (default ``cfg.num_denoise_steps``); normalised actions."""
+  ``num_steps`` Euler steps (default ``cfg.num_denoise_steps``); normalised actions.
+  The query layout and the rotated cache keys are computed once, outside the steps."""
   num_steps = num_steps or cfg.num_denoise_steps
   b = noise.shape[0]
+  ctx = _QueryContext.of(cfg, cache)
 
   def step(i, x):
     t = jnp.full((b,), 1.0 - i / num_steps, jnp.float32)
-    return x - velocity(cfg, params, cache, x, t) / num_steps
+    return x - _query_velocity(cfg, params, ctx, x, t) / num_steps
 
   return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32))

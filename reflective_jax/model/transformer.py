@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from reflective_jax import array_typing as at
-from reflective_jax.model import attention
+from reflective_jax.model import attention, masks
 from reflective_jax.model import params as P
 from reflective_jax.model.configs import ModelConfig
 
@@ -105,10 +105,13 @@ def _geglu(p, x, dtype):
 # ----------------------------------------------------------------------------- layer
 
 
-def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int, static=None):
+def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int, static=None,
+           mask=None, ext_rotated: bool = False):
   """One MoT layer. ``tokens`` lays out [ext (n_ext) | prefix | query]; returns the new
   streams and the prefix stream's (pre-RoPE keys, values) for writing into a cache.
-  ``static``: numpy (frame ids, roles) of the same tokens with nothing PAD (``splash``)."""
+  ``static``: numpy (frame ids, roles) of the same tokens with nothing PAD (``splash``);
+  ``mask``: the dense mask of dense backends, built once per ``decode``;
+  ``ext_rotated``: the external keys already carry RoPE (``rotate_cache_keys``)."""
   dtype = jnp.dtype(cfg.dtype)
   qs, ks, vs, gates = [], [], [], {}
   if xp is not None:
@@ -120,15 +123,17 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
     q, k, v = _qkv(p["expert"], hq, dtype)
     qs.append(q), ks.append(k), vs.append(v)
   new_prefix_kv = (ks[0], vs[0]) if xp is not None else None
-  if ext_kv is not None:
-    ks.insert(0, ext_kv[0].astype(dtype)), vs.insert(0, ext_kv[1].astype(dtype))
-  q = jnp.concatenate(qs, axis=1)
-  k = jnp.concatenate(ks, axis=1)
-  v = jnp.concatenate(vs, axis=1)
   q_tok = Tokens(*(a[:, n_ext:] for a in tokens))
-  q = attention.apply_rope(q, q_tok.pos)
-  k = attention.apply_rope(k, tokens.pos)
-  kw = {}
+  q = attention.apply_rope(jnp.concatenate(qs, axis=1), q_tok.pos)
+  k = jnp.concatenate(ks, axis=1)
+  if ext_kv is not None and ext_rotated:
+    k = jnp.concatenate([ext_kv[0].astype(dtype), attention.apply_rope(k, q_tok.pos)], axis=1)
+  elif ext_kv is not None:
+    k = attention.apply_rope(jnp.concatenate([ext_kv[0].astype(dtype), k], axis=1), tokens.pos)
+  else:
+    k = attention.apply_rope(k, tokens.pos)
+  v = jnp.concatenate(([] if ext_kv is None else [ext_kv[1].astype(dtype)]) + vs, axis=1)
+  kw = {} if mask is None else {"mask": mask}
   if cfg.attention == "splash" and static is not None:   # attend refuses 'splash' without them
     kw = {"static_q_layout": (static[0][n_ext:], static[1][n_ext:]), "static_k_layout": static}
   out = attention.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role),
@@ -154,9 +159,13 @@ def decode(
     tokens: Tokens,
     ext_kv: tuple[at.Float[at.Array, "X B S Hkv E"], at.Float[at.Array, "X B S Hkv E"]] | None = None,
     static: tuple[np.ndarray, np.ndarray] | None = None,
+    ext_rotated: bool = False,
 ):
   """Runs all layers. ``tokens`` covers [ext cache (S) | prefix (Lp) | query (Lq)];
-  ``static`` is their numpy (frame ids, roles) before PAD is applied (read by ``splash``).
+  ``static`` is their numpy (frame ids, roles) before PAD is applied (read by ``splash``);
+  ``ext_rotated``: ``ext_kv``'s keys already carry RoPE at ``tokens.pos[:, :S]``
+  (``rotate_cache_keys``), so the layers rotate only the new keys. The dense mask of the
+  ``xla`` and ``cudnn`` backends is built once here, not once per layer.
 
   Returns (final-normed prefix stream or None, final-normed query stream or None,
   prefix keys/values per layer [X, B, Lp, Hkv, E] (pre-RoPE) or None).
@@ -166,10 +175,15 @@ def decode(
   xp = None if xp is None else xp.astype(dtype)
   xq = None if xq is None else xq.astype(dtype)
 
+  mask = None
+  if cfg.attention in attention.DENSE_MASK_BACKENDS:
+    mask = masks.block_causal_mask(tokens.frame[:, n_ext:], tokens.role[:, n_ext:],
+                                   tokens.frame, tokens.role)
+
   def body(carry, layer_in):
     xp_, xq_ = carry
     p, ext = layer_in
-    xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext, static)
+    xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext, static, mask, ext_rotated)
     return (xp_, xq_), kv
 
   if cfg.remat:
@@ -191,3 +205,10 @@ def decode(
     y = rms_norm(xq, params["expert_final_norm"]).astype(jnp.float32)
     xq = (y * (1.0 + mod[..., 0, :]) + mod[..., 1, :]).astype(xq.dtype)
   return xp, xq, kv
+
+
+def rotate_cache_keys(k: at.Float[at.Array, "X B S Hkv E"], pos: at.Int[at.Array, "B S"]
+                      ) -> at.Float[at.Array, "X B S Hkv E"]:
+  """Pre-RoPE cache keys rotated to ``pos``, for ``decode(..., ext_rotated=True)``: the
+  same values ``decode`` computes per layer, hoisted out of a loop that reuses them."""
+  return jax.vmap(attention.apply_rope, in_axes=(0, None))(k, pos)
