@@ -28,7 +28,7 @@ for spec in "$@"; do
   stage=${spec%%:*}; limit=${spec#*:}
   if [ "$limit" = "$spec" ]; then   # default limits, from H100 runs on 2026-12-12 (see header)
     case $stage in
-      mask) limit=300 ;; mask8) limit=120 ;; kv_small) limit=150 ;; kv_base) limit=400 ;;
+      mask) limit=300 ;; mask8) limit=120 ;; kv_small) limit=200 ;; kv_base) limit=400 ;;
       packed) limit=300 ;; train) limit=420 ;; env) limit=150 ;; eval) limit=300 ;;
       data) limit=120 ;; paper) limit=540 ;; *) limit=120 ;;
     esac
@@ -37,7 +37,7 @@ for spec in "$@"; do
   case $stage in
     mask) cmd="python3 benchmarks/mask_kernels.py --ks 1,2,4,8,16 --head-dims 128,256 --no-tune --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
     mask8) cmd="python3 benchmarks/mask_kernels.py --ks 8 --head-dims 128 --no-tune --kv-heads 0 --check-cases 2 --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
-    kv_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --write --plot benchmarks/kv_cache_latency.png" ;;
+    kv_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --modes fast exact full --parts --write --plot benchmarks/kv_cache_latency.png" ;;
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
     train) cmd="python3 benchmarks/train_throughput.py" ;;

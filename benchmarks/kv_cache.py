@@ -67,6 +67,32 @@ def measure(cfg, params, mode, num_steps, iters):
   return float(np.median(times))
 
 
+PARTS = ("encode", "commit", "observe", "act")
+
+
+def measure_parts(cfg, params, eviction, num_steps, iters) -> dict[str, float]:
+  """Steady-state ms of each part of a cached step, each jitted alone (window full)."""
+  b = 1
+  ex = batch_lib.fake_batch(cfg, b)
+  noise = jnp.zeros((b, cfg.chunk, cfg.action_dim), jnp.float32)
+  args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
+          np.zeros((b,), np.int32), noise)
+  step = cached_step(cfg, eviction, num_steps)
+  kv = cache.reset(cfg, b)
+  for _ in range(cfg.context_frames + 1):
+    kv, _ = step(params, kv, *args)
+  obs = jax.jit(lambda p, im, pr: policy.encode_observation(cfg, p, im, pr))(params, args[1], args[2])
+  fns = {
+      "encode": (jax.jit(lambda p, im, pr: policy.encode_observation(cfg, p, im, pr)),
+                 (params, args[1], args[2])),
+      "commit": (jax.jit(lambda p, c, a, o: cache.commit(cfg, p, c, a, o)), (params, kv, args[0], obs)),
+      "observe": (jax.jit(lambda p, c, o, t, m, f: cache.observe(cfg, p, c, o, t, m, f, eviction)),
+                  (params, kv, obs, args[3], args[4], args[5])),
+      "act": (jax.jit(lambda p, c, n: cache.act(cfg, p, c, n, num_steps)), (params, kv, noise)),
+  }
+  return {name: common.timeit_ms(fn, *a, iters=iters) for name, (fn, a) in fns.items()}
+
+
 def plot(results, path):
   """Latency-vs-K lines, one panel per model (``results[(model, mode, k)] = ms``)."""
   from reflective_jax.plots import Panel, line_panels  # pylint: disable=import-outside-toplevel
@@ -87,9 +113,11 @@ def main(argv=None):
   ap.add_argument("--num-steps", type=int, default=10)
   ap.add_argument("--iters", type=int, default=10)
   ap.add_argument("--plot", default=os.path.join(os.path.dirname(__file__), "kv_cache_latency.png"))
+  ap.add_argument("--parts", action="store_true",
+                  help="also time encode / commit / observe / act alone (fast eviction) per K")
   ap.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
   args = ap.parse_args(argv)
-  results = {}
+  results, parts = {}, {}
   for model in args.models:
     base = configs.get_config(model)
     params = jax.jit(lambda k, c=base: policy.init(c, k))(jax.random.key(0))
@@ -100,6 +128,10 @@ def main(argv=None):
       for mode in args.modes:
         results[(model, mode, k)] = measure(cfg, params, mode, args.num_steps, args.iters)
         print(f"{model} K={k} {mode}: {results[(model, mode, k)]:.2f} ms", flush=True)
+      if args.parts:
+        parts[(model, k)] = measure_parts(cfg, params, "fast", args.num_steps, args.iters)
+        print(f"{model} K={k} parts (ms): " + ", ".join(
+            f"{n} {v:.2f}" for n, v in parts[(model, k)].items()), flush=True)
     del params
   rows = []
   for model in args.models:
@@ -115,6 +147,11 @@ def main(argv=None):
           "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`\n\n"
           "| model | mode | " + " | ".join(f"K={k} (ms)" for k in args.ks) + " | K=8 / K=1 |\n"
           "|---|---|" + "---:|" * (len(args.ks) + 1) + "\n" + "\n".join(rows))
+  if parts:
+    text += ("\n\nParts of the fast-eviction step, each jitted alone (ms):\n\n"
+             "| model | K | " + " | ".join(PARTS) + " |\n|---|---:|" + "---:|" * len(PARTS) + "\n" +
+             "\n".join(f"| {m} | {k} | " + " | ".join(f"{v[n]:.2f}" for n in PARTS) + " |"
+                       for (m, k), v in parts.items()))
   print(text)
   if args.write:
     common.update_results("kv_cache", text)
