@@ -301,6 +301,9 @@ def report(args: PaperArgs) -> str:
   import jax  # pylint: disable=import-outside-toplevel
   from reflective_jax.plots import Panel, line_panels  # pylint: disable=import-outside-toplevel
   out = Path(args.out)
+  if not out.is_dir():
+    raise FileNotFoundError(f"paper report: {out} does not exist; run the generate and train "
+                            "stages first (--stages generate train report), or pass the --out of that run")
   res = {v: _load(args, v) for v in args.variants}
   logged = {v: _metrics(args, v) for v in args.variants}
   curves = {v: _curve(rows, VARIANTS[v][1]) for v, rows in logged.items()}
