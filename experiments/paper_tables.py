@@ -137,15 +137,17 @@ def _shell(argv: list[str]) -> str:
 
 
 def generate(args: PaperArgs) -> None:
-  from reflective_jax import generate as generate_lib  # pylint: disable=import-outside-toplevel
-  import tyro  # pylint: disable=import-outside-toplevel
+  """Writes the dataset in a child process: a parent that ran MJX on the GPU would keep
+  its preallocated GPU memory while the training processes start (on 2026-12-12 this
+  left them 10% of an H100 and three of four variants died out of memory)."""
   from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
   if (_data_dir(args) / store.INDEX_FILE).is_file():
     print(f"paper: using the finished dataset in {_data_dir(args)} "
           f"({len(store.Dataset(str(_data_dir(args))))} episodes); delete it to regenerate", flush=True)
     return
-  gargs = tyro.cli(generate_lib.GenerateArgs, args=generate_argv(args)[1:])
-  generate_lib.generate(gargs)       # resumable: finished shards are skipped
+  cmd = [sys.executable, "-m", "reflective_jax.cli", *generate_argv(args)]  # resumable per shard
+  if subprocess.run(cmd, check=False).returncode:
+    raise RuntimeError(f"paper: generation failed: {_shell(generate_argv(args))}")
 
 
 def _evaluated(args: PaperArgs, name: str) -> bool:
