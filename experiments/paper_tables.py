@@ -45,6 +45,17 @@ TRAIN_MIX = ("none", "camera_dagger", "robot_calib_dagger")
 HARD = ("camera_dagger", "robot_calib_dagger")
 COLUMNS = (("camera_dagger", "Camera†"), ("robot_calib_dagger", "Rob. Calib†"), ("nominal", "Nominal"))
 STAGES = ("generate", "train", "report")
+# A model between `tiny` and `small`, trained from scratch (so the VLM gets the full LR, no
+# freeze). On 2026-12-12 it reached 87% nominal on 4 tasks as `ablation_O` after 1,500 steps
+# of 14.7 ms on an H100 (experiments/RESULTS.md). max-gap 5: the suite's ~60-step episodes
+# left K=8 with ~2 valid frames at the default G=15.
+REDUCED_MODEL_FLAGS = ("--model.patch-size 16 --model.width 256 --model.depth 4 --model.mlp-dim 1024 "
+                       "--model.num-heads 4 --model.head-dim 64 --model.vit-width 128 --model.vit-depth 2 "
+                       "--model.vit-heads 2 --model.vit-mlp-dim 512 --model.expert-width 128 "
+                       "--model.expert-mlp-dim 512")
+TRAIN_FLAGS = ("--steps 3000 --optim.lr 3e-4 --optim.vlm-lr-mult 1.0 --optim.freeze-vlm-steps 0 "
+               "--optim.warmup-steps 100 --data.max-gap 5 --log-every 25 --ckpt-every 3000 --keep 1 "
+               + REDUCED_MODEL_FLAGS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,8 +75,7 @@ class PaperArgs:
   generate_batch: int = 256
   frames_per_batch: int = 256
   """batch size x K, equal across variants (K=1: 256 examples of 1 frame; K=8: 32 of 8)"""
-  train_flags: str = ("--steps 3000 --optim.freeze-vlm-steps 300 --optim.warmup-steps 200 "
-                       "--log-every 50 --ckpt-every 3000 --keep 1")
+  train_flags: str = TRAIN_FLAGS
   """extra ``reflective-jax train`` flags (one string), identical for every variant"""
   train_seconds: float = 0.0
   """> 0: each variant stops training after this many seconds (then evaluates what it
