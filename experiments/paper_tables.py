@@ -53,8 +53,8 @@ REDUCED_MODEL_FLAGS = ("--model.patch-size 16 --model.width 256 --model.depth 4 
                        "--model.num-heads 4 --model.head-dim 64 --model.vit-width 128 --model.vit-depth 2 "
                        "--model.vit-heads 2 --model.vit-mlp-dim 512 --model.expert-width 128 "
                        "--model.expert-mlp-dim 512")
-TRAIN_FLAGS = ("--steps 3000 --optim.lr 3e-4 --optim.vlm-lr-mult 1.0 --optim.freeze-vlm-steps 0 "
-               "--optim.warmup-steps 100 --data.max-gap 5 --log-every 25 --ckpt-every 3000 --keep 1 "
+TRAIN_FLAGS = ("--steps 1500 --optim.lr 3e-4 --optim.vlm-lr-mult 1.0 --optim.freeze-vlm-steps 0 "
+               "--optim.warmup-steps 100 --data.max-gap 5 --log-every 25 --ckpt-every 1500 --keep 1 "
                + REDUCED_MODEL_FLAGS)
 
 
