@@ -308,14 +308,44 @@ def _budget_line(trained: dict[str, dict]) -> str:
           + ", ".join(f"{v} {n}" for v, n in steps.items()) + ").")
 
 
+ARGS_FILE = "paper_args.json"
+_RUN_ONLY = ("out", "variants", "stages", "parallel")   # fields that may differ between calls
+
+
+def _save_args(args: PaperArgs) -> None:
+  """Records the arguments of the runs in ``args.out``; refuses to mix in runs made with
+  different data, model or budget arguments (a later call may add other variants)."""
+  _, differ = _made_with(args)
+  if differ:
+    raise ValueError(f"{args.out} holds runs made with other values of {differ} "
+                     f"(see {Path(args.out) / ARGS_FILE}); pass a new --out, or the same values")
+  out = Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
+  made = {k: v for k, v in dataclasses.asdict(args).items() if k not in _RUN_ONLY}
+  (out / ARGS_FILE).write_text(json.dumps(made, indent=1))
+
+
+def _made_with(args: PaperArgs) -> tuple[PaperArgs, list[str]]:
+  """The arguments the runs in ``args.out`` were made with (``ARGS_FILE``, written by the
+  generate/train stages), and the fields where the current command line differs."""
+  path = Path(args.out) / ARGS_FILE
+  if not path.is_file():
+    return args, []
+  stored = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(path.read_text()).items()}
+  made = dataclasses.replace(args, **stored)
+  return made, sorted(k for k in stored if getattr(args, k) != stored[k])
+
+
 def report(args: PaperArgs) -> str:
-  """Writes OUT/RESULTS.md, OUT/curves.png and OUT/summary.json; returns the Markdown."""
+  """Writes OUT/RESULTS.md, OUT/curves.png and OUT/summary.json; returns the Markdown.
+  Data, budget and commands are described with the arguments the runs were made with."""
   import jax  # pylint: disable=import-outside-toplevel
   from reflective_jax.plots import Panel, line_panels  # pylint: disable=import-outside-toplevel
   out = Path(args.out)
   if not out.is_dir():
     raise FileNotFoundError(f"paper report: {out} does not exist; run the generate and train "
                             "stages first (--stages generate train report), or pass the --out of that run")
+  args, differ = _made_with(args)
   res = {v: _load(args, v) for v in args.variants}
   logged = {v: _metrics(args, v) for v in args.variants}
   curves = {v: _curve(rows, VARIANTS[v][1]) for v, rows in logged.items()}
@@ -324,6 +354,8 @@ def report(args: PaperArgs) -> str:
   trained = {v: {"steps": rows[-1]["step"], "final_loss": rows[-1]["loss"],
                  "step_time_s": rows[-1].get("step_time_s")} for v, rows in logged.items() if rows}
   goals = goal_checks(res)
+  ns = sorted({c["n"] for cats in res.values() for c in cats.values()})
+  cell_n = "/".join(map(str, ns)) if ns else "none evaluated yet"
   table2 = [(v, res[v]) for v in ("reactive_k1", "reflective_k8") if v in res]
   table3a = [(v, res[v]) for v in ("ablation_O", "ablation_OA", "reflective_k8") if v in res]
   table3b = [(v, res[v]) for v in ("reactive_k1", "k2", "k4", "reflective_k8") if v in res]
@@ -340,8 +372,10 @@ def report(args: PaperArgs) -> str:
       f"{', '.join(TRAIN_MIX)} (train ranges); {args.image_size}x{args.image_size} images",
       f"- budget (every variant): {args.frames_per_batch} supervised frames per batch; "
       f"flags `{args.train_flags}`",
-      f"- evaluation: {args.eval_episodes_per_task} episodes per task and category "
-      f"(N = {(len(args.tasks) or 12) * args.eval_episodes_per_task} per cell); plus-hard at the held-out level; "
+      *([f"- described with the arguments stored in `{ARGS_FILE}` when the runs were made; "
+         f"this report's command line differs in {differ}"] if differ else []),
+      f"- evaluation: N = {cell_n} episodes per cell (from the evaluation files); "
+      "plus-hard at the held-out level; "
       "cells are success % [Wilson 95% interval]", "",
       "### Table 2: reactive vs reflective", "", _table(table2), "",
       "### Table 3a: context composition (K = 8)", "", _table(table3a), "",
@@ -364,6 +398,8 @@ def report(args: PaperArgs) -> str:
 def run(args: PaperArgs) -> None:
   _check(args)
   t0 = time.time()
+  if {"generate", "train"} & set(args.stages):
+    _save_args(args)
   if "generate" in args.stages:
     generate(args)
     print(f"paper: data ready at t = {time.time() - t0:.0f} s", flush=True)

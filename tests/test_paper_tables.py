@@ -66,3 +66,17 @@ def test_report_tables_and_goals(tmp_path):
   assert "Matched budget: every variant trained 30 steps." in md
   # A missing variant is reported as not measured, not as a number.
   assert pt.goal_checks({})[0] == "- Rob. Calib† gap: not measured."
+
+
+def test_report_describes_runs_with_their_stored_arguments(tmp_path):
+  made = pt.PaperArgs(out=str(tmp_path), variants=("k2",), train_flags="--steps 7", eval_episodes_per_task=3)
+  pt._save_args(made)
+  _write_eval(tmp_path / "k2", "nominal", {"nominal": 5}, 12)
+  # Reported later with defaults on the command line: the stored arguments describe the run.
+  md = pt.report(pt.PaperArgs(out=str(tmp_path), variants=("k2",)))
+  assert "flags `--steps 7`" in md and "N = 12 episodes per cell" in md
+  assert "differs in ['eval_episodes_per_task', 'train_flags']" in md
+  # Another call may add variants with the same arguments, but not mix in other ones.
+  pt._save_args(dataclasses.replace(made, variants=("k4",), parallel=1))
+  with pytest.raises(ValueError, match=r"other values of \['train_flags'\]"):
+    pt._save_args(dataclasses.replace(made, train_flags="--steps 8"))
