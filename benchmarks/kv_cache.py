@@ -40,6 +40,19 @@ def cached_step(cfg, eviction, num_steps):
   return jax.jit(step, donate_argnums=(1,))
 
 
+def _steady_state(cfg, params, eviction, num_steps, ex, noise):
+  """The jitted cached step, a cache with its window full (so every further step evicts)
+  and the step's inputs after the cache: (step, kv, args), batch 1."""
+  step = cached_step(cfg, eviction, num_steps)
+  args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
+          np.zeros((ex.tokens.shape[0],), np.int32), noise)
+  kv = cache.reset(cfg, ex.tokens.shape[0])
+  for _ in range(cfg.context_frames + 1):
+    kv, out = step(params, kv, *args)
+  jax.block_until_ready(out)
+  return step, kv, args
+
+
 def measure(cfg, params, mode, num_steps, iters):
   b = 1
   ex = batch_lib.fake_batch(cfg, b)
@@ -50,13 +63,7 @@ def measure(cfg, params, mode, num_steps, iters):
   if mode == "full":
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  step = cached_step(cfg, mode, num_steps)
-  args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
-          np.zeros((b,), np.int32), noise)
-  kv = cache.reset(cfg, b)
-  for _ in range(cfg.context_frames + 1):  # fill the window: steady state evicts each step
-    kv, out = step(params, kv, *args)
-  jax.block_until_ready(out)
+  step, kv, args = _steady_state(cfg, params, mode, num_steps, ex, noise)
   import time  # pylint: disable=import-outside-toplevel
   times = []
   for _ in range(iters):
@@ -72,19 +79,13 @@ PARTS = ("encode", "commit", "observe", "act")
 
 def measure_parts(cfg, params, eviction, num_steps, iters) -> dict[str, float]:
   """Steady-state ms of each part of a cached step, each jitted alone (window full)."""
-  b = 1
-  ex = batch_lib.fake_batch(cfg, b)
-  noise = jnp.zeros((b, cfg.chunk, cfg.action_dim), jnp.float32)
-  args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
-          np.zeros((b,), np.int32), noise)
-  step = cached_step(cfg, eviction, num_steps)
-  kv = cache.reset(cfg, b)
-  for _ in range(cfg.context_frames + 1):
-    kv, _ = step(params, kv, *args)
-  obs = jax.jit(lambda p, im, pr: policy.encode_observation(cfg, p, im, pr))(params, args[1], args[2])
+  ex = batch_lib.fake_batch(cfg, 1)
+  noise = jnp.zeros((1, cfg.chunk, cfg.action_dim), jnp.float32)
+  _, kv, args = _steady_state(cfg, params, eviction, num_steps, ex, noise)
+  encode = jax.jit(lambda p, im, pr: policy.encode_observation(cfg, p, im, pr))
+  obs = encode(params, args[1], args[2])
   fns = {
-      "encode": (jax.jit(lambda p, im, pr: policy.encode_observation(cfg, p, im, pr)),
-                 (params, args[1], args[2])),
+      "encode": (encode, (params, args[1], args[2])),
       "commit": (jax.jit(lambda p, c, a, o: cache.commit(cfg, p, c, a, o)), (params, kv, args[0], obs)),
       "observe": (jax.jit(lambda p, c, o, t, m, f: cache.observe(cfg, p, c, o, t, m, f, eviction)),
                   (params, kv, obs, args[3], args[4], args[5])),

@@ -125,14 +125,14 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   new_prefix_kv = (ks[0], vs[0]) if xp is not None else None
   q_tok = Tokens(*(a[:, n_ext:] for a in tokens))
   q = attention.apply_rope(jnp.concatenate(qs, axis=1), q_tok.pos)
-  k = jnp.concatenate(ks, axis=1)
-  if ext_kv is not None and ext_rotated:
-    k = jnp.concatenate([ext_kv[0].astype(dtype), attention.apply_rope(k, q_tok.pos)], axis=1)
-  elif ext_kv is not None:
-    k = attention.apply_rope(jnp.concatenate([ext_kv[0].astype(dtype), k], axis=1), tokens.pos)
-  else:
-    k = attention.apply_rope(k, tokens.pos)
-  v = jnp.concatenate(([] if ext_kv is None else [ext_kv[1].astype(dtype)]) + vs, axis=1)
+  k = attention.apply_rope(jnp.concatenate(ks, axis=1), q_tok.pos)   # RoPE is per position
+  v = jnp.concatenate(vs, axis=1)
+  if ext_kv is not None:
+    ext_k = ext_kv[0].astype(dtype)
+    if not ext_rotated:
+      ext_k = attention.apply_rope(ext_k, tokens.pos[:, :n_ext])
+    k = jnp.concatenate([ext_k, k], axis=1)
+    v = jnp.concatenate([ext_kv[1].astype(dtype), v], axis=1)
   kw = {} if mask is None else {"mask": mask}
   if cfg.attention == "splash" and static is not None:   # attend refuses 'splash' without them
     kw = {"static_q_layout": (static[0][n_ext:], static[1][n_ext:]), "static_k_layout": static}
