@@ -116,6 +116,10 @@ def table(rows: list[dict]) -> str:
           "step (ms, median / min) | examples/s | tokens/s | TFLOP/s/dev | MFU | peak mem (GiB) |")
   lines = [head, "|" + "---|" * 14]
   for r in rows:
+    if "error" in r:
+      lines.append(f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "
+                   f"{r['mesh']} | {r['error']} |" + " |" * 8)
+      continue
     lines.append(
         f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "
         f"{r['mesh']} | {r['tokens_per_example']} | {r['gflops_per_example']:.4g} "
@@ -157,7 +161,17 @@ def main(argv: list[str] | None = None) -> None:
                      f"{args.experiments}")
   rows = []
   for name, batch in zip(args.experiments, args.batch_sizes):
-    r = run_one(name, batch, args)
+    try:
+      r = run_one(name, batch, args)
+    except Exception as e:  # pylint: disable=broad-except
+      if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
+        raise
+      # Reported as a row, so a sweep over batch sizes (e.g. --experiments base_pi05
+      # base_pi05 --batch-sizes 4 2) still measures the sizes that fit.
+      cfg = _config(name, batch, args)
+      r = {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
+           "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
+           "mesh": "{data}x{fsdp}".format(**mesh_lib.make_mesh(cfg.mesh).shape), "error": "out of device memory"}
     print(r, flush=True)
     rows.append(r)
   print(table(rows))
