@@ -2,7 +2,8 @@
 no cache, batch 1 (one robot), 10 denoising steps.
 
 A cached step, in steady state (window full, so every step evicts):
-  encode O_t once -> commit(A_{t-1}, O_t) -> observe(O_t) -> act (10 Euler steps).
+  encode O_t once -> advance (commit A_{t-1}, O_t and observe O_t in one decoder pass)
+  -> act (10 Euler steps); "fast, two passes" runs commit and observe as two passes.
 No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
 once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import shlex
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -28,22 +30,30 @@ import numpy as np  # noqa: E402
 import common  # noqa: E402
 from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
 
-MODES = ("fast", "exact", "prefix per chunk", "full")
+MODES = ("fast", "exact", "fast, two passes", "prefix per chunk", "full")
+_CACHED = {"fast": ("fast", True), "exact": ("exact", True), "fast, two passes": ("fast", False)}
 
 
-def cached_step(cfg, eviction, num_steps):
+def cached_step(cfg, eviction, num_steps, fused=True):
+  """encode O_t -> ``cache.advance`` (commit A_{t-1}, O_t and observe O_t in one decoder
+  pass, as the evaluation policy runs) or, ``fused=False``, ``commit`` then ``observe``
+  (two passes) -> ``act``."""
   def step(params, kv, prev_actions, images, proprio, tokens, mask, frame_step, noise):
     obs = policy.encode_observation(cfg, params, images, proprio)
-    kv = cache.commit(cfg, params, kv, prev_actions, obs)
-    kv = cache.observe(cfg, params, kv, obs, tokens, mask, frame_step, eviction)
+    if fused:
+      kv = cache.advance(cfg, params, kv, prev_actions, jnp.ones((tokens.shape[0],), bool), obs,
+                         tokens, mask, frame_step, eviction)
+    else:
+      kv = cache.commit(cfg, params, kv, prev_actions, obs)
+      kv = cache.observe(cfg, params, kv, obs, tokens, mask, frame_step, eviction)
     return kv, cache.act(cfg, params, kv, noise, num_steps)
   return jax.jit(step, donate_argnums=(1,))
 
 
-def _steady_state(cfg, params, eviction, num_steps, ex, noise):
+def _steady_state(cfg, params, eviction, num_steps, ex, noise, fused=True):
   """The jitted cached step, a cache with its window full (so every further step evicts)
   and the step's inputs after the cache: (step, kv, args), batch 1."""
-  step = cached_step(cfg, eviction, num_steps)
+  step = cached_step(cfg, eviction, num_steps, fused)
   args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
           np.zeros((ex.tokens.shape[0],), np.int32), noise)
   kv = cache.reset(cfg, ex.tokens.shape[0])
@@ -63,7 +73,8 @@ def measure(cfg, params, mode, num_steps, iters):
   if mode == "full":
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  step, kv, args = _steady_state(cfg, params, mode, num_steps, ex, noise)
+  step, kv, args = _steady_state(cfg, params, *_CACHED[mode][:1], num_steps, ex, noise,
+                                 fused=_CACHED[mode][1])
   import time  # pylint: disable=import-outside-toplevel
   times = []
   for _ in range(iters):
@@ -74,7 +85,7 @@ def measure(cfg, params, mode, num_steps, iters):
   return float(np.median(times))
 
 
-PARTS = ("encode", "commit", "observe", "act")
+PARTS = ("encode", "commit", "observe", "advance", "act")
 
 
 def measure_parts(cfg, params, eviction, num_steps, iters) -> dict[str, float]:
@@ -89,6 +100,9 @@ def measure_parts(cfg, params, eviction, num_steps, iters) -> dict[str, float]:
       "commit": (jax.jit(lambda p, c, a, o: cache.commit(cfg, p, c, a, o)), (params, kv, args[0], obs)),
       "observe": (jax.jit(lambda p, c, o, t, m, f: cache.observe(cfg, p, c, o, t, m, f, eviction)),
                   (params, kv, obs, args[3], args[4], args[5])),
+      "advance": (jax.jit(lambda p, c, a, o, t, m, f: cache.advance(
+          cfg, p, c, a, jnp.ones((1,), bool), o, t, m, f, eviction)),
+                  (params, kv, args[0], obs, args[3], args[4], args[5])),
       "act": (jax.jit(lambda p, c, n: cache.act(cfg, p, c, n, num_steps)), (params, kv, noise)),
   }
   return {name: common.timeit_ms(fn, *a, iters=iters) for name, (fn, a) in fns.items()}
@@ -142,7 +156,7 @@ def main(argv=None):
                if 1 in args.ks and 8 in args.ks else "n/a")
       rows.append(f"| {model} | {mode} | " + " | ".join(f"{v:.1f}" for v in vals) + f" | {ratio} |")
   plot(results, args.plot)
-  cmd = "python benchmarks/kv_cache.py " + " ".join(argv if argv is not None else sys.argv[1:])
+  cmd = "python benchmarks/kv_cache.py " + shlex.join(argv if argv is not None else sys.argv[1:])
   text = ("## KV-cache policy latency (`benchmarks/kv_cache.py`)\n\n" + common.header(cmd) +
           f"- batch 1, {args.num_steps} denoising steps, median of {args.iters} steady-state steps "
           "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`\n\n"

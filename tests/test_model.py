@@ -269,6 +269,59 @@ def test_act_equals_uncached_sampling(params, cache_fns):
   np.testing.assert_allclose(np.asarray(cached), np.asarray(ref), atol=1e-5)
 
 
+def _two_writes(cfg, p, c, actions, has_prev, tok, tokens, token_mask, step, eviction):
+  """``advance``'s cache built with two decoder passes: shift, write the previous frame's
+  tail at the end of slot K-2, then write the new frame's head into slot K-1."""
+  lay = layout_lib.make_layout(cfg)
+  c = cache_lib._shift(cfg, p, c, eviction)
+  tail, tail_roles = cache_lib._commit_parts(cfg, p, actions, tok)
+  tail_roles = jnp.where(has_prev[:, None], tail_roles, int(Role.PAD))
+  c = cache_lib._write(cfg, p, c, tail, tail_roles, (lay.K - 2) * lay.F + lay.F0)
+  head, head_roles = cache_lib._observe_parts(cfg, p, tok, tokens, token_mask, step)
+  return cache_lib._write(cfg, p, c, head, head_roles, (lay.K - 1) * lay.F)
+
+
+def test_advance_is_commit_then_observe(params, cache_fns):
+  """``cache.advance`` (one decoder pass) leaves the cache of two passes over the same
+  window, through two evictions. With ``exact`` eviction that is the cache ``commit``
+  then ``observe`` leave. With ``fast`` eviction it is too until the first eviction;
+  after it the tail is encoded in the shifted window (it no longer sees the evicted
+  frame), where ``commit`` encoded it before the shift. At an episode's first step (no
+  previous chunk) ``advance`` is ``observe`` alone."""
+  enc, obs, com, vel = cache_fns
+  adv = {m: jax.jit(lambda p, c, a, h, o, tk, tm, st, m=m: cache_lib.advance(CFG, p, c, a, h, o, tk, tm, st, m))
+         for m in ("exact", "fast")}
+  two = jax.jit(lambda p, c, a, h, o, tk, tm, st: _two_writes(CFG, p, c, a, h, o, tk, tm, st, "fast"))
+  ep = _episode(CFG, K + 2)
+  seq = {m: cache_lib.reset(CFG, 2) for m in adv}
+  fused = dict(seq)
+
+  def assert_same(c, ref, what):
+    roles = np.asarray(ref.roles)
+    np.testing.assert_array_equal(np.asarray(c.roles), roles, err_msg=what)
+    live = (roles != Role.PAD)[None, :, :, None, None]       # PAD slots may hold anything
+    for name in ("k", "v"):
+      a, b = (np.where(live, np.asarray(getattr(x, name), np.float32), 0) for x in (c, ref))
+      np.testing.assert_allclose(a, b, atol=1e-5, err_msg=f"{what}: {name}")
+    np.testing.assert_allclose(np.asarray(vel(params, c, ep["noise"], ep["t"])),
+                               np.asarray(vel(params, ref, ep["noise"], ep["t"])), atol=1e-5, err_msg=what)
+
+  for i in range(K + 2):
+    tok = enc(params, ep["images"][i], ep["proprio"][i])
+    args = (ep["actions"][max(i - 1, 0)], np.full((2,), i > 0), tok, ep["tokens"], ep["token_mask"],
+            np.full((2,), i * CFG.chunk, np.int32))
+    for m in adv:
+      if i:
+        seq[m] = com(params, seq[m], ep["actions"][i - 1], tok)
+      seq[m] = obs[m](params, seq[m], tok, *args[3:])
+      before, fused[m] = fused[m], adv[m](params, fused[m], *args)
+      if m == "exact" or i < K:
+        assert_same(fused[m], seq[m], f"{m}, step {i}: advance vs commit + observe")
+      else:
+        assert_same(fused[m], two(params, before, *args), f"fast, step {i}: advance vs two writes")
+        assert not np.allclose(np.asarray(fused[m].k), np.asarray(seq[m].k), atol=1e-3)
+
+
 # ----------------------------------------------------------------------------- backends, training
 
 

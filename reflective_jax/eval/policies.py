@@ -10,9 +10,11 @@ and finished episodes are frozen with one ``jnp.where`` over batch-leading leave
                                      token ids) as numpy arrays with a leading [B] axis.
   init_state(prepared, obs, env)     the state at the episode's start (empty context).
   act(state, obs, env, rng)          -> (actions f32[C, 7] absolute EE commands, state);
-                                     for the VLA this is ``cache.observe`` then ``cache.act``.
+                                     for the VLA this is ``cache.advance`` (the previous
+                                     chunk's A, O' and this frame's L, tau, O in one
+                                     decoder pass) then ``cache.act``.
   commit(state, actions, next_obs)   -> state after the chunk was executed (the VLA
-                                     encodes A_t and O_{t+C} into the cache).
+                                     keeps A_t and encodes O_{t+C}).
 
 ``obs`` is ``Suite.observe(env)`` plus ``"step"`` (int32, the episode step, tau):
 {"third_person": uint8[H, W, 3], "wrist": uint8[H, W, 3], "proprio": f32[7], "step": int32}.
@@ -100,11 +102,16 @@ class NormArrays:
 @struct.dataclass
 class VLAState:
   """Per episode. cache: a batch-1 ``KVCache``; obs_tokens: the current observation's
-  tokens (encoded once: by ``init_state`` or, as the consequence, by ``commit``)."""
+  tokens (encoded once: by ``init_state`` or, as the consequence, by ``commit``);
+  prev_actions: the last executed chunk (normalised), which ``act`` encodes into the
+  cache together with the new observation (``cache.advance``); has_prev: False until
+  the first ``commit``."""
   cache: cache_lib.KVCache
   obs_tokens: Any
   tokens: at.Int[at.Array, "T"]
   token_mask: at.Bool[at.Array, "T"]
+  prev_actions: at.Float[at.Array, "1 C A"]
+  has_prev: at.Bool[at.Array, "1"]
 
 
 @functools.lru_cache(maxsize=8)
@@ -174,26 +181,30 @@ class VLAPolicy:
   def init_state(self, prepared, obs: Obs, env=None) -> VLAState:
     return VLAState(cache=cache_lib.reset(self.cfg, 1), obs_tokens=self._encode(obs),
                     tokens=jnp.asarray(prepared["tokens"]),
-                    token_mask=jnp.asarray(prepared["token_mask"]))
+                    token_mask=jnp.asarray(prepared["token_mask"]),
+                    prev_actions=jnp.zeros((1, self.cfg.chunk, self.cfg.action_dim), jnp.float32),
+                    has_prev=jnp.zeros((1,), bool))
 
   def act(self, state: VLAState, obs: Obs, env, rng) -> tuple[at.Float[at.Array, "C 7"], VLAState]:
-    """observe (L, tau_t, O_t) into the cache, then denoise the chunk."""
+    """commit the previous chunk and its consequence and observe (L, tau_t, O_t) in one
+    decoder pass (``cache.advance``), then denoise the chunk."""
     del env  # a learned policy sees only obs
     step = jnp.reshape(obs["step"], (1,)).astype(jnp.int32)
-    cache = cache_lib.observe(self.cfg, self.params, state.cache, state.obs_tokens,
-                              state.tokens[None], state.token_mask[None], step, self.eviction)
+    cache = cache_lib.advance(self.cfg, self.params, state.cache, state.prev_actions, state.has_prev,
+                              state.obs_tokens, state.tokens[None], state.token_mask[None], step,
+                              self.eviction)
     noise = jax.random.normal(rng, (1, self.cfg.chunk, self.cfg.action_dim), jnp.float32)
     a = cache_lib.act(self.cfg, self.params, cache, noise, self.num_steps)[0]
     a = stats_lib.unnormalize(a, self.action_stats, self.normalization)
     return a.astype(jnp.float32), state.replace(cache=cache)
 
   def commit(self, state: VLAState, actions, next_obs: Obs) -> VLAState:
-    """Completes the triplet with the executed chunk and its consequence O_{t+C}; the
-    consequence's tokens are kept as the next observation's (gap 0: encoded once)."""
+    """Keeps the executed chunk and encodes its consequence O_{t+C}, whose tokens are also
+    the next observation's (gap 0: encoded once); the next ``act`` writes the triplet's
+    tail into the cache."""
     nxt = self._encode(next_obs)
     a = stats_lib.normalize(actions.astype(jnp.float32), self.action_stats, self.normalization)
-    cache = cache_lib.commit(self.cfg, self.params, state.cache, a[None], nxt)
-    return state.replace(cache=cache, obs_tokens=nxt)
+    return state.replace(obs_tokens=nxt, prev_actions=a[None], has_prev=jnp.ones((1,), bool))
 
 
 # ----------------------------------------------------------------------------- scripted expert

@@ -3,7 +3,8 @@
 One episode: ``reset`` -> repeat { ``observe`` (encode L, tau_t, O_t into the current
 slot) -> ``act`` (denoise the chunk against the cache; only the action expert runs per
 step) -> execute -> ``commit`` (encode A_t and O_{t+C} into the same slot, making a
-triplet) }. The cache has K slots with the past-frame layout; the current frame is
+triplet) }. ``advance`` is a commit and the next observe in one decoder pass (what the
+evaluation policy runs). The cache has K slots with the past-frame layout; the current frame is
 slot K-1. ``observe`` first shifts the window left by one slot (FIFO): slot 0 is
 evicted. Eviction ``exact`` recomputes the remaining window from the stored input
 embeddings (equals full recomputation); ``fast`` keeps the cached keys/values, whose
@@ -124,13 +125,19 @@ def observe(cfg: ModelConfig, params, cache: KVCache, obs_tokens, tokens: at.Int
   """
   lay = layout_lib.make_layout(cfg)
   cache = _shift(cfg, params, cache, eviction)
-  parts = policy.level0_parts(cfg, params, obs_tokens, tokens, frame_step)
-  embeds = layout_lib.assemble(lay, parts, past=False)                  # [B, F0, D]
-  role0, lang0 = lay.frame_arrays(lay.level0)
-  b = tokens.shape[0]
-  roles_new = layout_lib.dynamic_roles(role0, np.zeros_like(role0), lang0, token_mask,
-                                       jnp.ones((b, 1), bool))
+  embeds, roles_new = _observe_parts(cfg, params, obs_tokens, tokens, token_mask, frame_step)
   return _write(cfg, params, cache, embeds, roles_new, (lay.K - 1) * lay.F)
+
+
+def _observe_parts(cfg: ModelConfig, params, obs_tokens, tokens, token_mask, frame_step):
+  """Embeddings [B, F0, D] and roles [B, F0] of a frame's (L, tau_t, O_t)."""
+  lay = layout_lib.make_layout(cfg)
+  parts = policy.level0_parts(cfg, params, obs_tokens, tokens, frame_step)
+  embeds = layout_lib.assemble(lay, parts, past=False)
+  role0, lang0 = lay.frame_arrays(lay.level0)
+  roles = layout_lib.dynamic_roles(role0, np.zeros_like(role0), lang0, token_mask,
+                                   jnp.ones((tokens.shape[0], 1), bool))
+  return embeds, roles
 
 
 def commit(cfg: ModelConfig, params, cache: KVCache, actions: at.Float[at.Array, "B C A"],
@@ -140,14 +147,45 @@ def commit(cfg: ModelConfig, params, cache: KVCache, actions: at.Float[at.Array,
   lay = layout_lib.make_layout(cfg)
   if lay.F == lay.F0 or cfg.context_frames == 1:
     return cache
+  embeds, roles_new = _commit_parts(cfg, params, actions, conseq_tokens)
+  return _write(cfg, params, cache, embeds, roles_new, (lay.K - 1) * lay.F + lay.F0)
+
+
+def _commit_parts(cfg: ModelConfig, params, actions, conseq_tokens):
+  """Embeddings [B, F - F0, D] and roles [B, F - F0] of a triplet's tail (A_t, O'_t)."""
+  lay = layout_lib.make_layout(cfg)
   parts = policy.triplet_parts(cfg, params, actions,
                                conseq_tokens if cfg.context == "OAO'" else None)
   segs = lay.past[len(lay.level0):]
   embeds = jnp.concatenate([parts[s.name] for s in segs], axis=1)
-  roles_new = jnp.broadcast_to(
-      np.concatenate([np.full(s.length, int(s.role), np.int32) for s in segs]),
-      embeds.shape[:2])
-  return _write(cfg, params, cache, embeds, roles_new, (lay.K - 1) * lay.F + lay.F0)
+  roles = jnp.broadcast_to(
+      np.concatenate([np.full(s.length, int(s.role), np.int32) for s in segs]), embeds.shape[:2])
+  return embeds, roles
+
+
+def advance(cfg: ModelConfig, params, cache: KVCache, prev_actions: at.Float[at.Array, "B C A"],
+            has_prev: at.Bool[at.Array, "B"], obs_tokens, tokens: at.Int[at.Array, "B T"],
+            token_mask: at.Bool[at.Array, "B T"], frame_step: at.Int[at.Array, "B"],
+            eviction: str = "fast") -> KVCache:
+  """``commit(prev_actions, obs_tokens)`` then ``observe(obs_tokens, ...)`` in one decoder
+  pass (the same cache up to float rounding, half the decoder calls per policy step).
+
+  After the shift the previous frame's tail (A_{t-1}, O'_t) ends slot K-2 and the new
+  frame's (L, tau_t, O_t) starts slot K-1: one contiguous range, written by one
+  ``_write``. Valid because a frame's level-0 tokens never attend to its tail (the rule
+  table), so shifting (and, ``exact``, re-encoding) before the tail is written changes
+  no other key. ``has_prev`` False (an episode's first step) leaves the tail empty (PAD),
+  which is ``observe`` alone.
+  """
+  lay = layout_lib.make_layout(cfg)
+  if lay.F == lay.F0 or cfg.context_frames == 1:   # commit is a no-op
+    return observe(cfg, params, cache, obs_tokens, tokens, token_mask, frame_step, eviction)
+  cache = _shift(cfg, params, cache, eviction)
+  tail, tail_roles = _commit_parts(cfg, params, prev_actions, obs_tokens)
+  tail_roles = jnp.where(jnp.asarray(has_prev)[:, None], tail_roles, int(Role.PAD))
+  head, head_roles = _observe_parts(cfg, params, obs_tokens, tokens, token_mask, frame_step)
+  return _write(cfg, params, cache, jnp.concatenate([tail, head.astype(tail.dtype)], axis=1),
+                jnp.concatenate([tail_roles, head_roles], axis=1), (lay.K - 2) * lay.F + lay.F0)
 
 
 def _query_layout(cfg: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
