@@ -19,6 +19,7 @@ import os
 import platform
 import sys
 import time
+import traceback
 
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 import jax
@@ -161,17 +162,22 @@ def main(argv: list[str] | None = None) -> None:
                      f"{args.experiments}")
   rows = []
   for name, batch in zip(args.experiments, args.batch_sizes):
+    cfg = _config(name, batch, args)               # bad input fails here, before any row
+    mesh = mesh_lib.make_mesh(cfg.mesh)
+    inputs.check_batch_size(batch, mesh)
     try:
       r = run_one(name, batch, args)
     except Exception as e:  # pylint: disable=broad-except
-      if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
-        raise
-      # Reported as a row, so a sweep over batch sizes (e.g. --experiments base_pi05
-      # base_pi05 --batch-sizes 4 2) still measures the sizes that fit.
-      cfg = _config(name, batch, args)
+      # A configuration that fails on the device (out of memory, a kernel that does not
+      # lower) becomes a row and its traceback goes to the log, so a sweep such as
+      # --experiments base_pi05 base_pi05 --batch-sizes 4 2 still measures the rest.
+      traceback.print_exc()
+      msg = str(e).splitlines()[0][:120] if str(e) else ""
+      oom = "RESOURCE_EXHAUSTED" in str(e) or "out of memory" in str(e).lower()
       r = {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
            "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
-           "mesh": "{data}x{fsdp}".format(**mesh_lib.make_mesh(cfg.mesh).shape), "error": "out of device memory"}
+           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}",
+           "error": "out of device memory" if oom else f"failed: {type(e).__name__}: {msg}"}
     print(r, flush=True)
     rows.append(r)
   print(table(rows))
