@@ -78,15 +78,19 @@ class PaperArgs:
   train_flags: str = TRAIN_FLAGS
   """extra ``reflective-jax train`` flags (one string), identical for every variant"""
   train_seconds: float = 0.0
-  """> 0: each variant stops training after this many seconds (then evaluates what it
-  reached; the report says when the variants' step counts differ)"""
+  """> 0: each variant stops training after this many seconds of steps (compilation not
+  counted) and evaluates what it reached; the report says when step counts differ. A
+  safety cap only: on 2026-12-12 a 200 s cap with 4 variants sharing one H100 stopped
+  them at 525-1,250 of 1,500 steps, which voided the comparison"""
   eval_episodes_per_task: int = 25
   """per category: x 12 tasks (300 episodes per cell at 25)"""
   eval_batch: int = 300
   horizon: int | None = None
   """evaluation horizon (default: each suite's)"""
-  parallel: int = 3
-  """variants trained at once (processes); each gets 1/parallel of the GPU memory"""
+  parallel: int = 2
+  """variants trained at once (processes); each gets 1/parallel of the GPU memory. They
+  share the GPU by time-slicing: on 2026-12-12, 4 at once made each step 5x slower than
+  alone (70-88 ms against 14.7 ms), so more than 2 buys compile overlap and loses steps/s"""
   seed: int = 0
 
 

@@ -212,11 +212,12 @@ def test_resume_in_fresh_process_is_bit_exact(tmp_path):
   with pytest.raises(ValueError, match=r"optim\.lr: 0\.001 -> 0\.002"):
     loop.train(cfg.replace(resume=True, optim=cfg.optim.replace(lr=2e-3)))
 
-  # A time limit stops at the step reached with a checkpoint there; resuming (the limit
-  # is a launch knob, not part of the computation) lands on the uninterrupted losses.
+  # A time limit stops at the step reached with a checkpoint there (its clock starts after
+  # the compiling first step, so the run stops at step 2); resuming (the limit is a launch
+  # knob, not part of the computation) lands on the uninterrupted losses.
   run_c = str(tmp_path / "c")
   loop.train(cfg.replace(run_dir=run_c, time_limit_s=1e-9))
-  assert ckpt_lib.existing_steps(run_c) == [1]
+  assert ckpt_lib.existing_steps(run_c) == [2]
   loop.train(cfg.replace(run_dir=run_c, resume=True))
   c = _jsonl(os.path.join(run_c, "metrics.jsonl"))
   assert sorted(c) == [1, 2, 3, 4] and c[4]["loss"] == a[4]["loss"]

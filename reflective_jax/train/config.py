@@ -47,8 +47,9 @@ class TrainConfig:
   async_checkpoints: bool = True
   progress: bool = True            # tqdm progress bar on process 0
   resume: bool = False             # continue from the latest checkpoint in run_dir
-  # > 0: stop after this many seconds in the training loop (compilation included), saving a
-  # checkpoint at the step reached; a later --resume continues to ``steps``.
+  # > 0: stop after this many seconds of training steps (the clock starts when the first,
+  # compiling step has finished), saving a checkpoint at the step reached; a later --resume
+  # continues to ``steps``.
   time_limit_s: float = 0.0
   overwrite: bool = False          # delete a previous run in run_dir and start over
   # Multi-host: jax.distributed.initialize(); empty/None values are auto-detected

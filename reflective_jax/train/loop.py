@@ -97,10 +97,11 @@ def train(cfg: TrainConfig) -> dict[str, float]:
   last_saved = ckpt.latest_step()
   pending, last = None, {}                 # (step, device metrics) awaiting a host check
   t0, t0_step = time.perf_counter(), start
-  t_loop = t0
+  t_loop = None                            # the time limit's clock starts after compilation
   try:
     for step in range(start + 1, cfg.steps + 1):
-      out_of_time = cfg.time_limit_s > 0 and time.perf_counter() - t_loop > cfg.time_limit_s
+      out_of_time = (cfg.time_limit_s > 0 and t_loop is not None
+                     and time.perf_counter() - t_loop > cfg.time_limit_s)
       batch = inputs.to_device(next(data_iter), mesh)
       with jax.transfer_guard("disallow"):
         state, m = train_step(state, batch)
@@ -111,6 +112,7 @@ def train(cfg: TrainConfig) -> dict[str, float]:
       if step == start + 1:                # exclude compilation from the timings
         jax.block_until_ready(m)
         t0, t0_step = time.perf_counter(), step
+        t_loop = t0
       final = step == cfg.steps or out_of_time
       log_now, save_now = step % cfg.log_every == 0 or final, step % cfg.ckpt_every == 0 or final
       if log_now or save_now:
