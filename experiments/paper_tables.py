@@ -35,6 +35,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 
 # name -> (context, K); the K family of experiments/ (common.family).
@@ -75,6 +77,11 @@ class PaperArgs:
   generate_batch: int = 256
   frames_per_batch: int = 256
   """batch size x K, equal across variants (K=1: 256 examples of 1 frame; K=8: 32 of 8)"""
+  match_real_frames: bool = False
+  """instead, give every variant frames_per_batch *valid* (non-padded) frames per batch on
+  average: batch size = frames_per_batch / E[valid frames per example], computed exactly
+  from the dataset's episode lengths, K, C and --data.max-gap (``sampler.mean_valid_frames``).
+  Short episodes leave K=8 windows mostly padding (2.6-3.0 of 8 frames valid on 2026-12-12)"""
   train_flags: str = TRAIN_FLAGS
   """extra ``reflective-jax train`` flags (one string), identical for every variant"""
   train_seconds: float = 0.0
@@ -111,7 +118,7 @@ def _check(args: PaperArgs) -> None:
     raise ValueError(f"unknown stages {bad}; valid: {list(STAGES)}")
   for name in args.variants:
     k = VARIANTS[name][1]
-    if args.frames_per_batch % k:
+    if args.frames_per_batch % k and not args.match_real_frames:
       raise ValueError(f"--frames-per-batch {args.frames_per_batch} is not divisible by K={k} "
                        f"of {name}: pick a multiple of 8")
 
@@ -126,13 +133,38 @@ def generate_argv(args: PaperArgs) -> list[str]:
           "--batch-size", str(args.generate_batch)] + (["--tasks", *args.tasks] if args.tasks else [])
 
 
-def train_argv(args: PaperArgs, name: str) -> list[str]:
+def _episode_lengths(args: PaperArgs):
+  from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
+  if not (_data_dir(args) / store.INDEX_FILE).is_file():
+    raise FileNotFoundError(f"--match-real-frames needs the dataset in {_data_dir(args)}: run the "
+                            "generate stage first")
+  return store.Dataset(str(_data_dir(args))).episode_lengths
+
+
+def batch_size(args: PaperArgs, name: str) -> int:
+  """Examples per batch of variant ``name``: frames_per_batch / K, or, with
+  ``match_real_frames``, frames_per_batch / E[valid frames per example]."""
   k = VARIANTS[name][1]
+  if not args.match_real_frames or k == 1:
+    return args.frames_per_batch // k
+  from reflective_jax.data import sampler  # pylint: disable=import-outside-toplevel
+  from reflective_jax.train import loop  # pylint: disable=import-outside-toplevel
+  cfg = loop.parse(_train_argv(args, name, 1)[1:])
+  valid = sampler.mean_valid_frames(_episode_lengths(args), k, cfg.model.chunk, cfg.data.max_gap)
+  return max(1, round(args.frames_per_batch / valid))
+
+
+def _train_argv(args: PaperArgs, name: str, batch: int) -> list[str]:
   return ["train", name, "--data.path", str(_data_dir(args)), "--run-dir", str(_run_dir(args, name)),
-          "--data.batch-size", str(args.frames_per_batch // k), "--model.image-size",
+          "--data.batch-size", str(batch), "--model.image-size",
           str(args.image_size), "--seed", str(args.seed), "--data.allow-short-episodes",
           *shlex.split(args.train_flags)] + (
               ["--time-limit-s", str(args.train_seconds)] if args.train_seconds > 0 else [])
+
+
+def train_argv(args: PaperArgs, name: str, batch: int | None = None) -> list[str]:
+  """``reflective-jax train`` argv of variant ``name`` (batch: default ``batch_size``)."""
+  return _train_argv(args, name, batch_size(args, name) if batch is None else batch)
 
 
 def eval_argv(args: PaperArgs, name: str, suite: str) -> list[str]:
@@ -236,6 +268,18 @@ def _load(args: PaperArgs, name: str) -> dict[str, dict]:
       for c in json.loads(path.read_text())["categories"]:
         out[c["name"]] = c
   return out
+
+
+def _logged_batch(args: PaperArgs, name: str) -> int | None:
+  """The batch size the variant trained with (its run's config.json), else the one it would
+  train with; None if that needs a dataset that is not there (``match_real_frames``)."""
+  path = _run_dir(args, name) / "config.json"
+  if path.is_file():
+    return int(json.loads(path.read_text())["data"]["batch_size"])
+  try:
+    return batch_size(args, name)
+  except FileNotFoundError:
+    return None
 
 
 def _metrics(args: PaperArgs, name: str) -> list[dict]:
@@ -355,8 +399,11 @@ def report(args: PaperArgs) -> str:
   curves = {v: _curve(rows, VARIANTS[v][1]) for v, rows in logged.items()}
   line_panels([Panel("training loss per supervised frame vs step", curves)], str(out / "curves.png"),
               size=(720, 400))
+  batches = {v: _logged_batch(args, v) for v in args.variants}
   trained = {v: {"steps": rows[-1]["step"], "final_loss": rows[-1]["loss"],
-                 "step_time_s": rows[-1].get("step_time_s")} for v, rows in logged.items() if rows}
+                 "step_time_s": rows[-1].get("step_time_s"), "batch": batches[v],
+                 "valid_frames": float(np.mean([r.get("valid_frames", np.nan) for r in rows]))}
+             for v, rows in logged.items() if rows}
   goals = goal_checks(res)
   ns = sorted({c["n"] for cats in res.values() for c in cats.values()})
   cell_n = "/".join(map(str, ns)) if ns else "none evaluated yet"
@@ -365,8 +412,9 @@ def report(args: PaperArgs) -> str:
   table3b = [(v, res[v]) for v in ("reactive_k1", "k2", "k4", "reflective_k8") if v in res]
   dev = jax.devices()[0]
   cmds = [_shell(generate_argv(args))] + [c for v in args.variants for c in (
-      _shell(train_argv(args, v)), _shell(eval_argv(args, v, "nominal")),
-      _shell(eval_argv(args, v, "plus-hard")))]
+      (_shell(train_argv(args, v, batches[v])) if batches[v] else
+       f"# {v}: not trained; its batch size needs the dataset (--match-real-frames)"),
+      _shell(eval_argv(args, v, "nominal")), _shell(eval_argv(args, v, "plus-hard")))]
   md = "\n".join([
       "## Results", "",
       f"- date: {time.strftime('%Y-%m-%d')}; device of the report: {dev.platform} ({dev.device_kind}); "
@@ -374,7 +422,8 @@ def report(args: PaperArgs) -> str:
       f"- data: {args.episodes_per_task} attempted expert episodes per task x "
       f"{len(args.tasks) or 12} tasks, mix "
       f"{', '.join(TRAIN_MIX)} (train ranges); {args.image_size}x{args.image_size} images",
-      f"- budget (every variant): {args.frames_per_batch} supervised frames per batch; "
+      f"- budget (every variant): {args.frames_per_batch} "
+      f"{'valid (non-padded) frames per batch on average' if args.match_real_frames else 'supervised frames per batch (batch size x K, padding included)'}; "
       f"flags `{args.train_flags}`",
       *([f"- described with the arguments stored in `{ARGS_FILE}` when the runs were made; "
          f"this report's command line differs in {differ}"] if differ else []),
@@ -386,8 +435,13 @@ def report(args: PaperArgs) -> str:
       "### Table 3b: context length (OAO')", "", _table(table3b), "",
       "### Goals", "", *goals, "",
       "### Training", "", _budget_line(trained), "", "![training curves](curves.png)", "",
-      "| variant | steps | final loss (sum over K frames) | step time (s) |", "|---|---:|---:|---:|",
-      *[f"| {v} | {t['steps']} | {t['final_loss']:.4f} | "
+      "Real frames per batch = batch size x the mean of the logged `valid_frames` (frames that "
+      "are not padding).", "",
+      "| variant | steps | batch | valid frames / example | real frames / batch | "
+      "final loss (sum over K frames) | step time (s) |", "|---|---:|---:|---:|---:|---:|---:|",
+      *[f"| {v} | {t['steps']} | {t['batch'] or '–'} | {t['valid_frames']:.2f} | "
+        + (f"{t['batch'] * t['valid_frames']:.0f}" if t["batch"] else "–")
+        + f" | {t['final_loss']:.4f} | "
         + (f"{t['step_time_s']:.4f} |" if t.get("step_time_s") else "– |") for v, t in trained.items()], "",
       "### Commands", "", "```", f"python -m experiments.paper_tables --out {args.out}  # all of the below",
       *cmds, "```", ""])

@@ -101,6 +101,19 @@ def test_sampler_short_episode_pads_and_rejects_no_query():
 
 
 # ---------------------------------------------------------------------------- store/stats
+def test_mean_valid_frames_is_the_samplers_mean():
+  # G=0, K=2, one episode of 31 steps: query steps 0..20, frame 0 valid for t_K >= 10.
+  assert sampler.mean_valid_frames(np.array([31]), 2, 10, 0) == pytest.approx(1 + 11 / 21)
+  lengths, k, c, g = np.array([31, 55, 80, 8]), 4, 10, 5     # the 8-step episode has no query
+  records = [(e, q) for e, n in enumerate(lengths) for q in range(max(n - c, 0))]
+  rng = np.random.default_rng(0)
+  draws = [sampler.sample_frames(lengths[e], k, c, g, rng, query_step=q).num_valid
+           for e, q in (records[i] for i in rng.integers(0, len(records), 20000))]
+  assert sampler.mean_valid_frames(lengths, k, c, g) == pytest.approx(np.mean(draws), abs=0.03)
+  with pytest.raises(ValueError, match="no episode has more than C=10"):
+    sampler.mean_valid_frames(np.array([5, 10]), k, c, g)
+
+
 def test_store_roundtrip_and_stats(data):
   root, eps = data
   ds = store.Dataset(root)

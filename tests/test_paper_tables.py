@@ -5,6 +5,7 @@ and goal checks from the evaluation files (synthetic here, with known counts).""
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from experiments import paper_tables as pt
@@ -32,6 +33,22 @@ def test_variants_share_one_budget():
     pt._check(dataclasses.replace(args, variants=("k3",)))
   with pytest.raises(ValueError, match="not divisible by K=8"):
     pt._check(dataclasses.replace(args, frames_per_batch=12))
+
+
+def test_match_real_frames_sizes_batches_by_valid_frames(monkeypatch, tmp_path):
+  from reflective_jax.data import sampler
+  args = pt.PaperArgs(out=str(tmp_path), frames_per_batch=60, match_real_frames=True,
+                      train_flags="--steps 12 --data.max-gap 5")
+  pt._check(args)                                   # 60 is no multiple of 8: fine here
+  with pytest.raises(FileNotFoundError, match="run the generate stage first"):
+    pt.batch_size(args, "k4")
+  lengths = np.array([60, 61, 59, 75])
+  monkeypatch.setattr(pt, "_episode_lengths", lambda a: lengths)
+  for v, (_, k) in pt.VARIANTS.items():
+    cfg = loop.parse(pt.train_argv(args, v)[1:])
+    valid = sampler.mean_valid_frames(lengths, k, cfg.model.chunk, 5)
+    assert cfg.data.batch_size == round(60 / valid), v
+    assert (cfg.data.batch_size > 60 // k) == (k > 1), v   # padding makes K>1 batches larger
 
 
 def _write_eval(run_dir, suite, counts, n):

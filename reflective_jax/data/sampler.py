@@ -102,3 +102,28 @@ def sample_frames(num_steps: int, context_frames: int, chunk: int, max_gap: int,
   steps = np.where(valid, steps, -1).astype(np.int32)
   conseq = np.where(valid, steps + c, -1).astype(np.int32)
   return FrameIndices(steps=steps, conseq=conseq, valid=valid)
+
+
+def mean_valid_frames(episode_lengths: at.Int[np.ndarray, "N"], context_frames: int, chunk: int,
+                      max_gap: int) -> float:
+  """E[valid frames per example] when examples are drawn as the pipeline draws them:
+  uniform over (episode, query step) records, gaps U{0..G}. Exact (the gap sum's
+  distribution by convolution), no sampling. Frame K-1-m is valid iff
+  m*C + (sum of m gaps) <= t_K.
+
+  Raises:
+    ValueError: no episode has a query step (all have <= C steps).
+  """
+  k, c, g = int(context_frames), int(chunk), int(max_gap)
+  n_query = np.maximum(np.asarray(episode_lengths, np.int64) - c, 0)
+  if not n_query.any():
+    raise ValueError(f"mean_valid_frames: no episode has more than C={c} steps")
+  query = np.concatenate([np.arange(n) for n in n_query if n])
+  expected = np.ones(query.shape, np.float64)             # the query frame itself
+  pmf, uniform = np.ones(1), np.full(g + 1, 1.0 / (g + 1))
+  for m in range(1, k):
+    pmf = np.convolve(pmf, uniform)                       # sum of m gaps: 0..m*G
+    cdf = np.cumsum(pmf)
+    slack = query - m * c
+    expected += np.where(slack >= 0, cdf[np.clip(slack, 0, cdf.size - 1)], 0.0)
+  return float(expected.mean())
