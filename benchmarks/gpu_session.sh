@@ -12,8 +12,10 @@
 # Measured on an H100 (2026-12-12), to size the limits: `train` compiles `small` in 51 s and
 # then needs ~10 s more; `base_pi05` was never reached in 100 s. `kv_small` measured all four
 # modes at K=1 and K=2 in ~55 s. `env` at batch 1024 + 4096 took ~80 s. `mask8` (checks + 5
-# backends) took 56 s. `packed` compiles K+1 steps per K: allow minutes. A stage cut by its
-# limit keeps only what it printed: every script prints each row as it is measured.
+# backends) took 56 s. `packed` compiles K+1 steps per K: allow minutes. `paper` with 4
+# variants at --parallel 4 took 414 s after 64 s of data (run b, experiments/RESULTS.md).
+# A stage cut by its limit keeps only what it printed: every script prints each row as it
+# is measured.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 S=$(mktemp -d)
