@@ -50,13 +50,16 @@ STAGES = ("generate", "train", "report")
 # A model between `tiny` and `small`, trained from scratch (so the VLM gets the full LR, no
 # freeze). On 2026-12-12 it reached 87% nominal on 4 tasks as `ablation_O` after 1,500 steps
 # of 14.7 ms on an H100 (experiments/RESULTS.md). max-gap 5: the suite's ~60-step episodes
-# left K=8 with ~2 valid frames at the default G=15.
+# left K=8 with ~2 valid frames at the default G=15. Two data workers: the GPU host's
+# 16-core CPU packs 3,019 examples/s with 2 workers against 1,563 with none
+# (benchmarks/RESULTS.md), and --match-real-frames asks ~97 K=8 examples per step.
 REDUCED_MODEL_FLAGS = ("--model.patch-size 16 --model.width 256 --model.depth 4 --model.mlp-dim 1024 "
                        "--model.num-heads 4 --model.head-dim 64 --model.vit-width 128 --model.vit-depth 2 "
                        "--model.vit-heads 2 --model.vit-mlp-dim 512 --model.expert-width 128 "
                        "--model.expert-mlp-dim 512")
 TRAIN_FLAGS = ("--steps 1500 --optim.lr 3e-4 --optim.vlm-lr-mult 1.0 --optim.freeze-vlm-steps 0 "
-               "--optim.warmup-steps 100 --data.max-gap 5 --log-every 25 --ckpt-every 1500 --keep 1 "
+               "--optim.warmup-steps 100 --data.max-gap 5 --data.num-workers 2 --log-every 25 "
+               "--ckpt-every 1500 --keep 1 "
                + REDUCED_MODEL_FLAGS)
 
 
