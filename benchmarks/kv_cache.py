@@ -73,8 +73,8 @@ def measure(cfg, params, mode, num_steps, iters):
   if mode == "full":
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  step, kv, args = _steady_state(cfg, params, *_CACHED[mode][:1], num_steps, ex, noise,
-                                 fused=_CACHED[mode][1])
+  eviction, fused = _CACHED[mode]
+  step, kv, args = _steady_state(cfg, params, eviction, num_steps, ex, noise, fused)
   import time  # pylint: disable=import-outside-toplevel
   times = []
   for _ in range(iters):
@@ -129,7 +129,7 @@ def main(argv=None):
   ap.add_argument("--iters", type=int, default=10)
   ap.add_argument("--plot", default=os.path.join(os.path.dirname(__file__), "kv_cache_latency.png"))
   ap.add_argument("--parts", action="store_true",
-                  help="also time encode / commit / observe / act alone (fast eviction) per K")
+                  help="also time encode / commit / observe / advance / act alone (fast eviction) per K")
   ap.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
   args = ap.parse_args(argv)
   results, parts = {}, {}

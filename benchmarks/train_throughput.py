@@ -119,7 +119,7 @@ def table(rows: list[dict]) -> str:
   for r in rows:
     if "error" in r:
       lines.append(f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "
-                   f"{r['mesh']} | {r['error']} |" + " |" * 8)
+                   f"{r['mesh']} | {r['error']} |" + " |" * 7)   # 14 columns
       continue
     lines.append(
         f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "

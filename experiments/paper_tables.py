@@ -98,9 +98,9 @@ class PaperArgs:
   horizon: int | None = None
   """evaluation horizon (default: each suite's)"""
   parallel: int = 2
-  """variants trained at once (processes); each gets 1/parallel of the GPU memory. They
-  share the GPU by time-slicing: on 2026-12-12, 4 at once made each step 5x slower than
-  alone (70-88 ms against 14.7 ms), so more than 2 buys compile overlap and loses steps/s"""
+  """variants trained at once (processes); each gets 1/parallel of the GPU memory. On
+  2026-12-12, 4 at once made each step 5x slower than alone (70-88 ms against 14.7 ms;
+  GPU time-slicing and host-side packing not separated), fewer steps/s in total than one"""
   seed: int = 0
 
 
@@ -273,7 +273,7 @@ def _load(args: PaperArgs, name: str) -> dict[str, dict]:
   return out
 
 
-def _logged_batch(args: PaperArgs, name: str) -> int | None:
+def _variant_batch(args: PaperArgs, name: str) -> int | None:
   """The batch size the variant trained with (its run's config.json), else the one it would
   train with; None if that needs a dataset that is not there (``match_real_frames``)."""
   path = _run_dir(args, name) / "config.json"
@@ -402,7 +402,7 @@ def report(args: PaperArgs) -> str:
   curves = {v: _curve(rows, VARIANTS[v][1]) for v, rows in logged.items()}
   line_panels([Panel("training loss per supervised frame vs step", curves)], str(out / "curves.png"),
               size=(720, 400))
-  batches = {v: _logged_batch(args, v) for v in args.variants}
+  batches = {v: _variant_batch(args, v) for v in args.variants}
   trained = {v: {"steps": rows[-1]["step"], "final_loss": rows[-1]["loss"],
                  "step_time_s": rows[-1].get("step_time_s"), "batch": batches[v],
                  "valid_frames": float(np.mean([r.get("valid_frames", np.nan) for r in rows]))}

@@ -144,11 +144,17 @@ def commit(cfg: ModelConfig, params, cache: KVCache, actions: at.Float[at.Array,
            conseq_tokens) -> KVCache:
   """Encodes the executed chunk A_t (normalised) and its consequence O_{t+C} into slot
   K-1, completing the triplet. A no-op for contexts that keep only O (and for K=1)."""
-  lay = layout_lib.make_layout(cfg)
-  if lay.F == lay.F0 or cfg.context_frames == 1:
+  if not _has_tail(cfg):
     return cache
+  lay = layout_lib.make_layout(cfg)
   embeds, roles_new = _commit_parts(cfg, params, actions, conseq_tokens)
   return _write(cfg, params, cache, embeds, roles_new, (lay.K - 1) * lay.F + lay.F0)
+
+
+def _has_tail(cfg: ModelConfig) -> bool:
+  """Whether past frames hold more than (L, tau, O), i.e. whether ``commit`` writes anything."""
+  lay = layout_lib.make_layout(cfg)
+  return lay.F != lay.F0 and cfg.context_frames > 1
 
 
 def _commit_parts(cfg: ModelConfig, params, actions, conseq_tokens):
@@ -168,7 +174,10 @@ def advance(cfg: ModelConfig, params, cache: KVCache, prev_actions: at.Float[at.
             token_mask: at.Bool[at.Array, "B T"], frame_step: at.Int[at.Array, "B"],
             eviction: str = "fast") -> KVCache:
   """``commit(prev_actions, obs_tokens)`` then ``observe(obs_tokens, ...)`` in one decoder
-  pass (the same cache up to float rounding, half the decoder calls per policy step).
+  pass instead of two. With ``exact`` eviction the cache is theirs up to float rounding;
+  with ``fast`` eviction it is too until the window first evicts, after which the tail is
+  encoded in the shifted window (it no longer sees the evicted frame, where ``commit``
+  encoded it before the shift).
 
   After the shift the previous frame's tail (A_{t-1}, O'_t) ends slot K-2 and the new
   frame's (L, tau_t, O_t) starts slot K-1: one contiguous range, written by one
@@ -177,9 +186,9 @@ def advance(cfg: ModelConfig, params, cache: KVCache, prev_actions: at.Float[at.
   no other key. ``has_prev`` False (an episode's first step) leaves the tail empty (PAD),
   which is ``observe`` alone.
   """
-  lay = layout_lib.make_layout(cfg)
-  if lay.F == lay.F0 or cfg.context_frames == 1:   # commit is a no-op
+  if not _has_tail(cfg):                            # commit is a no-op
     return observe(cfg, params, cache, obs_tokens, tokens, token_mask, frame_step, eviction)
+  lay = layout_lib.make_layout(cfg)
   cache = _shift(cfg, params, cache, eviction)
   tail, tail_roles = _commit_parts(cfg, params, prev_actions, obs_tokens)
   tail_roles = jnp.where(jnp.asarray(has_prev)[:, None], tail_roles, int(Role.PAD))
