@@ -112,6 +112,8 @@ def test_mean_valid_frames_is_the_samplers_mean():
   assert sampler.mean_valid_frames(lengths, k, c, g) == pytest.approx(np.mean(draws), abs=0.03)
   with pytest.raises(ValueError, match="no episode has more than C=10"):
     sampler.mean_valid_frames(np.array([5, 10]), k, c, g)
+  with pytest.raises(ValueError, match="G >= 0; got K=4, C=10, G=-1"):
+    sampler.mean_valid_frames(lengths, k, c, -1)
 
 
 def test_store_roundtrip_and_stats(data):

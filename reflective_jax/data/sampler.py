@@ -112,12 +112,15 @@ def mean_valid_frames(episode_lengths: at.Int[np.ndarray, "N"], context_frames: 
   m*C + (sum of m gaps) <= t_K.
 
   Raises:
-    ValueError: no episode has a query step (all have <= C steps).
+    ValueError: K < 1, C < 1 or G < 0, or no episode has a query step (all have <= C steps).
   """
   k, c, g = int(context_frames), int(chunk), int(max_gap)
+  if k < 1 or c < 1 or g < 0:
+    raise ValueError(f"mean_valid_frames: need K >= 1, C >= 1, G >= 0; got K={k}, C={c}, G={g}")
   n_query = np.maximum(np.asarray(episode_lengths, np.int64) - c, 0)
   if not n_query.any():
-    raise ValueError(f"mean_valid_frames: no episode has more than C={c} steps")
+    raise ValueError(f"mean_valid_frames: no episode has more than C={c} steps; lower the chunk "
+                     "or generate longer episodes")
   query = np.concatenate([np.arange(n) for n in n_query if n])
   expected = np.ones(query.shape, np.float64)             # the query frame itself
   pmf, uniform = np.ones(1), np.full(g + 1, 1.0 / (g + 1))
