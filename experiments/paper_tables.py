@@ -293,9 +293,20 @@ def _metrics(args: PaperArgs, name: str) -> list[dict]:
   return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def _curve(rows: list[dict], k: int) -> list[tuple[float, float]]:
+def _curve(rows: list[dict], k: int, batch: int | None = None) -> list[tuple[float, float]]:
+  """(x, training loss per supervised frame) per logged row; x is the step, or with ``batch``
+  the real (non-padded) frames seen so far in thousands: the sum over logging intervals of
+  steps x batch x that row's mean valid frames per example."""
   # The loss is summed over the K frames of an example: per supervised frame it is loss/valid.
-  return [(r["step"], r["loss"] / max(r.get("valid_frames", k), 1e-6)) for r in rows if "loss" in r]
+  out, seen, prev = [], 0.0, 0
+  for r in rows:
+    if "loss" not in r:
+      continue
+    valid = max(r.get("valid_frames", k), 1e-6)
+    seen += (r["step"] - prev) * (batch or 0) * valid
+    prev = r["step"]
+    out.append((seen / 1e3 if batch else r["step"], r["loss"] / valid))
+  return out
 
 
 def _hard_avg(cats: dict[str, dict]) -> float | None:
@@ -399,10 +410,12 @@ def report(args: PaperArgs) -> str:
   args, differ = _made_with(args)
   res = {v: _load(args, v) for v in args.variants}
   logged = {v: _metrics(args, v) for v in args.variants}
-  curves = {v: _curve(rows, VARIANTS[v][1]) for v, rows in logged.items()}
-  line_panels([Panel("training loss per supervised frame vs step", curves)], str(out / "curves.png"),
-              size=(720, 400))
   batches = {v: _variant_batch(args, v) for v in args.variants}
+  by_step = {v: _curve(rows, VARIANTS[v][1]) for v, rows in logged.items()}
+  by_frames = {v: _curve(rows, VARIANTS[v][1], batches[v]) for v, rows in logged.items() if batches[v]}
+  line_panels([Panel("training loss per supervised frame vs step", by_step),
+               Panel("... vs real frames seen (thousands)", by_frames)],
+              str(out / "curves.png"), size=(560, 400))
   trained = {v: {"steps": rows[-1]["step"], "final_loss": rows[-1]["loss"],
                  "step_time_s": rows[-1].get("step_time_s"), "batch": batches[v],
                  "valid_frames": float(np.mean([r.get("valid_frames", np.nan) for r in rows]))}
