@@ -58,6 +58,15 @@ def header(command: str, *extra_versions: str) -> str:
           f"- versions: {versions(*extra_versions)}\n- command: `{command}`\n")
 
 
+def failure_text(e: BaseException) -> str:
+  """A measurement that failed on the device, as a table cell: "out of device memory" for
+  an allocation failure, else "failed: Type: first line of the message"."""
+  msg = str(e).splitlines()[0][:120] if str(e) else ""
+  if "RESOURCE_EXHAUSTED" in str(e) or "out of memory" in str(e).lower():
+    return "out of device memory"
+  return f"failed: {type(e).__name__}: {msg}"
+
+
 def update_results(section: str, text: str, path: str = RESULTS) -> None:
   """Replaces (or appends) the block between ``<!-- section:begin/end -->`` markers."""
   begin, end = f"<!-- {section}:begin -->", f"<!-- {section}:end -->"

@@ -18,6 +18,7 @@ import dataclasses
 import os
 import sys
 import time
+import traceback
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import reflective_jax  # noqa: E402,F401  (XLA flags before jax)
@@ -92,7 +93,9 @@ def section(args: Args, rows: list[dict], load: float) -> str:
            "| config | params (M) | batch | episodes/s | policy steps/s | env steps/s | "
            "batched policy step (ms) | first call incl. compile (s) |",
            "|---|---:|---:|---:|---:|---:|---:|---:|"]
-  lines += [f"| {r['config']} | {r['params_M']:.2f} | {r['batch']} | {r['episodes_per_s']:.2f} | "
+  lines += [f"| {r['config']} | {r['params_M']:.2f} | {r['batch']} | {r['error']} |" + " |" * 4
+            if "error" in r else
+            f"| {r['config']} | {r['params_M']:.2f} | {r['batch']} | {r['episodes_per_s']:.2f} | "
             f"{r['policy_steps_per_s']:.1f} | {r['env_steps_per_s']:.0f} | {r['latency_ms']:.1f} | "
             f"{r['first_call_s']:.0f} |" for r in rows]
   return "\n".join(lines)
@@ -102,7 +105,21 @@ def main(argv: list[str] | None = None) -> None:
   args = tyro.cli(Args, args=argv)
   load = os.getloadavg()[0]
   su = suite_lib.make(64)
-  rows = [measure(su, name, b, args) for name in args.configs for b in args.batches]
+  for name in args.configs:          # an unknown config fails here, before any row
+    configs.get_config(name, context_frames=args.context_frames)
+  rows = []
+  for name in args.configs:
+    for b in args.batches:
+      try:
+        rows.append(measure(su, name, b, args))
+      except Exception as e:  # pylint: disable=broad-except
+        # A batch that does not fit (small at 2048 asked 119 GiB of an H100 on 2026-12-13)
+        # becomes a row, traceback in the log, and the sweep goes on.
+        traceback.print_exc()
+        cfg = configs.get_config(name, context_frames=args.context_frames)
+        rows.append({"config": name, "params_M": policy_lib.param_count(cfg) / 1e6, "batch": b,
+                     "error": common.failure_text(e)})
+        print(rows[-1], flush=True)
   text = section(args, rows, load)
   print(text)
   if args.write:

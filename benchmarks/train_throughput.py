@@ -172,12 +172,9 @@ def main(argv: list[str] | None = None) -> None:
       # lower) becomes a row and its traceback goes to the log, so a sweep such as
       # --experiments base_pi05 base_pi05 --batch-sizes 4 2 still measures the rest.
       traceback.print_exc()
-      msg = str(e).splitlines()[0][:120] if str(e) else ""
-      oom = "RESOURCE_EXHAUSTED" in str(e) or "out of memory" in str(e).lower()
       r = {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
            "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
-           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}",
-           "error": "out of device memory" if oom else f"failed: {type(e).__name__}: {msg}"}
+           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "error": common.failure_text(e)}
     print(r, flush=True)
     rows.append(r)
   print(table(rows))
