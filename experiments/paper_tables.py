@@ -87,11 +87,18 @@ class PaperArgs:
   Short episodes leave K=8 windows mostly padding (2.6-3.0 of 8 frames valid on 2026-12-12)"""
   train_flags: str = TRAIN_FLAGS
   """extra ``reflective-jax train`` flags (one string), identical for every variant"""
+  extra_train_flags: str = ""
+  """appended to ``train_flags`` for every variant, e.g. '--model.no-use-proprio' (the
+  no-proprio ablation of experiments/RESULTS.md)"""
   train_seconds: float = 0.0
   """> 0: each variant stops training after this many seconds of steps (compilation not
   counted) and evaluates what it reached; the report says when step counts differ. A
   safety cap only: on 2026-12-12 a 200 s cap with 4 variants sharing one H100 stopped
   them at 525-1,250 of 1,500 steps, which voided the comparison"""
+  blind_eval: bool = False
+  """also evaluate every K>1 variant on plus-hard with its context window emptied before
+  every chunk (``eval --blind-context``, into RUN/eval/plus-hard-blind): does the model
+  read its context? The report then adds a table"""
   eval_episodes_per_task: int = 25
   """per category: x 12 tasks (300 episodes per cell at 25)"""
   eval_batch: int = 300
@@ -161,7 +168,7 @@ def _train_argv(args: PaperArgs, name: str, batch: int) -> list[str]:
   return ["train", name, "--data.path", str(_data_dir(args)), "--run-dir", str(_run_dir(args, name)),
           "--data.batch-size", str(batch), "--model.image-size",
           str(args.image_size), "--seed", str(args.seed), "--data.allow-short-episodes",
-          *shlex.split(args.train_flags)] + (
+          *shlex.split(args.train_flags), *shlex.split(args.extra_train_flags)] + (
               ["--time-limit-s", str(args.train_seconds)] if args.train_seconds > 0 else [])
 
 
@@ -170,11 +177,24 @@ def train_argv(args: PaperArgs, name: str, batch: int | None = None) -> list[str
   return _train_argv(args, name, batch_size(args, name) if batch is None else batch)
 
 
+BLIND = "plus-hard-blind"   # the evaluation directory of --blind-eval
+
+
+def eval_names(args: PaperArgs, name: str) -> tuple[str, ...]:
+  """The evaluation directories (RUN/eval/NAME) variant ``name`` gets."""
+  blind = args.blind_eval and VARIANTS[name][1] > 1
+  return ("nominal", "plus-hard") + ((BLIND,) if blind else ())
+
+
 def eval_argv(args: PaperArgs, name: str, suite: str) -> list[str]:
+  """``reflective-jax eval`` argv of variant ``name`` for one of ``eval_names``."""
+  blind = suite == BLIND
+  suite = "plus-hard" if blind else suite
   out = ["eval", "--run-dir", str(_run_dir(args, name)), "--suite", suite, "--episodes-per-task",
          str(args.eval_episodes_per_task), "--batch-size", str(args.eval_batch), "--image-size",
          str(args.image_size), "--gifs-per-category", "1"]
   out += ["--tasks", *args.tasks] if args.tasks else []
+  out += ["--blind-context"] if blind else []
   return out + (["--horizon", str(args.horizon)] if args.horizon else [])
 
 
@@ -201,7 +221,7 @@ def generate(args: PaperArgs) -> None:
 
 def _evaluated(args: PaperArgs, name: str) -> bool:
   return all((_run_dir(args, name) / "eval" / s / "results.json").is_file()
-             for s in ("nominal", "plus-hard"))
+             for s in eval_names(args, name))
 
 
 def train_and_eval_one(args: PaperArgs, name: str) -> None:
@@ -221,7 +241,7 @@ def train_and_eval_one(args: PaperArgs, name: str) -> None:
     print(f"[{name}] train: {_shell(['train'] + argv)}", flush=True)
     loop.train(cfg)
   su = suite_lib.make(args.image_size)
-  for suite in ("nominal", "plus-hard"):
+  for suite in eval_names(args, name):
     if (run_dir / "eval" / suite / "results.json").is_file():
       continue
     eargs = tyro.cli(eval_run.EvalArgs, args=eval_argv(args, name, suite)[1:])
@@ -262,10 +282,12 @@ def train_all(args: PaperArgs) -> None:
 # -------------------------------------------------------------------- report
 
 
-def _load(args: PaperArgs, name: str) -> dict[str, dict]:
-  """category name -> category result dict (rate, n, ci95, ...), over nominal + plus-hard."""
+def _load(args: PaperArgs, name: str, dirs: tuple[str, ...] = ("nominal", "plus-hard")
+          ) -> dict[str, dict]:
+  """category name -> category result dict (rate, n, ci95, ...), over the evaluation
+  directories ``dirs`` (RUN/eval/DIR) that exist."""
   out = {}
-  for suite in ("nominal", "plus-hard"):
+  for suite in dirs:
     path = _run_dir(args, name) / "eval" / suite / "results.json"
     if path.is_file():
       for c in json.loads(path.read_text())["categories"]:
@@ -333,6 +355,27 @@ def _table(rows: list[tuple[str, dict]]) -> str:
   return "\n".join(lines)
 
 
+def _blind_table(args: PaperArgs, res: dict[str, dict[str, dict]]) -> list[str]:
+  """Markdown lines comparing plus-hard with and without the context (``--blind-eval``);
+  [] when no variant has a blind evaluation."""
+  blind = {v: _load(args, v, (BLIND,)) for v in args.variants}
+  rows = [v for v in args.variants if blind[v]]
+  if not rows:
+    return []
+  hard = [c for c, _ in COLUMNS if c != "nominal"]
+  labels = dict(COLUMNS)
+  head = ["Method", "context", "K"] + [f"{labels[c]}{s}" for c in hard for s in ("", ", context emptied")]
+  lines = ["### Does the model read its context? (plus-hard, context emptied before every chunk)", "",
+           "Same checkpoints and instances; `eval --blind-context` drops the window before each "
+           "decision, so every chunk is decided as at an episode's first step.", "",
+           "| " + " | ".join(head) + " |", "|---|---|---:|" + "---:|" * (len(head) - 3)]
+  for v in rows:
+    ctx, k = VARIANTS[v]
+    cells = [_cell(d.get(c)) for c in hard for d in (res[v], blind[v])]
+    lines.append("| " + " | ".join([v, ctx, str(k), *cells]) + " |")
+  return lines + [""]
+
+
 def goal_checks(res: dict[str, dict[str, dict]]) -> list[str]:
   """The issue's goals, each as 'met' / 'not met' / 'not measured' with the numbers."""
   out = []
@@ -371,7 +414,7 @@ def _budget_line(trained: dict[str, dict]) -> str:
 
 
 ARGS_FILE = "paper_args.json"
-_RUN_ONLY = ("out", "variants", "stages", "parallel")   # fields that may differ between calls
+_RUN_ONLY = ("out", "variants", "stages", "parallel", "blind_eval")   # fields that may differ between calls
 
 
 def _save_args(args: PaperArgs) -> None:
@@ -430,7 +473,7 @@ def report(args: PaperArgs) -> str:
   cmds = [_shell(generate_argv(args))] + [c for v in args.variants for c in (
       (_shell(train_argv(args, v, batches[v])) if batches[v] else
        f"# {v}: not trained; its batch size needs the dataset (--match-real-frames)"),
-      _shell(eval_argv(args, v, "nominal")), _shell(eval_argv(args, v, "plus-hard")))]
+      *(_shell(eval_argv(args, v, e)) for e in eval_names(args, v)))]
   md = "\n".join([
       "## Results", "",
       f"- date: {time.strftime('%Y-%m-%d')}; device of the report: {dev.platform} ({dev.device_kind}); "
@@ -440,7 +483,7 @@ def report(args: PaperArgs) -> str:
       f"{', '.join(TRAIN_MIX)} (train ranges); {args.image_size}x{args.image_size} images",
       f"- budget (every variant): {args.frames_per_batch} "
       f"{'valid (non-padded) frames per batch on average' if args.match_real_frames else 'supervised frames per batch (batch size x K, padding included)'}; "
-      f"flags `{args.train_flags}`",
+      f"flags `{' '.join(filter(None, (args.train_flags, args.extra_train_flags)))}`",
       *([f"- described with the arguments stored in `{ARGS_FILE}` when the runs were made; "
          f"this report's command line differs in {differ}"] if differ else []),
       f"- evaluation: N = {cell_n} episodes per cell (from the evaluation files); "
@@ -449,6 +492,7 @@ def report(args: PaperArgs) -> str:
       "### Table 2: reactive vs reflective", "", _table(table2), "",
       "### Table 3a: context composition (K = 8)", "", _table(table3a), "",
       "### Table 3b: context length (OAO')", "", _table(table3b), "",
+      *_blind_table(args, res),
       "### Goals", "", *goals, "",
       "### Training", "", _budget_line(trained), "", "![training curves](curves.png)", "",
       "Real frames per batch = batch size x the mean of the logged `valid_frames` (frames that "

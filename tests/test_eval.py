@@ -5,6 +5,7 @@ import json
 
 import reflective_jax  # noqa: F401
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -114,6 +115,32 @@ def test_episodes_do_not_share_context(su, vla, vla_run):
   assert np.abs(res2.actions[1] - res.actions[1]).max() > 1e-6   # it did see its own change
 
 
+def test_blind_context_acts_as_at_an_episodes_start(vla):
+  """--blind-context: after a committed chunk, the blind policy acts exactly as a fresh
+  episode would on the same frame (the context and the pending chunk are dropped), while
+  the normal policy acts differently (it reads its context)."""
+  rng = np.random.default_rng(0)
+
+  def obs(step):
+    o = {c: jnp.asarray(rng.integers(0, 255, (CFG.image_size, CFG.image_size, 3)), jnp.uint8)
+         for c in policies.ENV_CAMERAS}
+    return {**o, "proprio": jnp.asarray(rng.normal(size=7) * 0.02, jnp.float32),
+            "step": jnp.int32(step)}
+
+  prep = {k: v[0] for k, v in vla.prepare(["put the red cube in the bowl"]).items() if k != "truncated"}
+  blind = vla.replace(blind_context=True)
+  o0, o1 = obs(0), obs(CFG.chunk)
+  k0, k1 = jax.random.key(1), jax.random.key(2)
+  act, blind_act = jax.jit(vla.act), jax.jit(blind.act)
+  init, commit = jax.jit(vla.init_state), jax.jit(vla.commit)
+  a0, s = act(init(prep, o0, None), o0, None, k0)
+  s = commit(s, a0, o1)
+  fresh, _ = act(init(prep, o1, None), o1, None, k1)
+  seen, _ = act(s, o1, None, k1)
+  np.testing.assert_allclose(np.asarray(blind_act(s, o1, None, k1)[0]), np.asarray(fresh), atol=1e-5)
+  assert np.abs(np.asarray(seen) - np.asarray(fresh)).max() > 1e-4
+
+
 def test_latency_is_measured(su, vla, vla_run):
   eps, _ = vla_run
   lat = rollout.measure_latency(su, vla, eps, CFG.context_frames, repeats=2)
@@ -200,6 +227,9 @@ def test_bad_input(vla):
     policies.check_compatible(CFG.replace(action_dim=8), 64)
   with pytest.raises(ValueError, match="eviction"):
     policies.VLAPolicy.create(CFG, vla.params, _norm(), eviction="lazy")
+  from reflective_jax.eval import run as eval_run
+  with pytest.raises(ValueError, match="the expert has none"):
+    eval_run.load_policy(eval_run.EvalArgs(policy="expert", blind_context=True), None)
   d = stats_lib.DimStats(*(np.zeros(6, np.float32),) * 4)
   with pytest.raises(ValueError, match="actions have 6 dims"):
     policies.VLAPolicy.create(CFG, vla.params, stats_lib.NormStats(_norm().proprio, d))

@@ -391,6 +391,20 @@ def test_config_errors_and_base_param_count():
   assert policy.param_count(configs.get_config("tiny")) < 1_000_000
 
 
+def test_use_proprio_false_makes_the_proprio_token_constant(params):
+  # The no-proprio ablation (experiments/RESULTS.md): images must be the only state.
+  rng = np.random.default_rng(0)
+  images = jnp.asarray(rng.integers(0, 255, (2, len(CFG.cameras), 32, 32, 3)), jnp.uint8)
+  p1 = jnp.asarray(rng.normal(size=(2, CFG.proprio_dim)), jnp.float32)
+  p2 = p1 + 1.0
+  on = [policy.encode_observation(CFG, params, images, p) for p in (p1, p2)]
+  off_cfg = dataclasses.replace(CFG, use_proprio=False)
+  off = [policy.encode_observation(off_cfg, params, images, p) for p in (p1, p2)]
+  assert not np.allclose(on[0][1], on[1][1])           # proprio reaches its token ...
+  np.testing.assert_array_equal(off[0][1], off[1][1])  # ... unless switched off
+  np.testing.assert_array_equal(off[0][0], on[0][0])   # image tokens untouched
+
+
 def test_prefill_equals_incremental(params, cache_fns):
   enc, obs, com, vel = cache_fns
   ep = _episode(CFG, K + 1)

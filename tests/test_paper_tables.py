@@ -29,6 +29,9 @@ def test_variants_share_one_budget():
   from reflective_jax.eval import run as eval_run
   e = tyro.cli(eval_run.EvalArgs, args=pt.eval_argv(args, "k4", "plus-hard")[1:])
   assert (e.run_dir, e.suite, e.episodes_per_task) == ("/tmp/p/k4", "plus-hard", 25)
+  no_proprio = dataclasses.replace(args, extra_train_flags="--model.no-use-proprio")
+  assert all(not loop.parse(pt.train_argv(no_proprio, v)[1:]).model.use_proprio for v in pt.VARIANTS)
+  assert all(c.model.use_proprio for c in cfgs.values())
   with pytest.raises(ValueError, match="unknown variants \\['k3'\\]"):
     pt._check(dataclasses.replace(args, variants=("k3",)))
   with pytest.raises(ValueError, match="not divisible by K=8"):
@@ -70,8 +73,20 @@ def test_report_tables_and_goals(tmp_path):
     _write_eval(run_dir, "nominal", {"nominal": nom}, n)
     (run_dir / "metrics.jsonl").write_text("\n".join(
         json.dumps({"step": s, "loss": 4.0 / s, "valid_frames": 2.0}) for s in (10, 20, 30)))
+  _write_eval(tmp_path / "reflective_k8", pt.BLIND, {"camera_dagger": 60, "robot_calib_dagger": 75}, n)
   md = pt.report(args)
   lo, hi = report.wilson(150, n)
+  # --blind-eval: plus-hard with and without context side by side, only for variants that have it.
+  blind = md.split("### Does the model read its context?")[1].split("###")[0]
+  lo_b, hi_b = report.wilson(75, n)
+  assert f"| reflective_k8 | OAO' | 8 | 46.7" in blind and f"25.0 [{100 * lo_b:.1f}, {100 * hi_b:.1f}]" in blind
+  assert "ablation_O" not in blind
+  assert pt.eval_names(dataclasses.replace(args, blind_eval=True), "reactive_k1") == ("nominal", "plus-hard")
+  argv = pt.eval_argv(args, "reflective_k8", pt.BLIND)
+  import tyro
+  from reflective_jax.eval import run as eval_run
+  e = tyro.cli(eval_run.EvalArgs, args=argv[1:])
+  assert (e.suite, e.blind_context) == ("plus-hard", True)
   assert f"50.0 [{100 * lo:.1f}, {100 * hi:.1f}]" in md      # reflective_k8, Rob. Calib†
   goals = pt.goal_checks({v: pt._load(args, v) for v in successes})
   assert goals[0].startswith("- Reflective K=8 ≥ 10 points") and ": met (+20.0 points" in goals[0]

@@ -291,6 +291,9 @@ def test_bad_input_and_cli():
   assert (cfg.steps, cfg.model.context_frames, cfg.mesh, cfg.optim.lr, cfg.data.path) == (
       7, 4, (2, 4), 3e-4, "/d")
   assert cfg.model.name == "small" and cfg.data.batch_size == 32
+  # Negated booleans of nested fields (tyro spells them --model.no-remat).
+  cfg = loop.parse(["tiny_demo", "--model.no-use-proprio", "--model.no-remat"])
+  assert (cfg.model.use_proprio, cfg.model.remat) == (False, False)
   # The K family: same model, data and steps; batch x K constant.
   from experiments import get_experiment
   fam = {n: get_experiment(n)() for n in ("reactive_k1", "k2", "k4", "reflective_k8",

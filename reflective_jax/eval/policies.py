@@ -134,11 +134,16 @@ class VLAPolicy:
   tokenizer: str = struct.field(pytree_node=False, default="builtin")
   eviction: str = struct.field(pytree_node=False, default="fast")
   num_steps: int | None = struct.field(pytree_node=False, default=None)
+  blind_context: bool = struct.field(pytree_node=False, default=False)
+  """True: the context window is emptied before every chunk, so each decision sees only
+  the current frame, as at an episode's first step (a test of whether a K>1 model reads
+  its context)."""
 
   @classmethod
   def create(cls, cfg: ModelConfig, params, norm: stats_lib.NormStats, *,
              normalization: str = "quantile", tokenizer: str = "builtin",
-             eviction: str = "fast", num_steps: int | None = None) -> "VLAPolicy":
+             eviction: str = "fast", num_steps: int | None = None,
+             blind_context: bool = False) -> "VLAPolicy":
     if eviction not in EVICTION_MODES:
       raise ValueError(f"unknown eviction mode {eviction!r}; valid: {EVICTION_MODES}")
     if normalization not in stats_lib.MODES:
@@ -151,7 +156,7 @@ class VLAPolicy:
     return cls(params=params, proprio_stats=NormArrays.from_stats(norm.proprio),
                action_stats=NormArrays.from_stats(norm.actions), cfg=cfg,
                normalization=normalization, tokenizer=tokenizer, eviction=eviction,
-               num_steps=num_steps)
+               num_steps=num_steps, blind_context=blind_context)
 
   @property
   def chunk(self) -> int:
@@ -190,7 +195,10 @@ class VLAPolicy:
     decoder pass (``cache.advance``), then denoise the chunk."""
     del env  # a learned policy sees only obs
     step = jnp.reshape(obs["step"], (1,)).astype(jnp.int32)
-    cache = cache_lib.advance(self.cfg, self.params, state.cache, state.prev_actions, state.has_prev,
+    cache, has_prev = state.cache, state.has_prev
+    if self.blind_context:
+      cache, has_prev = cache_lib.reset(self.cfg, 1), jnp.zeros_like(has_prev)
+    cache = cache_lib.advance(self.cfg, self.params, cache, state.prev_actions, has_prev,
                               state.obs_tokens, state.tokens[None], state.token_mask[None], step,
                               self.eviction)
     noise = jax.random.normal(rng, (1, self.cfg.chunk, self.cfg.action_dim), jnp.float32)

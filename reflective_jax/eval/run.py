@@ -54,6 +54,9 @@ class EvalArgs:
   """KV-cache eviction: fast or exact"""
   num_denoise_steps: int | None = None
   """Euler steps (default: the model config's)"""
+  blind_context: bool = False
+  """empty the context window before every chunk: each decision sees only the current
+  frame (tests whether a K>1 model reads its context); default --out RUN/eval/SUITE-blind"""
   image_size: int = 64
   """the suite's render size; must equal the checkpoint's"""
   batch_size: int = 128
@@ -68,6 +71,9 @@ class EvalArgs:
 
 def load_policy(args: EvalArgs, su: suite_lib.Suite):
   """(policy, description dict) for ``args.policy``."""
+  if args.policy == "expert" and args.blind_context:
+    raise ValueError("--blind-context empties a VLA's context window; the expert has none "
+                     "(drop the flag or pass --policy vla)")
   if args.policy == "expert":
     return policies.ExpertPolicy(su, chunk=10), {"kind": "expert", "chunk": 10, "context_frames": 1}
   if args.policy != "vla":
@@ -86,19 +92,22 @@ def load_policy(args: EvalArgs, su: suite_lib.Suite):
   policies.check_compatible(cfg, su.config.image_size)
   pol = policies.VLAPolicy.create(cfg, params, norm, normalization=tcfg.data.normalization,
                                   tokenizer=tcfg.data.tokenizer, eviction=args.eviction,
-                                  num_steps=args.num_denoise_steps)
+                                  num_steps=args.num_denoise_steps,
+                                  blind_context=args.blind_context)
   steps = checkpoint.existing_steps(args.run_dir)
   desc = {"kind": "vla", "experiment": tcfg.name, "model": cfg.name, "context": cfg.context,
           "context_frames": cfg.context_frames, "chunk": cfg.chunk, "eviction": args.eviction,
           "num_denoise_steps": args.num_denoise_steps or cfg.num_denoise_steps,
-          "checkpoint_step": args.step if args.step is not None else (steps[-1] if steps else None)}
+          "checkpoint_step": args.step if args.step is not None else (steps[-1] if steps else None),
+          "blind_context": args.blind_context}
   return pol, desc
 
 
 def _label(desc: dict) -> str:
   if desc["kind"] == "expert":
     return "Scripted expert (privileged)"
-  return f"{desc['experiment']} ({desc['context']}, K={desc['context_frames']})"
+  blind = ", context emptied every chunk" if desc.get("blind_context") else ""
+  return f"{desc['experiment']} ({desc['context']}, K={desc['context_frames']}{blind})"
 
 
 def _record(batch: list, wanted: set, r: int) -> np.ndarray:
@@ -127,7 +136,8 @@ def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
     step = max(1, len(ce) // max(args.gifs_per_category, 1))
     wanted |= {(i.category, i.task_id, i.rollout_id) for i in ce[::step][:args.gifs_per_category]}
   r = min(len(wanted), bsz)
-  out_dir = args.out or os.path.join(args.run_dir or "runs/expert", "eval", ev.name)
+  out_dir = args.out or os.path.join(args.run_dir or "runs/expert", "eval",
+                                     ev.name + ("-blind" if args.blind_context else ""))
   print(f"eval: {desc['kind']} on {ev.name} ({', '.join(ev.category_names)}): {len(insts)} "
         f"episodes in {len(batches)} batch(es) of {bsz}, horizon {ev.horizon} -> {out_dir}")
 

@@ -26,6 +26,7 @@ class ModelConfig:
   image_size: int = 64
   proprio_dim: int = 7          # EE position (3, m), rotation (3, axis-angle rad), gripper (1)
   action_dim: int = 7           # absolute EE command, same layout as proprio
+  use_proprio: bool = True      # False: proprio inputs are zeroed (images are the only state)
   chunk: int = 10               # C: action-chunk horizon
   num_action_tokens: int = 8    # an action chunk becomes this many prefix tokens
   max_lang_tokens: int = 16

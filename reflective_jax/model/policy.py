@@ -64,12 +64,16 @@ def sinusoidal(x: at.Float[at.Array, "*b"], dim: int, max_period: float = 10_000
 
 def encode_observation(cfg: ModelConfig, params, images, proprio):
   """Observation tokens: images uint8[..., N, H, W, 3] -> [..., N*Np, D] and proprio
-  f32[..., P] -> [..., 1, D]. Encoded once per image and reused (e.g. as consequence)."""
+  f32[..., P] -> [..., 1, D]. Encoded once per image and reused (e.g. as consequence).
+  With ``cfg.use_proprio`` False the proprio token is computed from zeros, so it carries
+  no state (the layout is unchanged)."""
   if proprio.shape[-1] != cfg.proprio_dim:
     raise ValueError(f"proprio: expected last dim {cfg.proprio_dim} for config {cfg.name!r}, "
                      f"got shape {tuple(proprio.shape)}")
   dtype = jnp.dtype(cfg.dtype)
   img = vision.encode_images(cfg, params["vit"], images)
+  if not cfg.use_proprio:
+    proprio = jnp.zeros_like(proprio)
   prop = vision.mlp(params["proprio_proj"], proprio.astype(dtype))[..., None, :]
   return img, prop
 

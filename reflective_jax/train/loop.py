@@ -173,9 +173,10 @@ def _check_flags(args: list[str]) -> None:
     if not a.startswith("--") or a in ("--help", "-h"):
       continue
     name = a[2:].split("=")[0].replace("-", "_")
-    for neg in ("no_", "no-"):
-      if name.startswith(neg.replace("-", "_")) and name[3:] in valid:
-        name = name[3:]
+    head, _, leaf = name.rpartition(".")
+    if leaf.startswith("no_"):              # tyro's negated booleans: --model.no-remat
+      positive = f"{head}.{leaf[3:]}" if head else leaf[3:]
+      name = positive if positive in valid else name
     if name not in valid:
       raise SystemExit(f"unknown field --{a[2:].split('=')[0]}; valid fields: "
                        + ", ".join(f"--{n.replace('_', '-')}" for n in sorted(valid)))
