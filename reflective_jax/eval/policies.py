@@ -135,9 +135,9 @@ class VLAPolicy:
   eviction: str = struct.field(pytree_node=False, default="fast")
   num_steps: int | None = struct.field(pytree_node=False, default=None)
   blind_context: bool = struct.field(pytree_node=False, default=False)
-  """True: the context window is emptied before every chunk, so each decision sees only
-  the current frame, as at an episode's first step (a test of whether a K>1 model reads
-  its context)."""
+  """True: the context window (and the pending chunk) is emptied before every chunk, so
+  each decision sees only the current frame, as at an episode's first step except that
+  the step index tau is the real one (a test of whether a K>1 model reads its context)."""
 
   @classmethod
   def create(cls, cfg: ModelConfig, params, norm: stats_lib.NormStats, *,
