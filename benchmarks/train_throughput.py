@@ -47,19 +47,20 @@ class Args:
   steps: int = 10                         # timed steps after `warmup`
   warmup: int = 2
   remat: bool = True
+  remat_policies: tuple[str, ...] = ()    # one per experiment (model.configs.REMAT_POLICIES); () = config's
   attention: str = ""                     # "" = the experiment's ModelConfig.attention
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   write: bool = True
 
 
-def _config(name: str, batch: int, args: Args):
+def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
   cfg = get_experiment(name)()
-  model = cfg.model.replace(remat=args.remat)
+  model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy or cfg.model.remat_policy)
   if args.attention:
     model = model.replace(attention=args.attention)
   if args.smoke:
     model = get_config("tiny", image_size=32, patch_size=16, context_frames=2,
-                       max_lang_tokens=6, remat=args.remat)
+                       max_lang_tokens=6, remat=args.remat, remat_policy=model.remat_policy)
   return cfg.replace(model=model, data=cfg.data.replace(path="", batch_size=batch), mesh=args.mesh,
                      grad_accum=1, ema_decay=0.0, fsdp_min_bytes=0 if args.smoke else cfg.fsdp_min_bytes)
 
@@ -73,8 +74,12 @@ def _peak_memory_gib(devices) -> float | None:
     return None
 
 
-def run_one(name: str, batch: int, args: Args) -> dict:
-  cfg = _config(name, batch, args)
+def _remat(cfg) -> str:
+  return cfg.model.remat_policy if cfg.model.remat else "off"
+
+
+def run_one(name: str, batch: int, args: Args, remat_policy: str = "") -> dict:
+  cfg = _config(name, batch, args, remat_policy)
   mesh = mesh_lib.make_mesh(cfg.mesh)
   inputs.check_batch_size(batch, mesh)
   tx = step_lib.make_optimizer(cfg)
@@ -100,7 +105,7 @@ def run_one(name: str, batch: int, args: Args) -> dict:
   flops = metrics.train_flops_per_example(cfg.model)
   return {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
           "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
-          "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}",
+          "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "remat": _remat(cfg),
           "tokens_per_example": metrics.tokens_per_example(cfg.model),
           "gflops_per_example": flops["total"] / 1e9, "attn_share": flops["attention"] / flops["total"],
           "step_ms": 1e3 * dt, "step_ms_min": 1e3 * min(times), "compile_s": compile_s,
@@ -113,17 +118,17 @@ def _fmt(x, spec):
 
 
 def table(rows: list[dict]) -> str:
-  head = ("| experiment | model | K | params (M) | batch | mesh | tokens/ex | GFLOP/ex (attn %) | "
+  head = ("| experiment | model | K | params (M) | batch | mesh | remat | tokens/ex | GFLOP/ex (attn %) | "
           "step (ms, median / min) | examples/s | tokens/s | TFLOP/s/dev | MFU | peak mem (GiB) |")
-  lines = [head, "|" + "---|" * 14]
+  lines = [head, "|" + "---|" * 15]
   for r in rows:
     if "error" in r:
       lines.append(f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "
-                   f"{r['mesh']} | {r['error']} |" + " |" * 7)   # 14 columns
+                   f"{r['mesh']} | {r['remat']} | {r['error']} |" + " |" * 7)   # 15 columns
       continue
     lines.append(
         f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "
-        f"{r['mesh']} | {r['tokens_per_example']} | {r['gflops_per_example']:.4g} "
+        f"{r['mesh']} | {r['remat']} | {r['tokens_per_example']} | {r['gflops_per_example']:.4g} "
         f"({100 * r['attn_share']:.0f}%) | {r['step_ms']:.1f} / {r['step_ms_min']:.1f} | "
         f"{r['examples_per_s']:.1f} | {r['tokens_per_s']:.0f} | {r['tflops_per_device']:.2f} | "
         f"{_fmt(None if r['mfu'] is None else 100 * r['mfu'], '.1f')}{'' if r['mfu'] is None else '%'} | "
@@ -148,7 +153,7 @@ def section(rows: list[dict], args: Args, argv: list[str]) -> str:
       f"- versions: {versions}",
       f"- command: `{cmd}`",
       f"- setup: real train step (AdamW, bf16 compute per config, f32 master weights, remat="
-      f"{args.remat}), synthetic batches, {args.steps} timed steps after {args.warmup} warm-up; "
+      f"{args.remat}, policy per row), synthetic batches, {args.steps} timed steps after {args.warmup} warm-up; "
       "MFU = MaxText-style FLOPs (6 x matmul params x tokens + attention over allowed mask pairs, "
       "no remat recompute) / (devices x dense bf16 peak: H100/H200 989 TFLOP/s); n/a on CPU",
       "", table(rows)])
@@ -160,13 +165,20 @@ def main(argv: list[str] | None = None) -> None:
   if len(args.batch_sizes) != len(args.experiments):
     raise SystemExit(f"--batch-sizes {args.batch_sizes} needs one entry per experiment "
                      f"{args.experiments}")
+  policies = args.remat_policies or ("",) * len(args.experiments)
+  if len(policies) != len(args.experiments):
+    raise SystemExit(f"--remat-policies {args.remat_policies} needs one entry per experiment "
+                     f"{args.experiments} (or none: each config's own)")
+  jobs = list(zip(args.experiments, args.batch_sizes, policies))
+  cfgs = [_config(*job[:2], args, job[2]) for job in jobs]   # bad input fails here, before any row
+  for (_, batch, _), cfg in zip(jobs, cfgs):
+    inputs.check_batch_size(batch, mesh_lib.make_mesh(cfg.mesh))
   rows = []
-  for name, batch in zip(args.experiments, args.batch_sizes):
-    cfg = _config(name, batch, args)               # bad input fails here, before any row
+  for (name, batch, pol), cfg in zip(jobs, cfgs):
     mesh = mesh_lib.make_mesh(cfg.mesh)
     inputs.check_batch_size(batch, mesh)
     try:
-      r = run_one(name, batch, args)
+      r = run_one(name, batch, args, pol)
     except Exception as e:  # pylint: disable=broad-except
       # A configuration that fails on the device (out of memory, a kernel that does not
       # lower) becomes a row and its traceback goes to the log, so a sweep such as
@@ -174,7 +186,8 @@ def main(argv: list[str] | None = None) -> None:
       traceback.print_exc()
       r = {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
            "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
-           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "error": common.failure_text(e)}
+           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "remat": _remat(cfg),
+           "error": common.failure_text(e)}
     print(r, flush=True)
     rows.append(r)
   print(table(rows))

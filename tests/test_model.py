@@ -367,6 +367,16 @@ def test_training_lowers_loss(params):
   assert losses[-1] < 0.8 * losses[0], losses
 
 
+def test_remat_policies_change_memory_not_values(params):
+  batch = batch_lib.fake_batch(CFG, 1, seed=3)
+  grads = {}
+  for remat, pol in ((False, "nothing_saveable"), (True, "dots_saveable")):
+    cfg = dataclasses.replace(CFG, remat=remat, remat_policy=pol)
+    grads[remat] = jax.jit(jax.grad(lambda p: policy.loss(cfg, p, batch, jax.random.key(0))[0]))(params)
+  for a, b in zip(jax.tree.leaves(grads[False]), jax.tree.leaves(grads[True])):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
 # ----------------------------------------------------------------------------- configs
 
 
@@ -377,6 +387,8 @@ def test_config_errors_and_base_param_count():
     configs.get_config("tiny", widht=3)
   with pytest.raises(ValueError, match="context"):
     configs.with_context(CFG, "OAX")
+  with pytest.raises(ValueError, match="remat_policy='dots'; valid: \\('nothing_saveable'"):
+    dataclasses.replace(CFG, remat_policy="dots")
   with pytest.raises(ValueError, match="images"):
     bad = batch_lib.fake_batch(dataclasses.replace(CFG, image_size=48, patch_size=16), 1)
     policy.loss(CFG, None, bad, jax.random.key(0))

@@ -16,6 +16,9 @@ Context = Literal["none", "O", "OA", "OAO'"]
 CONTEXTS: tuple[str, ...] = ("none", "O", "OA", "OAO'")
 ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas", "splash")
 EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
+# jax.checkpoint_policies by name: from least memory (recompute all) to most.
+REMAT_POLICIES: tuple[str, ...] = ("nothing_saveable", "dots_with_no_batch_dims_saveable",
+                                   "dots_saveable", "everything_saveable")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +61,7 @@ class ModelConfig:
   dtype: str = "float32"        # compute dtype; params, softmax and norms stay float32
   scan_layers: bool = True
   remat: bool = False
+  remat_policy: str = "nothing_saveable"  # with remat: what each layer keeps (REMAT_POLICIES)
 
   def __post_init__(self):
     if self.context not in CONTEXTS:
@@ -77,6 +81,16 @@ class ModelConfig:
                        f"num_kv_heads={self.num_kv_heads}")
     if self.dtype not in ("float32", "bfloat16"):
       raise ValueError(f"ModelConfig.dtype={self.dtype!r}; valid: ('float32', 'bfloat16')")
+    if self.remat_policy not in REMAT_POLICIES:
+      raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r}; valid: {REMAT_POLICIES}")
+
+  def checkpointed(self, fn):
+    """``fn`` under ``jax.checkpoint`` with ``remat_policy`` if ``remat``, else ``fn``.
+    The policy changes what the backward pass recomputes, never the values."""
+    if not self.remat:
+      return fn
+    import jax  # pylint: disable=import-outside-toplevel
+    return jax.checkpoint(fn, policy=getattr(jax.checkpoint_policies, self.remat_policy))
 
   @property
   def num_patches(self) -> int:

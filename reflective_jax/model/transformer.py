@@ -186,8 +186,7 @@ def decode(
     xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext, static, mask, ext_rotated)
     return (xp_, xq_), kv
 
-  if cfg.remat:
-    body = jax.checkpoint(body, policy=jax.checkpoint_policies.nothing_saveable)
+  body = cfg.checkpointed(body)
   if cfg.scan_layers:
     (xp, xq), kv = jax.lax.scan(body, (xp, xq), (params["layers"], ext_kv))
   else:

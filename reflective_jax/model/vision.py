@@ -87,8 +87,7 @@ def encode_images(cfg: ModelConfig, p, images: at.UInt8[at.Array, "*b N H W 3"]
   def body(x, layer_p):
     return _vit_layer(cfg, x, layer_p), None
 
-  if cfg.remat:
-    body = jax.checkpoint(body)
+  body = cfg.checkpointed(body)
   x, _ = jax.lax.scan(body, x, p["layers"])
   x = _layer_norm(x, p["ln"], p["ln_b"]) @ p["proj"].astype(dtype)
   return x.reshape(*lead, n * g * g, cfg.width)
