@@ -40,6 +40,8 @@ class Args:
   """episodes per compiled rollout (e.g. 64 256 1024 2048 on a GPU)"""
   horizon: int = 40
   """environment steps per episode (4 chunks at C=10)"""
+  policy_batch: int = 0
+  """episodes per policy call inside the rollout (0 = the whole batch; see rollout.rollout)"""
   context_frames: int = 8
   eviction: str = "fast"
   latency_repeats: int = 3
@@ -62,10 +64,12 @@ def measure(su, name: str, batch: int, args: Args) -> dict:
   insts = suites.instances(ev, range(12), per_task)[:batch]
   eps = suites.make_episodes(ev, insts, pol)
   t0 = time.perf_counter()
-  jax.block_until_ready(rollout.rollout(su, pol, eps, args.horizon))
+  jax.block_until_ready(rollout.rollout(su, pol, eps, args.horizon,
+                                               policy_batch=args.policy_batch or None))
   first = time.perf_counter() - t0
   t0 = time.perf_counter()
-  res = jax.block_until_ready(rollout.rollout(su, pol, eps, args.horizon))
+  res = jax.block_until_ready(rollout.rollout(su, pol, eps, args.horizon,
+                                               policy_batch=args.policy_batch or None))
   wall = time.perf_counter() - t0
   chunks = rollout.num_chunks(args.horizon, cfg.chunk)
   lat = rollout.measure_latency(su, pol, eps, cfg.context_frames, args.latency_repeats)
@@ -86,7 +90,7 @@ def section(args: Args, rows: list[dict], load: float) -> str:
            f"- setup: random-init VLA (K={args.context_frames}, {args.eviction} eviction, "
            f"10 Euler steps), nominal suite, 64x64 x 2 cameras, horizon {args.horizon} env steps "
            f"= {rollout.num_chunks(args.horizon, 10)} chunks of C=10, one jitted scan-of-vmap per "
-           "call, timed on the second call; latency: act + commit jitted alone at the same batch, "
+           f"call (policy on {args.policy_batch or 'all'} episodes at a time), timed on the second call; latency: act + commit jitted alone at the same batch, "
            "full window, median",
            f"- 1-min load average {load:.1f} at start (the cores may be shared); on CPU the "
            "`small` preset computes in bfloat16, which XLA:CPU emulates (slow)", "",

@@ -104,6 +104,19 @@ def test_scan_follows_the_protocol_step_by_step(su, vla, vla_run):
       np.testing.assert_array_equal(res.frames["third_person"][0, 1], np.asarray(obs["third_person"][1]))
 
 
+def test_policy_batch_gives_the_same_rollout(su, vla, vla_run):
+  """--policy-batch runs act/commit on groups of episodes in sequence (less memory);
+  the rollout must not change."""
+  eps, res = vla_run
+  res1 = jax.device_get(rollout.rollout(su, vla, eps, VLA_HORIZON, record=[1], policy_batch=1))
+  np.testing.assert_allclose(res1.actions[:, 0], res.actions[:, 0], atol=1e-5)
+  np.testing.assert_allclose(res1.actions, res.actions, atol=1e-3)
+  np.testing.assert_array_equal(res1.steps, res.steps)
+  np.testing.assert_array_equal(res1.success, res.success)
+  with pytest.raises(ValueError, match="policy_batch must be >= 1"):
+    rollout.rollout(su, vla, eps, VLA_HORIZON, policy_batch=0)
+
+
 def test_episodes_do_not_share_context(su, vla, vla_run):
   eps, res = vla_run
   # Change only episode 1's observations (a camera and pixel-noise shift it never sees).

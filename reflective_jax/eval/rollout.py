@@ -101,14 +101,26 @@ def init_carry(suite: Suite, policy, episodes: Episodes, horizon: int) -> Carry:
                diverged=jnp.zeros((b,), bool))
 
 
-def chunk_step(suite: Suite, policy, carry: Carry, policy_key, t, horizon: int):
-  """One scan step for the whole batch: observe -> act -> execute C steps -> commit."""
+def over_episodes(fn, *args, group: int | None = None):
+  """``jax.vmap(fn)(*args)`` over the leading (episode) axis, or with ``group``, in
+  sequential groups of ``group`` episodes (``lax.map``): the same values, with the
+  memory of ``group`` episodes at a time."""
+  if group is None or group >= jax.tree.leaves(args)[0].shape[0]:
+    return jax.vmap(fn)(*args)
+  return jax.lax.map(lambda a: fn(*a), args, batch_size=group)
+
+
+def chunk_step(suite: Suite, policy, carry: Carry, policy_key, t, horizon: int,
+               policy_batch: int | None = None):
+  """One scan step for the whole batch: observe -> act -> execute C steps -> commit.
+  ``policy_batch``: episodes per policy call (act, commit); None = all at once."""
   rng = jax.vmap(lambda k: jax.random.fold_in(k, t))(policy_key)
-  actions, pstate = jax.vmap(policy.act)(carry.policy, carry.obs, carry.env, rng)
+  actions, pstate = over_episodes(policy.act, carry.policy, carry.obs, carry.env, rng,
+                                  group=policy_batch)
   env, done, bad = jax.vmap(lambda e, a, d: execute_chunk(suite, e, a, d, horizon))(
       carry.env, actions, carry.done)
   obs = jax.vmap(lambda e: observation(suite, e))(env)
-  pstate = jax.vmap(policy.commit)(pstate, actions, obs)
+  pstate = over_episodes(policy.commit, pstate, actions, obs, group=policy_batch)
   new = Carry(env=env, policy=pstate, obs=obs, done=done, diverged=carry.diverged | bad)
   return _where(carry.done, carry, new), actions
 
@@ -118,12 +130,12 @@ def num_chunks(horizon: int, chunk: int) -> int:
 
 
 def _rollout(suite: Suite, policy, episodes: Episodes, record: at.Int[at.Array, "R"],
-             horizon: int) -> RolloutResult:
+             horizon: int, policy_batch: int | None = None) -> RolloutResult:
   carry = init_carry(suite, policy, episodes, horizon)
   frame = lambda o: {c: o[c][record] for c in ("third_person", "wrist")}
 
   def body(c, t):
-    c, actions = chunk_step(suite, policy, c, episodes.policy_key, t, horizon)
+    c, actions = chunk_step(suite, policy, c, episodes.policy_key, t, horizon, policy_batch)
     return c, (actions, frame(c.obs))
 
   n = num_chunks(horizon, policy.chunk)
@@ -135,24 +147,30 @@ def _rollout(suite: Suite, policy, episodes: Episodes, record: at.Int[at.Array, 
                        actions=actions.swapaxes(0, 1), frames=frames)
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("suite", "horizon"))
+_rollout_jit = jax.jit(_rollout, static_argnames=("suite", "horizon", "policy_batch"))
 
 
 def rollout(suite: Suite, policy, episodes: Episodes, horizon: int,
-            record: at.Int[at.ArrayLike, "R"] | None = None) -> RolloutResult:
+            record: at.Int[at.ArrayLike, "R"] | None = None,
+            policy_batch: int | None = None) -> RolloutResult:
   """Evaluates ``policy`` (a pytree, see ``policies.Policy``) on a batch of episodes for
   ``horizon`` environment steps, as one jitted program (recompiled per suite object,
   policy settings, batch size, horizon and number of recorded episodes).
 
   record: indices of episodes whose frames to return (at chunk boundaries), or None.
+  policy_batch: run the policy (act, commit) on this many episodes at a time, in sequence
+    inside the compiled step; None = the whole batch at once. Same results; caps the
+    policy's memory (``small`` at 2048 episodes asked 119 GiB of an 80 GB H100 at once).
   """
   if horizon < 1:
     raise ValueError(f"horizon must be >= 1 environment step, got {horizon}")
+  if policy_batch is not None and policy_batch < 1:
+    raise ValueError(f"policy_batch must be >= 1 episode (or None: all at once), got {policy_batch}")
   b = int(episodes.reset_key.shape[0])
   record = np.zeros((0,), np.int32) if record is None else np.asarray(record, np.int32)
   if record.size and (record.min() < 0 or record.max() >= b):
     raise ValueError(f"record indices {record.tolist()} out of range for a batch of {b}")
-  return _rollout_jit(suite, policy, episodes, jnp.asarray(record), horizon)
+  return _rollout_jit(suite, policy, episodes, jnp.asarray(record), horizon, policy_batch)
 
 
 # ----------------------------------------------------------------------------- latency

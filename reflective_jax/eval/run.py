@@ -61,6 +61,9 @@ class EvalArgs:
   """the suite's render size; must equal the checkpoint's"""
   batch_size: int = 128
   """episodes per compiled rollout call"""
+  policy_batch: int = 0
+  """episodes per policy call inside the rollout, run in sequence (0 = the whole batch):
+  same results, less memory for a large model at a large --batch-size"""
   gifs_per_category: int = 2
   latency_repeats: int = 5
   out: str = ""
@@ -148,7 +151,8 @@ def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
     eps = suites.make_episodes(ev, padded, pol)
     record = _record(batch, wanted, r)
     t0 = time.time()
-    res = jax.device_get(rollout.rollout(su, pol, eps, ev.horizon, record=record))
+    res = jax.device_get(rollout.rollout(su, pol, eps, ev.horizon, record=record,
+                                         policy_batch=args.policy_batch or None))
     walls.append(time.time() - t0)
     cut = np.asarray(eps.prepared.get("truncated", np.zeros(bsz, bool)))
     for j, inst in enumerate(batch):
