@@ -63,13 +63,13 @@ def measure(su, name: str, batch: int, args: Args) -> dict:
   per_task = -(-batch // 12)
   insts = suites.instances(ev, range(12), per_task)[:batch]
   eps = suites.make_episodes(ev, insts, pol)
+  run = lambda: jax.block_until_ready(
+      rollout.rollout(su, pol, eps, args.horizon, policy_batch=args.policy_batch or None))
   t0 = time.perf_counter()
-  jax.block_until_ready(rollout.rollout(su, pol, eps, args.horizon,
-                                               policy_batch=args.policy_batch or None))
+  run()
   first = time.perf_counter() - t0
   t0 = time.perf_counter()
-  res = jax.block_until_ready(rollout.rollout(su, pol, eps, args.horizon,
-                                               policy_batch=args.policy_batch or None))
+  res = run()
   wall = time.perf_counter() - t0
   chunks = rollout.num_chunks(args.horizon, cfg.chunk)
   lat = rollout.measure_latency(su, pol, eps, cfg.context_frames, args.latency_repeats)
@@ -109,8 +109,8 @@ def main(argv: list[str] | None = None) -> None:
   args = tyro.cli(Args, args=argv)
   load = os.getloadavg()[0]
   su = suite_lib.make(64)
-  for name in args.configs:          # an unknown config fails here, before any row
-    configs.get_config(name, context_frames=args.context_frames)
+  # An unknown config fails here, before any row.
+  cfgs = {name: configs.get_config(name, context_frames=args.context_frames) for name in args.configs}
   rows = []
   for name in args.configs:
     for b in args.batches:
@@ -120,8 +120,7 @@ def main(argv: list[str] | None = None) -> None:
         # A batch that does not fit (small at 2048 asked 119 GiB of an H100 on 2026-12-13)
         # becomes a row, traceback in the log, and the sweep goes on.
         traceback.print_exc()
-        cfg = configs.get_config(name, context_frames=args.context_frames)
-        rows.append({"config": name, "params_M": policy_lib.param_count(cfg) / 1e6, "batch": b,
+        rows.append({"config": name, "params_M": policy_lib.param_count(cfgs[name]) / 1e6, "batch": b,
                      "error": common.failure_text(e)})
         print(rows[-1], flush=True)
   text = section(args, rows, load)

@@ -176,7 +176,6 @@ def main(argv: list[str] | None = None) -> None:
   rows = []
   for (name, batch, pol), cfg in zip(jobs, cfgs):
     mesh = mesh_lib.make_mesh(cfg.mesh)
-    inputs.check_batch_size(batch, mesh)
     try:
       r = run_one(name, batch, args, pol)
     except Exception as e:  # pylint: disable=broad-except

@@ -194,7 +194,8 @@ def eval_argv(args: PaperArgs, name: str, suite: str) -> list[str]:
          str(args.eval_episodes_per_task), "--batch-size", str(args.eval_batch), "--image-size",
          str(args.image_size), "--gifs-per-category", "1"]
   out += ["--tasks", *args.tasks] if args.tasks else []
-  out += ["--blind-context"] if blind else []
+  # The blind evaluation's directory is named here, not left to eval's default.
+  out += ["--blind-context", "--out", str(_run_dir(args, name) / "eval" / BLIND)] if blind else []
   return out + (["--horizon", str(args.horizon)] if args.horizon else [])
 
 

@@ -87,6 +87,7 @@ def test_report_tables_and_goals(tmp_path):
   from reflective_jax.eval import run as eval_run
   e = tyro.cli(eval_run.EvalArgs, args=argv[1:])
   assert (e.suite, e.blind_context) == ("plus-hard", True)
+  assert e.out == str(tmp_path / "reflective_k8" / "eval" / pt.BLIND)
   assert f"50.0 [{100 * lo:.1f}, {100 * hi:.1f}]" in md      # reflective_k8, Rob. Calib†
   goals = pt.goal_checks({v: pt._load(args, v) for v in successes})
   assert goals[0].startswith("- Reflective K=8 ≥ 10 points") and ": met (+20.0 points" in goals[0]
