@@ -1,7 +1,11 @@
 """One block-causal training step over K frames vs K separate steps over truncated
 contexts (frames 1..k for k = 1..K), for the `small` model.
 
-  python benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8
+  python benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 [--attention pallas]
+
+With `xla` attention (dense masked softmax) a step's time grows with L^2 at large K, which
+caps the ratio near (K+1)(2K+1)/(6K) (3.2x at K=8); time proportional to frames gives
+(K+1)/2 (4.5x). A block-sparse backend (`pallas`, `splash`) computes only allowed pairs.
 
 Goal (DESIGN.md §7): packed >= 4x faster than separate passes at K=8.
 """
@@ -32,12 +36,15 @@ def train_step_fn(cfg):
   return step
 
 
-def main(argv=None):
+def main(argv=None) -> dict[int, float]:
+  """Prints the table (and writes it with --write); returns {k: packed step ms} for k = 1..max K."""
   ap = argparse.ArgumentParser(description=__doc__)
   ap.add_argument("--model", default="small")
   ap.add_argument("--ks", type=int, nargs="+", default=[2, 4, 8])
   ap.add_argument("--batch", type=int, default=8)
   ap.add_argument("--iters", type=int, default=5)
+  ap.add_argument("--attention", default="", choices=("",) + configs.ATTENTION_BACKENDS,
+                  help="attention backend for every step (default: the model config's)")
   ap.add_argument("--overrides", default="", help="ModelConfig overrides, e.g. depth=1,width=64")
   ap.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
   args = ap.parse_args(argv)
@@ -45,6 +52,8 @@ def main(argv=None):
   for kv in filter(None, args.overrides.split(",")):
     k, v = kv.split("=")
     overrides[k] = type(getattr(configs.ModelConfig(), k))(v)
+  if args.attention:
+    overrides["attention"] = args.attention
   base = configs.get_config(args.model, **overrides)
   params = policy.init(base, jax.random.key(0))
   rng = jax.random.key(1)
@@ -62,6 +71,7 @@ def main(argv=None):
   text = ("## Packed vs separate training passes (`benchmarks/packed_vs_separate.py`)\n\n"
           + common.header(cmd) +
           f"- model: `{args.model}` {overrides or ''}, batch {args.batch}, dtype {base.dtype}, "
+          f"attention `{base.attention}`, "
           f"fwd+bwd+SGD update, median of {args.iters}\n"
           "- separate = sum of the packed step times over truncated contexts k = 1..K "
           "(each a full step on frames 1..k)\n\n"
@@ -70,6 +80,7 @@ def main(argv=None):
   print(text)
   if args.write:
     common.update_results("packed_vs_separate", text)
+  return times
 
 
 if __name__ == "__main__":
