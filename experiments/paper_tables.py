@@ -108,15 +108,23 @@ class PaperArgs:
   """variants trained at once (processes); each gets 1/parallel of the GPU memory. On
   2026-12-12, 4 at once made each step 5x slower than alone (70-88 ms against 14.7 ms;
   GPU time-slicing and host-side packing not separated), fewer steps/s in total than one"""
-  seed: int = 0
+  seeds: tuple[int, ...] = (0,)
+  """training seeds; every variant trains once per seed on the same data (seed 0 in
+  OUT/VARIANT, seed s in OUT/VARIANT-seed{s}). The report pools a variant's seeds and lists
+  each seed's rates, so between-seed spread is visible next to the Wilson intervals"""
 
 
 def _data_dir(args: PaperArgs) -> Path:
   return Path(args.out) / "data"
 
 
-def _run_dir(args: PaperArgs, name: str) -> Path:
-  return Path(args.out) / name
+def run_name(name: str, seed: int = 0) -> str:
+  """The run directory's name (under ``--out``) of variant ``name`` trained with ``seed``."""
+  return name if seed == 0 else f"{name}-seed{seed}"
+
+
+def _run_dir(args: PaperArgs, name: str, seed: int = 0) -> Path:
+  return Path(args.out) / run_name(name, seed)
 
 
 def _check(args: PaperArgs) -> None:
@@ -126,6 +134,8 @@ def _check(args: PaperArgs) -> None:
   bad = [s for s in args.stages if s not in STAGES]
   if bad:
     raise ValueError(f"unknown stages {bad}; valid: {list(STAGES)}")
+  if not args.seeds or len(set(args.seeds)) != len(args.seeds) or min(args.seeds) < 0:
+    raise ValueError(f"--seeds {list(args.seeds)}: give distinct seeds >= 0, e.g. --seeds 0 1 2")
   for name in args.variants:
     k = VARIANTS[name][1]
     if args.frames_per_batch % k and not args.match_real_frames:
@@ -159,22 +169,22 @@ def batch_size(args: PaperArgs, name: str) -> int:
     return args.frames_per_batch // k
   from reflective_jax.data import sampler  # pylint: disable=import-outside-toplevel
   from reflective_jax.train import loop  # pylint: disable=import-outside-toplevel
-  cfg = loop.parse(_train_argv(args, name, 1)[1:])
+  cfg = loop.parse(_train_argv(args, name, 1, 0)[1:])
   valid = sampler.mean_valid_frames(_episode_lengths(args), k, cfg.model.chunk, cfg.data.max_gap)
   return max(1, round(args.frames_per_batch / valid))
 
 
-def _train_argv(args: PaperArgs, name: str, batch: int) -> list[str]:
-  return ["train", name, "--data.path", str(_data_dir(args)), "--run-dir", str(_run_dir(args, name)),
-          "--data.batch-size", str(batch), "--model.image-size",
-          str(args.image_size), "--seed", str(args.seed), "--data.allow-short-episodes",
+def _train_argv(args: PaperArgs, name: str, batch: int, seed: int) -> list[str]:
+  return ["train", name, "--data.path", str(_data_dir(args)), "--run-dir",
+          str(_run_dir(args, name, seed)), "--data.batch-size", str(batch), "--model.image-size",
+          str(args.image_size), "--seed", str(seed), "--data.allow-short-episodes",
           *shlex.split(args.train_flags), *shlex.split(args.extra_train_flags)] + (
               ["--time-limit-s", str(args.train_seconds)] if args.train_seconds > 0 else [])
 
 
-def train_argv(args: PaperArgs, name: str, batch: int | None = None) -> list[str]:
-  """``reflective-jax train`` argv of variant ``name`` (batch: default ``batch_size``)."""
-  return _train_argv(args, name, batch_size(args, name) if batch is None else batch)
+def train_argv(args: PaperArgs, name: str, batch: int | None = None, seed: int = 0) -> list[str]:
+  """``reflective-jax train`` argv of variant ``name`` with ``seed`` (batch: default ``batch_size``)."""
+  return _train_argv(args, name, batch_size(args, name) if batch is None else batch, seed)
 
 
 BLIND = "plus-hard-blind"   # the evaluation directory of --blind-eval
@@ -186,16 +196,18 @@ def eval_names(args: PaperArgs, name: str) -> tuple[str, ...]:
   return ("nominal", "plus-hard") + ((BLIND,) if blind else ())
 
 
-def eval_argv(args: PaperArgs, name: str, suite: str) -> list[str]:
-  """``reflective-jax eval`` argv of variant ``name`` for one of ``eval_names``."""
+def eval_argv(args: PaperArgs, name: str, suite: str, seed: int = 0) -> list[str]:
+  """``reflective-jax eval`` argv of variant ``name`` (trained with ``seed``) for one of
+  ``eval_names``. Every seed is evaluated on the same instances."""
   blind = suite == BLIND
   suite = "plus-hard" if blind else suite
-  out = ["eval", "--run-dir", str(_run_dir(args, name)), "--suite", suite, "--episodes-per-task",
+  run_dir = _run_dir(args, name, seed)
+  out = ["eval", "--run-dir", str(run_dir), "--suite", suite, "--episodes-per-task",
          str(args.eval_episodes_per_task), "--batch-size", str(args.eval_batch), "--image-size",
          str(args.image_size), "--gifs-per-category", "1"]
   out += ["--tasks", *args.tasks] if args.tasks else []
   # The blind evaluation's directory is named here, not left to eval's default.
-  out += ["--blind-context", "--out", str(_run_dir(args, name) / "eval" / BLIND)] if blind else []
+  out += ["--blind-context", "--out", str(run_dir / "eval" / BLIND)] if blind else []
   return out + (["--horizon", str(args.horizon)] if args.horizon else [])
 
 
@@ -220,38 +232,40 @@ def generate(args: PaperArgs) -> None:
     raise RuntimeError(f"paper: generation failed: {_shell(generate_argv(args))}")
 
 
-def _evaluated(args: PaperArgs, name: str) -> bool:
-  return all((_run_dir(args, name) / "eval" / s / "results.json").is_file()
+def _evaluated(args: PaperArgs, name: str, seed: int) -> bool:
+  return all((_run_dir(args, name, seed) / "eval" / s / "results.json").is_file()
              for s in eval_names(args, name))
 
 
-def train_and_eval_one(args: PaperArgs, name: str) -> None:
-  """Trains variant ``name`` (resuming if its run directory holds a checkpoint) and evaluates it."""
+def train_and_eval_one(args: PaperArgs, name: str, seed: int = 0) -> None:
+  """Trains variant ``name`` with ``seed`` (resuming if its run directory holds a
+  checkpoint) and evaluates it."""
   from reflective_jax.envs import suite as suite_lib  # pylint: disable=import-outside-toplevel
   from reflective_jax.eval import run as eval_run  # pylint: disable=import-outside-toplevel
   from reflective_jax.train import checkpoint, loop  # pylint: disable=import-outside-toplevel
   import tyro  # pylint: disable=import-outside-toplevel
-  run_dir = _run_dir(args, name)
-  argv = train_argv(args, name)[1:]
+  run_dir, label = _run_dir(args, name, seed), run_name(name, seed)
+  argv = train_argv(args, name, seed=seed)[1:]
   cfg = loop.parse(argv)
   steps = checkpoint.existing_steps(str(run_dir)) if run_dir.is_dir() else []
   done = max(steps) if steps else None
   if done is None or done < cfg.steps:
     # A directory without a checkpoint holds a run that died before its first save.
     cfg = cfg.replace(resume=done is not None, overwrite=done is None, progress=False)
-    print(f"[{name}] train: {_shell(['train'] + argv)}", flush=True)
+    print(f"[{label}] train: {_shell(['train'] + argv)}", flush=True)
     loop.train(cfg)
   su = suite_lib.make(args.image_size)
   for suite in eval_names(args, name):
     if (run_dir / "eval" / suite / "results.json").is_file():
       continue
-    eargs = tyro.cli(eval_run.EvalArgs, args=eval_argv(args, name, suite)[1:])
-    eval_run.evaluate(dataclasses.replace(eargs, label=name, progress=False), su=su)
+    eargs = tyro.cli(eval_run.EvalArgs, args=eval_argv(args, name, suite, seed)[1:])
+    eval_run.evaluate(dataclasses.replace(eargs, label=label, progress=False), su=su)
 
 
 def train_all(args: PaperArgs) -> None:
-  """Runs ``--parallel`` variant processes at a time; a failing variant is reported, not hidden."""
-  todo = [v for v in args.variants if not _evaluated(args, v)]
+  """Runs ``--parallel`` (variant, seed) processes at a time, seed by seed; a failing run is
+  reported, not hidden."""
+  todo = [(v, s) for s in args.seeds for v in args.variants if not _evaluated(args, v, s)]
   env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / max(args.parallel, 1):.3f}",
              XLA_PYTHON_CLIENT_PREALLOCATE="false")
   running, failed = {}, []
@@ -260,9 +274,11 @@ def train_all(args: PaperArgs) -> None:
   spec = json.dumps(dataclasses.asdict(args))
   while todo or running:
     while todo and len(running) < max(args.parallel, 1):
-      name = todo.pop(0)
+      variant, seed = todo.pop(0)
+      name = run_name(variant, seed)
       log = open(logs / f"{name}.log", "a")
-      cmd = [sys.executable, "-m", "experiments.paper_tables", "--one", name, "--spec", spec]
+      cmd = [sys.executable, "-m", "experiments.paper_tables", "--one", variant, "--seed", str(seed),
+             "--spec", spec]
       running[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log,
                        time.time())
       print(f"paper: started {name} (log {logs / (name + '.log')})", flush=True)
@@ -283,23 +299,50 @@ def train_all(args: PaperArgs) -> None:
 # -------------------------------------------------------------------- report
 
 
-def _load(args: PaperArgs, name: str, dirs: tuple[str, ...] = ("nominal", "plus-hard")
-          ) -> dict[str, dict]:
-  """category name -> category result dict (rate, n, ci95, ...), over the evaluation
-  directories ``dirs`` (RUN/eval/DIR) that exist."""
+EVAL_DIRS = ("nominal", "plus-hard")
+
+
+def _results_files(args: PaperArgs, name: str, seed: int, dirs: tuple[str, ...]) -> list[dict]:
+  """The parsed RUN/eval/DIR/results.json of one run, for the ``dirs`` that exist."""
+  paths = [_run_dir(args, name, seed) / "eval" / d / "results.json" for d in dirs]
+  return [json.loads(p.read_text()) for p in paths if p.is_file()]
+
+
+def _load_seed(args: PaperArgs, name: str, seed: int, dirs: tuple[str, ...] = EVAL_DIRS
+               ) -> dict[str, dict]:
+  """category name -> category result dict (rate, n, successes, ci95, ...) of one run."""
+  return {c["name"]: c for r in _results_files(args, name, seed, dirs) for c in r["categories"]}
+
+
+def _load(args: PaperArgs, name: str, dirs: tuple[str, ...] = EVAL_DIRS) -> dict[str, dict]:
+  """category name -> result of variant ``name`` pooled over the seeds evaluated: successes
+  and episodes summed, the Wilson interval of the pooled rate, ``seeds`` = how many. One
+  seed gives its results unchanged. (Pooled intervals treat seeds as more episodes; the
+  per-seed table shows the spread between them.)"""
+  per_seed = [r for r in (_load_seed(args, name, s, dirs) for s in args.seeds) if r]
+  if len(per_seed) == 1:
+    return {c: {**r, "seeds": 1} for c, r in per_seed[0].items()}
+  from reflective_jax.eval import report as report_lib  # pylint: disable=import-outside-toplevel
   out = {}
-  for suite in dirs:
-    path = _run_dir(args, name) / "eval" / suite / "results.json"
-    if path.is_file():
-      for c in json.loads(path.read_text())["categories"]:
-        out[c["name"]] = c
+  for cat in dict.fromkeys(c for r in per_seed for c in r):
+    rows = [r[cat] for r in per_seed if cat in r]
+    pooled = report_lib._rate(sum(r["successes"] for r in rows), sum(r["n"] for r in rows))  # pylint: disable=protected-access
+    out[cat] = {"name": cat, "label": rows[0].get("label", cat), **pooled, "seeds": len(rows)}
   return out
 
 
-def _variant_batch(args: PaperArgs, name: str) -> int | None:
-  """The batch size the variant trained with (its run's config.json), else the one it would
-  train with; None if that needs a dataset that is not there (``match_real_frames``)."""
-  path = _run_dir(args, name) / "config.json"
+def _episodes(args: PaperArgs, name: str, dirs: tuple[str, ...]) -> dict[tuple, bool]:
+  """(seed, category, task id, rollout id) -> success over every evaluated seed of ``name``;
+  {} where the results files carry no episode list."""
+  return {(s, e["category"], e["task_id"], e["rollout"]): bool(e["success"])
+          for s in args.seeds for r in _results_files(args, name, s, dirs)
+          for e in r.get("episodes", [])}
+
+
+def _variant_batch(args: PaperArgs, name: str, seed: int = 0) -> int | None:
+  """The batch size the run trained with (its config.json), else the one it would train
+  with; None if that needs a dataset that is not there (``match_real_frames``)."""
+  path = _run_dir(args, name, seed) / "config.json"
   if path.is_file():
     return int(json.loads(path.read_text())["data"]["batch_size"])
   try:
@@ -308,9 +351,9 @@ def _variant_batch(args: PaperArgs, name: str) -> int | None:
     return None
 
 
-def _metrics(args: PaperArgs, name: str) -> list[dict]:
-  """The logged rows of variant ``name``'s metrics.jsonl ([] before it trained)."""
-  path = _run_dir(args, name) / "metrics.jsonl"
+def _metrics(args: PaperArgs, name: str, seed: int = 0) -> list[dict]:
+  """The logged rows of one run's metrics.jsonl ([] before it trained)."""
+  path = _run_dir(args, name, seed) / "metrics.jsonl"
   if not path.is_file():
     return []
   return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
@@ -377,6 +420,80 @@ def _blind_table(args: PaperArgs, res: dict[str, dict[str, dict]]) -> list[str]:
   return lines + [""]
 
 
+def _seed_table(args: PaperArgs) -> list[str]:
+  """Markdown lines: every run's rates per column, and each variant's mean and standard
+  deviation over seeds; [] with one seed."""
+  if len(args.seeds) < 2:
+    return []
+  head = ["Method", "seed"] + [label for _, label in COLUMNS]
+  lines = ["### Per seed", "", "Each seed trained on the same data and was evaluated on the same "
+           "instances; the last row of a variant is the mean ± standard deviation over its seeds.", "",
+           "| " + " | ".join(head) + " |", "|---|---:|" + "---:|" * len(COLUMNS)]
+  for v in args.variants:
+    runs = {s: _load_seed(args, v, s) for s in args.seeds}
+    runs = {s: r for s, r in runs.items() if r}
+    for s, r in runs.items():
+      lines.append("| " + " | ".join([v, str(s)] + [_pct(r.get(c)) for c, _ in COLUMNS]) + " |")
+    if len(runs) > 1:
+      stats = []
+      for c, _ in COLUMNS:
+        x = [100 * r[c]["rate"] for r in runs.values() if c in r]
+        stats.append(f"{np.mean(x):.1f} ± {np.std(x, ddof=1):.1f}" if len(x) > 1 else "–")
+      lines.append("| " + " | ".join([f"**{v}**", "mean ± sd"] + stats) + " |")
+  return lines + [""]
+
+
+def _pct(c: dict | None) -> str:
+  return "–" if c is None else f"{100 * c['rate']:.1f}"
+
+
+BASELINE = "reactive_k1"
+
+
+def _paired_table(args: PaperArgs) -> list[str]:
+  """Markdown lines: every variant against ``BASELINE`` on the same episodes (same seed,
+  task and rollout id): the difference in points, the discordant pairs and the exact
+  McNemar p-value; [] when the baseline or the episode lists are missing."""
+  from reflective_jax.eval import report as report_lib  # pylint: disable=import-outside-toplevel
+  base = _episodes(args, BASELINE, EVAL_DIRS)
+  others = [v for v in args.variants if v != BASELINE]
+  if not base or not others:
+    return []
+  labels = dict(COLUMNS)
+  lines = [f"### Paired against {BASELINE} (same instances)", "",
+           f"Per cell: variant minus {BASELINE} in points; (episodes only {BASELINE} solved / "
+           f"only the variant solved), exact two-sided McNemar p; each seed is paired with the same "
+           "seed of the baseline.", "",
+           "| Method | " + " | ".join(labels[c] for c, _ in COLUMNS) + " |",
+           "|---|" + "---:|" * len(COLUMNS)]
+  for v in others:
+    eps = _episodes(args, v, EVAL_DIRS)
+    cells = []
+    for cat, _ in COLUMNS:
+      keys = [k for k in eps if k[1] == cat and k in base]
+      if not keys:
+        cells.append("–")
+        continue
+      only_base = sum(base[k] and not eps[k] for k in keys)
+      only_v = sum(eps[k] and not base[k] for k in keys)
+      p = report_lib.mcnemar_exact(only_base, only_v)
+      p_text = "p<0.001" if p < 1e-3 else f"p={p:.3f}"
+      cells.append(f"{100 * (only_v - only_base) / len(keys):+.1f} ({only_base}/{only_v}, {p_text})")
+    lines.append("| " + " | ".join([v, *cells]) + " |")
+  return lines + [""]
+
+
+def _eval_devices(args: PaperArgs) -> str:
+  """The devices the evaluation files say the runs were evaluated (and trained) on."""
+  kinds = {f"{d['platform']} ({d['kind']})" for v in args.variants for s in args.seeds
+           for r in _results_files(args, v, s, EVAL_DIRS) for d in [r.get("device")] if d}
+  return ", ".join(sorted(kinds)) or "unknown (no evaluation files yet)"
+
+
+# Rates are ratios of counts: compare point differences with a margin far below 1/N.
+_EPS = 1e-9
+
+
 def goal_checks(res: dict[str, dict[str, dict]]) -> list[str]:
   """The issue's goals, each as 'met' / 'not met' / 'not measured' with the numbers."""
   out = []
@@ -386,14 +503,14 @@ def goal_checks(res: dict[str, dict[str, dict]]) -> list[str]:
     gap = 100 * (b["rate"] - a["rate"])
     apart = b["ci95"][0] > a["ci95"][1]
     out.append(f"- Reflective K=8 ≥ 10 points above reactive K=1 on Rob. Calib†, intervals apart: "
-               f"{'met' if gap >= 10 and apart else 'not met'} ({gap:+.1f} points; intervals "
+               f"{'met' if gap >= 10 - _EPS and apart else 'not met'} ({gap:+.1f} points; intervals "
                f"{'do not overlap' if apart else 'overlap'}).")
   else:
     out.append("- Rob. Calib† gap: not measured.")
   if "nominal" in r and "nominal" in f:
     gap = 100 * (f["nominal"]["rate"] - r["nominal"]["rate"])
     out.append(f"- Reflective no more than 2 points below reactive nominally: "
-               f"{'met' if gap >= -2 else 'not met'} ({gap:+.1f} points).")
+               f"{'met' if gap >= -2 - _EPS else 'not met'} ({gap:+.1f} points).")
   else:
     out.append("- Nominal gap: not measured.")
   o, oa, oao = _hard_avg(res.get("ablation_O", {})), _hard_avg(res.get("ablation_OA", {})), _hard_avg(f)
@@ -415,7 +532,8 @@ def _budget_line(trained: dict[str, dict]) -> str:
 
 
 ARGS_FILE = "paper_args.json"
-_RUN_ONLY = ("out", "variants", "stages", "parallel", "blind_eval")   # fields that may differ between calls
+# Fields that may differ between calls (seeds: each seed has its own run directories).
+_RUN_ONLY = ("out", "variants", "stages", "parallel", "blind_eval", "seeds")
 
 
 def _save_args(args: PaperArgs) -> None:
@@ -438,6 +556,12 @@ def _made_with(args: PaperArgs) -> tuple[PaperArgs, list[str]]:
   if not path.is_file():
     return args, []
   stored = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(path.read_text()).items()}
+  # Before --seeds, one `seed` trained every variant into OUT/VARIANT: seed 0 is that layout.
+  legacy_seed = stored.pop("seed", 0)
+  if legacy_seed != 0:
+    raise ValueError(f"{path} records runs trained with seed {legacy_seed} in OUT/VARIANT, where "
+                     f"seed 0 now lives; move them to OUT/VARIANT-seed{legacy_seed} and delete "
+                     "the `seed` entry, or pass a new --out")
   made = dataclasses.replace(args, **stored)
   return made, sorted(k for k in stored if getattr(args, k) != stored[k])
 
@@ -453,10 +577,12 @@ def report(args: PaperArgs) -> str:
                             "stages first (--stages generate train report), or pass the --out of that run")
   args, differ = _made_with(args)
   res = {v: _load(args, v) for v in args.variants}
-  logged = {v: _metrics(args, v) for v in args.variants}
-  batches = {v: _variant_batch(args, v) for v in args.variants}
-  by_step = {v: _curve(rows, VARIANTS[v][1]) for v, rows in logged.items()}
-  by_frames = {v: _curve(rows, VARIANTS[v][1], batches[v]) for v, rows in logged.items() if batches[v]}
+  runs = [(v, s) for s in args.seeds for v in args.variants]      # every (variant, seed)
+  logged = {run_name(v, s): _metrics(args, v, s) for v, s in runs}
+  batches = {run_name(v, s): _variant_batch(args, v, s) for v, s in runs}
+  k_of = {run_name(v, s): VARIANTS[v][1] for v, s in runs}
+  by_step = {r: _curve(rows, k_of[r]) for r, rows in logged.items() if rows}
+  by_frames = {r: _curve(rows, k_of[r], batches[r]) for r, rows in logged.items() if rows and batches[r]}
   line_panels([Panel("training loss per supervised frame vs step", by_step),
                Panel("... vs real frames seen (thousands)", by_frames)],
               str(out / "curves.png"), size=(560, 400))
@@ -471,13 +597,16 @@ def report(args: PaperArgs) -> str:
   table3a = [(v, res[v]) for v in ("ablation_O", "ablation_OA", "reflective_k8") if v in res]
   table3b = [(v, res[v]) for v in ("reactive_k1", "k2", "k4", "reflective_k8") if v in res]
   dev = jax.devices()[0]
-  cmds = [_shell(generate_argv(args))] + [c for v in args.variants for c in (
-      (_shell(train_argv(args, v, batches[v])) if batches[v] else
-       f"# {v}: not trained; its batch size needs the dataset (--match-real-frames)"),
-      *(_shell(eval_argv(args, v, e)) for e in eval_names(args, v)))]
+  cmds = [_shell(generate_argv(args))] + [c for v, s in runs for c in (
+      (_shell(train_argv(args, v, batches[run_name(v, s)], s)) if batches[run_name(v, s)] else
+       f"# {run_name(v, s)}: not trained; its batch size needs the dataset (--match-real-frames)"),
+      *(_shell(eval_argv(args, v, e, s)) for e in eval_names(args, v)))]
+  seeds_note = (f"; seeds {', '.join(map(str, args.seeds))} pooled per cell (N summed over "
+                "seeds; see the per-seed table for the spread)" if len(args.seeds) > 1 else "")
   md = "\n".join([
       "## Results", "",
-      f"- date: {time.strftime('%Y-%m-%d')}; device of the report: {dev.platform} ({dev.device_kind}); "
+      f"- date of the report: {time.strftime('%Y-%m-%d')}; runs trained and evaluated on: "
+      f"{_eval_devices(args)}; report written on {dev.platform} ({dev.device_kind}) with "
       f"jax {jax.__version__}",
       f"- data: {args.episodes_per_task} attempted expert episodes per task x "
       f"{len(args.tasks) or 12} tasks, mix "
@@ -489,11 +618,13 @@ def report(args: PaperArgs) -> str:
          f"this report's command line differs in {differ}"] if differ else []),
       f"- evaluation: N = {cell_n} episodes per cell (from the evaluation files); "
       "plus-hard at the held-out level; "
-      "cells are success % [Wilson 95% interval]", "",
+      f"cells are success % [Wilson 95% interval]{seeds_note}", "",
       "### Table 2: reactive vs reflective", "", _table(table2), "",
       "### Table 3a: context composition (K = 8)", "", _table(table3a), "",
       "### Table 3b: context length (OAO')", "", _table(table3b), "",
       *_blind_table(args, res),
+      *_paired_table(args),
+      *_seed_table(args),
       "### Goals", "", *goals, "",
       "### Training", "", _budget_line(trained), "", "![training curves](curves.png)", "",
       "Real frames per batch = batch size x the mean of the logged `valid_frames` (frames that "
@@ -534,7 +665,7 @@ def main(argv: list[str] | None = None) -> None:
   if argv[:1] == ["--one"]:          # a worker process of train_all
     spec = json.loads(argv[argv.index("--spec") + 1])
     args = PaperArgs(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()})
-    train_and_eval_one(args, argv[1])
+    train_and_eval_one(args, argv[1], int(argv[argv.index("--seed") + 1]))
     return
   import tyro  # pylint: disable=import-outside-toplevel
   run(tyro.cli(PaperArgs, args=argv, prog="python -m experiments.paper_tables", description=__doc__))

@@ -190,6 +190,17 @@ def test_wilson_known_values():
     report.wilson(11, 10)
 
 
+def test_mcnemar_exact_known_values():
+  # Two-sided exact binomial test on the discordant pairs: 2 * P(X <= min) under Bin(n, 1/2).
+  assert report.mcnemar_exact(1, 9) == pytest.approx(22 / 1024)       # (C(10,0) + C(10,1)) * 2 / 2^10
+  assert report.mcnemar_exact(10, 2) == pytest.approx(158 / 4096)     # (1 + 12 + 66) * 2 / 2^12
+  assert report.mcnemar_exact(0, 5) == pytest.approx(1 / 16)
+  assert report.mcnemar_exact(9, 1) == report.mcnemar_exact(1, 9)     # symmetric
+  assert report.mcnemar_exact(5, 5) == 1.0 and report.mcnemar_exact(0, 0) == 1.0
+  with pytest.raises(ValueError, match=">= 0"):
+    report.mcnemar_exact(-1, 3)
+
+
 def _fake_results(label, suite, rates, n=10):
   ev = suites.get_suite(suite)
   eps = [{"category": c.name, "task": "put_red_cube_in_bowl", "success": k < round(r * n), "steps": 50}

@@ -113,3 +113,66 @@ def test_report_describes_runs_with_their_stored_arguments(tmp_path):
   pt._save_args(dataclasses.replace(made, variants=("k4",), parallel=1))
   with pytest.raises(ValueError, match=r"other values of \['train_flags'\]"):
     pt._save_args(dataclasses.replace(made, train_flags="--steps 8"))
+
+
+def _write_episodes(run_dir, suite, solved, n):
+  """An evaluation file whose episodes are listed: category -> set of solved rollout ids of n."""
+  cats = [{"name": c, "label": c, **report._rate(len(ids), n)} for c, ids in solved.items()]
+  eps = [{"category": c, "task_id": 0, "rollout": i, "success": i in ids}
+         for c, ids in solved.items() for i in range(n)]
+  path = run_dir / "eval" / suite
+  path.mkdir(parents=True)
+  (path / "results.json").write_text(json.dumps(
+      {"suite": suite, "categories": cats, "episodes": eps,
+       "device": {"platform": "gpu", "kind": "NVIDIA H200", "count": 1}}))
+
+
+def test_seeds_pool_per_cell_and_pair_with_the_baseline(tmp_path):
+  n = 20
+  args = pt.PaperArgs(out=str(tmp_path), variants=("reactive_k1", "k4"), seeds=(0, 1),
+                      train_flags="--steps 12")
+  cfg = loop.parse(pt.train_argv(args, "k4", batch=4, seed=1)[1:])
+  assert (cfg.run_dir, cfg.seed) == (str(tmp_path / "k4-seed1"), 1)
+  assert loop.parse(pt.train_argv(args, "k4", batch=4)[1:]).run_dir == str(tmp_path / "k4")
+  assert pt.eval_argv(args, "k4", "nominal", 1)[2] == str(tmp_path / "k4-seed1")
+  # Rob. Calib† solved rollout ids per (variant, seed); nominal: the same for everyone.
+  calib = {("reactive_k1", 0): set(range(10)), ("reactive_k1", 1): set(range(8)),
+           ("k4", 0): set(range(4, 16)), ("k4", 1): set(range(14))}
+  for (v, s), ids in calib.items():
+    run_dir = tmp_path / pt.run_name(v, s)
+    _write_episodes(run_dir, "plus-hard", {"camera_dagger": set(range(5)), "robot_calib_dagger": ids}, n)
+    _write_episodes(run_dir, "nominal", {"nominal": set(range(15))}, n)
+  pooled = pt._load(args, "k4")["robot_calib_dagger"]
+  assert (pooled["successes"], pooled["n"], pooled["seeds"]) == (26, 40, 2)
+  assert pooled["ci95"] == list(report.wilson(26, 40))
+  md = pt.report(args)
+  assert "runs trained and evaluated on: gpu (NVIDIA H200)" in md
+  lo, hi = report.wilson(26, 40)
+  assert f"| k4 | OAO' | 4 | 25.0 " in md and f"65.0 [{100 * lo:.1f}, {100 * hi:.1f}]" in md
+  # Paired by (seed, rollout): seed 0 has 4 baseline-only and 6 k4-only, seed 1 0 and 6.
+  p = report.mcnemar_exact(4, 12)
+  assert f"| k4 | +0.0 (0/0, p=1.000) | +20.0 (4/12, p={p:.3f}) | +0.0 (0/0, p=1.000) |" in md
+  # Per seed: 60.0 and 70.0 for k4, mean 65.0, sample standard deviation 7.1.
+  seeds = md.split("### Per seed")[1].split("###")[0]
+  assert "| k4 | 1 | 25.0 | 70.0 | 75.0 |" in seeds and "| **k4** | mean ± sd | 25.0 ± 0.0 | 65.0 ± 7.1 |" in seeds
+  assert "k4-seed1 --seed 1" not in md and "--run-dir " + str(tmp_path / "k4-seed1") in md
+  with pytest.raises(ValueError, match="distinct seeds"):
+    pt._check(dataclasses.replace(args, seeds=(1, 1)))
+  # Arguments stored before --seeds (one `seed`) are read as seed 0, and refused otherwise.
+  pt._save_args(args)
+  stored = json.loads((tmp_path / pt.ARGS_FILE).read_text())
+  assert "seeds" not in stored
+  (tmp_path / pt.ARGS_FILE).write_text(json.dumps({**stored, "seed": 0}))
+  assert pt._made_with(args)[1] == []
+  (tmp_path / pt.ARGS_FILE).write_text(json.dumps({**stored, "seed": 3}))
+  with pytest.raises(ValueError, match="seed 3"):
+    pt._made_with(args)
+
+
+def test_goal_thresholds_are_inclusive():
+  def cell(k, n=300):
+    return {"robot_calib_dagger": report._rate(k, n), "nominal": report._rate(k, n)}
+  # 246 vs 252 of 300 is exactly -2.0 points (in floating point, -2.0000000000000018).
+  goals = pt.goal_checks({"reactive_k1": cell(252), "reflective_k8": cell(246)})
+  assert ": met (-2.0 points)" in goals[1]
+  assert ": not met (-2.3 points)" in pt.goal_checks({"reactive_k1": cell(253), "reflective_k8": cell(246)})[1]

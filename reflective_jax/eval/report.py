@@ -37,6 +37,19 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
   return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+  """Two-sided exact McNemar p-value for paired binary outcomes: ``only_a`` pairs where only
+  A succeeded, ``only_b`` where only B did (concordant pairs carry no information). Under
+  H0 the discordant pairs split Binomial(only_a + only_b, 1/2); p = 2 P(X <= min), capped at 1."""
+  if only_a < 0 or only_b < 0:
+    raise ValueError(f"mcnemar_exact: counts must be >= 0, got {only_a}, {only_b}")
+  n, m = only_a + only_b, min(only_a, only_b)
+  if n == 0:
+    return 1.0
+  tail = sum(math.comb(n, i) for i in range(m + 1)) / 2 ** n
+  return min(1.0, 2 * tail)
+
+
 def _rate(successes: int, n: int) -> dict:
   lo, hi = wilson(successes, n)
   return {"n": int(n), "successes": int(successes), "rate": successes / n if n else float("nan"),
