@@ -9,6 +9,12 @@ table and replaces the "Training throughput" section of benchmarks/RESULTS.md
 
   python benchmarks/train_throughput.py                        # on the GPU machine
   python benchmarks/train_throughput.py --smoke --no-write     # CPU check, tiny shapes
+  python benchmarks/train_throughput.py --profile-dir /tmp/prof # + where each row's step time goes
+
+With ``--profile-dir``, each row also traces ``--profile-steps`` steps after the timed ones
+(``jax.profiler``, into PROFILE_DIR/<experiment>-b<batch>-<remat>) and prints device time
+per kind of op and the top ops (``profile_summary.py``); the tables go to
+PROFILE_DIR/summary.md and, with the results, to benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import tyro
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  (benchmarks/common.py)
+import profile_summary  # noqa: E402  (benchmarks/profile_summary.py)
 from experiments import get_experiment  # noqa: E402
 from reflective_jax.model import policy  # noqa: E402
 from reflective_jax.model.batch import fake_batch  # noqa: E402
@@ -50,6 +57,8 @@ class Args:
   remat_policies: tuple[str, ...] = ()    # one per experiment (model.configs.REMAT_POLICIES); () = config's
   attention: str = ""                     # "" = the experiment's ModelConfig.attention
   smoke: bool = False                     # tiny shapes (CPU check of this script)
+  profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
+  profile_steps: int = 3
   write: bool = True
 
 
@@ -101,6 +110,8 @@ def run_one(name: str, batch: int, args: Args, remat_policy: str = "") -> dict:
     jax.block_until_ready(m)
     times.append(time.perf_counter() - t)
   dt = float(np.median(times))
+  profile = _profile(train_step, state, device_batch, args, f"{name}-b{batch}-{_remat(cfg)}") \
+      if args.profile_dir else None
   rates = metrics.throughput(cfg.model, batch, dt, mesh.devices.flatten().tolist())
   flops = metrics.train_flops_per_example(cfg.model)
   return {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
@@ -110,7 +121,17 @@ def run_one(name: str, batch: int, args: Args, remat_policy: str = "") -> dict:
           "gflops_per_example": flops["total"] / 1e9, "attn_share": flops["attention"] / flops["total"],
           "step_ms": 1e3 * dt, "step_ms_min": 1e3 * min(times), "compile_s": compile_s,
           "peak_mem_gib": _peak_memory_gib(mesh.devices.flatten().tolist()),
-          "loss": float(m["loss"]), **rates}
+          "loss": float(m["loss"]), "profile": profile, **rates}
+
+
+def _profile(train_step, state, device_batch, args: Args, tag: str) -> str:
+  """Traces ``args.profile_steps`` steps into PROFILE_DIR/tag; returns the Markdown summary."""
+  out = os.path.join(args.profile_dir, tag)
+  with jax.profiler.trace(out, create_perfetto_trace=True):
+    for _ in range(args.profile_steps):
+      state, m = train_step(state, device_batch)
+    jax.block_until_ready(m)
+  return profile_summary.summarize(out, steps=args.profile_steps)
 
 
 def _fmt(x, spec):
@@ -190,8 +211,21 @@ def main(argv: list[str] | None = None) -> None:
     print(r, flush=True)
     rows.append(r)
   print(table(rows))
+  profiles = _profiles_text(rows, args)
+  if profiles:
+    print(profiles)
+    with open(os.path.join(args.profile_dir, "summary.md"), "w") as f:
+      f.write(profiles + "\n")
   if args.write and jax.process_index() == 0:
-    common.update_results("train_throughput", section(rows, args, argv))  # re-reads the file
+    text = section(rows, args, argv) + ("\n\n" + profiles if profiles else "")
+    common.update_results("train_throughput", text)  # re-reads the file
+
+
+def _profiles_text(rows: list[dict], args: Args) -> str:
+  """The profile section of every row that was traced ('' when none was)."""
+  parts = [f"### Profile: {r['experiment']}, batch {r['batch']}, remat {r['remat']}\n\n{r['profile']}"
+           for r in rows if r.get("profile")]
+  return "\n\n".join(parts)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ def _load_script(name):
   sys.path.insert(0, str(_PATH.parent))
   spec = importlib.util.spec_from_file_location(f"benchmarks_{name}", _PATH.parent / f"{name}.py")
   module = importlib.util.module_from_spec(spec)
+  sys.modules[spec.name] = module          # dataclasses resolve annotations through it
   spec.loader.exec_module(module)
   return module
 
@@ -39,3 +40,43 @@ def test_packed_vs_separate_times_every_truncated_context_and_checks_the_backend
   printed = capsys.readouterr().out
   assert "attention `xla`" in printed
   assert f"| 2 | {times[2]:.2f} | {times[1] + times[2]:.2f} |" in printed
+
+
+def test_profile_summary_counts_self_time_on_device_lanes_once(tmp_path):
+  import gzip
+  import json
+  ps = _load_script("profile_summary")
+  meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+          {"ph": "M", "name": "thread_name", "pid": 1, "tid": 7, "args": {"name": "Stream #7(Compute)"}},
+          {"ph": "M", "name": "thread_name", "pid": 1, "tid": 8, "args": {"name": "XLA Ops"}},
+          {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}},
+          {"ph": "M", "name": "thread_name", "pid": 2, "tid": 9, "args": {"name": "python"}}]
+  x = lambda tid, pid, name, ts, dur: {"ph": "X", "pid": pid, "tid": tid, "name": name, "ts": ts, "dur": dur}
+  events = meta + [
+      x(7, 1, "sm90_xmma_gemm_bf16", 0, 300), x(7, 1, "block_sparse_fwd", 300, 100),
+      x(7, 1, "loop_fusion_3", 400, 50), x(7, 1, "sm90_xmma_gemm_bf16", 450, 300),
+      x(7, 1, "ncclKernel_AllGather", 800, 50),
+      x(8, 1, "dot.5", 0, 750),                       # a derived lane: the same work again
+      x(9, 2, "PjitFunction(step)", 0, 5000)]         # host Python: not device time
+  path = tmp_path / "plugins" / "profile" / "run" / "perfetto_trace.json.gz"
+  path.parent.mkdir(parents=True)
+  with gzip.open(path, "wt") as f:
+    json.dump({"traceEvents": events}, f)
+  lanes, label = ps.device_lanes(ps.load_events(str(tmp_path)))
+  assert (lanes, label) == ({(1, 7)}, "device")
+  ops = {o.name: o for o in ps.op_times(ps.load_events(str(tmp_path)), lanes)}
+  assert ops["sm90_xmma_gemm_bf16"].total_us == 600 and ops["sm90_xmma_gemm_bf16"].count == 2
+  assert [ops[n].kind for n in ("sm90_xmma_gemm_bf16", "block_sparse_fwd", "loop_fusion_3",
+                                "ncclKernel_AllGather")] == ["matmul", "attention", "fusion", "collective"]
+  md = ps.summarize(str(tmp_path), steps=2)
+  assert "0.40 ms per step" in md                   # 800 us of stream time over 2 steps
+  assert "| matmul | 0.300 | 75.0% |" in md
+  # Nested events (a CPU while op holding its body) count their self time only.
+  host = [{"ph": "M", "name": "process_name", "pid": 3, "args": {"name": "/host:CPU"}},
+          {"ph": "M", "name": "thread_name", "pid": 3, "tid": 1, "args": {"name": "tf_XLAPjRtCpuClient/1"}},
+          x(1, 3, "while.2", 0, 100), x(1, 3, "dot.1", 10, 30), x(1, 3, "fusion.4", 50, 20),
+          x(1, 3, "ThreadpoolListener::Record", 60, 1)]
+  lanes, label = ps.device_lanes(host)
+  assert label == "host XLA"
+  ops = {o.name: o.total_us for o in ps.op_times(host, lanes)}
+  assert ops == {"while.2": 50, "dot.1": 30, "fusion.4": 20}

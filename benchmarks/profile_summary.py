@@ -1,0 +1,163 @@
+"""Where a jitted step spends its device time: a table of the top ops from a JAX profiler trace.
+
+``jax.profiler.trace(DIR, create_perfetto_trace=True)`` writes
+``DIR/plugins/profile/<run>/perfetto_trace.json.gz`` (Chrome trace JSON). This reads it
+without TensorBoard or xprof, keeps the complete ("X") events of the device lanes, sums
+their durations per op name, and sorts ops into kinds (matmul, attention, collective,
+copy, fusion, other) by name.
+
+Device lanes: every thread of a process named ``/device:...`` (GPU streams, TPU cores).
+A CPU run has none; its XLA ops run on the host's ``XLAPjRtCpuClient`` / ``XLAEigen``
+threads, which are used instead (host Python and runtime bookkeeping are left out). On
+GPU, derived lanes that re-list the same kernels ("XLA Ops", "XLA Modules", "Steps",
+"TensorFlow Ops") are left out so no time is counted twice.
+
+  python benchmarks/profile_summary.py TRACE_DIR [--steps N] [--top 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import glob
+import gzip
+import json
+import os
+import re
+
+# Lanes of a device process that repeat the kernels of its stream lanes.
+_DERIVED_LANES = ("XLA Ops", "XLA Modules", "Steps", "TensorFlow Ops", "Framework Ops",
+                  "Source code", "TraceMe")
+_HOST_XLA_THREADS = ("XLAPjRtCpuClient", "XLAEigen")
+# First match wins; names are lower-cased. Kernel names of cuBLAS/cutlass/nvjet GEMMs,
+# XLA's gemm fusions and dot ops; flash/fmha/pallas/mosaic kernels; NCCL collectives.
+KINDS: tuple[tuple[str, str], ...] = (
+    ("attention", r"flash|fmha|attention|attn|pallas|mosaic|triton_softmax|splash|block_sparse"),
+    ("collective", r"nccl|all-gather|all_gather|allgather|reduce-scatter|reduce_scatter|all-reduce|allreduce|all_reduce|collective"),
+    ("matmul", r"gemm|cublas|cutlass|nvjet|xmma|matmul|dot|conv|sm90_|sm80_|wgmma"),
+    ("copy", r"memcpy|memset|copy|transpose|dynamic.update.slice|dynamic_update_slice"),
+    ("fusion", r"fusion|loop_|input_|reduce|convert|broadcast|select|add|multiply"),
+)
+
+
+def kind_of(name: str) -> str:
+  low = name.lower()
+  for kind, pattern in KINDS:
+    if re.search(pattern, low):
+      return kind
+  return "other"
+
+
+@dataclasses.dataclass(frozen=True)
+class OpTime:
+  name: str
+  kind: str
+  total_us: float
+  count: int
+
+
+def find_trace(path: str) -> str:
+  """The newest perfetto_trace.json.gz under ``path`` (a file is returned as is)."""
+  if os.path.isfile(path):
+    return path
+  found = sorted(glob.glob(os.path.join(path, "**", "perfetto_trace.json.gz"), recursive=True),
+                 key=os.path.getmtime)
+  if not found:
+    raise FileNotFoundError(f"no perfetto_trace.json.gz under {path}: trace with "
+                            "jax.profiler.trace(DIR, create_perfetto_trace=True)")
+  return found[-1]
+
+
+def load_events(path: str) -> list[dict]:
+  """The trace's event list (``traceEvents``) of the trace file found by ``find_trace``."""
+  with gzip.open(find_trace(path), "rt") as f:
+    data = json.load(f)
+  return data["traceEvents"] if isinstance(data, dict) else data
+
+
+def device_lanes(events: list[dict]) -> tuple[set[tuple[int, int]], str]:
+  """(pid, tid) lanes holding device work, and what they are ("device" or "host XLA")."""
+  procs = {e["pid"]: e["args"]["name"] for e in events
+           if e.get("ph") == "M" and e.get("name") == "process_name"}
+  threads = {(e["pid"], e["tid"]): e["args"]["name"] for e in events
+             if e.get("ph") == "M" and e.get("name") == "thread_name"}
+  device_pids = {p for p, n in procs.items() if n.startswith("/device:")}
+  busy = {(e["pid"], e.get("tid")) for e in events if e.get("ph") == "X"}
+  if device_pids:
+    lanes = {l for l in busy if l[0] in device_pids
+             and not any(threads.get(l, "").startswith(d) for d in _DERIVED_LANES)}
+    return lanes, "device"
+  lanes = {l for l in busy if any(h in threads.get(l, "") for h in _HOST_XLA_THREADS)}
+  return lanes, "host XLA"
+
+
+def _skipped(name: str) -> bool:
+  return name.startswith(("ThreadpoolListener", "end: ", "ThunkExecutor", "SlinkyThreadPool"))
+
+
+def op_times(events: list[dict], lanes: set[tuple[int, int]]) -> list[OpTime]:
+  """Self time (duration minus nested events on the same lane) and count per op name over
+  ``lanes``, longest first. Nesting happens on CPU, where a ``while`` op's event holds
+  its body's ops; GPU kernels do not nest. Runtime bookkeeping events
+  (``ThreadpoolListener``, ``end: ...``, waits) are left out."""
+  per_lane = collections.defaultdict(list)
+  for e in events:
+    if e.get("ph") == "X" and (e["pid"], e.get("tid")) in lanes and not _skipped(e["name"]):
+      per_lane[(e["pid"], e.get("tid"))].append(e)
+  total, count = collections.Counter(), collections.Counter()
+  for lane_events in per_lane.values():
+    lane_events.sort(key=lambda e: (float(e["ts"]), -float(e.get("dur", 0.0))))
+    self_time = [float(e.get("dur", 0.0)) for e in lane_events]
+    stack: list[tuple[float, int]] = []          # (end time, index) of the open parents
+    for i, e in enumerate(lane_events):
+      start = float(e["ts"])
+      while stack and stack[-1][0] <= start:
+        stack.pop()
+      if stack:
+        self_time[stack[-1][1]] -= float(e.get("dur", 0.0))   # a direct child's full span
+      stack.append((start + float(e.get("dur", 0.0)), i))
+    for e, t in zip(lane_events, self_time):
+      total[e["name"]] += max(t, 0.0)
+      count[e["name"]] += 1
+  return [OpTime(n, kind_of(n), t, count[n]) for n, t in total.most_common()]
+
+
+def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str = "device") -> str:
+  """Two tables: device time per kind of op, and the ``top`` ops; times per step."""
+  busy = sum(o.total_us for o in ops)
+  if busy <= 0:
+    return "(no device events in the trace)"
+  by_kind = collections.Counter()
+  for o in ops:
+    by_kind[o.kind] += o.total_us
+  lines = [f"Busy time on the {lanes_label} lanes (self time, summed over lanes): "
+           f"{busy / steps / 1e3:.2f} ms per step ({steps} step(s) traced; work on parallel "
+           "streams or threads adds up).", "",
+           "| kind | ms / step | share |", "|---|---:|---:|"]
+  lines += [f"| {k} | {t / steps / 1e3:.3f} | {100 * t / busy:.1f}% |" for k, t in by_kind.most_common()]
+  lines += ["", f"| op (top {top}) | kind | ms / step | calls / step | share |", "|---|---|---:|---:|---:|"]
+  for o in ops[:top]:
+    name = o.name if len(o.name) <= 80 else o.name[:77] + "..."
+    lines.append(f"| `{name}` | {o.kind} | {o.total_us / steps / 1e3:.3f} | {o.count / steps:.1f} | "
+                 f"{100 * o.total_us / busy:.1f}% |")
+  return "\n".join(lines)
+
+
+def summarize(path: str, steps: int = 1, top: int = 20) -> str:
+  events = load_events(path)
+  lanes, label = device_lanes(events)
+  return markdown(op_times(events, lanes), steps, top, label)
+
+
+def main(argv=None) -> None:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("trace", help="the trace directory (or a perfetto_trace.json.gz)")
+  ap.add_argument("--steps", type=int, default=1, help="steps inside the trace (times are per step)")
+  ap.add_argument("--top", type=int, default=20)
+  args = ap.parse_args(argv)
+  print(summarize(args.trace, args.steps, args.top))
+
+
+if __name__ == "__main__":
+  main()
