@@ -58,6 +58,17 @@ def header(command: str, *extra_versions: str) -> str:
           f"- versions: {versions(*extra_versions)}\n- command: `{command}`\n")
 
 
+def peak_memory_gib(devices=None) -> float | None:
+  """The largest ``peak_bytes_in_use`` of ``devices`` (default: all) in GiB: the process's
+  peak so far, not one program's; None where devices keep no memory statistics (CPU)."""
+  try:
+    stats = [d.memory_stats() or {} for d in (devices or jax.devices())]
+  except Exception:  # pylint: disable=broad-except  (backends without memory_stats)
+    return None
+  peaks = [s["peak_bytes_in_use"] for s in stats if s.get("peak_bytes_in_use")]
+  return max(peaks) / 2 ** 30 if peaks else None
+
+
 def failure_text(e: BaseException) -> str:
   """A measurement that failed on the device, as a table cell: "out of device memory" for
   an allocation failure, else "failed: Type: first line of the message"."""

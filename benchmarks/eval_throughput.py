@@ -77,7 +77,8 @@ def measure(su, name: str, batch: int, args: Args) -> dict:
          "first_call_s": first, "wall_s": wall, "episodes_per_s": batch / wall,
          "policy_steps_per_s": batch * chunks / wall,
          "env_steps_per_s": float(np.sum(np.asarray(res.steps))) / wall,
-         "latency_ms": lat["full_window_ms"], "latency_first_ms": lat["first_chunk_ms"]}
+         "latency_ms": lat["full_window_ms"], "latency_first_ms": lat["first_chunk_ms"],
+         "peak_mem_gib": common.peak_memory_gib()}
   print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()),
         flush=True)
   return row
@@ -95,13 +96,15 @@ def section(args: Args, rows: list[dict], load: float) -> str:
            f"- 1-min load average {load:.1f} at start (the cores may be shared); on CPU the "
            "`small` preset computes in bfloat16, which XLA:CPU emulates (slow)", "",
            "| config | params (M) | batch | episodes/s | policy steps/s | env steps/s | "
-           "batched policy step (ms) | first call incl. compile (s) |",
-           "|---|---:|---:|---:|---:|---:|---:|---:|"]
-  lines += [f"| {r['config']} | {r['params_M']:.2f} | {r['batch']} | {r['error']} |" + " |" * 4
+           "batched policy step (ms) | first call incl. compile (s) | peak device memory so far (GiB) |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+  lines += [f"| {r['config']} | {r['params_M']:.2f} | {r['batch']} | {r['error']} |" + " |" * 5
             if "error" in r else
             f"| {r['config']} | {r['params_M']:.2f} | {r['batch']} | {r['episodes_per_s']:.2f} | "
             f"{r['policy_steps_per_s']:.1f} | {r['env_steps_per_s']:.0f} | {r['latency_ms']:.1f} | "
-            f"{r['first_call_s']:.0f} |" for r in rows]
+            f"{r['first_call_s']:.0f} | "
+            + ("n/a" if r.get("peak_mem_gib") is None else f"{r['peak_mem_gib']:.1f}") + " |"
+            for r in rows]
   return "\n".join(lines)
 
 

@@ -74,15 +74,6 @@ def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
                      grad_accum=1, ema_decay=0.0, fsdp_min_bytes=0 if args.smoke else cfg.fsdp_min_bytes)
 
 
-def _peak_memory_gib(devices) -> float | None:
-  try:
-    stats = [d.memory_stats() or {} for d in devices]
-    peaks = [s.get("peak_bytes_in_use") for s in stats if s.get("peak_bytes_in_use")]
-    return max(peaks) / 2 ** 30 if peaks else None
-  except Exception:  # pylint: disable=broad-except  (CPU devices have no memory stats)
-    return None
-
-
 def _remat(cfg) -> str:
   return cfg.model.remat_policy if cfg.model.remat else "off"
 
@@ -120,7 +111,7 @@ def run_one(name: str, batch: int, args: Args, remat_policy: str = "") -> dict:
           "tokens_per_example": metrics.tokens_per_example(cfg.model),
           "gflops_per_example": flops["total"] / 1e9, "attn_share": flops["attention"] / flops["total"],
           "step_ms": 1e3 * dt, "step_ms_min": 1e3 * min(times), "compile_s": compile_s,
-          "peak_mem_gib": _peak_memory_gib(mesh.devices.flatten().tolist()),
+          "peak_mem_gib": common.peak_memory_gib(mesh.devices.flatten().tolist()),
           "loss": float(m["loss"]), "profile": profile, **rates}
 
 
