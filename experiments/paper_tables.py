@@ -483,6 +483,20 @@ def _paired_table(args: PaperArgs) -> list[str]:
   return lines + [""]
 
 
+def data_groups(args: PaperArgs) -> list[list[str]]:
+  """Runs grouped by the normalisation statistics they trained with (RUN/norm_stats.json,
+  computed from the dataset): more than one group means the runs saw different data, e.g.
+  a dataset regenerated on another device (its expert keeps other episodes). Runs without
+  the file are left out."""
+  groups: dict[str, list[str]] = {}
+  for s in args.seeds:
+    for v in args.variants:
+      path = _run_dir(args, v, s) / "norm_stats.json"
+      if path.is_file():
+        groups.setdefault(path.read_text(), []).append(run_name(v, s))
+  return list(groups.values())
+
+
 def _eval_devices(args: PaperArgs) -> str:
   """The devices the evaluation files say the runs were evaluated (and trained) on."""
   kinds = {f"{d['platform']} ({d['kind']})" for v in args.variants for s in args.seeds
@@ -601,6 +615,10 @@ def report(args: PaperArgs) -> str:
       (_shell(train_argv(args, v, batches[run_name(v, s)], s)) if batches[run_name(v, s)] else
        f"# {run_name(v, s)}: not trained; its batch size needs the dataset (--match-real-frames)"),
       *(_shell(eval_argv(args, v, e, s)) for e in eval_names(args, v)))]
+  groups = data_groups(args)
+  data_warning = ([f"- **These runs did not all train on the same data**: their normalisation "
+                   f"statistics differ, in groups {groups}. Compare within a group only."]
+                  if len(groups) > 1 else [])
   seeds_note = (f"; seeds {', '.join(map(str, args.seeds))} pooled per cell (N summed over "
                 "seeds; see the per-seed table for the spread)" if len(args.seeds) > 1 else "")
   md = "\n".join([
@@ -614,6 +632,7 @@ def report(args: PaperArgs) -> str:
       f"- budget (every variant): {args.frames_per_batch} "
       f"{'valid (non-padded) frames per batch on average' if args.match_real_frames else 'supervised frames per batch (batch size x K, padding included)'}; "
       f"flags `{' '.join(filter(None, (args.train_flags, args.extra_train_flags)))}`",
+      *data_warning,
       *([f"- described with the arguments stored in `{ARGS_FILE}` when the runs were made; "
          f"this report's command line differs in {differ}"] if differ else []),
       f"- evaluation: N = {cell_n} episodes per cell (from the evaluation files); "

@@ -156,6 +156,11 @@ def test_seeds_pool_per_cell_and_pair_with_the_baseline(tmp_path):
   seeds = md.split("### Per seed")[1].split("###")[0]
   assert "| k4 | 1 | 25.0 | 70.0 | 75.0 |" in seeds and "| **k4** | mean ± sd | 25.0 ± 0.0 | 65.0 ± 7.1 |" in seeds
   assert "k4-seed1 --seed 1" not in md and "--run-dir " + str(tmp_path / "k4-seed1") in md
+  assert "did not all train on the same data" not in md
+  for v, s in calib:                               # one seed's dataset was regenerated elsewhere
+    (tmp_path / pt.run_name(v, s) / "norm_stats.json").write_text("{\"mean\": %d}" % (s == 1))
+  assert pt.data_groups(args) == [["reactive_k1", "k4"], ["reactive_k1-seed1", "k4-seed1"]]
+  assert "did not all train on the same data" in pt.report(args)
   with pytest.raises(ValueError, match="distinct seeds"):
     pt._check(dataclasses.replace(args, seeds=(1, 1)))
   # Arguments stored before --seeds (one `seed`) are read as seed 0, and refused otherwise.
