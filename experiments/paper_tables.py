@@ -170,7 +170,8 @@ def batch_size(args: PaperArgs, name: str) -> int:
   from reflective_jax.data import sampler  # pylint: disable=import-outside-toplevel
   from reflective_jax.train import loop  # pylint: disable=import-outside-toplevel
   cfg = loop.parse(_train_argv(args, name, 1, 0)[1:])
-  valid = sampler.mean_valid_frames(_episode_lengths(args), k, cfg.model.chunk, cfg.data.max_gap)
+  valid = sampler.mean_valid_frames(_episode_lengths(args), k, cfg.model.chunk, cfg.data.max_gap,
+                                    cfg.data.context_dropout)
   return max(1, round(args.frames_per_batch / valid))
 
 

@@ -98,6 +98,10 @@ def test_sampler_short_episode_pads_and_rejects_no_query():
   a = sampler.sample_frames(200, 8, 10, 15, 7)
   b = sampler.sample_frames(200, 8, 10, 15, np.random.default_rng(7))
   np.testing.assert_array_equal(a.steps, b.steps)
+  dropped = sampler.drop_context(fr)                  # only the query frame, at its own step
+  np.testing.assert_array_equal(dropped.steps, [-1, -1, -1, 25])
+  np.testing.assert_array_equal(dropped.conseq, [-1, -1, -1, 35])
+  assert dropped.num_valid == 1 and dropped.query_step == 25
 
 
 # ---------------------------------------------------------------------------- store/stats
@@ -110,6 +114,10 @@ def test_mean_valid_frames_is_the_samplers_mean():
   draws = [sampler.sample_frames(lengths[e], k, c, g, rng, query_step=q).num_valid
            for e, q in (records[i] for i in rng.integers(0, len(records), 20000))]
   assert sampler.mean_valid_frames(lengths, k, c, g) == pytest.approx(np.mean(draws), abs=0.03)
+  m = sampler.mean_valid_frames(lengths, k, c, g)
+  assert sampler.mean_valid_frames(lengths, k, c, g, context_dropout=0.25) == pytest.approx(0.75 * m + 0.25)
+  with pytest.raises(ValueError, match="not a probability"):
+    sampler.mean_valid_frames(lengths, k, c, g, context_dropout=1.5)
   with pytest.raises(ValueError, match="no episode has more than C=10"):
     sampler.mean_valid_frames(np.array([5, 10]), k, c, g)
   with pytest.raises(ValueError, match="G >= 0; got K=4, C=10, G=-1"):
@@ -225,6 +233,28 @@ def test_packed_batch_matches_source(data, caplog):
       n_tok = b.token_mask[i].sum()
       assert n_tok > 0 and (b.tokens[i, n_tok:] == 0).all()
   assert seen_padding
+
+
+def test_context_dropout_keeps_the_query_frame_and_the_stream(data):
+  root, _ = data
+  cfg = model_cfg()
+  base = take(pipeline.make_train_iterator(data_cfg(root), cfg), 3)
+  blind = take(pipeline.make_train_iterator(data_cfg(root, context_dropout=1.0), cfg), 3)
+  for b, d in zip(base, blind):
+    # Every example keeps only its query frame, which is the one the p=0 stream drew.
+    assert (d.frame_valid[:, -1]).all() and not d.frame_valid[:, :-1].any()
+    np.testing.assert_array_equal(d.frame_step[:, -1], b.frame_step[:, -1])
+    np.testing.assert_array_equal(d.images[:, -1], b.images[:, -1])
+    assert (d.images[:, :-1] == 0).all() and (d.actions[:, :-1] == 0).all()
+  half = take(pipeline.make_train_iterator(data_cfg(root, context_dropout=0.5, batch_size=16), cfg), 4)
+  n_valid = np.concatenate([h.frame_valid.sum(1) for h in half])
+  full = np.concatenate([b.frame_valid.sum(1) for b in take(pipeline.make_train_iterator(
+      data_cfg(root, batch_size=16), cfg), 4)])
+  dropped = (n_valid == 1) & (full > 1)
+  assert 0 < dropped.sum() < (full > 1).sum()       # some windows dropped, not all
+  assert ((n_valid == full) | (n_valid == 1)).all()
+  with pytest.raises(ValueError, match="context_dropout must be a probability"):
+    pipeline.make_train_iterator(data_cfg(root, context_dropout=-0.1), cfg)
 
 
 def test_same_seed_same_batches_and_resume(data, tmp_path):

@@ -51,6 +51,7 @@ class DataConfig:
   read_threads: int = 2           # grain ReadOptions.num_threads per process
   prefetch_batches: int = 4       # per-process buffer, in batches (a batch can be MBs)
   allow_short_episodes: bool = False  # allow a dataset where no episode holds K frames
+  context_dropout: float = 0.0    # P(an example keeps only its query frame); 0 = never
 
   def replace(self, **kw) -> "DataConfig":
     return dataclasses.replace(self, **kw)
@@ -96,6 +97,7 @@ class PackExample(grain.transforms.RandomMap):
                norm_stats: stats_lib.NormStats):
     self.ds, self.norm, self.mode = dataset, norm_stats, data_cfg.normalization
     self.k, self.c, self.g = model_cfg.context_frames, model_cfg.chunk, data_cfg.max_gap
+    self.dropout = data_cfg.context_dropout
     self.cameras, self.size = tuple(model_cfg.cameras), model_cfg.image_size
     self.p, self.a, self.t = model_cfg.proprio_dim, model_cfg.action_dim, model_cfg.max_lang_tokens
     self.ds_p, self.ds_a = dataset.spec["proprio_dim"], dataset.spec["action_dim"]
@@ -115,6 +117,8 @@ class PackExample(grain.transforms.RandomMap):
     episode, query = int(record[0]), int(record[1])
     ep = self.ds.view(episode)
     fr = sampler_lib.sample_frames(ep.num_steps, self.k, self.c, self.g, rng, query_step=query)
+    if self.dropout > 0 and rng.random() < self.dropout:   # drawn after the frames: p=0 streams unchanged
+      fr = sampler_lib.drop_context(fr)
     k, c, n = self.k, self.c, fr.num_valid
     steps = fr.steps[k - n:].astype(np.int64)             # valid frames are slots k-n..k-1
     rows = np.concatenate([steps, steps + c])             # O_k then O'_k
@@ -150,6 +154,9 @@ def _resolve(data_cfg: DataConfig, model_cfg) -> None:
                        f"{getattr(model_cfg, model_field)}; leave DataConfig.{field}=None")
   if data_cfg.max_gap < 0:
     raise ValueError(f"DataConfig.max_gap must be >= 0, got {data_cfg.max_gap}")
+  if not 0.0 <= data_cfg.context_dropout <= 1.0:
+    raise ValueError(f"DataConfig.context_dropout must be a probability in [0, 1], got "
+                     f"{data_cfg.context_dropout}")
   if data_cfg.normalization not in stats_lib.MODES:
     raise ValueError(f"DataConfig.normalization={data_cfg.normalization!r}; valid: "
                      f"{stats_lib.MODES}")

@@ -104,12 +104,23 @@ def sample_frames(num_steps: int, context_frames: int, chunk: int, max_gap: int,
   return FrameIndices(steps=steps, conseq=conseq, valid=valid)
 
 
+def drop_context(fr: FrameIndices) -> FrameIndices:
+  """The same example with its context dropped: only the query frame (slot K-1) stays
+  valid, at its own step, as at an episode's first decision but mid-episode. Training with
+  some of these (``DataConfig.context_dropout``) makes an empty window a case the model
+  has seen, e.g. for ``eval --blind-context``."""
+  keep = np.zeros_like(fr.valid)
+  keep[-1] = True
+  return FrameIndices(steps=np.where(keep, fr.steps, -1).astype(np.int32),
+                      conseq=np.where(keep, fr.conseq, -1).astype(np.int32), valid=keep)
+
+
 def mean_valid_frames(episode_lengths: at.Int[np.ndarray, "N"], context_frames: int, chunk: int,
-                      max_gap: int) -> float:
+                      max_gap: int, context_dropout: float = 0.0) -> float:
   """E[valid frames per example] when examples are drawn as the pipeline draws them:
-  uniform over (episode, query step) records, gaps U{0..G}. Exact (the gap sum's
-  distribution by convolution), no sampling. Frame K-1-m is valid iff
-  m*C + (sum of m gaps) <= t_K.
+  uniform over (episode, query step) records, gaps U{0..G}, and with probability
+  ``context_dropout`` only the query frame kept. Exact (the gap sum's distribution by
+  convolution), no sampling. Frame K-1-m is valid iff m*C + (sum of m gaps) <= t_K.
 
   Raises:
     ValueError: K < 1, C < 1 or G < 0, or no episode has a query step (all have <= C steps).
@@ -117,6 +128,8 @@ def mean_valid_frames(episode_lengths: at.Int[np.ndarray, "N"], context_frames: 
   k, c, g = int(context_frames), int(chunk), int(max_gap)
   if k < 1 or c < 1 or g < 0:
     raise ValueError(f"mean_valid_frames: need K >= 1, C >= 1, G >= 0; got K={k}, C={c}, G={g}")
+  if not 0.0 <= context_dropout <= 1.0:
+    raise ValueError(f"mean_valid_frames: context_dropout={context_dropout} is not a probability")
   n_query = np.maximum(np.asarray(episode_lengths, np.int64) - c, 0)
   if not n_query.any():
     raise ValueError(f"mean_valid_frames: no episode has more than C={c} steps; lower the chunk "
@@ -129,4 +142,4 @@ def mean_valid_frames(episode_lengths: at.Int[np.ndarray, "N"], context_frames: 
     cdf = np.cumsum(pmf)
     slack = query - m * c
     expected += np.where(slack >= 0, cdf[np.clip(slack, 0, cdf.size - 1)], 0.0)
-  return float(expected.mean())
+  return float((1.0 - context_dropout) * expected.mean() + context_dropout)
