@@ -174,6 +174,14 @@ def test_seeds_pool_per_cell_and_pair_with_the_baseline(tmp_path):
     pt._made_with(args)
 
 
+def test_worker_processes_get_their_variant_and_seed(monkeypatch):
+  called = []
+  monkeypatch.setattr(pt, "train_and_eval_one", lambda a, name, seed: called.append((a.seeds, name, seed)))
+  spec = json.dumps(dataclasses.asdict(pt.PaperArgs(out="/tmp/p", seeds=(0, 2))))
+  pt.main(["--one", "k4", "--seed", "2", "--spec", spec])      # as train_all starts them
+  assert called == [((0, 2), "k4", 2)]
+
+
 def test_goal_thresholds_are_inclusive():
   def cell(k, n=300):
     return {"robot_calib_dagger": report._rate(k, n), "nominal": report._rate(k, n)}
