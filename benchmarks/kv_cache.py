@@ -9,6 +9,11 @@ once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
 
   python benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --write
+  python benchmarks/kv_cache.py --models small --ks 1 8 --modes fast --profile-dir /tmp/kvprof
+
+``--profile-dir`` traces ``--iters`` steady-state fast cached steps per (model, K) and adds
+device time per kind of op for every K, and each K's top ops (``profile_summary.py``):
+where the K-dependent part of the step goes.
 
 Goal (DESIGN.md §7): fast cached latency at K=8 <= 1.15x that at K=1 (paper: 1.43x).
 """
@@ -28,6 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import common  # noqa: E402
+import profile_summary  # noqa: E402
 from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
 
 MODES = ("fast", "exact", "fast, two passes", "prefix per chunk", "full")
@@ -108,6 +114,33 @@ def measure_parts(cfg, params, eviction, num_steps, iters) -> dict[str, float]:
   return {name: common.timeit_ms(fn, *a, iters=iters) for name, (fn, a) in fns.items()}
 
 
+def profile_step(cfg, params, num_steps, iters, out_dir) -> list:
+  """Traces ``iters`` steady-state fast cached steps (batch 1) into ``out_dir``; returns
+  (``profile_summary.op_times`` of the trace's device lanes, what the lanes are)."""
+  ex = batch_lib.fake_batch(cfg, 1)
+  noise = jnp.zeros((1, cfg.chunk, cfg.action_dim), jnp.float32)
+  step, kv, args = _steady_state(cfg, params, "fast", num_steps, ex, noise)
+  with jax.profiler.trace(out_dir, create_perfetto_trace=True):
+    for _ in range(iters):
+      kv, out = step(params, kv, *args)
+    jax.block_until_ready(out)
+  return profile_summary.trace_ops(out_dir)
+
+
+def profile_text(profiles: dict, iters: int) -> str:
+  """Markdown: ms per step of each kind of op for every (model, K), then each one's top ops."""
+  kinds = sorted({kd for ops, _ in profiles.values() for kd in profile_summary.kind_ms(ops)} - {"total"})
+  lines = ["Device self time per cached step (fast eviction), by kind of op (ms; "
+           f"`--profile-dir`, {iters} steps traced):", "",
+           "| model | K | total | " + " | ".join(kinds) + " |", "|---|---:|---:|" + "---:|" * len(kinds)]
+  for (m, k), (ops, _) in profiles.items():
+    ms = profile_summary.kind_ms(ops, iters)
+    lines.append(f"| {m} | {k} | {ms['total']:.3f} | " + " | ".join(f"{ms.get(kd, 0.0):.3f}" for kd in kinds) + " |")
+  for (m, k), (ops, label) in profiles.items():
+    lines += ["", f"Top ops, {m} K={k}:", "", profile_summary.markdown(ops, iters, top=12, lanes_label=label)]
+  return "\n".join(lines)
+
+
 def plot(results, path):
   """Latency-vs-K lines, one panel per model (``results[(model, mode, k)] = ms``)."""
   from reflective_jax.plots import Panel, line_panels  # pylint: disable=import-outside-toplevel
@@ -131,8 +164,9 @@ def main(argv=None):
   ap.add_argument("--parts", action="store_true",
                   help="also time encode / commit / observe / advance / act alone (fast eviction) per K")
   ap.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
+  ap.add_argument("--profile-dir", default="", help="also trace the fast cached step per K here")
   args = ap.parse_args(argv)
-  results, parts = {}, {}
+  results, parts, profiles = {}, {}, {}
   for model in args.models:
     base = configs.get_config(model)
     params = jax.jit(lambda k, c=base: policy.init(c, k))(jax.random.key(0))
@@ -147,6 +181,9 @@ def main(argv=None):
         parts[(model, k)] = measure_parts(cfg, params, "fast", args.num_steps, args.iters)
         print(f"{model} K={k} parts (ms): " + ", ".join(
             f"{n} {v:.2f}" for n, v in parts[(model, k)].items()), flush=True)
+      if args.profile_dir:
+        profiles[(model, k)] = profile_step(cfg, params, args.num_steps, args.iters,
+                                            os.path.join(args.profile_dir, f"{model}-k{k}"))
     del params
   rows = []
   for model in args.models:
@@ -167,6 +204,8 @@ def main(argv=None):
              "| model | K | " + " | ".join(PARTS) + " |\n|---|---:|" + "---:|" * len(PARTS) + "\n" +
              "\n".join(f"| {m} | {k} | " + " | ".join(f"{v[n]:.2f}" for n in PARTS) + " |"
                        for (m, k), v in parts.items()))
+  if profiles:
+    text += "\n\n" + profile_text(profiles, args.iters)
   print(text)
   if args.write:
     common.update_results("kv_cache", text)

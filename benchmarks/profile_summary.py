@@ -123,6 +123,22 @@ def op_times(events: list[dict], lanes: set[tuple[int, int]]) -> list[OpTime]:
   return [OpTime(n, kind_of(n), t, count[n]) for n, t in total.most_common()]
 
 
+def kind_ms(ops: list[OpTime], steps: int = 1) -> dict[str, float]:
+  """Milliseconds per step of each kind of op (``kind_of``), plus ``"total"``."""
+  out = collections.Counter()
+  for o in ops:
+    out[o.kind] += o.total_us / steps / 1e3
+  out["total"] = sum(o.total_us for o in ops) / steps / 1e3
+  return dict(out)
+
+
+def trace_ops(path: str) -> tuple[list[OpTime], str]:
+  """``op_times`` over the trace's device lanes, and what the lanes are."""
+  events = load_events(path)
+  lanes, label = device_lanes(events)
+  return op_times(events, lanes), label
+
+
 def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str = "device") -> str:
   """Two tables: device time per kind of op, and the ``top`` ops; times per step."""
   busy = sum(o.total_us for o in ops)
@@ -145,9 +161,8 @@ def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str 
 
 
 def summarize(path: str, steps: int = 1, top: int = 20) -> str:
-  events = load_events(path)
-  lanes, label = device_lanes(events)
-  return markdown(op_times(events, lanes), steps, top, label)
+  ops, label = trace_ops(path)
+  return markdown(ops, steps, top, label)
 
 
 def main(argv=None) -> None:

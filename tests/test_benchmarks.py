@@ -45,6 +45,7 @@ def test_packed_vs_separate_times_every_truncated_context_and_checks_the_backend
 def test_profile_summary_counts_self_time_on_device_lanes_once(tmp_path):
   import gzip
   import json
+  import pytest
   ps = _load_script("profile_summary")
   meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
           {"ph": "M", "name": "thread_name", "pid": 1, "tid": 7, "args": {"name": "Stream #7(Compute)"}},
@@ -71,6 +72,9 @@ def test_profile_summary_counts_self_time_on_device_lanes_once(tmp_path):
   md = ps.summarize(str(tmp_path), steps=2)
   assert "0.40 ms per step" in md                   # 800 us of stream time over 2 steps
   assert "| matmul | 0.300 | 75.0% |" in md
+  ms = ps.kind_ms(list(ops.values()), steps=2)
+  assert ms == pytest.approx({"matmul": 0.3, "attention": 0.05, "fusion": 0.025, "collective": 0.025,
+                              "total": 0.4})
   # Nested events (a CPU while op holding its body) count their self time only.
   host = [{"ph": "M", "name": "process_name", "pid": 3, "args": {"name": "/host:CPU"}},
           {"ph": "M", "name": "thread_name", "pid": 3, "tid": 1, "args": {"name": "tf_XLAPjRtCpuClient/1"}},
