@@ -14,9 +14,13 @@ Stages (each skips what ``--out`` already holds, so a run can go on in a later j
   eval      each variant right after its training, in the same process: nominal, and
             plus-hard at the held-out level (Camera-dagger, Rob. Calib-dagger), on the
             evaluation instances every method shares (``eval.suites``);
-  report    ``OUT/RESULTS.md`` (tables with N and Wilson 95% intervals, the goal checks,
-            the commands), ``OUT/curves.png`` (training loss per variant) and
-            ``OUT/summary.json``.
+  report    ``OUT/RESULTS.md`` (tables with N and Wilson 95% intervals, each variant
+            paired with reactive_k1 on the same episodes (exact McNemar), per-seed rates
+            with ``--seeds``, the goal checks, the commands), ``OUT/curves.png``
+            (training loss per run) and ``OUT/summary.json``.
+
+``--seeds`` trains every variant once per seed on the same data (seed s > 0 in
+``OUT/VARIANT-seed{s}``); cells pool the seeds.
 
 Everything a variant's training takes beyond ``experiments/<variant>.py`` is in
 ``--train-flags`` (passed to ``reflective-jax train`` verbatim), so each run is
