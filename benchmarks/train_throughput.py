@@ -78,8 +78,8 @@ def _remat(cfg) -> str:
   return cfg.model.remat_policy if cfg.model.remat else "off"
 
 
-def run_one(name: str, batch: int, args: Args, remat_policy: str = "") -> dict:
-  cfg = _config(name, batch, args, remat_policy)
+def run_one(name: str, batch: int, cfg, args: Args) -> dict:
+  """Times experiment ``name``'s train step with ``cfg`` (``_config``) at global ``batch``."""
   mesh = mesh_lib.make_mesh(cfg.mesh)
   inputs.check_batch_size(batch, mesh)
   tx = step_lib.make_optimizer(cfg)
@@ -186,10 +186,10 @@ def main(argv: list[str] | None = None) -> None:
   for (_, batch, _), cfg in zip(jobs, cfgs):
     inputs.check_batch_size(batch, mesh_lib.make_mesh(cfg.mesh))
   rows = []
-  for (name, batch, pol), cfg in zip(jobs, cfgs):
+  for (name, batch, _), cfg in zip(jobs, cfgs):
     mesh = mesh_lib.make_mesh(cfg.mesh)
     try:
-      r = run_one(name, batch, args, pol)
+      r = run_one(name, batch, cfg, args)
     except Exception as e:  # pylint: disable=broad-except
       # A configuration that fails on the device (out of memory, a kernel that does not
       # lower) becomes a row and its traceback goes to the log, so a sweep such as

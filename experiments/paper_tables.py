@@ -331,7 +331,7 @@ def _load(args: PaperArgs, name: str, dirs: tuple[str, ...] = EVAL_DIRS) -> dict
   out = {}
   for cat in dict.fromkeys(c for r in per_seed for c in r):
     rows = [r[cat] for r in per_seed if cat in r]
-    pooled = report_lib._rate(sum(r["successes"] for r in rows), sum(r["n"] for r in rows))  # pylint: disable=protected-access
+    pooled = report_lib.rate_summary(sum(r["successes"] for r in rows), sum(r["n"] for r in rows))
     out[cat] = {"name": cat, "label": rows[0].get("label", cat), **pooled, "seeds": len(rows)}
   return out
 

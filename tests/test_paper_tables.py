@@ -55,7 +55,7 @@ def test_match_real_frames_sizes_batches_by_valid_frames(monkeypatch, tmp_path):
 
 
 def _write_eval(run_dir, suite, counts, n):
-  cats = [{"name": name, "label": name, **report._rate(k, n)} for name, k in counts.items()]
+  cats = [{"name": name, "label": name, **report.rate_summary(k, n)} for name, k in counts.items()]
   path = run_dir / "eval" / suite
   path.mkdir(parents=True)
   (path / "results.json").write_text(json.dumps({"suite": suite, "categories": cats}))
@@ -117,7 +117,7 @@ def test_report_describes_runs_with_their_stored_arguments(tmp_path):
 
 def _write_episodes(run_dir, suite, solved, n):
   """An evaluation file whose episodes are listed: category -> set of solved rollout ids of n."""
-  cats = [{"name": c, "label": c, **report._rate(len(ids), n)} for c, ids in solved.items()]
+  cats = [{"name": c, "label": c, **report.rate_summary(len(ids), n)} for c, ids in solved.items()]
   eps = [{"category": c, "task_id": 0, "rollout": i, "success": i in ids}
          for c, ids in solved.items() for i in range(n)]
   path = run_dir / "eval" / suite
@@ -184,7 +184,7 @@ def test_worker_processes_get_their_variant_and_seed(monkeypatch):
 
 def test_goal_thresholds_are_inclusive():
   def cell(k, n=300):
-    return {"robot_calib_dagger": report._rate(k, n), "nominal": report._rate(k, n)}
+    return {"robot_calib_dagger": report.rate_summary(k, n), "nominal": report.rate_summary(k, n)}
   # 246 vs 252 of 300 is exactly -2.0 points (in floating point, -2.0000000000000018).
   goals = pt.goal_checks({"reactive_k1": cell(252), "reflective_k8": cell(246)})
   assert ": met (-2.0 points)" in goals[1]

@@ -50,7 +50,8 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
   return min(1.0, 2 * tail)
 
 
-def _rate(successes: int, n: int) -> dict:
+def rate_summary(successes: int, n: int) -> dict:
+  """{n, successes, rate, ci95 (Wilson)} of ``successes`` out of ``n`` episodes."""
   lo, hi = wilson(successes, n)
   return {"n": int(n), "successes": int(successes), "rate": successes / n if n else float("nan"),
           "ci95": [lo, hi]}
@@ -67,15 +68,15 @@ def summarize(suite, episodes: Sequence[dict]) -> dict:
     per_task = {}
     for name in dict.fromkeys(e["task"] for e in eps):
       te = [e for e in eps if e["task"] == name]
-      per_task[name] = _rate(sum(e["success"] for e in te), len(te))
+      per_task[name] = rate_summary(sum(e["success"] for e in te), len(te))
     ok = [e["steps"] for e in eps if e["success"]]
     cats.append({"name": c.name, "label": c.label, "family": c.family, "level": c.level,
-                 **_rate(sum(e["success"] for e in eps), len(eps)),
+                 **rate_summary(sum(e["success"] for e in eps), len(eps)),
                  "mean_steps_to_success": float(np.mean(ok)) if ok else None,
                  "physics_diverged": sum(bool(e.get("physics_diverged")) for e in eps),
                  "per_task": per_task})
   n, k = sum(c["n"] for c in cats), sum(c["successes"] for c in cats)
-  avg = {**_rate(k, n), "rate": float(np.mean([c["rate"] for c in cats])) if cats else float("nan")}
+  avg = {**rate_summary(k, n), "rate": float(np.mean([c["rate"] for c in cats])) if cats else float("nan")}
   return {"categories": cats, "average": avg}
 
 
