@@ -84,3 +84,25 @@ def test_profile_summary_counts_self_time_on_device_lanes_once(tmp_path):
   assert label == "host XLA"
   ops = {o.name: o.total_us for o in ps.op_times(host, lanes)}
   assert ops == {"while.2": 50, "dot.1": 30, "fusion.4": 20}
+
+
+def test_peak_memory_gib_takes_the_largest_device_peak_and_none_without_statistics():
+  class Dev:
+    def __init__(self, stats):
+      self.stats = stats
+
+    def memory_stats(self):
+      if isinstance(self.stats, Exception):
+        raise self.stats
+      return self.stats
+
+  assert common.peak_memory_gib([Dev({"peak_bytes_in_use": 2 ** 30}), Dev({"peak_bytes_in_use": 3 * 2 ** 30})]) == 3.0
+  assert common.peak_memory_gib([Dev(None), Dev({})]) is None                  # CPU: no statistics
+  assert common.peak_memory_gib([Dev(RuntimeError("unsupported"))]) is None
+
+
+def test_profile_summary_names_a_missing_trace(tmp_path):
+  import pytest
+  ps = _load_script("profile_summary")
+  with pytest.raises(FileNotFoundError, match="create_perfetto_trace=True"):
+    ps.find_trace(str(tmp_path))
