@@ -319,12 +319,14 @@ def _load_seed(args: PaperArgs, name: str, seed: int, dirs: tuple[str, ...] = EV
   return {c["name"]: c for r in _results_files(args, name, seed, dirs) for c in r["categories"]}
 
 
-def _load(args: PaperArgs, name: str, dirs: tuple[str, ...] = EVAL_DIRS) -> dict[str, dict]:
-  """category name -> result of variant ``name`` pooled over the seeds evaluated: successes
-  and episodes summed, the Wilson interval of the pooled rate, ``seeds`` = how many. One
-  seed gives its results unchanged. (Pooled intervals treat seeds as more episodes; the
-  per-seed table shows the spread between them.)"""
-  per_seed = [r for r in (_load_seed(args, name, s, dirs) for s in args.seeds) if r]
+def _load(args: PaperArgs, name: str, dirs: tuple[str, ...] = EVAL_DIRS,
+          seeds: tuple[int, ...] | None = None) -> dict[str, dict]:
+  """category name -> result of variant ``name`` pooled over the seeds evaluated (of
+  ``seeds``, default ``args.seeds``): successes and episodes summed, the Wilson interval of
+  the pooled rate, ``seeds`` = how many. One seed gives its results unchanged. (Pooled
+  intervals treat seeds as more episodes; the per-seed table shows the spread between them.)"""
+  seeds = args.seeds if seeds is None else seeds
+  per_seed = [r for r in (_load_seed(args, name, s, dirs) for s in seeds) if r]
   if len(per_seed) == 1:
     return {c: {**r, "seeds": 1} for c, r in per_seed[0].items()}
   from reflective_jax.eval import report as report_lib  # pylint: disable=import-outside-toplevel
@@ -513,9 +515,21 @@ def _eval_devices(args: PaperArgs) -> str:
 _EPS = 1e-9
 
 
-def goal_checks(res: dict[str, dict[str, dict]]) -> list[str]:
-  """The issue's goals, each as 'met' / 'not met' / 'not measured' with the numbers."""
+def common_seeds(args: PaperArgs, names: tuple[str, ...]) -> tuple[int, ...]:
+  """The seeds of ``args.seeds`` that every variant of ``names`` has evaluated (so a
+  comparison between them pools the same seeds); variants with no evaluation are ignored."""
+  done = [{s for s in args.seeds if _load_seed(args, v, s)} for v in names]
+  done = [d for d in done if d]
+  return tuple(s for s in args.seeds if all(s in d for d in done))
+
+
+def goal_checks(res: dict[str, dict[str, dict]],
+                composition: dict[str, dict[str, dict]] | None = None) -> list[str]:
+  """The issue's goals, each as 'met' / 'not met' / 'not measured' with the numbers:
+  reactive_k1 vs reflective_k8 from ``res``, the context composition (ablation_O,
+  ablation_OA, reflective_k8) from ``composition`` (default ``res``)."""
   out = []
+  composition = res if composition is None else composition
   r, f = res.get("reactive_k1", {}), res.get("reflective_k8", {})
   if "robot_calib_dagger" in r and "robot_calib_dagger" in f:
     a, b = r["robot_calib_dagger"], f["robot_calib_dagger"]
@@ -532,7 +546,7 @@ def goal_checks(res: dict[str, dict[str, dict]]) -> list[str]:
                f"{'met' if gap >= -2 - _EPS else 'not met'} ({gap:+.1f} points).")
   else:
     out.append("- Nominal gap: not measured.")
-  o, oa, oao = _hard_avg(res.get("ablation_O", {})), _hard_avg(res.get("ablation_OA", {})), _hard_avg(f)
+  o, oa, oao = (_hard_avg(composition.get(v, {})) for v in ("ablation_O", "ablation_OA", "reflective_k8"))
   if None not in (o, oa, oao):
     out.append(f"- OAO' above both O and OA (average of Camera† and Rob. Calib†): "
                f"{'met' if oao > max(o, oa) else 'not met'} (O {100 * o:.1f}, OA {100 * oa:.1f}, "
@@ -609,7 +623,16 @@ def report(args: PaperArgs) -> str:
                  "step_time_s": rows[-1].get("step_time_s"), "batch": batches[v],
                  "valid_frames": float(np.mean([r.get("valid_frames", np.nan) for r in rows]))}
              for v, rows in logged.items() if rows}
-  goals = goal_checks(res)
+  # Each goal pools only the seeds its variants share (a variant with more seeds is not
+  # compared on seeds the other lacks).
+  pair, trio = ("reactive_k1", "reflective_k8"), ("ablation_O", "ablation_OA", "reflective_k8")
+  goal_seeds = {g: common_seeds(args, g) for g in (pair, trio)}
+  goals = goal_checks({v: _load(args, v, seeds=goal_seeds[pair]) for v in pair},
+                      {v: _load(args, v, seeds=goal_seeds[trio]) for v in trio})
+  goals += [f"- The {' / '.join(g)} goals pool seeds {', '.join(map(str, s))} only: the seeds "
+            "all of them were evaluated with." for g, s in goal_seeds.items()
+            if len(args.seeds) > 1 and s != args.seeds
+            and all(_load(args, v, seeds=s) for v in g)]
   ns = sorted({c["n"] for cats in res.values() for c in cats.values()})
   cell_n = "/".join(map(str, ns)) if ns else "none evaluated yet"
   table2 = [(v, res[v]) for v in ("reactive_k1", "reflective_k8") if v in res]
@@ -617,9 +640,10 @@ def report(args: PaperArgs) -> str:
   table3b = [(v, res[v]) for v in ("reactive_k1", "k2", "k4", "reflective_k8") if v in res]
   dev = jax.devices()[0]
   cmds = [_shell(generate_argv(args))] + [c for v, s in runs for c in (
-      (_shell(train_argv(args, v, batches[run_name(v, s)], s)) if batches[run_name(v, s)] else
-       f"# {run_name(v, s)}: not trained; its batch size needs the dataset (--match-real-frames)"),
-      *(_shell(eval_argv(args, v, e, s)) for e in eval_names(args, v)))]
+      [f"# {run_name(v, s)}: not run"] if not _run_dir(args, v, s).is_dir() else
+      [(_shell(train_argv(args, v, batches[run_name(v, s)], s)) if batches[run_name(v, s)] else
+        f"# {run_name(v, s)}: not trained; its batch size needs the dataset (--match-real-frames)"),
+       *(_shell(eval_argv(args, v, e, s)) for e in eval_names(args, v))])]
   groups = data_groups(args)
   data_warning = ([f"- **These runs did not all train on the same data**: their normalisation "
                    f"statistics differ, in groups {groups}. Compare within a group only."]

@@ -189,3 +189,25 @@ def test_goal_thresholds_are_inclusive():
   goals = pt.goal_checks({"reactive_k1": cell(252), "reflective_k8": cell(246)})
   assert ": met (-2.0 points)" in goals[1]
   assert ": not met (-2.3 points)" in pt.goal_checks({"reactive_k1": cell(253), "reflective_k8": cell(246)})[1]
+
+
+def test_goals_pool_only_the_seeds_both_variants_have(tmp_path):
+  n = 20
+  args = pt.PaperArgs(out=str(tmp_path), variants=("reactive_k1", "reflective_k8"), seeds=(0, 1),
+                      train_flags="--steps 12")
+  # reactive_k1 has seeds 0 and 1, reflective_k8 only seed 0; seed 1 of the baseline is far
+  # worse, so pooling it in would flatter reflective_k8 by 10 points.
+  calib = {("reactive_k1", 0): 10, ("reactive_k1", 1): 6, ("reflective_k8", 0): 12}
+  for (v, s), k in calib.items():
+    run_dir = tmp_path / pt.run_name(v, s)
+    _write_episodes(run_dir, "plus-hard", {"camera_dagger": set(range(5)),
+                                           "robot_calib_dagger": set(range(k))}, n)
+    _write_episodes(run_dir, "nominal", {"nominal": set(range(k))}, n)
+  assert pt.common_seeds(args, ("reactive_k1", "reflective_k8")) == (0,)
+  md = pt.report(args)
+  goals = md.split("### Goals")[1].split("###")[0]
+  assert "not met (+10.0 points" in goals and "met (+10.0 points)" in goals
+  assert "reactive_k1 / reflective_k8 goals pool seeds 0 only" in goals
+  # The table still pools every seed a variant has: (10 + 6) / 40.
+  assert "| reactive_k1 | none | 1 | 25.0 " in md and "40.0 [" in md
+  assert "# reflective_k8-seed1: not run" in md
