@@ -4,8 +4,9 @@ For each model config and batch size: one compiled rollout of ``--horizon`` envi
 steps (nominal suite, tasks cycled over the batch, policy noise from the episode keys),
 timed on its second call (the first compiles). Reported: episodes/s, policy steps/s
 (chunks: observe + act + commit per episode), environment steps/s, and the policy-step
-latency measured alone (``rollout.measure_latency``, act + commit at the same batch,
-full K-slot window). A random policy rarely succeeds, so episodes run the full horizon.
+latency measured alone (``rollout.measure_latency``, act + commit at the batch one policy
+call sees, ``--policy-batch`` or the whole batch, full K-slot window). A latency that does
+not fit is reported as such and keeps the throughput row. A random policy rarely succeeds, so episodes run the full horizon.
 
   python benchmarks/eval_throughput.py                                  # CPU defaults
   python benchmarks/eval_throughput.py --configs tiny small --batches 64 256 1024 2048 \
@@ -72,12 +73,18 @@ def measure(su, name: str, batch: int, args: Args) -> dict:
   res = run()
   wall = time.perf_counter() - t0
   chunks = rollout.num_chunks(args.horizon, cfg.chunk)
-  lat = rollout.measure_latency(su, pol, eps, cfg.context_frames, args.latency_repeats)
+  try:
+    lat = rollout.measure_latency(su, pol, eps, cfg.context_frames, args.latency_repeats,
+                                  policy_batch=args.policy_batch or None)
+  except Exception as e:  # pylint: disable=broad-except
+    traceback.print_exc()
+    lat = {"full_window_ms": None, "first_chunk_ms": None, "error": common.failure_text(e)}
   row = {"config": name, "params_M": policy_lib.param_count(cfg) / 1e6, "batch": batch,
          "first_call_s": first, "wall_s": wall, "episodes_per_s": batch / wall,
          "policy_steps_per_s": batch * chunks / wall,
          "env_steps_per_s": float(np.sum(np.asarray(res.steps))) / wall,
          "latency_ms": lat["full_window_ms"], "latency_first_ms": lat["first_chunk_ms"],
+         "latency_error": lat.get("error"),
          "peak_mem_gib": common.peak_memory_gib()}
   print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()),
         flush=True)
@@ -91,7 +98,7 @@ def section(args: Args, rows: list[dict], load: float) -> str:
            f"- setup: random-init VLA (K={args.context_frames}, {args.eviction} eviction, "
            f"10 Euler steps), nominal suite, 64x64 x 2 cameras, horizon {args.horizon} env steps "
            f"= {rollout.num_chunks(args.horizon, 10)} chunks of C=10, one jitted scan-of-vmap per "
-           f"call (policy on {args.policy_batch or 'all'} episodes at a time), timed on the second call; latency: act + commit jitted alone at the same batch, "
+           f"call (policy on {args.policy_batch or 'all'} episodes at a time), timed on the second call; latency: act + commit jitted alone at the policy batch, "
            "full window, median",
            f"- 1-min load average {load:.1f} at start (the cores may be shared); on CPU the "
            "`small` preset computes in bfloat16, which XLA:CPU emulates (slow)", "",
@@ -101,7 +108,8 @@ def section(args: Args, rows: list[dict], load: float) -> str:
   lines += [f"| {r['config']} | {r['params_M']:.2f} | {r['batch']} | {r['error']} |" + " |" * 5
             if "error" in r else
             f"| {r['config']} | {r['params_M']:.2f} | {r['batch']} | {r['episodes_per_s']:.2f} | "
-            f"{r['policy_steps_per_s']:.1f} | {r['env_steps_per_s']:.0f} | {r['latency_ms']:.1f} | "
+            f"{r['policy_steps_per_s']:.1f} | {r['env_steps_per_s']:.0f} | "
+            + (r["latency_error"] if r.get("latency_ms") is None else f"{r['latency_ms']:.1f}") + " | "
             f"{r['first_call_s']:.0f} | "
             + ("n/a" if r.get("peak_mem_gib") is None else f"{r['peak_mem_gib']:.1f}") + " |"
             for r in rows]

@@ -106,3 +106,20 @@ def test_profile_summary_names_a_missing_trace(tmp_path):
   ps = _load_script("profile_summary")
   with pytest.raises(FileNotFoundError, match="create_perfetto_trace=True"):
     ps.find_trace(str(tmp_path))
+
+
+def test_eval_throughput_rows_keep_throughput_when_only_the_latency_failed():
+  script = _load_script("eval_throughput")
+  args = script.Args(configs=("small",), batches=(2048,), policy_batch=1024)
+  base = {"config": "small", "params_M": 38.08, "batch": 2048, "first_call_s": 70.0,
+          "episodes_per_s": 400.0, "policy_steps_per_s": 1600.0, "env_steps_per_s": 16000.0,
+          "peak_mem_gib": 60.0}
+  text = script.section(args, [{**base, "latency_ms": None, "latency_error": "out of device memory"},
+                               {**base, "latency_ms": 12.34, "latency_error": None},
+                               {**{k: base[k] for k in ("config", "params_M", "batch")},
+                                "error": "out of device memory"}], 0.5)
+  rows = [line for line in text.splitlines() if line.startswith("| small")]
+  assert rows[0] == "| small | 38.08 | 2048 | 400.00 | 1600.0 | 16000 | out of device memory | 70 | 60.0 |"
+  assert rows[1] == "| small | 38.08 | 2048 | 400.00 | 1600.0 | 16000 | 12.3 | 70 | 60.0 |"
+  assert rows[2].startswith("| small | 38.08 | 2048 | out of device memory |")
+  assert "policy on 1024 episodes at a time" in text

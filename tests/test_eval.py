@@ -159,6 +159,10 @@ def test_latency_is_measured(su, vla, vla_run):
   lat = rollout.measure_latency(su, vla, eps, CFG.context_frames, repeats=2)
   assert lat["batch"] == 2 and lat["context_frames"] == 3
   assert 0 < lat["first_chunk_ms"] < 60_000 and 0 < lat["full_window_ms"] < 60_000
+  # With a policy batch, one policy call of the rollout is timed: that many episodes.
+  assert rollout.measure_latency(su, vla, eps, 1, repeats=1, policy_batch=1)["batch"] == 1
+  with pytest.raises(ValueError, match="policy_batch must be >= 1"):
+    rollout.measure_latency(su, vla, eps, 1, policy_batch=0)
 
 
 def test_instances_are_deterministic(vla):

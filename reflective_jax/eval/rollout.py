@@ -183,11 +183,17 @@ _policy_step_jit = jax.jit(_policy_step)
 
 
 def measure_latency(suite: Suite, policy, episodes: Episodes, context_frames: int = 1,
-                    repeats: int = 5) -> dict[str, float]:
-  """Wall time of one policy step (act + commit, jitted alone, vmapped over the same
-  batch as the rollout), median of ``repeats`` after a compile/warm-up call, at the
-  first chunk (empty context) and once the K-slot window is full (every later chunk
-  evicts). Environment steps and rendering are excluded. Returns milliseconds."""
+                    repeats: int = 5, policy_batch: int | None = None) -> dict[str, float]:
+  """Wall time of one policy step (act + commit, jitted alone, vmapped over the batch one
+  policy call of the rollout sees: all episodes, or the first ``policy_batch`` of them as
+  in ``rollout(..., policy_batch=)``), median of ``repeats`` after a compile/warm-up call,
+  at the first chunk (empty context) and once the K-slot window is full (every later chunk
+  evicts). Environment steps and rendering are excluded. Returns milliseconds; ``batch``
+  is the batch timed."""
+  if policy_batch is not None and policy_batch < 1:
+    raise ValueError(f"policy_batch must be >= 1 episode (or None: all at once), got {policy_batch}")
+  if policy_batch is not None and policy_batch < int(episodes.reset_key.shape[0]):
+    episodes = jax.tree.map(lambda x: x[:policy_batch], episodes)
   carry = jax.jit(init_carry, static_argnames=("suite", "horizon"))(suite, policy, episodes, 1)
   jax.block_until_ready(carry)
   rng = jax.vmap(lambda k: jax.random.fold_in(k, 0))(episodes.policy_key)

@@ -171,7 +171,8 @@ def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
     bar.set_postfix(success=f"{done}/{len(episodes)}")
   bar.close()
 
-  latency = rollout.measure_latency(su, pol, eps, desc["context_frames"], args.latency_repeats)
+  latency = rollout.measure_latency(su, pol, eps, desc["context_frames"], args.latency_repeats,
+                                    policy_batch=args.policy_batch or None)
   results = {
       "format": 1, "label": args.label or _label(desc), "suite": ev.name, "title": ev.title,
       "horizon": ev.horizon, "episodes_per_task": args.episodes_per_task,
