@@ -36,14 +36,20 @@ import common  # noqa: E402
 import profile_summary  # noqa: E402
 from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
 
-MODES = ("fast", "exact", "fast, two passes", "prefix per chunk", "full")
-_CACHED = {"fast": ("fast", True), "exact": ("exact", True), "fast, two passes": ("fast", False)}
+MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "prefix per chunk", "full")
+# mode -> (eviction, one advance pass, unrolled: no loop over layers or Euler steps)
+_CACHED = {"fast": ("fast", True, False), "exact": ("exact", True, False),
+           "fast, two passes": ("fast", False, False), "fast, unrolled": ("fast", True, True)}
 
 
-def cached_step(cfg, eviction, num_steps, fused=True):
+def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
   """encode O_t -> ``cache.advance`` (commit A_{t-1}, O_t and observe O_t in one decoder
   pass, as the evaluation policy runs) or, ``fused=False``, ``commit`` then ``observe``
-  (two passes) -> ``act``."""
+  (two passes) -> ``act``. ``unroll``: layers and Euler steps as straight-line code
+  (``scan_layers=False``, ``act(unroll=True)``): no while loop in the step."""
+  if unroll:
+    cfg = dataclasses.replace(cfg, scan_layers=False)
+
   def step(params, kv, prev_actions, images, proprio, tokens, mask, frame_step, noise):
     obs = policy.encode_observation(cfg, params, images, proprio)
     if fused:
@@ -52,14 +58,14 @@ def cached_step(cfg, eviction, num_steps, fused=True):
     else:
       kv = cache.commit(cfg, params, kv, prev_actions, obs)
       kv = cache.observe(cfg, params, kv, obs, tokens, mask, frame_step, eviction)
-    return kv, cache.act(cfg, params, kv, noise, num_steps)
+    return kv, cache.act(cfg, params, kv, noise, num_steps, unroll=unroll)
   return jax.jit(step, donate_argnums=(1,))
 
 
-def _steady_state(cfg, params, eviction, num_steps, ex, noise, fused=True):
+def _steady_state(cfg, params, eviction, num_steps, ex, noise, fused=True, unroll=False):
   """The jitted cached step, a cache with its window full (so every further step evicts)
   and the step's inputs after the cache: (step, kv, args), batch 1."""
-  step = cached_step(cfg, eviction, num_steps, fused)
+  step = cached_step(cfg, eviction, num_steps, fused, unroll)
   args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
           np.zeros((ex.tokens.shape[0],), np.int32), noise)
   kv = cache.reset(cfg, ex.tokens.shape[0])
@@ -79,8 +85,8 @@ def measure(cfg, params, mode, num_steps, iters):
   if mode == "full":
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  eviction, fused = _CACHED[mode]
-  step, kv, args = _steady_state(cfg, params, eviction, num_steps, ex, noise, fused)
+  eviction, fused, unroll = _CACHED[mode]
+  step, kv, args = _steady_state(cfg, params, eviction, num_steps, ex, noise, fused, unroll)
   import time  # pylint: disable=import-outside-toplevel
   times = []
   for _ in range(iters):

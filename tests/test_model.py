@@ -267,6 +267,11 @@ def test_act_equals_uncached_sampling(params, cache_fns):
   ref = jax.jit(lambda p, b, n: policy.sample_actions_uncached(CFG, p, b, n, 3))(
       params, _packed_batch(CFG, ep, 1), ep["noise"])
   np.testing.assert_allclose(np.asarray(cached), np.asarray(ref), atol=1e-5)
+  # Unrolled (no loop over Euler steps or layers): the same actions.
+  flat = dataclasses.replace(CFG, scan_layers=False)
+  unrolled = jax.jit(lambda p, c_, n: cache_lib.act(flat, p, c_, n, num_steps=3, unroll=True))(
+      params, c, ep["noise"])
+  np.testing.assert_allclose(np.asarray(unrolled), np.asarray(cached), atol=1e-5)
 
 
 def _two_writes(cfg, p, c, actions, has_prev, tok, tokens, token_mask, step, eviction):

@@ -243,10 +243,13 @@ def _query_velocity(cfg: ModelConfig, params, ctx: _QueryContext, x, t):
 
 
 def act(cfg: ModelConfig, params, cache: KVCache, noise: at.Float[at.Array, "B C A"],
-        num_steps: int | None = None) -> at.Float[at.Array, "B C A"]:
+        num_steps: int | None = None, unroll: bool = False) -> at.Float[at.Array, "B C A"]:
   """Denoises the current frame's chunk from ``noise`` (t=1) to actions (t=0) in
   ``num_steps`` Euler steps (default ``cfg.num_denoise_steps``); normalised actions.
-  The query layout and the rotated cache keys are computed once, outside the steps."""
+  The query layout and the rotated cache keys are computed once, outside the steps.
+  ``unroll``: the Euler steps as straight-line code instead of a loop (same values; a
+  longer compile, no loop control between steps; with ``cfg.scan_layers`` False there
+  is no loop left in the step)."""
   num_steps = num_steps or cfg.num_denoise_steps
   b = noise.shape[0]
   ctx = _QueryContext.of(cfg, cache)
@@ -255,4 +258,4 @@ def act(cfg: ModelConfig, params, cache: KVCache, noise: at.Float[at.Array, "B C
     t = jnp.full((b,), 1.0 - i / num_steps, jnp.float32)
     return x - _query_velocity(cfg, params, ctx, x, t) / num_steps
 
-  return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32))
+  return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32), unroll=bool(unroll))
