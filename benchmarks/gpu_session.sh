@@ -59,6 +59,13 @@ if [ -d /tmp/paper ]; then
     > "$OUT/paper_report.log" 2>&1
   tar czf "$OUT/paper.tar.gz" --exclude=data --exclude=checkpoints --exclude=.jax_cache -C /tmp paper
 fi
+# The device tool drops files nested deeply under $OUT (profiler output is DIR/plugins/profile/DATE/...):
+# copy each perfetto trace to $OUT/traces/<DIR relative to $OUT, / as _>.perfetto_trace.json.gz
+# (profile_summary.py reads such a file directly), and drop the deep copies.
+find "$OUT" -path "$OUT/traces" -prune -o -name perfetto_trace.json.gz -print | while read -r f; do
+  rel=${f#"$OUT"/}; name=$(echo "${rel%%/plugins/*}" | tr / _)
+  mkdir -p "$OUT/traces" && cp "$f" "$OUT/traces/$name.perfetto_trace.json.gz" && rm -rf "$OUT/${rel%%/plugins/*}/plugins"
+done
 cp benchmarks/RESULTS.md "$OUT/RESULTS.md"
 [ -f benchmarks/kv_cache_latency.png ] && cp benchmarks/kv_cache_latency.png "$OUT/"
 exit 0
