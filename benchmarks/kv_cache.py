@@ -3,7 +3,9 @@ no cache, batch 1 (one robot), 10 denoising steps.
 
 A cached step, in steady state (window full, so every step evicts):
   encode O_t once -> advance (commit A_{t-1}, O_t and observe O_t in one decoder pass)
-  -> act (10 Euler steps); "fast, two passes" runs commit and observe as two passes.
+  -> act (10 Euler steps); "fast, two passes" runs commit and observe as two passes;
+"fast, unrolled" has no while loop (layers and Euler steps unrolled); "fast, pallas" uses
+the block-sparse Pallas attention kernel (one kernel per layer-step) instead of XLA's.
 No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
 once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
@@ -36,10 +38,14 @@ import common  # noqa: E402
 import profile_summary  # noqa: E402
 from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
 
-MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "prefix per chunk", "full")
-# mode -> (eviction, one advance pass, unrolled: no loop over layers or Euler steps)
-_CACHED = {"fast": ("fast", True, False), "exact": ("exact", True, False),
-           "fast, two passes": ("fast", False, False), "fast, unrolled": ("fast", True, True)}
+MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas", "prefix per chunk",
+         "full")
+# mode -> (eviction, one advance pass, unrolled: no loop over layers or Euler steps,
+#          attention backend or None for the config's)
+_CACHED = {"fast": ("fast", True, False, None), "exact": ("exact", True, False, None),
+           "fast, two passes": ("fast", False, False, None),
+           "fast, unrolled": ("fast", True, True, None),
+           "fast, pallas": ("fast", True, False, "pallas")}
 
 
 def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
@@ -85,7 +91,9 @@ def measure(cfg, params, mode, num_steps, iters):
   if mode == "full":
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  eviction, fused, unroll = _CACHED[mode]
+  eviction, fused, unroll, backend = _CACHED[mode]
+  if backend:
+    cfg = dataclasses.replace(cfg, attention=backend)
   step, kv, args = _steady_state(cfg, params, eviction, num_steps, ex, noise, fused, unroll)
   import time  # pylint: disable=import-outside-toplevel
   times = []

@@ -123,3 +123,13 @@ def test_eval_throughput_rows_keep_throughput_when_only_the_latency_failed():
   assert rows[1] == "| small | 38.08 | 2048 | 400.00 | 1600.0 | 16000 | 12.3 | 70 | 60.0 |"
   assert rows[2].startswith("| small | 38.08 | 2048 | out of device memory |")
   assert "policy on 1024 episodes at a time" in text
+
+
+def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
+  script = _load_script("kv_cache")
+  script.main(["--models", "tiny", "--ks", "1", "--modes", "fast", "fast, unrolled", "fast, pallas",
+               "--iters", "1", "--plot", str(tmp_path / "kv.png")])
+  printed = capsys.readouterr().out
+  for mode in ("fast", "fast, unrolled", "fast, pallas"):
+    assert f"tiny K=1 {mode}: " in printed and f"| tiny | {mode} | " in printed
+  assert (tmp_path / "kv.png").is_file()
