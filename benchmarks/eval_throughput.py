@@ -6,7 +6,8 @@ timed on its second call (the first compiles). Reported: episodes/s, policy step
 (chunks: observe + act + commit per episode), environment steps/s, and the policy-step
 latency measured alone (``rollout.measure_latency``, act + commit at the batch one policy
 call sees, ``--policy-batch`` or the whole batch, full K-slot window). A latency that does
-not fit is reported as such and keeps the throughput row. A random policy rarely succeeds, so episodes run the full horizon.
+not fit is reported as such and keeps the throughput row. A random policy rarely succeeds,
+so episodes run the full horizon.
 
   python benchmarks/eval_throughput.py                                  # CPU defaults
   python benchmarks/eval_throughput.py --configs tiny small --batches 64 256 1024 2048 \

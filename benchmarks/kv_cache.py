@@ -27,6 +27,7 @@ import dataclasses
 import os
 import shlex
 import sys
+from typing import NamedTuple
 
 sys.path.insert(0, os.path.dirname(__file__))
 import reflective_jax  # noqa: E402,F401
@@ -40,12 +41,17 @@ from reflective_jax.model import batch as batch_lib, cache, configs, policy  # n
 
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas", "prefix per chunk",
          "full")
-# mode -> (eviction, one advance pass, unrolled: no loop over layers or Euler steps,
-#          attention backend or None for the config's)
-_CACHED = {"fast": ("fast", True, False, None), "exact": ("exact", True, False, None),
-           "fast, two passes": ("fast", False, False, None),
-           "fast, unrolled": ("fast", True, True, None),
-           "fast, pallas": ("fast", True, False, "pallas")}
+class CachedMode(NamedTuple):
+  eviction: str
+  fused: bool = True              # commit + observe as one advance pass
+  unroll: bool = False            # no loop over layers or Euler steps
+  attention: str | None = None    # attention backend; None = the config's
+
+
+_CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
+           "fast, two passes": CachedMode("fast", fused=False),
+           "fast, unrolled": CachedMode("fast", unroll=True),
+           "fast, pallas": CachedMode("fast", attention="pallas")}
 
 
 def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
@@ -91,10 +97,10 @@ def measure(cfg, params, mode, num_steps, iters):
   if mode == "full":
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  eviction, fused, unroll, backend = _CACHED[mode]
-  if backend:
-    cfg = dataclasses.replace(cfg, attention=backend)
-  step, kv, args = _steady_state(cfg, params, eviction, num_steps, ex, noise, fused, unroll)
+  m = _CACHED[mode]
+  if m.attention:
+    cfg = dataclasses.replace(cfg, attention=m.attention)
+  step, kv, args = _steady_state(cfg, params, m.eviction, num_steps, ex, noise, m.fused, m.unroll)
   import time  # pylint: disable=import-outside-toplevel
   times = []
   for _ in range(iters):

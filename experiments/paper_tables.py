@@ -627,12 +627,11 @@ def report(args: PaperArgs) -> str:
   # compared on seeds the other lacks).
   pair, trio = ("reactive_k1", "reflective_k8"), ("ablation_O", "ablation_OA", "reflective_k8")
   goal_seeds = {g: common_seeds(args, g) for g in (pair, trio)}
-  goals = goal_checks({v: _load(args, v, seeds=goal_seeds[pair]) for v in pair},
-                      {v: _load(args, v, seeds=goal_seeds[trio]) for v in trio})
+  goal_res = {g: {v: _load(args, v, seeds=s) for v in g} for g, s in goal_seeds.items()}
+  goals = goal_checks(goal_res[pair], goal_res[trio])
   goals += [f"- The {' / '.join(g)} goals pool seeds {', '.join(map(str, s))} only: the seeds "
             "all of them were evaluated with." for g, s in goal_seeds.items()
-            if len(args.seeds) > 1 and s != args.seeds
-            and all(_load(args, v, seeds=s) for v in g)]
+            if len(args.seeds) > 1 and s != args.seeds and all(goal_res[g].values())]
   ns = sorted({c["n"] for cats in res.values() for c in cats.values()})
   cell_n = "/".join(map(str, ns)) if ns else "none evaluated yet"
   table2 = [(v, res[v]) for v in ("reactive_k1", "reflective_k8") if v in res]

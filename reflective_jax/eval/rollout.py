@@ -150,6 +150,11 @@ def _rollout(suite: Suite, policy, episodes: Episodes, record: at.Int[at.Array, 
 _rollout_jit = jax.jit(_rollout, static_argnames=("suite", "horizon", "policy_batch"))
 
 
+def _check_policy_batch(policy_batch: int | None) -> None:
+  if policy_batch is not None and policy_batch < 1:
+    raise ValueError(f"policy_batch must be >= 1 episode (or None: all at once), got {policy_batch}")
+
+
 def rollout(suite: Suite, policy, episodes: Episodes, horizon: int,
             record: at.Int[at.ArrayLike, "R"] | None = None,
             policy_batch: int | None = None) -> RolloutResult:
@@ -164,8 +169,7 @@ def rollout(suite: Suite, policy, episodes: Episodes, horizon: int,
   """
   if horizon < 1:
     raise ValueError(f"horizon must be >= 1 environment step, got {horizon}")
-  if policy_batch is not None and policy_batch < 1:
-    raise ValueError(f"policy_batch must be >= 1 episode (or None: all at once), got {policy_batch}")
+  _check_policy_batch(policy_batch)
   b = int(episodes.reset_key.shape[0])
   record = np.zeros((0,), np.int32) if record is None else np.asarray(record, np.int32)
   if record.size and (record.min() < 0 or record.max() >= b):
@@ -190,8 +194,7 @@ def measure_latency(suite: Suite, policy, episodes: Episodes, context_frames: in
   at the first chunk (empty context) and once the K-slot window is full (every later chunk
   evicts). Environment steps and rendering are excluded. Returns milliseconds; ``batch``
   is the batch timed."""
-  if policy_batch is not None and policy_batch < 1:
-    raise ValueError(f"policy_batch must be >= 1 episode (or None: all at once), got {policy_batch}")
+  _check_policy_batch(policy_batch)
   if policy_batch is not None and policy_batch < int(episodes.reset_key.shape[0]):
     episodes = jax.tree.map(lambda x: x[:policy_batch], episodes)
   carry = jax.jit(init_carry, static_argnames=("suite", "horizon"))(suite, policy, episodes, 1)
