@@ -39,19 +39,22 @@ import common  # noqa: E402
 import profile_summary  # noqa: E402
 from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
 
-MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas", "prefix per chunk",
-         "full")
+MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas", "fast, decode",
+         "fast, unrolled, decode", "prefix per chunk", "full")
 class CachedMode(NamedTuple):
   eviction: str
   fused: bool = True              # commit + observe as one advance pass
   unroll: bool = False            # no loop over layers or Euler steps
   attention: str | None = None    # attention backend; None = the config's
+  act_attention: str | None = None  # backend of act's denoising steps (ModelConfig.act_attention)
 
 
 _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
            "fast, two passes": CachedMode("fast", fused=False),
            "fast, unrolled": CachedMode("fast", unroll=True),
-           "fast, pallas": CachedMode("fast", attention="pallas")}
+           "fast, pallas": CachedMode("fast", attention="pallas"),
+           "fast, decode": CachedMode("fast", act_attention="decode"),
+           "fast, unrolled, decode": CachedMode("fast", unroll=True, act_attention="decode")}
 
 
 def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
@@ -87,6 +90,11 @@ def _steady_state(cfg, params, eviction, num_steps, ex, noise, fused=True, unrol
   return step, kv, args
 
 
+def _mode_config(cfg, m: CachedMode):
+  return dataclasses.replace(cfg, attention=m.attention or cfg.attention,
+                             act_attention=m.act_attention or cfg.act_attention)
+
+
 def measure(cfg, params, mode, num_steps, iters):
   b = 1
   ex = batch_lib.fake_batch(cfg, b)
@@ -98,8 +106,7 @@ def measure(cfg, params, mode, num_steps, iters):
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
   m = _CACHED[mode]
-  if m.attention:
-    cfg = dataclasses.replace(cfg, attention=m.attention)
+  cfg = _mode_config(cfg, m)
   step, kv, args = _steady_state(cfg, params, m.eviction, num_steps, ex, noise, m.fused, m.unroll)
   import time  # pylint: disable=import-outside-toplevel
   times = []
@@ -134,12 +141,14 @@ def measure_parts(cfg, params, eviction, num_steps, iters) -> dict[str, float]:
   return {name: common.timeit_ms(fn, *a, iters=iters) for name, (fn, a) in fns.items()}
 
 
-def profile_step(cfg, params, num_steps, iters, out_dir) -> list:
-  """Traces ``iters`` steady-state fast cached steps (batch 1) into ``out_dir``; returns
-  (``profile_summary.op_times`` of the trace's device lanes, what the lanes are)."""
+def profile_step(cfg, params, num_steps, iters, out_dir, mode: str = "fast") -> list:
+  """Traces ``iters`` steady-state cached steps of ``mode`` (batch 1) into ``out_dir``;
+  returns (``profile_summary.op_times`` of the trace's device lanes, what the lanes are)."""
   ex = batch_lib.fake_batch(cfg, 1)
   noise = jnp.zeros((1, cfg.chunk, cfg.action_dim), jnp.float32)
-  step, kv, args = _steady_state(cfg, params, "fast", num_steps, ex, noise)
+  m = _CACHED[mode]
+  step, kv, args = _steady_state(_mode_config(cfg, m), params, m.eviction, num_steps, ex, noise,
+                                 m.fused, m.unroll)
   with jax.profiler.trace(out_dir, create_perfetto_trace=True):
     for _ in range(iters):
       kv, out = step(params, kv, *args)
@@ -150,7 +159,7 @@ def profile_step(cfg, params, num_steps, iters, out_dir) -> list:
 def profile_text(profiles: dict, iters: int) -> str:
   """Markdown: ms per step of each kind of op for every (model, K), then each one's top ops."""
   kinds = sorted({kd for ops, _ in profiles.values() for kd in profile_summary.kind_ms(ops)} - {"total"})
-  lines = ["Device self time per cached step (fast eviction), by kind of op (ms; "
+  lines = ["Device self time per cached step (fast eviction unless the model names a mode), by kind of op (ms; "
            f"`--profile-dir`, {iters} steps traced):", "",
            "| model | K | total | " + " | ".join(kinds) + " |", "|---|---:|---:|" + "---:|" * len(kinds)]
   for (m, k), (ops, _) in profiles.items():
@@ -184,9 +193,11 @@ def main(argv=None):
   ap.add_argument("--parts", action="store_true",
                   help="also time encode / commit / observe / advance / act alone (fast eviction) per K")
   ap.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
-  ap.add_argument("--profile-dir", default="", help="also trace the fast cached step per K here")
+  ap.add_argument("--profile-dir", default="", help="also trace a cached step per K here")
+  ap.add_argument("--profile-modes", nargs="+", default=["fast"], choices=tuple(_CACHED),
+                  help="the cached modes --profile-dir traces")
   args = ap.parse_args(argv)
-  results, parts, profiles = {}, {}, {}
+  results, errors, parts, profiles = {}, {}, {}, {}
   for model in args.models:
     base = configs.get_config(model)
     params = jax.jit(lambda k, c=base: policy.init(c, k))(jax.random.key(0))
@@ -195,23 +206,31 @@ def main(argv=None):
     for k in args.ks:
       cfg = dataclasses.replace(base, context_frames=k, context="none" if k == 1 else base.context)
       for mode in args.modes:
-        results[(model, mode, k)] = measure(cfg, params, mode, args.num_steps, args.iters)
+        try:
+          results[(model, mode, k)] = measure(cfg, params, mode, args.num_steps, args.iters)
+        except Exception as e:  # pylint: disable=broad-except  # one failing mode keeps the rest
+          errors[(model, mode, k)] = f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"
+          print(f"{model} K={k} {mode}: FAILED {errors[(model, mode, k)]}", flush=True)
+          continue
         print(f"{model} K={k} {mode}: {results[(model, mode, k)]:.2f} ms", flush=True)
       if args.parts:
         parts[(model, k)] = measure_parts(cfg, params, "fast", args.num_steps, args.iters)
         print(f"{model} K={k} parts (ms): " + ", ".join(
             f"{n} {v:.2f}" for n, v in parts[(model, k)].items()), flush=True)
-      if args.profile_dir:
-        profiles[(model, k)] = profile_step(cfg, params, args.num_steps, args.iters,
-                                            os.path.join(args.profile_dir, f"{model}-k{k}"))
+      for mode in args.profile_modes if args.profile_dir else ():
+        label = model if mode == "fast" else f"{model} ({mode})"
+        profiles[(label, k)] = profile_step(
+            cfg, params, args.num_steps, args.iters,
+            os.path.join(args.profile_dir, f"{model}-{mode.replace(', ', '-')}-k{k}"), mode)
     del params
   rows = []
   for model in args.models:
     for mode in args.modes:
-      vals = [results[(model, mode, k)] for k in args.ks]
+      vals = [results.get((model, mode, k)) for k in args.ks]
       ratio = (f"{vals[args.ks.index(8)] / vals[args.ks.index(1)]:.2f}x"
-               if 1 in args.ks and 8 in args.ks else "n/a")
-      rows.append(f"| {model} | {mode} | " + " | ".join(f"{v:.1f}" for v in vals) + f" | {ratio} |")
+               if 1 in args.ks and 8 in args.ks and None not in vals else "n/a")
+      cells = [f"{v:.1f}" if v is not None else "failed" for v in vals]
+      rows.append(f"| {model} | {mode} | " + " | ".join(cells) + f" | {ratio} |")
   plot(results, args.plot)
   cmd = "python benchmarks/kv_cache.py " + shlex.join(argv if argv is not None else sys.argv[1:])
   text = ("## KV-cache policy latency (`benchmarks/kv_cache.py`)\n\n" + common.header(cmd) +
@@ -219,6 +238,8 @@ def main(argv=None):
           "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`\n\n"
           "| model | mode | " + " | ".join(f"K={k} (ms)" for k in args.ks) + " | K=8 / K=1 |\n"
           "|---|---|" + "---:|" * (len(args.ks) + 1) + "\n" + "\n".join(rows))
+  if errors:
+    text += "\n\nFailed:\n" + "\n".join(f"- {m} {md} K={k}: `{e}`" for (m, md, k), e in errors.items())
   if parts:
     text += ("\n\nParts of the fast-eviction step, each jitted alone (ms):\n\n"
              "| model | K | " + " | ".join(PARTS) + " |\n|---|---:|" + "---:|" * len(PARTS) + "\n" +

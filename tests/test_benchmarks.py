@@ -127,9 +127,11 @@ def test_eval_throughput_rows_keep_throughput_when_only_the_latency_failed():
 
 def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   script = _load_script("kv_cache")
-  script.main(["--models", "tiny", "--ks", "1", "--modes", "fast", "fast, unrolled", "fast, pallas",
+  modes = ("fast", "fast, unrolled", "fast, pallas", "fast, decode", "fast, unrolled, decode")
+  script.main(["--models", "tiny", "--ks", "1", "--modes", *modes,
                "--iters", "1", "--plot", str(tmp_path / "kv.png")])
   printed = capsys.readouterr().out
-  for mode in ("fast", "fast, unrolled", "fast, pallas"):
+  assert "FAILED" not in printed
+  for mode in modes:
     assert f"tiny K=1 {mode}: " in printed and f"| tiny | {mode} | " in printed
   assert (tmp_path / "kv.png").is_file()

@@ -211,3 +211,36 @@ def test_splash_static_mask_with_dynamic_pad_equals_reference():
     splash.attend(q, k, v, static, static, dyn, dyn, block=64)
   with pytest.raises(ValueError, match="must hold no PAD"):
     splash.attend(q, k, v, (frames[:L], roles[:L] * 0), static, dyn, dyn)
+
+
+def test_level_without_a_gather_is_the_table():
+  roles = jnp.arange(len(R))
+  np.testing.assert_array_equal(masks._level(roles), masks.LEVEL)  # pylint: disable=protected-access
+
+
+def test_decode_kernel_matches_reference():
+  """Split-key decode attention (interpret mode): a few queries of any roles and frames,
+  GQA, keys in model order with PAD, a key count that is not a split multiple, several
+  splits (one of them all PAD), and an example whose queries are all PAD."""
+  from reflective_jax.kernels import decode
+  b, length, hq, hkv, e = 3, 150, 4, 2, 32
+  lay = batch_layout(6, b, 4, length, "model", BIG)
+  lay = (lay[0], lay[1].at[:, 40:72].set(R.PAD))          # keys 40..71: one whole split of 32
+  idx = np.tile(np.concatenate([np.arange(100, 110), [3, 77]])[None], (b, 1))
+  qlay = tuple(jnp.take_along_axis(x, jnp.asarray(idx), 1) for x in lay)
+  qlay = (qlay[0], qlay[1].at[2].set(R.PAD))
+  ks = jax.random.split(jax.random.PRNGKey(2), 3)
+  q = jax.random.normal(ks[0], (b, idx.shape[1], hq, e))
+  k = jax.random.normal(ks[1], (b, length, hkv, e))
+  v = jax.random.normal(ks[2], (b, length, hkv, e))
+  blocks = decode.DecodeBlocks(block_k=16, keys_per_split=32)
+  ours = jax.jit(lambda *a: decode.attend(*a, qlay, lay, blocks=blocks))(q, k, v)
+  ref = block_sparse.attend_reference(q, k, v, qlay, lay)
+  np.testing.assert_allclose(ours, ref, atol=2e-5, rtol=2e-5)
+  assert np.asarray(jnp.abs(ref[:2]).sum(axis=(2, 3)) > 0).all()   # rows really see keys
+  np.testing.assert_array_equal(np.asarray(ours[2]), 0.0)
+  via_entry = attention.attend(q, k, v, qlay, lay, backend="decode")
+  np.testing.assert_allclose(via_entry, ref, atol=2e-5, rtol=2e-5)
+  with pytest.raises(ValueError, match="at most 64 queries.*'pallas'"):
+    decode.attend(jnp.zeros((1, 65, 4, 32)), k[:1], v[:1],
+                  (jnp.zeros((1, 65), int), jnp.zeros((1, 65), int)), (lay[0][:1], lay[1][:1]))

@@ -11,6 +11,9 @@ mask is the block-causal rule table of ``masks.block_causal_mask`` evaluated on 
            layouts on the fly: never an Lq x Lk mask.
   pallas   the block-sparse kernel of ``reflective_jax.kernels`` (range form; GPU, or
            interpret mode elsewhere).
+  decode   split-key attention for a few queries (<= 64) against a long cache
+           (``kernels.decode``; the cached denoising step; forward only; GPU, or
+           interpret mode elsewhere).
   splash   TPU splash attention with a static mask from the layout and PAD as segment
            ids (``kernels.splash``; interpret mode off TPU). Needs ``static_q_layout``
            and ``static_k_layout``, which ``transformer.decode`` passes.
@@ -109,6 +112,11 @@ def _pallas(q, k, v, q_layout, k_layout, **kw):
   return block_sparse.attend(q, k, v, q_layout, k_layout, **kw)
 
 
+def _decode(q, k, v, q_layout, k_layout, **kw):
+  from reflective_jax.kernels import decode  # pylint: disable=import-outside-toplevel
+  return decode.attend(q, k, v, q_layout, k_layout, **kw)
+
+
 def _splash(q, k, v, q_layout, k_layout, *, static_q_layout=None, static_k_layout=None, **kw):
   if static_q_layout is None or static_k_layout is None:
     raise ValueError("attention backend 'splash' needs static_q_layout and static_k_layout "
@@ -118,7 +126,8 @@ def _splash(q, k, v, q_layout, k_layout, *, static_q_layout=None, static_k_layou
 
 
 DENSE_MASK_BACKENDS = ("xla", "cudnn")  # take ``mask=``: the layouts' dense mask, precomputed
-BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas, "splash": _splash}
+BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas, "decode": _decode,
+            "splash": _splash}
 
 
 def attend(

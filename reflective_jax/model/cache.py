@@ -238,7 +238,7 @@ def _query_velocity(cfg: ModelConfig, params, ctx: _QueryContext, x, t):
   xq, cond = policy.query_stream(cfg, params, x, t)
   _, yq, _ = transformer.decode(cfg, params["decoder"], None, xq, cond, ctx.tokens,
                                 ext_kv=(ctx.k_rotated, ctx.v), static=_query_layout(cfg),
-                                ext_rotated=True)
+                                ext_rotated=True, backend=cfg.act_attention)
   return policy.velocity_head(params, yq)
 
 

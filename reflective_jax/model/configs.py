@@ -15,6 +15,8 @@ from typing import Literal
 Context = Literal["none", "O", "OA", "OAO'"]
 CONTEXTS: tuple[str, ...] = ("none", "O", "OA", "OAO'")
 ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas", "splash")
+# The cached denoising step (few queries, forward only) may also use the split-key kernel.
+ACT_ATTENTION_BACKENDS: tuple[str, ...] = ATTENTION_BACKENDS + ("decode",)
 EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
 # jax.checkpoint_policies by name: from least memory (recompute all) to most.
 REMAT_POLICIES: tuple[str, ...] = ("nothing_saveable", "dots_with_no_batch_dims_saveable",
@@ -58,6 +60,7 @@ class ModelConfig:
   num_denoise_steps: int = 10
   # Performance knobs.
   attention: str = "xla"
+  act_attention: str | None = None  # backend of the cached denoising steps; None: attention
   dtype: str = "float32"        # compute dtype; params, softmax and norms stay float32
   scan_layers: bool = True
   remat: bool = False
@@ -73,6 +76,9 @@ class ModelConfig:
       raise ValueError(f"ModelConfig.context_frames must be >= 1, got {self.context_frames}")
     if self.attention not in ATTENTION_BACKENDS:
       raise ValueError(f"ModelConfig.attention={self.attention!r}; valid: {ATTENTION_BACKENDS}")
+    if self.act_attention is not None and self.act_attention not in ACT_ATTENTION_BACKENDS:
+      raise ValueError(f"ModelConfig.act_attention={self.act_attention!r}; valid: None or "
+                       f"{ACT_ATTENTION_BACKENDS}")
     if self.image_size % self.patch_size:
       raise ValueError(f"ModelConfig.image_size={self.image_size} is not divisible by "
                        f"patch_size={self.patch_size}")

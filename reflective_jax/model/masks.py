@@ -52,6 +52,12 @@ def _is_prefix(roles):
   return (roles != Role.PAD) & (roles != Role.QUERY)
 
 
+def _level(roles):
+  """``LEVEL[roles]`` without a gather (so kernels can evaluate the rule table too)."""
+  return jnp.where(roles == Role.ACTION, 1, jnp.where(roles == Role.CONSEQ, 2, jnp.where(
+      (roles == Role.PAD) | (roles == Role.QUERY), -1, 0)))
+
+
 def block_causal_mask(
     q_frame: at.Int[at.ArrayLike, "*b Lq"],
     q_role: at.Int[at.ArrayLike, "*b Lq"],
@@ -65,10 +71,9 @@ def block_causal_mask(
   """
   if k_frame is None:
     k_frame, k_role = q_frame, q_role
-  level = jnp.asarray(LEVEL)
   fq, rq = jnp.asarray(q_frame)[..., :, None], jnp.asarray(q_role)[..., :, None]
   fk, rk = jnp.asarray(k_frame)[..., None, :], jnp.asarray(k_role)[..., None, :]
-  lq, lk = level[rq], level[rk]
+  lq, lk = _level(rq), _level(rk)
   k_prefix = _is_prefix(rk)
   same = fk == fq
   prefix_row = _is_prefix(rq) & k_prefix & ((fk < fq) | (same & (lk <= lq)))

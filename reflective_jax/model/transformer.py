@@ -106,12 +106,13 @@ def _geglu(p, x, dtype):
 
 
 def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int, static=None,
-           mask=None, ext_rotated: bool = False):
+           mask=None, ext_rotated: bool = False, backend: str = "xla"):
   """One MoT layer. ``tokens`` lays out [ext (n_ext) | prefix | query]; returns the new
   streams and the prefix stream's (pre-RoPE keys, values) for writing into a cache.
   ``static``: numpy (frame ids, roles) of the same tokens with nothing PAD (``splash``);
   ``mask``: the dense mask of dense backends, built once per ``decode``;
-  ``ext_rotated``: the external keys already carry RoPE (``rotate_cache_keys``)."""
+  ``ext_rotated``: the external keys already carry RoPE (``rotate_cache_keys``);
+  ``backend``: the attention backend (``decode`` resolves it from the config)."""
   dtype = jnp.dtype(cfg.dtype)
   qs, ks, vs, gates = [], [], [], {}
   if xp is not None:
@@ -134,10 +135,10 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
     k = jnp.concatenate([ext_k, k], axis=1)
     v = jnp.concatenate([ext_kv[1].astype(dtype), v], axis=1)
   kw = {} if mask is None else {"mask": mask}
-  if cfg.attention == "splash" and static is not None:   # attend refuses 'splash' without them
+  if backend == "splash" and static is not None:   # attend refuses 'splash' without them
     kw = {"static_q_layout": (static[0][n_ext:], static[1][n_ext:]), "static_k_layout": static}
   out = attention.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role),
-                         backend=cfg.attention, **kw)
+                         backend=backend, **kw)
   lp = 0 if xp is None else xp.shape[1]
   if xp is not None:
     xp = xp + jnp.einsum("BLHE,HED->BLD", out[:, :lp], p["vlm"]["o"].astype(dtype))
@@ -160,11 +161,14 @@ def decode(
     ext_kv: tuple[at.Float[at.Array, "X B S Hkv E"], at.Float[at.Array, "X B S Hkv E"]] | None = None,
     static: tuple[np.ndarray, np.ndarray] | None = None,
     ext_rotated: bool = False,
+    backend: str | None = None,
 ):
   """Runs all layers. ``tokens`` covers [ext cache (S) | prefix (Lp) | query (Lq)];
   ``static`` is their numpy (frame ids, roles) before PAD is applied (read by ``splash``);
   ``ext_rotated``: ``ext_kv``'s keys already carry RoPE at ``tokens.pos[:, :S]``
-  (``rotate_cache_keys``), so the layers rotate only the new keys. The dense mask of the
+  (``rotate_cache_keys``), so the layers rotate only the new keys; ``backend``: the
+  attention backend, ``cfg.attention`` if None (``cfg.act_attention`` for the cached
+  denoising step, where ``decode`` is valid too). The dense mask of the
   ``xla`` and ``cudnn`` backends is built once here, not once per layer.
 
   Returns (final-normed prefix stream or None, final-normed query stream or None,
@@ -175,15 +179,17 @@ def decode(
   xp = None if xp is None else xp.astype(dtype)
   xq = None if xq is None else xq.astype(dtype)
 
+  backend = backend or cfg.attention
   mask = None
-  if cfg.attention in attention.DENSE_MASK_BACKENDS:
+  if backend in attention.DENSE_MASK_BACKENDS:
     mask = masks.block_causal_mask(tokens.frame[:, n_ext:], tokens.role[:, n_ext:],
                                    tokens.frame, tokens.role)
 
   def body(carry, layer_in):
     xp_, xq_ = carry
     p, ext = layer_in
-    xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext, static, mask, ext_rotated)
+    xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext, static, mask, ext_rotated,
+                          backend)
     return (xp_, xq_), kv
 
   body = cfg.checkpointed(body)

@@ -1,0 +1,191 @@
+"""Split-key ("flash decoding") attention for a few queries against a long KV cache.
+
+``attend(q, k, v, q_layout, k_layout)`` is the ``decode`` backend of
+``reflective_jax.model.attention.attend``, made for the cached denoising step: C query
+tokens (one action chunk) against the K-frame cache plus the chunk's own keys. There
+the block-sparse kernel runs one program per (batch, query head), each walking every
+key tile in turn, so the step's latency grows with K. Here (shapes: q [B,Lq,Hq,E],
+k/v [B,Lk,Hkv,E], G = Hq/Hkv):
+
+1. **Rows.** The G query heads sharing a key head are stacked into one tile of
+   ``R = G * Lq'`` rows (Lq' = Lq padded to a power of two >= 16), so one program
+   serves a whole GQA group and the matmuls are R x E by E x bk.
+2. **Splits.** Keys are cut into splits of ``keys_per_split`` (a multiple of
+   ``block_k``); the grid is (B, Hkv, splits), so the programs of one step run side by
+   side on the SMs and the time per program does not grow with K.
+3. **Mask.** Each tile's mask is the rule table itself (``masks.block_causal_mask``,
+   gather-free) on the rows' and keys' (frame id, role): exact for any layout, never a
+   dense Lq x Lk array, PAD keys and rows masked.
+4. **Merge.** Every split writes its unnormalised output, row max and row sum (base 2,
+   float32); XLA merges the splits in one fusion. Rows that see no key give zeros.
+
+Forward only (inference): differentiating it raises. On GPU the Triton lowering needs E
+and G to be powers of two; off GPU it runs in Pallas interpret mode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+from reflective_jax import array_typing as at
+from reflective_jax.model import masks
+
+Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]
+_NEG = -1e30
+_LOG2E = math.log2(math.e)
+MAX_QUERIES = 64   # beyond this a query tile no longer fits one program: use 'pallas'
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeBlocks:
+  """block_k: keys per tile (a power of two >= 16); keys_per_split: keys per program (a
+  multiple of block_k); Triton launch parameters."""
+  block_k: int = 64
+  keys_per_split: int = 256
+  num_warps: int = 4
+  num_stages: int = 2
+
+
+def _pow2(n: int, floor: int = 16) -> int:
+  return max(floor, 1 << (n - 1).bit_length())
+
+
+def _kernel(qf_ref, qr_ref, kf_ref, kr_ref, q_ref, k_ref, v_ref, o_ref, m_ref, l_ref, *,
+            scale: float, bk: int, tiles: int):
+  # q [R, E], k/v [tiles*bk, E] of this split; rows' and keys' layouts [R], [tiles*bk].
+  q = q_ref[...]
+  qf, qr = qf_ref[...], qr_ref[...]
+  qk_scale = scale * _LOG2E
+
+  def body(t, carry):
+    o, m, l = carry
+    start = pl.multiple_of(t * bk, bk)
+    cols = pl.ds(start, bk)
+    s = lax.dot_general(q, k_ref[cols, :], (((1,), (1,)), ((), ())),
+                        preferred_element_type=jnp.float32) * qk_scale      # [R, bk]
+    allowed = masks.block_causal_mask(qf, qr, kf_ref[cols], kr_ref[cols])
+    s = jnp.where(allowed, s, _NEG)
+    m_new = jnp.maximum(m, s.max(axis=1))
+    alpha = jnp.exp2(m - m_new)
+    p = jnp.where(allowed, jnp.exp2(s - m_new[:, None]), 0.0)
+    l = alpha * l + p.sum(axis=1)
+    o = alpha[:, None] * o + lax.dot_general(p.astype(v_ref.dtype), v_ref[cols, :],
+                                             (((1,), (0,)), ((), ())),
+                                             preferred_element_type=jnp.float32)
+    return o, m_new, l
+
+  rows = q.shape[0]
+  init = (jnp.zeros(q.shape, jnp.float32), jnp.full((rows,), _NEG, jnp.float32),
+          jnp.zeros((rows,), jnp.float32))
+  o, m, l = lax.fori_loop(0, tiles, body, init)
+  o_ref[...] = o
+  m_ref[...] = m
+  l_ref[...] = l
+
+
+def _check_inputs(q, k, v, q_layout, k_layout, blocks: DecodeBlocks, on_gpu: bool):
+  if q.ndim != 4 or k.ndim != 4 or k.shape != v.shape:
+    raise ValueError(f"decode.attend: q {q.shape}, k {k.shape}, v {v.shape} must be "
+                     "[B,Lq,Hq,E], [B,Lk,Hkv,E], [B,Lk,Hkv,E]")
+  b, lq, hq, e = q.shape
+  if k.shape[0] != b or k.shape[3] != e or hq % k.shape[2]:
+    raise ValueError(f"decode.attend: q {q.shape} and k {k.shape} need the same batch and "
+                     f"head dim and Hq a multiple of Hkv")
+  if lq > MAX_QUERIES:
+    raise ValueError(f"decode.attend serves at most {MAX_QUERIES} queries (the cached "
+                     f"denoising step), got Lq={lq}; use attention backend 'pallas'")
+  for name, (f, r), n in (("q_layout", q_layout, lq), ("k_layout", k_layout, k.shape[1])):
+    if f.shape != (b, n) or r.shape != (b, n):
+      raise ValueError(f"decode.attend: {name} arrays {f.shape}, {r.shape} must be "
+                       f"[B, L] = {(b, n)}")
+  bk, split = blocks.block_k, blocks.keys_per_split
+  if bk < 16 or bk & (bk - 1) or split % bk:
+    raise ValueError(f"decode.attend: block_k={bk} must be a power of two >= 16 and "
+                     f"keys_per_split={split} a multiple of it")
+  g = hq // k.shape[2]
+  if on_gpu and (e & (e - 1) or e < 16 or g & (g - 1)):
+    raise ValueError(f"decode.attend on GPU needs head dim E={e} and query heads per key "
+                     f"head G={g} to be powers of two (E >= 16); use backend 'pallas'")
+
+
+def attend(
+    q: at.Float[at.Array, "B Lq Hq E"],
+    k: at.Float[at.Array, "B Lk Hkv E"],
+    v: at.Float[at.Array, "B Lk Hkv E"],
+    q_layout: Layout,
+    k_layout: Layout,
+    *,
+    blocks: DecodeBlocks | None = None,
+    scale: float | None = None,
+    interpret: bool | None = None,
+) -> at.Float[at.Array, "B Lq Hq E"]:
+  """Block-causal GQA attention of a few queries (Lq <= ``MAX_QUERIES``) over ``k, v``,
+  split over the keys. Any memory order of either layout (the mask is the rule table,
+  evaluated per tile). ``interpret`` defaults to True off GPU."""
+  platform = jax.default_backend()
+  on_gpu = platform == "gpu" and not interpret
+  blocks = blocks or DecodeBlocks()
+  q_layout = tuple(jnp.asarray(a, jnp.int32) for a in q_layout)
+  k_layout = tuple(jnp.asarray(a, jnp.int32) for a in k_layout)
+  _check_inputs(q, k, v, q_layout, k_layout, blocks, on_gpu)
+  interpret = platform != "gpu" if interpret is None else interpret
+  b, lq, hq, e = q.shape
+  lk, hkv = k.shape[1], k.shape[2]
+  g = hq // hkv
+  lq_p = _pow2(lq)
+  rows = g * lq_p
+  split = min(blocks.keys_per_split, -(-lk // blocks.block_k) * blocks.block_k)
+  n_splits = -(-lk // split)
+  lk_p = n_splits * split
+  pad = lambda x, axis, size, value=0: jnp.pad(
+      x, [(0, size - x.shape[axis]) if a == axis else (0, 0) for a in range(x.ndim)],
+      constant_values=value)
+
+  # Rows r = g * Lq' + i of key head h hold query head h * G + g, token i.
+  qg = pad(q, 1, lq_p).reshape(b, lq_p, hkv, g, e).transpose(0, 2, 3, 1, 4)
+  qg = qg.reshape(b, hkv, rows, e)
+  row_layout = [jnp.tile(pad(a, 1, lq_p, int(masks.Role.PAD) if i else 0), (1, g))
+                for i, a in enumerate(q_layout)]                                # [B, R]
+  kp, vp = pad(k, 1, lk_p), pad(v, 1, lk_p)
+  kf, kr = (pad(a, 1, lk_p, int(masks.Role.PAD) if i else 0) for i, a in enumerate(k_layout))
+  scale = float(e ** -0.5 if scale is None else scale)
+
+  part = jax.ShapeDtypeStruct((b, hkv, n_splits, rows), jnp.float32)
+  cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams")
+  o, m, l = pl.pallas_call(
+      functools.partial(_kernel, scale=scale, bk=blocks.block_k, tiles=split // blocks.block_k),
+      grid=(b, hkv, n_splits),
+      in_specs=[
+          pl.BlockSpec((None, rows), lambda z, h, s: (z, 0)),
+          pl.BlockSpec((None, rows), lambda z, h, s: (z, 0)),
+          pl.BlockSpec((None, split), lambda z, h, s: (z, s)),
+          pl.BlockSpec((None, split), lambda z, h, s: (z, s)),
+          pl.BlockSpec((None, None, rows, e), lambda z, h, s: (z, h, 0, 0)),
+          pl.BlockSpec((None, split, None, e), lambda z, h, s: (z, s, h, 0)),
+          pl.BlockSpec((None, split, None, e), lambda z, h, s: (z, s, h, 0)),
+      ],
+      out_specs=[
+          pl.BlockSpec((None, None, None, rows, e), lambda z, h, s: (z, h, s, 0, 0)),
+          pl.BlockSpec((None, None, None, rows), lambda z, h, s: (z, h, s, 0)),
+          pl.BlockSpec((None, None, None, rows), lambda z, h, s: (z, h, s, 0)),
+      ],
+      out_shape=[jax.ShapeDtypeStruct((b, hkv, n_splits, rows, e), jnp.float32), part, part],
+      compiler_params=cls(num_warps=blocks.num_warps, num_stages=blocks.num_stages),
+      interpret=bool(interpret),
+      name="decode_split_attention",
+  )(*row_layout, kf, kr, qg, kp, vp)
+
+  # Merge the splits: weights 2^(m_s - max_s m_s); a row with no allowed key has l = 0.
+  w = jnp.exp2(m - m.max(axis=2, keepdims=True))
+  total = jnp.sum(w * l, axis=2)
+  out = jnp.sum(w[..., None] * o, axis=2) / jnp.where(total > 0, total, 1.0)[..., None]
+  out = out.reshape(b, hkv, g, lq_p, e).transpose(0, 3, 1, 2, 4).reshape(b, lq_p, hq, e)
+  return out[:, :lq].astype(q.dtype)
