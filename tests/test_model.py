@@ -272,6 +272,11 @@ def test_act_equals_uncached_sampling(params, cache_fns):
   unrolled = jax.jit(lambda p, c_, n: cache_lib.act(flat, p, c_, n, num_steps=3, unroll=True))(
       params, c, ep["noise"])
   np.testing.assert_allclose(np.asarray(unrolled), np.asarray(cached), atol=1e-5)
+  # The split-key decode kernel as the denoising steps' attention: the same actions.
+  split = dataclasses.replace(CFG, act_attention="decode")
+  decoded = jax.jit(lambda p, c_, n: cache_lib.act(split, p, c_, n, num_steps=3))(
+      params, c, ep["noise"])
+  np.testing.assert_allclose(np.asarray(decoded), np.asarray(cached), atol=1e-5)
 
 
 def _two_writes(cfg, p, c, actions, has_prev, tok, tokens, token_mask, step, eviction):
