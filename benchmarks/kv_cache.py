@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 
 import common  # noqa: E402
 import profile_summary  # noqa: E402
+from reflective_jax.kernels import decode  # noqa: E402
 from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
 
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas", "fast, decode",
@@ -196,7 +197,13 @@ def main(argv=None):
   ap.add_argument("--profile-dir", default="", help="also trace a cached step per K here")
   ap.add_argument("--profile-modes", nargs="+", default=["fast"], choices=tuple(_CACHED),
                   help="the cached modes --profile-dir traces")
+  ap.add_argument("--decode-blocks", type=int, nargs=2, metavar=("BLOCK_K", "KEYS_PER_SPLIT"),
+                  help="tiles of the decode kernel (modes '..., decode'); default "
+                  f"{decode.DEFAULT_BLOCKS.block_k} {decode.DEFAULT_BLOCKS.keys_per_split}")
   args = ap.parse_args(argv)
+  if args.decode_blocks:
+    decode.DEFAULT_BLOCKS = dataclasses.replace(decode.DEFAULT_BLOCKS, block_k=args.decode_blocks[0],
+                                                keys_per_split=args.decode_blocks[1])
   results, errors, parts, profiles = {}, {}, {}, {}
   for model in args.models:
     base = configs.get_config(model)
@@ -235,7 +242,10 @@ def main(argv=None):
   cmd = "python benchmarks/kv_cache.py " + shlex.join(argv if argv is not None else sys.argv[1:])
   text = ("## KV-cache policy latency (`benchmarks/kv_cache.py`)\n\n" + common.header(cmd) +
           f"- batch 1, {args.num_steps} denoising steps, median of {args.iters} steady-state steps "
-          "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`\n\n"
+          "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`"
+          + (f"; decode kernel tiles: block_k {decode.DEFAULT_BLOCKS.block_k}, "
+             f"{decode.DEFAULT_BLOCKS.keys_per_split} keys per split"
+             if any(m.endswith("decode") for m in args.modes) else "") + "\n\n"
           "| model | mode | " + " | ".join(f"K={k} (ms)" for k in args.ks) + " | K=8 / K=1 |\n"
           "|---|---|" + "---:|" * (len(args.ks) + 1) + "\n" + "\n".join(rows))
   if errors:

@@ -54,6 +54,9 @@ class DecodeBlocks:
   num_stages: int = 2
 
 
+DEFAULT_BLOCKS = DecodeBlocks()   # what ``attend`` uses without ``blocks=`` (benchmarks tune it)
+
+
 def _pow2(n: int, floor: int = 16) -> int:
   return max(floor, 1 << (n - 1).bit_length())
 
@@ -132,7 +135,7 @@ def attend(
   evaluated per tile). ``interpret`` defaults to True off GPU."""
   platform = jax.default_backend()
   on_gpu = platform == "gpu" and not interpret
-  blocks = blocks or DecodeBlocks()
+  blocks = blocks or DEFAULT_BLOCKS
   q_layout = tuple(jnp.asarray(a, jnp.int32) for a in q_layout)
   k_layout = tuple(jnp.asarray(a, jnp.int32) for a in k_layout)
   _check_inputs(q, k, v, q_layout, k_layout, blocks, on_gpu)
