@@ -180,7 +180,18 @@ CANDIDATES = {
     256: [block_sparse.BlockSizes.for_head_dim(256),
           block_sparse.BlockSizes(block_q=128, block_k=32, num_warps=8, num_stages=2,
                                   block_q_dq=64, block_k_dq=32, block_q_dkv=32,
-                                  block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=2)],
+                                  block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=2),
+          # The backward at E=256 ran 11 ms against the forward's 1.1 (H100, 2026-12-13):
+          # smaller dq/dkv tiles and more warps, so the f32 accumulators fit in registers.
+          block_sparse.BlockSizes(block_q=64, block_k=64, num_warps=4, num_stages=2,
+                                  block_q_dq=32, block_k_dq=32, block_q_dkv=32,
+                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2),
+          block_sparse.BlockSizes(block_q=64, block_k=32, num_warps=8, num_stages=3,
+                                  block_q_dq=64, block_k_dq=32, block_q_dkv=32,
+                                  block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=1),
+          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
+                                  block_q_dq=32, block_k_dq=64, block_q_dkv=64,
+                                  block_k_dkv=32, num_warps_bwd=8, num_stages_bwd=2)],
 }
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 
