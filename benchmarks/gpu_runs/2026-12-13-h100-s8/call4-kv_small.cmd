@@ -1,0 +1,1 @@
+python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --modes fast exact full --parts --write --plot benchmarks/kv_cache_latency.png --ks 1 8 --modes fast 'fast, unrolled' 'fast, pallas' 'fast, decode' 'fast, unrolled, decode' --profile-dir $OUT/kvprof --profile-modes fast 'fast, decode'

@@ -1,0 +1,1 @@
+python3 benchmarks/train_throughput.py --experiments base_pi05 base_pi05 base_pi05 --batch-sizes 2 2 4 --remat-policies dots_with_no_batch_dims_saveable dots_saveable dots_with_no_batch_dims_saveable --attention pallas --profile-dir $OUT/profile

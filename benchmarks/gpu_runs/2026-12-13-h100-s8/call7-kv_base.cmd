@@ -1,0 +1,1 @@
+python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png --models base --ks 1 8 --modes fast exact 'fast, decode' --iters 5 --plot $OUT/kv_base.png
