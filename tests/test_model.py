@@ -471,3 +471,38 @@ def test_splash_backend_in_the_model(params):
     return run(params)
 
   np.testing.assert_allclose(rollout(sp), rollout(CFG), atol=1e-5)
+
+
+def test_pallas_backend_in_the_model(params):
+  """attention='pallas' (interpret mode here), with the kernel's plan built once per
+  decode call and shared by every layer, gives the xla backend's loss and gradients
+  through the layer scan with remat, on a batch with an invalid frame."""
+  ep = _episode(CFG, K + 1)
+  batch = _packed_batch(CFG, ep, 1)
+  assert not np.asarray(batch.frame_valid).all()
+
+  def loss_and_grads(cfg):
+    fn = jax.jit(jax.value_and_grad(lambda p: policy.loss(cfg, p, batch, jax.random.key(4))[0]))
+    return fn(params)
+
+  ref = loss_and_grads(CFG.replace(remat=True))
+  got = loss_and_grads(CFG.replace(remat=True, attention="pallas"))
+  np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
+  for g, r in zip(jax.tree.leaves(got[1]), jax.tree.leaves(ref[1])):
+    np.testing.assert_allclose(g, r, atol=2e-5, rtol=2e-4)
+
+
+def test_pallas_plan_is_built_once_per_decode_call(params, monkeypatch):
+  """The kernel's plan (sorts and searches over the layouts) is built once per decoder
+  call, not once per layer: with scan_layers off, tracing one forward builds one plan."""
+  from reflective_jax.kernels import block_sparse
+  calls = []
+  real = block_sparse.make_plan
+  monkeypatch.setattr(block_sparse, "make_plan", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+  cfg = CFG.replace(attention="pallas", scan_layers=False)
+  assert cfg.depth > 1
+  batch = _packed_batch(CFG, _episode(CFG, K + 1), 1)
+  x = jnp.zeros(batch.actions.shape)
+  t = jnp.full(batch.frame_valid.shape, 0.5)
+  jax.eval_shape(lambda p: policy.predict_velocity(cfg, p, batch, x, t), params)
+  assert len(calls) == 1

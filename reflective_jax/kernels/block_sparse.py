@@ -36,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -120,7 +121,10 @@ def range_form(q_layout: Layout, k_layout: Layout):
   take = lambda x, p: jnp.take_along_axis(x, p, axis=1)
   qkey, qpad = take(qkey, q_perm), take(qpad, q_perm)
   kkey, kpad, krole = take(kkey, k_perm), take(kpad, k_perm), take(k_layout[1], k_perm)
-  search = lambda a, x, side: jax.vmap(functools.partial(jnp.searchsorted, side=side))(a, x)
+  # method="sort": one sort op. The default ("scan") is a 12-step while loop per search,
+  # which on GPU costs a host round trip per step (~0.5 ms per call in all).
+  search = lambda a, x, side: jax.vmap(functools.partial(jnp.searchsorted, side=side,
+                                                         method="sort"))(a, x)
   lq = qkey.shape[1]
   k_end = jnp.where(qpad, 0, search(kkey, qkey, "right"))
   q_start = jnp.where(kpad, 0, search(qkey, kkey, "left"))
@@ -282,12 +286,11 @@ def _params(num_warps, num_stages):
   return cls(num_warps=num_warps, num_stages=num_stages)
 
 
-def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end):
+def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, rows):
   bs = cfg.blocks
   b, lq, hq, e = q.shape
   lk = k.shape[1]
   bq, bk, g = bs.block_q, bs.block_k, cfg.groups
-  rows, _ = _tile_lists(k_end, q_start, q_end, bq, bk)
   nk1 = rows.shape[-1]
   return pl.pallas_call(
       functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk),
@@ -313,7 +316,7 @@ def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end):
   )(rows, k_end, q_start, q_end, q, k, v)
 
 
-def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, o, lse, do):
+def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o, lse, do):
   bs = cfg.blocks
   b, lq, hq, e = q.shape
   lk, hkv = k.shape[1], k.shape[2]
@@ -324,7 +327,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, o, lse, do):
                 compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd))
 
   bq, bk = bs.block_q_dq, bs.block_k_dq
-  rows, _ = _tile_lists(k_end, q_start, q_end, bq, bk)
+  rows = dq_rows
   dq = pl.pallas_call(
       functools.partial(_dq_kernel, scale=cfg.scale, bq=bq, bk=bk),
       grid=(lq // bq, b, hq),
@@ -347,7 +350,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, o, lse, do):
   )(rows, k_end, q_start, q_end, q, k, v, do, lse, delta)
 
   bq, bk = bs.block_q_dkv, bs.block_k_dkv
-  _, cols = _tile_lists(k_end, q_start, q_end, bq, bk)
+  cols = dkv_cols
   # One program per (k tile, batch, q head); with GQA each writes its own partial sum.
   part = jnp.float32 if g > 1 else k.dtype
   dk, dv = pl.pallas_call(
@@ -387,24 +390,24 @@ def ranges_reference(q, k, v, k_end, q_start, q_end, *, scale: float):
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _flash(cfg: _Config, q, k, v, k_end, q_start, q_end):
-  return _fwd_call(cfg, q, k, v, k_end, q_start, q_end)[0]
+def _flash(cfg: _Config, q, k, v, k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols):
+  return _fwd_call(cfg, q, k, v, k_end, q_start, q_end, fwd_rows)[0]
 
 
-def _flash_fwd(cfg, q, k, v, k_end, q_start, q_end):
-  o, lse = _fwd_call(cfg, q, k, v, k_end, q_start, q_end)
-  return o, (q, k, v, k_end, q_start, q_end, o, lse)
+def _flash_fwd(cfg, q, k, v, k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols):
+  o, lse = _fwd_call(cfg, q, k, v, k_end, q_start, q_end, fwd_rows)
+  return o, (q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o, lse)
 
 
 def _flash_bwd(cfg, res, do):
-  q, k, v, k_end, q_start, q_end, o, lse = res
+  q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o, lse = res
   if cfg.backward == "xla":
     ref = functools.partial(ranges_reference, scale=cfg.scale)
     dq, dk, dv = jax.vjp(lambda a, b_, c: ref(a, b_, c, k_end, q_start, q_end),
                          q, k, v)[1](do)
   else:
-    dq, dk, dv = _bwd_call(cfg, q, k, v, k_end, q_start, q_end, o, lse, do)
-  return dq, dk, dv, None, None, None
+    dq, dk, dv = _bwd_call(cfg, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o, lse, do)
+  return dq, dk, dv, None, None, None, None, None, None
 
 
 _flash.defvjp(_flash_fwd, _flash_bwd)
@@ -467,6 +470,45 @@ def _check_inputs(q, k, v, q_layout, k_layout, blocks):
     raise ValueError(f"block_sparse.attend: block sizes {sizes} must be powers of two >= 16")
 
 
+class Plan(NamedTuple):
+  """What ``attend`` derives from the layouts alone, for one block-size choice: the
+  permutations into range order and back (``*_id``: the permutation is the identity),
+  the padded ranges, and the tile lists of the forward, dQ and dK/dV kernels. The same
+  for every layer of a model call: ``transformer.decode`` builds it once (``make_plan``)."""
+  q_perm: at.Int[at.Array, "B Lq"]
+  q_inv: at.Int[at.Array, "B Lq"]
+  q_id: at.Bool[at.Array, ""]
+  k_perm: at.Int[at.Array, "B Lk"]
+  k_inv: at.Int[at.Array, "B Lk"]
+  k_id: at.Bool[at.Array, ""]
+  k_end: at.Int[at.Array, "B Lqp"]
+  q_start: at.Int[at.Array, "B Lkp"]
+  q_end: at.Int[at.Array, "B Lkp"]
+  fwd_rows: at.Int[at.Array, "B nq n"]
+  dq_rows: at.Int[at.Array, "B nq2 n2"]
+  dkv_cols: at.Int[at.Array, "B nk3 n3"]
+
+
+def make_plan(q_layout: Layout, k_layout: Layout, blocks: BlockSizes) -> Plan:
+  """``Plan`` of ``attend`` for these layouts (int arrays [B, Lq], [B, Lk]) and blocks."""
+  q_layout = tuple(jnp.asarray(a) for a in q_layout)
+  k_layout = tuple(jnp.asarray(a) for a in k_layout)
+  lq, lk = q_layout[1].shape[1], k_layout[1].shape[1]
+  q_perm, k_perm, k_end, q_start, q_end = range_form(q_layout, k_layout)
+  iota = lambda n: jnp.arange(n, dtype=jnp.int32)[None]
+  # Pad lengths to whole tiles; padded tokens have empty ranges.
+  m = blocks.multiple
+  lq_p, lk_p = -(-lq // m) * m, -(-lk // m) * m
+  k_end = _pad_to(k_end, 1, lq_p)
+  q_start, q_end = _pad_to(q_start, 1, lk_p), _pad_to(q_end, 1, lk_p)
+  fwd_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q, blocks.block_k)
+  dq_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q_dq, blocks.block_k_dq)
+  _, dkv_cols = _tile_lists(k_end, q_start, q_end, blocks.block_q_dkv, blocks.block_k_dkv)
+  return Plan(q_perm, jnp.argsort(q_perm, axis=1).astype(jnp.int32), jnp.all(q_perm == iota(lq)),
+              k_perm, jnp.argsort(k_perm, axis=1).astype(jnp.int32), jnp.all(k_perm == iota(lk)),
+              k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols)
+
+
 def attend(
     q: at.Float[at.Array, "B Lq Hq E"],
     k: at.Float[at.Array, "B Lk Hkv E"],
@@ -478,12 +520,15 @@ def attend(
     scale: float | None = None,
     interpret: bool | None = None,
     backward: str = "pallas",
+    plan: Plan | None = None,
 ) -> at.Float[at.Array, "B Lq Hq E"]:
   """Block-causal GQA attention of ``q`` over ``k, v`` with the block-sparse kernel.
 
   Any memory order and any Lq, Lk (the tokens are sorted into range order and back).
   ``interpret`` defaults to True off GPU; ``backward="xla"`` differentiates the dense
-  range reference instead of the Pallas backward kernels (a debugging oracle).
+  range reference instead of the Pallas backward kernels (a debugging oracle);
+  ``plan``: ``make_plan`` of the same layouts and blocks, when the caller reuses it
+  across calls (built here otherwise).
   """
   platform = jax.default_backend()
   if platform == "tpu":
@@ -502,29 +547,21 @@ def attend(
   lk, hkv = k.shape[1], k.shape[2]
   cfg = _Config(blocks=blocks, scale=float(e ** -0.5 if scale is None else scale),
                 groups=hq // hkv, interpret=bool(interpret), backward=backward)
+  plan = make_plan(q_layout, k_layout, blocks) if plan is None else plan
+  qs = _permute(q, plan.q_perm, plan.q_inv, plan.q_id)
+  ks = _permute(k, plan.k_perm, plan.k_inv, plan.k_id)
+  vs = _permute(v, plan.k_perm, plan.k_inv, plan.k_id)
 
-  q_perm, k_perm, k_end, q_start, q_end = range_form(q_layout, k_layout)
-  iota = lambda n: jnp.arange(n, dtype=jnp.int32)[None]
-  q_inv = jnp.argsort(q_perm, axis=1).astype(jnp.int32)
-  k_inv = jnp.argsort(k_perm, axis=1).astype(jnp.int32)
-  q_id = jnp.all(q_perm == iota(lq))
-  k_id = jnp.all(k_perm == iota(lk))
-  qs = _permute(q, q_perm, q_inv, q_id)
-  ks = _permute(k, k_perm, k_inv, k_id)
-  vs = _permute(v, k_perm, k_inv, k_id)
-
-  # Pad lengths to whole tiles (padded tokens have empty ranges) and E to a power of two.
-  m = blocks.multiple
-  lq_p, lk_p = -(-lq // m) * m, -(-lk // m) * m
+  # Pad lengths to the plan's whole tiles and E to a power of two.
+  lq_p, lk_p = plan.k_end.shape[1], plan.q_start.shape[1]
   e_p = max(16, 1 << (e - 1).bit_length())
   qs = _pad_to(_pad_to(qs, 1, lq_p), 3, e_p)
   ks = _pad_to(_pad_to(ks, 1, lk_p), 3, e_p)
   vs = _pad_to(_pad_to(vs, 1, lk_p), 3, e_p)
-  k_end = _pad_to(k_end, 1, lq_p)
-  q_start, q_end = _pad_to(q_start, 1, lk_p), _pad_to(q_end, 1, lk_p)
 
-  o = _flash(cfg, qs, ks, vs, k_end, q_start, q_end)[:, :lq, :, :e]
-  return _permute(o, q_inv, q_perm, q_id)
+  o = _flash(cfg, qs, ks, vs, plan.k_end, plan.q_start, plan.q_end, plan.fwd_rows,
+             plan.dq_rows, plan.dkv_cols)[:, :lq, :, :e]
+  return _permute(o, plan.q_inv, plan.q_perm, plan.q_id)
 
 
 def attend_reference(

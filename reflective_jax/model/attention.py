@@ -126,6 +126,23 @@ def _splash(q, k, v, q_layout, k_layout, *, static_q_layout=None, static_k_layou
 
 
 DENSE_MASK_BACKENDS = ("xla", "cudnn")  # take ``mask=``: the layouts' dense mask, precomputed
+
+
+def prepare(backend: str, q_layout: Layout, k_layout: Layout, head_dim: int) -> dict:
+  """Backend keyword arguments that depend on the layouts only, built once and passed to
+  every ``attend`` call over the same layouts (all layers of a model call): the dense
+  mask for ``DENSE_MASK_BACKENDS``, the block-sparse kernel's ``plan`` for ``pallas``
+  (range order, ranges and tile lists: sorts that would otherwise run in every layer)."""
+  if backend in DENSE_MASK_BACKENDS:
+    return {"mask": masks.block_causal_mask(*q_layout, *k_layout)}
+  if backend == "pallas":
+    try:
+      from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
+    except ImportError:
+      return {}                                       # ``attend`` raises the clear error
+    return {"plan": block_sparse.make_plan(q_layout, k_layout,
+                                           block_sparse.BlockSizes.for_head_dim(head_dim))}
+  return {}
 BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas, "decode": _decode,
             "splash": _splash}
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from reflective_jax import array_typing as at
-from reflective_jax.model import attention, masks
+from reflective_jax.model import attention
 from reflective_jax.model import params as P
 from reflective_jax.model.configs import ModelConfig
 
@@ -106,11 +106,11 @@ def _geglu(p, x, dtype):
 
 
 def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int, static=None,
-           mask=None, ext_rotated: bool = False, backend: str = "xla"):
+           prepared=None, ext_rotated: bool = False, backend: str = "xla"):
   """One MoT layer. ``tokens`` lays out [ext (n_ext) | prefix | query]; returns the new
   streams and the prefix stream's (pre-RoPE keys, values) for writing into a cache.
   ``static``: numpy (frame ids, roles) of the same tokens with nothing PAD (``splash``);
-  ``mask``: the dense mask of dense backends, built once per ``decode``;
+  ``prepared``: ``attention.prepare``'s keyword arguments, built once per ``decode``;
   ``ext_rotated``: the external keys already carry RoPE (``rotate_cache_keys``);
   ``backend``: the attention backend (``decode`` resolves it from the config)."""
   dtype = jnp.dtype(cfg.dtype)
@@ -134,7 +134,7 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
       ext_k = attention.apply_rope(ext_k, tokens.pos[:, :n_ext])
     k = jnp.concatenate([ext_k, k], axis=1)
     v = jnp.concatenate([ext_kv[1].astype(dtype), v], axis=1)
-  kw = {} if mask is None else {"mask": mask}
+  kw = dict(prepared or {})
   if backend == "splash" and static is not None:   # attend refuses 'splash' without them
     kw = {"static_q_layout": (static[0][n_ext:], static[1][n_ext:]), "static_k_layout": static}
   out = attention.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role),
@@ -168,8 +168,9 @@ def decode(
   ``ext_rotated``: ``ext_kv``'s keys already carry RoPE at ``tokens.pos[:, :S]``
   (``rotate_cache_keys``), so the layers rotate only the new keys; ``backend``: the
   attention backend, ``cfg.attention`` if None (``cfg.act_attention`` for the cached
-  denoising step, where ``decode`` is valid too). The dense mask of the
-  ``xla`` and ``cudnn`` backends is built once here, not once per layer.
+  denoising step, where ``decode`` is valid too). What the backend derives from the
+  layouts alone (the dense mask of ``xla`` and ``cudnn``, the ``pallas`` kernel's plan) is
+  built once here, not once per layer (``attention.prepare``).
 
   Returns (final-normed prefix stream or None, final-normed query stream or None,
   prefix keys/values per layer [X, B, Lp, Hkv, E] (pre-RoPE) or None).
@@ -180,16 +181,14 @@ def decode(
   xq = None if xq is None else xq.astype(dtype)
 
   backend = backend or cfg.attention
-  mask = None
-  if backend in attention.DENSE_MASK_BACKENDS:
-    mask = masks.block_causal_mask(tokens.frame[:, n_ext:], tokens.role[:, n_ext:],
-                                   tokens.frame, tokens.role)
+  prepared = attention.prepare(backend, (tokens.frame[:, n_ext:], tokens.role[:, n_ext:]),
+                               (tokens.frame, tokens.role), cfg.head_dim)
 
   def body(carry, layer_in):
     xp_, xq_ = carry
     p, ext = layer_in
-    xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext, static, mask, ext_rotated,
-                          backend)
+    xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext, static, prepared,
+                          ext_rotated, backend)
     return (xp_, xq_), kv
 
   body = cfg.checkpointed(body)
