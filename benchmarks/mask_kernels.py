@@ -177,12 +177,14 @@ CANDIDATES = {
           block_sparse.BlockSizes(block_q=64, block_k=64, num_warps=4, block_q_dq=64,
                                   block_k_dq=64, block_q_dkv=64, block_k_dkv=64,
                                   num_warps_bwd=4, num_stages_bwd=3)],
-    256: [block_sparse.BlockSizes.for_head_dim(256),
+    256: [block_sparse.BlockSizes(block_q=64, block_k=64, block_q_dq=64, block_k_dq=32,
+                                  block_q_dkv=32, block_k_dkv=64, num_warps=4, num_warps_bwd=4,
+                                  num_stages=2),   # the E=256 default before 2026-12-13's tuning
           block_sparse.BlockSizes(block_q=128, block_k=32, num_warps=8, num_stages=2,
                                   block_q_dq=64, block_k_dq=32, block_q_dkv=32,
                                   block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=2),
           # The backward at E=256 ran 11 ms against the forward's 1.1 (H100, 2026-12-13):
-          # smaller dq/dkv tiles and more warps, so the f32 accumulators fit in registers.
+          # smaller dq/dkv tiles and more warps. The last one won and is now the default.
           block_sparse.BlockSizes(block_q=64, block_k=64, num_warps=4, num_stages=2,
                                   block_q_dq=32, block_k_dq=32, block_q_dkv=32,
                                   block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2),

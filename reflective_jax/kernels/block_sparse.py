@@ -74,13 +74,17 @@ class BlockSizes:
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
-    """Defaults per head dim. E <= 128: the fastest of the tuner's candidates on an H100 at
-    K=8, L=2304 (fwd+bwd 1.78 ms against 2.46 ms for the class defaults; benchmarks/RESULTS.md)."""
+    """Defaults per head dim, the fastest of the tuner's candidates on an H100 at K=8,
+    L=2304 (benchmarks/RESULTS.md). E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the
+    class defaults."""
     if head_dim <= 128:
       return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                  block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3)
-    return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=32, block_q_dkv=32,
-               block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=2)
+    # E = 256: the tuner's best of five on an H100 (2026-12-13): fwd+bwd 4.80 ms at K=8,
+    # L=2304, against 11.70 ms in the same run for the earlier 64/64 blocks with 4 warps
+    # (whose backward took 10x its forward).
+    return cls(block_q=128, block_k=64, block_q_dq=32, block_k_dq=64, block_q_dkv=64,
+               block_k_dkv=32, num_warps=8, num_warps_bwd=8, num_stages=2, num_stages_bwd=2)
 
   @property
   def multiple(self) -> int:

@@ -1,0 +1,1 @@
+python3 benchmarks/train_throughput.py --experiments reflective_k8 --batch-sizes 32 --attention pallas
