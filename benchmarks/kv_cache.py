@@ -5,7 +5,9 @@ A cached step, in steady state (window full, so every step evicts):
   encode O_t once -> advance (commit A_{t-1}, O_t and observe O_t in one decoder pass)
   -> act (10 Euler steps); "fast, two passes" runs commit and observe as two passes;
 "fast, unrolled" has no while loop (layers and Euler steps unrolled); "fast, pallas" uses
-the block-sparse Pallas attention kernel (one kernel per layer-step) instead of XLA's.
+the block-sparse Pallas attention kernel (one kernel per layer-step) instead of XLA's;
+"fast, pallas advance" only for advance (act stays on XLA); "..., decode" runs act's
+attention through the split-key kernel (``kernels/decode.py``).
 No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
 once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
@@ -40,8 +42,9 @@ import profile_summary  # noqa: E402
 from reflective_jax.kernels import decode  # noqa: E402
 from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
 
-MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas", "fast, decode",
-         "fast, unrolled, decode", "prefix per chunk", "full")
+MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
+         "fast, pallas advance", "fast, decode", "fast, unrolled, decode", "prefix per chunk",
+         "full")
 class CachedMode(NamedTuple):
   eviction: str
   fused: bool = True              # commit + observe as one advance pass
@@ -54,6 +57,7 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
            "fast, two passes": CachedMode("fast", fused=False),
            "fast, unrolled": CachedMode("fast", unroll=True),
            "fast, pallas": CachedMode("fast", attention="pallas"),
+           "fast, pallas advance": CachedMode("fast", attention="pallas", act_attention="xla"),
            "fast, decode": CachedMode("fast", act_attention="decode"),
            "fast, unrolled, decode": CachedMode("fast", unroll=True, act_attention="decode")}
 

@@ -399,6 +399,10 @@ def test_config_errors_and_base_param_count():
     configs.with_context(CFG, "OAX")
   with pytest.raises(ValueError, match="remat_policy='dots'; valid: \\('nothing_saveable'"):
     dataclasses.replace(CFG, remat_policy="dots")
+  with pytest.raises(ValueError, match="attention='decode'; valid: \\('xla'"):
+    dataclasses.replace(CFG, attention="decode")   # forward-only: act_attention, not attention
+  with pytest.raises(ValueError, match="act_attention='flash'; valid: None or .*'decode'"):
+    dataclasses.replace(CFG, act_attention="flash")
   with pytest.raises(ValueError, match="images"):
     bad = batch_lib.fake_batch(dataclasses.replace(CFG, image_size=48, patch_size=16), 1)
     policy.loss(CFG, None, bad, jax.random.key(0))
