@@ -14,6 +14,12 @@
 # modes at K=1 and K=2 in ~55 s. `env` at batch 1024 + 4096 took ~80 s. `mask8` (checks + 5
 # backends) took 56 s. `packed` compiles K+1 steps per K: allow minutes. `paper` with 4
 # variants at --parallel 4 took 414 s after 64 s of data (run b, experiments/RESULTS.md).
+# H100, 2026-12-13: `mask` (checks + all K and D, 4 backends) needs more than 240 s (it was cut
+# after its last row, before writing RESULTS.md); `packed --attention pallas` with `mask:240`
+# took 434 s in one call; `kv_small` with 5 modes, parts and 2 profiles at K=1/8 plus
+# `eval` small@2048 took 211 s; `kv_base` (base, K=1/8, 3 modes) 43 s; `train` with three
+# base_pi05 rows that ran out of memory 140 s; `mask` tuning at E=256 (5 candidates, K=1/8)
+# about 100 s.
 # A stage cut by its limit keeps only what it printed: every script prints each row as it
 # is measured.
 set -u

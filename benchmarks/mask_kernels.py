@@ -193,7 +193,15 @@ CANDIDATES = {
                                   block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=1),
           block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
                                   block_q_dq=32, block_k_dq=64, block_q_dkv=64,
-                                  block_k_dkv=32, num_warps_bwd=8, num_stages_bwd=2)],
+                                  block_k_dkv=32, num_warps_bwd=8, num_stages_bwd=2),
+          # Around the winner (its backward is still 6x its forward): more stages, and
+          # narrower dK/dV tiles with 4 warps. Not timed yet.
+          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=3,
+                                  block_q_dq=32, block_k_dq=64, block_q_dkv=64,
+                                  block_k_dkv=32, num_warps_bwd=8, num_stages_bwd=3),
+          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
+                                  block_q_dq=32, block_k_dq=64, block_q_dkv=32,
+                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2)],
 }
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 
