@@ -7,7 +7,9 @@ A cached step, in steady state (window full, so every step evicts):
 "fast, unrolled" has no while loop (layers and Euler steps unrolled); "fast, pallas" uses
 the block-sparse Pallas attention kernel (one kernel per layer-step) instead of XLA's;
 "fast, pallas advance" only for advance (act stays on XLA); "..., decode" runs act's
-attention through the split-key kernel (``kernels/decode.py``).
+attention through the split-key kernel (``kernels/decode.py``); "fast, split" attends to the
+cache's and the new tokens' keys as two parts under one softmax instead of concatenating them
+in every layer-step (``ModelConfig.split_cache_attention``).
 No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
 once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
@@ -43,14 +45,15 @@ from reflective_jax.kernels import decode  # noqa: E402
 from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
 
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
-         "fast, pallas advance", "fast, decode", "fast, unrolled, decode", "prefix per chunk",
-         "full")
+         "fast, pallas advance", "fast, decode", "fast, unrolled, decode", "fast, split",
+         "prefix per chunk", "full")
 class CachedMode(NamedTuple):
   eviction: str
   fused: bool = True              # commit + observe as one advance pass
   unroll: bool = False            # no loop over layers or Euler steps
   attention: str | None = None    # attention backend; None = the config's
   act_attention: str | None = None  # backend of act's denoising steps (ModelConfig.act_attention)
+  split: bool = False             # ModelConfig.split_cache_attention: no cache/new key concat
 
 
 _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
@@ -59,7 +62,8 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
            "fast, pallas": CachedMode("fast", attention="pallas"),
            "fast, pallas advance": CachedMode("fast", attention="pallas", act_attention="xla"),
            "fast, decode": CachedMode("fast", act_attention="decode"),
-           "fast, unrolled, decode": CachedMode("fast", unroll=True, act_attention="decode")}
+           "fast, unrolled, decode": CachedMode("fast", unroll=True, act_attention="decode"),
+           "fast, split": CachedMode("fast", split=True)}
 
 
 def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
@@ -97,7 +101,8 @@ def _steady_state(cfg, params, eviction, num_steps, ex, noise, fused=True, unrol
 
 def _mode_config(cfg, m: CachedMode):
   return dataclasses.replace(cfg, attention=m.attention or cfg.attention,
-                             act_attention=m.act_attention or cfg.act_attention)
+                             act_attention=m.act_attention or cfg.act_attention,
+                             split_cache_attention=m.split or cfg.split_cache_attention)
 
 
 def measure(cfg, params, mode, num_steps, iters):

@@ -510,3 +510,37 @@ def test_pallas_plan_is_built_once_per_decode_call(params, monkeypatch):
   t = jnp.full(batch.frame_valid.shape, 0.5)
   jax.eval_shape(lambda p: policy.predict_velocity(cfg, p, batch, x, t), params)
   assert len(calls) == 1
+
+
+def test_split_cache_attention_gives_the_same_cache_and_actions(params, cache_fns):
+  """``split_cache_attention`` (cache keys and new keys as two parts under one softmax)
+  leaves advance's cache and act's actions as concatenating them does, through an
+  eviction; and the parts helper equals dense attention on random inputs, PAD rows too."""
+  ks = jax.random.split(jax.random.key(7), 3)
+  q = jax.random.normal(ks[0], (2, 5, 4, 8))
+  k = jax.random.normal(ks[1], (2, 9, 2, 8))
+  v = jax.random.normal(ks[2], (2, 9, 2, 8))
+  mask = jax.random.bernoulli(jax.random.key(8), 0.5, (2, 5, 9)).at[1, 2].set(False)
+  np.testing.assert_allclose(
+      attention.dense_attention_parts(q, [(k[:, :6], v[:, :6], mask[..., :6]),
+                                          (k[:, 6:], v[:, 6:], mask[..., 6:])]),
+      attention.dense_attention(q, k, v, mask), atol=1e-5)
+  split = CFG.replace(split_cache_attention=True)
+  ep = _episode(CFG, K + 1)
+
+  def run(cfg):
+    @jax.jit
+    def go(p):
+      c = cache_lib.reset(cfg, 2)
+      acts = []
+      for i in range(K + 1):                      # K+1 frames: one eviction
+        tok = policy.encode_observation(cfg, p, ep["images"][i], ep["proprio"][i])
+        c = cache_lib.advance(cfg, p, c, ep["actions"][max(i - 1, 0)], jnp.full((2,), i > 0), tok,
+                              ep["tokens"], ep["token_mask"], np.full((2,), i * cfg.chunk, np.int32))
+        acts.append(cache_lib.act(cfg, p, c, ep["noise"], num_steps=2))
+      return c, jnp.stack(acts)
+    return go(params)
+
+  (c_split, a_split), (c_ref, a_ref) = run(split), run(CFG)
+  np.testing.assert_allclose(np.asarray(c_split.k), np.asarray(c_ref.k), atol=1e-5)
+  np.testing.assert_allclose(np.asarray(a_split), np.asarray(a_ref), atol=1e-5)

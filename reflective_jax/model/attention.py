@@ -63,6 +63,27 @@ def dense_attention(q, k, v, mask, scale: float | None = None):
   return out.reshape(b, lq, hq, e).astype(q.dtype)
 
 
+def dense_attention_parts(q, parts, scale: float | None = None):
+  """``dense_attention`` over key/value parts ``[(k_i, v_i, mask_i), ...]`` (k/v [B, S_i,
+  Hkv, E], mask bool[B, Lq, S_i]) with one joint f32 softmax: the values of attending to
+  their concatenation, without building it (a cache and the new tokens' keys)."""
+  b, lq, hq, e = q.shape
+  scale = e ** -0.5 if scale is None else scale
+  hkv = parts[0][0].shape[2]
+  qg = q.reshape(b, lq, hkv, hq // hkv, e)
+  logits = [jnp.where(m[:, None, None], jnp.einsum("BQKGE,BSKE->BKGQS", qg, k,
+                                                    preferred_element_type=jnp.float32) * scale,
+                      _NEG) for k, _, m in parts]
+  top = jnp.max(jnp.stack([jnp.max(x, axis=-1) for x in logits]), axis=0)[..., None]
+  probs = [jnp.where(m[:, None, None], jnp.exp(x - top), 0.0)
+           for x, (_, _, m) in zip(logits, parts)]
+  total = sum(jnp.sum(p, axis=-1, keepdims=True) for p in probs)          # [B,K,G,Q,1]
+  out = sum(jnp.einsum("BKGQS,BSKE->BKGQE", p.astype(v.dtype), v, preferred_element_type=jnp.float32)
+            for p, (_, v, _) in zip(probs, parts))
+  out = out / jnp.where(total > 0, total, 1.0)          # rows with no keys stay zeros
+  return jnp.transpose(out, (0, 3, 1, 2, 4)).reshape(b, lq, hq, e).astype(q.dtype)
+
+
 def _dense_mask(q_layout, k_layout, mask):
   return masks.block_causal_mask(*q_layout, *k_layout) if mask is None else mask
 

@@ -61,6 +61,9 @@ class ModelConfig:
   # Performance knobs.
   attention: str = "xla"
   act_attention: str | None = None  # backend of the cached denoising steps; None: attention
+  # With a KV cache and the xla backend: attend to the cache's keys and the new
+  # tokens' keys as two parts under one softmax, instead of concatenating them per layer.
+  split_cache_attention: bool = False
   dtype: str = "float32"        # compute dtype; params, softmax and norms stay float32
   scan_layers: bool = True
   remat: bool = False

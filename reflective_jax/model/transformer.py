@@ -128,17 +128,24 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   q = attention.apply_rope(jnp.concatenate(qs, axis=1), q_tok.pos)
   k = attention.apply_rope(jnp.concatenate(ks, axis=1), q_tok.pos)   # RoPE is per position
   v = jnp.concatenate(vs, axis=1)
+  kw = dict(prepared or {})
+  split = ext_kv is not None and cfg.split_cache_attention and backend == "xla"
   if ext_kv is not None:
     ext_k = ext_kv[0].astype(dtype)
     if not ext_rotated:
       ext_k = attention.apply_rope(ext_k, tokens.pos[:, :n_ext])
-    k = jnp.concatenate([ext_k, k], axis=1)
-    v = jnp.concatenate([ext_kv[1].astype(dtype), v], axis=1)
-  kw = dict(prepared or {})
+    ext_v = ext_kv[1].astype(dtype)
+    if not split:
+      k, v = jnp.concatenate([ext_k, k], axis=1), jnp.concatenate([ext_v, v], axis=1)
   if backend == "splash" and static is not None:   # attend refuses 'splash' without them
     kw = {"static_q_layout": (static[0][n_ext:], static[1][n_ext:]), "static_k_layout": static}
-  out = attention.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role),
-                         backend=backend, **kw)
+  if split:   # one softmax over [cache | new] keys, without concatenating them
+    mask = kw["mask"]
+    out = attention.dense_attention_parts(
+        q, [(ext_k, ext_v, mask[..., :n_ext]), (k, v, mask[..., n_ext:])])
+  else:
+    out = attention.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role),
+                           backend=backend, **kw)
   lp = 0 if xp is None else xp.shape[1]
   if xp is not None:
     xp = xp + jnp.einsum("BLHE,HED->BLD", out[:, :lp], p["vlm"]["o"].astype(dtype))
