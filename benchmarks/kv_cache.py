@@ -47,6 +47,8 @@ from reflective_jax.model import batch as batch_lib, cache, configs, policy  # n
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
          "fast, pallas advance", "fast, decode", "fast, unrolled, decode", "fast, split",
          "prefix per chunk", "full")
+
+
 class CachedMode(NamedTuple):
   eviction: str
   fused: bool = True              # commit + observe as one advance pass
@@ -86,10 +88,12 @@ def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
   return jax.jit(step, donate_argnums=(1,))
 
 
-def _steady_state(cfg, params, eviction, num_steps, ex, noise, fused=True, unroll=False):
-  """The jitted cached step, a cache with its window full (so every further step evicts)
-  and the step's inputs after the cache: (step, kv, args), batch 1."""
-  step = cached_step(cfg, eviction, num_steps, fused, unroll)
+def _steady_state(cfg, params, m: CachedMode, num_steps, ex, noise):
+  """The jitted cached step of mode ``m`` (on ``cfg`` changed as ``m`` says), a cache with
+  its window full (so every further step evicts) and the step's inputs after the cache:
+  (step, kv, args), batch 1."""
+  cfg = _mode_config(cfg, m)
+  step = cached_step(cfg, m.eviction, num_steps, m.fused, m.unroll)
   args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
           np.zeros((ex.tokens.shape[0],), np.int32), noise)
   kv = cache.reset(cfg, ex.tokens.shape[0])
@@ -115,9 +119,7 @@ def measure(cfg, params, mode, num_steps, iters):
   if mode == "full":
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  m = _CACHED[mode]
-  cfg = _mode_config(cfg, m)
-  step, kv, args = _steady_state(cfg, params, m.eviction, num_steps, ex, noise, m.fused, m.unroll)
+  step, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
   import time  # pylint: disable=import-outside-toplevel
   times = []
   for _ in range(iters):
@@ -135,7 +137,7 @@ def measure_parts(cfg, params, eviction, num_steps, iters) -> dict[str, float]:
   """Steady-state ms of each part of a cached step, each jitted alone (window full)."""
   ex = batch_lib.fake_batch(cfg, 1)
   noise = jnp.zeros((1, cfg.chunk, cfg.action_dim), jnp.float32)
-  _, kv, args = _steady_state(cfg, params, eviction, num_steps, ex, noise)
+  _, kv, args = _steady_state(cfg, params, CachedMode(eviction), num_steps, ex, noise)
   encode = jax.jit(lambda p, im, pr: policy.encode_observation(cfg, p, im, pr))
   obs = encode(params, args[1], args[2])
   fns = {
@@ -156,9 +158,7 @@ def profile_step(cfg, params, num_steps, iters, out_dir, mode: str = "fast") -> 
   returns (``profile_summary.op_times`` of the trace's device lanes, what the lanes are)."""
   ex = batch_lib.fake_batch(cfg, 1)
   noise = jnp.zeros((1, cfg.chunk, cfg.action_dim), jnp.float32)
-  m = _CACHED[mode]
-  step, kv, args = _steady_state(_mode_config(cfg, m), params, m.eviction, num_steps, ex, noise,
-                                 m.fused, m.unroll)
+  step, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
   with jax.profiler.trace(out_dir, create_perfetto_trace=True):
     for _ in range(iters):
       kv, out = step(params, kv, *args)

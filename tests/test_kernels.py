@@ -241,6 +241,8 @@ def test_decode_kernel_matches_reference():
   np.testing.assert_array_equal(np.asarray(ours[2]), 0.0)
   via_entry = attention.attend(q, k, v, qlay, lay, backend="decode")
   np.testing.assert_allclose(via_entry, ref, atol=2e-5, rtol=2e-5)
+  with pytest.raises(ValueError, match=r"decode.attend: k_layout arrays \(3, 149\).*\(3, 150\)"):
+    decode.attend(q, k, v, qlay, (lay[0][:, 1:], lay[1][:, 1:]))
   with pytest.raises(ValueError, match="at most 64 queries.*'pallas'"):
     decode.attend(jnp.zeros((1, 65, 4, 32)), k[:1], v[:1],
                   (jnp.zeros((1, 65), int), jnp.zeros((1, 65), int)), (lay[0][:1], lay[1][:1]))

@@ -45,6 +45,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from reflective_jax import array_typing as at
+from reflective_jax.kernels import common
 from reflective_jax.model import attention, masks
 
 Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]
@@ -441,34 +442,12 @@ def _permute(x, perm, inv, identity):
   return lax.cond(identity, lambda a: a, lambda a: _gather_rows(a, perm, inv), x)
 
 
-def _pad_to(x, axis, size):
-  if x.shape[axis] == size:
-    return x
-  widths = [(0, 0)] * x.ndim
-  widths[axis] = (0, size - x.shape[axis])
-  return jnp.pad(x, widths)
-
-
 def _check_inputs(q, k, v, q_layout, k_layout, blocks):
-  if q.ndim != 4 or k.ndim != 4 or k.shape != v.shape:
-    raise ValueError(f"block_sparse.attend: q {q.shape}, k {k.shape}, v {v.shape} must be "
-                     "[B,Lq,Hq,E], [B,Lk,Hkv,E], [B,Lk,Hkv,E]")
-  b, lq, hq, e = q.shape
-  _, lk, hkv, ek = k.shape
-  if k.shape[0] != b or ek != e or hq % hkv:
-    raise ValueError(f"block_sparse.attend: q {q.shape} and k {k.shape} need the same batch "
-                     f"and head dim and Hq={hq} a multiple of Hkv={hkv}")
+  common.check_shapes("block_sparse.attend", q, k, v, q_layout, k_layout)
   if not q.dtype == k.dtype == v.dtype or q.dtype not in (jnp.bfloat16, jnp.float16,
                                                           jnp.float32):
     raise ValueError(f"block_sparse.attend: q/k/v dtypes {q.dtype}/{k.dtype}/{v.dtype} must "
                      "be one of bfloat16, float16, float32 and all equal")
-  for name, (f, r), n in (("q_layout", q_layout, lq), ("k_layout", k_layout, lk)):
-    if f.shape != (b, n) or r.shape != (b, n):
-      raise ValueError(f"block_sparse.attend: {name} arrays {f.shape}, {r.shape} must be "
-                       f"[B, L] = {(b, n)}")
-    if not (jnp.issubdtype(f.dtype, jnp.integer) and jnp.issubdtype(r.dtype, jnp.integer)):
-      raise ValueError(f"block_sparse.attend: {name} dtypes {f.dtype}, {r.dtype} must be "
-                       "integer (frame ids, roles)")
   sizes = dataclasses.astuple(blocks)[:6]
   if any(s < 16 or s & (s - 1) for s in sizes):
     raise ValueError(f"block_sparse.attend: block sizes {sizes} must be powers of two >= 16")
@@ -503,8 +482,8 @@ def make_plan(q_layout: Layout, k_layout: Layout, blocks: BlockSizes) -> Plan:
   # Pad lengths to whole tiles; padded tokens have empty ranges.
   m = blocks.multiple
   lq_p, lk_p = -(-lq // m) * m, -(-lk // m) * m
-  k_end = _pad_to(k_end, 1, lq_p)
-  q_start, q_end = _pad_to(q_start, 1, lk_p), _pad_to(q_end, 1, lk_p)
+  k_end = common.pad_to(k_end, 1, lq_p)
+  q_start, q_end = common.pad_to(q_start, 1, lk_p), common.pad_to(q_end, 1, lk_p)
   fwd_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q, blocks.block_k)
   dq_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q_dq, blocks.block_k_dq)
   _, dkv_cols = _tile_lists(k_end, q_start, q_end, blocks.block_q_dkv, blocks.block_k_dkv)
@@ -559,9 +538,9 @@ def attend(
   # Pad lengths to the plan's whole tiles and E to a power of two.
   lq_p, lk_p = plan.k_end.shape[1], plan.q_start.shape[1]
   e_p = max(16, 1 << (e - 1).bit_length())
-  qs = _pad_to(_pad_to(qs, 1, lq_p), 3, e_p)
-  ks = _pad_to(_pad_to(ks, 1, lk_p), 3, e_p)
-  vs = _pad_to(_pad_to(vs, 1, lk_p), 3, e_p)
+  qs = common.pad_to(common.pad_to(qs, 1, lq_p), 3, e_p)
+  ks = common.pad_to(common.pad_to(ks, 1, lk_p), 3, e_p)
+  vs = common.pad_to(common.pad_to(vs, 1, lk_p), 3, e_p)
 
   o = _flash(cfg, qs, ks, vs, plan.k_end, plan.q_start, plan.q_end, plan.fwd_rows,
              plan.dq_rows, plan.dkv_cols)[:, :lq, :, :e]

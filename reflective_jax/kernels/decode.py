@@ -36,6 +36,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from reflective_jax import array_typing as at
+from reflective_jax.kernels import common
 from reflective_jax.model import masks
 
 Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]
@@ -95,20 +96,11 @@ def _kernel(qf_ref, qr_ref, kf_ref, kr_ref, q_ref, k_ref, v_ref, o_ref, m_ref, l
 
 
 def _check_inputs(q, k, v, q_layout, k_layout, blocks: DecodeBlocks, on_gpu: bool):
-  if q.ndim != 4 or k.ndim != 4 or k.shape != v.shape:
-    raise ValueError(f"decode.attend: q {q.shape}, k {k.shape}, v {v.shape} must be "
-                     "[B,Lq,Hq,E], [B,Lk,Hkv,E], [B,Lk,Hkv,E]")
-  b, lq, hq, e = q.shape
-  if k.shape[0] != b or k.shape[3] != e or hq % k.shape[2]:
-    raise ValueError(f"decode.attend: q {q.shape} and k {k.shape} need the same batch and "
-                     f"head dim and Hq a multiple of Hkv")
+  common.check_shapes("decode.attend", q, k, v, q_layout, k_layout)
+  lq, hq, e = q.shape[1:]
   if lq > MAX_QUERIES:
     raise ValueError(f"decode.attend serves at most {MAX_QUERIES} queries (the cached "
                      f"denoising step), got Lq={lq}; use attention backend 'pallas'")
-  for name, (f, r), n in (("q_layout", q_layout, lq), ("k_layout", k_layout, k.shape[1])):
-    if f.shape != (b, n) or r.shape != (b, n):
-      raise ValueError(f"decode.attend: {name} arrays {f.shape}, {r.shape} must be "
-                       f"[B, L] = {(b, n)}")
   bk, split = blocks.block_k, blocks.keys_per_split
   if bk < 16 or bk & (bk - 1) or split % bk:
     raise ValueError(f"decode.attend: block_k={bk} must be a power of two >= 16 and "
@@ -148,17 +140,15 @@ def attend(
   split = min(blocks.keys_per_split, -(-lk // blocks.block_k) * blocks.block_k)
   n_splits = -(-lk // split)
   lk_p = n_splits * split
-  pad = lambda x, axis, size, value=0: jnp.pad(
-      x, [(0, size - x.shape[axis]) if a == axis else (0, 0) for a in range(x.ndim)],
-      constant_values=value)
 
   # Rows r = g * Lq' + i of key head h hold query head h * G + g, token i.
-  qg = pad(q, 1, lq_p).reshape(b, lq_p, hkv, g, e).transpose(0, 2, 3, 1, 4)
+  qg = common.pad_to(q, 1, lq_p).reshape(b, lq_p, hkv, g, e).transpose(0, 2, 3, 1, 4)
   qg = qg.reshape(b, hkv, rows, e)
-  row_layout = [jnp.tile(pad(a, 1, lq_p, int(masks.Role.PAD) if i else 0), (1, g))
+  row_layout = [jnp.tile(common.pad_to(a, 1, lq_p, int(masks.Role.PAD) if i else 0), (1, g))
                 for i, a in enumerate(q_layout)]                                # [B, R]
-  kp, vp = pad(k, 1, lk_p), pad(v, 1, lk_p)
-  kf, kr = (pad(a, 1, lk_p, int(masks.Role.PAD) if i else 0) for i, a in enumerate(k_layout))
+  kp, vp = common.pad_to(k, 1, lk_p), common.pad_to(v, 1, lk_p)
+  kf, kr = (common.pad_to(a, 1, lk_p, int(masks.Role.PAD) if i else 0)
+            for i, a in enumerate(k_layout))
   scale = float(e ** -0.5 if scale is None else scale)
 
   part = jax.ShapeDtypeStruct((b, hkv, n_splits, rows), jnp.float32)

@@ -147,6 +147,8 @@ def _splash(q, k, v, q_layout, k_layout, *, static_q_layout=None, static_k_layou
 
 
 DENSE_MASK_BACKENDS = ("xla", "cudnn")  # take ``mask=``: the layouts' dense mask, precomputed
+BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas, "decode": _decode,
+            "splash": _splash}
 
 
 def prepare(backend: str, q_layout: Layout, k_layout: Layout, head_dim: int) -> dict:
@@ -164,8 +166,6 @@ def prepare(backend: str, q_layout: Layout, k_layout: Layout, head_dim: int) -> 
     return {"plan": block_sparse.make_plan(q_layout, k_layout,
                                            block_sparse.BlockSizes.for_head_dim(head_dim))}
   return {}
-BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas, "decode": _decode,
-            "splash": _splash}
 
 
 def attend(

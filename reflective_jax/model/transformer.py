@@ -112,7 +112,7 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   ``static``: numpy (frame ids, roles) of the same tokens with nothing PAD (``splash``);
   ``prepared``: ``attention.prepare``'s keyword arguments, built once per ``decode``;
   ``ext_rotated``: the external keys already carry RoPE (``rotate_cache_keys``);
-  ``backend``: the attention backend (``decode`` resolves it from the config)."""
+  ``backend``: the attention backend (``transformer.decode`` resolves it from the config)."""
   dtype = jnp.dtype(cfg.dtype)
   qs, ks, vs, gates = [], [], [], {}
   if xp is not None:
