@@ -3,7 +3,7 @@
 # mujoco, grain and tyro: carry .whl/, made by ../shared/tools/gpu-wheels.sh plus
 # tyro/docstring-parser/typeguard/shtab/tokamax wheels). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
-# Stages: mask mask8 kv_small kv_base packed train env eval data paper. Logs and RESULTS.md go to $OUT.
+# Stages: mask mask8 kv_small kv_graphs kv_base packed train env eval data paper. Logs and RESULTS.md go to $OUT.
 # $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
 #   to a stage's command; each stage's full command is written to $OUT/STAGE.cmd.
 # paper: experiments/paper_tables.py (plus $PAPER_ARGS) into /tmp/paper;
@@ -36,7 +36,7 @@ for spec in "$@"; do
   stage=${spec%%:*}; limit=${spec#*:}
   if [ "$limit" = "$spec" ]; then   # default limits, from H100 runs on 2026-12-12 (see header)
     case $stage in
-      mask) limit=300 ;; mask8) limit=120 ;; kv_small) limit=200 ;; kv_base) limit=400 ;;
+      mask) limit=300 ;; mask8) limit=120 ;; kv_small) limit=200 ;; kv_graphs) limit=120 ;; kv_base) limit=400 ;;
       packed) limit=300 ;; train) limit=420 ;; env) limit=150 ;; eval) limit=300 ;;
       data) limit=120 ;; paper) limit=540 ;; *) limit=120 ;;
     esac
@@ -46,6 +46,7 @@ for spec in "$@"; do
     mask) cmd="python3 benchmarks/mask_kernels.py --ks 1,2,4,8,16 --head-dims 128,256 --no-tune --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
     mask8) cmd="python3 benchmarks/mask_kernels.py --ks 8 --head-dims 128 --no-tune --kv-heads 0 --check-cases 2 --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
     kv_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --modes fast exact full --parts --write --plot benchmarks/kv_cache_latency.png" ;;
+    kv_graphs) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes fast 'fast, split' --cuda-graphs --plot $OUT/kv_graphs.png" ;;
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
     train) cmd="python3 benchmarks/train_throughput.py" ;;

@@ -17,6 +17,10 @@ sequence at every denoising step.
   python benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --write
   python benchmarks/kv_cache.py --models small --ks 1 8 --modes fast --profile-dir /tmp/kvprof
 
+``--cuda-graphs`` runs everything with XLA's command buffers (CUDA graphs) for every kind of
+op, loops and conditionals included (``CUDA_GRAPH_FLAGS``): the host launches one graph per
+step instead of each kernel and each loop iteration's predicate round trip.
+
 ``--profile-dir`` traces ``--iters`` steady-state fast cached steps per (model, K) and adds
 device time per kind of op for every K, and each K's top ops (``profile_summary.py``):
 where the K-dependent part of the step goes.
@@ -47,6 +51,20 @@ from reflective_jax.model import batch as batch_lib, cache, configs, policy  # n
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
          "fast, pallas advance", "fast, decode", "fast, unrolled, decode", "fast, split",
          "prefix per chunk", "full")
+
+
+# XLA:GPU command buffers for all op kinds, WHILE and CONDITIONAL included (on-device loops via
+# CUDA graph conditional nodes), and a graph for even the smallest sequence.
+CUDA_GRAPH_FLAGS = ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,"
+                    "WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1")
+
+
+def use_cuda_graphs() -> None:
+  """Appends ``CUDA_GRAPH_FLAGS`` to XLA_FLAGS; must run before jax creates its backends."""
+  from jax._src import xla_bridge  # pylint: disable=import-outside-toplevel
+  if xla_bridge.backends_are_initialized():
+    raise RuntimeError("--cuda-graphs must be set before jax initialises its backends")
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CUDA_GRAPH_FLAGS}".strip()
 
 
 class CachedMode(NamedTuple):
@@ -209,7 +227,11 @@ def main(argv=None):
   ap.add_argument("--decode-blocks", type=int, nargs=2, metavar=("BLOCK_K", "KEYS_PER_SPLIT"),
                   help="tiles of the decode kernel (modes '..., decode'); default "
                   f"{decode.DEFAULT_BLOCKS.block_k} {decode.DEFAULT_BLOCKS.keys_per_split}")
+  ap.add_argument("--cuda-graphs", action="store_true",
+                  help="XLA command buffers (CUDA graphs) for all ops, loops included (GPU)")
   args = ap.parse_args(argv)
+  if args.cuda_graphs:
+    use_cuda_graphs()
   if args.decode_blocks:
     decode.DEFAULT_BLOCKS = dataclasses.replace(decode.DEFAULT_BLOCKS, block_k=args.decode_blocks[0],
                                                 keys_per_split=args.decode_blocks[1])
@@ -252,6 +274,7 @@ def main(argv=None):
   text = ("## KV-cache policy latency (`benchmarks/kv_cache.py`)\n\n" + common.header(cmd) +
           f"- batch 1, {args.num_steps} denoising steps, median of {args.iters} steady-state steps "
           "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`"
+          + (f"; XLA_FLAGS += `{CUDA_GRAPH_FLAGS}`" if args.cuda_graphs else "")
           + (f"; decode kernel tiles: block_k {decode.DEFAULT_BLOCKS.block_k}, "
              f"{decode.DEFAULT_BLOCKS.keys_per_split} keys per split"
              if any(m.endswith("decode") for m in args.modes) else "") + "\n\n"

@@ -64,12 +64,12 @@ class Args:
 
 def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
   cfg = get_experiment(name)()
-  model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy or cfg.model.remat_policy)
-  if args.attention:
-    model = model.replace(attention=args.attention)
+  attention = {"attention": args.attention} if args.attention else {}  # with the policy: it may need it
+  model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy or cfg.model.remat_policy,
+                            **attention)
   if args.smoke:
-    model = get_config("tiny", image_size=32, patch_size=16, context_frames=2,
-                       max_lang_tokens=6, remat=args.remat, remat_policy=model.remat_policy)
+    model = get_config("tiny", image_size=32, patch_size=16, context_frames=2, max_lang_tokens=6,
+                       remat=args.remat, remat_policy=model.remat_policy, **attention)
   return cfg.replace(model=model, data=cfg.data.replace(path="", batch_size=batch), mesh=args.mesh,
                      grad_accum=1, ema_decay=0.0, fsdp_min_bytes=0 if args.smoke else cfg.fsdp_min_bytes)
 

@@ -41,12 +41,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.ad_checkpoint import checkpoint_name
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from reflective_jax import array_typing as at
 from reflective_jax.kernels import common
 from reflective_jax.model import attention, masks
+from reflective_jax.model.configs import ATTENTION_RESIDUAL
 
 Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]
 _NEG = -1e30              # finite "minus infinity" for masked logits
@@ -400,7 +402,12 @@ def _flash(cfg: _Config, q, k, v, k_end, q_start, q_end, fwd_rows, dq_rows, dkv_
 
 
 def _flash_fwd(cfg, q, k, v, k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols):
+  """The output and the backward's residuals. The output and the float residuals carry
+  ``ATTENTION_RESIDUAL``, which remat policy ``attention_saveable`` keeps, so no backward
+  re-runs this forward (the output is named too: the layer's recomputed out-projection
+  reads it)."""
   o, lse = _fwd_call(cfg, q, k, v, k_end, q_start, q_end, fwd_rows)
+  q, k, v, o, lse = (checkpoint_name(a, ATTENTION_RESIDUAL) for a in (q, k, v, o, lse))
   return o, (q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o, lse)
 
 

@@ -18,9 +18,14 @@ ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas", "spl
 # The cached denoising step (few queries, forward only) may also use the split-key kernel.
 ACT_ATTENTION_BACKENDS: tuple[str, ...] = ATTENTION_BACKENDS + ("decode",)
 EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
-# jax.checkpoint_policies by name: from least memory (recompute all) to most.
-REMAT_POLICIES: tuple[str, ...] = ("nothing_saveable", "dots_with_no_batch_dims_saveable",
-                                   "dots_saveable", "everything_saveable")
+# jax.checkpoint_policies by name: from least memory (recompute all) to most, and
+# "attention_saveable": keep only the block-sparse kernel's forward residuals (its q, k, v,
+# output and logsumexp, ``ATTENTION_RESIDUAL``), so the backward recomputes every matmul of
+# the layer but never the attention forward (``attention="pallas"`` only).
+REMAT_POLICIES: tuple[str, ...] = ("nothing_saveable", "attention_saveable",
+                                   "dots_with_no_batch_dims_saveable", "dots_saveable",
+                                   "everything_saveable")
+ATTENTION_RESIDUAL = "attention_residual"   # checkpoint_name of the kernel's residuals
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +97,10 @@ class ModelConfig:
       raise ValueError(f"ModelConfig.dtype={self.dtype!r}; valid: ('float32', 'bfloat16')")
     if self.remat_policy not in REMAT_POLICIES:
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r}; valid: {REMAT_POLICIES}")
+    if self.remat_policy == "attention_saveable" and self.attention != "pallas":
+      raise ValueError("ModelConfig.remat_policy='attention_saveable' names the residuals of the "
+                       f"block-sparse kernel, which attention={self.attention!r} does not run; "
+                       "set attention='pallas' or choose another remat_policy")
 
   def checkpointed(self, fn):
     """``fn`` under ``jax.checkpoint`` with ``remat_policy`` if ``remat``, else ``fn``.
@@ -99,7 +108,11 @@ class ModelConfig:
     if not self.remat:
       return fn
     import jax  # pylint: disable=import-outside-toplevel
-    return jax.checkpoint(fn, policy=getattr(jax.checkpoint_policies, self.remat_policy))
+    if self.remat_policy == "attention_saveable":
+      policy = jax.checkpoint_policies.save_only_these_names(ATTENTION_RESIDUAL)
+    else:
+      policy = getattr(jax.checkpoint_policies, self.remat_policy)
+    return jax.checkpoint(fn, policy=policy)
 
   @property
   def num_patches(self) -> int:
