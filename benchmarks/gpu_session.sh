@@ -30,7 +30,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --tar
 # tokamax imports xprof but never uses it here (a 30 MB wheel): stub it.
 mkdir -p "$S/xprof/cli"; touch "$S/xprof/__init__.py" "$S/xprof/cli/__init__.py"
 echo 'get_kernel_stats_tool = None' > "$S/xprof/cli/tools.py"
-export PYTHONPATH="$S:$PWD" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.9
+export PYTHONPATH="$S:$PWD" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.9}
 nvidia-smi -L | tee "$OUT/device.txt"
 for spec in "$@"; do
   stage=${spec%%:*}; limit=${spec#*:}

@@ -402,12 +402,13 @@ def _flash(cfg: _Config, q, k, v, k_end, q_start, q_end, fwd_rows, dq_rows, dkv_
 
 
 def _flash_fwd(cfg, q, k, v, k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols):
-  """The output and the backward's residuals. The output and the float residuals carry
+  """The output and the backward's residuals. The output, the logsumexp, k and v carry
   ``ATTENTION_RESIDUAL``, which remat policy ``attention_saveable`` keeps, so no backward
   re-runs this forward (the output is named too: the layer's recomputed out-projection
-  reads it)."""
+  reads it). q is left to be recomputed: with grouped KV heads it is the largest residual,
+  and its projection is a small part of the layer."""
   o, lse = _fwd_call(cfg, q, k, v, k_end, q_start, q_end, fwd_rows)
-  q, k, v, o, lse = (checkpoint_name(a, ATTENTION_RESIDUAL) for a in (q, k, v, o, lse))
+  k, v, o, lse = (checkpoint_name(a, ATTENTION_RESIDUAL) for a in (k, v, o, lse))
   return o, (q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o, lse)
 
 

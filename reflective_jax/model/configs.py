@@ -19,9 +19,9 @@ ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas", "spl
 ACT_ATTENTION_BACKENDS: tuple[str, ...] = ATTENTION_BACKENDS + ("decode",)
 EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
 # jax.checkpoint_policies by name: from least memory (recompute all) to most, and
-# "attention_saveable": keep only the block-sparse kernel's forward residuals (its q, k, v,
-# output and logsumexp, ``ATTENTION_RESIDUAL``), so the backward recomputes every matmul of
-# the layer but never the attention forward (``attention="pallas"`` only).
+# "attention_saveable": keep only the block-sparse kernel's forward residuals (its k, v,
+# output and logsumexp, ``ATTENTION_RESIDUAL``), so the backward recomputes the layer's
+# matmuls but never the attention forward (``attention="pallas"`` only).
 REMAT_POLICIES: tuple[str, ...] = ("nothing_saveable", "attention_saveable",
                                    "dots_with_no_batch_dims_saveable", "dots_saveable",
                                    "everything_saveable")
