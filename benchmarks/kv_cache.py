@@ -6,7 +6,8 @@ A cached step, in steady state (window full, so every step evicts):
   -> act (10 Euler steps); "fast, two passes" runs commit and observe as two passes;
 "fast, unrolled" has no while loop (layers and Euler steps unrolled); "fast, pallas" uses
 the block-sparse Pallas attention kernel (one kernel per layer-step) instead of XLA's;
-"fast, pallas advance" only for advance (act stays on XLA); "..., decode" runs act's
+"fast, pallas advance" only for advance (act stays on XLA), "fast, cudnn advance" cuDNN's
+fused attention with the dense mask only for advance; "..., decode" runs act's
 attention through the split-key kernel (``kernels/decode.py``); "fast, split" attends to the
 cache's and the new tokens' keys as two parts under one softmax instead of concatenating them
 in every layer-step (``ModelConfig.split_cache_attention``).
@@ -49,7 +50,7 @@ from reflective_jax.kernels import decode  # noqa: E402
 from reflective_jax.model import batch as batch_lib, cache, configs, policy  # noqa: E402
 
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
-         "fast, pallas advance", "fast, decode", "fast, unrolled, decode", "fast, split",
+         "fast, pallas advance", "fast, cudnn advance", "fast, decode", "fast, unrolled, decode", "fast, split",
          "prefix per chunk", "full")
 
 
@@ -81,6 +82,7 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
            "fast, unrolled": CachedMode("fast", unroll=True),
            "fast, pallas": CachedMode("fast", attention="pallas"),
            "fast, pallas advance": CachedMode("fast", attention="pallas", act_attention="xla"),
+           "fast, cudnn advance": CachedMode("fast", attention="cudnn", act_attention="xla"),
            "fast, decode": CachedMode("fast", act_attention="decode"),
            "fast, unrolled, decode": CachedMode("fast", unroll=True, act_attention="decode"),
            "fast, split": CachedMode("fast", split=True)}

@@ -129,10 +129,13 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   script = _load_script("kv_cache")
   modes = ("fast", "fast, unrolled", "fast, pallas", "fast, pallas advance", "fast, decode",
            "fast, unrolled, decode", "fast, split")
-  script.main(["--models", "tiny", "--ks", "1", "--modes", *modes,
+  gpu_only = "fast, cudnn advance"    # on the CPU: a failed row, and the other rows still run
+  script.main(["--models", "tiny", "--ks", "1", "--modes", gpu_only, *modes,
                "--iters", "1", "--plot", str(tmp_path / "kv.png")])
   printed = capsys.readouterr().out
-  assert "FAILED" not in printed
+  assert f"tiny K=1 {gpu_only}: FAILED ValueError: attention backend 'cudnn' needs a GPU" in printed
+  assert f"| tiny | {gpu_only} | failed |" in printed
+  assert printed.count("FAILED") == 1
   for mode in modes:
     assert f"tiny K=1 {mode}: " in printed and f"| tiny | {mode} | " in printed
   assert (tmp_path / "kv.png").is_file()
