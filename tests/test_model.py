@@ -512,6 +512,19 @@ def test_pallas_plan_is_built_once_per_decode_call(params, monkeypatch):
   assert len(calls) == 1
 
 
+def test_act_builds_the_plan_once_for_all_denoising_steps(params, monkeypatch):
+  """act's query layout depends on the cache only, so the mask (here: the kernel's plan) is
+  built once per act, not once per Euler step (steps unrolled, so each would trace one)."""
+  from reflective_jax.kernels import block_sparse
+  calls = []
+  real = block_sparse.make_plan
+  monkeypatch.setattr(block_sparse, "make_plan", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+  cfg = CFG.replace(attention="pallas")
+  noise = jnp.zeros((1, cfg.chunk, cfg.action_dim))
+  jax.eval_shape(lambda p: cache_lib.act(cfg, p, cache_lib.reset(cfg, 1), noise, 3, unroll=True), params)
+  assert len(calls) == 1
+
+
 def test_split_cache_attention_gives_the_same_cache_and_actions(params, cache_fns):
   """``split_cache_attention`` (cache keys and new keys as two parts under one softmax)
   leaves advance's cache and act's actions as concatenating them does, through an

@@ -221,24 +221,29 @@ def velocity(cfg: ModelConfig, params, cache: KVCache, x: at.Float[at.Array, "B 
 
 @struct.dataclass
 class _QueryContext:
-  """What every denoising step of one ``act`` shares: the query layout and the cache's
-  keys already rotated to their positions (both depend on the cache only)."""
+  """What every denoising step of one ``act`` shares: the query layout, the cache's keys
+  already rotated to their positions, and what the attention backend derives from the
+  layouts (``transformer.prepare``: the dense mask, or the kernel's plan). All depend on
+  the cache only."""
   tokens: transformer.Tokens
   k_rotated: at.Float[at.Array, "X B S Hkv E"]
   v: at.Float[at.Array, "X B S Hkv E"]
+  prepared: dict
 
   @classmethod
   def of(cls, cfg: ModelConfig, cache: KVCache) -> "_QueryContext":
     tokens = _query_tokens(cfg, cache)
     s = cache.k.shape[2]
-    return cls(tokens, transformer.rotate_cache_keys(cache.k, tokens.pos[:, :s]), cache.v)
+    return cls(tokens, transformer.rotate_cache_keys(cache.k, tokens.pos[:, :s]), cache.v,
+               transformer.prepare(cfg, tokens, s, cfg.act_attention or cfg.attention))
 
 
 def _query_velocity(cfg: ModelConfig, params, ctx: _QueryContext, x, t):
   xq, cond = policy.query_stream(cfg, params, x, t)
   _, yq, _ = transformer.decode(cfg, params["decoder"], None, xq, cond, ctx.tokens,
                                 ext_kv=(ctx.k_rotated, ctx.v), static=_query_layout(cfg),
-                                ext_rotated=True, backend=cfg.act_attention)
+                                ext_rotated=True, backend=cfg.act_attention,
+                                prepared=ctx.prepared)
   return policy.velocity_head(params, yq)
 
 
@@ -246,7 +251,8 @@ def act(cfg: ModelConfig, params, cache: KVCache, noise: at.Float[at.Array, "B C
         num_steps: int | None = None, unroll: bool = False) -> at.Float[at.Array, "B C A"]:
   """Denoises the current frame's chunk from ``noise`` (t=1) to actions (t=0) in
   ``num_steps`` Euler steps (default ``cfg.num_denoise_steps``); normalised actions.
-  The query layout and the rotated cache keys are computed once, outside the steps.
+  The query layout, the rotated cache keys and the attention mask (or plan) are computed
+  once, outside the steps.
   ``unroll``: the Euler steps as straight-line code instead of a loop (same values; a
   longer compile, no loop control between steps; with ``cfg.scan_layers`` False there
   is no loop left in the step)."""

@@ -169,6 +169,7 @@ def decode(
     static: tuple[np.ndarray, np.ndarray] | None = None,
     ext_rotated: bool = False,
     backend: str | None = None,
+    prepared: dict | None = None,
 ):
   """Runs all layers. ``tokens`` covers [ext cache (S) | prefix (Lp) | query (Lq)];
   ``static`` is their numpy (frame ids, roles) before PAD is applied (read by ``splash``);
@@ -177,7 +178,8 @@ def decode(
   attention backend, ``cfg.attention`` if None (``cfg.act_attention`` for the cached
   denoising step, where ``decode`` is valid too). What the backend derives from the
   layouts alone (the dense mask of ``xla`` and ``cudnn``, the ``pallas`` kernel's plan) is
-  built once here, not once per layer (``attention.prepare``).
+  built once here, not once per layer (``attention.prepare``), unless the caller passes it
+  as ``prepared`` (built once for several calls over the same layouts).
 
   Returns (final-normed prefix stream or None, final-normed query stream or None,
   prefix keys/values per layer [X, B, Lp, Hkv, E] (pre-RoPE) or None).
@@ -188,8 +190,8 @@ def decode(
   xq = None if xq is None else xq.astype(dtype)
 
   backend = backend or cfg.attention
-  prepared = attention.prepare(backend, (tokens.frame[:, n_ext:], tokens.role[:, n_ext:]),
-                               (tokens.frame, tokens.role), cfg.head_dim)
+  if prepared is None:
+    prepared = prepare(cfg, tokens, n_ext, backend)
 
   def body(carry, layer_in):
     xp_, xq_ = carry
@@ -216,6 +218,13 @@ def decode(
     y = rms_norm(xq, params["expert_final_norm"]).astype(jnp.float32)
     xq = (y * (1.0 + mod[..., 0, :]) + mod[..., 1, :]).astype(xq.dtype)
   return xp, xq, kv
+
+
+def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str) -> dict:
+  """``attention.prepare`` for ``decode``'s layouts: queries are ``tokens`` after the first
+  ``n_ext`` (the external cache), keys all of them."""
+  return attention.prepare(backend, (tokens.frame[:, n_ext:], tokens.role[:, n_ext:]),
+                           (tokens.frame, tokens.role), cfg.head_dim)
 
 
 def rotate_cache_keys(k: at.Float[at.Array, "X B S Hkv E"], pos: at.Int[at.Array, "B S"]
