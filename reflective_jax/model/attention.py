@@ -24,6 +24,7 @@ Softmax always runs in float32; outputs have q's dtype.
 
 from __future__ import annotations
 
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -49,24 +50,14 @@ def apply_rope(x: at.Float[at.Array, "B L H E"], pos: at.Int[at.Array, "B L"],
 def dense_attention(q, k, v, mask, scale: float | None = None):
   """Masked GQA attention with a dense mask, f32 softmax; rows with no allowed key
   give zeros. q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E], mask bool[B,Lq,Lk] -> [B,Lq,Hq,E]."""
-  b, lq, hq, e = q.shape
-  scale = e ** -0.5 if scale is None else scale
-  hkv = k.shape[2]
-  qg = q.reshape(b, lq, hkv, hq // hkv, e)
-  logits = jnp.einsum("BQKGE,BSKE->BKGQS", qg, k, preferred_element_type=jnp.float32)
-  logits = logits * scale
-  logits = jnp.where(mask[:, None, None], logits, _NEG)
-  probs = jax.nn.softmax(logits, axis=-1)
-  probs = jnp.where(mask[:, None, None], probs, 0.0)  # rows with no keys -> zeros
-  out = jnp.einsum("BKGQS,BSKE->BQKGE", probs.astype(v.dtype), v,
-                   preferred_element_type=jnp.float32)
-  return out.reshape(b, lq, hq, e).astype(q.dtype)
+  return dense_attention_parts(q, [(k, v, mask)], scale)
 
 
 def dense_attention_parts(q, parts, scale: float | None = None):
   """``dense_attention`` over key/value parts ``[(k_i, v_i, mask_i), ...]`` (k/v [B, S_i,
   Hkv, E], mask bool[B, Lq, S_i]) with one joint f32 softmax: the values of attending to
-  their concatenation, without building it (a cache and the new tokens' keys)."""
+  their concatenation, without building it (a cache and the new tokens' keys). The
+  probabilities stay unnormalised through the value matmul; the sum divides after."""
   b, lq, hq, e = q.shape
   scale = e ** -0.5 if scale is None else scale
   hkv = parts[0][0].shape[2]
@@ -74,7 +65,7 @@ def dense_attention_parts(q, parts, scale: float | None = None):
   logits = [jnp.where(m[:, None, None], jnp.einsum("BQKGE,BSKE->BKGQS", qg, k,
                                                     preferred_element_type=jnp.float32) * scale,
                       _NEG) for k, _, m in parts]
-  top = jnp.max(jnp.stack([jnp.max(x, axis=-1) for x in logits]), axis=0)[..., None]
+  top = functools.reduce(jnp.maximum, [jnp.max(x, axis=-1, keepdims=True) for x in logits])
   probs = [jnp.where(m[:, None, None], jnp.exp(x - top), 0.0)
            for x, (_, _, m) in zip(logits, parts)]
   total = sum(jnp.sum(p, axis=-1, keepdims=True) for p in probs)          # [B,K,G,Q,1]
