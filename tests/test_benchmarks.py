@@ -3,6 +3,8 @@
 import importlib.util
 import pathlib
 
+import pytest
+
 _PATH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "common.py"
 _SPEC = importlib.util.spec_from_file_location("benchmarks_common", _PATH)
 common = importlib.util.module_from_spec(_SPEC)
@@ -139,3 +141,6 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   for mode in modes:
     assert f"tiny K=1 {mode}: " in printed and f"| tiny | {mode} | " in printed
   assert (tmp_path / "kv.png").is_file()
+  # XLA reads its flags when jax creates its backends: too late here, and said so.
+  with pytest.raises(RuntimeError, match="--cuda-graphs must be set before jax initialises"):
+    script.main(["--models", "tiny", "--ks", "1", "--cuda-graphs", "--plot", str(tmp_path / "g.png")])
