@@ -403,6 +403,8 @@ def test_config_errors_and_base_param_count():
     dataclasses.replace(CFG, attention="decode")   # forward-only: act_attention, not attention
   with pytest.raises(ValueError, match="act_attention='flash'; valid: None or .*'decode'"):
     dataclasses.replace(CFG, act_attention="flash")
+  assert CFG.act_attention is None and CFG.act_backend == CFG.attention == "xla"
+  assert CFG.replace(act_attention="decode").act_backend == "decode"
   with pytest.raises(ValueError, match="images"):
     bad = batch_lib.fake_batch(dataclasses.replace(CFG, image_size=48, patch_size=16), 1)
     policy.loss(CFG, None, bad, jax.random.key(0))

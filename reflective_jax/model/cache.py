@@ -235,14 +235,14 @@ class _QueryContext:
     tokens = _query_tokens(cfg, cache)
     s = cache.k.shape[2]
     return cls(tokens, transformer.rotate_cache_keys(cache.k, tokens.pos[:, :s]), cache.v,
-               transformer.prepare(cfg, tokens, s, cfg.act_attention or cfg.attention))
+               transformer.prepare(cfg, tokens, s, cfg.act_backend))
 
 
 def _query_velocity(cfg: ModelConfig, params, ctx: _QueryContext, x, t):
   xq, cond = policy.query_stream(cfg, params, x, t)
   _, yq, _ = transformer.decode(cfg, params["decoder"], None, xq, cond, ctx.tokens,
                                 ext_kv=(ctx.k_rotated, ctx.v), static=_query_layout(cfg),
-                                ext_rotated=True, backend=cfg.act_attention,
+                                ext_rotated=True, backend=cfg.act_backend,
                                 prepared=ctx.prepared)
   return policy.velocity_head(params, yq)
 

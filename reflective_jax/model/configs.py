@@ -115,6 +115,11 @@ class ModelConfig:
     return jax.checkpoint(fn, policy=policy)
 
   @property
+  def act_backend(self) -> str:
+    """The attention backend of the cached denoising steps: ``act_attention``, else ``attention``."""
+    return self.act_attention or self.attention
+
+  @property
   def num_patches(self) -> int:
     return (self.image_size // self.patch_size) ** 2
 
