@@ -354,6 +354,24 @@ def test_attention_backends_agree():
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-5, err_msg=name)
   with pytest.raises(ValueError, match="valid"):
     attention.attend(q, k, v, lay, lay, backend="nope")
+  # cudnn's padding to even lengths (its masked training kernels refuse odd ones) keeps the
+  # first rows: checked here with the dense reference, on odd Lq and Lk.
+  m = n - 1 + n % 2
+  mask = masks.block_causal_mask(*lay, *lay)[:, :m, :m]
+  padded = attention.pad_to_even(q[:, :m], k[:, :m], v[:, :m], mask)
+  assert [a.shape[1] % 2 for a in padded[:3]] == [0, 0, 0] and padded[3].shape[1:] == (m + 1, m + 1)
+  np.testing.assert_array_equal(np.asarray(attention.dense_attention(*padded))[:, :m],
+                                np.asarray(attention.dense_attention(q[:, :m], k[:, :m], v[:, :m], mask)))
+
+
+def test_stacked_matmul_equals_its_einsum():
+  from reflective_jax.model import params as P  # pylint: disable=import-outside-toplevel
+  x = jax.random.normal(jax.random.key(0), (2, 5, 8))
+  w = jax.random.normal(jax.random.key(1), (3, 8, 4, 6))
+  out = P.stacked_matmul(x, w, jnp.float32)
+  ref = jnp.einsum("BLD,SDKE->SBLKE", x, w)
+  assert len(out) == 3
+  np.testing.assert_allclose(np.stack(out), np.asarray(ref), rtol=1e-5, atol=1e-5)
 
 
 def test_training_lowers_loss(params):

@@ -91,8 +91,22 @@ def _cudnn(q, k, v, q_layout, k_layout, *, mask=None, **_):
     raise ValueError(f"attention backend 'cudnn' needs bf16/fp16 inputs, got {q.dtype}; "
                      "set ModelConfig.dtype='bfloat16'")
   mask = _dense_mask(q_layout, k_layout, mask)
+  lq = q.shape[1]
+  q, k, v, mask = pad_to_even(q, k, v, mask)
   out = jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], implementation="cudnn")
-  return jnp.where(jnp.any(mask, -1)[..., None, None], out, 0).astype(q.dtype)
+  return jnp.where(jnp.any(mask, -1)[..., None, None], out, 0)[:, :lq].astype(q.dtype)
+
+
+def pad_to_even(q: at.Array, k: at.Array, v: at.Array, mask: at.Bool[at.Array, "B Lq Lk"]):
+  """q [B, Lq, ...], k/v [B, Lk, ...] and the mask padded to even Lq and Lk (cuDNN's
+  training kernels with a mask refuse odd lengths, e.g. base_pi05's 8,259 tokens). Padded
+  keys are masked out and padded queries attend to nothing, so the first Lq output rows
+  are unchanged."""
+  pq, pk = q.shape[1] % 2, k.shape[1] % 2
+  if not pq and not pk:
+    return q, k, v, mask
+  seq = lambda x, n: jnp.pad(x, [(0, 0), (0, n)] + [(0, 0)] * (x.ndim - 2))
+  return seq(q, pq), seq(k, pk), seq(v, pk), jnp.pad(mask, ((0, 0), (0, pq), (0, pk)))
 
 
 def _chunked(q, k, v, q_layout, k_layout, *, block_q: int = 128, **_):

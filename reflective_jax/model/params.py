@@ -84,3 +84,17 @@ def shapes(spec_tree, dtype=jnp.float32):
 
 def count(spec_tree) -> int:
   return int(sum(np.prod(s.shape) for s in jax.tree.leaves(spec_tree, is_leaf=_is_spec)))
+
+
+def stacked_matmul(x: jax.Array, w: jax.Array, dtype) -> tuple[jax.Array, ...]:
+  """``x [..., D]`` times each of the ``S`` matrices of a stacked weight ``w [S, D, *N]``,
+  as one GEMM ``[..., D] x [D, S * prod(N)]``; returns ``S`` arrays ``[..., *N]`` in ``dtype``.
+
+  Equals ``jnp.einsum("...D,SD...->S...", x, w)``. That einsum leaves ``S`` and ``N``
+  apart around the contracted ``D`` in ``w``'s memory, so XLA cannot hand it to one
+  contiguous GEMM (benchmarks/RESULTS.md, training profile); the transpose here fuses
+  into the cast of ``w`` to ``dtype``."""
+  s, d, *n = w.shape
+  w2 = jnp.moveaxis(w.astype(dtype), 0, 1).reshape(d, s * math.prod(n))
+  y = (x.astype(dtype) @ w2).reshape(*x.shape[:-1], s, *n)
+  return tuple(y[..., i, *([slice(None)] * len(n))] for i in range(s))

@@ -92,12 +92,12 @@ def ada_rms_norm(x, cond, w):
 
 def _qkv(p, x, dtype):
   q = jnp.einsum("BLD,DHE->BLHE", x, p["q"].astype(dtype))
-  k, v = jnp.einsum("BLD,SDKE->SBLKE", x, p["kv"].astype(dtype))
+  k, v = P.stacked_matmul(x, p["kv"], dtype)
   return q, k, v
 
 
 def _geglu(p, x, dtype):
-  gate, up = jnp.einsum("BLD,SDM->SBLM", x, p["gate_up"].astype(dtype))
+  gate, up = P.stacked_matmul(x, p["gate_up"], dtype)
   return jnp.einsum("BLM,MD->BLD", jax.nn.gelu(gate, approximate=True) * up,
                     p["down"].astype(dtype))
 

@@ -57,7 +57,7 @@ def _layer_norm(x, scale, bias, eps=1e-6):
 def _vit_layer(cfg: ModelConfig, x, p):
   dtype = x.dtype
   h = _layer_norm(x, p["ln1"], p["ln1_b"])
-  q, k, v = jnp.einsum("BLD,SDF->SBLF", h, p["qkv"].astype(dtype))
+  q, k, v = P.stacked_matmul(h, p["qkv"], dtype)
   nh = cfg.vit_heads
   split = lambda t: t.reshape(*t.shape[:2], nh, -1)
   q, k, v = split(q), split(k), split(v)
