@@ -5,7 +5,10 @@
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
 # Stages: mask mask8 kv_small kv_graphs kv_base packed train env eval data paper. Logs and RESULTS.md go to $OUT.
 # $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
-#   to a stage's command; each stage's full command is written to $OUT/STAGE.cmd.
+#   to a stage's command; each stage's full command is the first line of $OUT/STAGE.log.
+# The device tool brings back only a few files (in session 10, 8 of 12; the rest were dropped
+#   for their count), so $OUT holds only device.txt, the stage logs, RESULTS.md and what the
+#   stages write there themselves; profiler traces stay on the machine unless KEEP_TRACES=1.
 # paper: experiments/paper_tables.py (plus $PAPER_ARGS) into /tmp/paper;
 #   its report, logs, curves and evaluation files (not data or checkpoints) come back
 #   as $OUT/paper.tar.gz.
@@ -26,7 +29,7 @@ set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 S=$(mktemp -d)
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$S" .whl/*.whl \
-  > "$OUT/pip.log" 2>&1 || { echo "wheel install failed"; tail "$OUT/pip.log"; }
+  > "$S/pip.log" 2>&1 || { echo "wheel install failed"; tail "$S/pip.log"; }
 # tokamax imports xprof but never uses it here (a 30 MB wheel): stub it.
 mkdir -p "$S/xprof/cli"; touch "$S/xprof/__init__.py" "$S/xprof/cli/__init__.py"
 echo 'get_kernel_stats_tool = None' > "$S/xprof/cli/tools.py"
@@ -57,8 +60,8 @@ for spec in "$@"; do
     *) echo "unknown stage $stage"; continue ;;
   esac
   extra_var="$(echo "$stage" | tr a-z A-Z)_ARGS"; cmd="$cmd ${!extra_var:-}"   # e.g. TRAIN_ARGS
-  echo "$cmd" > "$OUT/$stage.cmd"
-  eval timeout "$limit" $cmd > "$OUT/$stage.log" 2>&1; rc=$?
+  echo "\$ $cmd" > "$OUT/$stage.log"
+  eval timeout "$limit" $cmd >> "$OUT/$stage.log" 2>&1; rc=$?
   echo "--- $stage rc=$rc"; tail -n 25 "$OUT/$stage.log"
 done
 if [ -d /tmp/paper ]; then
@@ -69,10 +72,15 @@ fi
 # The device tool drops files nested deeply under $OUT (profiler output is DIR/plugins/profile/DATE/...):
 # copy each perfetto trace to $OUT/traces/<DIR relative to $OUT, / as _>.perfetto_trace.json.gz
 # (profile_summary.py reads such a file directly), and drop the deep copies.
+# Without KEEP_TRACES=1 the profile directories are removed instead (their summaries are in the logs).
 find "$OUT" -path "$OUT/traces" -prune -o -name perfetto_trace.json.gz -print | while read -r f; do
   rel=${f#"$OUT"/}; name=$(echo "${rel%%/plugins/*}" | tr / _)
-  mkdir -p "$OUT/traces" && cp "$f" "$OUT/traces/$name.perfetto_trace.json.gz" && rm -rf "$OUT/${rel%%/plugins/*}/plugins"
+  if [ "${KEEP_TRACES:-0}" = 1 ]; then
+    mkdir -p "$OUT/traces" && cp "$f" "$OUT/traces/$name.perfetto_trace.json.gz"
+  fi
+  rm -rf "$OUT/${rel%%/plugins/*}"
 done
 cp benchmarks/RESULTS.md "$OUT/RESULTS.md"
-[ -f benchmarks/kv_cache_latency.png ] && cp benchmarks/kv_cache_latency.png "$OUT/"
+# the plot only if a stage of this call drew it (newer than the wheel install)
+[ benchmarks/kv_cache_latency.png -nt "$S/pip.log" ] && cp benchmarks/kv_cache_latency.png "$OUT/"
 exit 0
