@@ -16,6 +16,9 @@ Layout per frame (range order): 16 LANG, 1 TIME, 130 OBS, 10 QUERY, 10 ACTION, 1
   python benchmarks/mask_kernels.py                    # full table (GPU), writes JSON
   python benchmarks/mask_kernels.py --check            # correctness on this device only
   python benchmarks/mask_kernels.py --results benchmarks/RESULTS.md --from-json F.json
+  python benchmarks/mask_kernels.py --model base --backends pallas,cudnn   # a model's own
+      # training shape (its layout in memory order, heads, KV heads, head dim; --batch
+      # examples), tuned there: the shape the train step runs
 """
 
 from __future__ import annotations
@@ -64,6 +67,23 @@ def layout(num_frames: int, batch: int, multiple: int = 128, model_order: bool =
   roles = np.concatenate([roles, np.full(pad, int(R.PAD))])
   tile = lambda x: jnp.asarray(np.tile(x[None], (batch, 1)), jnp.int32)
   return tile(frames), tile(roles)
+
+
+def model_shape(name: str, batch: int):
+  """A model config's training attention: ((frame ids, roles) int32 [B, L] in the decoder's
+  memory order, every frame valid), K, Hq, Hkv, E."""
+  from reflective_jax.model import configs, layout as layout_lib  # pylint: disable=import-outside-toplevel
+  cfg = configs.get_config(name)
+  frame, role = layout_lib.make_layout(cfg).training_sequence
+  tile = lambda x: jnp.asarray(np.tile(x[None], (batch, 1)), jnp.int32)
+  return (tile(frame), tile(role)), cfg.context_frames, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+
+
+def shape_layout(args, num_frames: int, model_order: bool = False):
+  """The layout timed for ``num_frames``: ``--model``'s own, else the synthetic frames."""
+  if args.model:
+    return model_shape(args.model, args.batch)[0]
+  return layout(num_frames, args.batch, model_order=model_order)
 
 
 def timeit(fn, *args, samples: int = 5, inner: int = 3) -> float:
@@ -207,9 +227,15 @@ _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 
 
 def tune(head_dim, args, log):
-  """Best forward fields and best backward fields among the candidates, combined."""
-  lay = layout(8, args.batch)
-  q, k, v, do = inputs(args.batch, lay[0].shape[1], args.heads, args.heads, head_dim)
+  """Best forward fields and best backward fields among the candidates, combined (None:
+  no candidates for this head dim, so the kernel's defaults are timed)."""
+  if head_dim not in CANDIDATES:
+    log(f"tune E={head_dim}: no candidate block sizes (they exist for {sorted(CANDIDATES)}); "
+        "timing the defaults")
+    return None
+  lay = shape_layout(args, 8)
+  hkv = model_shape(args.model, 1)[3] if args.model else args.heads
+  q, k, v, do = inputs(args.batch, lay[0].shape[1], args.heads, hkv, head_dim)
   res = []
   for c in CANDIDATES[head_dim]:
     try:
@@ -239,7 +265,7 @@ def run(args, log):
   configs = []
   for e in args.head_dims:
     for kf in args.ks:
-      configs.append((kf, e, args.heads))
+      configs.append((kf, e, getattr(args, "model_kv_heads", args.heads)))
       if kf == 8 and args.kv_heads:
         configs.append((kf, e, args.kv_heads))
   # The goal's shape first, then K=8 at E=256, GQA, the other K at E=128, then E=256.
@@ -251,8 +277,9 @@ def run(args, log):
   for kf, e, hkv in configs:
     if e not in blocks:  # tune just before the first row that needs it
       blocks[e] = tune(e, args, log) if args.tune else None
-    for model_order in ((False, True) if (kf, e, hkv) == (8, 128, args.heads) else (False,)):
-      lay = layout(kf, args.batch, model_order=model_order)
+    both = (kf, e, hkv) == (8, 128, args.heads) and not args.model
+    for model_order in ((False, True) if both else (False,)):
+      lay = shape_layout(args, kf, model_order)
       length = lay[0].shape[1]
       pairs = int(masks.allowed_pairs(lay[0][:1], lay[1][:1])[0]) * args.batch * args.heads
       q, k, v, do = inputs(args.batch, length, args.heads, hkv, e)
@@ -261,7 +288,8 @@ def run(args, log):
         if name == "tokamax" and hkv != args.heads:
           continue
         row = dict(K=kf, L=length, E=e, Hq=args.heads, Hkv=hkv, backend=name
-                   + (" (model order)" if model_order else ""), pairs=pairs,
+                   + (" (model order)" if model_order else "")
+                   + (f" ({args.model} layout)" if args.model else ""), pairs=pairs,
                    density=pairs / (args.batch * args.heads * length ** 2))
         try:
           fwd, fb = make_fns(backend_fn(name, kf, blocks.get(e)), lay, lay)
@@ -281,18 +309,22 @@ def run(args, log):
           with open(args.json + "l", "a") as f:
             f.write(json.dumps(row) + "\n")
   return dict(rows=rows, matmul_tflops=rate, batch=args.batch, heads=args.heads,
-              blocks={str(e): str(b) for e, b in blocks.items()})
+              blocks={str(e): str(b) for e, b in blocks.items()}, model=args.model)
 
 
 def section(data) -> str:
   meta = data["meta"]
+  shape = ("~300 tokens/frame (16 LANG, 1 TIME, 130 OBS, 10 QUERY, 10 ACTION, 133 CONSEQ; last "
+           "frame without ACTION/CONSEQ; PAD to a multiple of 128)")
+  if data.get("model"):
+    shape = (f"the `{data['model']}` model's training layout in its memory order "
+             "([prefix | query], every frame valid)")
   out = ["## Mask kernels (`benchmarks/mask_kernels.py`)", "",
          f"{meta['date']} · {meta['device']} · jax {meta['jax']} · tokamax "
          f"{meta['tokamax']} · bf16 matmul measured {data['matmul_tflops']:.0f} TFLOP/s",
          f"Command: `{meta['command']}`", "",
-         f"B={data['batch']}, Hq={data['heads']}, bf16, ~300 tokens/frame (16 LANG, 1 TIME, 130 OBS, 10 QUERY, "
-         "10 ACTION, 133 CONSEQ; last frame without ACTION/CONSEQ; PAD to a multiple of "
-         "128). TFLOP/s over allowed pairs: fwd 4·pairs·E, fwd+bwd ×3.5. "
+         f"B={data['batch']}, Hq={data['heads']}, bf16, {shape}. "
+         "TFLOP/s over allowed pairs: fwd 4·pairs·E, fwd+bwd ×3.5. "
          "'×limit' = time ÷ (allowed-pair FLOPs ÷ measured matmul rate). "
          "'(model order)': the model's [prefix | query] memory order, which our wrapper "
          "permutes into range order and back.", "",
@@ -313,10 +345,13 @@ def section(data) -> str:
         cells += ["—"] * 3
     out.append(f"| {r['K']} | {r['L']} | {r['E']} | {r['Hkv']} | {r['backend']} | "
                + " | ".join(cells) + " |")
-  out += ["", f"Speed-ups of ours (fwd+bwd) at Hkv={data['heads']}:", ""]
-  by = {(r["K"], r["E"], r["Hkv"], r["backend"]): r for r in data["rows"]}
+  at = f"at the `{data['model']}` shape" if data.get("model") else f"at Hkv={data['heads']}"
+  out += ["", f"Speed-ups of ours (fwd+bwd) {at}:", ""]
+  # rows of --model carry "(MODEL layout)" after the backend name: compare like with like
+  by = {(r["K"], r["E"], r["Hkv"], r["backend"].removesuffix(f" ({data.get('model')} layout)")): r
+        for r in data["rows"]}
   for (kf, e, hkv, name), r in sorted(by.items()):
-    if name != "pallas" or "fwdbwd_ms" not in r or hkv != data["heads"]:
+    if name != "pallas" or "fwdbwd_ms" not in r or (hkv != data["heads"] and not data.get("model")):
       continue
     parts = [f"{other} {by[(kf, e, hkv, other)]['fwdbwd_ms'] / r['fwdbwd_ms']:.2f}×"
              for other in ("xla", "cudnn", "tokamax")
@@ -345,7 +380,17 @@ def main(argv=None):
   p.add_argument("--json", default=None, help="write rows here")
   p.add_argument("--results", default=None, help="update this RESULTS.md section")
   p.add_argument("--from-json", default=None, help="render --results from a saved run")
+  p.add_argument("--model", default="",
+                 help="time (and tune at) this model config's training shape instead of the "
+                      "synthetic frames; sets --ks, --head-dims, --heads, --kv-heads from it")
   args = p.parse_args(argv)
+  if args.model:
+    try:
+      _, kf, hq, hkv, e = model_shape(args.model, 1)
+    except KeyError as ex:
+      p.error(f"--model: {ex.args[0]}")
+    args.ks, args.head_dims, args.heads, args.kv_heads = [kf], [e], hq, 0
+    args.model_kv_heads = hkv
   log = lambda s: print(s, flush=True)
 
   if args.from_json:

@@ -144,3 +144,21 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   # XLA reads its flags when jax creates its backends: too late here, and said so.
   with pytest.raises(RuntimeError, match="--cuda-graphs must be set before jax initialises"):
     script.main(["--models", "tiny", "--ks", "1", "--cuda-graphs", "--plot", str(tmp_path / "g.png")])
+
+
+def test_mask_kernels_model_shape_times_that_models_training_layout(tmp_path, capsys):
+  from reflective_jax.model import configs, layout as layout_lib  # pylint: disable=import-outside-toplevel
+  script = _load_script("mask_kernels")
+  with pytest.raises(SystemExit):
+    script.main(["--model", "nope"])
+  assert "unknown model config 'nope'" in capsys.readouterr().err
+  out = tmp_path / "rows.json"
+  assert script.main(["--model", "tiny", "--batch", "1", "--backends", "xla", "--no-checks",
+                      "--no-tune", "--matmul-n", "64", "--json", str(out)]) == 0
+  import json  # pylint: disable=import-outside-toplevel
+  (row,) = json.loads(out.read_text())["rows"]
+  cfg = configs.get_config("tiny")
+  length = layout_lib.make_layout(cfg).training_sequence[0].size
+  assert (row["backend"], row["L"], row["Hq"], row["Hkv"], row["E"]) == (
+      "xla (tiny layout)", length, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim)
+  assert row["fwdbwd_ms"] > 0 and "the `tiny` model's training layout" in capsys.readouterr().out

@@ -29,7 +29,6 @@ import socket
 import struct
 import time
 
-import numpy as np
 
 from reflective_jax.model import layout as layout_lib
 from reflective_jax.model import masks
@@ -61,11 +60,7 @@ def sequence_lengths(cfg: ModelConfig) -> dict[str, int]:
 
 def allowed_pairs(cfg: ModelConfig) -> int:
   """Allowed (q, k) pairs of one example's decoder sequence, all frames valid."""
-  lay = layout_lib.make_layout(cfg)
-  frame_p, role_p, _ = lay.train_prefix
-  frame = np.concatenate([frame_p, lay.query_frame])
-  role = np.concatenate([role_p, np.full(lay.query_frame.size, int(masks.Role.QUERY), np.int32)])
-  return int(masks.allowed_pairs(frame, role))
+  return int(masks.allowed_pairs(*layout_lib.make_layout(cfg).training_sequence))
 
 
 def _matmul_params(tree) -> int:
