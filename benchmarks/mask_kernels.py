@@ -234,7 +234,7 @@ def tune(head_dim, args, log):
         "timing the defaults")
     return None
   lay = shape_layout(args, 8)
-  hkv = model_shape(args.model, 1)[3] if args.model else args.heads
+  hkv = getattr(args, "model_kv_heads", args.heads)   # set by main with --model
   q, k, v, do = inputs(args.batch, lay[0].shape[1], args.heads, hkv, head_dim)
   res = []
   for c in CANDIDATES[head_dim]:

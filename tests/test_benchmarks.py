@@ -31,7 +31,6 @@ def _load_script(name):
 
 
 def test_packed_vs_separate_times_every_truncated_context_and_checks_the_backend(capsys):
-  import pytest
   script = _load_script("packed_vs_separate")
   with pytest.raises(SystemExit):
     script.main(["--attention", "dense"])
@@ -47,7 +46,6 @@ def test_packed_vs_separate_times_every_truncated_context_and_checks_the_backend
 def test_profile_summary_counts_self_time_on_device_lanes_once(tmp_path):
   import gzip
   import json
-  import pytest
   ps = _load_script("profile_summary")
   meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
           {"ph": "M", "name": "thread_name", "pid": 1, "tid": 7, "args": {"name": "Stream #7(Compute)"}},
@@ -104,7 +102,6 @@ def test_peak_memory_gib_takes_the_largest_device_peak_and_none_without_statisti
 
 
 def test_profile_summary_names_a_missing_trace(tmp_path):
-  import pytest
   ps = _load_script("profile_summary")
   with pytest.raises(FileNotFoundError, match="create_perfetto_trace=True"):
     ps.find_trace(str(tmp_path))

@@ -372,6 +372,8 @@ def test_stacked_matmul_equals_its_einsum():
   ref = jnp.einsum("BLD,SDKE->SBLKE", x, w)
   assert len(out) == 3
   np.testing.assert_allclose(np.stack(out), np.asarray(ref), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match=r"x \(2, 5, 7\) ends in 7 features .* D=8"):
+    P.stacked_matmul(x[..., :7], w, jnp.float32)
 
 
 def test_training_lowers_loss(params):

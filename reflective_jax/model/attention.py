@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from reflective_jax import array_typing as at
+from reflective_jax.kernels import common as kernel_common
 from reflective_jax.model import masks
 
 Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]  # (frame ids, roles)
@@ -102,11 +103,10 @@ def pad_to_even(q: at.Array, k: at.Array, v: at.Array, mask: at.Bool[at.Array, "
   training kernels with a mask refuse odd lengths, e.g. base_pi05's 8,259 tokens). Padded
   keys are masked out and padded queries attend to nothing, so the first Lq output rows
   are unchanged."""
-  pq, pk = q.shape[1] % 2, k.shape[1] % 2
-  if not pq and not pk:
-    return q, k, v, mask
-  seq = lambda x, n: jnp.pad(x, [(0, 0), (0, n)] + [(0, 0)] * (x.ndim - 2))
-  return seq(q, pq), seq(k, pk), seq(v, pk), jnp.pad(mask, ((0, 0), (0, pq), (0, pk)))
+  lq, lk = q.shape[1] + q.shape[1] % 2, k.shape[1] + k.shape[1] % 2
+  return (kernel_common.pad_to(q, 1, lq), kernel_common.pad_to(k, 1, lk),
+          kernel_common.pad_to(v, 1, lk),
+          kernel_common.pad_to(kernel_common.pad_to(mask, 1, lq), 2, lk))
 
 
 def _chunked(q, k, v, q_layout, k_layout, *, block_q: int = 128, **_):

@@ -95,6 +95,9 @@ def stacked_matmul(x: jax.Array, w: jax.Array, dtype) -> tuple[jax.Array, ...]:
   contiguous GEMM (benchmarks/RESULTS.md, training profile); the transpose here fuses
   into the cast of ``w`` to ``dtype``."""
   s, d, *n = w.shape
+  if x.shape[-1] != d:
+    raise ValueError(f"stacked_matmul: x {x.shape} ends in {x.shape[-1]} features but the "
+                     f"stacked weight {w.shape} is [S, D, ...] with D={d}; pass x [..., {d}]")
   w2 = jnp.moveaxis(w.astype(dtype), 0, 1).reshape(d, s * math.prod(n))
   y = (x.astype(dtype) @ w2).reshape(*x.shape[:-1], s, *n)
-  return tuple(y[..., i, *([slice(None)] * len(n))] for i in range(s))
+  return tuple(jnp.moveaxis(y, x.ndim - 1, 0))      # S arrays [..., *N]

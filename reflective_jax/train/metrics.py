@@ -29,7 +29,6 @@ import socket
 import struct
 import time
 
-
 from reflective_jax.model import layout as layout_lib
 from reflective_jax.model import masks
 from reflective_jax.model.configs import ModelConfig
