@@ -3,9 +3,12 @@
 # mujoco, grain and tyro: carry .whl/, made by ../shared/tools/gpu-wheels.sh plus
 # tyro/docstring-parser/typeguard/shtab/tokamax wheels). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
-# Stages: mask mask8 kv_small kv_graphs kv_base packed train env eval data paper. Logs and RESULTS.md go to $OUT.
+# Stages: mask mask8 kv_small kv_graphs kv_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
 # $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
 #   to a stage's command; each stage's full command is the first line of $OUT/STAGE.log.
+# A stage may carry a tag, STAGE.TAG (e.g. train.cublas), to run it again in another process:
+#   its log is $OUT/STAGE.TAG.log, its arguments $STAGE_TAG_ARGS (else $STAGE_ARGS), and
+#   $TAG_XLA_FLAGS (e.g. CUBLAS_XLA_FLAGS=--xla_gpu_enable_triton_gemm=false) is added to XLA_FLAGS.
 # The device tool brings back only a few files (in session 10, 8 of 12; the rest were dropped
 #   for their count), so $OUT holds only device.txt, the stage logs, RESULTS.md and what the
 #   stages write there themselves; profiler traces stay on the machine unless KEEP_TRACES=1.
@@ -36,7 +39,8 @@ echo 'get_kernel_stats_tool = None' > "$S/xprof/cli/tools.py"
 export PYTHONPATH="$S:$PWD" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.9}
 nvidia-smi -L | tee "$OUT/device.txt"
 for spec in "$@"; do
-  stage=${spec%%:*}; limit=${spec#*:}
+  stage=${spec%%:*}; limit=${spec#*:}; tag=""
+  case $stage in *.*) tag=${stage#*.}; stage=${stage%%.*} ;; esac
   if [ "$limit" = "$spec" ]; then   # default limits, from H100 runs on 2026-12-12 (see header)
     case $stage in
       mask) limit=300 ;; mask8) limit=120 ;; kv_small) limit=200 ;; kv_graphs) limit=120 ;; kv_base) limit=400 ;;
@@ -53,16 +57,22 @@ for spec in "$@"; do
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
     train) cmd="python3 benchmarks/train_throughput.py" ;;
+    gemm) cmd="python3 benchmarks/gemm_shapes.py --model base --batch 4" ;;
     env) cmd="python3 benchmarks/env_throughput.py --batches 1 64 1024 4096 --out benchmarks/RESULTS.md" ;;
     eval) cmd="python3 benchmarks/eval_throughput.py --batches 64 256 1024 2048" ;;
     data) cmd="python3 benchmarks/data_throughput.py" ;;
     paper) cmd="python3 -m experiments.paper_tables --out /tmp/paper" ;;
     *) echo "unknown stage $stage"; continue ;;
   esac
-  extra_var="$(echo "$stage" | tr a-z A-Z)_ARGS"; cmd="$cmd ${!extra_var:-}"   # e.g. TRAIN_ARGS
-  echo "\$ $cmd" > "$OUT/$stage.log"
-  eval timeout "$limit" $cmd >> "$OUT/$stage.log" 2>&1; rc=$?
-  echo "--- $stage rc=$rc"; tail -n 25 "$OUT/$stage.log"
+  extra_var="$(echo "$stage" | tr a-z A-Z)_ARGS"                       # e.g. TRAIN_ARGS
+  tag_var="$(echo "${stage}_$tag" | tr a-z A-Z)_ARGS"                  # e.g. TRAIN_CUBLAS_ARGS
+  [ -n "$tag" ] && [ -n "${!tag_var:-}" ] && extra_var=$tag_var
+  cmd="$cmd ${!extra_var:-}"; flags="${XLA_FLAGS:-}"
+  if [ -n "$tag" ]; then flags_var="$(echo "$tag" | tr a-z A-Z)_XLA_FLAGS"; flags="$flags ${!flags_var:-}"; fi
+  log="$OUT/$stage${tag:+.$tag}.log"
+  echo "\$ XLA_FLAGS='$flags' $cmd" > "$log"
+  XLA_FLAGS="$flags" eval timeout "$limit" $cmd >> "$log" 2>&1; rc=$?
+  echo "--- $stage${tag:+.$tag} rc=$rc"; tail -n 25 "$log"
 done
 if [ -d /tmp/paper ]; then
   eval python3 -m experiments.paper_tables --out /tmp/paper ${PAPER_ARGS:-} --stages report \

@@ -12,7 +12,12 @@ threads, which are used instead (host Python and runtime bookkeeping are left ou
 GPU, derived lanes that re-list the same kernels ("XLA Ops", "XLA Modules", "Steps",
 "TensorFlow Ops") are left out so no time is counted twice.
 
-  python benchmarks/profile_summary.py TRACE_DIR [--steps N] [--top 20]
+With ``--hlo`` (an XLA dump, ``XLA_FLAGS=--xla_dump_to=DIR``: the largest
+``*after_optimizations.txt`` under DIR, or that file), each top op's HLO instruction is
+listed too: a kernel event names its HLO op (``args.hlo_op``), so a cuBLAS kernel is traced
+back to its shapes and to the JAX source line in the instruction's metadata.
+
+  python benchmarks/profile_summary.py TRACE_DIR [--steps N] [--top 20] [--hlo DUMP_DIR]
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ class OpTime:
   kind: str
   total_us: float
   count: int
+  hlo_ops: tuple[str, ...] = ()   # the HLO ops its events name (args.hlo_op), first seen first
 
 
 def find_trace(path: str) -> str:
@@ -106,6 +112,7 @@ def op_times(events: list[dict], lanes: set[tuple[int, int]]) -> list[OpTime]:
     if e.get("ph") == "X" and (e["pid"], e.get("tid")) in lanes and not _skipped(e["name"]):
       per_lane[(e["pid"], e.get("tid"))].append(e)
   total, count = collections.Counter(), collections.Counter()
+  hlo_ops = collections.defaultdict(dict)   # op name -> {hlo op: None}, an ordered set
   for lane_events in per_lane.values():
     lane_events.sort(key=lambda e: (float(e["ts"]), -float(e.get("dur", 0.0))))
     self_time = [float(e.get("dur", 0.0)) for e in lane_events]
@@ -120,7 +127,54 @@ def op_times(events: list[dict], lanes: set[tuple[int, int]]) -> list[OpTime]:
     for e, t in zip(lane_events, self_time):
       total[e["name"]] += max(t, 0.0)
       count[e["name"]] += 1
-  return [OpTime(n, kind_of(n), t, count[n]) for n, t in total.most_common()]
+      if (e.get("args") or {}).get("hlo_op"):
+        hlo_ops[e["name"]][e["args"]["hlo_op"]] = None
+  return [OpTime(n, kind_of(n), t, count[n], tuple(hlo_ops[n])) for n, t in total.most_common()]
+
+
+def find_hlo(path: str) -> str:
+  """The largest ``*after_optimizations.txt`` under ``path`` (a file is returned as is)."""
+  if os.path.isfile(path):
+    return path
+  found = glob.glob(os.path.join(path, "**", "*after_optimizations.txt"), recursive=True)
+  if not found:
+    raise FileNotFoundError(f"no *after_optimizations.txt under {path}: run with "
+                            f"XLA_FLAGS=--xla_dump_to={path}")
+  return max(found, key=os.path.getsize)
+
+
+def _hlo_key(name: str) -> str:
+  return re.sub(r"[.\-]", "_", name.lstrip("%"))
+
+
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+) = (.*)$")
+_OP_NAME = re.compile(r'op_name="([^"]*)"')
+_SOURCE = re.compile(r'source_file="([^"]*)" source_line=(\d+)')
+
+
+def hlo_instructions(text: str) -> dict[str, str]:
+  """HLO instruction name (``.`` and ``-`` as ``_``, as kernel names spell them) -> a short
+  description: result and operand shapes, the custom-call target, the JAX op name's last
+  parts and the source line."""
+  parsed = [(m.group(1), m.group(2)) for m in map(_INSTRUCTION.match, text.splitlines()) if m]
+  # result shape of every instruction, to spell out operands (dumps print only their names)
+  shape = {name: re.sub(r"(?<=\])\{[^}]*\}", "", body.split(" ", 1)[0] if not body.startswith("(")
+                        else body[:body.index(")") + 1]) for name, body in parsed}
+  out = {}
+  for name, body in parsed:
+    head = re.split(r", (?:metadata|backend_config|calls|custom_call_target|frontend_attributes)=", body)[0]
+    head = re.sub(r"%([\w.\-]+)", lambda m: f"{shape.get(m.group(1), '')} %{m.group(1)}".lstrip(), head)
+    target = re.search(r'custom_call_target="([^"]*)"', body)
+    op_name, source = _OP_NAME.search(body), _SOURCE.search(body)
+    parts = [re.sub(r"(?<=\])\{[^}]*\}", "", head)[:300]]
+    if target:
+      parts.append(target.group(1))
+    if op_name:
+      parts.append("/".join(op_name.group(1).split("/")[-3:])[:120])
+    if source:
+      parts.append(f"{os.path.basename(source.group(1))}:{source.group(2)}")
+    out[_hlo_key(name)] = " · ".join(parts)
+  return out
 
 
 def kind_ms(ops: list[OpTime], steps: int = 1) -> dict[str, float]:
@@ -139,8 +193,10 @@ def trace_ops(path: str) -> tuple[list[OpTime], str]:
   return op_times(events, lanes), label
 
 
-def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str = "device") -> str:
-  """Two tables: device time per kind of op, and the ``top`` ops; times per step."""
+def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str = "device",
+             hlo: dict[str, str] | None = None) -> str:
+  """Two tables: device time per kind of op, and the ``top`` ops; times per step. With
+  ``hlo`` (``hlo_instructions``), a third: each top op's HLO instructions."""
   busy = sum(o.total_us for o in ops)
   if busy <= 0:
     return "(no device events in the trace)"
@@ -157,12 +213,24 @@ def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str 
     name = o.name if len(o.name) <= 80 else o.name[:77] + "..."
     lines.append(f"| `{name}` | {o.kind} | {o.total_us / steps / 1e3:.3f} | {o.count / steps:.1f} | "
                  f"{100 * o.total_us / busy:.1f}% |")
+  if hlo is not None:
+    lines += ["", "| op | HLO instruction (shapes · target · JAX op · source) |", "|---|---|"]
+    for o in ops[:top]:
+      names = o.hlo_ops or (o.name,)
+      found = [hlo[_hlo_key(n)] for n in names[:3] if _hlo_key(n) in hlo]
+      cell = "<br>".join(f.replace("|", "\\|") for f in found) or "(not in the dump)"
+      lines.append(f"| `{o.name[:60]}` | {cell} |")
   return "\n".join(lines)
 
 
-def summarize(path: str, steps: int = 1, top: int = 20) -> str:
+def summarize(path: str, steps: int = 1, top: int = 20, hlo_path: str | None = None) -> str:
+  """``markdown`` of the trace under ``path``; with ``hlo_path``, of its HLO dump too."""
   ops, label = trace_ops(path)
-  return markdown(ops, steps, top, label)
+  hlo = None
+  if hlo_path:
+    with open(find_hlo(hlo_path)) as f:
+      hlo = hlo_instructions(f.read())
+  return markdown(ops, steps, top, label, hlo)
 
 
 def main(argv=None) -> None:
@@ -170,8 +238,9 @@ def main(argv=None) -> None:
   ap.add_argument("trace", help="the trace directory (or a perfetto_trace.json.gz)")
   ap.add_argument("--steps", type=int, default=1, help="steps inside the trace (times are per step)")
   ap.add_argument("--top", type=int, default=20)
+  ap.add_argument("--hlo", default="", help="an XLA dump directory (or after_optimizations file)")
   args = ap.parse_args(argv)
-  print(summarize(args.trace, args.steps, args.top))
+  print(summarize(args.trace, args.steps, args.top, args.hlo or None))
 
 
 if __name__ == "__main__":

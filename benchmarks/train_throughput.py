@@ -14,13 +14,16 @@ table and replaces the "Training throughput" section of benchmarks/RESULTS.md
 With ``--profile-dir``, each row also traces ``--profile-steps`` steps after the timed ones
 (``jax.profiler``, into PROFILE_DIR/<experiment>-b<batch>-<remat>) and prints device time
 per kind of op and the top ops (``profile_summary.py``); the tables go to
-PROFILE_DIR/summary.md and, with the results, to benchmarks/RESULTS.md.
+PROFILE_DIR/summary.md and, with the results, to benchmarks/RESULTS.md. With
+``--hlo-dir DIR`` as well, XLA dumps each row's optimized train step under DIR and the
+summary lists the top ops' HLO instructions (shapes, JAX op, source line).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
+import glob
 import os
 import platform
 import sys
@@ -59,6 +62,7 @@ class Args:
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
   profile_steps: int = 3
+  hlo_dir: str = ""                       # with profile_dir: dump the optimized HLO here ("" = no)
   write: bool = True
 
 
@@ -83,6 +87,7 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
   mesh = mesh_lib.make_mesh(cfg.mesh)
   inputs.check_batch_size(batch, mesh)
   tx = step_lib.make_optimizer(cfg)
+  dumped_before = set(_hlo_dumps(args))
   t = time.perf_counter()
   state = step_lib.init_state(cfg, mesh, tx)
   train_step = step_lib.make_train_step(cfg, mesh, tx)
@@ -101,8 +106,9 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
     jax.block_until_ready(m)
     times.append(time.perf_counter() - t)
   dt = float(np.median(times))
-  profile = _profile(train_step, state, device_batch, args, f"{name}-b{batch}-{_remat(cfg)}") \
-      if args.profile_dir else None
+  new_dumps = sorted(set(_hlo_dumps(args)) - dumped_before, key=os.path.getsize)
+  profile = _profile(train_step, state, device_batch, args, f"{name}-b{batch}-{_remat(cfg)}",
+                     new_dumps[-1] if new_dumps else None) if args.profile_dir else None
   rates = metrics.throughput(cfg.model, batch, dt, mesh.devices.flatten().tolist())
   flops = metrics.train_flops_per_example(cfg.model)
   return {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
@@ -115,14 +121,22 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
           "loss": float(m["loss"]), "profile": profile, **rates}
 
 
-def _profile(train_step, state, device_batch, args: Args, tag: str) -> str:
-  """Traces ``args.profile_steps`` steps into PROFILE_DIR/tag; returns the Markdown summary."""
+def _hlo_dumps(args: Args) -> list[str]:
+  """The optimized-HLO files XLA has dumped under ``--hlo-dir`` so far."""
+  if not args.hlo_dir:
+    return []
+  return glob.glob(os.path.join(args.hlo_dir, "*after_optimizations.txt"))
+
+
+def _profile(train_step, state, device_batch, args: Args, tag: str, hlo: str | None) -> str:
+  """Traces ``args.profile_steps`` steps into PROFILE_DIR/tag; returns the Markdown summary
+  (with the top ops' instructions from ``hlo``, the row's optimized HLO, where given)."""
   out = os.path.join(args.profile_dir, tag)
   with jax.profiler.trace(out, create_perfetto_trace=True):
     for _ in range(args.profile_steps):
       state, m = train_step(state, device_batch)
     jax.block_until_ready(m)
-  return profile_summary.summarize(out, steps=args.profile_steps)
+  return profile_summary.summarize(out, steps=args.profile_steps, hlo_path=hlo)
 
 
 def _fmt(x, spec):
@@ -174,6 +188,11 @@ def section(rows: list[dict], args: Args, argv: list[str]) -> str:
 def main(argv: list[str] | None = None) -> None:
   argv = sys.argv[1:] if argv is None else argv
   args = tyro.cli(Args, args=argv)
+  if args.hlo_dir:   # before the first compile: XLA reads its flags when the backend starts
+    if not args.profile_dir:
+      raise SystemExit("--hlo-dir annotates the profile: pass --profile-dir as well")
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               f" --xla_dump_to={args.hlo_dir} --xla_dump_hlo_module_re=jit_step")
   if len(args.batch_sizes) != len(args.experiments):
     raise SystemExit(f"--batch-sizes {args.batch_sizes} needs one entry per experiment "
                      f"{args.experiments}")

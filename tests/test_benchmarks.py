@@ -86,6 +86,28 @@ def test_profile_summary_counts_self_time_on_device_lanes_once(tmp_path):
   assert ops == {"while.2": 50, "dot.1": 30, "fusion.4": 20}
 
 
+def test_profile_summary_traces_a_kernel_back_to_its_hlo_shapes(tmp_path):
+  ps = _load_script("profile_summary")
+  hlo = "\n".join([
+      "ENTRY %main {",
+      "  %p.1 = bf16[32716,2048]{1,0} parameter(0)",
+      "  %w.2 = bf16[2048,32768]{1,0} parameter(1)",
+      '  ROOT %custom-call.7 = (bf16[32716,32768]{1,0}, s8[4]{0}) custom-call(%p.1, %w.2), '
+      'custom_call_target="__cublas$gemm", metadata={op_name="jit(step)/jvp()/dot_general" '
+      'source_file="/x/transformer.py" source_line=100}, backend_config={"gemm_backend_config":{}}',
+      "}"])
+  (tmp_path / "module_0001.jit_step.sm_9.0_gpu_after_optimizations.txt").write_text(hlo)
+  described = ps.hlo_instructions(hlo)["custom_call_7"]
+  assert described.startswith("(bf16[32716,32768], s8[4]) custom-call(bf16[32716,2048] %p.1, "
+                              "bf16[2048,32768] %w.2)")
+  assert "__cublas$gemm" in described and "transformer.py:100" in described
+  ops = [ps.OpTime("sm80_gemm_kernel", "matmul", 10.0, 1, ("custom-call.7",)),
+         ps.OpTime("loop_fusion", "fusion", 5.0, 1)]
+  md = ps.markdown(ops, hlo=ps.hlo_instructions(open(ps.find_hlo(str(tmp_path))).read()))
+  assert "| `sm80_gemm_kernel` | (bf16[32716,32768], s8[4]) custom-call(" in md
+  assert "| `loop_fusion` | (not in the dump) |" in md
+
+
 def test_peak_memory_gib_takes_the_largest_device_peak_and_none_without_statistics():
   class Dev:
     def __init__(self, stats):
