@@ -132,6 +132,58 @@ def op_times(events: list[dict], lanes: set[tuple[int, int]]) -> list[OpTime]:
   return [OpTime(n, kind_of(n), t, count[n], tuple(hlo_ops[n])) for n, t in total.most_common()]
 
 
+@dataclasses.dataclass(frozen=True)
+class Idle:
+  span_us: float                                 # first kernel start to last kernel end
+  busy_us: float                                 # union of kernel intervals over the lanes
+  by_size: dict[str, tuple[int, float]]          # gap size class -> (count, total us)
+  largest: tuple[tuple[float, str, str], ...]    # (gap us, op before, op after), longest first
+
+
+_GAP_CLASSES = ((1000.0, ">= 1 ms"), (100.0, "0.1-1 ms"), (10.0, "10-100 us"), (0.0, "< 10 us"))
+
+
+def idle_gaps(events: list[dict], lanes: set[tuple[int, int]], top: int = 8) -> Idle:
+  """Where no lane of ``lanes`` runs a kernel: the gaps between the merged kernel
+  intervals, by size and the ``top`` longest with the ops either side."""
+  iv = sorted((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0.0)), e["name"])
+              for e in events if e.get("ph") == "X" and (e["pid"], e.get("tid")) in lanes
+              and not _skipped(e["name"]))
+  if not iv:
+    return Idle(0.0, 0.0, {}, ())
+  busy, gaps = 0.0, []
+  start, end, last = iv[0]
+  for s, e, name in iv[1:]:
+    if s > end:
+      busy += end - start
+      gaps.append((s - end, last, name))
+      start, end = s, e
+    if e >= end:
+      end, last = e, name
+  busy += end - start
+  by_size = {label: [0, 0.0] for _, label in _GAP_CLASSES}
+  for g, _, _ in gaps:
+    label = next(label for lo, label in _GAP_CLASSES if g >= lo)
+    by_size[label][0] += 1
+    by_size[label][1] += g
+  return Idle(iv[-1][1] - iv[0][0], busy, {k: tuple(v) for k, v in by_size.items()},
+              tuple(sorted(gaps, reverse=True)[:top]))
+
+
+def idle_markdown(idle: Idle, steps: int = 1) -> str:
+  """The idle time of ``idle_gaps`` per step: totals, gaps by size, the longest gaps."""
+  if idle.span_us <= 0:
+    return ""
+  per = lambda us: f"{us / steps / 1e3:.2f}"
+  lines = [f"Device timeline: {per(idle.span_us)} ms per step from the first kernel to the last, "
+           f"{per(idle.busy_us)} ms with a kernel running, {per(idle.span_us - idle.busy_us)} ms idle.",
+           "", "| gap | gaps / step | idle ms / step |", "|---|---:|---:|"]
+  lines += [f"| {k} | {n / steps:.1f} | {per(t)} |" for k, (n, t) in idle.by_size.items() if n]
+  lines += ["", "| longest gaps (ms) | after | before |", "|---:|---|---|"]
+  lines += [f"| {g / 1e3:.3f} | `{a[:50]}` | `{b[:50]}` |" for g, a, b in idle.largest]
+  return "\n".join(lines)
+
+
 def find_hlo(path: str) -> str:
   """The largest ``*after_optimizations.txt`` under ``path`` (a file is returned as is)."""
   if os.path.isfile(path):
@@ -225,12 +277,15 @@ def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str 
 
 def summarize(path: str, steps: int = 1, top: int = 20, hlo_path: str | None = None) -> str:
   """``markdown`` of the trace under ``path``; with ``hlo_path``, of its HLO dump too."""
-  ops, label = trace_ops(path)
+  events = load_events(path)
+  lanes, label = device_lanes(events)
+  ops = op_times(events, lanes)
   hlo = None
   if hlo_path:
     with open(find_hlo(hlo_path)) as f:
       hlo = hlo_instructions(f.read())
-  return markdown(ops, steps, top, label, hlo)
+  idle = idle_markdown(idle_gaps(events, lanes), steps) if label == "device" else ""
+  return markdown(ops, steps, top, label, hlo) + ("\n\n" + idle if idle else "")
 
 
 def main(argv=None) -> None:

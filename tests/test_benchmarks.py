@@ -72,6 +72,10 @@ def test_profile_summary_counts_self_time_on_device_lanes_once(tmp_path):
   md = ps.summarize(str(tmp_path), steps=2)
   assert "0.40 ms per step" in md                   # 800 us of stream time over 2 steps
   assert "| matmul | 0.300 | 75.0% |" in md
+  idle = ps.idle_gaps(ps.load_events(str(tmp_path)), lanes)
+  assert (idle.span_us, idle.busy_us) == (850, 800)   # one 50 us gap, after the second GEMM
+  assert idle.largest == ((50, "sm90_xmma_gemm_bf16", "ncclKernel_AllGather"),)
+  assert idle.by_size["10-100 us"] == (1, 50) and "0.03 ms idle" in md
   ms = ps.kind_ms(list(ops.values()), steps=2)
   assert ms == pytest.approx({"matmul": 0.3, "attention": 0.05, "fusion": 0.025, "collective": 0.025,
                               "total": 0.4})
