@@ -6,7 +6,7 @@ The rows per layer use the token counts at the given batch: the ViT sees every i
 patches, the VLM's layers the prefix tokens of ``Layout.training_sequence``, the action
 expert's its query tokens. Weights are
 f32 masters cast to the compute dtype inside the jitted function (as the train step does),
-and the weight gradient comes back in f32. This tells a slow GEMM in a training profile
+and both gradients are autodiff's (the weight gradient comes back in f32). This tells a slow GEMM in a training profile
 apart from a slow shape: if the padded M is much faster, the token count is the problem.
 
   python benchmarks/gemm_shapes.py --model base --batch 4          # on the GPU machine
@@ -53,11 +53,12 @@ def layer_shapes(cfg, batch: int) -> list[tuple[str, int, int, int]]:
 
 
 def _gemms(dtype):
-  """The three jitted GEMMs of a dense layer with f32 master weight ``w``."""
-  fwd = jax.jit(lambda x, w: x @ w.astype(dtype))
-  dx = jax.jit(lambda dy, w: dy @ w.astype(dtype).T)
-  dw = jax.jit(lambda x, dy: jnp.einsum("md,mf->df", x, dy,
-                                        preferred_element_type=jnp.float32))
+  """The three jitted GEMMs of a dense layer ``x @ w.astype(dtype)`` with f32 master weight
+  ``w``, the gradients as autodiff writes them (XLA drops the unused forward)."""
+  layer = lambda x, w: x @ w.astype(dtype)
+  fwd = jax.jit(layer)
+  dx = jax.jit(lambda x, w, dy: jax.vjp(lambda x: layer(x, w), x)[1](dy)[0])
+  dw = jax.jit(lambda x, w, dy: jax.vjp(lambda w: layer(x, w), w)[1](dy)[0])   # f32, as w
   return fwd, dx, dw
 
 
@@ -69,7 +70,7 @@ def time_layer(m: int, d: int, f: int, dtype, iters: int) -> dict[str, float]:
   w = jax.random.normal(k[2], (d, f), jnp.float32) / math.sqrt(d)
   fwd, dx, dw = _gemms(dtype)
   out = {}
-  for name, fn, args in (("fwd", fwd, (x, w)), ("dx", dx, (dy, w)), ("dw", dw, (x, dy))):
+  for name, fn, args in (("fwd", fwd, (x, w)), ("dx", dx, (x, w, dy)), ("dw", dw, (x, w, dy))):
     ms = common.timeit_ms(fn, *args, iters=iters)
     out[f"{name}_ms"] = ms
     out[f"{name}_tflops"] = 2 * m * d * f / (ms * 1e-3) / 1e12

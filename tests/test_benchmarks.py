@@ -185,3 +185,15 @@ def test_mask_kernels_model_shape_times_that_models_training_layout(tmp_path, ca
   assert (row["backend"], row["L"], row["Hq"], row["Hkv"], row["E"]) == (
       "xla (tiny layout)", length, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim)
   assert row["fwdbwd_ms"] > 0 and "the `tiny` model's training layout" in capsys.readouterr().out
+
+
+def test_gemm_shapes_counts_each_stream_of_a_training_example():
+  from reflective_jax.model.configs import get_config
+  gs = _load_script("gemm_shapes")
+  rows = {name: (m, d, f) for name, m, d, f in gs.layer_shapes(get_config("base"), batch=4)}
+  # base at K=8: 7 past frames of 1088 prefix tokens + 563 of the query frame's level 0;
+  # 8 x 10 query tokens; 15 images x 2 cameras x 256 patches.
+  assert rows["vlm gate_up"] == (4 * (7 * 1088 + 563), 2048, 2 * 16384)
+  assert rows["expert down"] == (4 * 80, 4096, 1024)
+  assert rows["vit mlp_in"] == (4 * 15 * 2 * 256, 1152, 4304)
+  assert rows["vlm kv"][2] == 2 * 1 * 256
