@@ -502,7 +502,8 @@ def test_splash_backend_in_the_model(params):
 def test_pallas_backend_in_the_model(params):
   """attention='pallas' (interpret mode here), with the kernel's plan built once per
   decode call and shared by every layer, gives the xla backend's loss and gradients
-  through the layer scan with remat, on a batch with an invalid frame."""
+  through the layer scan with remat, on a batch with an invalid frame; with the
+  training prefix padded (``pad_prefix_to``) as well, since PAD tokens change nothing."""
   ep = _episode(CFG, K + 1)
   batch = _packed_batch(CFG, ep, 1)
   assert not np.asarray(batch.frame_valid).all()
@@ -512,7 +513,9 @@ def test_pallas_backend_in_the_model(params):
     return fn(params)
 
   ref = loss_and_grads(CFG.replace(remat=True))
-  got = loss_and_grads(CFG.replace(remat=True, attention="pallas"))
+  padded = CFG.replace(remat=True, attention="pallas", pad_prefix_to=16)
+  assert layout_lib.make_layout(padded).prefix_padding > 0
+  got = loss_and_grads(padded)
   np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
   for g, r in zip(jax.tree.leaves(got[1]), jax.tree.leaves(ref[1])):
     np.testing.assert_allclose(g, r, atol=2e-5, rtol=2e-4)

@@ -310,5 +310,8 @@ def test_bad_input_and_cli():
   # FLOP accounting: attention counts only allowed pairs (< the dense L^2).
   lengths = metrics.sequence_lengths(MODEL)
   assert 0 < metrics.allowed_pairs(MODEL) < (lengths["prefix"] + lengths["query"]) ** 2
+  padded = MODEL.replace(pad_prefix_to=64)       # PAD tokens are not credited
+  assert metrics.train_flops_per_example(padded) == metrics.train_flops_per_example(MODEL)
+  assert metrics.tokens_per_example(padded) == metrics.tokens_per_example(MODEL)
   assert metrics.crc32c(b"123456789") == 0xE3069283
   assert metrics.throughput(MODEL, 8, 1.0, jax.devices())["mfu"] is None

@@ -73,6 +73,9 @@ class ModelConfig:
   scan_layers: bool = True
   remat: bool = False
   remat_policy: str = "nothing_saveable"  # with remat: what each layer keeps (REMAT_POLICIES)
+  # Training prefix padded with PAD tokens (invisible to every mask rule) to a multiple of
+  # this, so the VLM's GEMMs see a round token count (1 = no padding; values unchanged).
+  pad_prefix_to: int = 1
 
   def __post_init__(self):
     if self.context not in CONTEXTS:
@@ -95,6 +98,9 @@ class ModelConfig:
                        f"num_kv_heads={self.num_kv_heads}")
     if self.dtype not in ("float32", "bfloat16"):
       raise ValueError(f"ModelConfig.dtype={self.dtype!r}; valid: ('float32', 'bfloat16')")
+    if self.pad_prefix_to < 1:
+      raise ValueError(f"ModelConfig.pad_prefix_to must be >= 1 (1 = no padding), got "
+                       f"{self.pad_prefix_to}")
     if self.remat_policy not in REMAT_POLICIES:
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r}; valid: {REMAT_POLICIES}")
     if self.remat_policy == "attention_saveable" and self.attention != "pallas":

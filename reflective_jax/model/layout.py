@@ -11,7 +11,8 @@ last part present, and are absent when only level 0 is. The query frame (the las
 a training example, and the current frame of the cache) has level 0 only. Query
 slots (C tokens per frame) form a separate stream.
 
-Training prefix = K-1 past frames + the query frame's level 0; cache = K slots with
+Training prefix = K-1 past frames + the query frame's level 0 (+ ``prefix_padding`` PAD
+tokens of the last frame up to a multiple of ``cfg.pad_prefix_to``); cache = K slots with
 the past-frame layout (slot K-1 is filled by ``observe`` then ``commit``). Roles
 become PAD dynamically for padded instruction tokens and invalid frames.
 """
@@ -87,11 +88,21 @@ class Layout:
     lang = np.concatenate([li for _, li in blocks])
     return frame, role, lang
 
+  @property
+  def prefix_padding(self) -> int:
+    """PAD tokens closing the training prefix: (K-1)F + F0 up to a multiple of
+    ``cfg.pad_prefix_to``."""
+    return -((self.K - 1) * self.F + self.F0) % self.cfg.pad_prefix_to
+
   @functools.cached_property
   def train_prefix(self):
-    """(frame, static role, lang index) of the training prefix, each int32[(K-1)F + F0]."""
-    blocks = [self.frame_arrays(self.past)] * (self.K - 1) + [self.frame_arrays(self.level0)]
-    return self._sequence(blocks)
+    """(frame, static role, lang index) of the training prefix, each
+    int32[(K-1)F + F0 + prefix_padding]; the padding is PAD in the last frame."""
+    last = self.frame_arrays(self.level0)
+    pad = self.prefix_padding
+    last = (np.concatenate([last[0], np.full(pad, int(Role.PAD), np.int32)]),
+            np.concatenate([last[1], np.full(pad, -1, np.int32)]))
+    return self._sequence([self.frame_arrays(self.past)] * (self.K - 1) + [last])
 
   @functools.cached_property
   def cache(self):

@@ -156,6 +156,7 @@ def predict_velocity(cfg: ModelConfig, params, batch: Batch,
   b, k = batch.frame_valid.shape
   past, current = prefix_embeddings(cfg, params, batch)
   xp = current if past is None else jnp.concatenate([past.reshape(b, -1, cfg.width), current], 1)
+  xp = jnp.pad(xp, ((0, 0), (0, lay.prefix_padding), (0, 0)))    # PAD tokens (static role)
   frame_p, role_p, lang_p = lay.train_prefix
   roles_p = layout_lib.dynamic_roles(role_p, frame_p, lang_p, batch.token_mask, batch.frame_valid)
   xq, cond = query_stream(cfg, params, noisy_actions, t)

@@ -12,7 +12,7 @@ two backward matmuls); remat recomputation is not counted. Per example:
              plus 3 x 4 x (image tokens)^2 x vit_width per ViT layer and image.
 
 The layout is the static training one with every frame and instruction token valid, so
-PAD tokens are not credited. ``tokens/s`` counts decoder tokens (prefix + query slots).
+PAD tokens are not credited (nor the prefix's ``pad_prefix_to`` padding). ``tokens/s`` counts decoder tokens (prefix + query slots).
 Peak FLOP/s per device come from ``PEAK_FLOPS`` (dense bf16); on CPU MFU is n/a.
 
 TensorBoard: ``tensorboardX`` is not a dependency, so ``EventWriter`` writes scalar
@@ -53,7 +53,7 @@ def sequence_lengths(cfg: ModelConfig) -> dict[str, int]:
   lay = layout_lib.make_layout(cfg)
   k, n_img = cfg.context_frames, len(cfg.cameras) * cfg.num_patches
   images = len(cfg.cameras) * (k + (k - 1 if cfg.context == "OAO'" else 0))
-  return {"prefix": int(lay.train_prefix[0].size), "query": k * cfg.chunk,
+  return {"prefix": int(lay.train_prefix[0].size) - lay.prefix_padding, "query": k * cfg.chunk,
           "images": images, "image_tokens": images * cfg.num_patches, "n_img_per_frame": n_img}
 
 
