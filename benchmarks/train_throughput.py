@@ -59,6 +59,7 @@ class Args:
   remat: bool = True
   remat_policies: tuple[str, ...] = ()    # one per experiment (model.configs.REMAT_POLICIES); () = config's
   attention: str = ""                     # "" = the experiment's ModelConfig.attention
+  pad_prefix_to: int = 0                  # ModelConfig.pad_prefix_to (0 = the experiment's)
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
   profile_steps: int = 3
@@ -68,14 +69,22 @@ class Args:
 
 def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
   cfg = get_experiment(name)()
-  attention = {"attention": args.attention} if args.attention else {}  # with the policy: it may need it
+  overrides = {"attention": args.attention} if args.attention else {}  # with the policy: it may need it
+  if args.pad_prefix_to:
+    overrides["pad_prefix_to"] = args.pad_prefix_to
   model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy or cfg.model.remat_policy,
-                            **attention)
+                            **overrides)
   if args.smoke:
     model = get_config("tiny", image_size=32, patch_size=16, context_frames=2, max_lang_tokens=6,
-                       remat=args.remat, remat_policy=model.remat_policy, **attention)
+                       remat=args.remat, remat_policy=model.remat_policy, **overrides)
   return cfg.replace(model=model, data=cfg.data.replace(path="", batch_size=batch), mesh=args.mesh,
                      grad_accum=1, ema_decay=0.0, fsdp_min_bytes=0 if args.smoke else cfg.fsdp_min_bytes)
+
+
+def _label(name: str, cfg) -> str:
+  """The row's experiment cell: its name, and the prefix padding where there is one."""
+  m = cfg.model.pad_prefix_to
+  return f"{name} (prefix to x{m})" if m > 1 else name
 
 
 def _remat(cfg) -> str:
@@ -111,7 +120,7 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
                      new_dumps[-1] if new_dumps else None) if args.profile_dir else None
   rates = metrics.throughput(cfg.model, batch, dt, mesh.devices.flatten().tolist())
   flops = metrics.train_flops_per_example(cfg.model)
-  return {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
+  return {"experiment": _label(name, cfg), "model": cfg.model.name, "K": cfg.model.context_frames,
           "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "remat": _remat(cfg),
           "tokens_per_example": metrics.tokens_per_example(cfg.model),
@@ -214,7 +223,7 @@ def main(argv: list[str] | None = None) -> None:
       # lower) becomes a row and its traceback goes to the log, so a sweep such as
       # --experiments base_pi05 base_pi05 --batch-sizes 4 2 still measures the rest.
       traceback.print_exc()
-      r = {"experiment": name, "model": cfg.model.name, "K": cfg.model.context_frames,
+      r = {"experiment": _label(name, cfg), "model": cfg.model.name, "K": cfg.model.context_frames,
            "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
            "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "remat": _remat(cfg),
            "error": common.failure_text(e)}
