@@ -48,7 +48,7 @@ for spec in "$@"; do
       data) limit=120 ;; paper) limit=540 ;; *) limit=120 ;;
     esac
   fi
-  echo "=== $stage (limit ${limit}s) $(date +%T)"
+  echo "=== $stage${tag:+.$tag} (limit ${limit}s) $(date +%T)"
   case $stage in
     mask) cmd="python3 benchmarks/mask_kernels.py --ks 1,2,4,8,16 --head-dims 128,256 --no-tune --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
     mask8) cmd="python3 benchmarks/mask_kernels.py --ks 8 --head-dims 128 --no-tune --kv-heads 0 --check-cases 2 --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
