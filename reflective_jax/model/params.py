@@ -12,6 +12,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 import numpy as np
 
 # Logical axis names (weights). Activation names live with the sharding rules.
@@ -93,11 +94,13 @@ def stacked_matmul(x: jax.Array, w: jax.Array, dtype) -> tuple[jax.Array, ...]:
   Equals ``jnp.einsum("...D,SD...->S...", x, w)``. That einsum leaves ``S`` and ``N``
   apart around the contracted ``D`` in ``w``'s memory, so XLA cannot hand it to one
   contiguous GEMM (benchmarks/RESULTS.md, training profile); the transpose here fuses
-  into the cast of ``w`` to ``dtype``."""
+  into the cast of ``w`` to ``dtype``. The outputs are slices of the GEMM's [..., S, *N]
+  result (not a transpose of it), so the backward's cotangent is their concatenation,
+  which XLA fuses into the ops that produce them instead of a separate transpose pass."""
   s, d, *n = w.shape
   if x.shape[-1] != d:
     raise ValueError(f"stacked_matmul: x {x.shape} ends in {x.shape[-1]} features but the "
                      f"stacked weight {w.shape} is [S, D, ...] with D={d}; pass x [..., {d}]")
   w2 = jnp.moveaxis(w.astype(dtype), 0, 1).reshape(d, s * math.prod(n))
   y = (x.astype(dtype) @ w2).reshape(*x.shape[:-1], s, *n)
-  return tuple(jnp.moveaxis(y, x.ndim - 1, 0))      # S arrays [..., *N]
+  return tuple(lax.index_in_dim(y, i, axis=x.ndim - 1, keepdims=False) for i in range(s))
