@@ -268,8 +268,10 @@ def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str 
   if hlo is not None:
     lines += ["", "| op | HLO instruction (shapes · target · JAX op · source) |", "|---|---|"]
     for o in ops[:top]:
-      names = o.hlo_ops or (o.name,)
-      found = [hlo[_hlo_key(n)] for n in names[:3] if _hlo_key(n) in hlo]
+      # A kernel inside a command buffer names the buffer (``command_buffer_N``) as its
+      # HLO op; XLA's own fusion kernels are named like their instruction.
+      names = dict.fromkeys((*o.hlo_ops[:3], o.name))
+      found = [hlo[_hlo_key(n)] for n in names if _hlo_key(n) in hlo]
       cell = "<br>".join(f.replace("|", "\\|") for f in found) or "(not in the dump)"
       lines.append(f"| `{o.name[:60]}` | {cell} |")
   return "\n".join(lines)
