@@ -102,10 +102,12 @@ def _skipped(name: str) -> bool:
   return name.startswith(("ThreadpoolListener", "end: ", "ThunkExecutor", "SlinkyThreadPool"))
 
 
-def op_times(events: list[dict], lanes: set[tuple[int, int]]) -> list[OpTime]:
+def op_times(events: list[dict], lanes: set[tuple[int, int]], nested: bool = True) -> list[OpTime]:
   """Self time (duration minus nested events on the same lane) and count per op name over
   ``lanes``, longest first. Nesting happens on CPU, where a ``while`` op's event holds
-  its body's ops; GPU kernels do not nest. Runtime bookkeeping events
+  its body's ops. GPU kernels do not nest, but on one stream a kernel may start before
+  the previous one ends (programmatic dependent launch): pass ``nested=False`` for device
+  lanes, so each kernel keeps its whole duration. Runtime bookkeeping events
   (``ThreadpoolListener``, ``end: ...``, waits) are left out."""
   per_lane = collections.defaultdict(list)
   for e in events:
@@ -121,7 +123,7 @@ def op_times(events: list[dict], lanes: set[tuple[int, int]]) -> list[OpTime]:
       start = float(e["ts"])
       while stack and stack[-1][0] <= start:
         stack.pop()
-      if stack:
+      if stack and nested:
         self_time[stack[-1][1]] -= float(e.get("dur", 0.0))   # a direct child's full span
       stack.append((start + float(e.get("dur", 0.0)), i))
     for e, t in zip(lane_events, self_time):
@@ -242,7 +244,7 @@ def trace_ops(path: str) -> tuple[list[OpTime], str]:
   """``op_times`` over the trace's device lanes, and what the lanes are."""
   events = load_events(path)
   lanes, label = device_lanes(events)
-  return op_times(events, lanes), label
+  return op_times(events, lanes, nested=label != "device"), label
 
 
 def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str = "device",
@@ -257,7 +259,7 @@ def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str 
     by_kind[o.kind] += o.total_us
   lines = [f"Busy time on the {lanes_label} lanes (self time, summed over lanes): "
            f"{busy / steps / 1e3:.2f} ms per step ({steps} step(s) traced; work on parallel "
-           "streams or threads adds up).", "",
+           "streams or threads, or overlapping on one stream, adds up).", "",
            "| kind | ms / step | share |", "|---|---:|---:|"]
   lines += [f"| {k} | {t / steps / 1e3:.3f} | {100 * t / busy:.1f}% |" for k, t in by_kind.most_common()]
   lines += ["", f"| op (top {top}) | kind | ms / step | calls / step | share |", "|---|---|---:|---:|---:|"]
@@ -281,7 +283,7 @@ def summarize(path: str, steps: int = 1, top: int = 20, hlo_path: str | None = N
   """``markdown`` of the trace under ``path``; with ``hlo_path``, of its HLO dump too."""
   events = load_events(path)
   lanes, label = device_lanes(events)
-  ops = op_times(events, lanes)
+  ops = op_times(events, lanes, nested=label != "device")
   hlo = None
   if hlo_path:
     with open(find_hlo(hlo_path)) as f:

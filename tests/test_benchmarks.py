@@ -79,6 +79,11 @@ def test_profile_summary_counts_self_time_on_device_lanes_once(tmp_path):
   ms = ps.kind_ms(list(ops.values()), steps=2)
   assert ms == pytest.approx({"matmul": 0.3, "attention": 0.05, "fusion": 0.025, "collective": 0.025,
                               "total": 0.4})
+  # On a device stream a kernel that starts before the previous one ends (programmatic
+  # dependent launch) does not nest: both keep their whole duration.
+  pdl = [x(7, 1, "gemm_a", 0, 100), x(7, 1, "gemm_b", 90, 100)]
+  assert {o.name: o.total_us for o in ps.op_times(pdl, {(1, 7)}, nested=False)} == {
+      "gemm_a": 100, "gemm_b": 100}
   # Nested events (a CPU while op holding its body) count their self time only.
   host = [{"ph": "M", "name": "process_name", "pid": 3, "args": {"name": "/host:CPU"}},
           {"ph": "M", "name": "thread_name", "pid": 3, "tid": 1, "args": {"name": "tf_XLAPjRtCpuClient/1"}},
