@@ -215,13 +215,23 @@ CANDIDATES = {
                                   block_q_dq=32, block_k_dq=64, block_q_dkv=64,
                                   block_k_dkv=32, num_warps_bwd=8, num_stages_bwd=2),
           # Around the winner (its backward is still 6x its forward): more stages, and
-          # narrower dK/dV tiles with 4 warps. Not timed yet.
+          # narrower dK/dV tiles with 4 warps. Timed at base's shape (H200, 2026-12-13):
+          # the first needs more shared memory than the card has; the second won and is
+          # the default since.
           block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=3,
                                   block_q_dq=32, block_k_dq=64, block_q_dkv=64,
                                   block_k_dkv=32, num_warps_bwd=8, num_stages_bwd=3),
           block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
                                   block_q_dq=32, block_k_dq=64, block_q_dkv=32,
-                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2)],
+                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2),
+          # In base's train step (H200, 2026-12-13) the winner's dq kernel (4 warps) took
+          # 135 ms a step against 190 ms before, but its dK/dV kernel 319 ms against 295 ms
+          # for 64x32 tiles with 8 warps: each kernel's best, with their own warps. Not
+          # timed yet.
+          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
+                                  block_q_dq=32, block_k_dq=64, block_q_dkv=64,
+                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2,
+                                  num_warps_dkv=8, num_stages_dkv=2)],
 }
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 

@@ -6,6 +6,8 @@ gradients within atol=rtol=2e-5 of the jnp reference (interpret mode computes in
 bfloat16 within 3e-2 relative norm error of the f32 reference.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -246,3 +248,21 @@ def test_decode_kernel_matches_reference():
   with pytest.raises(ValueError, match="at most 64 queries.*'pallas'"):
     decode.attend(jnp.zeros((1, 65, 4, 32)), k[:1], v[:1],
                   (jnp.zeros((1, 65), int), jnp.zeros((1, 65), int)), (lay[0][:1], lay[1][:1]))
+
+
+def test_backward_kernels_launch_with_their_own_warps(monkeypatch):
+  """dq launches with num_warps_bwd / num_stages_bwd, dK/dV with num_warps_dkv /
+  num_stages_dkv where set (traced only: the launch parameters are fixed at trace time)."""
+  launched = []
+  real = block_sparse._params
+  monkeypatch.setattr(block_sparse, "_params", lambda w, s: launched.append((w, s)) or real(w, s))
+  lay = batch_layout(4, 1, 2, 64, "range", SMALL)
+  q = jnp.ones((1, 64, 2, 16))
+  kv = jnp.ones((1, 64, 1, 16))
+  for sizes, want in ((dataclasses.replace(TILES, num_warps_bwd=4, num_stages_bwd=3), [(4, 3), (4, 3)]),
+                      (dataclasses.replace(TILES, num_warps_bwd=4, num_stages_bwd=3,
+                                           num_warps_dkv=8, num_stages_dkv=1), [(4, 3), (8, 1)])):
+    launched.clear()
+    fn = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=sizes).sum()
+    jax.make_jaxpr(jax.grad(fn, argnums=(0, 1, 2)))(q, kv, kv)
+    assert launched[1:] == want          # [fwd, dq, dkv]

@@ -62,7 +62,9 @@ class BlockSizes:
   """Tile shapes (powers of two, >= 16) and Triton launch parameters per kernel.
 
   fwd: (block_q x block_k) tiles; dq: (block_q_dq x block_k_dq); dkv: (block_q_dkv x
-  block_k_dkv). Sequences are padded to a multiple of the largest block.
+  block_k_dkv). Sequences are padded to a multiple of the largest block. The backward
+  kernels launch with ``num_warps_bwd`` / ``num_stages_bwd``; ``num_warps_dkv`` /
+  ``num_stages_dkv`` (0 = the same) give the dK/dV kernel its own.
   """
   block_q: int = 128
   block_k: int = 64
@@ -74,6 +76,8 @@ class BlockSizes:
   num_warps_bwd: int = 8
   num_stages: int = 3
   num_stages_bwd: int = 2
+  num_warps_dkv: int = 0
+  num_stages_dkv: int = 0
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
@@ -88,6 +92,11 @@ class BlockSizes:
     # the earlier default (dK/dV tiles 64x32 with 8 warps), tuned at K=8, L=2304.
     return cls(block_q=128, block_k=64, block_q_dq=32, block_k_dq=64, block_q_dkv=32,
                block_k_dkv=32, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2)
+
+  @property
+  def dkv_launch(self) -> tuple[int, int]:
+    """(warps, stages) of the dK/dV kernel."""
+    return self.num_warps_dkv or self.num_warps_bwd, self.num_stages_dkv or self.num_stages_bwd
 
   @property
   def multiple(self) -> int:
@@ -330,8 +339,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   g = cfg.groups
   # delta_i = sum_e o_ie do_ie (FlashAttention-2, Alg. 2 line 4), as [B, Hq, Lq] like lse.
   delta = jnp.einsum("BQHE,BQHE->BHQ", o.astype(jnp.float32), do.astype(jnp.float32))
-  common = dict(interpret=cfg.interpret,
-                compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd))
+  launch = dict(interpret=cfg.interpret)
 
   bq, bk = bs.block_q_dq, bs.block_k_dq
   rows = dq_rows
@@ -353,7 +361,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
       out_specs=pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
       out_shape=jax.ShapeDtypeStruct(q.shape, q.dtype),
       name="block_sparse_dq",
-      **common,
+      compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd),
+      **launch,
   )(rows, k_end, q_start, q_end, q, k, v, do, lse, delta)
 
   bq, bk = bs.block_q_dkv, bs.block_k_dkv
@@ -378,7 +387,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
       out_specs=[pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h, 0))] * 2,
       out_shape=[jax.ShapeDtypeStruct((b, lk, hq, e), part)] * 2,
       name="block_sparse_dkv",
-      **common,
+      compiler_params=_params(*bs.dkv_launch),
+      **launch,
   )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta)
   if g > 1:
     dk = dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
