@@ -231,7 +231,18 @@ CANDIDATES = {
           block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
                                   block_q_dq=32, block_k_dq=64, block_q_dkv=64,
                                   block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2,
-                                  num_warps_dkv=8, num_stages_dkv=2)],
+                                  num_warps_dkv=8, num_stages_dkv=2),
+          # dK/dV with E split over two programs (BlockSizes.dkv_splits): 1.5x its matmul
+          # work, but [64, 128] accumulators instead of [32, 256] or [64, 256] (the
+          # 64x32/8-warp kernel used 255 registers at 12.5% occupancy). Not timed yet.
+          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
+                                  block_q_dq=32, block_k_dq=64, block_q_dkv=32,
+                                  block_k_dkv=64, num_warps_bwd=4, num_stages_bwd=2,
+                                  num_warps_dkv=4, dkv_splits=2),
+          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
+                                  block_q_dq=32, block_k_dq=64, block_q_dkv=64,
+                                  block_k_dkv=64, num_warps_bwd=4, num_stages_bwd=2,
+                                  num_warps_dkv=8, dkv_splits=2)],
 }
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 

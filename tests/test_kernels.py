@@ -98,10 +98,11 @@ def _loss_and_grads(fn, q, k, v, ct):
   return out, vjp(ct)
 
 
-@pytest.mark.parametrize("order,hkv,e,sizes,length", [("range", 4, 32, BIG, 128),
-                                                      ("model", 2, 24, SMALL, 72)])
-def test_matches_reference_f32(order, hkv, e, sizes, length):
-  """Forward and gradients in f32; the second case is GQA, non-range order, E=24."""
+@pytest.mark.parametrize("order,hkv,e,sizes,length,splits", [("range", 4, 32, BIG, 128, 1),
+                                                             ("model", 2, 24, SMALL, 72, 2)])
+def test_matches_reference_f32(order, hkv, e, sizes, length, splits):
+  """Forward and gradients in f32; the second case is GQA, non-range order, E=24 (padded
+  to 32), with the dK/dV kernel's head dim split over two programs."""
   b, hq = 3, 4
   lay = batch_layout(4, b, 3, length, order, sizes)
   # Example 2 is all PAD: every row attends to nothing.
@@ -112,7 +113,8 @@ def test_matches_reference_f32(order, hkv, e, sizes, length):
   v = jax.random.normal(ks[2], (b, length, hkv, e))
   ct = jax.random.normal(ks[3], q.shape)
   ours = jax.jit(lambda *a: _loss_and_grads(
-      lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=TILES),
+      lambda q_, k_, v_: block_sparse.attend(
+          q_, k_, v_, lay, lay, block_sizes=dataclasses.replace(TILES, dkv_splits=splits)),
       *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: block_sparse.attend_reference(*a, lay, lay),
                         q, k, v, ct)
@@ -169,6 +171,8 @@ def test_errors_name_the_values():
     z = jnp.zeros((1, 16, 2, 32))
     block_sparse.attend(z, z, z, lay, lay,
                         block_sizes=block_sparse.BlockSizes(block_q=24))
+  with pytest.raises(ValueError, match="dkv_splits=4 .* head dim 32"):
+    block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(dkv_splits=4))
 
 
 def test_splash_static_mask_with_dynamic_pad_equals_reference():
@@ -259,7 +263,8 @@ def test_backward_kernels_launch_with_their_own_warps(monkeypatch):
   lay = batch_layout(4, 1, 2, 64, "range", SMALL)
   q = jnp.ones((1, 64, 2, 16))
   kv = jnp.ones((1, 64, 1, 16))
-  for sizes, want in ((dataclasses.replace(TILES, num_warps_bwd=4, num_stages_bwd=3), [(4, 3), (4, 3)]),
+  for sizes, want in ((dataclasses.replace(TILES, num_warps_bwd=4, num_stages_bwd=3),
+                       [(4, 3), (4, 3)]),
                       (dataclasses.replace(TILES, num_warps_bwd=4, num_stages_bwd=3,
                                            num_warps_dkv=8, num_stages_dkv=1), [(4, 3), (8, 1)])):
     launched.clear()

@@ -64,7 +64,11 @@ class BlockSizes:
   fwd: (block_q x block_k) tiles; dq: (block_q_dq x block_k_dq); dkv: (block_q_dkv x
   block_k_dkv). Sequences are padded to a multiple of the largest block. The backward
   kernels launch with ``num_warps_bwd`` / ``num_stages_bwd``; ``num_warps_dkv`` /
-  ``num_stages_dkv`` (0 = the same) give the dK/dV kernel its own.
+  ``num_stages_dkv`` (0 = the same) give the dK/dV kernel its own. ``dkv_splits`` = S > 1
+  splits the head dim of dK/dV over S programs per key tile: each holds two
+  [block_k_dkv, E / S] accumulators instead of [block_k_dkv, E] (registers, at E=256)
+  and recomputes the scores and dP over the whole E, so the kernel does (2S + 2) / 4
+  times the matmul work of S=1 (1.5x at S=2).
   """
   block_q: int = 128
   block_k: int = 64
@@ -78,6 +82,7 @@ class BlockSizes:
   num_stages_bwd: int = 2
   num_warps_dkv: int = 0
   num_stages_dkv: int = 0
+  dkv_splits: int = 1
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
@@ -265,7 +270,9 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
 
 
 def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
-                lse_ref, delta_ref, dk_ref, dv_ref, *, scale: float, bq: int, bk: int):
+                lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool):
+  # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
+  qp_ref, dop_ref, dk_ref, dv_ref = refs if split else (q_ref, do_ref, *refs)
   j = pl.program_id(0)
   k, v = k_ref[...], v_ref[...]
   q_start, q_end = q_start_ref[...], q_end_ref[...]
@@ -278,17 +285,18 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     start = pl.multiple_of(i * bq, bq)
     rows = pl.ds(start, bq)
     q, do = q_ref[rows, :], do_ref[rows, :]
+    qp, dop = (qp_ref[rows, :], dop_ref[rows, :]) if split else (q, do)
     s = _dot(q, k, "nt") * qk_scale                                  # [bq, bk]
     if masked:
       mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end)
       s = jnp.where(mask, s, _NEG)
     p = jnp.exp2(s - lse_ref[rows][:, None])
-    dv = dv + _dot(p.astype(do.dtype), do, "tn")
+    dv = dv + _dot(p.astype(do.dtype), dop, "tn")
     ds = p * (_dot(do, v, "nt") - delta_ref[rows][:, None])
-    dk = dk + _dot(ds.astype(q.dtype), q, "tn")
+    dk = dk + _dot(ds.astype(q.dtype), qp, "tn")
     return dk, dv
 
-  zeros = jnp.zeros(k.shape, jnp.float32)
+  zeros = jnp.zeros(dk_ref.shape, jnp.float32)                      # [bk, E / splits]
   n_partial = list_ref[1]
   carry = lax.fori_loop(0, n_partial, functools.partial(body, masked=True), (zeros, zeros))
   dk, dv = lax.fori_loop(n_partial, list_ref[0], functools.partial(body, masked=False),
@@ -365,31 +373,37 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
       **launch,
   )(rows, k_end, q_start, q_end, q, k, v, do, lse, delta)
 
-  bq, bk = bs.block_q_dkv, bs.block_k_dkv
+  bq, bk, ns = bs.block_q_dkv, bs.block_k_dkv, bs.dkv_splits
   cols = dkv_cols
-  # One program per (k tile, batch, q head); with GQA each writes its own partial sum.
+  # One program per (k tile, batch, q head, part of E); with GQA each writes its own
+  # partial sum. Grid axis 2 counts (head, part) pairs: head = h // ns, part = h % ns.
   part = jnp.float32 if g > 1 else k.dtype
+  head = lambda h: lax.div(h, ns)
+  ep = e // ns
+  e_part_specs = [pl.BlockSpec((None, lq, None, ep),
+                               lambda j, z, h: (z, 0, head(h), lax.rem(h, ns)))] * 2
   dk, dv = pl.pallas_call(
-      functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk),
-      grid=(lk // bk, b, hq),
+      functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1),
+      grid=(lk // bk, b, hq * ns),
       in_specs=[
           pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
           pl.BlockSpec((None, lq), lambda j, z, h: (z, 0)),
           pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
           pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
-          pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, h, 0)),
-          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, lax.div(h, g), 0)),
-          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, lax.div(h, g), 0)),
-          pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, h, 0)),
-          pl.BlockSpec((None, None, lq), lambda j, z, h: (z, h, 0)),
-          pl.BlockSpec((None, None, lq), lambda j, z, h: (z, h, 0)),
-      ],
-      out_specs=[pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h, 0))] * 2,
+          pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, head(h), 0)),
+          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, lax.div(head(h), g), 0)),
+          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, lax.div(head(h), g), 0)),
+          pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, head(h), 0)),
+          pl.BlockSpec((None, None, lq), lambda j, z, h: (z, head(h), 0)),
+          pl.BlockSpec((None, None, lq), lambda j, z, h: (z, head(h), 0)),
+      ] + (e_part_specs if ns > 1 else []),
+      out_specs=[pl.BlockSpec((None, bk, None, ep),
+                              lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))] * 2,
       out_shape=[jax.ShapeDtypeStruct((b, lk, hq, e), part)] * 2,
       name="block_sparse_dkv",
       compiler_params=_params(*bs.dkv_launch),
       **launch,
-  )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta)
+  )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))
   if g > 1:
     dk = dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
     dv = dv.reshape(b, lk, hkv, g, e).sum(3).astype(v.dtype)
@@ -460,6 +474,11 @@ def _permute(x, perm, inv, identity):
   return lax.cond(identity, lambda a: a, lambda a: _gather_rows(a, perm, inv), x)
 
 
+def _padded_head_dim(e: int) -> int:
+  """E as the kernels see it: the next power of two, at least 16."""
+  return max(16, 1 << (e - 1).bit_length())
+
+
 def _check_inputs(q, k, v, q_layout, k_layout, blocks):
   common.check_shapes("block_sparse.attend", q, k, v, q_layout, k_layout)
   if not q.dtype == k.dtype == v.dtype or q.dtype not in (jnp.bfloat16, jnp.float16,
@@ -469,6 +488,11 @@ def _check_inputs(q, k, v, q_layout, k_layout, blocks):
   sizes = dataclasses.astuple(blocks)[:6]
   if any(s < 16 or s & (s - 1) for s in sizes):
     raise ValueError(f"block_sparse.attend: block sizes {sizes} must be powers of two >= 16")
+  e_p = _padded_head_dim(q.shape[-1])
+  ns = blocks.dkv_splits
+  if ns < 1 or ns & (ns - 1) or e_p // ns < 16:
+    raise ValueError(f"block_sparse.attend: dkv_splits={ns} must be a power of two that "
+                     f"leaves parts of >= 16 of the padded head dim {e_p}")
 
 
 class Plan(NamedTuple):
@@ -555,7 +579,7 @@ def attend(
 
   # Pad lengths to the plan's whole tiles and E to a power of two.
   lq_p, lk_p = plan.k_end.shape[1], plan.q_start.shape[1]
-  e_p = max(16, 1 << (e - 1).bit_length())
+  e_p = _padded_head_dim(e)
   qs = common.pad_to(common.pad_to(qs, 1, lq_p), 3, e_p)
   ks = common.pad_to(common.pad_to(ks, 1, lk_p), 3, e_p)
   vs = common.pad_to(common.pad_to(vs, 1, lk_p), 3, e_p)
