@@ -23,24 +23,22 @@ import sys
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  (benchmarks/common.py)
 from reflective_jax.model.configs import get_config  # noqa: E402
-from reflective_jax.model.layout import Role, make_layout  # noqa: E402
+from reflective_jax.model.layout import make_layout  # noqa: E402
+from reflective_jax.train import metrics  # noqa: E402
 
 
 def layer_shapes(cfg, batch: int) -> list[tuple[str, int, int, int]]:
   """(name, M, D_in, D_out) of every dense layer of one layer of ``cfg``'s ViT (every image
-  of ``batch`` examples: K observations and K-1 consequences per camera), VLM (prefix
-  tokens) and expert (query tokens)."""
-  _, role = make_layout(cfg).training_sequence
-  m_query = batch * int(np.sum(role == int(Role.QUERY)))
-  m_prefix = batch * role.size - m_query
+  of ``batch`` examples, ``metrics.sequence_lengths``), VLM (prefix tokens, with any
+  ``pad_prefix_to`` padding) and expert (query tokens)."""
+  n = metrics.sequence_lengths(cfg)
+  m_prefix = batch * make_layout(cfg).train_prefix[0].size   # with its padding: what GEMMs see
+  m_query, m_vit = batch * n["query"], batch * n["image_tokens"]
   hd, hq, hkv = cfg.head_dim, cfg.num_heads, cfg.num_kv_heads
-  images = batch * (2 * cfg.context_frames - 1) * len(cfg.cameras)
-  m_vit = images * (cfg.image_size // cfg.patch_size) ** 2
   w = cfg.vit_width
   rows = [("vit qkv", m_vit, w, 3 * w), ("vit o", m_vit, w, w),
           ("vit mlp_in", m_vit, w, cfg.vit_mlp_dim), ("vit mlp_out", m_vit, cfg.vit_mlp_dim, w)]

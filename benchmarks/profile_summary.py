@@ -102,6 +102,12 @@ def _skipped(name: str) -> bool:
   return name.startswith(("ThreadpoolListener", "end: ", "ThunkExecutor", "SlinkyThreadPool"))
 
 
+def _lane_events(events: list[dict], lanes: set[tuple[int, int]]):
+  """The complete ("X") events on ``lanes``, without runtime bookkeeping."""
+  return (e for e in events if e.get("ph") == "X" and (e["pid"], e.get("tid")) in lanes
+          and not _skipped(e["name"]))
+
+
 def op_times(events: list[dict], lanes: set[tuple[int, int]], nested: bool = True) -> list[OpTime]:
   """Self time (duration minus nested events on the same lane) and count per op name over
   ``lanes``, longest first. Nesting happens on CPU, where a ``while`` op's event holds
@@ -110,9 +116,8 @@ def op_times(events: list[dict], lanes: set[tuple[int, int]], nested: bool = Tru
   lanes, so each kernel keeps its whole duration. Runtime bookkeeping events
   (``ThreadpoolListener``, ``end: ...``, waits) are left out."""
   per_lane = collections.defaultdict(list)
-  for e in events:
-    if e.get("ph") == "X" and (e["pid"], e.get("tid")) in lanes and not _skipped(e["name"]):
-      per_lane[(e["pid"], e.get("tid"))].append(e)
+  for e in _lane_events(events, lanes):
+    per_lane[(e["pid"], e.get("tid"))].append(e)
   total, count = collections.Counter(), collections.Counter()
   hlo_ops = collections.defaultdict(dict)   # op name -> {hlo op: None}, an ordered set
   for lane_events in per_lane.values():
@@ -149,8 +154,7 @@ def idle_gaps(events: list[dict], lanes: set[tuple[int, int]], top: int = 8) -> 
   """Where no lane of ``lanes`` runs a kernel: the gaps between the merged kernel
   intervals, by size and the ``top`` longest with the ops either side."""
   iv = sorted((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0.0)), e["name"])
-              for e in events if e.get("ph") == "X" and (e["pid"], e.get("tid")) in lanes
-              and not _skipped(e["name"]))
+              for e in _lane_events(events, lanes))
   if not iv:
     return Idle(0.0, 0.0, {}, ())
   busy, gaps = 0.0, []
@@ -202,6 +206,7 @@ def _hlo_key(name: str) -> str:
 
 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+) = (.*)$")
+_LAYOUT = re.compile(r"(?<=\])\{[^}]*\}")   # the {1,0} after a shape
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
 _SOURCE = re.compile(r'source_file="([^"]*)" source_line=(\d+)')
 
@@ -212,15 +217,15 @@ def hlo_instructions(text: str) -> dict[str, str]:
   parts and the source line."""
   parsed = [(m.group(1), m.group(2)) for m in map(_INSTRUCTION.match, text.splitlines()) if m]
   # result shape of every instruction, to spell out operands (dumps print only their names)
-  shape = {name: re.sub(r"(?<=\])\{[^}]*\}", "", body.split(" ", 1)[0] if not body.startswith("(")
-                        else body[:body.index(")") + 1]) for name, body in parsed}
+  shape = {name: _LAYOUT.sub("", body.split(" ", 1)[0] if not body.startswith("(")
+                             else body[:body.index(")") + 1]) for name, body in parsed}
   out = {}
   for name, body in parsed:
     head = re.split(r", (?:metadata|backend_config|calls|custom_call_target|frontend_attributes)=", body)[0]
     head = re.sub(r"%([\w.\-]+)", lambda m: f"{shape.get(m.group(1), '')} %{m.group(1)}".lstrip(), head)
     target = re.search(r'custom_call_target="([^"]*)"', body)
     op_name, source = _OP_NAME.search(body), _SOURCE.search(body)
-    parts = [re.sub(r"(?<=\])\{[^}]*\}", "", head)[:300]]
+    parts = [_LAYOUT.sub("", head)[:300]]
     if target:
       parts.append(target.group(1))
     if op_name:
@@ -240,11 +245,17 @@ def kind_ms(ops: list[OpTime], steps: int = 1) -> dict[str, float]:
   return dict(out)
 
 
+def _lane_ops(events: list[dict]) -> tuple[list[OpTime], set[tuple[int, int]], str]:
+  """``op_times`` of the events' device lanes (kernels do not nest there), the lanes,
+  and what they are."""
+  lanes, label = device_lanes(events)
+  return op_times(events, lanes, nested=label != "device"), lanes, label
+
+
 def trace_ops(path: str) -> tuple[list[OpTime], str]:
   """``op_times`` over the trace's device lanes, and what the lanes are."""
-  events = load_events(path)
-  lanes, label = device_lanes(events)
-  return op_times(events, lanes, nested=label != "device"), label
+  ops, _, label = _lane_ops(load_events(path))
+  return ops, label
 
 
 def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str = "device",
@@ -282,8 +293,7 @@ def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str 
 def summarize(path: str, steps: int = 1, top: int = 20, hlo_path: str | None = None) -> str:
   """``markdown`` of the trace under ``path``; with ``hlo_path``, of its HLO dump too."""
   events = load_events(path)
-  lanes, label = device_lanes(events)
-  ops = op_times(events, lanes, nested=label != "device")
+  ops, lanes, label = _lane_ops(events)
   hlo = None
   if hlo_path:
     with open(find_hlo(hlo_path)) as f:

@@ -117,7 +117,8 @@ class Layout:
   @functools.cached_property
   def training_sequence(self) -> tuple[np.ndarray, np.ndarray]:
     """(frame ids, static roles) of a whole training example in the decoder's memory
-    order, [prefix | query], each int32[(K-1)F + F0 + K*C] (every frame valid)."""
+    order, [prefix | query], each int32[(K-1)F + F0 + prefix_padding + K*C] (every frame
+    valid)."""
     frame_p, role_p, _ = self.train_prefix
     return (np.concatenate([frame_p, self.query_frame]),
             np.concatenate([role_p, np.full(self.query_frame.size, int(Role.QUERY), np.int32)]))

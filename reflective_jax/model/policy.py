@@ -163,8 +163,7 @@ def predict_velocity(cfg: ModelConfig, params, batch: Batch,
   xq, cond = xq.reshape(b, k * cfg.chunk, -1), cond.reshape(b, k * cfg.chunk, -1)
   frame_q = lay.query_frame
   roles_q = jnp.where(jnp.take(batch.frame_valid, frame_q, axis=1), int(Role.QUERY), int(Role.PAD))
-  static = (np.concatenate([frame_p, frame_q]),
-            np.concatenate([role_p, np.full(frame_q.size, int(Role.QUERY), np.int32)]))
+  static = lay.training_sequence
   frame = jnp.broadcast_to(jnp.asarray(static[0]), (b, static[0].size))
   role = jnp.concatenate([roles_p, roles_q.astype(jnp.int32)], axis=1)
   tokens = transformer.Tokens(frame, role, masks.positions(frame, role, k))

@@ -12,7 +12,8 @@ two backward matmuls); remat recomputation is not counted. Per example:
              plus 3 x 4 x (image tokens)^2 x vit_width per ViT layer and image.
 
 The layout is the static training one with every frame and instruction token valid, so
-PAD tokens are not credited (nor the prefix's ``pad_prefix_to`` padding). ``tokens/s`` counts decoder tokens (prefix + query slots).
+PAD tokens are not credited (nor the prefix's ``pad_prefix_to`` padding). ``tokens/s``
+counts decoder tokens (prefix + query slots).
 Peak FLOP/s per device come from ``PEAK_FLOPS`` (dense bf16); on CPU MFU is n/a.
 
 TensorBoard: ``tensorboardX`` is not a dependency, so ``EventWriter`` writes scalar
