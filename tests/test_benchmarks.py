@@ -136,6 +136,8 @@ def test_profile_summary_names_a_missing_trace(tmp_path):
   ps = _load_script("profile_summary")
   with pytest.raises(FileNotFoundError, match="create_perfetto_trace=True"):
     ps.find_trace(str(tmp_path))
+  with pytest.raises(FileNotFoundError, match="XLA_FLAGS=--xla_dump_to="):
+    ps.find_hlo(str(tmp_path))
 
 
 def test_eval_throughput_rows_keep_throughput_when_only_the_latency_failed():
