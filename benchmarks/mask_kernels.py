@@ -24,6 +24,7 @@ Layout per frame (range order): 16 LANG, 1 TIME, 130 OBS, 10 QUERY, 10 ACTION, 1
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import functools
 import json
@@ -197,81 +198,88 @@ CANDIDATES = {
           block_sparse.BlockSizes(block_q=64, block_k=64, num_warps=4, block_q_dq=64,
                                   block_k_dq=64, block_q_dkv=64, block_k_dkv=64,
                                   num_warps_bwd=4, num_stages_bwd=3)],
-    256: [block_sparse.BlockSizes(block_q=64, block_k=64, block_q_dq=64, block_k_dq=32,
-                                  block_q_dkv=32, block_k_dkv=64, num_warps=4, num_warps_bwd=4,
-                                  num_stages=2),   # the E=256 default before 2026-12-13's tuning
-          block_sparse.BlockSizes(block_q=128, block_k=32, num_warps=8, num_stages=2,
-                                  block_q_dq=64, block_k_dq=32, block_q_dkv=32,
-                                  block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=2),
-          # The backward at E=256 ran 11 ms against the forward's 1.1 (H100, 2026-12-13):
-          # smaller dq/dkv tiles and more warps. The last one won and is now the default.
-          block_sparse.BlockSizes(block_q=64, block_k=64, num_warps=4, num_stages=2,
-                                  block_q_dq=32, block_k_dq=32, block_q_dkv=32,
-                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2),
-          block_sparse.BlockSizes(block_q=64, block_k=32, num_warps=8, num_stages=3,
-                                  block_q_dq=64, block_k_dq=32, block_q_dkv=32,
-                                  block_k_dkv=64, num_warps_bwd=8, num_stages_bwd=1),
-          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
-                                  block_q_dq=32, block_k_dq=64, block_q_dkv=64,
-                                  block_k_dkv=32, num_warps_bwd=8, num_stages_bwd=2),
-          # Around the winner (its backward is still 6x its forward): more stages, and
-          # narrower dK/dV tiles with 4 warps. Timed at base's shape (H200, 2026-12-13):
-          # the first needs more shared memory than the card has; the second won and is
-          # the default since.
-          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=3,
-                                  block_q_dq=32, block_k_dq=64, block_q_dkv=64,
-                                  block_k_dkv=32, num_warps_bwd=8, num_stages_bwd=3),
-          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
-                                  block_q_dq=32, block_k_dq=64, block_q_dkv=32,
-                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2),
-          # In base's train step (H200, 2026-12-13) the winner's dq kernel (4 warps) took
-          # 135 ms a step against 190 ms before, but its dK/dV kernel 319 ms against 295 ms
-          # for 64x32 tiles with 8 warps: each kernel's best, with their own warps. Not
-          # timed yet.
-          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
-                                  block_q_dq=32, block_k_dq=64, block_q_dkv=64,
-                                  block_k_dkv=32, num_warps_bwd=4, num_stages_bwd=2,
-                                  num_warps_dkv=8, num_stages_dkv=2),
-          # dK/dV with E split over two programs (BlockSizes.dkv_splits): 1.5x its matmul
-          # work, but [64, 128] accumulators instead of [32, 256] or [64, 256] (the
-          # 64x32/8-warp kernel used 255 registers at 12.5% occupancy). Not timed yet.
-          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
-                                  block_q_dq=32, block_k_dq=64, block_q_dkv=32,
-                                  block_k_dkv=64, num_warps_bwd=4, num_stages_bwd=2,
-                                  num_warps_dkv=4, dkv_splits=2),
-          block_sparse.BlockSizes(block_q=128, block_k=64, num_warps=8, num_stages=2,
-                                  block_q_dq=32, block_k_dq=64, block_q_dkv=64,
-                                  block_k_dkv=64, num_warps_bwd=4, num_stages_bwd=2,
-                                  num_warps_dkv=8, dkv_splits=2)],
 }
+# E=256: sweeps around the default (BlockSizes.for_head_dim(256)), each varying one
+# backward kernel's fields while the other kernel keeps the default's, so the change in
+# fwd+bwd time is that kernel's alone; ``tune`` combines the best of each sweep. Earlier
+# E=256 candidate lists and their times are in RESULTS.md (mask-kernel section). The dK/dV
+# kernel was the train step's largest (319 ms a step, 255 registers at 12.5% occupancy,
+# H200 2026-12-13) with its scores as [32, 32] q k^T tiles: M=32 is below what Hopper's
+# wgmma takes (64 per warp group), so most of these are key-major (scores k q^T, M = the
+# key tile), with larger key tiles (each q/dO load then serves more keys) and, to fit the
+# two [bk, E] f32 accumulators in registers, more warps or E split over programs.
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
+_DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd")
+_DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
+               "dkv_key_major")
+_dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True: dict(zip(
+    _DKV_FIELDS, (bq, bk, warps, stages, splits, key_major)))
+_dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages)))
+SWEEPS = {
+    256: {"dkv": [_dkv(32, 32, 4), _dkv(32, 64, 4), _dkv(32, 64, 8), _dkv(64, 64, 8),
+                  _dkv(16, 64, 4), _dkv(32, 128, 8), _dkv(32, 64, 8, stages=3),
+                  _dkv(64, 64, 8, splits=2), _dkv(32, 128, 8, splits=2),
+                  _dkv(64, 128, 8, splits=2), _dkv(32, 64, 4, splits=2),
+                  _dkv(64, 32, 8, key_major=False)],
+          "dq": [_dq(64, 64, 4), _dq(64, 32, 4), _dq(64, 64, 8), _dq(128, 32, 8),
+                 _dq(32, 64, 4, stages=3), _dq(32, 128, 4)]},
+}
+
+
+def _fields(blocks, names) -> dict:
+  return {f: getattr(blocks, f) for f in names}
+
+
+def candidates(head_dim: int) -> list[tuple[str, "block_sparse.BlockSizes"]]:
+  """[(kind, BlockSizes)] to time: with sweeps, the default ('default', its dK/dV launch
+  pinned so a dq sweep leaves that kernel alone) and each sweep's members ('dq', 'dkv');
+  else the head dim's candidate list ('all')."""
+  if head_dim in SWEEPS:
+    base = block_sparse.BlockSizes.for_head_dim(head_dim)
+    warps, stages = base.dkv_launch
+    base = dataclasses.replace(base, num_warps_dkv=warps, num_stages_dkv=stages)
+    return [("default", base)] + [(kind, dataclasses.replace(base, **fields))
+                                  for kind, sweep in SWEEPS[head_dim].items() for fields in sweep]
+  return [("all", c) for c in CANDIDATES.get(head_dim, [])]
 
 
 def tune(head_dim, args, log):
-  """Best forward fields and best backward fields among the candidates, combined (None:
-  no candidates for this head dim, so the kernel's defaults are timed)."""
-  if head_dim not in CANDIDATES:
-    log(f"tune E={head_dim}: no candidate block sizes (they exist for {sorted(CANDIDATES)}); "
-        "timing the defaults")
+  """Best block sizes among ``candidates`` (None: there are none for this head dim, so
+  the kernel's defaults are timed). The forward's fields come from the fastest forward;
+  with sweeps, the dQ and dK/dV fields each from the fastest fwd+bwd of their sweep and
+  the default, else all backward fields from the fastest backward."""
+  cands = candidates(head_dim)
+  if not cands:
+    log(f"tune E={head_dim}: no candidate block sizes (they exist for "
+        f"{sorted(set(CANDIDATES) | set(SWEEPS))}); timing the defaults")
     return None
   lay = shape_layout(args, 8)
   hkv = getattr(args, "model_kv_heads", args.heads)   # set by main with --model
   q, k, v, do = inputs(args.batch, lay[0].shape[1], args.heads, hkv, head_dim)
-  res = []
-  for c in CANDIDATES[head_dim]:
+  res, fwd_ms = [], {}                 # the forward is timed once per distinct fwd fields
+  for kind, c in cands:
     try:
       fwd, fb = make_fns(backend_fn("pallas", 8, c), lay, lay)
-      t_f, t_fb = timeit(fwd, q, k, v), timeit(fb, q, k, v, do)
-      res.append((c, t_f, t_fb))
-      log(f"tune E={head_dim} {c}: fwd {t_f:.3f} ms fwd+bwd {t_fb:.3f} ms")
+      key = tuple(_fields(c, _FWD_FIELDS).values())
+      if key not in fwd_ms:
+        fwd_ms[key] = timeit(fwd, q, k, v)
+      res.append((kind, c, fwd_ms[key], timeit(fb, q, k, v, do)))
+      log(f"tune E={head_dim} [{kind}] {c}: fwd {res[-1][2]:.3f} ms fwd+bwd {res[-1][3]:.3f} ms")
     except Exception as e:  # pylint: disable=broad-except
-      log(f"tune E={head_dim} {c}: FAILED {type(e).__name__}: {str(e)[:300]}")
+      log(f"tune E={head_dim} [{kind}] {c}: FAILED {type(e).__name__}: {str(e)[:300]}")
   if not res:
     return None
-  best_f = min(res, key=lambda r: r[1])[0]
-  best_b = min(res, key=lambda r: r[2] - r[1])[0]
-  import dataclasses  # pylint: disable=import-outside-toplevel
-  best = dataclasses.replace(best_b, **{f: getattr(best_f, f) for f in _FWD_FIELDS})
+  fastest = lambda kinds, key: min((r for r in res if r[0] in kinds), key=key, default=None)
+  best_f = min(res, key=lambda r: r[2])[1]
+  if head_dim in SWEEPS:
+    best = cands[0][1]
+    for kind, names in (("dq", _DQ_FIELDS), ("dkv", _DKV_FIELDS)):
+      part = fastest({"default", kind}, lambda r: r[3])
+      if part is not None:
+        best = dataclasses.replace(best, **_fields(part[1], names))
+  else:
+    best = fastest({"all"}, lambda r: r[3] - r[2])[1]
+  best = dataclasses.replace(best, **_fields(best_f, _FWD_FIELDS))
   log(f"tune E={head_dim} chosen {best}")
   return best
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import glob
+import json
 import os
 import platform
 import sys
@@ -40,6 +41,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  (benchmarks/common.py)
 import profile_summary  # noqa: E402  (benchmarks/profile_summary.py)
 from experiments import get_experiment  # noqa: E402
+from reflective_jax.kernels import block_sparse  # noqa: E402
 from reflective_jax.model import policy  # noqa: E402
 from reflective_jax.model.batch import fake_batch  # noqa: E402
 from reflective_jax.model.configs import get_config  # noqa: E402
@@ -64,6 +66,7 @@ class Args:
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
   profile_steps: int = 3
   hlo_dir: str = ""                       # with profile_dir: dump the optimized HLO here ("" = no)
+  blocks_from: str = ""                   # a mask_kernels.py --json file: its tuned blocks for pallas
   write: bool = True
 
 
@@ -79,6 +82,25 @@ def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
                        remat=args.remat, remat_policy=model.remat_policy, **overrides)
   return cfg.replace(model=model, data=cfg.data.replace(path="", batch_size=batch), mesh=args.mesh,
                      grad_accum=1, ema_decay=0.0, fsdp_min_bytes=0 if args.smoke else cfg.fsdp_min_bytes)
+
+
+def use_tuned_blocks(path: str) -> dict[int, "block_sparse.BlockSizes"]:
+  """Makes the ``pallas`` attention use the blocks a ``mask_kernels.py --json`` run chose
+  (its ``"blocks"``: padded head dim -> ``repr(BlockSizes)``; untuned dims are skipped),
+  through ``block_sparse.TUNED``. Returns what it set."""
+  try:
+    with open(path) as f:
+      chosen = json.load(f).get("blocks") or {}
+  except FileNotFoundError:
+    raise SystemExit(f"--blocks-from {path}: no such file; pass the --json file that "
+                     "benchmarks/mask_kernels.py --tune wrote") from None
+  tuned = {int(e): block_sparse.BlockSizes.parse(text) for e, text in chosen.items()
+           if text not in ("", "None")}
+  if not tuned:
+    raise SystemExit(f"--blocks-from {path}: it holds no tuned block sizes ('blocks': {chosen}); "
+                     "run benchmarks/mask_kernels.py with --tune")
+  block_sparse.TUNED.update(tuned)
+  return tuned
 
 
 def _label(name: str, cfg) -> str:
@@ -191,6 +213,8 @@ def section(rows: list[dict], args: Args, argv: list[str]) -> str:
       f"{args.remat}, policy per row), synthetic batches, {args.steps} timed steps after {args.warmup} warm-up; "
       "MFU = MaxText-style FLOPs (6 x matmul params x tokens + attention over allowed mask pairs, "
       "no remat recompute) / (devices x dense bf16 peak: H100/H200 989 TFLOP/s); n/a on CPU",
+      *([f"- pallas attention blocks (`--blocks-from`): {block_sparse.TUNED}"]
+        if block_sparse.TUNED else []),
       "", table(rows)])
 
 
@@ -202,6 +226,9 @@ def main(argv: list[str] | None = None) -> None:
       raise SystemExit("--hlo-dir annotates the profile: pass --profile-dir as well")
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                f" --xla_dump_to={args.hlo_dir} --xla_dump_hlo_module_re=jit_step")
+  if args.blocks_from:
+    print(f"pallas attention blocks from {args.blocks_from}: {use_tuned_blocks(args.blocks_from)}",
+          flush=True)
   if len(args.batch_sizes) != len(args.experiments):
     raise SystemExit(f"--batch-sizes {args.batch_sizes} needs one entry per experiment "
                      f"{args.experiments}")

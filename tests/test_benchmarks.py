@@ -1,6 +1,7 @@
 """Benchmark plumbing that decides what a table row says (benchmarks/common.py)."""
 
 import importlib.util
+import json
 import pathlib
 
 import pytest
@@ -204,3 +205,56 @@ def test_gemm_shapes_counts_each_stream_of_a_training_example():
   assert rows["expert down"] == (4 * 80, 4096, 1024)
   assert rows["vit mlp_in"] == (4 * 15 * 2 * 256, 1152, 4304)
   assert rows["vlm kv"][2] == 2 * 1 * 256
+
+
+def test_mask_kernels_tune_takes_each_backward_kernel_from_its_own_sweep(monkeypatch):
+  """With sweeps, the dQ fields come from the dq sweep's fastest and the dK/dV fields from
+  the dkv sweep's, on top of the default; timings here are fakes keyed by the fields."""
+  import argparse  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
+  script = _load_script("mask_kernels")
+  dq_best, dkv_best = script.SWEEPS[256]["dq"][2], script.SWEEPS[256]["dkv"][3]
+  matches = lambda c, fields: all(getattr(c, f) == v for f, v in fields.items())
+
+  def fake_timeit(fn, *args):
+    kind, c = fn
+    if kind == "fwd":
+      return 1.0
+    return 1.0 + (1.0 if matches(c, dq_best) else 3.0) + (1.0 if matches(c, dkv_best) else 5.0)
+
+  monkeypatch.setattr(script, "make_fns", lambda fn, *_: (("fwd", fn.keywords["block_sizes"]),
+                                                          ("fb", fn.keywords["block_sizes"])))
+  monkeypatch.setattr(script, "timeit", fake_timeit)
+  monkeypatch.setattr(script, "shape_layout", lambda *_: (jnp.zeros((1, 8)),) * 2)
+  monkeypatch.setattr(script, "inputs", lambda *_: (None,) * 4)
+  logged = []
+  best = script.tune(256, argparse.Namespace(batch=1, heads=8), logged.append)
+  assert matches(best, dq_best) and matches(best, dkv_best)
+  default = block_sparse.BlockSizes.for_head_dim(256)
+  assert [getattr(best, f) for f in script._FWD_FIELDS] == [getattr(default, f)
+                                                           for f in script._FWD_FIELDS]
+  # The dq sweep left the dK/dV launch as the default resolves it (pinned, not 0 = "same").
+  dq_rows = [c for kind, c in script.candidates(256) if kind == "dq"]
+  assert all(c.dkv_launch == default.dkv_launch for c in dq_rows)
+  assert sum("[dkv]" in line for line in logged) == len(script.SWEEPS[256]["dkv"])
+
+
+def test_train_throughput_blocks_from_a_tuner_json(tmp_path, monkeypatch):
+  from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
+  script = _load_script("train_throughput")
+  monkeypatch.setattr(block_sparse, "TUNED", {})
+  chosen = block_sparse.BlockSizes(block_q_dkv=16, block_k_dkv=64, dkv_key_major=True,
+                                   num_warps_dkv=4)
+  path = tmp_path / "mask.json"
+  path.write_text(json.dumps({"blocks": {"256": repr(chosen), "128": "None"}}))
+  assert script.use_tuned_blocks(str(path)) == {256: chosen}
+  assert block_sparse.BlockSizes.for_head_dim(256) == chosen
+  assert block_sparse.BlockSizes.for_head_dim(64) != chosen
+  with pytest.raises(SystemExit, match="no such file"):
+    script.use_tuned_blocks(str(tmp_path / "missing.json"))
+  path.write_text(json.dumps({"blocks": {"128": "None"}}))
+  with pytest.raises(SystemExit, match="no tuned block sizes"):
+    script.use_tuned_blocks(str(path))
+  with pytest.raises(ValueError, match="unknown field 'block_z'.*valid"):
+    block_sparse.BlockSizes.parse("BlockSizes(block_z=3)")

@@ -98,11 +98,14 @@ def _loss_and_grads(fn, q, k, v, ct):
   return out, vjp(ct)
 
 
-@pytest.mark.parametrize("order,hkv,e,sizes,length,splits", [("range", 4, 32, BIG, 128, 1),
-                                                             ("model", 2, 24, SMALL, 72, 2)])
-def test_matches_reference_f32(order, hkv, e, sizes, length, splits):
+@pytest.mark.parametrize("order,hkv,e,sizes,length,splits,key_major",
+                         [("range", 4, 32, BIG, 128, 1, False),
+                          ("model", 2, 24, SMALL, 72, 2, True),
+                          ("range", 2, 32, BIG, 128, 1, True)])
+def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major):
   """Forward and gradients in f32; the second case is GQA, non-range order, E=24 (padded
-  to 32), with the dK/dV kernel's head dim split over two programs."""
+  to 32), with the dK/dV kernel's head dim split over two programs; the last two run
+  that kernel key-major (``BlockSizes.dkv_key_major``)."""
   b, hq = 3, 4
   lay = batch_layout(4, b, 3, length, order, sizes)
   # Example 2 is all PAD: every row attends to nothing.
@@ -114,7 +117,8 @@ def test_matches_reference_f32(order, hkv, e, sizes, length, splits):
   ct = jax.random.normal(ks[3], q.shape)
   ours = jax.jit(lambda *a: _loss_and_grads(
       lambda q_, k_, v_: block_sparse.attend(
-          q_, k_, v_, lay, lay, block_sizes=dataclasses.replace(TILES, dkv_splits=splits)),
+          q_, k_, v_, lay, lay, block_sizes=dataclasses.replace(TILES, dkv_splits=splits,
+                                                          dkv_key_major=key_major)),
       *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: block_sparse.attend_reference(*a, lay, lay),
                         q, k, v, ct)

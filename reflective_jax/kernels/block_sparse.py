@@ -68,7 +68,10 @@ class BlockSizes:
   splits the head dim of dK/dV over S programs per key tile: each holds two
   [block_k_dkv, E / S] accumulators instead of [block_k_dkv, E] (registers, at E=256)
   and recomputes the scores and dP over the whole E, so the kernel does (2S + 2) / 4
-  times the matmul work of S=1 (1.5x at S=2).
+  times the matmul work of S=1 (1.5x at S=2). ``dkv_key_major`` computes that kernel's
+  scores as [block_k_dkv, block_q_dkv] (k q^T), so all four of its matmuls have the key
+  tile as M (Hopper's wgmma needs M >= 64 per warp group) and none takes a transposed
+  register operand; False: [block_q_dkv, block_k_dkv] (q k^T), P^T dO and dS^T Q.
   """
   block_q: int = 128
   block_k: int = 64
@@ -83,12 +86,15 @@ class BlockSizes:
   num_warps_dkv: int = 0
   num_stages_dkv: int = 0
   dkv_splits: int = 1
+  dkv_key_major: bool = False
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
     """Defaults per head dim, the fastest of the tuner's candidates on an H100 at K=8,
-    L=2304 (benchmarks/RESULTS.md). E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the
-    class defaults."""
+    L=2304 (benchmarks/RESULTS.md), unless ``TUNED`` names blocks for the padded head dim.
+    E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the class defaults."""
+    if _padded_head_dim(head_dim) in TUNED:
+      return TUNED[_padded_head_dim(head_dim)]
     if head_dim <= 128:
       return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                  block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3)
@@ -98,6 +104,30 @@ class BlockSizes:
     return cls(block_q=128, block_k=64, block_q_dq=32, block_k_dq=64, block_q_dkv=32,
                block_k_dkv=32, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2)
 
+  @classmethod
+  def parse(cls, text: str) -> "BlockSizes":
+    """The inverse of ``repr``: ``BlockSizes(block_q=128, ..., dkv_key_major=True)`` (as
+    the tuner logs and benchmarks/mask_kernels.py's JSON store it); fields left out keep
+    their class defaults."""
+    names = {f.name: f.type for f in dataclasses.fields(cls)}
+    body = text.strip()
+    if body.startswith(f"{cls.__name__}(") and body.endswith(")"):
+      body = body[len(cls.__name__) + 1:-1]
+    kwargs = {}
+    for item in filter(None, (part.strip() for part in body.split(","))):
+      name, _, value = (x.strip() for x in item.partition("="))
+      if name not in names:
+        raise ValueError(f"BlockSizes.parse: unknown field {name!r} in {text!r}; "
+                         f"valid: {tuple(names)}")
+      if value in ("True", "False"):
+        kwargs[name] = value == "True"
+      elif value.isdigit():
+        kwargs[name] = int(value)
+      else:
+        raise ValueError(f"BlockSizes.parse: {name}={value!r} in {text!r} is not an int "
+                         "or True/False")
+    return cls(**kwargs)
+
   @property
   def dkv_launch(self) -> tuple[int, int]:
     """(warps, stages) of the dK/dV kernel."""
@@ -106,6 +136,12 @@ class BlockSizes:
   @property
   def multiple(self) -> int:
     return max(dataclasses.astuple(self)[:6])
+
+
+# Blocks that ``BlockSizes.for_head_dim`` returns instead of its defaults, keyed by padded
+# head dim; empty unless a benchmark sets it from a tuner's run (train_throughput.py
+# --blocks-from).
+TUNED: dict[int, BlockSizes] = {}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,7 +225,12 @@ def _tile_lists(k_end, q_start, q_end, bq: int, bk: int):
   return compact(active, full), compact(t(active), t(full))
 
 
-def _tile_mask(rows, cols, k_end, q_start, q_end):
+def _tile_mask(rows, cols, k_end, q_start, q_end, transposed: bool = False):
+  """[len(rows), len(cols)] allowed pairs of a tile (``transposed``: [len(cols), len(rows)],
+  built as such rather than transposed in registers)."""
+  if transposed:
+    return ((cols[:, None] < k_end[None, :]) & (q_start[:, None] <= rows[None, :])
+            & (rows[None, :] < q_end[:, None]))
   return ((cols[None, :] < k_end[:, None]) & (q_start[None, :] <= rows[:, None])
           & (rows[:, None] < q_end[None, :]))
 
@@ -270,8 +311,11 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
 
 
 def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
-                lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool):
+                lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool,
+                key_major: bool):
   # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
+  # ``key_major``: scores and dP as [bk, bq] (k q^T, v dO^T), so every matmul has the key
+  # tile as its M dimension and P^T, dS^T need no transpose; else [bq, bk] (q k^T).
   qp_ref, dop_ref, dk_ref, dv_ref = refs if split else (q_ref, do_ref, *refs)
   j = pl.program_id(0)
   k, v = k_ref[...], v_ref[...]
@@ -286,13 +330,25 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     rows = pl.ds(start, bq)
     q, do = q_ref[rows, :], do_ref[rows, :]
     qp, dop = (qp_ref[rows, :], dop_ref[rows, :]) if split else (q, do)
+    lse, delta = lse_ref[rows], delta_ref[rows]
+    if key_major:
+      s = _dot(k, q, "nt") * qk_scale                                # [bk, bq]
+      if masked:
+        mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end,
+                          transposed=True)
+        s = jnp.where(mask, s, _NEG)
+      p = jnp.exp2(s - lse[None, :])
+      dv = dv + _dot(p.astype(do.dtype), dop, "nn")
+      ds = p * (_dot(v, do, "nt") - delta[None, :])
+      dk = dk + _dot(ds.astype(q.dtype), qp, "nn")
+      return dk, dv
     s = _dot(q, k, "nt") * qk_scale                                  # [bq, bk]
     if masked:
       mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end)
       s = jnp.where(mask, s, _NEG)
-    p = jnp.exp2(s - lse_ref[rows][:, None])
+    p = jnp.exp2(s - lse[:, None])
     dv = dv + _dot(p.astype(do.dtype), dop, "tn")
-    ds = p * (_dot(do, v, "nt") - delta_ref[rows][:, None])
+    ds = p * (_dot(do, v, "nt") - delta[:, None])
     dk = dk + _dot(ds.astype(q.dtype), qp, "tn")
     return dk, dv
 
@@ -383,7 +439,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   e_part_specs = [pl.BlockSpec((None, lq, None, ep),
                                lambda j, z, h: (z, 0, head(h), lax.rem(h, ns)))] * 2
   dk, dv = pl.pallas_call(
-      functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1),
+      functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
+                        key_major=bs.dkv_key_major),
       grid=(lk // bk, b, hq * ns),
       in_specs=[
           pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
