@@ -200,29 +200,28 @@ CANDIDATES = {
                                   num_warps_bwd=4, num_stages_bwd=3)],
 }
 # E=256: sweeps around the default (BlockSizes.for_head_dim(256)), each varying one
-# backward kernel's fields while the other kernel keeps the default's, so the change in
-# fwd+bwd time is that kernel's alone; ``tune`` combines the best of each sweep. Earlier
-# E=256 candidate lists and their times are in RESULTS.md (mask-kernel section). The dK/dV
-# kernel was the train step's largest (319 ms a step, 255 registers at 12.5% occupancy,
-# H200 2026-12-13) with its scores as [32, 32] q k^T tiles: M=32 is below what Hopper's
-# wgmma takes (64 per warp group), so most of these are key-major (scores k q^T, M = the
-# key tile), with larger key tiles (each q/dO load then serves more keys) and, to fit the
-# two [bk, E] f32 accumulators in registers, more warps or E split over programs.
+# kernel's fields while the others keep the default's, so the change in time is that
+# kernel's alone; ``tune`` combines the best of each sweep.
+# Round 1 (H100, 2026-12-13, RESULTS.md): around the query-major 32x32 dK/dV default
+# (23.4 ms fwd+bwd), key-major dK/dV (scores k q^T: the key tile is every matmul's M, as
+# Hopper's wgmma wants >= 64 per warp group) with 64x64 tiles and 8 warps won (19.5 ms),
+# and dq 64x64 with 4 warps (21.1 ms); together 17.2 ms, now the default. Round 2 (below)
+# varies stages and tile shapes around those winners, and the forward's tiles.
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
                "dkv_key_major")
+_fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, stages)))
+_dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages)))
 _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True: dict(zip(
     _DKV_FIELDS, (bq, bk, warps, stages, splits, key_major)))
-_dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages)))
 SWEEPS = {
-    256: {"dkv": [_dkv(32, 32, 4), _dkv(32, 64, 4), _dkv(32, 64, 8), _dkv(64, 64, 8),
-                  _dkv(16, 64, 4), _dkv(32, 128, 8), _dkv(32, 64, 8, stages=3),
-                  _dkv(64, 64, 8, splits=2), _dkv(32, 128, 8, splits=2),
-                  _dkv(64, 128, 8, splits=2), _dkv(32, 64, 4, splits=2),
-                  _dkv(64, 32, 8, key_major=False)],
-          "dq": [_dq(64, 64, 4), _dq(64, 32, 4), _dq(64, 64, 8), _dq(128, 32, 8),
-                 _dq(32, 64, 4, stages=3), _dq(32, 128, 4)]},
+    256: {"dkv": [_dkv(64, 64, 8, stages=3), _dkv(64, 64, 8, stages=1), _dkv(128, 64, 8),
+                  _dkv(64, 32, 8), _dkv(128, 32, 8), _dkv(64, 128, 8, splits=2, stages=1),
+                  _dkv(64, 64, 8, splits=2, stages=1), _dkv(128, 64, 8, stages=1)],
+          "dq": [_dq(64, 64, 4, stages=3), _dq(64, 64, 4, stages=1), _dq(128, 64, 8),
+                 _dq(64, 128, 4), _dq(128, 64, 4), _dq(64, 32, 4, stages=3)],
+          "fwd": [_fwd(128, 128, 8), _fwd(128, 32, 8, stages=3), _fwd(64, 128, 4)]},
 }
 
 
@@ -232,8 +231,8 @@ def _fields(blocks, names) -> dict:
 
 def candidates(head_dim: int) -> list[tuple[str, "block_sparse.BlockSizes"]]:
   """[(kind, BlockSizes)] to time: with sweeps, the default ('default', its dK/dV launch
-  pinned so a dq sweep leaves that kernel alone) and each sweep's members ('dq', 'dkv');
-  else the head dim's candidate list ('all')."""
+  pinned so a dq sweep leaves that kernel alone) and each sweep's members ('fwd', 'dq',
+  'dkv'); else the head dim's candidate list ('all')."""
   if head_dim in SWEEPS:
     base = block_sparse.BlockSizes.for_head_dim(head_dim)
     warps, stages = base.dkv_launch

@@ -207,21 +207,22 @@ def test_gemm_shapes_counts_each_stream_of_a_training_example():
   assert rows["vlm kv"][2] == 2 * 1 * 256
 
 
-def test_mask_kernels_tune_takes_each_backward_kernel_from_its_own_sweep(monkeypatch):
-  """With sweeps, the dQ fields come from the dq sweep's fastest and the dK/dV fields from
-  the dkv sweep's, on top of the default; timings here are fakes keyed by the fields."""
+def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
+  """With sweeps, the forward, dQ and dK/dV fields each come from their sweep's fastest
+  (the default competing in each), on top of the default; timings here are fakes keyed
+  by the fields."""
   import argparse  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
   script = _load_script("mask_kernels")
-  dq_best, dkv_best = script.SWEEPS[256]["dq"][2], script.SWEEPS[256]["dkv"][3]
+  sweeps = script.SWEEPS[256]
+  best = {"fwd": sweeps["fwd"][-1], "dq": sweeps["dq"][2], "dkv": sweeps["dkv"][3]}
   matches = lambda c, fields: all(getattr(c, f) == v for f, v in fields.items())
+  cost = lambda c, kind, fast, slow: fast if matches(c, best[kind]) else slow
 
   def fake_timeit(fn, *args):
     kind, c = fn
-    if kind == "fwd":
-      return 1.0
-    return 1.0 + (1.0 if matches(c, dq_best) else 3.0) + (1.0 if matches(c, dkv_best) else 5.0)
+    fwd = cost(c, "fwd", 0.5, 1.0)
+    return fwd if kind == "fwd" else fwd + cost(c, "dq", 1.0, 3.0) + cost(c, "dkv", 1.0, 5.0)
 
   monkeypatch.setattr(script, "make_fns", lambda fn, *_: (("fwd", fn.keywords["block_sizes"]),
                                                           ("fb", fn.keywords["block_sizes"])))
@@ -229,15 +230,16 @@ def test_mask_kernels_tune_takes_each_backward_kernel_from_its_own_sweep(monkeyp
   monkeypatch.setattr(script, "shape_layout", lambda *_: (jnp.zeros((1, 8)),) * 2)
   monkeypatch.setattr(script, "inputs", lambda *_: (None,) * 4)
   logged = []
-  best = script.tune(256, argparse.Namespace(batch=1, heads=8), logged.append)
-  assert matches(best, dq_best) and matches(best, dkv_best)
-  default = block_sparse.BlockSizes.for_head_dim(256)
-  assert [getattr(best, f) for f in script._FWD_FIELDS] == [getattr(default, f)
-                                                           for f in script._FWD_FIELDS]
-  # The dq sweep left the dK/dV launch as the default resolves it (pinned, not 0 = "same").
-  dq_rows = [c for kind, c in script.candidates(256) if kind == "dq"]
-  assert all(c.dkv_launch == default.dkv_launch for c in dq_rows)
-  assert sum("[dkv]" in line for line in logged) == len(script.SWEEPS[256]["dkv"])
+  chosen = script.tune(256, argparse.Namespace(batch=1, heads=8), logged.append)
+  assert all(matches(chosen, fields) for fields in best.values()), chosen
+  # Each sweep left the other kernels as the default has them, the dK/dV launch included
+  # (pinned, so a dq sweep's warps do not reach it through num_warps_dkv=0).
+  default = script.candidates(256)[0][1]
+  for kind, c in script.candidates(256)[1:]:
+    others = [f for k, f in (("fwd", script._FWD_FIELDS), ("dq", script._DQ_FIELDS),
+                             ("dkv", script._DKV_FIELDS)) if k != kind]
+    assert all(getattr(c, f) == getattr(default, f) for names in others for f in names)
+  assert sum("[dkv]" in line for line in logged) == len(sweeps["dkv"])
 
 
 def test_train_throughput_blocks_from_a_tuner_json(tmp_path, monkeypatch):
