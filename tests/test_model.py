@@ -587,20 +587,26 @@ def test_split_cache_attention_gives_the_same_cache_and_actions(params, cache_fn
 def test_attention_saveable_remat_runs_the_kernel_forward_once(params):
   """remat_policy='attention_saveable' keeps the block-sparse kernel's residuals: after
   XLA's dead-code elimination the gradient runs the forward kernel once per layer
-  (nothing_saveable: twice, the recomputation), with the same gradients; other backends
-  refuse the policy."""
+  (nothing_saveable: twice, the recomputation), with the same gradients;
+  'attention_q_saveable' keeps the kernel's queries too, so the gradient has fewer
+  matmuls (no query projection recomputed); other backends refuse both policies."""
   batch = _packed_batch(CFG, _episode(CFG, K + 1), 1)
-  grads, fwd_loops = {}, {}
-  for pol in ("nothing_saveable", "attention_saveable"):
+  grads, fwd_loops, dots = {}, {}, {}
+  for pol in ("nothing_saveable", "attention_saveable", "attention_q_saveable"):
     cfg = CFG.replace(remat=True, attention="pallas", remat_policy=pol)
     fn = jax.jit(jax.grad(lambda p, c=cfg: policy.loss(c, p, batch, jax.random.key(4))[0]))
     compiled = fn.lower(params).compile()
     # Interpret mode lowers each kernel to while loops named after it in their metadata.
     fwd_loops[pol] = sum(" while(" in line and "block_sparse_fwd" in line
                          for line in compiled.as_text().splitlines())
+    dots[pol] = sum(" dot(" in line for line in compiled.as_text().splitlines())
     grads[pol] = compiled(params)
   assert fwd_loops["nothing_saveable"] == 2 * fwd_loops["attention_saveable"] > 0, fwd_loops
-  for g, r in zip(jax.tree.leaves(grads["attention_saveable"]), jax.tree.leaves(grads["nothing_saveable"])):
-    np.testing.assert_allclose(g, r, atol=1e-6, rtol=1e-5)
-  with pytest.raises(ValueError, match="attention_saveable.*set attention='pallas'"):
-    CFG.replace(remat=True, remat_policy="attention_saveable")
+  assert fwd_loops["attention_q_saveable"] == fwd_loops["attention_saveable"], fwd_loops
+  assert dots["attention_q_saveable"] < dots["attention_saveable"], dots
+  for pol in ("attention_saveable", "attention_q_saveable"):
+    for g, r in zip(jax.tree.leaves(grads[pol]), jax.tree.leaves(grads["nothing_saveable"])):
+      np.testing.assert_allclose(g, r, atol=1e-6, rtol=1e-5)
+  for pol in ("attention_saveable", "attention_q_saveable"):
+    with pytest.raises(ValueError, match=f"{pol}.*set attention='pallas'"):
+      CFG.replace(remat=True, remat_policy=pol)

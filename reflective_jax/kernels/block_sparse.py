@@ -48,7 +48,7 @@ from jax.experimental.pallas import triton as plgpu
 from reflective_jax import array_typing as at
 from reflective_jax.kernels import common
 from reflective_jax.model import attention, masks
-from reflective_jax.model.configs import ATTENTION_RESIDUAL
+from reflective_jax.model.configs import ATTENTION_QUERY, ATTENTION_RESIDUAL
 
 Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]
 _NEG = -1e30              # finite "minus infinity" for masked logits
@@ -487,10 +487,12 @@ def _flash_fwd(cfg, q, k, v, k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols)
   """The output and the backward's residuals. The output, the logsumexp, k and v carry
   ``ATTENTION_RESIDUAL``, which remat policy ``attention_saveable`` keeps, so no backward
   re-runs this forward (the output is named too: the layer's recomputed out-projection
-  reads it). q is left to be recomputed: with grouped KV heads it is the largest residual,
-  and its projection is a small part of the layer."""
+  reads it). q carries ``ATTENTION_QUERY``, kept only by ``attention_q_saveable``: with
+  grouped KV heads it is the largest residual, and its projection a small part of the
+  layer."""
   o, lse = _fwd_call(cfg, q, k, v, k_end, q_start, q_end, fwd_rows)
   k, v, o, lse = (checkpoint_name(a, ATTENTION_RESIDUAL) for a in (k, v, o, lse))
+  q = checkpoint_name(q, ATTENTION_QUERY)
   return o, (q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o, lse)
 
 

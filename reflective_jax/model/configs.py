@@ -21,11 +21,16 @@ EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
 # jax.checkpoint_policies by name: from least memory (recompute all) to most, and
 # "attention_saveable": keep only the block-sparse kernel's forward residuals (its k, v,
 # output and logsumexp, ``ATTENTION_RESIDUAL``), so the backward recomputes the layer's
-# matmuls but never the attention forward (``attention="pallas"`` only).
+# matmuls but never the attention forward; "attention_q_saveable": those and the kernel's
+# queries (``ATTENTION_QUERY``; with grouped KV heads the largest of them), so the
+# backward does not recompute the query projection either (``attention="pallas"`` only).
 REMAT_POLICIES: tuple[str, ...] = ("nothing_saveable", "attention_saveable",
-                                   "dots_with_no_batch_dims_saveable", "dots_saveable",
-                                   "everything_saveable")
+                                   "attention_q_saveable", "dots_with_no_batch_dims_saveable",
+                                   "dots_saveable", "everything_saveable")
 ATTENTION_RESIDUAL = "attention_residual"   # checkpoint_name of the kernel's residuals
+ATTENTION_QUERY = "attention_query"         # checkpoint_name of the kernel's queries
+_NAMED_POLICIES = {"attention_saveable": (ATTENTION_RESIDUAL,),
+                   "attention_q_saveable": (ATTENTION_RESIDUAL, ATTENTION_QUERY)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,8 +108,8 @@ class ModelConfig:
                        f"{self.pad_prefix_to}")
     if self.remat_policy not in REMAT_POLICIES:
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r}; valid: {REMAT_POLICIES}")
-    if self.remat_policy == "attention_saveable" and self.attention != "pallas":
-      raise ValueError("ModelConfig.remat_policy='attention_saveable' names the residuals of the "
+    if self.remat_policy in _NAMED_POLICIES and self.attention != "pallas":
+      raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r} names the residuals of the "
                        f"block-sparse kernel, which attention={self.attention!r} does not run; "
                        "set attention='pallas' or choose another remat_policy")
 
@@ -114,8 +119,8 @@ class ModelConfig:
     if not self.remat:
       return fn
     import jax  # pylint: disable=import-outside-toplevel
-    if self.remat_policy == "attention_saveable":
-      policy = jax.checkpoint_policies.save_only_these_names(ATTENTION_RESIDUAL)
+    if self.remat_policy in _NAMED_POLICIES:
+      policy = jax.checkpoint_policies.save_only_these_names(*_NAMED_POLICIES[self.remat_policy])
     else:
       policy = getattr(jax.checkpoint_policies, self.remat_policy)
     return jax.checkpoint(fn, policy=policy)
