@@ -98,12 +98,12 @@ class BlockSizes:
     if head_dim <= 128:
       return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                  block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3)
-    # E = 256 (the base model's head dim): the tuner's sweeps at base's own training shape
-    # (H100, 2026-12-13; L=8259, Hq=8, Hkv=1): fwd+bwd 17.2 ms against 23.4 ms for the
-    # earlier default (query-major 32x32 dK/dV tiles, 4 warps; dq 32x64).
+    # E = 256 (the base model's head dim): the tuner's two sweep rounds at base's own
+    # training shape (H100s, 2026-12-13; L=8259, Hq=8, Hkv=1): fwd+bwd 17.1-17.2 ms against
+    # 23.4 ms for the earlier default (query-major 32x32 dK/dV tiles, 4 warps; dq 32x64).
     return cls(block_q=128, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                block_k_dkv=64, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2,
-               num_warps_dkv=8, num_stages_dkv=2, dkv_key_major=True)
+               num_warps_dkv=8, num_stages_dkv=3, dkv_key_major=True)
 
   @classmethod
   def parse(cls, text: str) -> "BlockSizes":
