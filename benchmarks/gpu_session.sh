@@ -25,7 +25,8 @@
 # took 434 s in one call; `kv_small` with 5 modes, parts and 2 profiles at K=1/8 plus
 # `eval` small@2048 took 211 s; `kv_base` (base, K=1/8, 3 modes) 43 s; `train` with three
 # base_pi05 rows that ran out of memory 140 s; `mask` tuning at E=256 (5 candidates, K=1/8)
-# about 100 s.
+# about 100 s. H100, session 12: `mask --model base --tune` with 19 sweep candidates took ~190 s,
+# a base_pi05 `train` row with a profile ~100 s (compile 57-83 s), `train.small` ~70 s.
 # A stage cut by its limit keeps only what it printed: every script prints each row as it
 # is measured.
 set -u

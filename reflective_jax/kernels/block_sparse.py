@@ -110,7 +110,7 @@ class BlockSizes:
     """The inverse of ``repr``: ``BlockSizes(block_q=128, ..., dkv_key_major=True)`` (as
     the tuner logs and benchmarks/mask_kernels.py's JSON store it); fields left out keep
     their class defaults."""
-    names = {f.name: f.type for f in dataclasses.fields(cls)}
+    names = [f.name for f in dataclasses.fields(cls)]
     body = text.strip()
     if body.startswith(f"{cls.__name__}(") and body.endswith(")"):
       body = body[len(cls.__name__) + 1:-1]
