@@ -93,8 +93,9 @@ class BlockSizes:
     """Defaults per head dim, the fastest of the tuner's candidates on an H100 at K=8,
     L=2304 (benchmarks/RESULTS.md), unless ``TUNED`` names blocks for the padded head dim.
     E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the class defaults."""
-    if _padded_head_dim(head_dim) in TUNED:
-      return TUNED[_padded_head_dim(head_dim)]
+    tuned = TUNED.get(_padded_head_dim(head_dim))
+    if tuned is not None:
+      return tuned
     if head_dim <= 128:
       return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                  block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3)
@@ -323,6 +324,10 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   q_start, q_end = q_start_ref[...], q_end_ref[...]
   cols = j * bk + jnp.arange(bk)
   qk_scale = scale * _LOG2E
+  # Tiles are [bk, bq] key-major, [bq, bk] else: per-query vectors (lse, delta) broadcast
+  # along the query axis, and P^T dO, dS^T Q contract the tile's query axis with dO's, Q's.
+  per_query = (lambda x: x[None, :]) if key_major else (lambda x: x[:, None])
+  acc = "nn" if key_major else "tn"
 
   def body(t, carry, masked: bool):
     dk, dv = carry
@@ -332,25 +337,16 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     q, do = q_ref[rows, :], do_ref[rows, :]
     qp, dop = (qp_ref[rows, :], dop_ref[rows, :]) if split else (q, do)
     lse, delta = lse_ref[rows], delta_ref[rows]
-    if key_major:
-      s = _dot(k, q, "nt") * qk_scale                                # [bk, bq]
-      if masked:
-        mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end,
-                          transposed=True)
-        s = jnp.where(mask, s, _NEG)
-      p = jnp.exp2(s - lse[None, :])
-      dv = dv + _dot(p.astype(do.dtype), dop, "nn")
-      ds = p * (_dot(v, do, "nt") - delta[None, :])
-      dk = dk + _dot(ds.astype(q.dtype), qp, "nn")
-      return dk, dv
-    s = _dot(q, k, "nt") * qk_scale                                  # [bq, bk]
+    s = (_dot(k, q, "nt") if key_major else _dot(q, k, "nt")) * qk_scale
     if masked:
-      mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end)
+      mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end,
+                        transposed=key_major)
       s = jnp.where(mask, s, _NEG)
-    p = jnp.exp2(s - lse[:, None])
-    dv = dv + _dot(p.astype(do.dtype), dop, "tn")
-    ds = p * (_dot(do, v, "nt") - delta[:, None])
-    dk = dk + _dot(ds.astype(q.dtype), qp, "tn")
+    p = jnp.exp2(s - per_query(lse))
+    dv = dv + _dot(p.astype(do.dtype), dop, acc)
+    dp = _dot(v, do, "nt") if key_major else _dot(do, v, "nt")
+    ds = p * (dp - per_query(delta))
+    dk = dk + _dot(ds.astype(q.dtype), qp, acc)
     return dk, dv
 
   zeros = jnp.zeros(dk_ref.shape, jnp.float32)                      # [bk, E / splits]
