@@ -260,3 +260,5 @@ def test_train_throughput_blocks_from_a_tuner_json(tmp_path, monkeypatch):
     script.use_tuned_blocks(str(path))
   with pytest.raises(ValueError, match="unknown field 'block_z'.*valid"):
     block_sparse.BlockSizes.parse("BlockSizes(block_z=3)")
+  with pytest.raises(ValueError, match="block_q='1.5'.*not an int or True/False"):
+    block_sparse.BlockSizes.parse("BlockSizes(block_q=1.5)")
