@@ -279,6 +279,12 @@ class Dataset:
     return int(self.episode_lengths.sum())
 
   @property
+  def delta_actions(self) -> bool:
+    """Whether actions are deltas (``metadata["delta_actions"]``, set by importers) rather
+    than absolute commands; False for datasets that do not say."""
+    return bool(self.metadata.get("delta_actions", False))
+
+  @property
   def stats(self):
     """``stats.NormStats`` from ``stats.json``; raises naming the file and the fix."""
     if self._stats is None:
