@@ -40,7 +40,10 @@ class GenerateArgs:
   perturbations: tuple[str, ...] = ("none",)
   """perturbation mix, cycled over rollout ids: none or any of envs.perturb.FAMILIES"""
   level: str = "train"
-  """train or heldout ranges"""
+  """train, hard (the top third of train) or heldout ranges"""
+  proprio_frame: str = "believed"
+  """believed (proprio = achieved pose minus the bias) or achieved (the achieved pose,
+  start placed in the achieved frame: no single frame shows the bias); see envs.suite"""
   suite: str = "tabletop"
   """suite name; part of every episode's random key"""
   rollout_offset: int = 0
@@ -85,7 +88,9 @@ def _episodes(args, plan, obs, actions, success) -> list[Episode]:
         images={c: obs[c][b, :n] for c in ("third_person", "wrist")},
         proprio=obs["proprio"][b, :n].astype(np.float32), actions=actions[b, :n].astype(np.float32),
         instruction=task.instruction(int(p.paraphrase)), task_id=t, task_name=task.name,
-        perturbation=perturb.to_dict(p, fam, args.level) | {"rollout_id": r}, success=True))
+        perturbation=perturb.to_dict(p, fam, args.level) | {"rollout_id": r,
+                                                             "proprio_frame": args.proprio_frame},
+        success=True))
   return out
 
 
@@ -96,7 +101,7 @@ def generate(args: GenerateArgs) -> Path:
   plan = _plan(args)
   writer = store.DatasetWriter(str(args.out), overwrite=args.overwrite)
   shards = [plan[i:i + args.batch_size] for i in range(0, len(plan), args.batch_size)]
-  su = suite_lib.make(args.image_size, max_steps=args.max_steps)
+  su = suite_lib.make(args.image_size, max_steps=args.max_steps, proprio_frame=args.proprio_frame)
   # Physics first (frames recorded), pixels after: two small programs compile faster
   # than one scan with the renderer inside.
   run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, args.max_steps, render=False)))

@@ -70,9 +70,11 @@ def test_bad_names_and_ranges(su):
     perturb.sample(_key(0), "sunspots")
   with pytest.raises(ValueError, match="heldout"):
     perturb.sample(_key(0), "light", "extreme")
-  bad = perturb.nominal().replace(bias_pos=jnp.array([0.02, 0.0, 0.0]))
+  bad = perturb.nominal().replace(bias_pos=jnp.array([0.05, 0.0, 0.0]))
   with pytest.raises(ValueError, match="bias_pos"):
     su.reset(_key(0), tasks.get_task(0).spec(), bad)
+  with pytest.raises(ValueError, match="proprio_frame"):
+    suite_lib.make(proprio_frame="commanded")
 
 
 def test_bad_actions(su, fns):
@@ -259,6 +261,107 @@ def test_perturbations_deterministic_disjoint_and_serialisable():
   rot = [float(jnp.linalg.norm(perturb.sample(k, "robot_calib_dagger", "heldout").bias_rot))
          for k in keys]
   assert max(rot) <= np.deg2rad(3) + 1e-6
+
+
+def test_hard_level_is_the_top_of_the_train_band():
+  """robot_calib_wide: train +-[0, 30] mm per axis, hard +-[20, 30] (in support), heldout
+  +-[30, 40] (extrapolation); translation only. Every family's hard level stays in its
+  train band's top third."""
+  keys = jax.random.split(_key(1), 32)
+  mag = {lv: np.stack([np.abs(np.asarray(perturb.sample(k, "robot_calib_wide", lv).bias_pos))
+                       for k in keys]) for lv in perturb.LEVELS}
+  assert mag["train"].max() <= 0.030 + 1e-7 and mag["train"].min() < 0.020
+  assert 0.020 - 1e-7 <= mag["hard"].min() and mag["hard"].max() <= 0.030 + 1e-7
+  assert 0.030 - 1e-7 <= mag["heldout"].min() and mag["heldout"].max() <= 0.040 + 1e-7
+  signs = np.sign(np.stack([np.asarray(perturb.sample(k, "robot_calib_wide", "hard").bias_pos)
+                            for k in keys]))
+  assert (signs > 0).any(0).all() and (signs < 0).any(0).all()
+  for k in keys[:4]:
+    p = perturb.sample(k, "robot_calib_wide", "hard")
+    np.testing.assert_array_equal(p.bias_rot, 0.0)
+    perturb.validate(p)
+  az = np.array([abs(float(perturb.sample(k, "camera_dagger", "hard").cam_azimuth)) for k in keys])
+  assert az.min() >= np.deg2rad(30) - 1e-6 and az.max() <= np.deg2rad(45) + 1e-6
+  assert perturb.hard_band((0.0, 0.03)) == pytest.approx((0.02, 0.03))
+
+
+# ----------------------------------------------------------------------------- achieved proprio
+@pytest.fixture(scope="module")
+def su_achieved():
+  return suite_lib.make(proprio_frame="achieved")
+
+
+def _achieved_plan(su_a, n=24):
+  """Achieved-frame TCP targets on a 2**-12 m grid (so target - t_b + t_b is exact in
+  float32): from the start towards the red cube's nominal slot, then down, then close."""
+  q = lambda x: np.round(np.asarray(x, np.float64) * 4096) / 4096
+  start = np.asarray(scene.START_POS)
+  cube = np.array([-0.1, -0.1, 0.05])
+  plan = np.zeros((n, 7), np.float32)
+  for i in range(n):
+    f = min(1.0, (i + 1) / (n - 6))
+    plan[i, :3] = q(start + f * (cube - start))
+    plan[i, 6] = 1.0 if i < n - 4 else 0.0
+  return jnp.asarray(plan)
+
+
+def test_achieved_proprio_hides_the_bias_in_every_frame(su_achieved):
+  """Under proprio_frame="achieved", an episode under bias t and one under bias 0, driven
+  by the same achieved-frame plan (commands = plan - t), give identical images and proprio
+  at every step, from the reset on: no reactive policy can infer t. Only the commands
+  (the actions in the context) differ, by exactly -t."""
+  su_a = su_achieved
+  t_b = jnp.array([25.0, -22.0, 18.0]) / 1024            # exact in float32, hard sub-band
+  p_bias = perturb.nominal().replace(bias_pos=t_b)
+  plan = _achieved_plan(su_a)
+  task = tasks.get_task(0).spec()
+
+  def episode(p, commands):
+    s = su_a.reset(_key(5), task, p)
+
+    def body(state, a):
+      nxt = su_a.step(state, a)
+      return nxt, (su_a.observe(state), state.command)
+
+    return jax.lax.scan(body, s, commands)[1]
+
+  run = jax.jit(jax.vmap(episode))
+  shifted = plan.at[:, :3].add(-t_b)
+  obs, cmds = run(_stack([perturb.nominal(), p_bias]), jnp.stack([plan, shifted]))
+  for key in ("third_person", "wrist", "proprio"):
+    np.testing.assert_array_equal(obs[key][0], obs[key][1], err_msg=key)
+  np.testing.assert_allclose(cmds[1, 0, :3] - cmds[0, 0, :3], -t_b, atol=1e-7)  # start command
+  # The episode moved (the test is not vacuous) and the images are not blank.
+  assert np.abs(obs["proprio"][0, -1, :3] - obs["proprio"][0, 0, :3]).max() > 0.05
+  assert obs["wrist"][0].std() > 5
+  # Under believed proprio, the same bias shows in one frame: proprio is shifted by -t.
+  su_b = suite_lib.make()
+  s0 = su_b.reset(_key(5), task, perturb.nominal())
+  s1 = su_b.reset(_key(5), task, p_bias)
+  np.testing.assert_allclose(su_b.ee_pose(s1)[0] - su_b.ee_pose(s0)[0], t_b, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_blind_expert_fails_where_the_compensating_one_succeeds(su_achieved):
+  """The bounds of a calibration suite: at a hard robot_calib_wide bias the compensating
+  expert still solves grasp tasks and the bias-blind one (plans in the commanded frame)
+  does not; with no bias the two are the same expert."""
+  su_a = su_achieved
+  cases = [(0, 3), (1, 4), (9, 5)]
+  keys = jnp.stack([jax.random.fold_in(perturb.episode_key("test", t, r), 0) for t, r in cases])
+  specs = tasks.stack_specs([tasks.get_task(t) for t, _ in cases])
+  hard = _stack([perturb.for_episode("test", t, r, "robot_calib_wide", "hard") for t, r in cases])
+  none = _stack([perturb.nominal()] * len(cases))
+  out = {}
+  for comp in (True, False):
+    run = jax.jit(jax.vmap(lambda k, t, p, c=comp: expert.rollout(su_a, k, t, p, 160, render=False,
+                                                                  compensate=c)))
+    for name, p in (("hard", hard), ("none", none)):
+      _, actions, success, _ = run(keys, specs, p)
+      out[comp, name] = (np.asarray(success).any(-1), np.asarray(actions))
+  assert out[True, "hard"][0].all() and out[True, "none"][0].all() and out[False, "none"][0].all()
+  assert not out[False, "hard"][0].any()
+  np.testing.assert_array_equal(out[True, "none"][1], out[False, "none"][1])
 
 
 # ----------------------------------------------------------------------------- expert

@@ -3,7 +3,10 @@
 The expert plans in *achieved* coordinates (where the TCP should really be) and
 issues the command that reaches them under the episode's hidden calibration bias:
 c_pos = g_pos - t_b, c_rot = R_b^T R_g, which is how its demonstrations compensate
-for the bias. It is a phase machine (``ExpertState``), rate-limited to 1.5 cm per step:
+for the bias. With ``compensate=False`` it is the bias-blind expert: it believes its
+TCP is where it commanded it (the achieved pose minus t_b), plans from there and sends
+its goals as commands, so every command lands t_b away (the floor of a calibration
+suite: what a policy that never infers the bias gets). It is a phase machine (``ExpertState``), rate-limited to 1.5 cm per step:
 
   pick_place / stack: approach above the object (yaw aligned with its faces), descend,
     close, lift, carry above the target, lower, release, retreat.
@@ -39,9 +42,19 @@ class ExpertState:
   grip: at.Float[at.Array, ""]
 
 
-def init(su: Suite, state: State) -> ExpertState:
-  """Expert memory at the start of an episode: the goal is where the TCP is."""
+def planning_pose(su: Suite, state: State, compensate: bool = True):
+  """Where the expert believes its TCP is: the achieved pose (``compensate``), or the
+  pose it commanded (achieved minus the bias) for the bias-blind expert."""
   pos, quat = su.ee_pose(state)
+  if compensate:
+    return pos, quat
+  p = state.perturbation
+  return pos - p.bias_pos, suite_lib.quat_mul(suite_lib.quat_conj(suite_lib.rotvec_to_quat(p.bias_rot)), quat)
+
+
+def init(su: Suite, state: State, compensate: bool = True) -> ExpertState:
+  """Expert memory at the start of an episode: the goal is where the TCP is (believed)."""
+  pos, quat = planning_pose(su, state, compensate)
   return ExpertState(phase=jnp.int32(0), timer=jnp.int32(0), goal=pos,
                      yaw=_yaw(quat), grip=jnp.float32(1.0))
 
@@ -60,12 +73,14 @@ def _wrap(a):
   return jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
-def act(su: Suite, state: State, es: ExpertState) -> tuple[at.Float[at.Array, "7"], ExpertState]:
-  """One expert command (float32[7], before the hidden bias) and the next memory."""
+def act(su: Suite, state: State, es: ExpertState,
+        compensate: bool = True) -> tuple[at.Float[at.Array, "7"], ExpertState]:
+  """One expert command (float32[7], before the hidden bias) and the next memory;
+  ``compensate=False`` gives the bias-blind expert (module docstring)."""
   spec = state.task
   objs = su.object_pos(state)
   fixes = su.fixture_pos(state)
-  ee, quat = su.ee_pose(state)
+  ee, quat = planning_pose(su, state, compensate)
   o = objs[spec.obj]
   half = _HALF[spec.obj]
   oq = state.data.xquat[jnp.asarray(su.ids.object_bodies)][spec.obj]
@@ -133,20 +148,24 @@ def act(su: Suite, state: State, es: ExpertState) -> tuple[at.Float[at.Array, "7
   advance = jnp.where(is_push, push_next, pick_next) | timeout & (ph < RETREAT)
   new = ExpertState(phase=ph + advance.astype(jnp.int32), timer=jnp.where(advance, 0, timer),
                     goal=goal, yaw=yaw, grip=jnp.asarray(wp_grip, jnp.float32))
-  return command_for(state, goal, yaw, wp_grip), new
+  return command_for(state, goal, yaw, wp_grip, compensate), new
 
 
-def command_for(state: State, goal, yaw, grip) -> at.Float[at.Array, "7"]:
-  """The command whose biased execution puts the TCP at ``goal`` with ``yaw``."""
+def command_for(state: State, goal, yaw, grip, compensate: bool = True) -> at.Float[at.Array, "7"]:
+  """The command whose biased execution puts the TCP at ``goal`` with ``yaw``; without
+  ``compensate``, the goal itself (it lands t_b away)."""
   p = state.perturbation
   q_goal = suite_lib.yaw_quat(yaw)
+  if not compensate:
+    return jnp.concatenate([goal, suite_lib.quat_to_rotvec(q_goal),
+                            jnp.reshape(grip, (1,))]).astype(jnp.float32)
   q_cmd = suite_lib.quat_mul(suite_lib.quat_conj(suite_lib.rotvec_to_quat(p.bias_rot)), q_goal)
   return jnp.concatenate([goal - p.bias_pos, suite_lib.quat_to_rotvec(q_cmd),
                           jnp.reshape(grip, (1,))]).astype(jnp.float32)
 
 
 def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturbation,
-            num_steps: int, render: bool = True):
+            num_steps: int, render: bool = True, compensate: bool = True):
   """One expert episode (vmap it for batches). Returns per-step observations (before
   each action), actions f32[T, 7], success bool[T] (after each action), final State.
   With ``render=False`` the observations are {"proprio", "frame"}: the render inputs
@@ -155,11 +174,11 @@ def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturba
   def body(carry, _):
     state, es = carry
     obs = su.observe(state) if render else {"proprio": su.proprio(state), "frame": su.frame(state)}
-    action, es = act(su, state, es)
+    action, es = act(su, state, es, compensate)
     state = su.step(state, action)
     return (state, es), (obs, action, state.success)
 
   state = su.reset(rng, task, perturbation)
-  (state, _), (obs, actions, success) = jax.lax.scan(body, (state, init(su, state)), None,
+  (state, _), (obs, actions, success) = jax.lax.scan(body, (state, init(su, state, compensate)), None,
                                                      length=num_steps)
   return obs, actions, success, state

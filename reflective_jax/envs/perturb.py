@@ -2,11 +2,14 @@
 
 A ``Perturbation`` holds every parameter of every family at its nominal value except
 those of the one sampled family, so one pytree type serves all families and vmaps.
-Each family has a ``train`` and a ``heldout`` level; their ranges are disjoint: every
-continuous parameter is drawn from a magnitude band, ``centre + sign * U[lo, hi]``,
-and the held-out band starts where the train band ends. (The wrist image transform of
-``camera_dagger`` is discrete and drawn from all four at both levels; the continuous
-parameters still make the two levels disjoint.)
+Each family has three levels. Every continuous parameter is drawn from a magnitude
+band, ``centre + sign * U[lo, hi]``:
+  train    the band the training data is drawn from;
+  hard     the top third of the train band (in support, ``hard_band``): fresh instances
+           where the shift is large but was trained on;
+  heldout  a band that starts where the train band ends (disjoint: extrapolation).
+(The wrist image transform of ``camera_dagger`` is discrete and drawn from all four at
+every level; the continuous parameters still make train and heldout disjoint.)
 
 | family              | parameter          | train             | heldout            |
 |---------------------|--------------------|-------------------|--------------------|
@@ -18,6 +21,7 @@ parameters still make the two levels disjoint.)
 |                     | wrist transform    | id/hflip/vflip/180| same               |
 | robot_calib_dagger  | bias position      | +-[0, 6] mm/axis  | +-[6, 10] mm/axis  |
 |                     | bias rotation      | [0, 1.8] deg      | [1.8, 3] deg       |
+| robot_calib_wide    | bias position      | +-[0, 30] mm/axis | +-[30, 40] mm/axis |
 | camera              | azimuth            | +-[0, 15] deg     | +-[15, 30] deg     |
 |                     | elevation          | +-[0, 5] deg      | +-[5, 10] deg      |
 |                     | distance scale     | 1 +-[0, 0.1]      | 1 +-[0.1, 0.25]    |
@@ -35,6 +39,12 @@ parameters still make the two levels disjoint.)
 |                     | checker contrast   | [0, 0.15]         | [0.15, 0.3]        |
 | noise               | pixel noise std    | [0.01, 0.04]      | [0.04, 0.08]       |
 | layout              | slot permutation   | 1..8              | 9..16              |
+
+``robot_calib_wide`` is the identifiable calibration shift: a translation only, large
+enough that a bias-blind planner fails on grasp tasks (hard level: 20-30 mm per axis),
+meant for a suite whose proprio reports the achieved pose (``SuiteConfig.proprio_frame``),
+where nothing in one frame depends on the bias. ``robot_calib_dagger`` is the first
+design (believed-pose proprio, a small band), kept so earlier results reproduce.
 
 Only the physics sees calibration (on every command), robot_init and layout (at
 reset); camera, language, light, background and noise change only what is rendered
@@ -56,8 +66,9 @@ from reflective_jax import array_typing as at
 from reflective_jax.envs import scene
 
 FAMILIES = ("camera_dagger", "robot_calib_dagger", "camera", "robot_init", "language",
-            "light", "background", "noise", "layout")
-LEVELS = ("train", "heldout")
+            "light", "background", "noise", "layout", "robot_calib_wide")
+LEVELS = ("train", "hard", "heldout")
+HARD_FRACTION = 2 / 3     # the hard level: the top third of each train magnitude band
 WRIST_TRANSFORMS = ("identity", "hflip", "vflip", "rot180")
 NUM_LAYOUTS = 16
 NOMINAL_WRIST_FOV = 75.0
@@ -111,6 +122,7 @@ _BANDS: dict[str, list[tuple[str, float, tuple, tuple, bool]]] = {
                       ("cam_rotation", 0, (0, 6 * _D), (6 * _D, 10 * _D), True),
                       ("wrist_fov", NOMINAL_WRIST_FOV * _D, (0, 7.5 * _D), (7.5 * _D, 15 * _D), True)],
     "robot_calib_dagger": [("bias_pos", 0, (0, 0.006), (0.006, 0.010), True)],
+    "robot_calib_wide": [("bias_pos", 0, (0, 0.030), (0.030, 0.040), True)],
     "camera": [("cam_azimuth", 0, (0, 15 * _D), (15 * _D, 30 * _D), True),
                ("cam_elevation", 0, (0, 5 * _D), (5 * _D, 10 * _D), True),
                ("cam_distance", 1, (0, 0.1), (0.1, 0.25), True),
@@ -138,7 +150,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "cam_azimuth": (-75 * _D, 75 * _D), "cam_elevation": (-10 * _D, 15 * _D),
     "cam_distance": (0.75, 2.0), "cam_rotation": (-10 * _D, 10 * _D),
     "wrist_fov": (60 * _D, 90 * _D), "wrist_transform": (0, 3),
-    "bias_pos": (-0.010, 0.010), "bias_rot": (-3 * _D, 3 * _D),
+    "bias_pos": (-0.040, 0.040), "bias_rot": (-3 * _D, 3 * _D),
     "init_pos": (-0.08, 0.08), "init_yaw": (-30 * _D, 30 * _D), "paraphrase": (0, 8),
     "light_azimuth": (-150 * _D, 150 * _D), "light_elevation": (30 * _D, 90 * _D),
     "light_intensity": (0.4, 1.6), "light_warmth": (-0.6, 0.6), "ambient": (0.15, 0.55),
@@ -173,38 +185,54 @@ def _hsv(h, s, v):
   return v - v * s * jnp.clip(jnp.minimum(k, 4.0 - k), 0.0, 1.0)
 
 
+def hard_band(band: tuple[float, float]) -> tuple[float, float]:
+  """The ``hard`` level's magnitudes: the top ``1 - HARD_FRACTION`` of a train band."""
+  lo, hi = band
+  return (lo + HARD_FRACTION * (hi - lo), hi)
+
+
+def _level_band(level: str, train: tuple, heldout: tuple) -> tuple:
+  return {"train": train, "hard": hard_band(train), "heldout": heldout}[level]
+
+
+def _discrete(table: dict[str, tuple[int, int]], level: str) -> tuple[int, int]:
+  """A discrete family's id range: its train set is all of its support (hard = train)."""
+  return table["heldout" if level == "heldout" else "train"]
+
+
 def sample(key: at.Key[at.Array, ""], family: str, level: str = "train") -> Perturbation:
   """Draws one perturbation of ``family`` at ``level`` ("none" gives the nominal one)."""
   check_name(family, level)
   p = nominal()
   if family == "none":
     return p
-  idx = 1 if level == "heldout" else 0
   upd = {}
   keys = jax.random.split(key, 8)
   for i, (field, centre, tr, ho, signed) in enumerate(_BANDS.get(family, [])):
-    upd[field] = _band(jax.random.fold_in(keys[0], i), centre, (tr, ho)[idx], signed,
+    upd[field] = _band(jax.random.fold_in(keys[0], i), centre, _level_band(level, tr, ho), signed,
                        _SHAPES.get(field, ()))
   if family == "camera_dagger":
     upd["wrist_transform"] = jax.random.randint(keys[1], (), 0, len(WRIST_TRANSFORMS))
   elif family == "robot_calib_dagger":
     axis = jax.random.normal(keys[1], (3,))
-    angle = jax.random.uniform(keys[2], (), minval=_ROT_ANGLE[level][0], maxval=_ROT_ANGLE[level][1])
+    lo, hi = _level_band(level, _ROT_ANGLE["train"], _ROT_ANGLE["heldout"])
+    angle = jax.random.uniform(keys[2], (), minval=lo, maxval=hi)
     upd["bias_rot"] = axis / jnp.linalg.norm(axis) * angle
   elif family == "robot_init":
-    xy = _band(keys[1], 0, _INIT_XY[level], True, (2,))
-    z = _band(keys[2], 0, _INIT_Z[level], True, (1,))
+    xy = _band(keys[1], 0, _level_band(level, _INIT_XY["train"], _INIT_XY["heldout"]), True, (2,))
+    z = _band(keys[2], 0, _level_band(level, _INIT_Z["train"], _INIT_Z["heldout"]), True, (1,))
     upd["init_pos"] = jnp.concatenate([xy, z])
   elif family == "language":
-    upd["paraphrase"] = jax.random.randint(keys[1], (), *_PARAPHRASES[level])
+    upd["paraphrase"] = jax.random.randint(keys[1], (), *_discrete(_PARAPHRASES, level))
   elif family == "background":
-    h = jax.random.uniform(keys[1], (2,), minval=_HUES[level][0], maxval=_HUES[level][1])
+    lo, hi = _level_band(level, _HUES["train"], _HUES["heldout"])
+    h = jax.random.uniform(keys[1], (2,), minval=lo, maxval=hi)
     s = jax.random.uniform(keys[2], (2,), minval=0.2, maxval=0.6)
     v = jax.random.uniform(keys[3], (2,), minval=0.4, maxval=0.85)
     upd["table_rgb"] = _hsv(h[0], s[0], v[0])
     upd["backdrop_rgb"] = _hsv(h[1], s[1], v[1])
   elif family == "layout":
-    upd["layout"] = jax.random.randint(keys[1], (), *_LAYOUTS[level])
+    upd["layout"] = jax.random.randint(keys[1], (), *_discrete(_LAYOUTS, level))
   return p.replace(**{k: jnp.asarray(v, jnp.int32 if k in _INT_FIELDS else jnp.float32)
                       for k, v in upd.items()})
 

@@ -7,10 +7,16 @@ Conventions (also the dataset's):
            pointing straight down, opening along world y), gripper opening
            (1, 0 = closed .. 1 = open). Positions are clipped to ``POS_LOW..POS_HIGH``
            and the opening to [0, 1].
-  proprio  float32[7], same layout: the pose the robot *believes* it reached, i.e.
-           the achieved TCP pose with the hidden calibration bias taken out
-           (p - t_b, R_b^T R), and the achieved finger opening. It is consistent with
-           the commands, so the bias shows only through images and consequences.
+  proprio  float32[7], same layout, in one of two frames (``SuiteConfig.proprio_frame``):
+           "believed" (the first design): the achieved TCP pose with the hidden
+             calibration bias taken out (p - t_b, R_b^T R). It is consistent with the
+             commands, so one frame's proprio plus the wrist view gives the compensated
+             command away: the bias is inferable from a single frame.
+           "achieved": the achieved TCP pose (p, R). The episode's start is then placed
+             in the achieved frame too (the TCP starts at START whatever t_b), so the
+             images and proprio of one frame are independent of the bias and only the
+             residual between a command and its consequence reveals it.
+           Both report the achieved finger opening; with no bias they are equal.
   bias     p' = p + t_b, R' = R_b R on every command before the physics; gripper unchanged.
   images   "third_person" and "wrist": uint8[H, W, 3], H = W = ``image_size``.
   timing   one ``step`` = ``substeps`` physics steps of ``timestep`` (default 5 x 10 ms,
@@ -41,6 +47,7 @@ POS_LOW = np.array([-0.35, -0.35, -0.01], np.float32)
 POS_HIGH = np.array([0.35, 0.35, 0.45], np.float32)
 OBJECT_JITTER = 0.012       # m, nominal per-episode position jitter of every item
 OBJECT_YAW_JITTER = np.pi / 6
+PROPRIO_FRAMES = ("believed", "achieved")
 
 
 # ----------------------------------------------------------------------------- rotations
@@ -96,6 +103,9 @@ class SuiteConfig:
   max_steps: int = 200          # episode horizon used by the expert and generate
   solver_iterations: int = 4
   ls_iterations: int = 6
+  proprio_frame: str = "believed"
+  """"believed" (p - t_b: the bias is visible in one frame) or "achieved" (p, and the
+  start placed in the achieved frame: no single frame depends on the bias)"""
 
 
 class Suite:
@@ -104,6 +114,9 @@ class Suite:
   def __init__(self, config: SuiteConfig = SuiteConfig()):
     if config.image_size < 8:
       raise ValueError(f"SuiteConfig.image_size must be >= 8, got {config.image_size}")
+    if config.proprio_frame not in PROPRIO_FRAMES:
+      raise ValueError(f"SuiteConfig.proprio_frame must be one of {PROPRIO_FRAMES}, got "
+                       f"{config.proprio_frame!r}")
     self.config = config
     self.mj_model = scene.build_model(config.timestep, config.solver_iterations,
                                       config.ls_iterations)
@@ -117,7 +130,9 @@ class Suite:
   # --------------------------------------------------------------------------- reset
   def reset(self, rng: at.Key[at.Array, ""], task: TaskSpec, perturbation: Perturbation) -> State:
     """A fresh episode: item placement from the layout (+ jitter from ``rng``), the
-    gripper at its (possibly perturbed) start pose, fingers open."""
+    gripper at its (possibly perturbed) start pose, fingers open. The start pose is a
+    command (the TCP starts at START + t_b) under "believed" proprio, and an achieved
+    pose (the TCP starts at START; the first command is START - t_b) under "achieved"."""
     perturb.validate(perturbation)
     ids, p = self.ids, perturbation
     k_xy, k_yaw, k_noise = jax.random.split(rng, 3)
@@ -139,7 +154,12 @@ class Suite:
       mocap_pos = mocap_pos.at[m, :2].set(xy[len(scene.OBJECTS) + j]).at[m, 2].set(0.0)
     start = jnp.asarray(scene.START_POS) + p.init_pos
     command = jnp.concatenate([start, jnp.array([0.0, 0.0, 1.0]) * p.init_yaw, jnp.ones(1)])
-    tpos, tquat = self._biased_pose(command, p)
+    if self.config.proprio_frame == "achieved":
+      tpos, tquat = start, rotvec_to_quat(command[3:6])
+      cmd_rot = quat_to_rotvec(quat_mul(quat_conj(rotvec_to_quat(p.bias_rot)), tquat))
+      command = jnp.concatenate([start - p.bias_pos, cmd_rot, command[6:]])
+    else:
+      tpos, tquat = self._biased_pose(command, p)
     g = ids.gripper_qpos
     qpos = qpos.at[g:g + 3].set(tpos).at[g + 3:g + 7].set(tquat)
     for f in ids.finger_qpos:
@@ -212,8 +232,11 @@ class Suite:
                          self.opening(state))
 
   def proprio(self, state: State) -> at.Float[at.Array, "7"]:
-    """The believed pose: achieved pose with the calibration bias taken out."""
+    """The believed pose (achieved pose with the calibration bias taken out) or the
+    achieved pose, by ``SuiteConfig.proprio_frame``; then the achieved opening."""
     pos, quat = self.ee_pose(state)
+    if self.config.proprio_frame == "achieved":
+      return jnp.concatenate([pos, quat_to_rotvec(quat), self.opening(state)[None]]).astype(jnp.float32)
     p = state.perturbation
     believed = quat_mul(quat_conj(rotvec_to_quat(p.bias_rot)), quat)
     return jnp.concatenate([pos - p.bias_pos, quat_to_rotvec(believed),
