@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stats": ("reflective_jax.data.stats:main", "compute a dataset's normalisation statistics"),
     "import-libero": ("reflective_jax.data.libero:main", "import LIBERO HDF5 demonstrations"),
     "import-lerobot": ("reflective_jax.data.lerobot:main", "import a local LeRobot dataset (v2.x or v3.0)"),
+    "import-weights": ("reflective_jax.weights.command:main", "convert an openpi or PaliGemma checkpoint for train --init-from"),
     "train": ("reflective_jax.train.loop:main", "train a named experiment"),
     "eval": ("reflective_jax.eval.run:main", "evaluate a checkpoint on a perturbation suite"),
     "compare": ("reflective_jax.eval.report:compare_main", "compare several evaluations side by side"),

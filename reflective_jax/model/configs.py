@@ -68,6 +68,15 @@ class ModelConfig:
   expert_mlp_dim: int = 64
   # Flow matching.
   num_denoise_steps: int = 10
+  # Pretrained-weight compatibility (``base`` sets all three; ``reflective_jax.weights``):
+  # vit_bias: biases on the ViT's patch embedding, q/k/v, attention output and projection
+  # (SigLIP / PaliGemma's ``img`` tree). ada_bias: biases on the action expert's
+  # adaRMSNorm modulations (openpi pi0.5's ``Dense_0/bias``). openpi_time: the flow time
+  # enters as openpi's sin/cos of t with periods 4e-3..4 through Linear-swish-Linear-swish
+  # (pi0.5's ``time_mlp_in/out``), instead of sin/cos of 1000 t through a GELU MLP.
+  vit_bias: bool = False
+  ada_bias: bool = False
+  openpi_time: bool = False
   # Performance knobs.
   attention: str = "xla"
   act_attention: str | None = None  # backend of the cached denoising steps; None: attention
@@ -149,7 +158,8 @@ _PRESETS: dict[str, ModelConfig] = {
         name="base", image_size=224, patch_size=14, vit_width=1152, vit_depth=27, vit_heads=16,
         vit_mlp_dim=4304, width=2048, depth=18, num_heads=8, num_kv_heads=1, head_dim=256,
         mlp_dim=16384, expert_width=1024, expert_mlp_dim=4096, vocab_size=257152,
-        max_lang_tokens=48, dtype="bfloat16", remat=True),
+        max_lang_tokens=48, dtype="bfloat16", remat=True, vit_bias=True, ada_bias=True,
+        openpi_time=True),
 }
 
 

@@ -39,7 +39,8 @@ def policy_spec(cfg: ModelConfig):
       "query_pos": P.ParamSpec((cfg.chunk, dq), (None, None), std=0.02),
       "flow_time": vision.mlp_spec(dq, dq, dq),
       "action_out": P.dense(dq, (dq, cfg.action_dim), (None, None)),
-  }
+  } | ({"action_in_b": P.zeros((dq,), (None,)), "action_out_b": P.zeros((cfg.action_dim,), (None,))}
+       if cfg.openpi_time else {})
 
 
 def init(cfg: ModelConfig, key: jax.Array):
@@ -56,6 +57,15 @@ def sinusoidal(x: at.Float[at.Array, "*b"], dim: int, max_period: float = 10_000
   half = dim // 2
   freq = jnp.exp(-jnp.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
   ang = x.astype(jnp.float32)[..., None] * freq
+  return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], -1)
+
+
+def openpi_sincos(t: at.Float[at.Array, "*b"], dim: int, min_period: float = 4e-3,
+                  max_period: float = 4.0) -> at.Float[at.Array, "*b dim"]:
+  """openpi's flow-time features: [sin, cos](2 pi t / period), periods geometric from
+  ``min_period`` to ``max_period`` over dim // 2 (both ends included)."""
+  period = min_period * (max_period / min_period) ** jnp.linspace(0.0, 1.0, dim // 2)
+  ang = t.astype(jnp.float32)[..., None] * (2 * jnp.pi / period)
   return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], -1)
 
 
@@ -117,13 +127,24 @@ def query_stream(cfg: ModelConfig, params, noisy_actions, t):
   -> x [..., C, Dq], cond [..., C, Dq]."""
   dtype = jnp.dtype(cfg.dtype)
   x = noisy_actions.astype(dtype) @ params["action_in"].astype(dtype) + params["query_pos"].astype(dtype)
-  cond = vision.mlp(params["flow_time"], sinusoidal(t * 1000.0, cfg.expert_width).astype(dtype))
+  if "action_in_b" in params:
+    x = x + params["action_in_b"].astype(dtype)
+  if cfg.openpi_time:   # openpi pi0.5: swish(Linear(swish(Linear(sincos(t, periods 4e-3..4)))))
+    f = params["flow_time"]
+    h = jax.nn.silu(openpi_sincos(t, cfg.expert_width).astype(dtype) @ f["w1"].astype(dtype)
+                    + f["b1"].astype(dtype))
+    cond = h @ f["w2"].astype(dtype) + f["b2"].astype(dtype)
+  else:
+    cond = vision.mlp(params["flow_time"], sinusoidal(t * 1000.0, cfg.expert_width).astype(dtype))
   cond = jax.nn.silu(cond)
   return x, jnp.broadcast_to(cond[..., None, :], x.shape)
 
 
 def velocity_head(params, yq):
-  return (yq.astype(jnp.float32) @ params["action_out"]).astype(jnp.float32)
+  v = yq.astype(jnp.float32) @ params["action_out"]
+  if "action_out_b" in params:
+    v = v + params["action_out_b"]
+  return v.astype(jnp.float32)
 
 
 # ---------------------------------------------------------------------------- packed forward

@@ -54,6 +54,9 @@ def _expert_layer_spec(cfg: ModelConfig, width: int, mlp_dim: int, ada: bool):
   if ada:  # adaRMSNorm: scale, shift, gate for attention and MLP from the time condition.
     spec["ada_attn"] = P.zeros((width, 3, width), (None, None, P.EMBED))
     spec["ada_mlp"] = P.zeros((width, 3, width), (None, None, P.EMBED))
+    if cfg.ada_bias:  # openpi pi0.5's Dense biases (its gate is the bias + 1, see ada_rms_norm)
+      spec["ada_attn_b"] = P.zeros((3, width), (None, P.EMBED))
+      spec["ada_mlp_b"] = P.zeros((3, width), (None, P.EMBED))
   else:  # RMSNorm gains
     spec["attn_norm"] = P.zeros((width,), (P.EMBED,))
     spec["mlp_norm"] = P.zeros((width,), (P.EMBED,))
@@ -63,10 +66,13 @@ def _expert_layer_spec(cfg: ModelConfig, width: int, mlp_dim: int, ada: bool):
 def decoder_spec(cfg: ModelConfig):
   layer = {"vlm": _expert_layer_spec(cfg, cfg.width, cfg.mlp_dim, ada=False),
            "expert": _expert_layer_spec(cfg, cfg.expert_width, cfg.expert_mlp_dim, ada=True)}
-  return {"layers": P.stacked(layer, cfg.depth),
+  spec = {"layers": P.stacked(layer, cfg.depth),
           "vlm_final_norm": P.zeros((cfg.width,), (P.EMBED,)),
           "expert_final_norm": P.zeros((cfg.expert_width,), (None,)),
           "expert_final_ada": P.zeros((cfg.expert_width, 2, cfg.expert_width), (None, None, None))}
+  if cfg.ada_bias:
+    spec["expert_final_ada_b"] = P.zeros((2, cfg.expert_width), (None, None))
+  return spec
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -79,12 +85,16 @@ def rms_norm(x, scale, eps: float = 1e-6):
   return (y * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
 
 
-def ada_rms_norm(x, cond, w):
-  """adaRMSNorm: RMSNorm without gain, modulated by ``cond``; returns (y, residual gate).
+def ada_rms_norm(x, cond, w, b=None):
+  """adaRMSNorm: RMSNorm without gain, modulated by ``cond`` [B, L, Dc] through ``w``
+  [Dc, 3, D] (+ bias ``b`` [3, D]); returns (y, residual gate), gate = 1 + modulation.
 
   The modulation is zero-initialised, so at init y is a plain RMSNorm and the gate is 1.
+  (openpi's gate is the modulation itself, x + gate * f(x); its bias maps here minus 1.)
   """
   mod = jnp.einsum("BLD,DSE->BLSE", cond.astype(jnp.float32), w.astype(jnp.float32))
+  if b is not None:
+    mod = mod + b.astype(jnp.float32)
   scale, shift, gate = mod[..., 0, :], mod[..., 1, :], mod[..., 2, :]
   y = rms_norm(x, jnp.zeros(x.shape[-1], jnp.float32)).astype(jnp.float32)
   return (y * (1.0 + scale) + shift).astype(x.dtype), 1.0 + gate
@@ -120,7 +130,7 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
     q, k, v = _qkv(p["vlm"], hp, dtype)
     qs.append(q), ks.append(k), vs.append(v)
   if xq is not None:
-    hq, gates["attn"] = ada_rms_norm(xq, cond, p["expert"]["ada_attn"])
+    hq, gates["attn"] = ada_rms_norm(xq, cond, p["expert"]["ada_attn"], p["expert"].get("ada_attn_b"))
     q, k, v = _qkv(p["expert"], hq, dtype)
     qs.append(q), ks.append(k), vs.append(v)
   new_prefix_kv = (ks[0], vs[0]) if xp is not None else None
@@ -153,7 +163,7 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   if xq is not None:
     attn_q = jnp.einsum("BLHE,HED->BLD", out[:, lp:], p["expert"]["o"].astype(dtype))
     xq = xq + (gates["attn"] * attn_q).astype(xq.dtype)
-    hq, gate = ada_rms_norm(xq, cond, p["expert"]["ada_mlp"])
+    hq, gate = ada_rms_norm(xq, cond, p["expert"]["ada_mlp"], p["expert"].get("ada_mlp_b"))
     xq = xq + (gate * _geglu(p["expert"], hq, dtype)).astype(xq.dtype)
   return xp, xq, new_prefix_kv
 
@@ -215,6 +225,8 @@ def decode(
   if xq is not None:
     mod = jnp.einsum("BLD,DSE->BLSE", cond.astype(jnp.float32),
                      params["expert_final_ada"].astype(jnp.float32))
+    if "expert_final_ada_b" in params:
+      mod = mod + params["expert_final_ada_b"].astype(jnp.float32)
     y = rms_norm(xq, params["expert_final_norm"]).astype(jnp.float32)
     xq = (y * (1.0 + mod[..., 0, :]) + mod[..., 1, :]).astype(xq.dtype)
   return xp, xq, kv

@@ -26,7 +26,9 @@ def vit_spec(cfg: ModelConfig):
       "fc1": P.dense(d, (d, m), (P.EMBED, P.MLP)), "fc1_b": P.zeros((m,), (None,)),
       "fc2": P.dense(m, (m, d), (P.MLP, P.EMBED)), "fc2_b": P.zeros((d,), (None,)),
   }
-  return {
+  if cfg.vit_bias:
+    layer.update({"qkv_b": P.zeros((3, d), (None, None)), "o_b": P.zeros((d,), (None,))})
+  spec = {
       "patch": P.dense(ps * ps * 3, (ps * ps * 3, d), (None, P.EMBED)),
       "pos": P.ParamSpec((cfg.num_patches, d), (None, P.EMBED), std=0.02),
       "camera": P.ParamSpec((len(cfg.cameras), d), (None, P.EMBED), std=0.02),
@@ -34,6 +36,9 @@ def vit_spec(cfg: ModelConfig):
       "ln": P.ones((d,), (None,)), "ln_b": P.zeros((d,), (None,)),
       "proj": P.dense(d, (d, cfg.width), (P.MLP, P.EMBED)),
   }
+  if cfg.vit_bias:
+    spec.update({"patch_b": P.zeros((d,), (None,)), "proj_b": P.zeros((cfg.width,), (None,))})
+  return spec
 
 
 def mlp_spec(d_in: int, d_hidden: int, d_out: int):
@@ -58,6 +63,8 @@ def _vit_layer(cfg: ModelConfig, x, p):
   dtype = x.dtype
   h = _layer_norm(x, p["ln1"], p["ln1_b"])
   q, k, v = P.stacked_matmul(h, p["qkv"], dtype)
+  if cfg.vit_bias:
+    q, k, v = (t + b.astype(dtype) for t, b in zip((q, k, v), p["qkv_b"]))
   nh = cfg.vit_heads
   split = lambda t: t.reshape(*t.shape[:2], nh, -1)
   q, k, v = split(q), split(k), split(v)
@@ -65,6 +72,8 @@ def _vit_layer(cfg: ModelConfig, x, p):
   probs = jax.nn.softmax(logits * (q.shape[-1] ** -0.5), axis=-1).astype(dtype)
   att = jnp.einsum("BHQK,BKHE->BQHE", probs, v).reshape(x.shape)
   x = x + att @ p["o"].astype(dtype)
+  if cfg.vit_bias:
+    x = x + p["o_b"].astype(dtype)
   h = _layer_norm(x, p["ln2"], p["ln2_b"])
   h = jax.nn.gelu(h @ p["fc1"].astype(dtype) + p["fc1_b"].astype(dtype), approximate=True)
   return x + h @ p["fc2"].astype(dtype) + p["fc2_b"].astype(dtype)
@@ -82,6 +91,8 @@ def encode_images(cfg: ModelConfig, p, images: at.UInt8[at.Array, "*b N H W 3"]
   x = images.reshape(-1, n, g, ps, g, ps, c).astype(jnp.float32) / 127.5 - 1.0
   x = x.transpose(0, 1, 2, 4, 3, 5, 6).reshape(-1, n, g * g, ps * ps * c).astype(dtype)
   x = x @ p["patch"].astype(dtype) + p["pos"].astype(dtype) + p["camera"][:, None].astype(dtype)
+  if cfg.vit_bias:
+    x = x + p["patch_b"].astype(dtype)
   x = x.reshape(-1, g * g, x.shape[-1])
 
   def body(x, layer_p):
@@ -90,4 +101,6 @@ def encode_images(cfg: ModelConfig, p, images: at.UInt8[at.Array, "*b N H W 3"]
   body = cfg.checkpointed(body)
   x, _ = jax.lax.scan(body, x, p["layers"])
   x = _layer_norm(x, p["ln"], p["ln_b"]) @ p["proj"].astype(dtype)
+  if cfg.vit_bias:
+    x = x + p["proj_b"].astype(dtype)
   return x.reshape(*lead, n * g * g, cfg.width)
