@@ -2,10 +2,11 @@
 
 ``WordTokenizer``: a small built-in vocabulary (tabletop words) with byte fallback,
 enough for the built-in MJX suite and deterministic across machines.
-``SentencePieceTokenizer``: the same interface over a SentencePiece model file (for
-PaliGemma/Gemma vocabularies); needs the optional ``sentencepiece`` package.
+``SentencePieceTokenizer``: the same interface over a SentencePiece model file (Gemma's
+for PaliGemma / pi0 checkpoints) in PaliGemma's prompt format.
 
-Both return fixed-length ``(ids int32[T], mask bool[T])``; id 0 is padding.
+Both return fixed-length ``(ids int32[T], mask bool[T])``; padded slots hold id 0 and
+mask False (for Gemma id 0 is its pad piece).
 """
 
 from __future__ import annotations
@@ -74,21 +75,48 @@ class WordTokenizer:
 
 
 class SentencePieceTokenizer:
-  """A SentencePiece model file behind the ``Tokenizer`` interface."""
+  """A SentencePiece model file (Gemma's, for PaliGemma / pi0 checkpoints) behind the
+  ``Tokenizer`` interface, in PaliGemma's prompt format: ``[BOS] prefix "\n"``.
 
-  def __init__(self, model_path: str):
+  Ids are the model's own (Gemma: pad 0, eos 1, bos 2), so they index a pretrained
+  embedding table directly; the returned mask, not the id, marks padding. The prefix is
+  stripped and its newlines become spaces (the separator stays unique), as openpi does.
+  ``vocab_size``: the model's embedding rows; a larger vocabulary is refused.
+  """
+
+  def __init__(self, model_path: str, vocab_size: int | None = None):
     if not os.path.exists(model_path):
       raise FileNotFoundError(f"SentencePiece model file not found: {model_path}")
     try:
       import sentencepiece as spm  # pylint: disable=import-outside-toplevel
     except ImportError as e:
       raise ImportError("SentencePieceTokenizer needs `pip install sentencepiece`") from e
-    self._sp = spm.SentencePieceProcessor(model_file=model_path)
+    try:
+      self._sp = spm.SentencePieceProcessor(model_file=model_path)
+    except (RuntimeError, OSError) as e:
+      raise ValueError(f"{model_path} is not a SentencePiece model file (expected a .model "
+                       f"protobuf such as Gemma's tokenizer.model): {e}") from None
     self.vocab_size = int(self._sp.get_piece_size())
+    if vocab_size is not None and self.vocab_size > vocab_size:
+      raise ValueError(f"SentencePiece model {model_path} has {self.vocab_size} pieces, more than "
+                       f"the model's vocab_size={vocab_size}; set ModelConfig.vocab_size >= "
+                       f"{self.vocab_size}")
+    self.bos_id = int(self._sp.bos_id())
+    if self.bos_id < 0:
+      raise ValueError(f"SentencePiece model {model_path} has no BOS piece; PaliGemma's prompt "
+                       "format starts with BOS (train it with bos_id >= 0)")
+    self._sep = list(self._sp.encode("\n"))
+
+  def prompt_ids(self, text: str) -> list[int]:
+    """PaliGemma's prefix: BOS, the cleaned text's pieces, the ``\n`` separator's."""
+    clean = " ".join(text.strip().splitlines())
+    return [self.bos_id, *self._sp.encode(clean), *self._sep]
 
   def encode(self, text: str, max_len: int) -> tuple[np.ndarray, np.ndarray]:
-    # SentencePiece ids are shifted by one so that 0 stays padding.
-    return _pad([i + 1 for i in self._sp.encode(text)], max_len, text)
+    return _pad(self.prompt_ids(text), max_len, text)
+
+  def decode(self, ids) -> str:
+    return self._sp.decode([int(i) for i in ids])
 
 
 def _pad(ids: list[int], max_len: int, text: str) -> tuple[np.ndarray, np.ndarray]:
@@ -104,4 +132,4 @@ def get_tokenizer(spec: str = "builtin", vocab_size: int = 512) -> Tokenizer:
   """``'builtin'`` or a path to a SentencePiece ``.model`` file."""
   if spec == "builtin":
     return WordTokenizer(vocab_size)
-  return SentencePieceTokenizer(spec)
+  return SentencePieceTokenizer(spec, vocab_size)

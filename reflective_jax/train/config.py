@@ -39,6 +39,9 @@ class TrainConfig:
   gather_params: bool = True
   grad_accum: int = 1              # micro-batches per step (scan; batch_size must divide)
   ema_decay: float = 0.0           # 0 = no EMA of the parameters
+  # A directory from `reflective-jax import-weights`: its params replace the fresh ones
+  # at step 0 (the rest, e.g. frame tokens and projectors, stay freshly initialised).
+  init_from: str = ""
   # Logging and checkpoints.
   run_dir: str = ""                # "" = runs/<name>
   log_every: int = 10

@@ -82,6 +82,10 @@ def train(cfg: TrainConfig) -> dict[str, float]:
     log.info("resumed %s from step %d", run_dir, start)
   else:
     state = step_lib.init_state(cfg, mesh, tx)
+    if cfg.init_from:                      # pretrained weights over the fresh ones
+      from reflective_jax import weights  # pylint: disable=import-outside-toplevel
+      state = step_lib.state_from_params(cfg, mesh, tx, weights.load_into(cfg.init_from, state.params, cfg.model))
+      log.info("initialised from %s", cfg.init_from)
     start = 0
   ckpt_lib.write_run_files(run_dir, cfg_dict, norm_stats)
 
