@@ -54,13 +54,17 @@ def _png(image: np.ndarray) -> bytes:
   return buf.getvalue()
 
 
+CODEC_OPTIONS = {"libx264": {"g": "2", "crf": "10"},
+                 "libsvtav1": {"g": "2", "crf": "30", "preset": "12"}}   # LeRobot's default codec
+
+
 def write_mp4(path: str, frames: np.ndarray, fps: int, codec: str = "libx264") -> None:
   """uint8[N, H, W, 3] as an MP4 with frame i at i / fps seconds."""
   os.makedirs(os.path.dirname(path), exist_ok=True)
   with av.open(path, "w") as container:
     stream = container.add_stream(codec, rate=fps)
     stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
-    stream.options = {"g": "2", "crf": "10"}
+    stream.options = CODEC_OPTIONS[codec]
     for i, image in enumerate(frames):
       frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
       frame.pts, frame.time_base = i, fractions.Fraction(1, fps)
@@ -76,14 +80,14 @@ def decode_mp4(path: str) -> np.ndarray:
     return np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)])
 
 
-def _features(ep: FixtureEpisode, video: bool, fps: int, version: str) -> dict:
+def _features(ep: FixtureEpisode, video: bool, fps: int, version: str, codec: str) -> dict:
   feats = {}
   for key, im in ep.cameras.items():
     h, w = im.shape[1:3]
     feats[key] = {"dtype": "video" if video else "image", "shape": [h, w, 3],
                   "names": ["height", "width", "channel"]}
     if video:
-      feats[key]["info"] = {"video.height": h, "video.width": w, "video.codec": "h264",
+      feats[key]["info"] = {"video.height": h, "video.width": w, "video.codec": codec,
                             "video.pix_fmt": "yuv420p", "video.is_depth_map": False,
                             "video.fps": fps, "video.channels": 3, "has_audio": False}
   for key, x in ep.numbers.items():
@@ -134,7 +138,7 @@ def _stats(x: np.ndarray) -> dict:
 def write_dataset(root: str, episodes: list[FixtureEpisode], *, version: str = "v3.0",
                   fps: int = 10, video: bool = False, episodes_per_file: int = 2,
                   episodes_per_video: int = 3, video_frames: dict[int, int] | None = None,
-                  robot_type: str = "panda") -> str:
+                  robot_type: str = "panda", codec: str = "libx264") -> str:
   """Writes ``episodes`` as a LeRobot dataset at ``root``; returns ``root``.
 
   ``video_frames[e] = n`` writes only the first n frames of episode e's video (a video
@@ -149,7 +153,7 @@ def write_dataset(root: str, episodes: list[FixtureEpisode], *, version: str = "
   lengths = [ep.length for ep in episodes]
   starts = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
   n = len(episodes)
-  features = _features(episodes[0], video, fps, version)
+  features = _features(episodes[0], video, fps, version, codec)
   cams = list(episodes[0].cameras)
 
   def cam_frames(e, key):
@@ -170,7 +174,7 @@ def write_dataset(root: str, episodes: list[FixtureEpisode], *, version: str = "
       if video:
         for key in cams:
           write_mp4(os.path.join(root, info["video_path"].format(
-              episode_chunk=0, video_key=key, episode_index=e)), cam_frames(e, key), fps)
+              episode_chunk=0, video_key=key, episode_index=e)), cam_frames(e, key), fps, codec)
     with open(os.path.join(root, "meta/episodes.jsonl"), "w") as f:
       for e, ep in enumerate(episodes):
         f.write(json.dumps({"episode_index": e, "tasks": [ep.task], "length": lengths[e]}) + "\n")
@@ -204,7 +208,7 @@ def write_dataset(root: str, episodes: list[FixtureEpisode], *, version: str = "
           eps = [e for e in range(n) if video_file[e] == f]
           write_mp4(os.path.join(root, info["video_path"].format(video_key=key, chunk_index=0,
                                                                  file_index=f)),
-                    np.concatenate([cam_frames(e, key) for e in eps]), fps)
+                    np.concatenate([cam_frames(e, key) for e in eps]), fps, codec)
           from_ts += (np.concatenate([[0], np.cumsum([lengths[e] for e in eps])[:-1]]) / fps).tolist()
         rows[f"videos/{key}/chunk_index"] = [0] * n
         rows[f"videos/{key}/file_index"] = video_file

@@ -149,7 +149,8 @@ def test_openpi_libero_defaults_and_v20(tmp_path):
     json.dump(info, f)
   os.remove(os.path.join(src, "meta/episodes_stats.jsonl"))
   ds = lerobot.import_lerobot(lerobot.ImportArgs(src=src, out=str(tmp_path / "out"),
-                                                 action_space="absolute", progress=False))
+                                                 action_space="absolute", progress=False,
+                                                 threads=1))
   assert not ds.delta_actions and ds.metadata["map"]["cameras"] == {
       "third_person": "image", "wrist": "wrist_image"}
   np.testing.assert_array_equal(ds.episode(2).images["wrist"], eps[2].cameras["wrist_image"])

@@ -27,6 +27,7 @@ shard, so an interrupted or failed import never leaves a dataset that loads.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import logging
@@ -104,6 +105,7 @@ class ImportArgs:
   tolerance_s: float = 1e-4       # video frame to parquet timestamp (LeRobot's default)
   overwrite: bool = False         # replace a finalized dataset or a partial import in OUT
   progress: bool = True           # a tqdm progress bar over frames
+  threads: int = 0                # image decode/resize threads (0: one per CPU core)
 
 
 def check_features(src: fmt.LeRobotSource, fmap: FeatureMap) -> tuple[str, ...]:
@@ -158,15 +160,24 @@ class EpisodeReader:
   the current parquet file and one video per camera open between episodes."""
 
   def __init__(self, src: fmt.LeRobotSource, fmap: FeatureMap, image_size: int | None,
-               tolerance_s: float):
+               tolerance_s: float, threads: int = 1):
     self.src, self.fmap, self.size, self.tol = src, fmap, image_size, tolerance_s
     self._rows: fmt.ParquetRows | None = None
     self._videos: dict[str, fmt.VideoReader] = {}
+    # Pillow's decoders and resize and PyAV's colour conversion release the GIL.
+    self._pool = concurrent.futures.ThreadPoolExecutor(threads) if threads > 1 else None
 
   def close(self) -> None:
     for v in self._videos.values():
       v.close()
     self._videos = {}
+    if self._pool is not None:
+      self._pool.shutdown()
+
+  def _submit(self, fn, *args):
+    if self._pool is None:
+      return _Done(fn(*args))
+    return self._pool.submit(fn, *args)
 
   def _parquet(self, path: str) -> fmt.ParquetRows:
     if self._rows is None or self._rows.path != path:
@@ -179,6 +190,9 @@ class EpisodeReader:
     if key not in self._videos:
       self._videos[key] = fmt.VideoReader(path)
     return self._videos[key]
+
+  def _image(self, data: bytes, where: str) -> np.ndarray:
+    return fmt.to_square(fmt.decode_image(data, where), self.size)
 
   def _numbers(self, table, keys: tuple[str, ...], role: str, where: str) -> np.ndarray:
     parts = []
@@ -221,13 +235,14 @@ class EpisodeReader:
     images = {}
     for cam, key in fmap.cameras.items():
       if key in image_keys:
-        frames = [fmt.to_square(im, self.size)
-                  for im in fmt.decode_image_column(table, key, src.root, where)]
+        pending = [self._submit(self._image, data, f"{where} field {key!r} frame {t}")
+                   for t, data in enumerate(fmt.image_bytes(table, key, src.root, where))]
       else:
         path, start = ref.videos[key]
-        frames = self._video(key, path).frames_at(
+        pending = self._video(key, path).frames_at(
             start + times, self.tol, where, key,
-            convert=lambda f: fmt.to_square(f.to_image(), self.size))
+            convert=lambda f: self._submit(lambda g: fmt.to_square(g.to_image(), self.size), f))
+      frames = [p.result() for p in pending]
       if len({f.shape for f in frames}) != 1:
         raise ValueError(f"{where} field {key!r}: frames of different sizes "
                          f"{sorted({f.shape for f in frames})[:3]}; pass --image-size")
@@ -243,6 +258,16 @@ class EpisodeReader:
                  task_id=task_id, task_name=instruction, perturbation={}, success=True)
     ep.validate(where)
     return ep
+
+
+class _Done:
+  """A finished result with a Future's ``result()`` (the single-threaded path)."""
+
+  def __init__(self, value):
+    self.value = value
+
+  def result(self):
+    return self.value
 
 
 def _clear_partial(out: str) -> None:
@@ -273,6 +298,8 @@ def import_lerobot(args: ImportArgs, *, reader_cls=EpisodeReader):
   fmap = parse_map(args.map)
   if args.image_size is not None and args.image_size < 1:
     raise ValueError(f"--image-size must be positive, got {args.image_size}")
+  if args.threads < 0:
+    raise ValueError(f"--threads must be >= 0 (0: one per CPU core), got {args.threads}")
   if args.shard_mb <= 0:
     raise ValueError(f"--shard-mb must be positive, got {args.shard_mb}")
   src = fmt.LeRobotSource(args.src)
@@ -309,7 +336,8 @@ def import_lerobot(args: ImportArgs, *, reader_cls=EpisodeReader):
   else:
     _write_json(plan_path, plan)
 
-  reader = reader_cls(src, fmap, args.image_size, args.tolerance_s)
+  reader = reader_cls(src, fmap, args.image_size, args.tolerance_s,
+                      threads=args.threads or os.cpu_count() or 1)
   total = sum(r.length for r in src.episodes)
   done = sum(src.episodes[i].length for s, eps in enumerate(shards) if writer.has_shard(s)
              for i in eps)

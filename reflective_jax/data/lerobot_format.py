@@ -300,9 +300,9 @@ def column_array(table, key: str, where: str) -> np.ndarray:
   return values.reshape(n, -1)
 
 
-def decode_image_column(table, key: str, root: str, where: str) -> list[Any]:
-  """An ``image`` column (struct{bytes, path}) as a list of RGB PIL images."""
-  from PIL import Image  # pylint: disable=import-outside-toplevel
+def image_bytes(table, key: str, root: str, where: str) -> list[bytes]:
+  """An ``image`` column (struct{bytes, path}) as the encoded bytes of each row (read from
+  ``path``, relative to the dataset root, where a row has no bytes)."""
   out = []
   for t, cell in enumerate(table.column(key).to_pylist()):
     data = cell.get("bytes") if isinstance(cell, dict) else cell
@@ -314,11 +314,19 @@ def decode_image_column(table, key: str, root: str, where: str) -> list[Any]:
         data = f.read()
     if data is None:
       raise ValueError(f"{where} field {key!r} frame {t}: no image bytes or path")
-    try:
-      out.append(Image.open(io.BytesIO(data)).convert("RGB"))
-    except OSError as e:
-      raise ValueError(f"{where} field {key!r} frame {t}: cannot decode image ({e})") from e
+    out.append(data)
   return out
+
+
+def decode_image(data: bytes, where: str):
+  """Encoded PNG/JPEG bytes as an RGB PIL image (``where`` names file, episode, field, frame)."""
+  from PIL import Image  # pylint: disable=import-outside-toplevel
+  try:
+    image = Image.open(io.BytesIO(data))
+    image.load()
+  except OSError as e:
+    raise ValueError(f"{where}: cannot decode image ({e})") from e
+  return image if image.mode == "RGB" else image.convert("RGB")
 
 
 def to_square(image, size: int | None) -> np.ndarray:
