@@ -220,23 +220,27 @@ class VLAPolicy:
 class ExpertPolicy:
   """The privileged scripted expert, chunked: ``act`` plans C closed-loop steps by
   simulating them on a copy of the (deterministic) environment, so executing the chunk
-  reproduces ``expert.rollout`` step for step. Costs a second physics pass per chunk."""
+  reproduces ``expert.rollout`` step for step. Costs a second physics pass per chunk.
+  ``compensate=False``: the bias-blind expert (plans in the commanded frame, never
+  compensates the calibration bias): the floor of a calibration suite, where the
+  compensating expert is the ceiling."""
   suite: suite_lib.Suite = struct.field(pytree_node=False)
   chunk: int = struct.field(pytree_node=False, default=10)
+  compensate: bool = struct.field(pytree_node=False, default=True)
 
   def prepare(self, instructions: Sequence[str]) -> dict[str, np.ndarray]:
     return {"dummy": np.zeros((len(instructions),), np.int32)}
 
   def init_state(self, prepared, obs, env: suite_lib.State) -> expert_lib.ExpertState:
     del prepared, obs
-    return expert_lib.init(self.suite, env)
+    return expert_lib.init(self.suite, env, self.compensate)
 
   def act(self, state, obs, env: suite_lib.State, rng):
     del obs, rng
 
     def one(carry, _):
       s, es = carry
-      a, es = expert_lib.act(self.suite, s, es)
+      a, es = expert_lib.act(self.suite, s, es, self.compensate)
       return (self.suite.step(s, a), es), a
 
     (_, es), actions = jax.lax.scan(one, (env, state), None, length=self.chunk)

@@ -2,6 +2,7 @@
 
   reflective-jax eval --run-dir runs/reflective_k8 --suite plus-hard --episodes-per-task 50
   reflective-jax eval --policy expert --suite nominal --episodes-per-task 5 --out runs/expert
+  reflective-jax eval --policy blind_expert --suite calib --episodes-per-task 34 --out runs/blind
 
 Episodes of all categories run in fixed-size batches (one compiled rollout; the last
 batch is padded), then the report (``results.json``, ``results.md``, GIFs) goes to
@@ -34,20 +35,22 @@ class EvalArgs:
   run_dir: str = ""
   """training run directory (RUN/checkpoints); not needed for --policy expert"""
   suite: str = "nominal"
-  """nominal, plus or plus-hard"""
+  """nominal, plus, plus-hard or calib (eval.suites)"""
   episodes_per_task: int = 10
   categories: tuple[str, ...] = ()
   """restrict to these categories of the suite (default: all)"""
   tasks: tuple[str, ...] = ()
-  """task names (default: all 12)"""
+  """task names (default: the suite's task set; all 12 but for calib)"""
   level: str | None = None
-  """override every category's perturbation level (train or heldout)"""
+  """override every category's perturbation level (train, hard or heldout)"""
   horizon: int | None = None
   """environment steps per episode (default: the suite's)"""
   first_rollout: int = 0
   """first rollout id; instances are a function of (task, rollout id)"""
   policy: str = "vla"
-  """vla (the checkpoint) or expert (the privileged scripted expert)"""
+  """vla (the checkpoint), expert (the privileged scripted expert, which compensates the
+  calibration bias: the ceiling) or blind_expert (the same expert planning in the
+  commanded frame, never compensating: the floor)"""
   step: int | None = None
   """checkpoint step (default: the latest)"""
   eviction: str = "fast"
@@ -74,13 +77,15 @@ class EvalArgs:
 
 def load_policy(args: EvalArgs, su: suite_lib.Suite):
   """(policy, description dict) for ``args.policy``."""
-  if args.policy == "expert" and args.blind_context:
+  if args.policy not in POLICIES:
+    raise ValueError(f"unknown --policy {args.policy!r}; valid: {POLICIES}")
+  if args.policy != "vla" and args.blind_context:
     raise ValueError("--blind-context empties a VLA's context window; the expert has none "
                      "(drop the flag or pass --policy vla)")
-  if args.policy == "expert":
-    return policies.ExpertPolicy(su, chunk=10), {"kind": "expert", "chunk": 10, "context_frames": 1}
-  if args.policy != "vla":
-    raise ValueError(f"unknown --policy {args.policy!r}; valid: ('vla', 'expert')")
+  if args.policy in ("expert", "blind_expert"):
+    comp = args.policy == "expert"
+    return (policies.ExpertPolicy(su, chunk=10, compensate=comp),
+            {"kind": args.policy, "chunk": 10, "context_frames": 1})
   if not args.run_dir:
     raise ValueError("--run-dir is required for --policy vla (or pass --policy expert)")
   from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
@@ -106,9 +111,14 @@ def load_policy(args: EvalArgs, su: suite_lib.Suite):
   return pol, desc
 
 
+POLICIES = ("vla", "expert", "blind_expert")
+
+
 def _label(desc: dict) -> str:
   if desc["kind"] == "expert":
-    return "Scripted expert (privileged)"
+    return "Scripted expert (privileged, compensates the bias)"
+  if desc["kind"] == "blind_expert":
+    return "Bias-blind expert (privileged, never compensates)"
   blind = ", context emptied every chunk" if desc.get("blind_context") else ""
   return f"{desc['experiment']} ({desc['context']}, K={desc['context_frames']}{blind})"
 
@@ -123,8 +133,9 @@ def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
   ``su`` to several calls to reuse the compiled rollout."""
   t_start = time.time()
   ev = suites.get_suite(args.suite, args.categories or None, args.level, args.horizon)
-  task_ids = suites.resolve_tasks(args.tasks)
-  su = su or suite_lib.make(args.image_size)
+  task_ids = suites.resolve_tasks(args.tasks, ev)
+  su = su or suites.environment(ev, args.image_size)
+  suites.check_environment(ev, su)
   if su.config.image_size != args.image_size:
     raise ValueError(f"the suite renders {su.config.image_size}x{su.config.image_size}, "
                      f"--image-size is {args.image_size}")
@@ -139,7 +150,7 @@ def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
     step = max(1, len(ce) // max(args.gifs_per_category, 1))
     wanted |= {(i.category, i.task_id, i.rollout_id) for i in ce[::step][:args.gifs_per_category]}
   r = min(len(wanted), bsz)
-  out_dir = args.out or os.path.join(args.run_dir or "runs/expert", "eval",
+  out_dir = args.out or os.path.join(args.run_dir or f"runs/{args.policy}", "eval",
                                      ev.name + ("-blind" if args.blind_context else ""))
   print(f"eval: {desc['kind']} on {ev.name} ({', '.join(ev.category_names)}): {len(insts)} "
         f"episodes in {len(batches)} batch(es) of {bsz}, horizon {ev.horizon} -> {out_dir}")
@@ -155,12 +166,14 @@ def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
                                          policy_batch=args.policy_batch or None))
     walls.append(time.time() - t0)
     cut = np.asarray(eps.prepared.get("truncated", np.zeros(bsz, bool)))
+    bias = np.asarray(eps.perturbation.bias_pos)
     for j, inst in enumerate(batch):
       episodes.append({"category": inst.category, "task": tasks_lib.TASKS[inst.task_id].name,
                        "task_id": inst.task_id, "rollout": inst.rollout_id,
                        "instruction": inst.instruction, "success": bool(res.success[j]),
                        "steps": int(res.steps[j]), "instruction_truncated": bool(cut[j]),
-                       "physics_diverged": bool(res.diverged[j])})
+                       "physics_diverged": bool(res.diverged[j]),
+                       "bias_pos_mm": np.round(1e3 * bias[j], 2).tolist()})
     for k, j in enumerate(record.tolist()):
       key = (batch[j].category, batch[j].task_id, batch[j].rollout_id)
       if key in wanted and key not in drawn:

@@ -9,6 +9,18 @@ registry, with their horizons, and the deterministic episode instances.
   plus-hard  LIBERO-Plus-Hard: Camera-dagger (all cameras) and Rob. Calib-dagger (a
              hidden command bias), at the ``heldout`` level (ranges disjoint from the
              training ones, see ``envs.perturb``).
+  calib      the identifiable calibration suite: proprio reports the achieved pose, so
+             no single frame shows the bias (``SuiteConfig.proprio_frame``); grasp tasks
+             only (pick-place and stacking; pushing barely depends on the bias);
+             nominal, Rob. Calib-dagger (``robot_calib_wide``) at the ``hard`` level
+             (20-30 mm per axis, inside the training range: fresh instances), the same
+             at ``heldout`` (30-40 mm: extrapolation, reported apart), and Camera-dagger
+             at ``hard`` (the top third of its training ranges); horizon 160 steps, the
+             generator's episode limit, so no policy runs longer than its demonstrations.
+
+Which proprio each suite uses: ``nominal``, ``plus`` and ``plus-hard`` the believed pose
+(the first design, kept so earlier results reproduce; with no bias both frames agree),
+``calib`` the achieved pose (the bias is identifiable only from context).
 
 Instance (task t, rollout r) of a category is a pure function of (t, r, family, level):
 the perturbation is ``perturb.for_episode(NAMESPACE, t, r, family, level)`` and the
@@ -26,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reflective_jax.envs import perturb, tasks
+from reflective_jax.envs import perturb, suite as suite_lib, tasks
 from reflective_jax.eval.rollout import Episodes
 
 NAMESPACE = "tabletop-eval"
@@ -47,6 +59,8 @@ class EvalSuite:
   title: str
   categories: tuple[Category, ...]
   horizon: int    # environment steps per episode
+  proprio_frame: str = "believed"   # SuiteConfig.proprio_frame of the environment
+  task_names: tuple[str, ...] = ()  # the default task set (empty: all tasks)
 
   @property
   def category_names(self) -> tuple[str, ...]:
@@ -60,13 +74,22 @@ _PLUS = (Category("camera", "Camera", "camera"), Category("robot", "Robot", "rob
 _HARD = (Category("camera_dagger", "Camera†", "camera_dagger", "heldout"),
          Category("robot_calib_dagger", "Rob. Calib†", "robot_calib_dagger", "heldout"))
 
+GRASP_TASKS = tuple(t.name for t in tasks.TASKS if t.kind in ("pick_place", "stack"))
+_CALIB = (Category("nominal", "Nominal", "none"),
+          Category("calib_hard", "Rob. Calib† (hard)", "robot_calib_wide", "hard"),
+          Category("calib_extrap", "Rob. Calib† (extrapolation)", "robot_calib_wide", "heldout"),
+          Category("camera_hard", "Camera† (hard)", "camera_dagger", "hard"))
+
 SUITES: dict[str, EvalSuite] = {
     "nominal": EvalSuite("nominal", "Nominal", (Category("nominal", "Nominal", "none"),), 200),
     "plus": EvalSuite("plus", "LIBERO-Plus", _PLUS, 240),
     "plus-hard": EvalSuite("plus-hard", "LIBERO-Plus-Hard", _HARD, 240),
+    "calib": EvalSuite("calib", "Identifiable calibration shift", _CALIB, 160, "achieved",
+                       GRASP_TASKS),
 }
 # Canonical column order across suites (paper Table 2).
-CATEGORY_ORDER: tuple[str, ...] = tuple(c.name for s in SUITES.values() for c in s.categories)
+CATEGORY_ORDER: tuple[str, ...] = tuple(dict.fromkeys(c.name for s in SUITES.values()
+                                                      for c in s.categories))
 
 
 def get_suite(name: str, categories: Sequence[str] | None = None, level: str | None = None,
@@ -91,8 +114,25 @@ def get_suite(name: str, categories: Sequence[str] | None = None, level: str | N
   return dataclasses.replace(s, categories=cats, horizon=horizon or s.horizon)
 
 
-def resolve_tasks(task_names: Sequence[str] | None) -> tuple[int, ...]:
-  """Task ids for names (all tasks if None); unknown names list the valid ones."""
+def environment(suite: EvalSuite, image_size: int = 64) -> suite_lib.Suite:
+  """The MJX environment ``suite`` runs in (its proprio frame, ``image_size`` renders)."""
+  return suite_lib.make(image_size, proprio_frame=suite.proprio_frame)
+
+
+def check_environment(suite: EvalSuite, env: suite_lib.Suite) -> None:
+  """Refuses an environment built for another proprio frame than the suite's."""
+  if env.config.proprio_frame != suite.proprio_frame:
+    raise ValueError(f"suite {suite.name!r} runs with proprio_frame={suite.proprio_frame!r}, the "
+                     f"environment passed has {env.config.proprio_frame!r} (build it with "
+                     "suites.environment(suite))")
+
+
+def resolve_tasks(task_names: Sequence[str] | None,
+                  suite: EvalSuite | None = None) -> tuple[int, ...]:
+  """Task ids for names (if None: the suite's default task set, else all tasks); unknown
+  names list the valid ones."""
+  if not task_names and suite is not None and suite.task_names:
+    task_names = suite.task_names
   if not task_names:
     return tuple(range(len(tasks.TASKS)))
   return tuple(tasks.TASK_NAMES.index(tasks.get_task(n).name) for n in task_names)

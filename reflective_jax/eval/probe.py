@@ -1,0 +1,387 @@
+"""``reflective-jax probe``: does a policy read its context? Two measurements on a
+checkpoint, next to its evaluation.
+
+  reflective-jax probe --run-dir runs/calib/oao_k4            # -> RUN/probe/{probe.json,md,png}
+
+**Intervention slopes** (offline, on recorded expert contexts). The compensating expert
+runs episodes of the ``calib`` suite (achieved proprio, hard Rob. Calib-dagger bias, in
+the probe's own namespace: not evaluation instances); the first K frames at the
+evaluation stride (gap 0) give each example's context of K-1 triplets and its current
+frame. The policy's chunk is predicted with the same noise while the context is shifted
+by delta (metres, along one axis at a time, x, y and z in turn):
+
+  proprio  every context proprio position (O and O') += delta;
+  actions  every context action position -= delta;
+  both     the whole context translated: proprio += delta and actions += delta.
+
+The current frame is never touched. With achieved proprio the bias is t = O' - A (plus
+tracking lag), and a policy that reads it commands c = goal - t: the first two move its
+estimate by +delta, so its commands by -delta, the third leaves the residual and so the
+commands unchanged. The reported slope is beta = -d(mean commanded position)/d(delta),
+fitted by least squares over every delta, axis and example: 1, 1 and 0 for a policy that
+reads A - O'; exactly 0 for a reactive policy (it has no context) and for one whose
+context has no actions. Under achieved proprio a context recorded under bias t' differs
+from one recorded under t only in its actions, by t - t': the ``actions`` intervention
+is also the context transplant.
+
+**Bias switch** (closed loop). The same episodes run twice with the same noise: A under
+bias t2 throughout, B under t1 until chunk ``switch_chunk`` and t2 from then on
+(t2 = -t1). A policy that infers the bias from context brings B's achieved TCP back onto
+A's: ``d_j = |p_B - p_A| / |t2 - t1|`` at chunk boundary j is 1 for a policy that never
+adapts (its commands ignore the bias, so the achieved paths stay the bias difference
+apart), and falls towards 0 as the context re-estimates the bias. Reported per chunk,
+with the number of chunks after the switch until the mean d first drops below
+``converged_below``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import functools
+import json
+import os
+import platform
+import sys
+from typing import Callable, Sequence
+
+import reflective_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reflective_jax import array_typing as at
+from reflective_jax.data import stats as stats_lib
+from reflective_jax.envs import expert as expert_lib
+from reflective_jax.envs import perturb, tasks as tasks_lib
+from reflective_jax.envs import suite as suite_lib
+from reflective_jax.eval import policies, rollout as rollout_lib, suites
+from reflective_jax.model import cache as cache_lib
+from reflective_jax.model import policy as policy_lib
+
+NAMESPACE = "tabletop-probe"
+KINDS = ("proprio", "actions", "both")
+# (proprio shift sign, action shift sign) per unit delta, and the slope a policy that
+# reads A - O' has (beta, as defined in the module docstring).
+_SIGNS = {"proprio": (1.0, 0.0), "actions": (0.0, -1.0), "both": (1.0, 1.0)}
+EXPECTED = {"proprio": 1.0, "actions": 1.0, "both": 0.0}
+
+
+@dataclasses.dataclass(frozen=True)
+class ProbeArgs:
+  run_dir: str = ""
+  """training run directory (or a packaged checkpoint folder)"""
+  step: int | None = None
+  """checkpoint step (default: the latest)"""
+  examples: int = 48
+  """recorded expert contexts for the intervention slopes"""
+  deltas_mm: tuple[float, ...] = (-20.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0)
+  category: str = "calib_hard"
+  """category of the calib suite whose perturbation the probe episodes draw"""
+  tasks: tuple[str, ...] = ()
+  """task names (default: the calib suite's grasp tasks)"""
+  switch_episodes: int = 32
+  """closed-loop episodes of the bias switch (0: skip it)"""
+  switch_chunk: int = 3
+  chunks_after_switch: int = 5
+  converged_below: float = 0.3
+  num_denoise_steps: int | None = None
+  image_size: int = 64
+  out: str = ""
+  """output directory (default RUN_DIR/probe)"""
+
+
+# ----------------------------------------------------------------------------- slopes
+def fit_slopes(deltas: at.Float[at.ArrayLike, "D"],
+               responses: at.Float[at.ArrayLike, "D N X"]) -> dict:
+  """Least-squares slope of ``-responses`` against ``deltas`` (both in metres).
+
+  responses[d, n, x]: the change of example n's mean commanded position along axis x
+  when the context is shifted by deltas[d] along x. Returns {"slope": pooled over axes
+  and examples, "slope_per_axis": [X], "stderr": the slope's standard error over
+  examples (examples' own slopes, sd / sqrt(N))}.
+  """
+  d = np.asarray(deltas, np.float64)
+  r = -np.asarray(responses, np.float64)
+  if r.ndim != 3 or r.shape[0] != d.shape[0]:
+    raise ValueError(f"responses must be [D={d.shape[0]}, N, X], got {r.shape}")
+  dc = d - d.mean()
+  denom = float(np.sum(dc ** 2))
+  if denom == 0:
+    raise ValueError("deltas must not all be equal")
+  per_example_axis = np.einsum("d,dnx->nx", dc, r - r.mean(0, keepdims=True)) / denom   # [N, X]
+  per_example = per_example_axis.mean(-1)
+  n = per_example.shape[0]
+  return {"slope": float(per_example.mean()),
+          "slope_per_axis": per_example_axis.mean(0).tolist(),
+          "stderr": float(per_example.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")}
+
+
+def intervention_responses(predict: Callable, deltas_m: Sequence[float], kind: str,
+                           axes: int = 3) -> np.ndarray:
+  """responses[d, n, x] (metres) of ``predict(proprio_shift [N, 3], action_shift [N, 3])
+  -> positions [N, C, 3]`` (the predicted chunk's positions) for the intervention
+  ``kind``: the mean over the chunk of the change against no shift."""
+  if kind not in _SIGNS:
+    raise ValueError(f"unknown intervention {kind!r}; valid: {KINDS}")
+  sp, sa = _SIGNS[kind]
+  base = None
+  out = []
+  for delta in deltas_m:
+    row = []
+    for x in range(axes):
+      if base is None:
+        base = np.asarray(predict(None, None)).mean(1)          # [N, 3]
+      shift = np.zeros((base.shape[0], 3), np.float32)
+      shift[:, x] = delta
+      pos = np.asarray(predict(sp * shift, sa * shift)).mean(1)
+      row.append(pos[:, x] - base[:, x])
+    out.append(np.stack(row, -1))
+  return np.stack(out)                                           # [D, N, X]
+
+
+# ----------------------------------------------------------------------------- contexts
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class Contexts:
+  """Recorded expert contexts: frames[cam] uint8[N, K, H, W, 3], proprio f32[N, K, 7] and
+  steps int32[N, K] at the evaluation stride; actions f32[N, K-1, C, 7] (the executed
+  chunks between them); bias f32[N, 3] (the episodes' hidden bias)."""
+  frames: dict
+  proprio: jax.Array
+  steps: jax.Array
+  actions: jax.Array
+  bias: jax.Array
+
+
+def episode_specs(category: suites.Category, task_ids: Sequence[int], n: int):
+  """(task ids, rollout ids, perturbations) of ``n`` probe episodes cycling over tasks."""
+  tid = np.asarray([task_ids[i % len(task_ids)] for i in range(n)], np.int32)
+  rid = np.arange(n, dtype=np.int32)
+  fn = lambda t, r: perturb.for_episode(NAMESPACE, t, r, category.family, category.level)
+  return tid, rid, jax.jit(jax.vmap(fn))(jnp.asarray(tid), jnp.asarray(rid))
+
+
+def record_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts, k: int, c: int,
+                    cameras: Sequence[str]) -> Contexts:
+  """Runs the compensating expert for (K-1) * C steps + 1 and keeps K frames C apart."""
+  steps = (k - 1) * c + 1
+  keys = jnp.stack([jax.random.fold_in(perturb.episode_key(NAMESPACE, int(t), int(r)), 0)
+                    for t, r in zip(task_ids, rollout_ids)])
+  specs = tasks_lib.stack_specs([tasks_lib.TASKS[int(t)] for t in task_ids])
+  run = jax.jit(jax.vmap(lambda kk, t, p: expert_lib.rollout(su, kk, t, p, steps)[:2]))
+  obs, actions = run(keys, specs, perts)
+  idx = np.arange(k) * c
+  n = len(task_ids)
+  return Contexts(frames={cam: obs[cam][:, idx] for cam in cameras}, proprio=obs["proprio"][:, idx],
+                  steps=jnp.broadcast_to(jnp.asarray(idx, jnp.int32), (n, k)),
+                  actions=actions[:, :(k - 1) * c].reshape(n, k - 1, c, -1),
+                  bias=perts.bias_pos)
+
+
+def predict_chunk(pol: policies.VLAPolicy, ctx: Contexts, tokens, token_mask, noise,
+                  proprio_shift, action_shift) -> at.Float[at.Array, "N C 7"]:
+  """The policy's chunk (robot units) for the current frame K-1 after a context of the
+  K-1 recorded triplets, shifted: ``proprio_shift`` f32[N, 3] added to the position of
+  every context proprio (O_j, and O'_j = frame j+1 as the consequence), ``action_shift``
+  added to every context action's position. The current frame is not shifted. Built
+  with the cache as at inference (observe, commit, ..., observe, act; exact eviction:
+  the window never evicts)."""
+  cfg, params = pol.cfg, pol.params
+  n, k = ctx.proprio.shape[:2]
+  pad = lambda s: jnp.concatenate([s, jnp.zeros((n, ctx.proprio.shape[-1] - 3), s.dtype)], -1)
+
+  def encode(frame_idx, shift):
+    images = jnp.stack([ctx.frames[cam][:, frame_idx] for cam in cfg.cameras], 1)
+    prop = ctx.proprio[:, frame_idx] + pad(shift)
+    prop = stats_lib.normalize(prop, pol.proprio_stats, pol.normalization)
+    return policy_lib.encode_observation(cfg, params, images, prop)
+
+  kv = cache_lib.reset(cfg, n)
+  for j in range(k - 1):
+    kv = cache_lib.observe(cfg, params, kv, encode(j, proprio_shift), tokens, token_mask,
+                           ctx.steps[:, j], "exact")
+    acts = ctx.actions[:, j] + pad(action_shift)[:, None]
+    acts = stats_lib.normalize(acts, pol.action_stats, pol.normalization)
+    kv = cache_lib.commit(cfg, params, kv, acts, encode(j + 1, proprio_shift))
+  kv = cache_lib.observe(cfg, params, kv, encode(k - 1, jnp.zeros((n, 3))), tokens, token_mask,
+                         ctx.steps[:, k - 1], "exact")
+  a = cache_lib.act(cfg, params, kv, noise, pol.num_steps)
+  return stats_lib.unnormalize(a, pol.action_stats, pol.normalization)
+
+
+def intervention_slopes(pol: policies.VLAPolicy, ctx: Contexts, prepared: dict,
+                        deltas_mm: Sequence[float], rng) -> dict:
+  """{kind: {"slope", "slope_per_axis", "stderr", "expected", "deltas_mm",
+  "mean_response_mm": [D] (the pooled -response per delta)}} for the three kinds."""
+  n = ctx.proprio.shape[0]
+  noise = jax.random.normal(rng, (n, pol.cfg.chunk, pol.cfg.action_dim), jnp.float32)
+  tokens, mask = jnp.asarray(prepared["tokens"]), jnp.asarray(prepared["token_mask"])
+  fn = jax.jit(predict_chunk)
+  zero = jnp.zeros((n, 3), jnp.float32)
+  predict = lambda ps, sa: fn(pol, ctx, tokens, mask, noise, zero if ps is None else jnp.asarray(ps),
+                              zero if sa is None else jnp.asarray(sa))[..., :3]
+  deltas_m = [d / 1e3 for d in deltas_mm]
+  out = {}
+  for kind in KINDS:
+    resp = intervention_responses(predict, deltas_m, kind)
+    out[kind] = {**fit_slopes(deltas_m, resp), "expected": EXPECTED[kind],
+                 "deltas_mm": list(deltas_mm),
+                 "mean_response_mm": (-1e3 * resp.mean((1, 2))).tolist()}
+  return out
+
+
+# ----------------------------------------------------------------------------- bias switch
+@functools.partial(jax.jit, static_argnames=("su", "switch_chunk", "n_chunks"))
+def _tcp_path(su: suite_lib.Suite, pol, episodes: rollout_lib.Episodes, bias_before, bias_after,
+              switch_chunk: int, n_chunks: int) -> at.Float[at.Array, "J N 3"]:
+  """Achieved TCP positions at chunk boundaries 0..n_chunks, the bias switching from
+  ``bias_before`` to ``bias_after`` [N, 3] at chunk ``switch_chunk``."""
+  horizon = n_chunks * pol.chunk + 1
+  eps = episodes.replace(perturbation=episodes.perturbation.replace(bias_pos=bias_before))
+  carry = rollout_lib.init_carry(su, pol, eps, horizon)
+
+  def body(c, j):
+    bias = jnp.where(j >= switch_chunk, bias_after, bias_before)
+    env = c.env.replace(perturbation=c.env.perturbation.replace(bias_pos=bias))
+    c, _ = rollout_lib.chunk_step(su, pol, c.replace(env=env), eps.policy_key, j, horizon)
+    return c, jax.vmap(su.ee_pose)(c.env)[0]
+
+  first = jax.vmap(su.ee_pose)(carry.env)[0]
+  _, pos = jax.lax.scan(body, carry, jnp.arange(n_chunks))
+  return jnp.concatenate([first[None], pos], 0)
+
+
+def switch_distances(su: suite_lib.Suite, pol, episodes: rollout_lib.Episodes, t1, t2,
+                     switch_chunk: int, n_chunks: int) -> np.ndarray:
+  """d[j, n] = |p_B - p_A| / |t2 - t1| of the achieved TCP at chunk boundary j = 0..n_chunks
+  (module docstring): A under t2 throughout, B under t1 before chunk ``switch_chunk``."""
+  pa = _tcp_path(su, pol, episodes, t2, t2, switch_chunk, n_chunks)
+  pb = _tcp_path(su, pol, episodes, t1, t2, switch_chunk, n_chunks)
+  gap = np.linalg.norm(np.asarray(t2 - t1), axis=-1)
+  return np.linalg.norm(np.asarray(pb - pa), axis=-1) / gap
+
+
+def chunks_to_converge(d_mean: Sequence[float], switch_chunk: int, below: float) -> int | None:
+  """Chunks after the switch until the mean distance first drops below ``below`` (None:
+  never within the measured chunks). Boundary j is after j chunks, so the first boundary
+  that can show a re-estimate is switch_chunk + 1."""
+  for j in range(switch_chunk + 1, len(d_mean)):
+    if d_mean[j] < below:
+      return j - switch_chunk
+  return None
+
+
+# ----------------------------------------------------------------------------- command
+def load(run_dir: str, step: int | None, num_steps: int | None, image_size: int):
+  """(VLAPolicy with exact eviction, description) of a checkpoint, checked against the suite."""
+  from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
+  if not run_dir:
+    raise ValueError("--run-dir is required (a training run directory or a packaged checkpoint)")
+  tcfg, params, norm = checkpoint.load_for_inference(run_dir, step)
+  policies.check_compatible(tcfg.model, image_size)
+  pol = policies.VLAPolicy.create(tcfg.model, params, norm, normalization=tcfg.data.normalization,
+                                  tokenizer=tcfg.data.tokenizer, eviction="exact",
+                                  num_steps=num_steps)
+  return pol, {"experiment": tcfg.name, "context": tcfg.model.context,
+               "context_frames": tcfg.model.context_frames}
+
+
+def probe(args: ProbeArgs, pol=None, desc: dict | None = None, su=None) -> dict:
+  """Runs both measurements and writes ``probe.json``, ``probe.md`` and ``probe.png``."""
+  if pol is None:
+    pol, desc = load(args.run_dir, args.step, args.num_denoise_steps, args.image_size)
+  ev = suites.get_suite("calib")
+  cats = {c.name: c for c in ev.categories}
+  if args.category not in cats or cats[args.category].family == "none":
+    raise ValueError(f"--category {args.category!r}: pick a perturbed category of the calib suite: "
+                     f"{[c for c in cats if cats[c].family != 'none']}")
+  if args.examples < 2:
+    raise ValueError(f"--examples must be >= 2 (a slope's standard error needs two), got {args.examples}")
+  if len(set(args.deltas_mm)) < 2:
+    raise ValueError(f"--deltas-mm needs at least two distinct values, got {list(args.deltas_mm)}")
+  su = su or suites.environment(ev, args.image_size)
+  suites.check_environment(ev, su)
+  task_ids = suites.resolve_tasks(args.tasks, ev)
+  k, c = pol.cfg.context_frames, pol.chunk
+  n_all = args.examples + max(args.switch_episodes, 0)
+  tid_all, rid_all, perts_all = episode_specs(cats[args.category], task_ids, n_all)
+  first = lambda x: x[:args.examples]
+  tid, rid, perts = first(tid_all), first(rid_all), jax.tree.map(first, perts_all)
+  ctx = record_contexts(su, tid, rid, perts, k, c, pol.cfg.cameras)
+  prepared = pol.prepare([tasks_lib.TASKS[int(t)].instruction(0) for t in tid])
+  slopes = intervention_slopes(pol, ctx, prepared, args.deltas_mm, jax.random.key(0))
+  result = {"format": 1, "run_dir": args.run_dir, "policy": desc or {}, "category": args.category,
+            "examples": args.examples, "slopes": slopes,
+            "date": datetime.date.today().isoformat(),
+            "device": {"platform": jax.devices()[0].platform, "kind": jax.devices()[0].device_kind},
+            "versions": {"python": platform.python_version(), "jax": jax.__version__}}
+  if args.switch_episodes > 0:
+    n = args.switch_episodes
+    rest = lambda x: x[args.examples:]                            # other episodes than the slopes'
+    stid, srid, sperts = rest(tid_all), rest(rid_all), jax.tree.map(rest, perts_all)
+    prep = pol.prepare([tasks_lib.TASKS[int(t)].instruction(0) for t in stid])
+    keys = jnp.stack([perturb.episode_key(NAMESPACE, int(t), int(r)) for t, r in zip(stid, srid)])
+    fold = lambda f: jax.vmap(lambda kk: jax.random.fold_in(kk, f))(keys)
+    eps = rollout_lib.Episodes(task=tasks_lib.stack_specs([tasks_lib.TASKS[int(t)] for t in stid]),
+                               perturbation=sperts, reset_key=fold(1000), policy_key=fold(1001),
+                               prepared=prep)
+    t1 = sperts.bias_pos
+    d = switch_distances(su, pol, eps, t1, -t1, args.switch_chunk,
+                         args.switch_chunk + args.chunks_after_switch)
+    d_mean = d.mean(-1).tolist()
+    result["switch"] = {"episodes": n, "switch_chunk": args.switch_chunk, "distance_mean": d_mean,
+                        "distance_sd": d.std(-1).tolist(), "converged_below": args.converged_below,
+                        "chunks_to_converge": chunks_to_converge(d_mean, args.switch_chunk,
+                                                                 args.converged_below)}
+  out = args.out or os.path.join(args.run_dir or "runs/probe", "probe")
+  write(result, out)
+  print(markdown(result))
+  return result
+
+
+def markdown(result: dict) -> str:
+  pol = result.get("policy", {})
+  lines = [f"### Context probe: {pol.get('experiment', '?')} ({pol.get('context', '?')}, "
+           f"K={pol.get('context_frames', '?')})", "",
+           f"{result['examples']} recorded expert contexts ({result['category']}); slope beta = "
+           "-d(commanded position)/d(delta), pooled over x, y, z; a policy that reads A - O' "
+           "has 1, 1, 0.", "",
+           "| intervention | beta | s.e. | per axis (x, y, z) | expected |", "|---|---:|---:|---|---:|"]
+  for kind, s in result["slopes"].items():
+    axes = ", ".join(f"{v:.2f}" for v in s["slope_per_axis"])
+    lines.append(f"| {kind} | {s['slope']:.3f} | {s['stderr']:.3f} | {axes} | {s['expected']:.0f} |")
+  sw = result.get("switch")
+  if sw:
+    conv = sw["chunks_to_converge"]
+    lines += ["", f"Bias switch at chunk {sw['switch_chunk']} ({sw['episodes']} episodes, t2 = -t1): "
+              "mean |p_B - p_A| / |t2 - t1| per chunk boundary: "
+              + ", ".join(f"{v:.2f}" for v in sw["distance_mean"]) + "; "
+              + (f"below {sw['converged_below']} {conv} chunk(s) after the switch."
+                 if conv is not None else f"never below {sw['converged_below']} in the chunks measured.")]
+  return "\n".join(lines) + "\n"
+
+
+def write(result: dict, out_dir: str) -> None:
+  """probe.json, probe.md and probe.png (response against delta per kind; the switch)."""
+  from reflective_jax.plots import Panel, line_panels  # pylint: disable=import-outside-toplevel
+  os.makedirs(out_dir, exist_ok=True)
+  with open(os.path.join(out_dir, "probe.json"), "w") as f:
+    json.dump(result, f, indent=1)
+  with open(os.path.join(out_dir, "probe.md"), "w") as f:
+    f.write(markdown(result))
+  panels = [Panel("-(change of commanded position) [mm] vs context shift [mm]",
+                  {k: list(zip(s["deltas_mm"], s["mean_response_mm"]))
+                   for k, s in result["slopes"].items()})]
+  if result.get("switch"):
+    d = result["switch"]["distance_mean"]
+    panels.append(Panel(f"bias switch at chunk {result['switch']['switch_chunk']}: |pB-pA|/|t2-t1|",
+                        {"mean over episodes": list(enumerate(d))}))
+  line_panels(panels, os.path.join(out_dir, "probe.png"))
+
+
+def main(argv: list[str] | None = None) -> None:
+  import tyro  # pylint: disable=import-outside-toplevel
+  args = tyro.cli(ProbeArgs, args=sys.argv[1:] if argv is None else argv,
+                  prog="reflective-jax probe", description=__doc__)
+  probe(args)

@@ -1,0 +1,143 @@
+"""The context probe: slope arithmetic on synthetic policies with known slopes, the
+probe's context = the inference path's, what cannot respond does not, and the command
+end to end on a tiny model."""
+
+import json
+
+import reflective_jax  # noqa: F401
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reflective_jax.data import stats as stats_lib
+from reflective_jax.eval import policies, probe
+from reflective_jax.model import configs, policy as policy_lib
+
+DELTAS = [d / 1e3 for d in (-20, -10, 0, 10, 20)]
+
+
+def _synthetic(gain: float, n: int = 5, c: int = 4):
+  """A policy that commands goal - gain * (O' - A): shifting context proprio by ps and
+  actions by sa moves its estimate by ps - sa."""
+  base = np.random.default_rng(0).normal(size=(n, c, 3)).astype(np.float32)
+
+  def predict(ps, sa):
+    ps = np.zeros((n, 3)) if ps is None else np.asarray(ps)
+    sa = np.zeros((n, 3)) if sa is None else np.asarray(sa)
+    return base - gain * (ps - sa)[:, None, :]
+  return predict
+
+
+@pytest.mark.parametrize("gain", [1.0, 0.8, 0.0])
+def test_slopes_of_a_policy_with_a_known_gain(gain):
+  for kind in probe.KINDS:
+    resp = probe.intervention_responses(_synthetic(gain), DELTAS, kind)
+    assert resp.shape == (len(DELTAS), 5, 3)
+    s = probe.fit_slopes(DELTAS, resp)
+    expected = gain * probe.EXPECTED[kind]
+    assert s["slope"] == pytest.approx(expected, abs=1e-6), kind
+    np.testing.assert_allclose(s["slope_per_axis"], expected, atol=1e-6)
+    assert s["stderr"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_slope_noise_and_bad_input():
+  rng = np.random.default_rng(1)
+  d = np.asarray(DELTAS)
+  resp = -0.5 * d[:, None, None] + 1e-3 * rng.normal(size=(len(d), 40, 3))
+  s = probe.fit_slopes(d, resp)
+  assert abs(s["slope"] - 0.5) < 3 * s["stderr"] + 1e-3 and 0 < s["stderr"] < 0.05
+  with pytest.raises(ValueError, match=r"\[D=5, N, X\]"):
+    probe.fit_slopes(d, resp[:3])
+  with pytest.raises(ValueError, match="equal"):
+    probe.fit_slopes([0.01] * 5, resp)
+  with pytest.raises(ValueError, match="valid"):
+    probe.intervention_responses(_synthetic(1.0), DELTAS, "sideways")
+  assert probe.chunks_to_converge([1, 0.1, 0.2, 1.0, 0.6, 0.2], 3, 0.3) == 2
+  assert probe.chunks_to_converge([1, 0.1, 0.2, 1.0, 0.6], 3, 0.3) is None
+
+
+# ----------------------------------------------------------------------------- on a tiny model
+def _norm():
+  lo = np.array([-0.2, -0.2, 0.0, -0.2, -0.2, -0.2, 0.0], np.float32)
+  hi = np.array([0.2, 0.2, 0.3, 0.2, 0.2, 0.2, 1.0], np.float32)
+  d = stats_lib.DimStats((lo + hi) / 2, (hi - lo) / 4, lo, hi)
+  return stats_lib.NormStats(d, d)
+
+
+def _policy(k: int, context: str = "OAO'"):
+  cfg = configs.with_context(configs.get_config("tiny", context_frames=k, num_denoise_steps=2),
+                             context if k > 1 else "none")
+  return policies.VLAPolicy.create(cfg, policy_lib.init(cfg, jax.random.key(k)), _norm(),
+                                   eviction="exact")
+
+
+def _contexts(k: int, n: int = 2, c: int = 10) -> probe.Contexts:
+  rng = np.random.default_rng(k)
+  frames = {cam: jnp.asarray(rng.integers(0, 255, (n, k, 64, 64, 3), np.uint8))
+            for cam in ("third_person", "wrist")}
+  proprio = jnp.asarray(rng.uniform(-0.1, 0.2, (n, k, 7)).astype(np.float32))
+  actions = jnp.asarray(rng.uniform(-0.1, 0.2, (n, k - 1, c, 7)).astype(np.float32))
+  steps = jnp.broadcast_to(jnp.arange(k, dtype=jnp.int32) * c, (n, k))
+  return probe.Contexts(frames=frames, proprio=proprio, steps=steps, actions=actions,
+                        bias=jnp.zeros((n, 3)))
+
+
+def test_probe_context_is_the_inference_path():
+  """With no shift, the probe's chunk equals what VLAPolicy computes after committing the
+  same K-1 triplets one by one (observe/act/commit, as in a rollout) with the same noise."""
+  k = 3
+  pol, ctx = _policy(k), _contexts(k)
+  prep = pol.prepare(["put the red cube in the bowl", "stack the blue block on the red cube"])
+  keys = jax.random.split(jax.random.key(7), 2)
+  noise = jnp.concatenate([jax.random.normal(kk, (1, pol.cfg.chunk, pol.cfg.action_dim)) for kk in keys])
+  zero = jnp.zeros((2, 3))
+  got = probe.predict_chunk(pol, ctx, jnp.asarray(prep["tokens"]), jnp.asarray(prep["token_mask"]),
+                            noise, zero, zero)
+  for i in range(2):
+    obs = lambda j: {"third_person": ctx.frames["third_person"][i, j], "wrist": ctx.frames["wrist"][i, j],
+                     "proprio": ctx.proprio[i, j], "step": ctx.steps[i, j]}
+    one = jax.tree.map(lambda x: x[i], prep)
+    state = pol.init_state(one, obs(0))
+    for j in range(k - 1):
+      _, state = pol.act(state, obs(j), None, jax.random.key(99))
+      state = pol.commit(state, ctx.actions[i, j], obs(j + 1))
+    want, _ = pol.act(state, obs(k - 1), None, keys[i])
+    np.testing.assert_allclose(got[i], want, atol=2e-5)
+
+
+def test_what_cannot_respond_does_not():
+  """K=1 has no context: every slope is exactly 0. Context "O" keeps no actions: the action
+  intervention changes nothing. OAO' responds to the proprio of its consequences."""
+  for k, ctxname in ((1, "none"), (3, "O"), (3, "OAO'")):
+    pol, ctx = _policy(k, ctxname), _contexts(k)
+    prep = pol.prepare(["put the red cube in the bowl"] * 2)
+    res = probe.intervention_slopes(pol, ctx, prep, (-20.0, 0.0, 20.0), jax.random.key(0))
+    if k == 1:
+      assert all(s["slope"] == 0.0 for s in res.values())
+    elif ctxname == "O":
+      assert res["actions"]["slope"] == 0.0 and res["actions"]["slope_per_axis"] == [0.0] * 3
+    else:
+      assert abs(res["proprio"]["slope"]) > 0 and abs(res["actions"]["slope"]) > 0
+
+
+@pytest.mark.slow
+def test_probe_command_end_to_end(tmp_path):
+  """``probe`` on a tiny random K=2 model: recorded expert contexts in the calib suite,
+  the three slopes, the bias switch; the report files."""
+  pol = _policy(2)
+  args = probe.ProbeArgs(examples=2, deltas_mm=(-10.0, 10.0), tasks=("put_red_cube_in_bowl",),
+                         switch_episodes=2, switch_chunk=1, chunks_after_switch=1,
+                         out=str(tmp_path / "probe"))
+  res = probe.probe(args, pol=pol, desc={"experiment": "tiny", "context": "OAO'", "context_frames": 2})
+  assert set(res["slopes"]) == set(probe.KINDS)
+  assert len(res["switch"]["distance_mean"]) == 3 and np.isfinite(res["switch"]["distance_mean"]).all()
+  # The achieved frame places the start whatever the bias: at chunk 0 A and B coincide.
+  assert res["switch"]["distance_mean"][0] == pytest.approx(0.0, abs=1e-6)
+  for name in ("probe.json", "probe.md", "probe.png"):
+    assert (tmp_path / "probe" / name).is_file()
+  assert json.loads((tmp_path / "probe" / "probe.json").read_text())["examples"] == 2
+  with pytest.raises(ValueError, match="calib"):
+    probe.probe(probe.ProbeArgs(category="nominal"), pol=pol, desc={})
+  with pytest.raises(ValueError, match="examples"):
+    probe.probe(probe.ProbeArgs(examples=1), pol=pol, desc={})
