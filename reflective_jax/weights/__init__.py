@@ -3,6 +3,6 @@
 ``convert``: conversion, report, writing and ``--init-from`` loading; ``command``: the
 ``import-weights`` CLI)."""
 
-from reflective_jax.weights.convert import Report, convert, import_weights, load_into, read_report
+from reflective_jax.weights.convert import Report, import_weights, load_into, read_report
 
-__all__ = ["Report", "convert", "import_weights", "load_into", "read_report"]
+__all__ = ["Report", "import_weights", "load_into", "read_report"]

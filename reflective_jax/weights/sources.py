@@ -36,7 +36,9 @@ class LazyNpz(Mapping):
     """Shape and dtype from the member's header, without reading the data."""
     with self._npz.zip.open(self._keys[name] + ".npy") as f:
       version = np.lib.format.read_magic(f)
-      shape, _, dtype = np.lib.format._read_array_header(f, version)  # pylint: disable=protected-access
+      read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+              else np.lib.format.read_array_header_2_0)
+      shape, _, dtype = read(f)
     return tuple(shape), np.dtype(dtype)
 
 
