@@ -91,7 +91,8 @@ def test_imported_vlm_matches_transformers(kind, tmp_path, capsys):
   _close(causal_hidden, DATA["ref/causal_hidden"])
   info = convert.read_report(out)
   fresh = {f["dst"]: f["init"] for f in info["fresh"]}
-  assert fresh["vit/camera"] == "zeros" and fresh["special"] == "random"
+  assert fresh["vit/camera"] == "zeros" and fresh["special"] == "init"
+  assert fresh["query_pos"] == ("zeros" if kind == mapping.OPENPI else "init")
   assert ("decoder/layers/expert/q" in fresh) == (kind == mapping.PALIGEMMA)
   assert info["counts"]["mapped"] + info["counts"]["fresh"] == len(convert.destination_shapes(CFG))
   # The freeze / 0.1x LR groups: every imported VLM tensor is in the 'vlm' group.
@@ -153,11 +154,11 @@ def test_pi0_checkpoint_maps_plain_norms_and_reports_unused():
   for norm in ("pre_attention_norm_1", "pre_ffw_norm_1"):
     flat[f"PaliGemma/llm/layers/{norm}/scale"] = rng.standard_normal((L, w)).astype(np.float32)
   flat["PaliGemma/llm/final_norm_1/scale"] = rng.standard_normal((w,)).astype(np.float32)
-  flat["state_proj/kernel"] = np.zeros((32, w), np.float32)
-  flat["action_time_mlp_in/kernel"] = np.zeros((2 * w, w), np.float32)
+  flat.update({k: np.zeros(s, np.float32) for k, s in mapping.expected_source(
+      mapping.OPENPI, CFG, "pi0").items() if k in mapping.PI0_ONLY})
   arrays, report = convert.convert(mapping.OPENPI, flat, CFG)
   assert report.variant == "pi0"
-  assert [u["src"] for u in report.unused] == ["action_time_mlp_in/kernel", "state_proj/kernel"]
+  assert sorted(u["src"] for u in report.unused) == sorted(mapping.PI0_ONLY)
   b = arrays["decoder/layers/expert/ada_attn_b"]
   np.testing.assert_array_equal(b[:, 0], flat["PaliGemma/llm/layers/pre_attention_norm_1/scale"])
   assert not b[:, 1:].any()                      # no shift, gate 1 (= 1 + 0)
@@ -215,6 +216,20 @@ def test_bad_input_one_line_and_nothing_written(tmp_path):
     convert.load_into(str(out), None, CFG.replace(patch_size=16))
   with pytest.raises(FileNotFoundError, match="not an imported-weights directory"):
     convert.load_into(str(tmp_path), None, CFG)
+
+
+def test_full_size_tables_from_shapes_only():
+  """The tables at full size (pi0.5 / pi0 / PaliGemma-3B into base), planned from the
+  checkpoints' layouts and jax.eval_shape, no weights."""
+  base = get_config("base")
+  counts = {}
+  for kind, variant in ((mapping.OPENPI, "pi05"), (mapping.OPENPI, "pi0"), (mapping.PALIGEMMA, "pi05")):
+    src = mapping.expected_source(kind, base, variant)
+    _, report = convert.plan(kind, {k: (s, np.dtype("float32")) for k, s in src.items()}, base)
+    counts[report.variant] = (report.counts()["mapped"], report.counts()["fresh"],
+                              report.counts()["unused"])
+    assert report.counts()["source_tensors_read"] + report.counts()["unused"] == len(src)
+  assert counts == {"pi05": (47, 16, 0), "pi0": (40, 23, 6), "paligemma": (28, 35, 0)}
 
 
 @pytest.mark.slow

@@ -3,8 +3,8 @@
 ``convert(kind, source, cfg)`` applies the mapping table (``mapping.rules``) to a flat
 source dict and returns the destination leaves (float32 numpy, '/'-joined names) with a
 ``Report``: every destination leaf is ``mapped`` (from named source tensors), or
-``fresh`` (left to this project's initialiser; those in ``mapping.FRESH_ZEROS`` are
-stored as zeros), and every source tensor no rule reads is ``unused``. Missing tensors,
+``fresh`` (left to this project's initialiser, "init"; those in ``mapping.FRESH_ZEROS``
+are stored as zeros), and every source tensor no rule reads is ``unused``. Missing tensors,
 shape and dtype mismatches raise ``ValueError`` naming the first one.
 
 ``import_weights`` writes the mapped and zero leaves as an orbax PyTree at
@@ -24,6 +24,7 @@ import tempfile
 from collections.abc import Mapping
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from reflective_jax.model import policy
@@ -41,7 +42,7 @@ class Report:
   model: str
   variant: str                      # "pi05", "pi0" or "paligemma"
   mapped: list[dict]                # {dst, srcs, shape, note}
-  fresh: list[dict]                 # {dst, shape, init: "zeros" | "random"}
+  fresh: list[dict]                 # {dst, shape, init: "zeros" | "init" (this project's)}
   unused: list[dict]                # {src, shape}
 
   def counts(self) -> dict[str, int]:
@@ -78,12 +79,12 @@ def _shape_dtype(source: Mapping, name: str):
   return tuple(x.shape), np.dtype(x.dtype)
 
 
-def _check_source(source: Mapping, name: str, expected, cfg: ModelConfig, kind: str) -> None:
-  if name not in source:
+def _check_source(shapes: Mapping, name: str, expected, cfg: ModelConfig, kind: str) -> None:
+  if name not in shapes:
     raise ValueError(f"{kind} checkpoint is missing tensor {name!r} (expected shape "
                      f"{_fmt(expected)} for model {cfg.name!r}); is it a {kind} checkpoint of "
                      "this architecture?")
-  shape, dtype = _shape_dtype(source, name)
+  shape, dtype = shapes[name]
   if len(shape) != len(expected) or any(e is not None and s != e for s, e in zip(shape, expected)):
     raise ValueError(f"{kind} tensor {name!r} has shape {shape}, expected {_fmt(expected)} for "
                      f"model {cfg.name!r}: the checkpoint is of another size or architecture "
@@ -97,10 +98,11 @@ def _fmt(shape) -> str:
   return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
 
 
-def convert(kind: str, source: Mapping[str, np.ndarray], cfg: ModelConfig,
-            source_name: str = "") -> tuple[dict[str, np.ndarray], Report]:
-  """Applies the mapping table; returns ({dst: float32 array}, report)."""
-  names = set(source)
+def plan(kind: str, shapes: Mapping[str, tuple[tuple[int, ...], np.dtype]], cfg: ModelConfig,
+         source_name: str = "") -> tuple[list[mapping.Rule], Report]:
+  """Checks a source from its tensors' (shape, dtype) alone and returns the mapping table
+  that applies and the report; raises ``ValueError`` naming the first problem."""
+  names = set(shapes)
   if kind == mapping.OPENPI and not any(n.startswith("PaliGemma/") for n in names):
     raise ValueError(f"{source_name or 'source'} is not an openpi Pi0 params tree: no "
                      f"PaliGemma/... tensors (found e.g. {sorted(names)[:3]})")
@@ -116,33 +118,43 @@ def convert(kind: str, source: Mapping[str, np.ndarray], cfg: ModelConfig,
                      f"'base'), not {cfg.name!r} (vit_bias=False)")
   dst_shapes = destination_shapes(cfg)
   table = mapping.rules(kind, cfg, names)
-  out, mapped, used = {}, [], set()
+  mapped, used = [], set()
   for rule in table:
     if rule.dst not in dst_shapes:
       raise ValueError(f"mapping names {rule.dst!r}, which model {cfg.name!r} does not have")
     for src, shape in zip(rule.srcs, rule.shapes):
-      _check_source(source, src, shape, cfg, kind)
-    arrays = [np.asarray(source[s], np.float32) for s in rule.srcs]
-    value = np.ascontiguousarray(rule.build(*arrays), np.float32)
-    if value.shape != dst_shapes[rule.dst]:
+      _check_source(shapes, src, shape, cfg, kind)
+    out = jax.eval_shape(rule.build, *(jax.ShapeDtypeStruct(shapes[s][0], jnp.float32)
+                                       for s in rule.srcs))
+    if tuple(out.shape) != dst_shapes[rule.dst]:
       raise ValueError(f"{kind} tensor(s) {', '.join(rule.srcs)} give {rule.dst} of shape "
-                       f"{value.shape}, expected {dst_shapes[rule.dst]} for model {cfg.name!r}")
-    out[rule.dst] = value
+                       f"{tuple(out.shape)}, expected {dst_shapes[rule.dst]} for model {cfg.name!r}")
     used.update(rule.srcs)
-    mapped.append({"dst": rule.dst, "srcs": list(rule.srcs), "shape": list(value.shape),
+    mapped.append({"dst": rule.dst, "srcs": list(rule.srcs), "shape": list(out.shape),
                    "note": rule.note})
-  fresh = []
-  for dst, shape in dst_shapes.items():
-    if dst in out:
-      continue
-    zeros = dst in mapping.FRESH_ZEROS
-    if zeros:
-      out[dst] = np.zeros(shape, np.float32)
-    fresh.append({"dst": dst, "shape": list(shape), "init": "zeros" if zeros else "random"})
-  unused = [{"src": n, "shape": list(_shape_dtype(source, n)[0])} for n in sorted(names - used)]
+  done = {m["dst"] for m in mapped}
+  zeros = mapping.FRESH_ZEROS[kind]
+  fresh = [{"dst": d, "shape": list(s), "init": "zeros" if d in zeros else "init"}
+           for d, s in dst_shapes.items() if d not in done]
+  unused = [{"src": n, "shape": list(shapes[n][0])} for n in sorted(names - used)]
   variant = mapping.PALIGEMMA if kind == mapping.PALIGEMMA else (
       "pi05" if mapping.is_pi05(names) else "pi0")
-  return out, Report(kind, source_name, cfg.name, variant, mapped, fresh, unused)
+  return table, Report(kind, source_name, cfg.name, variant, mapped, fresh, unused)
+
+
+def convert(kind: str, source: Mapping[str, np.ndarray], cfg: ModelConfig,
+            source_name: str = "") -> tuple[dict[str, np.ndarray], Report]:
+  """Checks everything first (``plan``), then builds ({dst: float32 array}, report):
+  mapped leaves and the fresh leaves that are zeros."""
+  table, report = plan(kind, {n: _shape_dtype(source, n) for n in source}, cfg, source_name)
+  out = {}
+  for rule in table:
+    value = rule.build(*(np.asarray(source[s], np.float32) for s in rule.srcs))
+    out[rule.dst] = np.ascontiguousarray(np.asarray(value, np.float32))
+  for f in report.fresh:
+    if f["init"] == "zeros":
+      out[f["dst"]] = np.zeros(f["shape"], np.float32)
+  return out, report
 
 
 def _unflatten(flat: Mapping[str, np.ndarray]) -> dict:

@@ -3,8 +3,9 @@
 
 A ``Rule`` names its destination (a '/'-joined path in ``policy.policy_spec``), its
 source tensors with the shapes they must have for the target config (``None`` = any
-size on that axis, checked by the rule itself), and a pure numpy ``build`` from the
-source arrays to the destination array. ``rules(kind, cfg, names)`` returns the table
+size on that axis; the built destination's shape is checked too), and a pure ``build``
+from the source arrays to the destination array (jnp ops, so ``jax.eval_shape`` plans
+a conversion from shapes alone). ``rules(kind, cfg, names)`` returns the table
 for one source (``names``: the source's tensor names, which tell pi0 from pi0.5) and
 ``FRESH_ZEROS`` the destinations set to zeros so that the imported model computes what
 the source does (parts this project adds that the source has no counterpart for).
@@ -34,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
-import numpy as np
+import jax.numpy as jnp
 
 from reflective_jax.model.configs import ModelConfig
 
@@ -54,10 +55,14 @@ class Rule:
 # Destinations set to zeros on import (no counterpart in the source; zero makes them
 # inert, so the imported model computes what the source computes).
 FRESH_ZEROS = {
-    "vit/camera": "per-camera embedding (PaliGemma has none)",
-    "query_pos": "per-slot query embedding (openpi positions action tokens by RoPE only)",
-    "decoder/expert_final_norm": "gain under the expert's final adaRMSNorm (openpi has none)",
+    PALIGEMMA: {"vit/camera": "per-camera embedding (PaliGemma has none)"},
+    OPENPI: {"vit/camera": "per-camera embedding (PaliGemma has none)",
+             "query_pos": "per-slot query embedding (openpi positions action tokens by RoPE only)"},
 }
+# Tensors of openpi's pi0 (not pi0.5) that this model has no place for: pi0 feeds the
+# state as a continuous token and mixes time into the action tokens by an MLP.
+PI0_ONLY = ("state_proj/kernel", "state_proj/bias", "action_time_mlp_in/kernel",
+            "action_time_mlp_in/bias", "action_time_mlp_out/kernel", "action_time_mlp_out/bias")
 
 
 def _vit_rules(cfg: ModelConfig, pre: str) -> list[Rule]:
@@ -72,9 +77,9 @@ def _vit_rules(cfg: ModelConfig, pre: str) -> list[Rule]:
       Rule("vit/patch_b", (f"{pre}img/embedding/bias",), ((d,),), same),
       Rule("vit/pos", (f"{pre}img/pos_embedding",), ((1, n, d),), lambda x: x.reshape(n, d)),
       Rule("vit/layers/qkv", tuple(mha + f"{s}/kernel" for s in ("query", "key", "value")),
-           ((L, d, h, e),) * 3, lambda *ws: np.stack([w.reshape(L, d, d) for w in ws], 1)),
+           ((L, d, h, e),) * 3, lambda *ws: jnp.stack([w.reshape(L, d, d) for w in ws], 1)),
       Rule("vit/layers/qkv_b", tuple(mha + f"{s}/bias" for s in ("query", "key", "value")),
-           ((L, h, e),) * 3, lambda *bs: np.stack([b.reshape(L, d) for b in bs], 1)),
+           ((L, h, e),) * 3, lambda *bs: jnp.stack([b.reshape(L, d) for b in bs], 1)),
       Rule("vit/layers/o", (mha + "out/kernel",), ((L, h, e, d),), lambda w: w.reshape(L, d, d)),
       Rule("vit/layers/o_b", (mha + "out/bias",), ((L, d),), same),
       Rule("vit/ln", (f"{pre}img/Transformer/encoder_norm/scale",), ((d,),), same),
@@ -121,18 +126,16 @@ def _vlm_rules(cfg: ModelConfig, pre: str) -> list[Rule]:
   ]
 
 
-def _ada_bias(bias: np.ndarray, w: int) -> np.ndarray:
+def _ada_bias(bias, w: int):
   """openpi's [..., 3 w] modulation bias -> [..., 3, w] with the gate row minus 1."""
-  b = bias.reshape(*bias.shape[:-1], 3, w).copy()
-  b[..., 2, :] -= 1.0
-  return b
+  return bias.reshape(*bias.shape[:-1], 3, w) - jnp.array([0.0, 0.0, 1.0])[:, None]
 
 
-def _norm_as_ada_bias(scale: np.ndarray) -> np.ndarray:
+def _norm_as_ada_bias(scale):
   """A plain RMSNorm gain [..., w] as an adaRMSNorm bias [..., 3, w]: scale, no shift,
   gate 1 (bias 0, since the gate here is 1 + modulation)."""
-  z = np.zeros_like(scale)
-  return np.stack([scale, z, z], -2)
+  z = jnp.zeros_like(scale)
+  return jnp.stack([scale, z, z], -2)
 
 
 def _expert_rules(cfg: ModelConfig, names: set[str]) -> list[Rule]:
@@ -188,3 +191,21 @@ def rules(kind: str, cfg: ModelConfig, names: set[str]) -> list[Rule]:
 
 def is_pi05(names: set[str]) -> bool:
   return "PaliGemma/llm/layers/pre_attention_norm_1/Dense_0/kernel" in names
+
+
+def expected_source(kind: str, cfg: ModelConfig, variant: str = "pi05",
+                    source_action_dim: int = 32) -> dict[str, tuple[int, ...]]:
+  """The source tensors (name -> shape) the table reads for ``cfg``: the layout of a
+  checkpoint of this size (``variant``: 'pi05' or 'pi0' for openpi; openpi pads actions
+  to ``source_action_dim``). For planning and sizing without the real weights."""
+  if variant not in ("pi05", "pi0"):
+    raise ValueError(f"unknown openpi variant {variant!r}; valid: ('pi05', 'pi0')")
+  probe = {"PaliGemma/llm/layers/pre_attention_norm_1/Dense_0/kernel"} if variant == "pi05" else set()
+  out = {}
+  for rule in rules(kind, cfg, probe):
+    for src, shape in zip(rule.srcs, rule.shapes):
+      out[src] = tuple(source_action_dim if s is None else s for s in shape)
+  if kind == OPENPI and variant == "pi0":
+    w, a = cfg.expert_width, source_action_dim
+    out.update(dict(zip(PI0_ONLY, ((a, w), (w,), (2 * w, w), (w,), (w, w), (w,)))))
+  return out
