@@ -96,8 +96,8 @@ def parse_map(entries: tuple[str, ...] | list[str]) -> FeatureMap:
 @dataclasses.dataclass(frozen=True)
 class ImportArgs:
   """Import a local LeRobot dataset (v2.0, v2.1 or v3.0) into OUT."""
-  src: tyro.conf.Positional[str]
-  out: str
+  src: tyro.conf.Positional[str]   # the LeRobot dataset's folder (holding meta/info.json)
+  out: str                         # the dataset to write (store.py's format)
   action_space: Literal["delta", "absolute"]   # what the actions are (kept as they are)
   map: tuple[str, ...] = ()       # ROLE=FEATURE entries over the openpi LIBERO defaults
   image_size: int | None = None   # square side to resize cameras to (None: keep)

@@ -148,7 +148,7 @@ class LeRobotSource:
     """``info['features'][key]``; ValueError naming info.json, the --map role and the keys."""
     if key not in self.features:
       raise ValueError(f"{self.info_path}: no feature {key!r} (named by --map {role}={key}); "
-                       f"features: {sorted(self.features)}")
+                       f"features: {sorted(self.features)}; map them with --map ROLE=FEATURE")
     return self.features[key]
 
   def _load_tasks(self) -> dict[int, str]:
