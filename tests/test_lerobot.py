@@ -10,6 +10,7 @@ decoded independently from the source MP4s.
 import dataclasses
 import json
 import os
+import sys
 
 import reflective_jax  # noqa: F401  (sets XLA flags before jax)
 import numpy as np
@@ -289,3 +290,18 @@ def test_bad_input_names_file_episode_and_field(tmp_path):
   message = str(exc.value)
   assert message.startswith("reflective-jax import-lerobot: error: ") and "\n" not in message
   assert "episode 1 field 'actions'" in message
+
+
+def test_throughput_benchmark_runs(monkeypatch, capsys):
+  import importlib.util  # pylint: disable=import-outside-toplevel
+  path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "lerobot_import.py")
+  spec = importlib.util.spec_from_file_location("benchmarks_lerobot_import", path)
+  bench = importlib.util.module_from_spec(spec)
+  monkeypatch.setitem(sys.modules, spec.name, bench)   # dataclasses look the module up
+  spec.loader.exec_module(bench)
+  monkeypatch.setattr("sys.argv", ["lerobot_import.py", "--episodes", "2", "--frames", "6",
+                                   "--source-size", "32", "--image-size", "16",
+                                   "--codec", "libx264"])
+  bench.main()
+  rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| v")]
+  assert len(rows) == 2 and all(float(r.split("|")[-2]) > 0 for r in rows)
