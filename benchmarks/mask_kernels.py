@@ -112,7 +112,7 @@ def _tokamax(q, k, v, q_layout, k_layout, num_frames):
   from tokamax._src.ops.attention import base as tk_base  # pylint: disable=import-outside-toplevel
   from tokamax._src.ops.attention import pallas_mosaic_gpu as tk_mgpu  # pylint: disable=import-outside-toplevel
   del k_layout  # self-attention in range order: one range form serves both sides
-  k_end, q_start, q_end = masks.mask_ranges(*q_layout, num_frames)
+  _, _, k_end, q_start, q_end = masks.range_form(q_layout, q_layout)
   mask = tk_base.Mask(q_start=q_start[:, None], q_end=q_end[:, None],
                       k_end=k_end[:, None])
   return tk_mgpu.PallasMosaicGpuFlashAttention()(q, k, v, mask=mask)

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reflective_jax.kernels import block_sparse
+from reflective_jax.kernels import block_sparse, plan, reference
 from reflective_jax.model import attention, masks
 
 R = masks.Role
@@ -59,26 +59,23 @@ def batch_layout(seed, batch, num_frames, length, order, sizes=SMALL):
 def test_range_form_is_the_rule_table(order):
   """Sorting + ranges reproduce block_causal_mask exactly, also for Lq != Lk."""
   lay = batch_layout(1, 16, 4, 80, order)
-  q_perm, k_perm, k_end, q_start, q_end = block_sparse.range_form(lay, lay)
+  q_perm, k_perm, k_end, q_start, q_end = masks.range_form(lay, lay)
   dense = masks.block_causal_mask(*lay)
   sorted_dense = jax.vmap(lambda m, p, s: m[p][:, s])(dense, q_perm, k_perm)
   np.testing.assert_array_equal(masks.ranges_to_mask(k_end, q_start, q_end), sorted_dense)
   # Cache attention: 20 arbitrary query tokens against all 80 keys.
   sel = np.random.default_rng(2).permutation(80)[:20]
   qlay = (lay[0][:, sel], lay[1][:, sel])
-  q_perm, k_perm, k_end, q_start, q_end = block_sparse.range_form(qlay, lay)
+  q_perm, k_perm, k_end, q_start, q_end = masks.range_form(qlay, lay)
   dense = masks.block_causal_mask(*qlay, *lay)
   sorted_dense = jax.vmap(lambda m, p, s: m[p][:, s])(dense, q_perm, k_perm)
-  rows, cols = jnp.arange(20)[:, None], jnp.arange(80)[None, :]
-  ranged = ((cols < k_end[:, :, None]) & (q_start[:, None, :] <= rows)
-            & (rows < q_end[:, None, :]))
-  np.testing.assert_array_equal(ranged, sorted_dense)
+  np.testing.assert_array_equal(masks.ranges_to_mask(k_end, q_start, q_end), sorted_dense)
 
 
 def test_tile_lists_cover_every_allowed_pair():
   lay = batch_layout(3, 4, 4, 96, "range", BIG)
-  _, _, k_end, q_start, q_end = block_sparse.range_form(lay, lay)
-  rows, cols = block_sparse._tile_lists(k_end, q_start, q_end, 16, 32)  # pylint: disable=protected-access
+  _, _, k_end, q_start, q_end = masks.range_form(lay, lay)
+  rows, cols = plan._tile_lists(k_end, q_start, q_end, 16, 32)  # pylint: disable=protected-access
   dense = np.asarray(masks.ranges_to_mask(k_end, q_start, q_end)).reshape(4, 6, 16, 3, 32)
   needed, full = dense.any(axis=(2, 4)), dense.all(axis=(2, 4))          # [B, nq, nk]
   for lists, need, is_full in ((rows, needed, full),
@@ -120,7 +117,7 @@ def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major):
           q_, k_, v_, lay, lay, block_sizes=dataclasses.replace(TILES, dkv_splits=splits,
                                                           dkv_key_major=key_major)),
       *a))(q, k, v, ct)
-  ref = _loss_and_grads(lambda *a: block_sparse.attend_reference(*a, lay, lay),
+  ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay),
                         q, k, v, ct)
   xla = attention.attend(q, k, v, lay, lay, backend="xla")
   np.testing.assert_allclose(ours[0], ref[0], atol=2e-5, rtol=2e-5)
@@ -153,7 +150,7 @@ def test_cache_attention_bf16():
       lambda q_, k_, v_: attention.attend(q_, k_, v_, qlay, lay, backend="pallas",
                                           block_sizes=TILES), *a))(q, k, v, ct)
   f32 = lambda x: x.astype(jnp.float32)
-  ref = _loss_and_grads(lambda *a: block_sparse.attend_reference(*a, qlay, lay),
+  ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, qlay, lay),
                         f32(q), f32(k), f32(v), f32(ct))
   assert ours[0].dtype == jnp.bfloat16
   for got, want in zip((ours[0], *ours[1]), (ref[0], *ref[1])):
@@ -245,7 +242,7 @@ def test_decode_kernel_matches_reference():
   v = jax.random.normal(ks[2], (b, length, hkv, e))
   blocks = decode.DecodeBlocks(block_k=16, keys_per_split=32)
   ours = jax.jit(lambda *a: decode.attend(*a, qlay, lay, blocks=blocks))(q, k, v)
-  ref = block_sparse.attend_reference(q, k, v, qlay, lay)
+  ref = reference.attend_reference(q, k, v, qlay, lay)
   np.testing.assert_allclose(ours, ref, atol=2e-5, rtol=2e-5)
   assert np.asarray(jnp.abs(ref[:2]).sum(axis=(2, 3)) > 0).all()   # rows really see keys
   np.testing.assert_array_equal(np.asarray(ours[2]), 0.0)
@@ -275,3 +272,10 @@ def test_backward_kernels_launch_with_their_own_warps(monkeypatch):
     fn = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=sizes).sum()
     jax.make_jaxpr(jax.grad(fn, argnums=(0, 1, 2)))(q, kv, kv)
     assert launched[1:] == want          # [fwd, dq, dkv]
+
+
+def test_checkpoint_names_are_the_kernels():
+  """The remat policies name the residuals the kernel tags (``block_sparse`` owns them)."""
+  from reflective_jax.model import configs  # pylint: disable=import-outside-toplevel
+  assert (configs.ATTENTION_RESIDUAL, configs.ATTENTION_QUERY) == (
+      block_sparse.ATTENTION_RESIDUAL, block_sparse.ATTENTION_QUERY)

@@ -58,9 +58,10 @@ def test_mask_equals_rule_table(queries_last):
     f, r, k = _random_layout(rng, queries_last)
     want = _brute_mask(f, r)
     np.testing.assert_array_equal(np.asarray(masks.block_causal_mask(f, r)), want)
-    if not queries_last:  # the range form holds for range-ordered layouts
-      ranges = masks.mask_ranges(f, r, k)
-      np.testing.assert_array_equal(np.asarray(masks.ranges_to_mask(*ranges)), want)
+    if not queries_last:  # a range-ordered layout keeps its order in the range form
+      q_perm, k_perm, *ranges = masks.range_form((f[None], r[None]), (f[None], r[None]))
+      np.testing.assert_array_equal(np.asarray(q_perm[0]), np.arange(len(r)))
+      np.testing.assert_array_equal(np.asarray(masks.ranges_to_mask(*ranges))[0], want)
 
 
 def test_mask_batched_and_rectangular():

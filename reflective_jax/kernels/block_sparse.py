@@ -1,34 +1,25 @@
 """Block-sparse flash attention for the block-causal mask, driven by its range form.
 
 ``attend(q, k, v, q_layout, k_layout)`` is the ``pallas`` backend of
-``reflective_jax.model.attention.attend``. Steps (shapes: q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E]):
+``reflective_jax.model.attention.attend`` (shapes: q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E]).
+Any memory order and any Lq, Lk: ``kernels.plan`` sorts the tokens into range order
+(skipped by a ``lax.cond`` when a layout already is), builds the range form
+(``masks.range_form``) and the per-tile work lists; this module holds the kernels.
 
-1. **Range order.** Tokens are stably sorted by ``(frame, group)`` (group 0 LANG/TIME/OBS,
-   1 QUERY, 2 ACTION, 3 CONSEQ; a PAD token keeps the key of the token before it, so a
-   layout already in range order is left as it is and the gathers are skipped by a
-   ``lax.cond``). Queries and keys are sorted separately, so this also covers Lq != Lk
-   (new tokens against a KV cache): no dense fallback is needed.
-2. **Ranges.** In sorted order the mask is exactly
-   ``mask[q, k] = k < k_end[q] and q_start[k] <= q < q_end[k]`` (DESIGN.md §2), with
-   ``k_end[q]`` = #keys whose sort key <= q's, ``q_start[k]`` = first query whose sort key
-   >= k's, ``q_end[k]`` = Lq for prefix keys and the end of k's own query slot for QUERY
-   keys; PAD rows and columns get empty ranges. Built with ``searchsorted``: O(L log L).
-3. **Tile lists.** XLA reduces the ranges per tile to a small ``[B, n_row_tiles,
-   2 + n_col_tiles]`` int32 table: counts, then the active tile indices, partially
-   masked tiles first (a conservative test: a listed partial tile may still be empty, an
-   unlisted one surely is), then fully allowed ones. Kernels loop over their list only,
-   and compute the mask only on the partial tiles.
-4. **Kernels** (Triton via ``pl.pallas_call``; ``interpret=True`` on CPU), FlashAttention-2
-   style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
-   ``block_sparse_fwd`` grid (q tiles, B, Hq) loops over active k tiles and writes o and
-   the log-sum-exp; the backward runs ``block_sparse_dq`` (grid over q tiles, same lists)
-   and ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
-   GQA partials are summed by XLA). Inside a tile the exact mask is recomputed from the
-   ranges (``bq + 2*bk`` ints), never read from a dense L x L array.
+**Kernels** (Triton via ``pl.pallas_call``; ``interpret=True`` on CPU), FlashAttention-2
+style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
+``block_sparse_fwd`` grid (q tiles, B, Hq) loops over active k tiles and writes o and
+the log-sum-exp; the backward runs ``block_sparse_dq`` (grid over q tiles, same lists)
+and ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
+GQA partials are summed by XLA). Inside a tile the exact mask is recomputed from the
+ranges (``bq + 2*bk`` ints), never read from a dense L x L array. Tile shapes:
+``kernels.block_sizes.BlockSizes``.
 
-Rows with no allowed key (PAD) get exact zeros and zero gradients. TPU is not supported
-here (a splash-attention path with a static mask is future work): use the ``xla`` or
-``chunked`` backend there.
+Rows with no allowed key (PAD) get exact zeros and zero gradients. Not for TPU: the
+``splash`` backend (``kernels.splash``) or ``xla``/``chunked`` run there.
+
+Checkpoint names (remat policies ``attention_saveable`` / ``attention_q_saveable`` keep
+them): ``ATTENTION_RESIDUAL`` (k, v, output, log-sum-exp) and ``ATTENTION_QUERY`` (q).
 """
 
 from __future__ import annotations
@@ -36,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -46,104 +36,18 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from reflective_jax import array_typing as at
-from reflective_jax.kernels import common
-from reflective_jax.model import attention, masks
-from reflective_jax.model.configs import ATTENTION_QUERY, ATTENTION_RESIDUAL
+from reflective_jax.kernels import common, reference
+from reflective_jax.kernels.block_sizes import TUNED, BlockSizes, padded_head_dim  # noqa: F401
+from reflective_jax.kernels.plan import Layout, Plan, make_plan
+from reflective_jax.model.masks import range_form  # noqa: F401  (re-exported)
 
-Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]
+__all__ = ["ATTENTION_QUERY", "ATTENTION_RESIDUAL", "TUNED", "BlockSizes", "Plan", "attend",
+           "make_plan", "range_form"]
+
+ATTENTION_RESIDUAL = "attention_residual"   # checkpoint_name of the kernel's residuals
+ATTENTION_QUERY = "attention_query"         # checkpoint_name of the kernel's queries
 _NEG = -1e30              # finite "minus infinity" for masked logits
 _LOG2E = math.log2(math.e)
-# sort group of each role (index = Role value); PAD's entry is unused.
-_GROUP = (0, 0, 0, 0, 2, 3, 1)
-
-
-@dataclasses.dataclass(frozen=True)
-class BlockSizes:
-  """Tile shapes (powers of two, >= 16) and Triton launch parameters per kernel.
-
-  fwd: (block_q x block_k) tiles; dq: (block_q_dq x block_k_dq); dkv: (block_q_dkv x
-  block_k_dkv). Sequences are padded to a multiple of the largest block. The backward
-  kernels launch with ``num_warps_bwd`` / ``num_stages_bwd``; ``num_warps_dkv`` /
-  ``num_stages_dkv`` (0 = the same) give the dK/dV kernel its own. ``dkv_splits`` = S > 1
-  splits the head dim of dK/dV over S programs per key tile: each holds two
-  [block_k_dkv, E / S] accumulators instead of [block_k_dkv, E] (registers, at E=256)
-  and recomputes the scores and dP over the whole E, so the kernel does (2S + 2) / 4
-  times the matmul work of S=1 (1.5x at S=2). ``dkv_key_major`` computes that kernel's
-  scores as [block_k_dkv, block_q_dkv] (k q^T), so all four of its matmuls have the key
-  tile as M (Hopper's wgmma needs M >= 64 per warp group) and none takes a transposed
-  register operand; False: [block_q_dkv, block_k_dkv] (q k^T), P^T dO and dS^T Q.
-  """
-  block_q: int = 128
-  block_k: int = 64
-  block_q_dq: int = 128
-  block_k_dq: int = 32
-  block_q_dkv: int = 32
-  block_k_dkv: int = 128
-  num_warps: int = 8
-  num_warps_bwd: int = 8
-  num_stages: int = 3
-  num_stages_bwd: int = 2
-  num_warps_dkv: int = 0
-  num_stages_dkv: int = 0
-  dkv_splits: int = 1
-  dkv_key_major: bool = False
-
-  @classmethod
-  def for_head_dim(cls, head_dim: int) -> "BlockSizes":
-    """Defaults per head dim, the fastest of the tuner's candidates on an H100 at K=8,
-    L=2304 (benchmarks/RESULTS.md), unless ``TUNED`` names blocks for the padded head dim.
-    E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the class defaults."""
-    tuned = TUNED.get(_padded_head_dim(head_dim))
-    if tuned is not None:
-      return tuned
-    if head_dim <= 128:
-      return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
-                 block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3)
-    # E = 256 (the base model's head dim): the tuner's two sweep rounds at base's own
-    # training shape (H100s, 2026-12-13; L=8259, Hq=8, Hkv=1): fwd+bwd 17.1-17.2 ms against
-    # 23.4 ms for the earlier default (query-major 32x32 dK/dV tiles, 4 warps; dq 32x64).
-    return cls(block_q=128, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
-               block_k_dkv=64, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2,
-               num_warps_dkv=8, num_stages_dkv=3, dkv_key_major=True)
-
-  @classmethod
-  def parse(cls, text: str) -> "BlockSizes":
-    """The inverse of ``repr``: ``BlockSizes(block_q=128, ..., dkv_key_major=True)`` (as
-    the tuner logs and benchmarks/mask_kernels.py's JSON store it); fields left out keep
-    their class defaults."""
-    names = [f.name for f in dataclasses.fields(cls)]
-    body = text.strip()
-    if body.startswith(f"{cls.__name__}(") and body.endswith(")"):
-      body = body[len(cls.__name__) + 1:-1]
-    kwargs = {}
-    for item in filter(None, (part.strip() for part in body.split(","))):
-      name, _, value = (x.strip() for x in item.partition("="))
-      if name not in names:
-        raise ValueError(f"BlockSizes.parse: unknown field {name!r} in {text!r}; "
-                         f"valid: {tuple(names)}")
-      if value in ("True", "False"):
-        kwargs[name] = value == "True"
-      elif value.isdigit():
-        kwargs[name] = int(value)
-      else:
-        raise ValueError(f"BlockSizes.parse: {name}={value!r} in {text!r} is not an int "
-                         "or True/False")
-    return cls(**kwargs)
-
-  @property
-  def dkv_launch(self) -> tuple[int, int]:
-    """(warps, stages) of the dK/dV kernel."""
-    return self.num_warps_dkv or self.num_warps_bwd, self.num_stages_dkv or self.num_stages_bwd
-
-  @property
-  def multiple(self) -> int:
-    return max(dataclasses.astuple(self)[:6])
-
-
-# Blocks that ``BlockSizes.for_head_dim`` returns instead of its defaults, keyed by padded
-# head dim; empty unless a benchmark sets it from a tuner's run (train_throughput.py
-# --blocks-from).
-TUNED: dict[int, BlockSizes] = {}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,77 +59,7 @@ class _Config:
   backward: str        # "pallas" or "xla" (differentiate the dense range reference)
 
 
-# ----------------------------------------------------------------------------- ranges
-
-def _sort_keys(frame_ids, roles):
-  """int32 [B, L] range-order key; PAD inherits the key of the previous token."""
-  group = jnp.asarray(_GROUP, jnp.int32)[roles]
-  key = frame_ids.astype(jnp.int32) * 4 + group
-  pad = roles == masks.Role.PAD
-  low = jnp.iinfo(jnp.int32).min
-  inherited = lax.cummax(jnp.where(pad, low, key), axis=1)
-  return jnp.where(pad, inherited, key), pad
-
-
-def range_form(q_layout: Layout, k_layout: Layout):
-  """Permutations into range order and the range form of the sorted tokens.
-
-  Returns ``(q_perm, k_perm, k_end, q_start, q_end)``: ``q_perm[b, i]`` is the original
-  index of sorted query i; the ranges index sorted positions.
-  """
-  qkey, qpad = _sort_keys(*q_layout)
-  kkey, kpad = _sort_keys(*k_layout)
-  q_perm = jnp.argsort(qkey, axis=1, stable=True).astype(jnp.int32)
-  k_perm = jnp.argsort(kkey, axis=1, stable=True).astype(jnp.int32)
-  take = lambda x, p: jnp.take_along_axis(x, p, axis=1)
-  qkey, qpad = take(qkey, q_perm), take(qpad, q_perm)
-  kkey, kpad, krole = take(kkey, k_perm), take(kpad, k_perm), take(k_layout[1], k_perm)
-  # method="sort": one sort op. The default ("scan") is a 12-step while loop per search,
-  # which on GPU costs a host round trip per step (~0.5 ms per call in all).
-  search = lambda a, x, side: jax.vmap(functools.partial(jnp.searchsorted, side=side,
-                                                         method="sort"))(a, x)
-  lq = qkey.shape[1]
-  k_end = jnp.where(qpad, 0, search(kkey, qkey, "right"))
-  q_start = jnp.where(kpad, 0, search(qkey, kkey, "left"))
-  q_end = jnp.where(krole == masks.Role.QUERY, search(qkey, kkey, "right"), lq)
-  q_end = jnp.where(kpad, 0, q_end)
-  return q_perm, k_perm, k_end.astype(jnp.int32), q_start.astype(jnp.int32), \
-      q_end.astype(jnp.int32)
-
-
-def _tile_lists(k_end, q_start, q_end, bq: int, bk: int):
-  """Active tiles of a (bq x bk) tiling: ``(rows [B, nq, 2+nk], cols [B, nk, 2+nq])``.
-
-  ``rows[b, i] = [n_active, n_partial, j_0, j_1, ...]`` lists the k tiles that q tile i
-  must visit, partially masked ones first (ascending), then fully allowed ones, which
-  the kernels process without computing a mask; ``cols`` is the same for k tiles (the
-  dK/dV loop). Conservative: a pair of tiles is listed if some row of the q tile may see
-  past the k tile's start and the union of the k tile's query ranges meets the q tile.
-  """
-  b, lq = k_end.shape
-  lk = q_start.shape[1]
-  nq, nk = lq // bq, lk // bk
-  kmax = k_end.reshape(b, nq, bq).max(-1)[:, :, None]                      # [B, nq, 1]
-  kmin = k_end.reshape(b, nq, bq).min(-1)[:, :, None]
-  valid = q_end > q_start
-  qmin = jnp.where(valid, q_start, lq).reshape(b, nk, bk).min(-1)[:, None]  # [B, 1, nk]
-  qmax = jnp.where(valid, q_end, 0).reshape(b, nk, bk).max(-1)[:, None]
-  start_max = q_start.reshape(b, nk, bk).max(-1)[:, None]
-  end_min = q_end.reshape(b, nk, bk).min(-1)[:, None]
-  i0 = (jnp.arange(nq) * bq)[:, None]
-  j0 = (jnp.arange(nk) * bk)[None, :]
-  active = (kmax > j0) & (qmin < i0 + bq) & (qmax > i0)                    # [B, nq, nk]
-  full = (kmin >= j0 + bk) & (start_max <= i0) & (end_min >= i0 + bq)       # all allowed
-
-  def compact(a, f):
-    rank = jnp.where(a, jnp.where(f, 1, 0), 2)       # partial, then full, then inactive
-    order = jnp.argsort(rank, axis=-1, stable=True)
-    counts = [a.sum(-1, keepdims=True), (a & ~f).sum(-1, keepdims=True)]
-    return jnp.concatenate(counts + [order], -1).astype(jnp.int32)
-
-  t = lambda x: jnp.swapaxes(x, 1, 2)
-  return compact(active, full), compact(t(active), t(full))
-
+# ----------------------------------------------------------------------------- kernels
 
 def _tile_mask(rows, cols, k_end, q_start, q_end, transposed: bool = False):
   """[len(rows), len(cols)] allowed pairs of a tile (``transposed``: [len(cols), len(rows)],
@@ -241,8 +75,6 @@ def _dot(a, b, contract):
   dims = {"nt": ((1,), (1,)), "nn": ((1,), (0,)), "tn": ((0,), (0,))}[contract]
   return lax.dot_general(a, b, (dims, ((), ())), preferred_element_type=jnp.float32)
 
-
-# ----------------------------------------------------------------------------- kernels
 
 def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
                 o_ref, lse_ref, *, scale: float, bq: int, bk: int):
@@ -464,16 +296,6 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   return dq, dk, dv
 
 
-def ranges_reference(q, k, v, k_end, q_start, q_end, *, scale: float):
-  """Dense jnp attention under a range-form mask (sorted tokens); f32 softmax."""
-  lq, lk = q.shape[1], k.shape[1]
-  rows = jnp.arange(lq)[:, None]
-  cols = jnp.arange(lk)[None, :]
-  mask = ((cols < k_end[:, :, None]) & (q_start[:, None, :] <= rows)
-          & (rows < q_end[:, None, :]))                                   # [B, Lq, Lk]
-  return attention.dense_attention(q, k, v, mask, scale)
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _flash(cfg: _Config, q, k, v, k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols):
   return _fwd_call(cfg, q, k, v, k_end, q_start, q_end, fwd_rows)[0]
@@ -495,7 +317,7 @@ def _flash_fwd(cfg, q, k, v, k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols)
 def _flash_bwd(cfg, res, do):
   q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o, lse = res
   if cfg.backward == "xla":
-    ref = functools.partial(ranges_reference, scale=cfg.scale)
+    ref = functools.partial(reference.ranges_reference, scale=cfg.scale)
     dq, dk, dv = jax.vjp(lambda a, b_, c: ref(a, b_, c, k_end, q_start, q_end),
                          q, k, v)[1](do)
   else:
@@ -530,11 +352,6 @@ def _permute(x, perm, inv, identity):
   return lax.cond(identity, lambda a: a, lambda a: _gather_rows(a, perm, inv), x)
 
 
-def _padded_head_dim(e: int) -> int:
-  """E as the kernels see it: the next power of two, at least 16."""
-  return max(16, 1 << (e - 1).bit_length())
-
-
 def _check_inputs(q, k, v, q_layout, k_layout, blocks):
   common.check_shapes("block_sparse.attend", q, k, v, q_layout, k_layout)
   if not q.dtype == k.dtype == v.dtype or q.dtype not in (jnp.bfloat16, jnp.float16,
@@ -544,50 +361,11 @@ def _check_inputs(q, k, v, q_layout, k_layout, blocks):
   sizes = dataclasses.astuple(blocks)[:6]
   if any(s < 16 or s & (s - 1) for s in sizes):
     raise ValueError(f"block_sparse.attend: block sizes {sizes} must be powers of two >= 16")
-  e_p = _padded_head_dim(q.shape[-1])
+  e_p = padded_head_dim(q.shape[-1])
   ns = blocks.dkv_splits
   if ns < 1 or ns & (ns - 1) or e_p // ns < 16:
     raise ValueError(f"block_sparse.attend: dkv_splits={ns} must be a power of two that "
                      f"leaves parts of >= 16 of the padded head dim {e_p}")
-
-
-class Plan(NamedTuple):
-  """What ``attend`` derives from the layouts alone, for one block-size choice: the
-  permutations into range order and back (``*_id``: the permutation is the identity),
-  the padded ranges, and the tile lists of the forward, dQ and dK/dV kernels. The same
-  for every layer of a model call: ``transformer.decode`` builds it once (``make_plan``)."""
-  q_perm: at.Int[at.Array, "B Lq"]
-  q_inv: at.Int[at.Array, "B Lq"]
-  q_id: at.Bool[at.Array, ""]
-  k_perm: at.Int[at.Array, "B Lk"]
-  k_inv: at.Int[at.Array, "B Lk"]
-  k_id: at.Bool[at.Array, ""]
-  k_end: at.Int[at.Array, "B Lqp"]
-  q_start: at.Int[at.Array, "B Lkp"]
-  q_end: at.Int[at.Array, "B Lkp"]
-  fwd_rows: at.Int[at.Array, "B nq n"]
-  dq_rows: at.Int[at.Array, "B nq2 n2"]
-  dkv_cols: at.Int[at.Array, "B nk3 n3"]
-
-
-def make_plan(q_layout: Layout, k_layout: Layout, blocks: BlockSizes) -> Plan:
-  """``Plan`` of ``attend`` for these layouts (int arrays [B, Lq], [B, Lk]) and blocks."""
-  q_layout = tuple(jnp.asarray(a) for a in q_layout)
-  k_layout = tuple(jnp.asarray(a) for a in k_layout)
-  lq, lk = q_layout[1].shape[1], k_layout[1].shape[1]
-  q_perm, k_perm, k_end, q_start, q_end = range_form(q_layout, k_layout)
-  iota = lambda n: jnp.arange(n, dtype=jnp.int32)[None]
-  # Pad lengths to whole tiles; padded tokens have empty ranges.
-  m = blocks.multiple
-  lq_p, lk_p = -(-lq // m) * m, -(-lk // m) * m
-  k_end = common.pad_to(k_end, 1, lq_p)
-  q_start, q_end = common.pad_to(q_start, 1, lk_p), common.pad_to(q_end, 1, lk_p)
-  fwd_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q, blocks.block_k)
-  dq_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q_dq, blocks.block_k_dq)
-  _, dkv_cols = _tile_lists(k_end, q_start, q_end, blocks.block_q_dkv, blocks.block_k_dkv)
-  return Plan(q_perm, jnp.argsort(q_perm, axis=1).astype(jnp.int32), jnp.all(q_perm == iota(lq)),
-              k_perm, jnp.argsort(k_perm, axis=1).astype(jnp.int32), jnp.all(k_perm == iota(lk)),
-              k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols)
 
 
 def attend(
@@ -614,8 +392,8 @@ def attend(
   platform = jax.default_backend()
   if platform == "tpu":
     raise NotImplementedError(
-        "block_sparse.attend has no TPU path yet (splash attention with a static mask from "
-        "the layout is future work); use attention backend 'xla' or 'chunked' on TPU")
+        "block_sparse.attend runs Triton kernels, not on TPU; use attention backend "
+        "'splash', 'xla' or 'chunked' there")
   if backward not in ("pallas", "xla"):
     raise ValueError(f"block_sparse.attend: backward={backward!r}, valid: 'pallas', 'xla'")
   q_layout = tuple(jnp.asarray(a) for a in q_layout)
@@ -635,7 +413,7 @@ def attend(
 
   # Pad lengths to the plan's whole tiles and E to a power of two.
   lq_p, lk_p = plan.k_end.shape[1], plan.q_start.shape[1]
-  e_p = _padded_head_dim(e)
+  e_p = padded_head_dim(e)
   qs = common.pad_to(common.pad_to(qs, 1, lq_p), 3, e_p)
   ks = common.pad_to(common.pad_to(ks, 1, lk_p), 3, e_p)
   vs = common.pad_to(common.pad_to(vs, 1, lk_p), 3, e_p)
@@ -644,17 +422,3 @@ def attend(
              plan.dq_rows, plan.dkv_cols)[:, :lq, :, :e]
   return _permute(o, plan.q_inv, plan.q_perm, plan.q_id)
 
-
-def attend_reference(
-    q: at.Float[at.Array, "B Lq Hq E"],
-    k: at.Float[at.Array, "B Lk Hkv E"],
-    v: at.Float[at.Array, "B Lk Hkv E"],
-    q_layout: Layout,
-    k_layout: Layout,
-    *,
-    scale: float | None = None,
-) -> at.Float[at.Array, "B Lq Hq E"]:
-  """Plain jnp oracle: dense block-causal mask from the rule table, f32 softmax."""
-  scale = q.shape[-1] ** -0.5 if scale is None else scale
-  mask = masks.block_causal_mask(*q_layout, *k_layout)
-  return attention.dense_attention(q, k, v, mask, scale)

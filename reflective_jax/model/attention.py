@@ -4,7 +4,8 @@
 mask is the block-causal rule table of ``masks.block_causal_mask`` evaluated on the
 (frame id, role) layouts of the queries and keys. Backends:
 
-  xla      dense [B, Lq, Lk] mask, f32 softmax (the reference).
+  xla      dense [B, Lq, Lk] mask, f32 softmax (the oracle, ``kernels.reference``; its
+           ``dense_attention`` and ``dense_attention_parts`` are re-exported here).
   cudnn    ``jax.nn.dot_product_attention(..., implementation="cudnn")`` with the dense
            mask (GPU, bf16/fp16 only).
   chunked  scans over query blocks and builds each block's [bq, Lk] mask tile from the
@@ -24,17 +25,19 @@ Softmax always runs in float32; outputs have q's dtype.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 
 from reflective_jax import array_typing as at
+from reflective_jax.kernels import block_sparse, decode, splash
 from reflective_jax.kernels import common as kernel_common
+from reflective_jax.kernels.reference import dense_attention, dense_attention_parts
 from reflective_jax.model import masks
 
+__all__ = ["BACKENDS", "DENSE_MASK_BACKENDS", "Layout", "apply_rope", "attend",
+           "dense_attention", "dense_attention_parts", "pad_to_even", "prepare"]
+
 Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]  # (frame ids, roles)
-_NEG = -1e30
 
 
 def apply_rope(x: at.Float[at.Array, "B L H E"], pos: at.Int[at.Array, "B L"],
@@ -46,34 +49,6 @@ def apply_rope(x: at.Float[at.Array, "B L H E"], pos: at.Int[at.Array, "B L"],
   sin, cos = jnp.sin(angle), jnp.cos(angle)
   x1, x2 = jnp.split(x.astype(jnp.float32), 2, axis=-1)
   return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], -1).astype(x.dtype)
-
-
-def dense_attention(q, k, v, mask, scale: float | None = None):
-  """Masked GQA attention with a dense mask, f32 softmax; rows with no allowed key
-  give zeros. q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E], mask bool[B,Lq,Lk] -> [B,Lq,Hq,E]."""
-  return dense_attention_parts(q, [(k, v, mask)], scale)
-
-
-def dense_attention_parts(q, parts, scale: float | None = None):
-  """``dense_attention`` over key/value parts ``[(k_i, v_i, mask_i), ...]`` (k/v [B, S_i,
-  Hkv, E], mask bool[B, Lq, S_i]) with one joint f32 softmax: the values of attending to
-  their concatenation, without building it (a cache and the new tokens' keys). The
-  probabilities stay unnormalised through the value matmul; the sum divides after."""
-  b, lq, hq, e = q.shape
-  scale = e ** -0.5 if scale is None else scale
-  hkv = parts[0][0].shape[2]
-  qg = q.reshape(b, lq, hkv, hq // hkv, e)
-  logits = [jnp.where(m[:, None, None], jnp.einsum("BQKGE,BSKE->BKGQS", qg, k,
-                                                    preferred_element_type=jnp.float32) * scale,
-                      _NEG) for k, _, m in parts]
-  top = functools.reduce(jnp.maximum, [jnp.max(x, axis=-1, keepdims=True) for x in logits])
-  probs = [jnp.where(m[:, None, None], jnp.exp(x - top), 0.0)
-           for x, (_, _, m) in zip(logits, parts)]
-  total = sum(jnp.sum(p, axis=-1, keepdims=True) for p in probs)          # [B,K,G,Q,1]
-  out = sum(jnp.einsum("BKGQS,BSKE->BKGQE", p.astype(v.dtype), v, preferred_element_type=jnp.float32)
-            for p, (_, v, _) in zip(probs, parts))
-  out = out / jnp.where(total > 0, total, 1.0)          # rows with no keys stay zeros
-  return jnp.transpose(out, (0, 3, 1, 2, 4)).reshape(b, lq, hq, e).astype(q.dtype)
 
 
 def _dense_mask(q_layout, k_layout, mask):
@@ -130,16 +105,10 @@ def _chunked(q, k, v, q_layout, k_layout, *, block_q: int = 128, **_):
 
 
 def _pallas(q, k, v, q_layout, k_layout, **kw):
-  try:
-    from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
-  except ImportError as e:
-    raise ValueError("attention backend 'pallas' is not available in this build: "
-                     f"{e}; use 'xla', 'cudnn' or 'chunked'") from e
   return block_sparse.attend(q, k, v, q_layout, k_layout, **kw)
 
 
 def _decode(q, k, v, q_layout, k_layout, **kw):
-  from reflective_jax.kernels import decode  # pylint: disable=import-outside-toplevel
   return decode.attend(q, k, v, q_layout, k_layout, **kw)
 
 
@@ -147,7 +116,6 @@ def _splash(q, k, v, q_layout, k_layout, *, static_q_layout=None, static_k_layou
   if static_q_layout is None or static_k_layout is None:
     raise ValueError("attention backend 'splash' needs static_q_layout and static_k_layout "
                      "(numpy frame ids and roles before PAD); the model passes them")
-  from reflective_jax.kernels import splash  # pylint: disable=import-outside-toplevel
   return splash.attend(q, k, v, static_q_layout, static_k_layout, q_layout[1], k_layout[1], **kw)
 
 
@@ -164,10 +132,6 @@ def prepare(backend: str, q_layout: Layout, k_layout: Layout, head_dim: int) -> 
   if backend in DENSE_MASK_BACKENDS:
     return {"mask": masks.block_causal_mask(*q_layout, *k_layout)}
   if backend == "pallas":
-    try:
-      from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
-    except ImportError:
-      return {}                                       # ``attend`` raises the clear error
     return {"plan": block_sparse.make_plan(q_layout, k_layout,
                                            block_sparse.BlockSizes.for_head_dim(head_dim))}
   return {}

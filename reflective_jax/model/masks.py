@@ -1,7 +1,7 @@
 """Token roles, the block-causal rule table, its range form, and RoPE positions.
 
 Every token carries a frame id (0..K-1) and a ``Role``. Token q may attend to k iff
-neither is PAD and (DESIGN.md §2):
+neither is PAD and (docs/DESIGN.md, Masks):
 
 * q is a prefix token: k is a prefix token and (frame(k) < frame(q), or
   frame(k) == frame(q) and level(k) <= level(q));
@@ -25,7 +25,9 @@ Everything here is vectorised over any leading batch dims; nothing loops over to
 from __future__ import annotations
 
 import enum
+import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -44,8 +46,9 @@ class Role(enum.IntEnum):
 
 # level[role]; -1 for PAD and QUERY, which have no level.
 LEVEL = np.array([-1, 0, 0, 0, 1, 2, -1], np.int32)
-# Range-order group of a role: 0 = level-0 prefix, 1 = QUERY, 2 = ACTION, 3 = CONSEQ.
-_GROUP = np.array([-1, 0, 0, 0, 2, 3, 1], np.int32)
+# Range-order group of a role: 0 = level-0 prefix, 1 = QUERY, 2 = ACTION, 3 = CONSEQ (PAD's
+# entry is unused: PAD takes the key of the token before it, see ``range_form``).
+RANGE_GROUP = np.array([0, 0, 0, 0, 2, 3, 1], np.int32)
 
 
 def _is_prefix(roles):
@@ -82,44 +85,64 @@ def block_causal_mask(
   return prefix_row | query_row
 
 
-def mask_ranges(
-    frame_ids: at.Int[at.ArrayLike, "*b L"],
-    roles: at.Int[at.ArrayLike, "*b L"],
-    num_frames: int,
-) -> tuple[at.Int[at.Array, "*b L"], at.Int[at.Array, "*b L"], at.Int[at.Array, "*b L"]]:
-  """The range form ``(k_end, q_start, q_end)``: ``mask[q, k] = k < k_end[q] and
-  q_start[k] <= q < q_end[k]``.
-
-  Exact when each frame's tokens are ordered ``[LANG TIME OBS | QUERY | ACTION | CONSEQ]``
-  (PAD anywhere) and frames are in increasing id order; ``ranges_to_mask`` of the result
-  then equals ``block_causal_mask`` (tested on random layouts).
-  """
-  frame_ids, roles = jnp.asarray(frame_ids), jnp.asarray(roles)
-  n = roles.shape[-1]
-  idx = jnp.arange(n, dtype=jnp.int32)
-  group = jnp.asarray(_GROUP)[roles]
-  # member[..., t, f, g]: token t is in group g of frame f.
-  member = ((frame_ids[..., :, None, None] == jnp.arange(num_frames)[:, None])
-            & (group[..., :, None, None] == jnp.arange(4)))
-  start = jnp.min(jnp.where(member, idx[:, None, None], n), axis=-3)      # [..., F, G]
-  end = jnp.max(jnp.where(member, idx[:, None, None] + 1, 0), axis=-3)    # [..., F, G]
-  f = jnp.clip(frame_ids, 0, num_frames - 1)
-  g = jnp.clip(group, 0, 3)
-  take = lambda table: jnp.take_along_axis(
-      table.reshape(*table.shape[:-2], -1), (f * 4 + g), axis=-1)
+def _range_keys(frame_ids, roles):
+  """int32 [B, L] range-order key ``4 * frame + RANGE_GROUP[role]``; a PAD token inherits
+  the key of the token before it (so it never breaks a run of equal keys)."""
+  key = frame_ids.astype(jnp.int32) * 4 + jnp.asarray(RANGE_GROUP)[roles]
   pad = roles == Role.PAD
-  is_query = roles == Role.QUERY
-  k_end = jnp.where(pad, 0, take(end))
-  q_start = jnp.where(pad, 0, take(start))
-  q_end = jnp.where(pad, 0, jnp.where(is_query, take(end), n))
-  return k_end.astype(jnp.int32), q_start.astype(jnp.int32), q_end.astype(jnp.int32)
+  inherited = jax.lax.cummax(jnp.where(pad, jnp.iinfo(jnp.int32).min, key), axis=1)
+  return jnp.where(pad, inherited, key), pad
 
 
-def ranges_to_mask(k_end, q_start, q_end) -> at.Bool[at.Array, "*b L L"]:
+def range_form(
+    q_layout: tuple[at.Int[at.ArrayLike, "B Lq"], at.Int[at.ArrayLike, "B Lq"]],
+    k_layout: tuple[at.Int[at.ArrayLike, "B Lk"], at.Int[at.ArrayLike, "B Lk"]],
+) -> tuple[at.Int[at.Array, "B Lq"], at.Int[at.Array, "B Lk"], at.Int[at.Array, "B Lq"],
+           at.Int[at.Array, "B Lk"], at.Int[at.Array, "B Lk"]]:
+  """The rule table as ranges over tokens sorted into range order.
+
+  Queries and keys are each stably sorted by ``(frame, RANGE_GROUP)`` (a layout already
+  in range order keeps its order). In sorted positions the mask is exactly
+  ``mask[q, k] = k < k_end[q] and q_start[k] <= q < q_end[k]``: ``k_end[q]`` = #keys whose
+  sort key <= q's, ``q_start[k]`` = first query whose key >= k's, ``q_end[k]`` = Lq for
+  prefix keys and the end of k's own frame's QUERY run for QUERY keys; PAD rows and
+  columns get empty ranges. Lq != Lk is allowed (new tokens against a cache).
+
+  Returns ``(q_perm, k_perm, k_end, q_start, q_end)``: ``q_perm[b, i]`` is the original
+  index of sorted query i; ``ranges_to_mask(k_end, q_start, q_end)`` equals
+  ``block_causal_mask`` of the sorted layouts (tested on random layouts).
+  """
+  q_layout = tuple(jnp.asarray(a) for a in q_layout)
+  k_layout = tuple(jnp.asarray(a) for a in k_layout)
+  qkey, qpad = _range_keys(*q_layout)
+  kkey, kpad = _range_keys(*k_layout)
+  q_perm = jnp.argsort(qkey, axis=1, stable=True).astype(jnp.int32)
+  k_perm = jnp.argsort(kkey, axis=1, stable=True).astype(jnp.int32)
+  take = lambda x, p: jnp.take_along_axis(x, p, axis=1)
+  qkey, qpad = take(qkey, q_perm), take(qpad, q_perm)
+  kkey, kpad, krole = take(kkey, k_perm), take(kpad, k_perm), take(k_layout[1], k_perm)
+  # method="sort": one sort op. The default ("scan") is a 12-step while loop per search,
+  # which on GPU costs a host round trip per step (~0.5 ms per call in all).
+  search = lambda a, x, side: jax.vmap(functools.partial(jnp.searchsorted, side=side,
+                                                         method="sort"))(a, x)
+  lq = qkey.shape[1]
+  k_end = jnp.where(qpad, 0, search(kkey, qkey, "right"))
+  q_start = jnp.where(kpad, 0, search(qkey, kkey, "left"))
+  q_end = jnp.where(krole == Role.QUERY, search(qkey, kkey, "right"), lq)
+  q_end = jnp.where(kpad, 0, q_end)
+  return (q_perm, k_perm, k_end.astype(jnp.int32), q_start.astype(jnp.int32),
+          q_end.astype(jnp.int32))
+
+
+def ranges_to_mask(
+    k_end: at.Int[at.ArrayLike, "*b Lq"],
+    q_start: at.Int[at.ArrayLike, "*b Lk"],
+    q_end: at.Int[at.ArrayLike, "*b Lk"],
+) -> at.Bool[at.Array, "*b Lq Lk"]:
   """Dense mask of a range form (a reference for kernels; kernels never build it)."""
-  n = k_end.shape[-1]
-  q = jnp.arange(n)[:, None]
-  k = jnp.arange(n)[None, :]
+  k_end, q_start, q_end = map(jnp.asarray, (k_end, q_start, q_end))
+  q = jnp.arange(k_end.shape[-1])[:, None]
+  k = jnp.arange(q_start.shape[-1])[None, :]
   return ((k < k_end[..., :, None]) & (q_start[..., None, :] <= q)
           & (q < q_end[..., None, :]))
 
@@ -129,7 +152,7 @@ def positions(
     roles: at.Int[at.ArrayLike, "*b L"],
     num_frames: int,
 ) -> at.Int[at.Array, "*b L"]:
-  """RoPE positions: those each token would have at inference (DESIGN.md §2).
+  """RoPE positions: those each token would have at inference (docs/DESIGN.md, Positions).
 
   Prefix tokens count the non-PAD prefix tokens of earlier frames and, within their
   frame, those before them in memory order (frames' prefix tokens must be stored in

@@ -1,0 +1,106 @@
+"""Tile shapes and launch parameters of the block-sparse attention kernels.
+
+``BlockSizes`` is plain data: the model passes one through ``attention.prepare`` /
+``block_sparse.attend`` (``block_sizes=``), ``BlockSizes.for_head_dim`` gives the measured
+defaults, and ``BlockSizes.parse`` reads the ``repr`` a tuner run logs
+(benchmarks/mask_kernels.py) back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+def padded_head_dim(e: int) -> int:
+  """E as the kernels see it: the next power of two, at least 16."""
+  return max(16, 1 << (e - 1).bit_length())
+
+
+@dataclasses.dataclass(frozen=True)
+class BlockSizes:
+  """Tile shapes (powers of two, >= 16) and Triton launch parameters per kernel.
+
+  fwd: (block_q x block_k) tiles; dq: (block_q_dq x block_k_dq); dkv: (block_q_dkv x
+  block_k_dkv). Sequences are padded to a multiple of the largest block. The backward
+  kernels launch with ``num_warps_bwd`` / ``num_stages_bwd``; ``num_warps_dkv`` /
+  ``num_stages_dkv`` (0 = the same) give the dK/dV kernel its own. ``dkv_splits`` = S > 1
+  splits the head dim of dK/dV over S programs per key tile: each holds two
+  [block_k_dkv, E / S] accumulators instead of [block_k_dkv, E] (registers, at E=256)
+  and recomputes the scores and dP over the whole E, so the kernel does (2S + 2) / 4
+  times the matmul work of S=1 (1.5x at S=2). ``dkv_key_major`` computes that kernel's
+  scores as [block_k_dkv, block_q_dkv] (k q^T), so all four of its matmuls have the key
+  tile as M (Hopper's wgmma needs M >= 64 per warp group) and none takes a transposed
+  register operand; False: [block_q_dkv, block_k_dkv] (q k^T), P^T dO and dS^T Q.
+  """
+  block_q: int = 128
+  block_k: int = 64
+  block_q_dq: int = 128
+  block_k_dq: int = 32
+  block_q_dkv: int = 32
+  block_k_dkv: int = 128
+  num_warps: int = 8
+  num_warps_bwd: int = 8
+  num_stages: int = 3
+  num_stages_bwd: int = 2
+  num_warps_dkv: int = 0
+  num_stages_dkv: int = 0
+  dkv_splits: int = 1
+  dkv_key_major: bool = False
+
+  @classmethod
+  def for_head_dim(cls, head_dim: int) -> "BlockSizes":
+    """Defaults per head dim, the fastest of the tuner's candidates on an H100 at K=8,
+    L=2304 (benchmarks/RESULTS.md).
+    E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the class defaults. ``TUNED`` entries
+    (keyed by padded head dim) take precedence."""
+    tuned = TUNED.get(padded_head_dim(head_dim))
+    if tuned is not None:
+      return tuned
+    if head_dim <= 128:
+      return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
+                 block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3)
+    # E = 256 (the base model's head dim): the tuner's two sweep rounds at base's own
+    # training shape (H100s, 2026-12-13; L=8259, Hq=8, Hkv=1): fwd+bwd 17.1-17.2 ms against
+    # 23.4 ms for the earlier default (query-major 32x32 dK/dV tiles, 4 warps; dq 32x64).
+    return cls(block_q=128, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
+               block_k_dkv=64, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2,
+               num_warps_dkv=8, num_stages_dkv=3, dkv_key_major=True)
+
+  @classmethod
+  def parse(cls, text: str) -> "BlockSizes":
+    """The inverse of ``repr``: ``BlockSizes(block_q=128, ..., dkv_key_major=True)`` (as
+    the tuner logs and benchmarks/mask_kernels.py's JSON store it); fields left out keep
+    their class defaults."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    body = text.strip()
+    if body.startswith(f"{cls.__name__}(") and body.endswith(")"):
+      body = body[len(cls.__name__) + 1:-1]
+    kwargs = {}
+    for item in filter(None, (part.strip() for part in body.split(","))):
+      name, _, value = (x.strip() for x in item.partition("="))
+      if name not in names:
+        raise ValueError(f"BlockSizes.parse: unknown field {name!r} in {text!r}; "
+                         f"valid: {tuple(names)}")
+      if value in ("True", "False"):
+        kwargs[name] = value == "True"
+      elif value.isdigit():
+        kwargs[name] = int(value)
+      else:
+        raise ValueError(f"BlockSizes.parse: {name}={value!r} in {text!r} is not an int "
+                         "or True/False")
+    return cls(**kwargs)
+
+  @property
+  def dkv_launch(self) -> tuple[int, int]:
+    """(warps, stages) of the dK/dV kernel."""
+    return self.num_warps_dkv or self.num_warps_bwd, self.num_stages_dkv or self.num_stages_bwd
+
+  @property
+  def multiple(self) -> int:
+    return max(dataclasses.astuple(self)[:6])
+
+
+# Blocks that ``BlockSizes.for_head_dim`` returns instead of its defaults, keyed by padded
+# head dim; empty unless a benchmark sets it from a tuner's run (train_throughput.py
+# --blocks-from). To become a ``ModelConfig`` field that ``attention.prepare`` receives.
+TUNED: dict[int, BlockSizes] = {}
