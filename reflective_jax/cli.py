@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("reflective_jax.demo:main", "tiny CPU run of the whole loop: generate, train, evaluate, report"),
     "generate": ("reflective_jax.generate:main", "generate expert demonstrations in the MJX suite"),
     "pictures": ("reflective_jax.envs.pictures:main", "contact sheets and GIFs of the suite"),
-    "stats": ("reflective_jax.data.stats:main", "compute a dataset's normalisation statistics"),
+    "stats": ("reflective_jax.data.stats_command:main", "compute a dataset's normalisation statistics"),
     "import-libero": ("reflective_jax.data.libero:main", "import LIBERO HDF5 demonstrations"),
     "import-lerobot": ("reflective_jax.data.lerobot:main", "import a local LeRobot dataset (v2.x or v3.0)"),
     "import-weights": ("reflective_jax.weights.command:main", "convert an openpi or PaliGemma checkpoint for train --init-from"),

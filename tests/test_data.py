@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from reflective_jax.data import libero, pipeline, sampler, stats, store
+from reflective_jax.data import libero, pipeline, sampler, stats, stats_command, store
 from reflective_jax.data.episode import Episode
 from reflective_jax.model.batch import check_batch
 from reflective_jax.model.configs import get_config
@@ -148,7 +148,7 @@ def test_store_roundtrip_and_stats(data):
   os.remove(os.path.join(root, store.STATS_FILE))
   with pytest.raises(FileNotFoundError, match="reflective-jax stats"):
     store.Dataset(root).stats
-  stats.main([root])
+  stats_command.main([root])
   np.testing.assert_array_equal(store.Dataset(root).stats.actions.q01, s2.actions.q01)
 
 

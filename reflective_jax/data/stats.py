@@ -2,7 +2,8 @@
 
 ``NormStats`` holds per-dimension mean, std, q01 and q99 of proprio (P dims) and actions
 (A dims) over every step of every episode; ``DatasetWriter.finalize`` writes it to
-``ROOT/stats.json`` and ``reflective-jax stats ROOT`` recomputes it. The trainer saves
+``ROOT/stats.json`` and ``reflective-jax stats ROOT`` (``data.stats_command``) recomputes
+it. The trainer saves
 ``to_dict()`` beside its checkpoints so that evaluation unnormalises actions with the
 statistics the policy was trained on.
 
@@ -19,10 +20,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import sys
 
 import numpy as np
-import tyro
 
 from reflective_jax import array_typing as at
 
@@ -128,25 +127,3 @@ def compute_stats(dataset, max_quantile_rows: int = 2_000_000) -> NormStats:
   proprio, n = _field_stats(dataset.iter_shard_arrays("proprio"), max_quantile_rows)
   actions, _ = _field_stats(dataset.iter_shard_arrays("actions"), max_quantile_rows)
   return NormStats(proprio=proprio, actions=actions, num_steps=n)
-
-
-@dataclasses.dataclass(frozen=True)
-class StatsArgs:
-  """Recompute ROOT/stats.json for a finalized dataset."""
-  dataset: tyro.conf.Positional[str]
-  max_quantile_rows: int = 2_000_000
-
-
-def main(argv: list[str] | None = None) -> None:
-  from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
-  args = tyro.cli(StatsArgs, args=sys.argv[1:] if argv is None else argv)
-  ds = store.Dataset(args.dataset)
-  s = compute_stats(ds, args.max_quantile_rows)
-  path = os.path.join(ds.root, store.STATS_FILE)
-  s.save(path)
-  print(f"wrote {path} ({len(ds)} episodes, {s.num_steps} steps)")
-  np.set_printoptions(precision=4, suppress=True)
-  for name in ("proprio", "actions"):
-    d = getattr(s, name)
-    print(f"{name:8s} mean {d.mean}\n{'':8s} std  {d.std}\n{'':8s} q01  {d.q01}\n"
-          f"{'':8s} q99  {d.q99}")

@@ -36,6 +36,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from reflective_jax.data import stats as stats_lib
 from reflective_jax.data.episode import Episode
 
 _OPEN_LOCK = threading.Lock()   # serialises np.load of shard headers (see shard_arrays)
@@ -189,7 +190,6 @@ class DatasetWriter:
 
     Shards must be contiguous from 0; ``metadata['num_shards']``, if given, is checked.
     """
-    from reflective_jax.data import stats as stats_lib  # stats imports nothing from here
     metadata = dict(metadata or {})
     present = sorted(int(n[len("shard_"):]) for n in os.listdir(self.root)
                      if re.fullmatch(r"shard_\d{5}", n) and self.has_shard(int(n[len("shard_"):])))
@@ -288,7 +288,6 @@ class Dataset:
   def stats(self):
     """``stats.NormStats`` from ``stats.json``; raises naming the file and the fix."""
     if self._stats is None:
-      from reflective_jax.data import stats as stats_lib
       path = os.path.join(self.root, STATS_FILE)
       if not os.path.exists(path):
         raise FileNotFoundError(f"{path} not found; run `reflective-jax stats {self.root}`")
