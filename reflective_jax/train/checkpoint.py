@@ -28,6 +28,7 @@ from reflective_jax.data import stats as stats_lib
 from reflective_jax.model import params as P
 from reflective_jax.model import policy
 from reflective_jax.train import config as config_lib
+from reflective_jax.train import package
 
 CKPT_DIR = "checkpoints"
 ITEMS = ("params", "train_state", "ema_params", "data", "config", "norm_stats")
@@ -158,8 +159,16 @@ def load_for_inference(run_dir: str, step: int | None = None, *, shardings=None,
 
   ``params`` are float32 arrays in ``shardings`` (a tree like the params, or one sharding;
   default: the first local device). ``TrainConfig.model`` is the ``ModelConfig`` to
-  evaluate with.
+  evaluate with. ``run_dir`` may also be a packaged checkpoint (``train.package``: its
+  one set of weights; ``step`` and ``ema`` do not apply).
   """
+  if package.is_package(run_dir):
+    if step is not None:
+      raise ValueError(f"{run_dir} is a packaged checkpoint with one set of weights: drop --step")
+    cfg, params, norm = package.load(run_dir)
+    if shardings is not None:
+      params = jax.device_put(params, shardings)
+    return cfg, params, norm
   path = os.path.join(os.path.abspath(run_dir), CKPT_DIR)
   steps = existing_steps(run_dir)
   if not steps:

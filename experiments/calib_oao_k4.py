@@ -1,0 +1,13 @@
+"""Reflective VLA, observation-action-consequence triplets (K=4).
+
+Goal: the headline variant: reads the residual O' - A of its own commands, on the identifiable calibration suite (`reflective-jax eval --suite calib`).
+Budget: experiments/calib_common.py (the reduced model, 3,000 steps, 256 frames per step).
+Launch (data first: see experiments/calib_tables.py, which runs the whole family):
+  reflective-jax train calib_oao_k4 --data.path data/calib
+"""
+
+from experiments import calib_common
+
+
+def get_config(**overrides):
+  return calib_common.calib_family("calib_oao_k4", "OAO'", 4, **overrides)

@@ -1,0 +1,13 @@
+"""Reactive baseline: the current frame only (K=1).
+
+Goal: the floor a context policy must beat: it cannot infer the hidden bias by construction, on the identifiable calibration suite (`reflective-jax eval --suite calib`).
+Budget: experiments/calib_common.py (the reduced model, 3,000 steps, 256 frames per step).
+Launch (data first: see experiments/calib_tables.py, which runs the whole family):
+  reflective-jax train calib_reactive_k1 --data.path data/calib
+"""
+
+from experiments import calib_common
+
+
+def get_config(**overrides):
+  return calib_common.calib_family("calib_reactive_k1", "none", 1, **overrides)
