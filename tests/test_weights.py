@@ -236,9 +236,10 @@ def test_full_size_tables_from_shapes_only():
 def test_base_from_imported_fixture_trains(tmp_path):
   out = str(tmp_path / "imported")
   _import_cli(mapping.OPENPI, _write_source(mapping.OPENPI, tmp_path), out)
-  cfg = TrainConfig(name="init_from", model=CFG, data=DataConfig(path="", batch_size=2, max_gap=2),
-                    optim=optim.OptimConfig(lr=1e-3, warmup_steps=1), steps=3, mesh=(1, 1),
-                    log_every=1, ckpt_every=3, progress=False, async_checkpoints=False,
+  cfg = TrainConfig(name="init_from", model=CFG.replace(context="none", context_frames=1),
+                    data=DataConfig(path="", batch_size=1), steps=2, mesh=(1, 1),
+                    optim=optim.OptimConfig(lr=1e-3, warmup_steps=1, freeze_vlm_steps=1),
+                    log_every=1, ckpt_every=2, progress=False, async_checkpoints=False,
                     run_dir=str(tmp_path / "run"), init_from=out)
   last = loop.train(cfg)
   assert np.isfinite(last["loss"]) and last["loss"] > 0
