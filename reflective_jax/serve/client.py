@@ -18,8 +18,11 @@ class Client:
   def __init__(self, uri: str, open_timeout: float = 30.0):
     self.uri = uri if uri.startswith("ws") else f"ws://{uri}"
     self.ws = ws_client.connect(self.uri, compression=None, max_size=None,
-                                open_timeout=open_timeout)
+                                open_timeout=open_timeout, legacy=True)
     self.metadata = protocol.unpackb(self.ws.recv())
+
+  def get_server_metadata(self) -> dict:
+    return self.metadata
 
   def infer(self, obs: dict) -> dict:
     """Sends one observation; returns the reply dict ("actions" f32[H, A], ...)."""
