@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("reflective_jax.train.loop:main", "train a named experiment"),
     "eval": ("reflective_jax.eval.run:main", "evaluate a checkpoint on a perturbation suite"),
     "compare": ("reflective_jax.eval.report:compare_main", "compare several evaluations side by side"),
+    "serve": ("reflective_jax.serve.server:main", "serve a checkpoint over openpi's websocket protocol"),
     "probe": ("reflective_jax.eval.probe:main", "does a checkpoint read its context? intervention slopes and a bias switch"),
 }
 
