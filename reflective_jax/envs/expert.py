@@ -42,17 +42,17 @@ class ExpertState:
   grip: at.Float[at.Array, ""]
 
 
-def planning_pose(su: Suite, state: State, compensate: bool = True):
+def planning_pose(su: Suite, state: State, compensate: at.Bool[at.ArrayLike, ""] = True):
   """Where the expert believes its TCP is: the achieved pose (``compensate``), or the
-  pose it commanded (achieved minus the bias) for the bias-blind expert."""
+  pose it commanded (achieved minus the bias) for the bias-blind expert. ``compensate``
+  may be traced (one compiled program serves both experts)."""
   pos, quat = su.ee_pose(state)
-  if compensate:
-    return pos, quat
   p = state.perturbation
-  return pos - p.bias_pos, suite_lib.quat_mul(suite_lib.quat_conj(suite_lib.rotvec_to_quat(p.bias_rot)), quat)
+  believed = suite_lib.quat_mul(suite_lib.quat_conj(suite_lib.rotvec_to_quat(p.bias_rot)), quat)
+  return jnp.where(compensate, pos, pos - p.bias_pos), jnp.where(compensate, quat, believed)
 
 
-def init(su: Suite, state: State, compensate: bool = True) -> ExpertState:
+def init(su: Suite, state: State, compensate: at.Bool[at.ArrayLike, ""] = True) -> ExpertState:
   """Expert memory at the start of an episode: the goal is where the TCP is (believed)."""
   pos, quat = planning_pose(su, state, compensate)
   return ExpertState(phase=jnp.int32(0), timer=jnp.int32(0), goal=pos,
@@ -74,7 +74,7 @@ def _wrap(a):
 
 
 def act(su: Suite, state: State, es: ExpertState,
-        compensate: bool = True) -> tuple[at.Float[at.Array, "7"], ExpertState]:
+        compensate: at.Bool[at.ArrayLike, ""] = True) -> tuple[at.Float[at.Array, "7"], ExpertState]:
   """One expert command (float32[7], before the hidden bias) and the next memory;
   ``compensate=False`` gives the bias-blind expert (module docstring)."""
   spec = state.task
@@ -151,21 +151,20 @@ def act(su: Suite, state: State, es: ExpertState,
   return command_for(state, goal, yaw, wp_grip, compensate), new
 
 
-def command_for(state: State, goal, yaw, grip, compensate: bool = True) -> at.Float[at.Array, "7"]:
+def command_for(state: State, goal, yaw, grip,
+                compensate: at.Bool[at.ArrayLike, ""] = True) -> at.Float[at.Array, "7"]:
   """The command whose biased execution puts the TCP at ``goal`` with ``yaw``; without
   ``compensate``, the goal itself (it lands t_b away)."""
   p = state.perturbation
   q_goal = suite_lib.yaw_quat(yaw)
-  if not compensate:
-    return jnp.concatenate([goal, suite_lib.quat_to_rotvec(q_goal),
-                            jnp.reshape(grip, (1,))]).astype(jnp.float32)
   q_cmd = suite_lib.quat_mul(suite_lib.quat_conj(suite_lib.rotvec_to_quat(p.bias_rot)), q_goal)
-  return jnp.concatenate([goal - p.bias_pos, suite_lib.quat_to_rotvec(q_cmd),
-                          jnp.reshape(grip, (1,))]).astype(jnp.float32)
+  pos = jnp.where(compensate, goal - p.bias_pos, goal)
+  rot = jnp.where(compensate, suite_lib.quat_to_rotvec(q_cmd), suite_lib.quat_to_rotvec(q_goal))
+  return jnp.concatenate([pos, rot, jnp.reshape(grip, (1,))]).astype(jnp.float32)
 
 
 def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturbation,
-            num_steps: int, render: bool = True, compensate: bool = True):
+            num_steps: int, render: bool = True, compensate: at.Bool[at.ArrayLike, ""] = True):
   """One expert episode (vmap it for batches). Returns per-step observations (before
   each action), actions f32[T, 7], success bool[T] (after each action), final State.
   With ``render=False`` the observations are {"proprio", "frame"}: the render inputs

@@ -223,13 +223,18 @@ class ExpertPolicy:
   reproduces ``expert.rollout`` step for step. Costs a second physics pass per chunk.
   ``compensate=False``: the bias-blind expert (plans in the commanded frame, never
   compensates the calibration bias): the floor of a calibration suite, where the
-  compensating expert is the ceiling."""
+  compensating expert is the ceiling. ``compensate`` is a leaf, so both experts run one
+  compiled rollout."""
   suite: suite_lib.Suite = struct.field(pytree_node=False)
   chunk: int = struct.field(pytree_node=False, default=10)
-  compensate: bool = struct.field(pytree_node=False, default=True)
+  compensate: at.Bool[at.Array, ""] = True
 
   def prepare(self, instructions: Sequence[str]) -> dict[str, np.ndarray]:
     return {"dummy": np.zeros((len(instructions),), np.int32)}
+
+  @classmethod
+  def create(cls, su: suite_lib.Suite, chunk: int = 10, compensate: bool = True) -> "ExpertPolicy":
+    return cls(suite=su, chunk=chunk, compensate=jnp.asarray(compensate))
 
   def init_state(self, prepared, obs, env: suite_lib.State) -> expert_lib.ExpertState:
     del prepared, obs

@@ -69,6 +69,7 @@ class EvalArgs:
   same results, less memory for a large model at a large --batch-size"""
   gifs_per_category: int = 2
   latency_repeats: int = 5
+  """timed repeats of one policy step after the rollouts (0: no latency measurement)"""
   out: str = ""
   label: str = ""
   """row label in tables (default: from the checkpoint's config)"""
@@ -84,7 +85,7 @@ def load_policy(args: EvalArgs, su: suite_lib.Suite):
                      "(drop the flag or pass --policy vla)")
   if args.policy in ("expert", "blind_expert"):
     comp = args.policy == "expert"
-    return (policies.ExpertPolicy(su, chunk=10, compensate=comp),
+    return (policies.ExpertPolicy.create(su, chunk=10, compensate=comp),
             {"kind": args.policy, "chunk": 10, "context_frames": 1})
   if not args.run_dir:
     raise ValueError("--run-dir is required for --policy vla (or pass --policy expert)")
@@ -184,8 +185,9 @@ def evaluate(args: EvalArgs, su: suite_lib.Suite | None = None) -> dict:
     bar.set_postfix(success=f"{done}/{len(episodes)}")
   bar.close()
 
-  latency = rollout.measure_latency(su, pol, eps, desc["context_frames"], args.latency_repeats,
-                                    policy_batch=args.policy_batch or None)
+  latency = (rollout.measure_latency(su, pol, eps, desc["context_frames"], args.latency_repeats,
+                                     policy_batch=args.policy_batch or None)
+             if args.latency_repeats > 0 else None)
   results = {
       "format": 1, "label": args.label or _label(desc), "suite": ev.name, "title": ev.title,
       "horizon": ev.horizon, "episodes_per_task": args.episodes_per_task,
