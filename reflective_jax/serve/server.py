@@ -54,6 +54,9 @@ class ServeArgs:
   """concurrent connections (one KV cache each); more are refused with an error"""
   max_batch: int = 0
   """sessions per inference step (0 = --max-sessions; 1 = unbatched)"""
+  batch_sizes: tuple[int, ...] = ()
+  """batch sizes compiled (default 1, 2, 4, ... up to --max-batch; the largest is always
+  compiled): fewer start faster, more pad less"""
   batch_window_ms: float = 5.0
   """how long the first waiting observation waits for others to share its step"""
   eviction: str = "fast"
@@ -150,7 +153,7 @@ class PolicyServer:
   opens the port (after warmup) and serves until cancelled."""
 
   def __init__(self, policy: policies.VLAPolicy, *, max_sessions: int = 8, max_batch: int = 0,
-               batch_window_ms: float = 5.0, seed: int = 0, max_frame_mb: float = 8.0,
+               batch_sizes: tuple[int, ...] = (), batch_window_ms: float = 5.0, seed: int = 0, max_frame_mb: float = 8.0,
                idle_timeout_s: float = 600.0, metadata: dict | None = None):
     if batch_window_ms < 0:
       raise ValueError(f"--batch-window-ms must be >= 0, got {batch_window_ms}")
@@ -158,7 +161,7 @@ class PolicyServer:
       raise ValueError("--max-frame-mb and --idle-timeout-s must be > 0")
     self.policy = policy
     self.spec = protocol.ObservationSpec.from_config(policy.cfg, policy.normalization)
-    self.pool = sessions.SlotPool(policy, max_sessions, max_batch or max_sessions)
+    self.pool = sessions.SlotPool(policy, max_sessions, max_batch or max_sessions, tuple(batch_sizes))
     self.batcher = Batcher(self.pool, batch_window_ms / 1e3)
     self.tokenize = sessions.Tokenize(policy.tokenizer, policy.cfg.vocab_size,
                                       policy.cfg.max_lang_tokens)
@@ -173,7 +176,11 @@ class PolicyServer:
     self.warmed_up = False
 
   def warmup(self) -> dict[int, float]:
+    """Compiles every pool step and the per-session key derivations (which would otherwise
+    compile on the event loop at the first connection); returns seconds per bucket."""
     times = self.pool.warmup()
+    jax.block_until_ready(jax.random.key_data(jax.random.fold_in(self._seed_key, 0)))
+    sessions.key_data(0)
     self.warmed_up = True
     return times
 
@@ -322,6 +329,12 @@ class Running:
     self.stop()
 
 
+def _latest_step(run_dir: str) -> int | None:
+  from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
+  steps = checkpoint.existing_steps(run_dir)
+  return steps[-1] if steps else None
+
+
 def main(argv: list[str] | None = None) -> None:
   import tyro  # pylint: disable=import-outside-toplevel
   args = tyro.cli(ServeArgs, args=sys.argv[1:] if argv is None else argv,
@@ -329,9 +342,10 @@ def main(argv: list[str] | None = None) -> None:
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
   policy = load_policy(args.run_dir, args.step, args.eviction, args.num_denoise_steps)
   server = PolicyServer(policy, max_sessions=args.max_sessions, max_batch=args.max_batch,
-                        batch_window_ms=args.batch_window_ms, seed=args.seed,
+                        batch_sizes=args.batch_sizes, batch_window_ms=args.batch_window_ms, seed=args.seed,
                         max_frame_mb=args.max_frame_mb, idle_timeout_s=args.idle_timeout_s,
-                        metadata={"run_dir": args.run_dir, "checkpoint_step": args.step})
+                        metadata={"run_dir": args.run_dir, "checkpoint_step": args.step
+                                  if args.step is not None else _latest_step(args.run_dir)})
   t0 = time.perf_counter()
   times = server.warmup()
   log.info("compiled and warmed up batch sizes %s in %.1f s", list(times), time.perf_counter() - t0)

@@ -175,7 +175,11 @@ class SlotPool:
   ``release`` on the event loop.
   """
 
-  def __init__(self, policy: policies.VLAPolicy, max_sessions: int, max_batch: int | None = None):
+  def __init__(self, policy: policies.VLAPolicy, max_sessions: int, max_batch: int | None = None,
+               batch_sizes: tuple[int, ...] = ()):
+    """``batch_sizes``: the compiled buckets (default ``buckets(max_batch)``); each must be
+    in [1, max_batch], and max_batch is always one (fewer buckets compile faster, more
+    waste less padding)."""
     if max_sessions < 1:
       raise ValueError(f"--max-sessions must be >= 1, got {max_sessions}")
     max_batch = max_sessions if max_batch is None else max_batch
@@ -183,7 +187,9 @@ class SlotPool:
       raise ValueError(f"--max-batch must be in [1, --max-sessions={max_sessions}], got {max_batch}")
     self.policy, self.cfg = policy, policy.cfg
     self.max_sessions, self.max_batch = max_sessions, max_batch
-    self.buckets = buckets(max_batch)
+    if any(not 1 <= b <= max_batch for b in batch_sizes):
+      raise ValueError(f"--batch-sizes {list(batch_sizes)} must lie in [1, --max-batch={max_batch}]")
+    self.buckets = tuple(sorted(set(batch_sizes) | {max_batch})) if batch_sizes else buckets(max_batch)
     self.scratch = max_sessions
     self._free = list(range(max_sessions))
     cfg = self.cfg
