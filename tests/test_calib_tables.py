@@ -1,0 +1,90 @@
+"""experiments/calib_tables.py: the commands it lists and the report it writes, on
+synthetic evaluation and probe files whose numbers are known."""
+
+import json
+
+import reflective_jax  # noqa: F401
+import pytest
+
+from experiments import calib_tables as ct
+
+
+def _episodes(rates: dict[str, float], n: int, offset: int = 0) -> list[dict]:
+  """n episodes per category; the first round(rate * n) succeed (rollout ids offset..)."""
+  out = []
+  for cat, rate in rates.items():
+    for r in range(n):
+      out.append({"category": cat, "task_id": r % 9, "rollout": offset + r, "success": r < round(rate * n),
+                  "bias_pos_mm": [22.0 + (r % 15), -21.0, 20.0] if cat.startswith("calib") else [0, 0, 0]})
+  return out
+
+
+def _write(path, episodes):
+  path.mkdir(parents=True, exist_ok=True)
+  cats = sorted({e["category"] for e in episodes})
+  (path / "results.json").write_text(json.dumps(
+      {"episodes": episodes, "categories": [{"name": c} for c in cats],
+       "device": {"platform": "cpu", "kind": "test"}}))
+
+
+def _probe(path, slopes):
+  path.mkdir(parents=True, exist_ok=True)
+  (path / "probe.json").write_text(json.dumps({"slopes": {
+      k: {"slope": v, "stderr": 0.01, "deltas_mm": [-10, 10], "mean_response_mm": [-10 * v, 10 * v]}
+      for k, v in slopes.items()}, "switch": {"chunks_to_converge": 2}}))
+
+
+@pytest.fixture()
+def made(tmp_path):
+  args = ct.CalibArgs(out=str(tmp_path), variants=("calib_reactive_k1", "calib_oao_k4"), seeds=(0, 1, 2))
+  n = 40
+  for s in args.seeds:
+    for v, hard in (("calib_reactive_k1", 0.1), ("calib_oao_k4", 0.8 - 0.1 * s)):
+      run = tmp_path / ct.run_name(v, s)
+      _write(run / "eval" / "calib-main", _episodes({"nominal": 0.9, "calib_hard": hard}, n))
+      _write(run / "eval" / "calib-extra", _episodes({"calib_extrap": hard / 2, "camera_hard": 0.8}, n))
+      _probe(run / "probe", {"proprio": 0.0, "actions": 0.0, "both": 0.0} if v == ct.BASELINE else
+             {"proprio": 0.95, "actions": 1.05, "both": 0.05})
+      (run / "config.json").write_text(json.dumps({"data": {"batch_size": 64}}))
+  for b in ct.BOUNDS:
+    rate = 0.0 if b == "blind_expert" else 1.0
+    _write(tmp_path / "bounds" / b / "calib-main", _episodes({"nominal": 1.0, "calib_hard": rate}, n))
+    _write(tmp_path / "bounds" / b / "calib-extra", _episodes({"calib_extrap": rate, "camera_hard": 1.0}, n))
+  return args
+
+
+def test_report_pools_pairs_and_checks_goals(made):
+  md = ct.report(made)
+  # Pooled over 3 seeds: reactive 12/120 on hard; OAO' 32+28+24 = 84/120.
+  assert "| calib_reactive_k1 (3 seeds) | none, K=1 | 90.0" in md
+  assert "70.0 [" in md and "10.0 [" in md
+  # Paired: the variant solves 72 episodes the baseline does not, never the reverse.
+  assert "+60.0 (0/72, p<0.001)" in md
+  assert "Bias-blind expert (floor) | privileged | 100.0" in md
+  goals = "\n".join(l for l in md.splitlines() if l.startswith("- ") and ":" in l)
+  assert "OAO' >= reactive + 30 points on hard Rob. Calib† over >= 3 seeds, every seed positive, paired p < 0.01: met (+60.0" in goals
+  assert "per seed +70.0, +60.0, +50.0" in goals
+  assert "within 10 points of its own nominal success under hard Rob. Calib†: not met" in goals
+  assert "slopes in [0.7, 1.3] (proprio, actions) and |both| < 0.15: met" in goals
+  assert "|slope| < 0.15 for calib_reactive_k1: met" in goals
+  assert "No loss against reactive on nominal (>= -3 points): met (+0.0" in goals
+  for name in ("RESULTS.md", "summary.json", "success_vs_bias.png", "probe_slopes.png"):
+    assert (made.out and __import__("pathlib").Path(made.out, name).is_file())
+
+
+def test_commands_and_bad_input(made):
+  assert ct.generate_argv(made)[:3] == ["generate", "--out", f"{made.out}/data"]
+  assert "--proprio-frame" in ct.generate_argv(made)
+  argv = ct.eval_argv(made, "main", ct.Path("x"), "RUN")
+  assert argv[argv.index("--categories") + 1:argv.index("--categories") + 3] == ["nominal", "calib_hard"]
+  assert argv[argv.index("--eviction") + 1] == "exact"
+  assert "--run-dir" not in ct.eval_argv(made, "extra", ct.Path("x"), policy="expert")
+  assert ct.batch_size(ct.CalibArgs(match_real_frames=False), "calib_oao_k4") == 64
+  with pytest.raises(ValueError, match="valid"):
+    ct.check(ct.CalibArgs(variants=("calib_oao_k5",)))
+  with pytest.raises(ValueError, match="distinct seeds"):
+    ct.check(ct.CalibArgs(seeds=(0, 0)))
+  with pytest.raises(ValueError, match="--export"):
+    ct.check(ct.CalibArgs(export=("oao",)))
+  with pytest.raises(FileNotFoundError, match="generate stage"):
+    ct.batch_size(ct.CalibArgs(out=made.out), "calib_oao_k4")
