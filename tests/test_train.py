@@ -32,9 +32,12 @@ from reflective_jax.train import step as step_lib
 from reflective_jax.train.config import TrainConfig
 
 MODEL = get_config("tiny", image_size=32, patch_size=16, context_frames=2, max_lang_tokens=6)
+# Adam's eps is 1e-4 (not the 1e-8 default) so that the FSDP test's parameter tolerance
+# follows from the arithmetic; see ``test_fsdp_step_equals_single_device_freeze_and_lr``.
+ADAM_EPS = 1e-4
 CFG = TrainConfig(
     name="test", model=MODEL, data=DataConfig(path="", batch_size=16, max_gap=2),
-    optim=optim.OptimConfig(lr=1e-3, freeze_vlm_steps=1, warmup_steps=2),
+    optim=optim.OptimConfig(lr=1e-3, freeze_vlm_steps=1, warmup_steps=2, eps=ADAM_EPS),
     steps=4, mesh=(2, 4), fsdp_min_bytes=0, grad_accum=2, ema_decay=0.9,
     log_every=1, ckpt_every=2, keep=5, progress=False)
 
@@ -102,9 +105,24 @@ def test_fsdp_step_equals_single_device_freeze_and_lr(fsdp):
     for k in ("loss", "loss_k0", "loss_k1", "grad_norm", "update_norm"):
       np.testing.assert_allclose(m8[k], m1[k], rtol=2e-5, err_msg=k)
     history.append((m8, _host(state8.params)))
+  # The parameter tolerance, from the arithmetic. The two runs differ only in the order of
+  # float32 reductions, so their clipped gradients agree to a few ulps of the largest
+  # partial sum: |dg| <= RHO * clip_norm with RHO = 8 * 2^-23 (~1e-6; every element of a
+  # clipped gradient is below clip_norm). AdamW's step lr * m/(sqrt(v) + eps) moves by at
+  # most (1 + B) |dg| / eps for such a change (m and sqrt(v) are weighted means of the
+  # gradients with weights summing to 1, and |m| / sqrt(v) <= B = 1.01 for b1 = 0.9,
+  # b2 = 0.95 over 3 steps), so after the steps s: |dp| <= sum_s lr_s * (1 + B) RHO clip / eps,
+  # i.e. 2% of the summed learning rates at eps = 1e-4, plus the rounding of p itself.
+  # With the default eps = 1e-8 no bound below 2 lr per step holds: an element whose
+  # gradient is within rounding of zero may step +lr in one run and -lr in the other
+  # (measured: one element of 286,752 off by 2.7% of lr after one step).
+  rho, adam_ratio = 8 * 2.0 ** -23, 1.01
+  lr_sum = sum(float(m["lr/expert"]) for m, _ in history)        # the larger group's LR
+  atol = lr_sum * (1 + adam_ratio) * rho * CFG.optim.clip_norm / CFG.optim.eps
   p1 = _leaves_with_paths(state1.params)
   for path, x in _leaves_with_paths(_host(state8.params)).items():
-    np.testing.assert_allclose(x, np.asarray(p1[path]), atol=1e-5, rtol=1e-5, err_msg=path)  # 1% of one lr step
+    np.testing.assert_allclose(x, np.asarray(p1[path]), atol=atol, rtol=4 * 2.0 ** -23,
+                               err_msg=path)
 
   # Freeze: after step 1 the VLM is bit-identical and the rest moved; after step 2 both moved.
   init = _leaves_with_paths(p0)
