@@ -28,14 +28,14 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  (benchmarks/common.py)
 from reflective_jax.model.configs import get_config  # noqa: E402
 from reflective_jax.model.layout import make_layout  # noqa: E402
-from reflective_jax.train import metrics  # noqa: E402
+from reflective_jax.train import flops  # noqa: E402
 
 
 def layer_shapes(cfg, batch: int) -> list[tuple[str, int, int, int]]:
   """(name, M, D_in, D_out) of every dense layer of one layer of ``cfg``'s ViT (every image
-  of ``batch`` examples, ``metrics.sequence_lengths``), VLM (prefix tokens, with any
+  of ``batch`` examples, ``flops.sequence_lengths``), VLM (prefix tokens, with any
   ``pad_prefix_to`` padding) and expert (query tokens)."""
-  n = metrics.sequence_lengths(cfg)
+  n = flops.sequence_lengths(cfg)
   m_prefix = batch * make_layout(cfg).train_prefix[0].size   # with its padding: what GEMMs see
   m_query, m_vit = batch * n["query"], batch * n["image_tokens"]
   hd, hq, hkv = cfg.head_dim, cfg.num_heads, cfg.num_kv_heads

@@ -2,7 +2,7 @@
 
 For each experiment (default ``reflective_k8`` = the ``small`` model at K=8, and
 ``base_pi05``), with remat on, synthetic ``fake_batch`` batches, and FSDP over all
-devices when there are several (``--mesh``). FLOPs and MFU as ``train.metrics`` counts
+devices when there are several (``--mesh``). FLOPs and MFU as ``train.flops`` counts
 them (MaxText's convention; attention counts only the mask's allowed pairs). Prints a
 table and replaces the "Training throughput" section of benchmarks/RESULTS.md
 (``--no-write`` to skip).
@@ -41,11 +41,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  (benchmarks/common.py)
 import profile_summary  # noqa: E402  (benchmarks/profile_summary.py)
 from experiments import get_experiment  # noqa: E402
-from reflective_jax.kernels import block_sparse  # noqa: E402
+from reflective_jax.kernels import block_sizes, block_sparse  # noqa: E402
 from reflective_jax.model import policy  # noqa: E402
 from reflective_jax.model.batch import fake_batch  # noqa: E402
 from reflective_jax.model.configs import get_config  # noqa: E402
-from reflective_jax.train import inputs, metrics  # noqa: E402
+from reflective_jax.train import flops, inputs  # noqa: E402
 from reflective_jax.train import mesh as mesh_lib  # noqa: E402
 from reflective_jax.train import step as step_lib  # noqa: E402
 
@@ -99,7 +99,7 @@ def use_tuned_blocks(path: str) -> dict[int, "block_sparse.BlockSizes"]:
   if not tuned:
     raise SystemExit(f"--blocks-from {path}: it holds no tuned block sizes ('blocks': {chosen}); "
                      "run benchmarks/mask_kernels.py with --tune")
-  block_sparse.TUNED.update(tuned)
+  block_sizes.TUNED.update(tuned)
   return tuned
 
 
@@ -140,12 +140,12 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
   new_dumps = sorted(set(_hlo_dumps(args)) - dumped_before, key=os.path.getsize)
   profile = _profile(train_step, state, device_batch, args, f"{name}-b{batch}-{_remat(cfg)}",
                      new_dumps[-1] if new_dumps else None) if args.profile_dir else None
-  rates = metrics.throughput(cfg.model, batch, dt, mesh.devices.flatten().tolist())
-  flops = metrics.train_flops_per_example(cfg.model)
+  rates = flops.throughput(cfg.model, batch, dt, mesh.devices.flatten().tolist())
+  flops = flops.train_flops_per_example(cfg.model)
   return {"experiment": _label(name, cfg), "model": cfg.model.name, "K": cfg.model.context_frames,
           "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "remat": _remat(cfg),
-          "tokens_per_example": metrics.tokens_per_example(cfg.model),
+          "tokens_per_example": flops.tokens_per_example(cfg.model),
           "gflops_per_example": flops["total"] / 1e9, "attn_share": flops["attention"] / flops["total"],
           "step_ms": 1e3 * dt, "step_ms_min": 1e3 * min(times), "compile_s": compile_s,
           "peak_mem_gib": common.peak_memory_gib(mesh.devices.flatten().tolist()),
@@ -213,8 +213,8 @@ def section(rows: list[dict], args: Args, argv: list[str]) -> str:
       f"{args.remat}, policy per row), synthetic batches, {args.steps} timed steps after {args.warmup} warm-up; "
       "MFU = MaxText-style FLOPs (6 x matmul params x tokens + attention over allowed mask pairs, "
       "no remat recompute) / (devices x dense bf16 peak: H100/H200 989 TFLOP/s); n/a on CPU",
-      *([f"- pallas attention blocks (`--blocks-from`): {block_sparse.TUNED}"]
-        if block_sparse.TUNED else []),
+      *([f"- pallas attention blocks (`--blocks-from`): {block_sizes.TUNED}"]
+        if block_sizes.TUNED else []),
       "", table(rows)])
 
 

@@ -243,9 +243,9 @@ def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
 
 
 def test_train_throughput_blocks_from_a_tuner_json(tmp_path, monkeypatch):
-  from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
+  from reflective_jax.kernels import block_sizes, block_sparse  # pylint: disable=import-outside-toplevel
   script = _load_script("train_throughput")
-  monkeypatch.setattr(block_sparse, "TUNED", {})
+  monkeypatch.setattr(block_sizes, "TUNED", {})
   chosen = block_sparse.BlockSizes(block_q_dkv=16, block_k_dkv=64, dkv_key_major=True,
                                    num_warps_dkv=4)
   path = tmp_path / "mask.json"

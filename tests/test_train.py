@@ -10,6 +10,7 @@ import json
 import math
 import os
 import shutil
+import struct
 import subprocess
 import sys
 
@@ -26,7 +27,7 @@ from reflective_jax.model.batch import fake_batch
 from reflective_jax.model.configs import get_config
 from reflective_jax.train import checkpoint as ckpt_lib
 from reflective_jax.train import config as config_lib
-from reflective_jax.train import inputs, loop, metrics, optim
+from reflective_jax.train import flops, inputs, loop, metrics, optim
 from reflective_jax.train import mesh as mesh_lib
 from reflective_jax.train import step as step_lib
 from reflective_jax.train.config import TrainConfig
@@ -169,6 +170,20 @@ def _write_dataset(root):
   w.finalize({})
 
 
+def _read_scalars(path):
+  """[(step, {tag: value})] of the scalar events of a TensorBoard file (TFRecord framing:
+  length u64, its crc u32, payload, payload crc u32)."""
+  from tensorboardX.proto import event_pb2  # pylint: disable=import-outside-toplevel
+  out, data, pos = {}, open(path, "rb").read(), 0
+  while pos < len(data):
+    (n,) = struct.unpack("<Q", data[pos:pos + 8])
+    event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+    pos += 12 + n + 4
+    for v in event.summary.value:
+      out.setdefault(event.step, {})[v.tag] = v.simple_value
+  return sorted(out.items())
+
+
 def _jsonl(path):
   with open(path) as f:
     return {r["step"]: r for r in map(json.loads, f)}
@@ -220,7 +235,7 @@ def test_resume_in_fresh_process_is_bit_exact(tmp_path):
 
   # TensorBoard events carry the same scalars.
   tb = os.path.join(run_a, "tb")
-  events = metrics.read_events(os.path.join(tb, os.listdir(tb)[0]))
+  events = _read_scalars(os.path.join(tb, os.listdir(tb)[0]))
   assert [s for s, _ in events] == [1, 2, 3, 4]
   assert events[-1][1]["loss"] == pytest.approx(a[4]["loss"], rel=1e-6)
 
@@ -326,10 +341,9 @@ def test_bad_input_and_cli():
   assert config_lib.diff(d, config_lib.to_dict(cfg.replace(log_every=3))) == []
   assert config_lib.diff(d, config_lib.to_dict(cfg.replace(seed=3))) == ["seed: 0 -> 3"]
   # FLOP accounting: attention counts only allowed pairs (< the dense L^2).
-  lengths = metrics.sequence_lengths(MODEL)
-  assert 0 < metrics.allowed_pairs(MODEL) < (lengths["prefix"] + lengths["query"]) ** 2
+  lengths = flops.sequence_lengths(MODEL)
+  assert 0 < flops.allowed_pairs(MODEL) < (lengths["prefix"] + lengths["query"]) ** 2
   padded = MODEL.replace(pad_prefix_to=64)       # PAD tokens are not credited
-  assert metrics.train_flops_per_example(padded) == metrics.train_flops_per_example(MODEL)
-  assert metrics.tokens_per_example(padded) == metrics.tokens_per_example(MODEL)
-  assert metrics.crc32c(b"123456789") == 0xE3069283
-  assert metrics.throughput(MODEL, 8, 1.0, jax.devices())["mfu"] is None
+  assert flops.train_flops_per_example(padded) == flops.train_flops_per_example(MODEL)
+  assert flops.tokens_per_example(padded) == flops.tokens_per_example(MODEL)
+  assert flops.throughput(MODEL, 8, 1.0, jax.devices())["mfu"] is None

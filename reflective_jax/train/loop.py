@@ -26,7 +26,7 @@ import numpy as np
 
 from reflective_jax.train import checkpoint as ckpt_lib
 from reflective_jax.train import config as config_lib
-from reflective_jax.train import inputs, metrics
+from reflective_jax.train import flops, inputs, metrics
 from reflective_jax.train import mesh as mesh_lib
 from reflective_jax.train import step as step_lib
 from reflective_jax.train.config import TrainConfig
@@ -91,7 +91,7 @@ def train(cfg: TrainConfig) -> dict[str, float]:
 
   # ---------------------------------------------------------------- step
   train_step = step_lib.make_train_step(cfg, mesh, tx)
-  per_example = metrics.train_flops_per_example(cfg.model)
+  per_example = flops.train_flops_per_example(cfg.model)
   log.info("%s: %d parameters, %.3g train GFLOPs/example, mesh %s", cfg.name,
            sum(int(np.prod(s.shape)) for s in jax.tree.leaves(shapes)), per_example["total"] / 1e9,
            dict(mesh.shape))
@@ -125,7 +125,7 @@ def train(cfg: TrainConfig) -> dict[str, float]:
         pending = None
         if log_now:
           dt = (time.perf_counter() - t0) / (step - t0_step) if step > t0_step else None
-          rates = metrics.throughput(cfg.model, cfg.data.batch_size, dt, jax.devices()) if dt else {}
+          rates = flops.throughput(cfg.model, cfg.data.batch_size, dt, jax.devices()) if dt else {}
           last = {**host, "step_time_s": dt, **rates}
           logger.log(step, last)
           t0, t0_step = time.perf_counter(), step

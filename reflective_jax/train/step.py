@@ -89,10 +89,6 @@ def _microbatches(batch: Batch, n: int) -> Batch:
                       batch)
 
 
-def global_norm(tree) -> jax.Array:
-  return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree.leaves(tree)))
-
-
 def _grads(cfg: TrainConfig, mesh, params, batch: Batch, rng):
   def loss_fn(p, b, r):
     if cfg.gather_params:            # one all-gather per step; grads reduce-scatter back
@@ -136,8 +132,8 @@ def make_train_step(cfg: TrainConfig, mesh: jax.sharding.Mesh, tx):
     ema = state.ema_params
     if ema is not None:
       ema = optim.ema_update(ema, params, cfg.ema_decay)
-    metrics = dict(metrics, grad_norm=global_norm(grads), param_norm=global_norm(params),
-                   update_norm=global_norm(updates),
+    metrics = dict(metrics, grad_norm=optax.tree.norm(grads),
+                   param_norm=optax.tree.norm(params), update_norm=optax.tree.norm(updates),
                    **optim.learning_rates(cfg.optim, cfg.steps, state.step))
     new = TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema)
     return new, jax.tree.map(lambda x: x.astype(jnp.float32), metrics)
