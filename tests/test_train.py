@@ -304,7 +304,7 @@ def test_two_processes_train_like_one_process(tmp_path):
 
 
 # ---------------------------------------------------------------------------- bad input
-def test_bad_input_and_cli():
+def test_bad_input_and_cli(capsys):
   with pytest.raises(ValueError, match="needs 16 devices but 8"):
     mesh_lib.make_mesh((4, 4))
   with pytest.raises(ValueError, match="not divisible"):
@@ -315,10 +315,15 @@ def test_bad_input_and_cli():
     inputs.check_batch_size(8, mesh_lib.make_mesh((-1, 1)), grad_accum=2)
   with pytest.raises(FloatingPointError, match="at step 7.*step 5"):
     metrics.check_finite(7, {"loss": float("nan"), "grad_norm": 1.0}, 5, "runs/x")
-  with pytest.raises(SystemExit, match="unknown experiment 'nope'; valid: tiny_demo"):
+  # Experiments are tyro subcommands: tyro names an unknown one or an unknown flag.
+  with pytest.raises(SystemExit) as exit_info:
     loop.main(["nope"])
-  with pytest.raises(SystemExit, match="unknown field --stepz; valid fields: .*--steps"):
+  err = capsys.readouterr().err
+  assert exit_info.value.code == 2 and "nope" in err and "tiny_demo" in err and "base_pi05" in err
+  with pytest.raises(SystemExit) as exit_info:
     loop.parse(["tiny_demo", "--stepz", "3"])
+  err = capsys.readouterr().err
+  assert exit_info.value.code == 2 and "--stepz" in err and "--steps" in err
   cfg = loop.parse(["reflective_k8", "--steps", "7", "--model.context-frames", "4",
                     "--mesh", "2", "4", "--optim.lr", "3e-4", "--data.path", "/d"])
   assert (cfg.steps, cfg.model.context_frames, cfg.mesh, cfg.optim.lr, cfg.data.path) == (

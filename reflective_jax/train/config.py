@@ -6,7 +6,7 @@ Nested configs keep their own modules' meaning: ``model`` (``model.configs.Model
 On the command line they are ``--model.FIELD``, ``--data.FIELD``, ``--optim.FIELD``.
 
 ``to_dict``/``from_dict`` round-trip through JSON (the checkpoint stores the resolved
-config); ``diff`` names the fields in which two configs differ, ignoring those in
+config; ``dacite`` rebuilds the nested dataclasses); ``diff`` names the fields in which two configs differ, ignoring those in
 ``RESUMABLE`` (logging, checkpoint cadence, launch and I/O knobs), which a resumed run
 may change without changing the computation.
 """
@@ -14,8 +14,8 @@ may change without changing the computation.
 from __future__ import annotations
 
 import dataclasses
-import types
-import typing
+
+import dacite
 
 from reflective_jax.data.pipeline import DataConfig
 from reflective_jax.model.configs import ModelConfig
@@ -81,29 +81,15 @@ def to_dict(cfg) -> dict:
   return dataclasses.asdict(cfg)
 
 
-def _coerce(tp, value):
-  """JSON value -> the annotated type (nested dataclasses, tuples; Optional allowed)."""
-  origin = typing.get_origin(tp)
-  if value is None:
-    return None
-  if origin in (typing.Union, types.UnionType):
-    args = [a for a in typing.get_args(tp) if a is not type(None)]
-    return _coerce(args[0], value) if len(args) == 1 else value
-  if dataclasses.is_dataclass(tp):
-    return from_dict(tp, value)
-  if origin is tuple:
-    return tuple(value)
-  return value
-
-
 def from_dict(cls, d: dict):
-  hints = typing.get_type_hints(cls)
-  names = {f.name for f in dataclasses.fields(cls)}
-  unknown = set(d) - names
-  if unknown:
-    raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)} in a stored config; "
-                     f"valid: {sorted(names)}")
-  return cls(**{k: _coerce(hints[k], v) for k, v in d.items()})
+  """The dataclass ``cls`` from its ``to_dict`` JSON form (nested dataclasses; lists back
+  to tuples). Unknown fields are an error naming them (``dacite``, strict)."""
+  try:
+    return dacite.from_dict(cls, d, config=dacite.Config(cast=[tuple], type_hooks={float: float}, strict=True))
+  except dacite.UnexpectedDataError as e:
+    names = sorted(f.name for f in dataclasses.fields(cls))
+    raise ValueError(f"{cls.__name__}: unknown fields {sorted(e.keys)} in a stored config; "
+                     f"valid: {names}") from None
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -125,16 +111,4 @@ def diff(a: dict, b: dict, ignore=RESUMABLE) -> list[str]:
       continue
     if fa.get(k, "<missing>") != fb.get(k, "<missing>"):
       out.append(f"{k}: {fa.get(k, '<missing>')!r} -> {fb.get(k, '<missing>')!r}")
-  return out
-
-
-def field_names(cls=TrainConfig, prefix: str = "") -> list[str]:
-  """Every settable dotted field name (for error messages and flag checks)."""
-  out = []
-  hints = typing.get_type_hints(cls)
-  for f in dataclasses.fields(cls):
-    if dataclasses.is_dataclass(hints[f.name]):
-      out += field_names(hints[f.name], f"{prefix}{f.name}.")
-    else:
-      out.append(f"{prefix}{f.name}")
   return out

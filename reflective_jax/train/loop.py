@@ -3,7 +3,7 @@
 Stages: distributed, mesh, input, model + optimizer, state (fresh and born sharded, or
 restored), step, loop (log, checkpoint, NaN check). ``train(cfg)`` runs one
 ``TrainConfig`` and returns the last logged metrics; ``main(argv)`` parses the command
-line (an experiment from ``experiments/`` plus typed overrides, via tyro).
+line (an experiment from ``experiments/`` as a tyro subcommand, plus typed overrides).
 
 Examples::
 
@@ -15,14 +15,14 @@ Examples::
 
 from __future__ import annotations
 
-import importlib
 import logging
-import os
 import sys
 import time
 
+import experiments
 import jax
 import numpy as np
+import tyro
 
 from reflective_jax.train import checkpoint as ckpt_lib
 from reflective_jax.train import config as config_lib
@@ -149,65 +149,24 @@ def train(cfg: TrainConfig) -> dict[str, float]:
 # -------------------------------------------------------------------- command line
 
 
-def _experiments():
-  try:
-    return importlib.import_module("experiments")
-  except ImportError:
-    # Editable installs map only reflective_jax*; experiments/ sits beside it.
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    if os.path.isfile(os.path.join(root, "experiments", "__init__.py")):
-      sys.path.insert(0, root)
-      return importlib.import_module("experiments")
-    raise
-
-
-def _usage(registry) -> str:
-  width = max(map(len, registry.EXPERIMENTS))
-  lines = ["usage: reflective-jax train EXPERIMENT [--field value ...]", "",
-           "experiments:"]
-  lines += [f"  {n:<{width}}  {registry.summary(n)}" for n in registry.EXPERIMENTS]
-  lines += ["", "fields: reflective-jax train EXPERIMENT --help   (e.g. --steps 100 "
-            "--data.batch-size 64 --model.context-frames 4 --optim.lr 3e-4 --mesh -1 1)"]
-  return "\n".join(lines)
-
-
-def _check_flags(args: list[str]) -> None:
-  valid = set(config_lib.field_names())
-  for a in args:
-    if not a.startswith("--") or a in ("--help", "-h"):
-      continue
-    name = a[2:].split("=")[0].replace("-", "_")
-    head, _, leaf = name.rpartition(".")
-    if leaf.startswith("no_"):              # tyro's negated booleans: --model.no-remat
-      positive = f"{head}.{leaf[3:]}" if head else leaf[3:]
-      name = positive if positive in valid else name
-    if name not in valid:
-      raise SystemExit(f"unknown field --{a[2:].split('=')[0]}; valid fields: "
-                       + ", ".join(f"--{n.replace('_', '-')}" for n in sorted(valid)))
-
-
 def parse(argv: list[str]) -> TrainConfig:
-  """``EXPERIMENT [--field value ...]`` -> the resolved TrainConfig."""
-  import tyro  # pylint: disable=import-outside-toplevel
-  registry = _experiments()
-  if not argv or argv[0] in ("-h", "--help"):
-    print(_usage(registry))
-    raise SystemExit(0)
-  name, rest = argv[0], argv[1:]
-  base = registry.get_experiment(name)()
-  _check_flags(rest)
-  return tyro.cli(TrainConfig, args=rest, default=base, prog=f"reflective-jax train {name}",
-                  description=registry.summary(name))
+  """``EXPERIMENT [--field value ...]`` -> the resolved TrainConfig.
+
+  Every experiment of ``experiments.EXPERIMENTS`` is a tyro subcommand whose defaults are
+  that experiment's config; tyro parses the overrides, prints ``--help`` (the experiments
+  with their one-line summaries, or one experiment's fields) and rejects unknown names and
+  flags (exit status 2, naming the valid ones)."""
+  configs = {name: (experiments.summary(name), experiments.get_experiment(name)())
+             for name in experiments.EXPERIMENTS}
+  return tyro.extras.overridable_config_cli(configs, args=list(argv), prog="reflective-jax train",
+                                            description="Train a named experiment.")
 
 
 def main(argv: list[str] | None = None) -> None:
   argv = sys.argv[1:] if argv is None else list(argv)
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
   logging.getLogger("reflective_jax").setLevel(logging.INFO)
-  try:
-    cfg = parse(argv)
-  except KeyError as e:
-    raise SystemExit(e.args[0]) from None
+  cfg = parse(argv)
   try:
     train(cfg)
   except (ValueError, FileExistsError, FloatingPointError) as e:
