@@ -3,7 +3,9 @@ learned per-camera embedding), and the two-layer MLP projectors.
 
 ``encode_images``: uint8[..., N, H, W, 3] -> [..., N * num_patches, D] prefix tokens
 (pixels mapped to [-1, 1], patchified, pre-LN transformer, final LayerNorm, linear
-projection to the VLM width).
+projection to the VLM width; with ``cfg.vit_bias`` the patch embedding, q/k/v,
+attention output and projection carry biases, as SigLIP's, so PaliGemma's ``img`` tree
+imports exactly; ``reflective_jax.weights``).
 """
 
 from __future__ import annotations
