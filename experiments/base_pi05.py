@@ -4,7 +4,9 @@ Goal: the paper's model size, for throughput/MFU benchmarks and for users with r
   (e.g. LIBERO imported with `reflective-jax import-libero --image-size 224`).
 Expected figure: paper Table 1/2 (LIBERO, LIBERO-Plus) needs pretrained PaliGemma weights,
   which this project does not load; from scratch, treat it as a benchmark config.
-  Throughput goal (issue 5): MFU >= 35% on one H100 (benchmarks/train_throughput.py).
+  Throughput: 35.7% MFU on one H100 at batch 4 with these defaults (attention "pallas",
+  remat policy "attention_q_saveable", the fastest measured pair; benchmarks/RESULTS.md,
+  2026-12-13).
 Hardware: 8 x H100 80GB with FSDP (the paper: 8 GPUs, batch 4 per GPU at K=8, ZeRO-2);
   ~3.4B parameters: f32 master weights + Adam moments are ~41 GB (+14 GB gradients), so shard them (--mesh 1 -1).
 Launch:
@@ -22,7 +24,8 @@ from experiments import common
 
 def get_config(**overrides):
   cfg = TrainConfig(
-      name="base_pi05", model=model_config("base", context_frames=8, remat=True),
+      name="base_pi05", model=model_config("base", context_frames=8, remat=True, attention="pallas",
+                                             remat_policy="attention_q_saveable"),
       data=DataConfig(path="data/libero224", batch_size=32, max_gap=15, num_workers=4),
       optim=OptimConfig(lr=1e-4, vlm_lr_mult=0.1, freeze_vlm_steps=5000, warmup_steps=1000),
       steps=90_000, mesh=(1, -1), log_every=50, ckpt_every=5_000, keep=2)
