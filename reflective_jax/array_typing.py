@@ -10,8 +10,8 @@ Dimension letters used across the package:
   D  model width                       Hq, Hkv  query / key-value heads
   E  head dim                          X  layers
 
-Annotations document shapes; they are not runtime-checked by default
-(set ``REFLECTIVE_JAX_TYPECHECK=1`` to enable jaxtyping's import hook in tests).
+Annotations document shapes and dtypes; they are not checked at run time (the tests
+check shapes through the functions' outputs).
 """
 
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree, Shaped, UInt8, Key
