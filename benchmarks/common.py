@@ -14,15 +14,18 @@ import jax
 RESULTS = os.path.join(os.path.dirname(__file__), "RESULTS.md")
 
 
-def timeit_ms(fn, *args, warmup: int = 2, iters: int = 5) -> float:
-  """Median wall time of ``fn(*args)`` in ms, blocking on the result (compile excluded)."""
+def timeit_ms(fn, *args, warmup: int = 2, iters: int = 5, inner: int = 1) -> float:
+  """Median wall time of ``fn(*args)`` in ms (compile excluded): ``iters`` samples, each
+  ``inner`` back-to-back calls blocked on the last (dispatch overlaps within a sample)."""
   for _ in range(warmup):
     jax.block_until_ready(fn(*args))
   times = []
   for _ in range(iters):
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    times.append((time.perf_counter() - t0) * 1e3)
+    for _ in range(inner):
+      out = fn(*args)
+    jax.block_until_ready(out)
+    times.append((time.perf_counter() - t0) / inner * 1e3)
   return statistics.median(times)
 
 

@@ -52,12 +52,13 @@ for spec in "$@"; do
   echo "=== $stage${tag:+.$tag} (limit ${limit}s) $(date +%T)"
   case $stage in
     mask) cmd="python3 benchmarks/mask_kernels.py --ks 1,2,4,8,16 --head-dims 128,256 --no-tune --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
-    mask8) cmd="python3 benchmarks/mask_kernels.py --ks 8 --head-dims 128 --no-tune --kv-heads 0 --check-cases 2 --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
+    mask8) cmd="python3 benchmarks/mask_kernels.py --ks 8 --head-dims 128 --no-tune --kv-heads 0 --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
     kv_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --modes fast exact full --parts --write --plot benchmarks/kv_cache_latency.png" ;;
     kv_graphs) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes fast 'fast, split' --cuda-graphs --plot $OUT/kv_graphs.png" ;;
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
     train) cmd="python3 benchmarks/train_throughput.py" ;;
+    checks) cmd="env JAX_PLATFORMS= python3 -m pytest -m gpu tests/test_kernels.py -q" ;;
     gemm) cmd="python3 benchmarks/gemm_shapes.py --model base --batch 4" ;;
     env) cmd="python3 benchmarks/env_throughput.py --batches 1 64 1024 4096 --out benchmarks/RESULTS.md" ;;
     eval) cmd="python3 benchmarks/eval_throughput.py --batches 64 256 1024 2048" ;;

@@ -1,6 +1,6 @@
 """Block-causal attention kernels side by side: XLA, cuDNN + dense mask, tokamax, ours.
 
-Goal (DESIGN.md §7): at K=8, ~300 tokens/frame, B=4, H=16, D=128, bf16, training
+Goal: at K=8, ~300 tokens/frame, B=4, H=16, D=128, bf16, training
 fwd+bwd on an H100, ours >= 1.5x faster than cuDNN with the dense mask and >= 3x faster
 than XLA, within 5x of the physical limit.
 
@@ -14,7 +14,7 @@ Layout per frame (range order): 16 LANG, 1 TIME, 130 OBS, 10 QUERY, 10 ACTION, 1
 (300 tokens); the last frame has no ACTION/CONSEQ; PAD tokens fill up to a multiple of 128.
 
   python benchmarks/mask_kernels.py                    # full table (GPU), writes JSON
-  python benchmarks/mask_kernels.py --check            # correctness on this device only
+  python -m pytest -m gpu tests/test_kernels.py        # correctness on this GPU (JAX_PLATFORMS=)
   python benchmarks/mask_kernels.py --results benchmarks/RESULTS.md --from-json F.json
   python benchmarks/mask_kernels.py --model base --backends pallas,cudnn   # a model's own
       # training shape (its layout in memory order, heads, KV heads, head dim; --batch
@@ -30,9 +30,7 @@ import functools
 import json
 import os
 import platform
-import statistics
 import sys
-import time
 import traceback
 
 import jax
@@ -88,17 +86,8 @@ def shape_layout(args, num_frames: int, model_order: bool = False):
 
 
 def timeit(fn, *args, samples: int = 5, inner: int = 3) -> float:
-  """Median ms per call over `samples` batches of `inner` back-to-back calls."""
-  jax.block_until_ready(fn(*args))
-  jax.block_until_ready(fn(*args))
-  times = []
-  for _ in range(samples):
-    t = time.perf_counter()
-    for _ in range(inner):
-      out = fn(*args)
-    jax.block_until_ready(out)
-    times.append((time.perf_counter() - t) / inner * 1e3)
-  return statistics.median(times)
+  """Median ms per call over ``samples`` batches of ``inner`` back-to-back calls."""
+  return common.timeit_ms(fn, *args, warmup=2, iters=samples, inner=inner)
 
 
 def matmul_tflops(n: int = 8192) -> float:
@@ -144,49 +133,6 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
   v = jax.random.normal(ks[2], (batch, length, kv_heads, head_dim), jnp.bfloat16)
   do = jax.random.normal(ks[3], q.shape, jnp.bfloat16)
   return q, k, v, do
-
-
-# --------------------------------------------------------------------------- checks
-
-def check(log, num_cases: int = 4) -> bool:
-  """Ours vs the xla backend on this device (bf16 and f32), NaN-free PAD rows."""
-  ok = True
-  rel = lambda a, b: float(jnp.linalg.norm((a - b).astype(jnp.float32))
-                           / (jnp.linalg.norm(b.astype(jnp.float32)) + 1e-30))
-  cases = [("range order", 2, False, 16, 16, jnp.bfloat16, 128, 2e-2),
-           ("model order GQA", 2, True, 16, 4, jnp.bfloat16, 128, 2e-2),
-           ("range order K=3 GQA", 3, False, 8, 2, jnp.bfloat16, 256, 2e-2),
-           ("range order K=3 GQA", 3, False, 8, 2, jnp.float32, 128, 5e-3)]
-  for name, kf, model_order, hq, hkv, dtype, e, tol in cases[:num_cases]:
-    lay = layout(kf, 2, model_order=model_order)
-    q, k, v, do = [x.astype(dtype) for x in inputs(2, lay[0].shape[1], hq, hkv, e, 3)]
-    outs = {}
-    for b in ("xla", "pallas"):
-      fwd, fb = make_fns(backend_fn(b, kf), lay, lay)
-      outs[b] = fb(q, k, v, do)
-    (o1, g1), (o2, g2) = outs["pallas"], outs["xla"]
-    errs = [rel(o1, o2)] + [rel(a, b_) for a, b_ in zip(g1, g2)]
-    pad_rows = lay[1] == R.PAD
-    finite = all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
-    pad_zero = bool(jnp.all(jnp.where(pad_rows[..., None, None], o1, 0) == 0))
-    good = finite and pad_zero and max(errs) < tol
-    ok &= good
-    log(f"check {name:20s} {jnp.dtype(dtype).name:8s} E={e} rel err o/dq/dk/dv "
-        + " ".join(f"{x:.1e}" for x in errs)
-        + f" finite={finite} pad_zero={pad_zero} {'OK' if good else 'FAIL'}")
-  # Lq != Lk: the last frame's query slot against the whole sequence as keys.
-  lay = layout(3, 2)
-  sel = np.nonzero((np.asarray(lay[1][0]) == R.QUERY) & (np.asarray(lay[0][0]) == 2))[0]
-  sel = np.concatenate([sel, np.arange(lay[0].shape[1] - 6, lay[0].shape[1])])  # + PADs
-  qlay = (lay[0][:, sel], lay[1][:, sel])
-  q, k, v, do = inputs(2, lay[0].shape[1], 8, 2, 128, 5)
-  q, do = q[:, sel], do[:, sel]
-  o1 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="pallas"))(q, k, v)
-  o2 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="xla"))(q, k, v)
-  err = rel(o1, o2)
-  ok &= err < 2e-2 and bool(jnp.all(jnp.isfinite(o1)))
-  log(f"check cache Lq={len(sel)} Lk={lay[0].shape[1]} bf16 rel err o {err:.1e}")
-  return ok
 
 
 # --------------------------------------------------------------------------- tuning
@@ -400,10 +346,6 @@ def main(argv=None):
   p.add_argument("--backends", type=lambda s: s.split(","),
                  default=["pallas", "cudnn", "xla", "tokamax"])
   p.add_argument("--tune", action=argparse.BooleanOptionalAction, default=True)
-  p.add_argument("--check", action="store_true", help="only the correctness checks")
-  p.add_argument("--checks", action=argparse.BooleanOptionalAction, default=True,
-                 help="run the correctness checks before timing")
-  p.add_argument("--check-cases", type=int, default=4, help="how many dense checks")
   p.add_argument("--matmul-n", type=int, default=8192, help="size of the rate probe")
   p.add_argument("--json", default=None, help="write rows here")
   p.add_argument("--results", default=None, help="update this RESULTS.md section")
@@ -425,21 +367,12 @@ def main(argv=None):
     common.update_results("mask_kernels", section(json.load(open(args.from_json))), args.results)
     return 0
   try:
-    ok = check(log, args.check_cases) if (args.checks or args.check) else None
-  except Exception:  # pylint: disable=broad-except
-    log(traceback.format_exc())
-    log("check raised: timing the baselines anyway")
-    ok = False
-  if args.check:
-    return 0 if ok else 1
-  try:
     import tokamax  # pylint: disable=import-outside-toplevel
     tk_version = tokamax.__version__
   except Exception as e:  # pylint: disable=broad-except
     tk_version = f"not installed ({type(e).__name__}: {str(e)[:80]})"
     args.backends = [b for b in args.backends if b != "tokamax"]
   data = run(args, log)
-  data["checks_ok"] = ok
   data["meta"] = dict(
       date=datetime.date.today().isoformat(), device=jax.devices()[0].device_kind,
       jax=jax.__version__, tokamax=tk_version, python=platform.python_version(),

@@ -16,9 +16,22 @@ os.environ["XLA_FLAGS"] = _flags
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 _CACHE = os.environ.get("REFLECTIVE_JAX_TEST_CACHE",
                         os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_collection_modifyitems(config, items):
+  """``gpu`` tests run only where jax's default backend is a GPU (on a GPU host, unset
+  JAX_PLATFORMS, which this file otherwise defaults to cpu)."""
+  del config
+  if jax.default_backend() == "gpu":
+    return
+  skip = pytest.mark.skip(reason="needs a GPU (JAX_PLATFORMS= python -m pytest -m gpu)")
+  for item in items:
+    if "gpu" in item.keywords:
+      item.add_marker(skip)

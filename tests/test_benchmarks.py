@@ -184,7 +184,7 @@ def test_mask_kernels_model_shape_times_that_models_training_layout(tmp_path, ca
     script.main(["--model", "nope"])
   assert "unknown model config 'nope'" in capsys.readouterr().err
   out = tmp_path / "rows.json"
-  assert script.main(["--model", "tiny", "--batch", "1", "--backends", "xla", "--no-checks",
+  assert script.main(["--model", "tiny", "--batch", "1", "--backends", "xla",
                       "--no-tune", "--matmul-n", "64", "--json", str(out)]) == 0
   import json  # pylint: disable=import-outside-toplevel
   (row,) = json.loads(out.read_text())["rows"]

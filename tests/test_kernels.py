@@ -279,3 +279,71 @@ def test_checkpoint_names_are_the_kernels():
   from reflective_jax.model import configs  # pylint: disable=import-outside-toplevel
   assert (configs.ATTENTION_RESIDUAL, configs.ATTENTION_QUERY) == (
       block_sparse.ATTENTION_RESIDUAL, block_sparse.ATTENTION_QUERY)
+
+
+# ---------------------------------------------------------------------------- on a GPU
+# The compiled Triton kernels (not interpret mode) against the xla backend at the
+# benchmark's layout (benchmarks/mask_kernels.py): bf16 within 2e-2, f32 within 5e-3
+# relative norm error; outputs and gradients finite; PAD rows exactly zero.
+# Run on a GPU host: JAX_PLATFORMS= python -m pytest -m gpu tests/test_kernels.py
+GPU_CASES = [("range order", 2, False, 16, 16, jnp.bfloat16, 128, 2e-2),
+             ("model order GQA", 2, True, 16, 4, jnp.bfloat16, 128, 2e-2),
+             ("range order K=3 GQA", 3, False, 8, 2, jnp.bfloat16, 256, 2e-2),
+             ("range order K=3 GQA f32", 3, False, 8, 2, jnp.float32, 128, 5e-3)]
+
+
+def _bench_layout(num_frames, batch, model_order=False):
+  import importlib.util  # pylint: disable=import-outside-toplevel
+  import pathlib  # pylint: disable=import-outside-toplevel
+  import sys  # pylint: disable=import-outside-toplevel
+  path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
+  sys.path.insert(0, str(path))
+  spec = importlib.util.spec_from_file_location("benchmarks_mask_kernels", path / "mask_kernels.py")
+  mk = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mk)
+  return mk.layout(num_frames, batch, model_order=model_order)
+
+
+def _rel(a, b):
+  return float(jnp.linalg.norm((a - b).astype(jnp.float32))
+               / (jnp.linalg.norm(b.astype(jnp.float32)) + 1e-30))
+
+
+def _gpu_inputs(shape_q, shape_kv, dtype, seed):
+  ks = jax.random.split(jax.random.key(seed), 4)
+  return (jax.random.normal(ks[0], shape_q, dtype), jax.random.normal(ks[1], shape_kv, dtype),
+          jax.random.normal(ks[2], shape_kv, dtype), jax.random.normal(ks[3], shape_q, dtype))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("case", GPU_CASES, ids=[c[0] for c in GPU_CASES])
+def test_gpu_kernels_match_xla(case):
+  _, num_frames, model_order, hq, hkv, dtype, e, tol = case
+  lay = _bench_layout(num_frames, 2, model_order)
+  length = lay[0].shape[1]
+  q, k, v, do = _gpu_inputs((2, length, hq, e), (2, length, hkv, e), dtype, 3)
+  outs = {}
+  for backend in ("xla", "pallas"):
+    fn = lambda a, b_, c, backend=backend: attention.attend(a, b_, c, lay, lay, backend=backend)
+    out, vjp = jax.vjp(jax.jit(fn), q, k, v)
+    outs[backend] = (out, vjp(do))
+  (o1, g1), (o2, g2) = outs["pallas"], outs["xla"]
+  errs = [_rel(o1, o2)] + [_rel(a, b_) for a, b_ in zip(g1, g2)]
+  assert max(errs) < tol, errs
+  assert all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
+  assert bool(jnp.all(jnp.where((lay[1] == R.PAD)[..., None, None], o1, 0) == 0))
+
+
+@pytest.mark.gpu
+def test_gpu_cache_attention_matches_xla():
+  """Lq != Lk: the last frame's query slot (and some PAD) against the whole sequence."""
+  lay = _bench_layout(3, 2)
+  sel = np.nonzero((np.asarray(lay[1][0]) == R.QUERY) & (np.asarray(lay[0][0]) == 2))[0]
+  sel = np.concatenate([sel, np.arange(lay[0].shape[1] - 6, lay[0].shape[1])])
+  qlay = (lay[0][:, sel], lay[1][:, sel])
+  length = lay[0].shape[1]
+  q, k, v, _ = _gpu_inputs((2, length, 8, 128), (2, length, 2, 128), jnp.bfloat16, 5)
+  q = q[:, sel]
+  o1 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="pallas"))(q, k, v)
+  o2 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="xla"))(q, k, v)
+  assert _rel(o1, o2) < 2e-2 and bool(jnp.all(jnp.isfinite(o1)))
