@@ -8,7 +8,7 @@ Rendering: a jitted ``vmap(observe)`` (third-person + wrist, ``--image-size``),
 evaluated in sub-batches of ``--render-batch`` with ``lax.map`` to bound memory;
 frames/s counts two-camera frames (one per environment). Compile time is excluded
 (one warm-up call), then the best of ``--repeats`` timed calls is reported.
-Goal (DESIGN.md §7, H100, B = 4096): >= 500k physics steps/s, >= 100k frames/s at 64x64.
+Goal (docs/DESIGN.md §7, H100, B = 4096): >= 500k physics steps/s, >= 100k frames/s at 64x64.
 """
 
 from __future__ import annotations

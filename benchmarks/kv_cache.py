@@ -26,7 +26,7 @@ step instead of each kernel and each loop iteration's predicate round trip.
 device time per kind of op for every K, and each K's top ops (``profile_summary.py``):
 where the K-dependent part of the step goes.
 
-Goal (DESIGN.md §7): fast cached latency at K=8 <= 1.15x that at K=1 (paper: 1.43x).
+Goal (docs/DESIGN.md §7): fast cached latency at K=8 <= 1.15x that at K=1 (paper: 1.43x).
 """
 
 from __future__ import annotations

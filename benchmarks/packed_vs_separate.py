@@ -7,7 +7,7 @@ With `xla` attention (dense masked softmax) a step's time grows with L^2 at larg
 caps the ratio near (K+1)(2K+1)/(6K) (3.2x at K=8); time proportional to frames gives
 (K+1)/2 (4.5x). A block-sparse backend (`pallas`, `splash`) computes only allowed pairs.
 
-Goal (DESIGN.md §7): packed >= 4x faster than separate passes at K=8.
+Goal (docs/DESIGN.md §7): packed >= 4x faster than separate passes at K=8.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Model-core invariants (DESIGN.md §2-4) on the `tiny` config, float32."""
+"""Model-core invariants (docs/DESIGN.md §2-4) on the `tiny` config, float32."""
 
 import dataclasses
 

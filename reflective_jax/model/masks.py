@@ -1,7 +1,7 @@
 """Token roles, the block-causal rule table, its range form, and RoPE positions.
 
 Every token carries a frame id (0..K-1) and a ``Role``. Token q may attend to k iff
-neither is PAD and (docs/DESIGN.md, Masks):
+neither is PAD and (docs/DESIGN.md §2):
 
 * q is a prefix token: k is a prefix token and (frame(k) < frame(q), or
   frame(k) == frame(q) and level(k) <= level(q));
@@ -152,7 +152,7 @@ def positions(
     roles: at.Int[at.ArrayLike, "*b L"],
     num_frames: int,
 ) -> at.Int[at.Array, "*b L"]:
-  """RoPE positions: those each token would have at inference (docs/DESIGN.md, Positions).
+  """RoPE positions: those each token would have at inference (docs/DESIGN.md §3).
 
   Prefix tokens count the non-PAD prefix tokens of earlier frames and, within their
   frame, those before them in memory order (frames' prefix tokens must be stored in
