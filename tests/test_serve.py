@@ -6,6 +6,7 @@ every bad input refused without disturbing other sessions."""
 
 import threading
 import time
+import urllib.request
 
 import reflective_jax  # noqa: F401
 import jax
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 from websockets.sync import client as ws_client
 
+from reflective_jax import cli
 from reflective_jax.data import stats as stats_lib
 from reflective_jax.data.pipeline import DataConfig
 from reflective_jax.model.configs import get_config
@@ -23,6 +25,9 @@ from reflective_jax.train import checkpoint as ckpt_lib
 from reflective_jax.train import config as config_lib
 from reflective_jax.train import inputs, mesh as mesh_lib, step as step_lib
 from reflective_jax.train.config import TrainConfig
+
+pytestmark = pytest.mark.filterwarnings(   # openpi-client 0.1.2 connects without a context manager
+    "ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
 
 MODEL = get_config("tiny", image_size=32, patch_size=16, context_frames=3, num_denoise_steps=2,
                    max_lang_tokens=8)
@@ -258,6 +263,9 @@ def test_two_interleaved_sessions_each_equal_their_own_rollout(running, referenc
   np.testing.assert_allclose(np.stack(got_b[3:]), want_b2, atol=1e-5)
   # The actions are de-normalised: inside the training statistics' range, not [-1, 1].
   assert np.abs(np.stack(got_a)[..., 2] - 0.3).max() < 0.1
+  # Every batch size was compiled before the port opened; serving compiled nothing more.
+  pool = running.server.pool
+  assert running.server.warmed_up and pool._step._cache_size() == len(pool.buckets) == 2
 
 
 @pytest.mark.slow
@@ -298,7 +306,7 @@ def test_bad_input_refused_others_keep_their_context(running, reference):
   b.close()
   # A client that vanishes mid-call: the step runs, the reply has nowhere to go, the slot
   # is freed; the server keeps serving.
-  v = ws_client.connect(running.uri, compression=None, max_size=None)
+  v = ws_client.connect(running.uri, compression=None, max_size=None, legacy=True)
   v.recv()
   v.send(protocol.packb({**frames_b[0], "prompt": "push"}))
   v.close()                                             # gone before the reply
@@ -325,12 +333,16 @@ def test_bad_server_arguments(policy):
     server.load_policy("")
   with pytest.raises(FileNotFoundError, match="no checkpoints"):
     server.load_policy("/nonexistent/run")
+  with pytest.raises(SystemExit, match="reflective-jax serve: error: no checkpoints in"):
+    cli.main(["serve", "--run-dir", "/nonexistent/run"])
 
 
 @pytest.mark.slow
 def test_idle_session_is_closed(policy):
   srv = server.PolicyServer(policy, max_sessions=2, idle_timeout_s=0.5)
   with server.Running(srv) as r, client_lib.Client(r.uri) as c:
+    with urllib.request.urlopen(f"http://127.0.0.1:{r.port}/healthz", timeout=10) as health:
+      assert health.read() == b"OK\n"
     with pytest.raises(client_lib.ServerError, match=r"session: no observation for 0.5 s"):
       c.receive()
     deadline = time.time() + 10

@@ -15,7 +15,9 @@ for one episode::
            : policy.commit(state, A_{t-1}, O_t)          (A_{t-1}, O_t complete the triplet)
     A_t, state = policy.act(state, O_t, fold_in(episode key, chunk index))
 
-and the rows are scattered back to their slots. Slots not in the step are not touched
+and the rows are scattered back to their slots (both branches are computed and one is
+selected; XLA merges their two encodings of O_t: the compiled step has as many matmuls as
+the commit branch alone). Slots not in the step are not touched
 (bit-identical), so sessions never see each other's context, and every shape is static:
 one compiled program per bucket, all compiled by ``warmup``.
 
