@@ -236,6 +236,10 @@ class PolicyServer:
         except protocol.ObservationError as e:
           await self._error(ws, str(e))
           continue
+        except Exception as e:  # pylint: disable=broad-except  (input no check foresaw)
+          log.exception("could not parse an observation from %s", peer)
+          await self._error(ws, f"observation: could not be read: {type(e).__name__}: {e}")
+          continue
         try:
           actions, timing = await self.batcher.submit(request)
         except Exception as e:  # pylint: disable=broad-except
