@@ -205,6 +205,9 @@ def test_episode_plan_prompt_step_and_seed():
     sessions.plan(ep2, obs(prompt="a", episode_start=True, seed=np.zeros(3, np.uint32)), 3, SPEC,
                   tok, key)
   assert sessions.buckets(5) == (1, 2, 4, 5) and sessions.buckets(1) == (1,)
+  assert sessions.buckets(64, (8, 1)) == (1, 8, 64)
+  with pytest.raises(ValueError, match=r"--batch-sizes \[0, 9\] must lie in \[1, --max-batch=8\]"):
+    sessions.buckets(8, (0, 9))
 
 
 # ----------------------------------------------------------------------------- the server

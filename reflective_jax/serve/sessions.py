@@ -159,10 +159,15 @@ def _pool_step(policy, cameras, pool: PoolState, idx, images, proprio, step, sta
                             last_actions=scatter(pool.last_actions, actions))
 
 
-def buckets(max_batch: int) -> tuple[int, ...]:
-  """Batch sizes compiled for a pool step: powers of two below ``max_batch``, and it."""
+def buckets(max_batch: int, sizes: tuple[int, ...] = ()) -> tuple[int, ...]:
+  """Batch sizes compiled for a pool step: ``sizes`` and ``max_batch``, or by default the
+  powers of two below ``max_batch``, and it."""
   if max_batch < 1:
     raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+  if any(not 1 <= b <= max_batch for b in sizes):
+    raise ValueError(f"--batch-sizes {list(sizes)} must lie in [1, --max-batch={max_batch}]")
+  if sizes:
+    return tuple(sorted(set(sizes) | {max_batch}))
   out, b = [], 1
   while b < max_batch:
     out.append(b)
@@ -189,9 +194,7 @@ class SlotPool:
       raise ValueError(f"--max-batch must be in [1, --max-sessions={max_sessions}], got {max_batch}")
     self.policy, self.cfg = policy, policy.cfg
     self.max_sessions, self.max_batch = max_sessions, max_batch
-    if any(not 1 <= b <= max_batch for b in batch_sizes):
-      raise ValueError(f"--batch-sizes {list(batch_sizes)} must lie in [1, --max-batch={max_batch}]")
-    self.buckets = tuple(sorted(set(batch_sizes) | {max_batch})) if batch_sizes else buckets(max_batch)
+    self.buckets = buckets(max_batch, tuple(batch_sizes))
     self.scratch = max_sessions
     self._free = list(range(max_sessions))
     cfg = self.cfg
