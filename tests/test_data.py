@@ -372,6 +372,7 @@ def test_libero_roundtrip_and_bad_demo(tmp_path, caplog):
   libero.main(["--src", str(src), "--out", out, "--episodes-per-shard", "2"])
   ds = store.Dataset(out)
   assert len(ds) == 3 and len(ds._index["shards"]) == 2
+  assert ds.delta_actions                 # LIBERO actions are end-effector deltas
   for j, demo in enumerate(demos):
     ep = ds.episode(j)
     assert ep.instruction == "put the bowl on the plate" and ep.task_name == "KITCHEN_put_the_bowl"

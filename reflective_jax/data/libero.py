@@ -163,7 +163,7 @@ def import_libero(args: ImportArgs):
                 len(entries))
   meta = {"source": "libero", "files": files, "cameras": CAMERA_KEYS,
           "proprio": list(PROPRIO_KEYS) + (["joint_states"] if args.include_joints else []),
-          "action_space": "libero_delta_eef", "rotate_180": args.rotate_180,
+          "action_space": "libero_delta_eef", "delta_actions": True, "rotate_180": args.rotate_180,
           "image_size": args.image_size, "skipped": skipped, "num_shards": len(chunks)}
   return writer.finalize(meta)
 
