@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
-# Runs benchmark stages on the GPU machine in one call (the device tool's image lacks
-# mujoco, grain and tyro: carry .whl/, made by ../shared/tools/gpu-wheels.sh plus
-# tyro/docstring-parser/typeguard/shtab/tokamax wheels). Usage:
+# Runs benchmark stages on a GPU machine in one go (a bare GPU image lacks
+# mujoco, grain and tyro: carry a .whl/ folder of wheels for them and for
+# docstring-parser, typeguard, shtab and tokamax). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
-# Stages: mask mask8 kv_small kv_graphs kv_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
+# Stages: checks mask mask8 kv_small kv_graphs kv_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
 # $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
 #   to a stage's command; each stage's full command is the first line of $OUT/STAGE.log.
 # A stage may carry a tag, STAGE.TAG (e.g. train.cublas), to run it again in another process:
 #   its log is $OUT/STAGE.TAG.log, its arguments $STAGE_TAG_ARGS (else $STAGE_ARGS), and
 #   $TAG_XLA_FLAGS (e.g. CUBLAS_XLA_FLAGS=--xla_gpu_enable_triton_gemm=false) is added to XLA_FLAGS.
-# The device tool brings back only a few files (in session 10, 8 of 12; the rest were dropped
+# The GPU host returns only a few files (8 of 12 in one 2026-12-13 H200 run; the rest were dropped
 #   for their count), so $OUT holds only device.txt, the stage logs, RESULTS.md and what the
 #   stages write there themselves; profiler traces stay on the machine unless KEEP_TRACES=1.
 # paper: experiments/paper_tables.py (plus $PAPER_ARGS) into /tmp/paper;
@@ -22,10 +22,10 @@
 # variants at --parallel 4 took 414 s after 64 s of data (run b, experiments/RESULTS.md).
 # H100, 2026-12-13: `mask` (checks + all K and D, 4 backends) needs more than 240 s (it was cut
 # after its last row, before writing RESULTS.md); `packed --attention pallas` with `mask:240`
-# took 434 s in one call; `kv_small` with 5 modes, parts and 2 profiles at K=1/8 plus
+# took 434 s in one run; `kv_small` with 5 modes, parts and 2 profiles at K=1/8 plus
 # `eval` small@2048 took 211 s; `kv_base` (base, K=1/8, 3 modes) 43 s; `train` with three
 # base_pi05 rows that ran out of memory 140 s; `mask` tuning at E=256 (5 candidates, K=1/8)
-# about 100 s. H100, session 12: `mask --model base --tune` with 19 sweep candidates took ~190 s,
+# about 100 s. H100, 2026-12-13 run b: `mask --model base --tune` with 19 sweep candidates took ~190 s,
 # a base_pi05 `train` row with a profile ~100 s (compile 57-83 s), `train.small` ~70 s.
 # A stage cut by its limit keeps only what it printed: every script prints each row as it
 # is measured.
@@ -81,7 +81,7 @@ if [ -d /tmp/paper ]; then
     > "$OUT/paper_report.log" 2>&1
   tar czf "$OUT/paper.tar.gz" --exclude=data --exclude=checkpoints --exclude=.jax_cache -C /tmp paper
 fi
-# The device tool drops files nested deeply under $OUT (profiler output is DIR/plugins/profile/DATE/...):
+# Files nested deeply under $OUT do not come back from the GPU host (profiler output is DIR/plugins/profile/DATE/...):
 # copy each perfetto trace to $OUT/traces/<DIR relative to $OUT, / as _>.perfetto_trace.json.gz
 # (profile_summary.py reads such a file directly), and drop the deep copies.
 # Without KEEP_TRACES=1 the profile directories are removed instead (their summaries are in the logs).
