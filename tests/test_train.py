@@ -89,6 +89,7 @@ def test_born_sharded_and_optimizer_state_like_params(fsdp):
 
 
 # ---------------------------------------------------------------------------- step
+@pytest.mark.slow
 def test_fsdp_step_equals_single_device_freeze_and_lr(fsdp):
   mesh8, tx, state8 = fsdp
   p0 = _host(state8.params)
@@ -199,6 +200,7 @@ loop.train(cfg.replace(resume=True, run_dir=sys.argv[1]))
 """
 
 
+@pytest.mark.slow
 def test_resume_in_fresh_process_is_bit_exact(tmp_path):
   data = str(tmp_path / "data")
   _write_dataset(data)
@@ -269,6 +271,7 @@ loop.train(cfg.replace(process_id=int(sys.argv[2])))
 """
 
 
+@pytest.mark.slow
 def test_two_processes_train_like_one_process(tmp_path):
   """jax.distributed over two local CPU processes of one device each (data axis across
   processes, each feeding its half of the batch) gives the losses of one process that
