@@ -273,7 +273,7 @@ def test_two_interleaved_sessions_each_equal_their_own_rollout(running, referenc
 
 @pytest.mark.slow
 def test_bad_input_refused_others_keep_their_context(running, reference):
-  frames_a, frames_b = _frames(20, 3, libero=True), _frames(21, 3, libero=False)
+  frames_a, frames_b = _frames(20, 3, libero=True, size=(48, 64)), _frames(21, 3, libero=False)
   want_a = reference.episode("pick the red cube", frames_a, seed=4)
   want_b = reference.episode("push the blue cube", frames_b, seed=5)
   a, b = client_lib.Client(running.uri), client_lib.Client(running.uri)
@@ -372,3 +372,19 @@ def test_served_equals_in_process_on_suite_episodes(running, policy):
   np.testing.assert_allclose(served.actions[:, 0], local.actions[:, 0], atol=1e-5)
   np.testing.assert_allclose(served.actions, local.actions, atol=1e-3)
   assert served.latency_ms.shape == (4,) and (served.latency_ms > 0).all()
+
+
+@pytest.mark.slow
+def test_load_benchmark_rows(running):
+  """``benchmarks/serve_load.py``'s load clients against the running server."""
+  import importlib.util
+  import pathlib
+  import sys
+  path = pathlib.Path(__file__).parent.parent / "benchmarks" / "serve_load.py"
+  spec = importlib.util.spec_from_file_location("benchmarks_serve_load", path)
+  script = importlib.util.module_from_spec(spec)
+  sys.modules[spec.name] = script
+  spec.loader.exec_module(script)
+  row = script.run_load(running.uri, SPEC, 2, 3)
+  assert row["complete"] and row["replies"] == 6 and 1 <= row["mean_batch"] <= 2
+  assert 0 < row["p50_ms"] <= row["p99_ms"] and row["steps_per_s"] > 0 and row["step_ms"] > 0
