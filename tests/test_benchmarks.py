@@ -31,6 +31,7 @@ def _load_script(name):
   return module
 
 
+@pytest.mark.slow
 def test_packed_vs_separate_times_every_truncated_context_and_checks_the_backend(capsys):
   script = _load_script("packed_vs_separate")
   with pytest.raises(SystemExit):
@@ -158,6 +159,7 @@ def test_eval_throughput_rows_keep_throughput_when_only_the_latency_failed():
   assert "policy on 1024 episodes at a time" in text
 
 
+@pytest.mark.slow
 def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   script = _load_script("kv_cache")
   modes = ("fast", "fast, unrolled", "fast, pallas", "fast, pallas advance", "fast, decode",
@@ -177,6 +179,7 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
     script.main(["--models", "tiny", "--ks", "1", "--cuda-graphs", "--plot", str(tmp_path / "g.png")])
 
 
+@pytest.mark.slow
 def test_mask_kernels_model_shape_times_that_models_training_layout(tmp_path, capsys):
   from reflective_jax.model import configs, layout as layout_lib  # pylint: disable=import-outside-toplevel
   script = _load_script("mask_kernels")

@@ -285,6 +285,7 @@ def test_same_seed_same_batches_and_resume(data, tmp_path):
   assert_batches_equal(run[2:], take(fresh, 4))
 
 
+@pytest.mark.slow
 def test_mp_prefetch_workers_match_and_resume(data):
   root, _ = data
   cfg, dcfg = model_cfg(), data_cfg(root)

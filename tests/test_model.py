@@ -53,15 +53,22 @@ def _random_layout(rng, queries_last: bool):
 
 @pytest.mark.parametrize("queries_last", [False, True])
 def test_mask_equals_rule_table(queries_last):
+  """30 random layouts against the brute-force loop, in one batched call: each is padded
+  with PAD to the longest (PAD is part of the random layouts anyway)."""
   rng = np.random.default_rng(0)
-  for _ in range(30):
-    f, r, k = _random_layout(rng, queries_last)
-    want = _brute_mask(f, r)
-    np.testing.assert_array_equal(np.asarray(masks.block_causal_mask(f, r)), want)
-    if not queries_last:  # a range-ordered layout keeps its order in the range form
-      q_perm, k_perm, *ranges = masks.range_form((f[None], r[None]), (f[None], r[None]))
-      np.testing.assert_array_equal(np.asarray(q_perm[0]), np.arange(len(r)))
-      np.testing.assert_array_equal(np.asarray(masks.ranges_to_mask(*ranges))[0], want)
+  layouts = [_random_layout(rng, queries_last)[:2] for _ in range(30)]
+  n = max(len(r) for _, r in layouts)
+  pad = lambda x, fill: np.concatenate([x, np.full(n - len(x), fill, np.int32)])
+  f = np.stack([pad(f, 0) for f, _ in layouts])
+  r = np.stack([pad(r, int(Role.PAD)) for _, r in layouts])
+  want = np.stack([_brute_mask(fb, rb) for fb, rb in zip(f, r)])
+  np.testing.assert_array_equal(np.asarray(jax.jit(masks.block_causal_mask)(f, r)), want)
+  if not queries_last:
+    # A range-ordered layout keeps its order in the range form (PAD takes the key of the
+    # token before it), and its ranges are the rule table.
+    q_perm, _, *ranges = jax.jit(masks.range_form)((f, r), (f, r))
+    np.testing.assert_array_equal(np.asarray(q_perm), np.tile(np.arange(n), (len(layouts), 1)))
+    np.testing.assert_array_equal(np.asarray(masks.ranges_to_mask(*ranges)), want)
 
 
 def test_mask_batched_and_rectangular():
@@ -469,6 +476,7 @@ def test_prefill_equals_incremental(params, cache_fns):
                              np.asarray(vel(params, c, ep["noise"], ep["t"])), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_splash_backend_in_the_model(params):
   """attention='splash' (TPU kernel, interpret mode here) gives the xla backend's packed
   velocities, with invalid frames, and its cached velocities after observe/commit, with
@@ -551,6 +559,7 @@ def test_act_builds_the_plan_once_for_all_denoising_steps(params, monkeypatch):
   assert len(calls) == 1
 
 
+@pytest.mark.slow
 def test_split_cache_attention_gives_the_same_cache_and_actions(params, cache_fns):
   """``split_cache_attention`` (cache keys and new keys as two parts under one softmax)
   leaves advance's cache and act's actions as concatenating them does, through an
@@ -585,6 +594,7 @@ def test_split_cache_attention_gives_the_same_cache_and_actions(params, cache_fn
   np.testing.assert_allclose(np.asarray(a_split), np.asarray(a_ref), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_attention_saveable_remat_runs_the_kernel_forward_once(params):
   """remat_policy='attention_saveable' keeps the block-sparse kernel's residuals: after
   XLA's dead-code elimination the gradient runs the forward kernel once per layer
