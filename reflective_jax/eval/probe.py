@@ -175,7 +175,7 @@ def record_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts, k: int, c
   n = len(task_ids)
   return Contexts(frames={cam: obs[cam][:, idx] for cam in cameras}, proprio=obs["proprio"][:, idx],
                   steps=jnp.broadcast_to(jnp.asarray(idx, jnp.int32), (n, k)),
-                  actions=actions[:, :(k - 1) * c].reshape(n, k - 1, c, -1),
+                  actions=actions[:, :(k - 1) * c].reshape(n, k - 1, c, actions.shape[-1]),
                   bias=perts.bias_pos)
 
 
