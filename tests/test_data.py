@@ -13,6 +13,7 @@ import jax
 import numpy as np
 import pytest
 
+from reflective_jax.cameras import CAMERAS
 from reflective_jax.data import libero, pipeline, sampler, stats, stats_command, store
 from reflective_jax.data.episode import Episode
 from reflective_jax.model.batch import check_batch
@@ -25,7 +26,7 @@ P, A = 6, 5                   # padded to the tiny config's 7 and 7
 
 def make_episode(e: int, t: int, rng) -> Episode:
   images = {}
-  for ci, cam in enumerate(("third_person", "wrist")):
+  for ci, cam in enumerate(CAMERAS):
     im = np.zeros((t, S, S, 3), np.uint8)
     im[..., 0], im[..., 1], im[..., 2] = e, np.arange(t)[:, None, None], ci
     images[cam] = im
@@ -128,7 +129,7 @@ def test_store_roundtrip_and_stats(data):
   root, eps = data
   ds = store.Dataset(root)
   assert len(ds) == len(LENGTHS) and list(ds.episode_lengths) == list(LENGTHS)
-  assert ds.metadata["suite"] == "synthetic" and ds.cameras == ("third_person", "wrist")
+  assert ds.metadata["suite"] == "synthetic" and ds.cameras == CAMERAS
   for i, ep in enumerate(eps):
     got = ds.episode(i)
     for cam in ep.images:
@@ -394,3 +395,11 @@ def test_libero_roundtrip_and_bad_demo(tmp_path, caplog):
     libero.main(["--src", str(src), "--out", out, "--overwrite", "--skip-bad"])
   assert "skipped 1 of 3 demos" in caplog.text and "data/demo_1" in caplog.text
   assert len(store.Dataset(out)) == 2
+
+
+def test_one_camera_constant():
+  """``reflective_jax.cameras.CAMERAS`` is the suite's camera list; the copies that
+  predate it agree until their modules import it."""
+  from reflective_jax.data import episode  # pylint: disable=import-outside-toplevel
+  from reflective_jax.model.configs import ModelConfig  # pylint: disable=import-outside-toplevel
+  assert episode.CAMERAS == ModelConfig().cameras == CAMERAS

@@ -26,6 +26,7 @@ FORBIDDEN = [
     ("reflective_jax.kernels", "reflective_jax.train"),
     ("reflective_jax.data.stats", "reflective_jax.data.store"),
 ]
+LEAVES = ["reflective_jax.cameras", "reflective_jax.array_typing", "reflective_jax.model.masks"]
 
 
 def _module_name(path: pathlib.Path) -> str:
@@ -110,6 +111,12 @@ def _package_graph():
 def test_no_import_cycles():
   cycle = find_cycle(_package_graph())
   assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+@pytest.mark.parametrize("module", LEAVES)
+def test_leaf_modules_import_no_other_layer(module):
+  allowed = {"reflective_jax", "reflective_jax.array_typing"}
+  assert _package_graph()[module] <= allowed, _package_graph()[module]
 
 
 @pytest.mark.parametrize("importer,imported", FORBIDDEN)
