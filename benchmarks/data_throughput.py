@@ -4,8 +4,8 @@ Shapes are the ``small`` config's (2 cameras of 64x64, K=8, C=10, P=A=7) on a sy
 dataset written to a temporary directory. Prints a table and replaces the
 "Data pipeline throughput" section of benchmarks/RESULTS.md (``--no-write`` to skip).
 
-  /work/venv/bin/python benchmarks/data_throughput.py            # defaults below
-  /work/venv/bin/python benchmarks/data_throughput.py --workers 0 4 --batch-size 64
+  python benchmarks/data_throughput.py            # defaults below
+  python benchmarks/data_throughput.py --workers 0 4 --batch-size 64
 """
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ def main(argv=None) -> None:
   table += [f"| {r['workers']} | {r['ex_per_s']:.0f} | {r['lo']:.0f}-{r['hi']:.0f} | "
             f"{r['batch_per_s']:.1f} | "
             f"{r['startup_s']:.1f} | {r['mb_per_batch']:.1f} |" for r in rows]
-  cmd = "/work/venv/bin/python benchmarks/data_throughput.py " + " ".join(
+  cmd = "python benchmarks/data_throughput.py " + " ".join(
       sys.argv[1:] if argv is None else argv)
   text = "\n".join([
       "## Data pipeline throughput (`benchmarks/data_throughput.py`)", "",

@@ -3,7 +3,7 @@
 Measured cost (benchmarks/RESULTS.md, 2026-12-12): ``reflective_k8`` trains at 372 ms per
 step on one H100 (batch 32 x K=8, remat, ``xla`` attention; 3.7% MFU), so the configured
 30,000 steps take about 3.1 h per K=8 variant. ``experiments/paper_tables.py`` runs shorter,
-matched budgets that fit the device tool's 10-minute calls.
+matched budgets that fit 10-minute GPU jobs.
 """
 
 from __future__ import annotations
