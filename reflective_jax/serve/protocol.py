@@ -4,7 +4,9 @@ per-session context.
 Frames (websocket, binary unless noted):
   1. server -> client, once per connection: the metadata dict (``ObservationSpec.metadata``).
   2. client -> server: one observation dict; server -> client: one reply dict
-     ``{"actions": float32[H, A] (robot units), "server_timing": {...}, "step": int}``.
+     ``{"actions": float32[H, A] (robot units), "server_timing": {"infer_ms", "queue_ms",
+     "batch_size", "bucket", "total_ms", "prev_total_ms"}, "step": int (tau used),
+     "episode_start": bool (this observation started an episode)}``.
      Strictly alternating; repeat 2 for every chunk of the episode.
   A refused observation or a server-side failure is answered by one *text* frame naming
   the field and the expected value (openpi's clients raise it as an error); the session

@@ -145,7 +145,8 @@ class Batcher:
                                             "bucket": self.pool.bucket(len(batch))}))
 
   def close(self) -> None:
-    self._executor.shutdown(wait=True)
+    """Stops the worker thread once its current step (if any) is done."""
+    self._executor.shutdown(wait=False, cancel_futures=True)
 
 
 class PolicyServer:
@@ -267,7 +268,7 @@ class PolicyServer:
 
   async def serve(self, host: str, port: int, ready=None) -> None:
     """Opens the port (compiling first, if ``warmup`` was not called) and serves until
-    cancelled; ``ready(port)`` is called once the port is open."""
+    cancelled (once per server); ``ready(port)`` is called once the port is open."""
     if not self.warmed_up:
       self.warmup()
     batcher = asyncio.create_task(self.batcher.run())
@@ -281,6 +282,7 @@ class PolicyServer:
         await server.serve_forever()
     finally:
       batcher.cancel()
+      self.batcher.close()
 
 
 class Running:
