@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import importlib.metadata as md
 import os
 import platform
 import re
@@ -45,7 +46,6 @@ def device_description() -> str:
 
 
 def versions(*extra: str) -> str:
-  import importlib.metadata as md  # pylint: disable=import-outside-toplevel
   names = ("jax", "jaxlib", "flax", *extra)
   out = [f"python {platform.python_version()}"]
   for n in names:

@@ -36,6 +36,7 @@ import dataclasses
 import os
 import shlex
 import sys
+import time
 from typing import NamedTuple
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -140,7 +141,6 @@ def measure(cfg, params, mode, num_steps, iters):
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
   step, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
-  import time  # pylint: disable=import-outside-toplevel
   times = []
   for _ in range(iters):
     t0 = time.perf_counter()

@@ -41,7 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from reflective_jax.kernels import block_sparse
-from reflective_jax.model import attention, masks
+from reflective_jax.model import attention, configs, masks
+from reflective_jax.model import layout as layout_lib
 
 R = masks.Role
 FRAME = ((R.LANG, 16), (R.TIME, 1), (R.OBS, 130), (R.QUERY, 10), (R.ACTION, 10),
@@ -71,7 +72,6 @@ def layout(num_frames: int, batch: int, multiple: int = 128, model_order: bool =
 def model_shape(name: str, batch: int):
   """A model config's training attention: ((frame ids, roles) int32 [B, L] in the decoder's
   memory order, every frame valid), K, Hq, Hkv, E."""
-  from reflective_jax.model import configs, layout as layout_lib  # pylint: disable=import-outside-toplevel
   cfg = configs.get_config(name)
   frame, role = layout_lib.make_layout(cfg).training_sequence
   tile = lambda x: jnp.asarray(np.tile(x[None], (batch, 1)), jnp.int32)

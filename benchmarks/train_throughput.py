@@ -32,8 +32,10 @@ import time
 import traceback
 
 import reflective_jax  # noqa: F401  (XLA flags before jax)
+import flax
 import jax
 import numpy as np
+import optax
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -195,8 +197,6 @@ def table(rows: list[dict]) -> str:
 
 def section(rows: list[dict], args: Args, argv: list[str]) -> str:
   dev = jax.devices()[0]
-  import flax  # pylint: disable=import-outside-toplevel
-  import optax  # pylint: disable=import-outside-toplevel
   versions = (f"python {platform.python_version()}, jax {jax.__version__}, flax {flax.__version__}, "
               f"optax {optax.__version__}")
   cmd = " ".join(["python benchmarks/train_throughput.py", *argv])

@@ -25,6 +25,8 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_kernel as sk
+from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as sm
 
 from reflective_jax import array_typing as at
 from reflective_jax.model import masks
@@ -46,8 +48,6 @@ def static_mask(q_layout: StaticLayout, k_layout: StaticLayout, lq_pad: int, lk_
 
 @functools.lru_cache(maxsize=32)
 def _kernel(mask_bytes: bytes, shape: tuple[int, int], group: int, block: int, interpret: bool):
-  from jax.experimental.pallas.ops.tpu.splash_attention import (  # pylint: disable=import-outside-toplevel
-      splash_attention_kernel as sk, splash_attention_mask as sm)
   mask = np.frombuffer(mask_bytes, bool).reshape(shape)
   heads = sm.MultiHeadMask([sm.NumpyMask(mask) for _ in range(group)])
   bq = bk = block

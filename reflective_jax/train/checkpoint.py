@@ -21,8 +21,10 @@ import json
 import os
 import shutil
 
+import grain
 import jax
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 
 from reflective_jax.data import stats as stats_lib
 from reflective_jax.model import params as P
@@ -36,12 +38,10 @@ _RUN_FILES = ("config.json", "norm_stats.json", "metrics.jsonl", "tb", CKPT_DIR)
 
 
 def _is_grain_iterator(it) -> bool:
-  import grain  # pylint: disable=import-outside-toplevel
   return isinstance(it, grain.DatasetIterator)
 
 
 def _data_save(it):
-  import grain  # pylint: disable=import-outside-toplevel
   return grain.checkpoint.CheckpointSave(it) if _is_grain_iterator(it) else ocp.args.JsonSave(it.get_state())
 
 
@@ -74,7 +74,6 @@ def prepare_run_dir(run_dir: str, *, resume: bool, overwrite: bool) -> None:
       elif os.path.exists(path):
         os.remove(path)
   if jax.process_count() > 1:          # nobody reads the directory before process 0 cleared it
-    from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
     multihost_utils.sync_global_devices("prepare_run_dir")
   os.makedirs(run_dir, exist_ok=True)
 
@@ -121,7 +120,6 @@ class Checkpointer:
   def restore(self, step: int, abstract_state, data_iter):
     """The train state at ``step`` (restored into ``abstract_state``'s shardings); moves
     ``data_iter`` to the position it had when the checkpoint was saved."""
-    import grain  # pylint: disable=import-outside-toplevel
     grain_it = _is_grain_iterator(data_iter)
     ema = abstract_state.ema_params
     out = self.mngr.restore(step, args=ocp.args.Composite(
