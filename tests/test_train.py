@@ -110,11 +110,12 @@ def test_fsdp_step_equals_single_device_freeze_and_lr(fsdp):
   # The parameter tolerance, from the arithmetic. The two runs differ only in the order of
   # float32 reductions, so their clipped gradients agree to a few ulps of the largest
   # partial sum: |dg| <= RHO * clip_norm with RHO = 8 * 2^-23 (~1e-6; every element of a
-  # clipped gradient is below clip_norm). AdamW's step lr * m/(sqrt(v) + eps) moves by at
-  # most (1 + B) |dg| / eps for such a change (m and sqrt(v) are weighted means of the
-  # gradients with weights summing to 1, and |m| / sqrt(v) <= B = 1.01 for b1 = 0.9,
-  # b2 = 0.95 over 3 steps), so after the steps s: |dp| <= sum_s lr_s * (1 + B) RHO clip / eps,
-  # i.e. 2% of the summed learning rates at eps = 1e-4, plus the rounding of p itself.
+  # clipped gradient is below clip_norm; measured on one CPU: 1.6e-8). AdamW's step
+  # lr * m/(sqrt(v) + eps) moves by at most (1 + B) |dg| / eps for such a change (m and
+  # sqrt(v) are weighted means of the gradients with weights summing to 1, and
+  # |m| / sqrt(v) <= B = 1.01 for b1 = 0.9, b2 = 0.95 over 3 steps), so after the steps s:
+  # |dp| <= sum_s lr_s * (1 + B) RHO clip / eps, i.e. 2% of the summed learning rates at
+  # eps = 1e-4 (measured: 1.2e-7), plus the rounding of p itself.
   # With the default eps = 1e-8 no bound below 2 lr per step holds: an element whose
   # gradient is within rounding of zero may step +lr in one run and -lr in the other
   # (measured: one element of 286,752 off by 2.7% of lr after one step).
