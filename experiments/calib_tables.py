@@ -70,8 +70,10 @@ class CalibArgs:
   variants: tuple[str, ...] = ("calib_reactive_k1", "calib_o_k4", "calib_oa_k4", "calib_oao_k4")
   seeds: tuple[int, ...] = (0,)
   stages: tuple[str, ...] = STAGES
+  tasks: tuple[str, ...] = ()
+  """task names for data, evaluation and probe (default: the calib suite's 9 grasp tasks)"""
   episodes_per_task: int = 60
-  """attempted expert episodes per grasp task (9 tasks)"""
+  """attempted expert episodes per task"""
   image_size: int = 64
   max_steps: int = 160
   generate_batch: int = 256
@@ -132,7 +134,7 @@ def generate_argv(args: CalibArgs) -> list[str]:
   from reflective_jax.eval import suites  # pylint: disable=import-outside-toplevel
   return ["generate", "--out", str(_data(args)), "--episodes-per-task", str(args.episodes_per_task),
           "--perturbations", *calib_common.CALIB_MIX, "--level", "train", "--proprio-frame",
-          "achieved", "--tasks", *suites.GRASP_TASKS, "--image-size", str(args.image_size),
+          "achieved", "--tasks", *(args.tasks or suites.GRASP_TASKS), "--image-size", str(args.image_size),
           "--max-steps", str(args.max_steps), "--batch-size", str(args.generate_batch)]
 
 
@@ -168,6 +170,7 @@ def eval_argv(args: CalibArgs, group: str, out: Path, run_dir: str = "", policy:
   argv = ["eval", "--suite", "calib", "--categories", *cats, "--episodes-per-task",
           str(getattr(args, field)), "--batch-size", str(args.eval_batch), "--image-size",
           str(args.image_size), "--gifs-per-category", "1", "--policy", policy, "--out", str(out)]
+  argv += ["--tasks", *args.tasks] if args.tasks else []
   if policy == "vla":
     argv += ["--run-dir", run_dir, "--eviction", eviction or args.eviction]
   return argv
@@ -176,7 +179,7 @@ def eval_argv(args: CalibArgs, group: str, out: Path, run_dir: str = "", policy:
 def probe_argv(args: CalibArgs, run_dir: Path) -> list[str]:
   return ["probe", "--run-dir", str(run_dir), "--examples", str(args.probe_examples),
           "--switch-episodes", str(args.switch_episodes), "--image-size", str(args.image_size),
-          "--out", str(run_dir / "probe")]
+          "--out", str(run_dir / "probe")] + (["--tasks", *args.tasks] if args.tasks else [])
 
 
 def _eval_dirs(args: CalibArgs, name: str, seed: int) -> dict[str, Path]:
@@ -507,7 +510,8 @@ def report(args: CalibArgs) -> str:
                  for g in EVALS for r in _results(_run_dir(args, v, s) / "eval" / f"calib-{g}")})
   md += [f"- trained and evaluated on: {', '.join(devs) or 'nothing yet'}; report written with jax "
          f"{jax.__version__}",
-         f"- data: {args.episodes_per_task} attempted compensating-expert episodes x {9} grasp tasks, "
+         f"- data: {args.episodes_per_task} attempted compensating-expert episodes x "
+         f"{len(args.tasks) or 9} grasp tasks, "
          f"mix {', '.join(calib_common.CALIB_MIX)}, achieved-pose proprio, {args.image_size}² images",
          f"- budget: experiments/calib_common.py ({args.steps or calib_common.STEPS} steps, "
          f"{args.frames_per_batch} {'valid' if args.match_real_frames else 'supervised'} frames per step); "
