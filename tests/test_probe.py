@@ -55,6 +55,7 @@ def test_slope_noise_and_bad_input():
     probe.intervention_responses(_synthetic(1.0), DELTAS, "sideways")
   assert probe.chunks_to_converge([1, 0.1, 0.2, 1.0, 0.6, 0.2], 3, 0.3) == 2
   assert probe.chunks_to_converge([1, 0.1, 0.2, 1.0, 0.6], 3, 0.3) is None
+  assert probe.chunks_to_converge([1, 0.1, 0.2, 1.0, 0.2, 0.6], 3, 0.3) is None   # not for good
 
 
 # ----------------------------------------------------------------------------- on a tiny model

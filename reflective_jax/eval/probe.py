@@ -30,8 +30,8 @@ bias t2 throughout, B under t1 until chunk ``switch_chunk`` and t2 from then on
 A's: ``d_j = |p_B - p_A| / |t2 - t1|`` at chunk boundary j is 1 for a policy that never
 adapts (its commands ignore the bias, so the achieved paths stay the bias difference
 apart), and falls towards 0 as the context re-estimates the bias. Reported per chunk,
-with the number of chunks after the switch until the mean d first drops below
-``converged_below``.
+with the number of chunks after the switch until the mean d drops below
+``converged_below`` for good (every later boundary measured).
 """
 
 from __future__ import annotations
@@ -263,11 +263,11 @@ def switch_distances(su: suite_lib.Suite, pol, episodes: rollout_lib.Episodes, t
 
 
 def chunks_to_converge(d_mean: Sequence[float], switch_chunk: int, below: float) -> int | None:
-  """Chunks after the switch until the mean distance first drops below ``below`` (None:
-  never within the measured chunks). Boundary j is after j chunks, so the first boundary
-  that can show a re-estimate is switch_chunk + 1."""
+  """Chunks after the switch until the mean distance drops below ``below`` and stays
+  there for every later boundary measured (None: it does not). Boundary j is after j
+  chunks, so the first boundary that can show a re-estimate is switch_chunk + 1."""
   for j in range(switch_chunk + 1, len(d_mean)):
-    if d_mean[j] < below:
+    if all(d < below for d in d_mean[j:]):
       return j - switch_chunk
   return None
 
