@@ -65,10 +65,25 @@ def policy(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def running(policy):
+def server_running(policy):
   srv = server.PolicyServer(policy, max_sessions=2, batch_window_ms=200, max_frame_mb=MAX_FRAME_MB)
   with server.Running(srv) as r:
     yield r
+
+
+def _wait_for_free_slots(srv, n: int, timeout_s: float = 10.0) -> None:
+  """Closed sessions free their slots shortly after the client's close returns."""
+  deadline = time.time() + timeout_s
+  while srv.pool.free_slots < n and time.time() < deadline:
+    time.sleep(0.02)
+  assert srv.pool.free_slots == n
+
+
+@pytest.fixture
+def running(server_running):
+  """The module's server with every slot free (the previous test's sessions closed)."""
+  _wait_for_free_slots(server_running.server, 2)
+  return server_running
 
 
 def _frames(seed: int, n: int, libero: bool, size=(32, 32)):
@@ -233,34 +248,40 @@ def test_two_interleaved_sessions_each_equal_their_own_rollout(running, referenc
   want_b = reference.episode("push the blue cube", b_frames[:3], seed=2)
   want_b2 = reference.episode("stack the cube", b_frames[3:], seed=3)
   a, b = _openpi_or_own(running.uri), client_lib.Client(running.uri)
-  meta = a.get_server_metadata()
-  assert meta["action_horizon"] == MODEL.chunk and meta["context_frames"] == 3
-  assert meta["libero_keys"]["observation/image"] == "third_person"
-  got_a, got_b, batch_sizes = [], [], []
+  try:
+    meta = a.get_server_metadata()
+    assert meta["action_horizon"] == MODEL.chunk and meta["context_frames"] == 3
+    assert meta["libero_keys"]["observation/image"] == "third_person"
+    got_a, got_b, batch_sizes = [], [], []
 
-  def infer(c, frame, out):
-    r = c.infer(frame)
-    assert r["actions"].dtype == np.float32 and r["actions"].shape == (MODEL.chunk, 7)
-    assert {"infer_ms", "queue_ms", "batch_size"} <= set(r["server_timing"])
-    out.append(r["actions"])
-    batch_sizes.append(r["server_timing"]["batch_size"])
+    def infer(c, frame, out):
+      r = c.infer(frame)
+      assert r["actions"].dtype == np.float32 and r["actions"].shape == (MODEL.chunk, 7)
+      assert {"infer_ms", "queue_ms", "batch_size"} <= set(r["server_timing"])
+      out.append(r["actions"])
+      batch_sizes.append(r["server_timing"]["batch_size"])
 
-  infer(a, {**a_frames[0], "prompt": "pick the red cube", "seed": 1}, got_a)
-  infer(b, {**b_frames[0], "prompt": "push the blue cube", "seed": 2}, got_b)
-  infer(b, b_frames[1], got_b)
-  infer(a, {**a_frames[1], "prompt": "pick the red cube"}, got_a)
-  threads = [threading.Thread(target=infer, args=(a, a_frames[2], got_a)),
-             threading.Thread(target=infer, args=(b, b_frames[2], got_b))]
-  for t in threads:
-    t.start()
-  for t in threads:
-    t.join()
-  assert batch_sizes[-2:] == [2, 2]                       # served together in one step
-  infer(b, {**b_frames[3], "prompt": "stack the cube", "episode_start": True, "seed": 3}, got_b)
-  infer(a, a_frames[3], got_a)
-  for f in b_frames[4:]:
-    infer(b, f, got_b)
-  _close(a), b.close()
+    infer(a, {**a_frames[0], "prompt": "pick the red cube", "seed": 1}, got_a)
+    infer(b, {**b_frames[0], "prompt": "push the blue cube", "seed": 2}, got_b)
+    infer(b, b_frames[1], got_b)
+    infer(a, {**a_frames[1], "prompt": "pick the red cube"}, got_a)
+    threads = [threading.Thread(target=infer, args=(a, a_frames[2], got_a)),
+               threading.Thread(target=infer, args=(b, b_frames[2], got_b))]
+    running.server.batcher.window_s = 10.0   # the first to arrive waits for the other (a loaded CPU)
+    try:
+      for t in threads:
+        t.start()
+      for t in threads:
+        t.join()
+    finally:
+      running.server.batcher.window_s = 0.2
+    assert batch_sizes[-2:] == [2, 2]                       # served together in one step
+    infer(b, {**b_frames[3], "prompt": "stack the cube", "episode_start": True, "seed": 3}, got_b)
+    infer(a, a_frames[3], got_a)
+    for f in b_frames[4:]:
+      infer(b, f, got_b)
+  finally:
+    _close(a), b.close()
   np.testing.assert_allclose(np.stack(got_a), want_a, atol=1e-5)
   np.testing.assert_allclose(np.stack(got_b[:3]), want_b, atol=1e-5)
   np.testing.assert_allclose(np.stack(got_b[3:]), want_b2, atol=1e-5)
@@ -317,10 +338,7 @@ def test_bad_input_refused_others_keep_their_context(running, reference):
   a.close()
   np.testing.assert_allclose(np.stack(got_a), want_a, atol=1e-5)
   np.testing.assert_allclose(np.stack(got_b), want_b, atol=1e-5)
-  deadline = time.time() + 10
-  while running.server.pool.free_slots < 2 and time.time() < deadline:
-    time.sleep(0.05)
-  assert running.server.pool.free_slots == 2
+  _wait_for_free_slots(running.server, 2)
   with client_lib.Client(running.uri) as d:                # still serving
     assert d.infer({**frames_a[0], "prompt": "pick"})["actions"].shape == (MODEL.chunk, 7)
 
@@ -348,10 +366,7 @@ def test_idle_session_is_closed(policy):
       assert health.read() == b"OK\n"
     with pytest.raises(client_lib.ServerError, match=r"session: no observation for 0.5 s"):
       c.receive()
-    deadline = time.time() + 10
-    while srv.pool.free_slots < 2 and time.time() < deadline:
-      time.sleep(0.05)
-    assert srv.pool.free_slots == 2
+    _wait_for_free_slots(srv, 2)
 
 
 @pytest.mark.slow
