@@ -78,9 +78,11 @@ def prepare_out(args: DemoArgs) -> Path:
   return out
 
 
-def check_shipped(folder: str, image_size: int = 64) -> dict[str, str]:
-  """role -> package path of each shipped policy; a missing, corrupted or mismatched one
-  is named with the fix."""
+def check_shipped(folder: str, image_size: int | None = None) -> tuple[dict[str, str], int]:
+  """(role -> package path of each shipped policy, their image size); a missing,
+  corrupted or mismatched one (another camera set or action size than the suite's,
+  images of another size than ``image_size`` or than the other policy's) is named with
+  the fix."""
   from reflective_jax.eval import policies  # pylint: disable=import-outside-toplevel
   from reflective_jax.train import package  # pylint: disable=import-outside-toplevel
   paths = {}
@@ -92,12 +94,13 @@ def check_shipped(folder: str, image_size: int = 64) -> dict[str, str]:
           f"`git checkout -- {path}`, pass --checkpoints FOLDER, or run `reflective-jax demo "
           "--from-scratch`")
     cfg, _, _ = package.load(path)       # names a corrupted or mismatched file
+    image_size = cfg.model.image_size if image_size is None else image_size
     try:
       policies.check_compatible(cfg.model, image_size)
     except ValueError as e:
       raise ValueError(f"shipped policy {path}: {e}") from None
     paths[role] = path
-  return paths
+  return paths, image_size
 
 
 def _side_by_side(left: str, right: str, out: str, labels: tuple[str, str]) -> str | None:
@@ -148,11 +151,11 @@ def table(rows: list[tuple[str, dict, dict | None]]) -> str:
 def run_shipped(args: DemoArgs) -> dict:
   from reflective_jax.eval import probe, run as eval_run, suites  # pylint: disable=import-outside-toplevel
   t0 = time.time()
-  paths = check_shipped(args.checkpoints)
+  paths, image_size = check_shipped(args.checkpoints)
   out = prepare_out(args)
   stages: dict[str, float] = {}
   ev = suites.get_suite("calib")
-  su = suites.environment(ev)
+  su = suites.environment(ev, image_size)
   evals = {}
   jobs = [("reactive", "vla", paths["reactive"]), ("reflective", "vla", paths["reflective"]),
           ("blind_expert", "blind_expert", ""), ("expert", "expert", "")]
@@ -166,14 +169,14 @@ def run_shipped(args: DemoArgs) -> dict:
         run_dir=run_dir, policy=policy, suite="calib", categories=("nominal", "calib_hard"),
         episodes_per_task=args.episodes_per_task, batch_size=9 * 2 * args.episodes_per_task,
         gifs_per_category=1, latency_repeats=0, eviction="exact", label=labels[role],
-        out=str(out / "eval" / role)), su=su)
+        image_size=image_size, out=str(out / "eval" / role)), su=su)
     stages[f"eval_{role}_s"] = time.time() - ts
   print(f"\n=== [{len(jobs) + 1}/{len(jobs) + 1}] probe the reflective policy's context "
         f"(t = {time.time() - t0:.0f} s)", flush=True)
   ts = time.time()
   prb = probe.probe(probe.ProbeArgs(run_dir=paths["reflective"], examples=args.probe_examples,
                                     deltas_mm=(-20.0, 0.0, 20.0), switch_episodes=0,
-                                    out=str(out / "probe")), su=su)
+                                    image_size=image_size, out=str(out / "probe")), su=su)
   stages["probe_s"] = time.time() - ts
   cats = {role: {c["name"]: c for c in r["categories"]} for role, r in evals.items()}
   rows = [(labels[r], cats[r], prb["slopes"] if r == "reflective" else None)

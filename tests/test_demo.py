@@ -20,7 +20,7 @@ CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 
 @pytest.fixture(scope="module")
 def shipped():
-  return demo.check_shipped(str(CHECKPOINTS))
+  return demo.check_shipped(str(CHECKPOINTS))[0]
 
 
 def test_shipped_checkpoints_have_provenance(shipped):
@@ -34,7 +34,7 @@ def test_shipped_checkpoints_have_provenance(shipped):
 @pytest.mark.slow
 def test_shipped_policies_act_and_the_probe_runs(shipped):
   ev = suites.get_suite("calib", categories=["calib_hard"], horizon=20)
-  su = suites.environment(ev)
+  su = suites.environment(ev, demo.check_shipped(str(CHECKPOINTS))[1])
   for role, path in shipped.items():
     tcfg, params, norm = checkpoint.load_for_inference(path)
     pol = policies.VLAPolicy.create(tcfg.model, params, norm, normalization=tcfg.data.normalization,
@@ -46,7 +46,8 @@ def test_shipped_policies_act_and_the_probe_runs(shipped):
     k = tcfg.model.context_frames
     rng = np.random.default_rng(0)
     ctx = probe.Contexts(
-        frames={c: jax.numpy.asarray(rng.integers(0, 255, (2, k, 64, 64, 3), np.uint8)) for c in tcfg.model.cameras},
+        frames={c: jax.numpy.asarray(rng.integers(0, 255, (2, k) + (tcfg.model.image_size,) * 2 + (3,), np.uint8))
+                for c in tcfg.model.cameras},
         proprio=jax.numpy.asarray(np.tile(np.array([0, 0, 0.2, 0, 0, 0, 1], np.float32), (2, k, 1))),
         steps=jax.numpy.broadcast_to(jax.numpy.arange(k) * pol.chunk, (2, k)),
         actions=jax.numpy.asarray(np.tile(np.array([0, 0, 0.2, 0, 0, 0, 1], np.float32), (2, k - 1, pol.chunk, 1))),
@@ -71,9 +72,9 @@ def test_bad_checkpoints_and_out(tmp_path, shipped):
     demo.check_shipped(str(folder))
   shutil.copy(CHECKPOINTS / demo.SHIPPED["reflective"] / package.PARAMS_FILE, reflective)
   cfg = json.loads((reflective / "config.json").read_text())     # another suite's images
-  cfg["model"]["image_size"] = 128
+  cfg["model"]["cameras"] = ["third_person", "left_wrist"]
   (reflective / "config.json").write_text(json.dumps(cfg))
-  with pytest.raises(ValueError, match="image_size=128"):
+  with pytest.raises(ValueError, match="left_wrist"):
     demo.check_shipped(str(folder))
   out = tmp_path / "demo"
   out.mkdir()

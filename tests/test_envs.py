@@ -77,6 +77,7 @@ def test_bad_names_and_ranges(su):
     suite_lib.make(proprio_frame="commanded")
 
 
+@pytest.mark.slow
 def test_bad_actions(su, fns):
   state = fns["reset"](_key(0), tasks.get_task(0).spec(), perturb.nominal())
   with pytest.raises(ValueError, match="shape"):
@@ -93,6 +94,7 @@ def test_bad_actions(su, fns):
 
 
 # ----------------------------------------------------------------------------- physics
+@pytest.mark.slow
 def test_determinism_and_batch_equals_loop(su, fns):
   keys, specs, perts = _batch()
   vs = fns["vreset"](keys, specs, perts)
@@ -122,6 +124,7 @@ def _hold(fns, state, command, n):
   return state
 
 
+@pytest.mark.slow
 def test_calibration_bias_moves_ee_by_bias_only(su, fns):
   task = tasks.get_task(0).spec()
   bias_p = jnp.array([0.008, -0.006, 0.005])
@@ -140,6 +143,7 @@ def test_calibration_bias_moves_ee_by_bias_only(su, fns):
   np.testing.assert_allclose(s1.command, s0.command)
 
 
+@pytest.mark.slow
 def test_camera_changes_pixels_not_physics(su, fns):
   task = tasks.get_task(2).spec()
   pc = perturb.for_episode("tabletop", 2, 0, "camera_dagger", "heldout")
@@ -154,6 +158,7 @@ def test_camera_changes_pixels_not_physics(su, fns):
   np.testing.assert_array_equal(o0["proprio"], o1["proprio"])
 
 
+@pytest.mark.slow
 def test_wrist_transforms_equal_flipped_images(su, fns):
   s = fns["reset"](_key(7), tasks.get_task(1).spec(), perturb.nominal())
   base = fns["observe"](s)
@@ -165,6 +170,7 @@ def test_wrist_transforms_equal_flipped_images(su, fns):
 
 
 # ----------------------------------------------------------------------------- renderer
+@pytest.mark.slow
 def test_renderer_matches_mujoco(su, fns):
   """Geom-id silhouettes of our ray caster vs MuJoCo's own renderer (EGL) from the same
   camera; where no GL context exists, vs mujoco.mj_ray on every pixel."""
@@ -305,6 +311,7 @@ def _achieved_plan(su_a, n=24):
   return jnp.asarray(plan)
 
 
+@pytest.mark.slow
 def test_achieved_proprio_hides_the_bias_in_every_frame(su_achieved):
   """Under proprio_frame="achieved", an episode under bias t and one under bias 0, driven
   by the same achieved-frame plan (commands = plan - t), give identical images and proprio
@@ -380,6 +387,7 @@ def expert_runs(su):
   return cases, np.asarray(success), np.asarray(actions)
 
 
+@pytest.mark.slow
 def test_expert_succeeds(expert_runs):
   cases, success, actions = expert_runs
   failed = [(tasks.get_task(t).name, f) for (t, f, _), s in zip(cases, success) if not s.any()]
@@ -389,6 +397,7 @@ def test_expert_succeeds(expert_runs):
 
 
 # ----------------------------------------------------------------------------- generate
+@pytest.mark.slow
 def test_generate_writes_resumes_and_refuses_overwrite(tmp_path, capsys):
   store = pytest.importorskip("reflective_jax.data.store",
                               reason="reflective_jax.data.store (dataset writer) is missing")

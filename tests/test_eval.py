@@ -47,6 +47,7 @@ def vla_run(su, vla):
   return eps, jax.device_get(rollout.rollout(su, vla, eps, VLA_HORIZON, record=[1]))
 
 
+@pytest.mark.slow
 def test_expert_reaches_its_own_success_rate(su):
   ev = suites.get_suite("plus-hard", categories=["robot_calib_dagger"], horizon=EXPERT_HORIZON)
   pol = policies.ExpertPolicy(su, chunk=10)
@@ -61,6 +62,7 @@ def test_expert_reaches_its_own_success_rate(su):
   np.testing.assert_array_equal(np.asarray(res.steps), ref.argmax(1) + 1)
 
 
+@pytest.mark.slow
 def test_scan_equals_python_loop(su, vla, vla_run):
   """The scan against a Python loop over chunks of the same jitted chunk step (equal up
   to float reassociation), over every chunk including one eviction."""
@@ -80,6 +82,7 @@ def test_scan_equals_python_loop(su, vla, vla_run):
   np.testing.assert_array_equal(res.frames["wrist"][0, -1], np.asarray(carry.obs["wrist"][1]))
 
 
+@pytest.mark.slow
 def test_scan_follows_the_protocol_step_by_step(su, vla, vla_run):
   """An independent loop of the primitives, env step by env step: reset -> init (empty
   context) -> {act -> C x step -> observe -> commit}. Separately compiled policy pieces
@@ -104,6 +107,7 @@ def test_scan_follows_the_protocol_step_by_step(su, vla, vla_run):
       np.testing.assert_array_equal(res.frames["third_person"][0, 1], np.asarray(obs["third_person"][1]))
 
 
+@pytest.mark.slow
 def test_policy_batch_gives_the_same_rollout(su, vla, vla_run):
   """--policy-batch runs act/commit on groups of episodes in sequence (less memory);
   the rollout must not change."""
@@ -117,6 +121,7 @@ def test_policy_batch_gives_the_same_rollout(su, vla, vla_run):
     rollout.rollout(su, vla, eps, VLA_HORIZON, policy_batch=0)
 
 
+@pytest.mark.slow
 def test_episodes_do_not_share_context(su, vla, vla_run):
   eps, res = vla_run
   # Change only episode 1's observations (a camera and pixel-noise shift it never sees).
@@ -154,6 +159,7 @@ def test_blind_context_acts_as_at_an_episodes_start(vla):
   assert np.abs(np.asarray(seen) - np.asarray(fresh)).max() > 1e-4
 
 
+@pytest.mark.slow
 def test_latency_is_measured(su, vla, vla_run):
   eps, _ = vla_run
   lat = rollout.measure_latency(su, vla, eps, CFG.context_frames, repeats=2)
@@ -241,7 +247,7 @@ def test_report_tables_and_gif(tmp_path):
 
 
 def test_bad_input(vla):
-  with pytest.raises(ValueError, match=r"valid: \['nominal', 'plus', 'plus-hard'\]"):
+  with pytest.raises(ValueError, match=r"valid: \['calib', 'nominal', 'plus', 'plus-hard'\]"):
     suites.get_suite("libero")
   with pytest.raises(ValueError, match="valid: \\['camera_dagger', 'robot_calib_dagger'\\]"):
     suites.get_suite("plus-hard", categories=["camera"])
@@ -258,6 +264,10 @@ def test_bad_input(vla):
   from reflective_jax.eval import run as eval_run
   with pytest.raises(ValueError, match="the expert has none"):
     eval_run.load_policy(eval_run.EvalArgs(policy="expert", blind_context=True), None)
+  with pytest.raises(ValueError, match="blind_expert"):
+    eval_run.load_policy(eval_run.EvalArgs(policy="oracle"), None)
+  with pytest.raises(ValueError, match="proprio_frame='achieved'"):
+    suites.check_environment(suites.get_suite("calib"), suite_lib.make())
   d = stats_lib.DimStats(*(np.zeros(6, np.float32),) * 4)
   with pytest.raises(ValueError, match="actions have 6 dims"):
     policies.VLAPolicy.create(CFG, vla.params, stats_lib.NormStats(_norm().proprio, d))
