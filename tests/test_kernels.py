@@ -59,16 +59,17 @@ def batch_layout(seed, batch, num_frames, length, order, sizes=SMALL):
 def test_range_form_is_the_rule_table(order):
   """Sorting + ranges reproduce block_causal_mask exactly, also for Lq != Lk."""
   lay = batch_layout(1, 16, 4, 80, order)
-  q_perm, k_perm, k_end, q_start, q_end = masks.range_form(lay, lay)
-  dense = masks.block_causal_mask(*lay)
-  sorted_dense = jax.vmap(lambda m, p, s: m[p][:, s])(dense, q_perm, k_perm)
+  # Jitted: one compile per shape instead of one per eager op.
+  range_form, dense_mask = jax.jit(masks.range_form), jax.jit(masks.block_causal_mask)
+  take = jax.jit(jax.vmap(lambda m, p, s: m[p][:, s]))
+  q_perm, k_perm, k_end, q_start, q_end = range_form(lay, lay)
+  sorted_dense = take(dense_mask(*lay), q_perm, k_perm)
   np.testing.assert_array_equal(masks.ranges_to_mask(k_end, q_start, q_end), sorted_dense)
   # Cache attention: 20 arbitrary query tokens against all 80 keys.
   sel = np.random.default_rng(2).permutation(80)[:20]
   qlay = (lay[0][:, sel], lay[1][:, sel])
-  q_perm, k_perm, k_end, q_start, q_end = masks.range_form(qlay, lay)
-  dense = masks.block_causal_mask(*qlay, *lay)
-  sorted_dense = jax.vmap(lambda m, p, s: m[p][:, s])(dense, q_perm, k_perm)
+  q_perm, k_perm, k_end, q_start, q_end = range_form(qlay, lay)
+  sorted_dense = take(dense_mask(*qlay, *lay), q_perm, k_perm)
   np.testing.assert_array_equal(masks.ranges_to_mask(k_end, q_start, q_end), sorted_dense)
 
 
