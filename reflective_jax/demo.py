@@ -44,8 +44,10 @@ class DemoArgs:
   """output directory"""
   checkpoints: str = "checkpoints"
   """folder of the shipped policies (calib_reactive_k1/, calib_oao_k4/)"""
-  episodes_per_task: int = 2
-  """evaluation episodes per grasp task and category (9 tasks: N = 9 x this per cell)"""
+  tasks: tuple[str, ...] = ("put_red_cube_in_bowl", "stack_red_cube_on_green_cube")
+  """grasp tasks to evaluate (one pick-place, one stacking; the shipped policies trained on them)"""
+  episodes_per_task: int = 8
+  """evaluation episodes per task and category (N = tasks x this per cell)"""
   probe_examples: int = 12
   overwrite: bool = False
   """replace a demo already in --out"""
@@ -167,7 +169,8 @@ def run_shipped(args: DemoArgs) -> dict:
     ts = time.time()
     evals[role] = eval_run.evaluate(eval_run.EvalArgs(
         run_dir=run_dir, policy=policy, suite="calib", categories=("nominal", "calib_hard"),
-        episodes_per_task=args.episodes_per_task, batch_size=9 * 2 * args.episodes_per_task,
+        tasks=args.tasks, episodes_per_task=args.episodes_per_task,
+        batch_size=len(args.tasks) * 2 * args.episodes_per_task,
         gifs_per_category=1, latency_repeats=0, eviction="exact", label=labels[role],
         image_size=image_size, out=str(out / "eval" / role)), su=su)
     stages[f"eval_{role}_s"] = time.time() - ts
@@ -175,6 +178,7 @@ def run_shipped(args: DemoArgs) -> dict:
         f"(t = {time.time() - t0:.0f} s)", flush=True)
   ts = time.time()
   prb = probe.probe(probe.ProbeArgs(run_dir=paths["reflective"], examples=args.probe_examples,
+                                    tasks=args.tasks,
                                     deltas_mm=(-20.0, 0.0, 20.0), switch_episodes=0,
                                     image_size=image_size, out=str(out / "probe")), su=su)
   stages["probe_s"] = time.time() - ts
