@@ -25,6 +25,7 @@ import numpy as np
 import tqdm
 import tyro
 
+from reflective_jax.cameras import CAMERAS
 from reflective_jax.data import store
 from reflective_jax.data.episode import Episode
 from reflective_jax.envs import expert, perturb, suite as suite_lib, tasks
@@ -85,7 +86,7 @@ def _episodes(args, plan, obs, actions, success) -> list[Episode]:
     p = _perturbation(args, t, r, fam)
     task = tasks.get_task(t)
     out.append(Episode(
-        images={c: obs[c][b, :n] for c in ("third_person", "wrist")},
+        images={c: obs[c][b, :n] for c in CAMERAS},
         proprio=obs["proprio"][b, :n].astype(np.float32), actions=actions[b, :n].astype(np.float32),
         instruction=task.instruction(int(p.paraphrase)), task_id=t, task_name=task.name,
         perturbation=perturb.to_dict(p, fam, args.level) | {"rollout_id": r,

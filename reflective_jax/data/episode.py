@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-CAMERAS = ("third_person", "wrist")
+from reflective_jax.cameras import CAMERAS
 
 
 @dataclasses.dataclass

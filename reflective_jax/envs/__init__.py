@@ -11,7 +11,7 @@ from reflective_jax.envs.perturb import FAMILIES, LEVELS, Perturbation
 from reflective_jax.envs.suite import ACTION_DIM, State, Suite, SuiteConfig, make
 from reflective_jax.envs.tasks import TASK_NAMES, TASKS, Task, TaskSpec, get_task
 
-CAMERAS = ("third_person", "wrist")
+from reflective_jax.cameras import CAMERAS
 
 __all__ = ["ACTION_DIM", "CAMERAS", "ExpertState", "FAMILIES", "LEVELS", "Perturbation", "State",
            "Suite", "SuiteConfig", "TASKS", "TASK_NAMES", "Task", "TaskSpec", "get_task", "make",

@@ -33,6 +33,7 @@ import numpy as np
 from flax import struct
 
 from reflective_jax import array_typing as at
+from reflective_jax.cameras import CAMERAS
 from reflective_jax.data import stats as stats_lib
 from reflective_jax.envs import expert as expert_lib
 from reflective_jax.envs import suite as suite_lib
@@ -41,7 +42,7 @@ from reflective_jax.model import policy as policy_lib
 from reflective_jax.model.configs import EVICTION_MODES, ModelConfig
 from reflective_jax.model.tokenizer import get_tokenizer
 
-ENV_CAMERAS = ("third_person", "wrist")
+ENV_CAMERAS = CAMERAS
 Obs = dict[str, at.Array]
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from flax import struct
 
 from reflective_jax import array_typing as at
+from reflective_jax.cameras import CAMERAS
 from reflective_jax.envs import perturb, tasks
 from reflective_jax.envs.suite import State, Suite
 
@@ -132,7 +133,7 @@ def num_chunks(horizon: int, chunk: int) -> int:
 def _rollout(suite: Suite, policy, episodes: Episodes, record: at.Int[at.Array, "R"],
              horizon: int, policy_batch: int | None = None) -> RolloutResult:
   carry = init_carry(suite, policy, episodes, horizon)
-  frame = lambda o: {c: o[c][record] for c in ("third_person", "wrist")}
+  frame = lambda o: {c: o[c][record] for c in CAMERAS}
 
   def body(c, t):
     c, actions = chunk_step(suite, policy, c, episodes.policy_key, t, horizon, policy_batch)

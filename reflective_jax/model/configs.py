@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from reflective_jax.cameras import CAMERAS
+
 Context = Literal["none", "O", "OA", "OAO'"]
 CONTEXTS: tuple[str, ...] = ("none", "O", "OA", "OAO'")
 ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas", "splash")
@@ -37,7 +39,7 @@ _NAMED_POLICIES = {"attention_saveable": (ATTENTION_RESIDUAL,),
 class ModelConfig:
   name: str = "tiny"
   # Inputs.
-  cameras: tuple[str, ...] = ("third_person", "wrist")
+  cameras: tuple[str, ...] = CAMERAS
   image_size: int = 64
   proprio_dim: int = 7          # EE position (3, m), rotation (3, axis-angle rad), gripper (1)
   action_dim: int = 7           # absolute EE command, same layout as proprio
