@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 import reflective_jax  # noqa: F401  (XLA flags before jax)
-from experiments import calib_common
+from experiments import calib_common, workers
 from experiments.paper_tables import run_name
 
 # name -> (context, K)
@@ -270,7 +270,7 @@ def export(args: CalibArgs, run: Path) -> Path:
            f"summed over K frames)" if rows else "- training log missing",
            "- weights: bfloat16 (the final parameters), loaded back as float32", "",
            "Commands (from the repository root):", "", "```",
-           f"python -m experiments.calib_tables --out {args.out} --stages generate   # the dataset",
+           _shell(generate_argv(args)) + "   # the dataset",
            _shell(train_argv(args, run.name.split('-seed')[0], int(run.name.split('-seed')[1]) if '-seed' in run.name else 0)),
            *(_shell(eval_argv(args, g, run / "eval" / f"calib-{g}", str(run))) for g in EVALS),
            _shell(probe_argv(args, run)), "```", "",
@@ -297,38 +297,13 @@ def _bounds_done(args: CalibArgs) -> bool:
 
 def train_all(args: CalibArgs, with_bounds: bool = False) -> None:
   """Runs every unfinished (variant, seed), ``--parallel`` processes at a time; with
-  ``with_bounds`` the bounds' evaluations are one more job, started first (they are
-  light: they overlap the first runs' training)."""
-  todo = [(v, s) for s in args.seeds for v in args.variants if not _evaluated(args, v, s)]
+  ``with_bounds`` the bounds' evaluations are one more job, started first and taking no
+  slot (they are light: they overlap the first runs' training)."""
+  jobs = [(run_name(v, s), v, s) for s in args.seeds for v in args.variants if not _evaluated(args, v, s)]
   if with_bounds and not _bounds_done(args):
-    todo.insert(0, (BOUNDS_JOB, 0))
-  env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / max(args.parallel, 1):.3f}",
-             XLA_PYTHON_CLIENT_PREALLOCATE="false")
-  logs = Path(args.out) / "logs"
-  logs.mkdir(parents=True, exist_ok=True)
-  spec = json.dumps(dataclasses.asdict(args))
-  running, failed = {}, []
-  while todo or running:
-    while todo and len(running) < max(args.parallel, 1) + (BOUNDS_JOB in running or todo[0][0] == BOUNDS_JOB):
-      variant, seed = todo.pop(0)
-      name = run_name(variant, seed) if variant != BOUNDS_JOB else BOUNDS_JOB
-      log = open(logs / f"{name}.log", "a")
-      cmd = [sys.executable, "-m", "experiments.calib_tables", "--one", variant, "--seed", str(seed),
-             "--spec", spec]
-      running[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log, time.time())
-      print(f"calib: started {name} (log {logs / (name + '.log')})", flush=True)
-    time.sleep(2)
-    for name, (proc, log, t0) in list(running.items()):
-      if proc.poll() is None:
-        continue
-      log.close()
-      del running[name]
-      print(f"calib: {name} {'done' if proc.returncode == 0 else f'FAILED (exit {proc.returncode})'} "
-            f"after {time.time() - t0:.0f} s", flush=True)
-      if proc.returncode:
-        failed.append(name)
-  if failed:
-    raise RuntimeError(f"runs {failed} failed; see {logs}/<run>.log")
+    jobs.insert(0, (BOUNDS_JOB, BOUNDS_JOB, 0))
+  workers.run_pool("experiments.calib_tables", jobs, dataclasses.asdict(args), args.parallel,
+                   Path(args.out) / "logs", light=frozenset({BOUNDS_JOB}))
 
 
 # -------------------------------------------------------------------- report
@@ -631,13 +606,14 @@ def run(args: CalibArgs) -> None:
 
 def main(argv: list[str] | None = None) -> None:
   argv = sys.argv[1:] if argv is None else list(argv)
-  if argv[:1] == ["--one"]:          # a worker process of train_all
-    spec = json.loads(argv[argv.index("--spec") + 1])
-    args = CalibArgs(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()})
-    if argv[1] == BOUNDS_JOB:
+  worker = workers.worker_args(argv)
+  if worker:                          # a worker process of train_all
+    spec, variant, seed = worker
+    args = CalibArgs(**spec)
+    if variant == BOUNDS_JOB:
       bounds(args)
     else:
-      train_and_eval_one(args, argv[1], int(argv[argv.index("--seed") + 1]))
+      train_and_eval_one(args, variant, seed)
     return
   import tyro  # pylint: disable=import-outside-toplevel
   run(tyro.cli(CalibArgs, args=argv, prog="python -m experiments.calib_tables", description=__doc__))

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shlex
 import subprocess
 import sys
@@ -42,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 import reflective_jax  # noqa: F401  (XLA flags before jax)
+from experiments import workers
 
 # name -> (context, K); the K family of experiments/ (common.family).
 VARIANTS: dict[str, tuple[str, int]] = {
@@ -270,35 +270,9 @@ def train_and_eval_one(args: PaperArgs, name: str, seed: int = 0) -> None:
 def train_all(args: PaperArgs) -> None:
   """Runs ``--parallel`` (variant, seed) processes at a time, seed by seed; a failing run is
   reported, not hidden."""
-  todo = [(v, s) for s in args.seeds for v in args.variants if not _evaluated(args, v, s)]
-  env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / max(args.parallel, 1):.3f}",
-             XLA_PYTHON_CLIENT_PREALLOCATE="false")
-  running, failed = {}, []
-  logs = Path(args.out) / "logs"
-  logs.mkdir(parents=True, exist_ok=True)
-  spec = json.dumps(dataclasses.asdict(args))
-  while todo or running:
-    while todo and len(running) < max(args.parallel, 1):
-      variant, seed = todo.pop(0)
-      name = run_name(variant, seed)
-      log = open(logs / f"{name}.log", "a")
-      cmd = [sys.executable, "-m", "experiments.paper_tables", "--one", variant, "--seed", str(seed),
-             "--spec", spec]
-      running[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log,
-                       time.time())
-      print(f"paper: started {name} (log {logs / (name + '.log')})", flush=True)
-    time.sleep(2)
-    for name, (proc, log, t0) in list(running.items()):
-      if proc.poll() is None:
-        continue
-      log.close()
-      del running[name]
-      status = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode})"
-      print(f"paper: {name} {status} after {time.time() - t0:.0f} s", flush=True)
-      if proc.returncode:
-        failed.append(name)
-  if failed:
-    raise RuntimeError(f"variants {failed} failed; see {logs}/<variant>.log")
+  jobs = [(run_name(v, s), v, s) for s in args.seeds for v in args.variants if not _evaluated(args, v, s)]
+  workers.run_pool("experiments.paper_tables", jobs, dataclasses.asdict(args), args.parallel,
+                   Path(args.out) / "logs")
 
 
 # -------------------------------------------------------------------- report
@@ -709,10 +683,10 @@ def run(args: PaperArgs) -> None:
 
 def main(argv: list[str] | None = None) -> None:
   argv = sys.argv[1:] if argv is None else list(argv)
-  if argv[:1] == ["--one"]:          # a worker process of train_all
-    spec = json.loads(argv[argv.index("--spec") + 1])
-    args = PaperArgs(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()})
-    train_and_eval_one(args, argv[1], int(argv[argv.index("--seed") + 1]))
+  worker = workers.worker_args(argv)
+  if worker:                          # a worker process of train_all
+    spec, variant, seed = worker
+    train_and_eval_one(PaperArgs(**spec), variant, seed)
     return
   import tyro  # pylint: disable=import-outside-toplevel
   run(tyro.cli(PaperArgs, args=argv, prog="python -m experiments.paper_tables", description=__doc__))
