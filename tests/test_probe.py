@@ -93,17 +93,18 @@ def test_probe_context_is_the_inference_path():
   keys = jax.random.split(jax.random.key(7), 2)
   noise = jnp.concatenate([jax.random.normal(kk, (1, pol.cfg.chunk, pol.cfg.action_dim)) for kk in keys])
   zero = jnp.zeros((2, 3))
-  got = probe.predict_chunk(pol, ctx, jnp.asarray(prep["tokens"]), jnp.asarray(prep["token_mask"]),
-                            noise, zero, zero)
+  got = jax.jit(probe.predict_chunk)(pol, ctx, jnp.asarray(prep["tokens"]), jnp.asarray(prep["token_mask"]),
+                                     noise, zero, zero)
+  init, act, commit = jax.jit(pol.init_state), jax.jit(pol.act), jax.jit(pol.commit)
   for i in range(2):
     obs = lambda j: {"third_person": ctx.frames["third_person"][i, j], "wrist": ctx.frames["wrist"][i, j],
                      "proprio": ctx.proprio[i, j], "step": ctx.steps[i, j]}
-    one = jax.tree.map(lambda x: x[i], prep)
-    state = pol.init_state(one, obs(0))
+    one = {k_: v[i] for k_, v in prep.items() if k_ != "truncated"}
+    state = init(one, obs(0), None)
     for j in range(k - 1):
-      _, state = pol.act(state, obs(j), None, jax.random.key(99))
-      state = pol.commit(state, ctx.actions[i, j], obs(j + 1))
-    want, _ = pol.act(state, obs(k - 1), None, keys[i])
+      _, state = act(state, obs(j), None, jax.random.key(99))
+      state = commit(state, ctx.actions[i, j], obs(j + 1))
+    want, _ = act(state, obs(k - 1), None, keys[i])
     np.testing.assert_allclose(got[i], want, atol=2e-5)
 
 
