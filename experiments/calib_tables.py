@@ -114,6 +114,26 @@ def _shell(argv: list[str]) -> str:
   return "reflective-jax " + " ".join(shlex.quote(a) for a in argv)
 
 
+def driver_command(args: CalibArgs) -> str:
+  """The ``python -m experiments.calib_tables`` command line that makes these runs: every
+  field that differs from its default, as a flag."""
+  flags = []
+  for f in dataclasses.fields(CalibArgs):
+    v = getattr(args, f.name)
+    if v == f.default or f.name == "stages":
+      continue
+    name = "--" + f.name.replace("_", "-")
+    if isinstance(v, bool):
+      flags.append(name if v else f"--no-{f.name.replace('_', '-')}")
+    elif isinstance(v, tuple):
+      flags += [name, *map(str, v)]
+    elif isinstance(v, str) and v.startswith("-"):
+      flags.append(f"{name}={shlex.quote(v)}")
+    else:
+      flags += [name, shlex.quote(str(v))]
+  return " ".join(["python -m experiments.calib_tables", *flags])
+
+
 def check(args: CalibArgs) -> None:
   bad = [v for v in args.variants if v not in VARIANTS]
   if bad:
@@ -270,7 +290,8 @@ def export(args: CalibArgs, run: Path) -> Path:
            f"summed over K frames)" if rows else "- training log missing",
            "- weights: bfloat16 (the final parameters), loaded back as float32", "",
            "Commands (from the repository root):", "", "```",
-           _shell(generate_argv(args)) + "   # the dataset",
+           driver_command(args) + "   # the whole family, or one step at a time:",
+           _shell(generate_argv(args)),
            _shell(train_argv(args, run.name.split('-seed')[0], int(run.name.split('-seed')[1]) if '-seed' in run.name else 0)),
            *(_shell(eval_argv(args, g, run / "eval" / f"calib-{g}", str(run))) for g in EVALS),
            _shell(probe_argv(args, run)), "```", "",
@@ -567,7 +588,7 @@ def report(args: CalibArgs) -> str:
   line_panels(slope_panels, str(out / "probe_slopes.png"), size=(420, 340))
   md += ["![success against bias magnitude](success_vs_bias.png)", "",
          "![probe responses (seed 0 of each variant)](probe_slopes.png)", ""]
-  cmds = [f"python -m experiments.calib_tables --out {args.out}  # all of the below",
+  cmds = [f"{driver_command(args)}  # all of the below",
           _shell(generate_argv(args))]
   cmds += [_shell(eval_argv(args, g, _bound_dir(args, b, g), policy=b)) for b in BOUNDS for g in EVALS]
   for v in names:

@@ -74,6 +74,10 @@ def test_report_pools_pairs_and_checks_goals(made):
 
 def test_commands_and_bad_input(made):
   assert ct.generate_argv(made)[:3] == ["generate", "--out", f"{made.out}/data"]
+  cmd = ct.driver_command(ct.CalibArgs(out="runs/c", seeds=(1, 2), match_real_frames=False,
+                                       train_flags="--model.depth 2"))
+  assert cmd == ("python -m experiments.calib_tables --out runs/c --seeds 1 2 --no-match-real-frames "
+                 "--train-flags='--model.depth 2'")
   assert "--proprio-frame" in ct.generate_argv(made)
   argv = ct.eval_argv(made, "main", ct.Path("x"), "RUN")
   assert argv[argv.index("--categories") + 1:argv.index("--categories") + 3] == ["nominal", "calib_hard"]
