@@ -93,3 +93,16 @@ def test_table_rows():
                     {k: {"slope": v} for k, v in (("proprio", 0.9), ("actions", 1.1), ("both", 0.05))})])
   assert "| reflective | 90% [80, 100] (N=18) | 80% [70, 90] (N=18) | 0.90 / 1.10 / 0.05 |" in md
   assert "| reactive | 90% [80, 100] (N=18) | 10% [0, 20] (N=18) | – |" in md
+
+
+def test_eval_and_serve_load_a_shipped_policy_like_a_run_dir(shipped):
+  from reflective_jax.envs import suite as suite_lib
+  from reflective_jax.eval import run as eval_run
+  for path in shipped.values():
+    cfg, _, _ = package.load(path)
+    su = suite_lib.make(cfg.model.image_size, proprio_frame="achieved")
+    pol, desc = eval_run.load_policy(eval_run.EvalArgs(run_dir=path, image_size=cfg.model.image_size), su)
+    assert isinstance(pol, policies.VLAPolicy) and desc["checkpoint_step"] is None
+    assert desc["context_frames"] == cfg.model.context_frames
+  with pytest.raises(ValueError, match="drop --step"):
+    eval_run.load_policy(eval_run.EvalArgs(run_dir=shipped["reactive"], step=3, image_size=cfg.model.image_size), su)
