@@ -74,6 +74,9 @@ class CalibArgs:
   """task names for data, evaluation and probe (default: the calib suite's 9 grasp tasks)"""
   episodes_per_task: int = 60
   """attempted expert episodes per task"""
+  blind_chunks: int = 0
+  """> 0: demonstrations start bias-blind for U{0..blind_chunks} chunks, then compensate
+  (``generate --blind-chunks``)"""
   image_size: int = 64
   max_steps: int = 160
   generate_batch: int = 256
@@ -155,7 +158,8 @@ def generate_argv(args: CalibArgs) -> list[str]:
   return ["generate", "--out", str(_data(args)), "--episodes-per-task", str(args.episodes_per_task),
           "--perturbations", *calib_common.CALIB_MIX, "--level", "train", "--proprio-frame",
           "achieved", "--tasks", *(args.tasks or suites.GRASP_TASKS), "--image-size", str(args.image_size),
-          "--max-steps", str(args.max_steps), "--batch-size", str(args.generate_batch)]
+          "--max-steps", str(args.max_steps), "--batch-size", str(args.generate_batch)] + (
+              ["--blind-chunks", str(args.blind_chunks)] if args.blind_chunks else [])
 
 
 def batch_size(args: CalibArgs, name: str) -> int:

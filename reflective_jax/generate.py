@@ -47,6 +47,11 @@ class GenerateArgs:
   start placed in the achieved frame: no single frame shows the bias); see envs.suite"""
   suite: str = "tabletop"
   """suite name; part of every episode's random key"""
+  blind_chunks: int = 0
+  """> 0: in each episode the expert plans bias-blind for its first U{0..blind_chunks}
+  chunks of 10 steps, then compensates: demonstrations of correcting a calibration bias
+  after seeing the consequences of uncorrected commands (the regime a policy meets after
+  its first, context-free chunk)"""
   rollout_offset: int = 0
   """first rollout id (use a different one for evaluation seeds)"""
   image_size: int = 64
@@ -73,6 +78,14 @@ def _perturbation(args, task_id, rollout_id, family):
   return perturb.for_episode(args.suite, task_id, rollout_id, family, args.level)
 
 
+def blind_steps(args: GenerateArgs, task_id: int, rollout_id: int) -> int:
+  """Steps episode (task, rollout) plans bias-blind: 10 x U{0..blind_chunks}, from its key."""
+  if args.blind_chunks <= 0:
+    return 0
+  key = jax.random.fold_in(perturb.episode_key(args.suite, task_id, rollout_id), 7)
+  return 10 * int(jax.random.randint(key, (), 0, args.blind_chunks + 1))
+
+
 def _episodes(args, plan, obs, actions, success) -> list[Episode]:
   out = []
   obs = jax.tree.map(np.asarray, obs)
@@ -90,7 +103,8 @@ def _episodes(args, plan, obs, actions, success) -> list[Episode]:
         proprio=obs["proprio"][b, :n].astype(np.float32), actions=actions[b, :n].astype(np.float32),
         instruction=task.instruction(int(p.paraphrase)), task_id=t, task_name=task.name,
         perturbation=perturb.to_dict(p, fam, args.level) | {"rollout_id": r,
-                                                             "proprio_frame": args.proprio_frame},
+                                                             "proprio_frame": args.proprio_frame,
+                                                             "blind_steps": blind_steps(args, t, r)},
         success=True))
   return out
 
@@ -105,7 +119,8 @@ def generate(args: GenerateArgs) -> Path:
   su = suite_lib.make(args.image_size, max_steps=args.max_steps, proprio_frame=args.proprio_frame)
   # Physics first (frames recorded), pixels after: two small programs compile faster
   # than one scan with the renderer inside.
-  run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, args.max_steps, render=False)))
+  run = jax.jit(jax.vmap(lambda k, t, p, b: expert.rollout(su, k, t, p, args.max_steps, render=False,
+                                                            blind_steps=b)))
   draw = jax.jit(jax.vmap(lambda frames, p, k: jax.lax.map(lambda f: su.render(f, p, k), frames)))
   kept = attempted = skipped = 0
   t0 = time.time()
@@ -118,7 +133,8 @@ def generate(args: GenerateArgs) -> Path:
                       for t, r, _ in padded])
     specs = tasks.stack_specs([tasks.get_task(t) for t, _, _ in padded])
     perts = jax.tree.map(lambda *a: jnp.stack(a), *[_perturbation(args, *x) for x in padded])
-    obs, actions, success, final = run(keys, specs, perts)
+    blind = jnp.asarray([blind_steps(args, t, r) for t, r, _ in padded], jnp.int32)
+    obs, actions, success, final = run(keys, specs, perts, blind)
     obs["third_person"], obs["wrist"] = draw(obs.pop("frame"), perts, final.noise_key)
     episodes = _episodes(args, shard, obs, actions, success)
     attempted += len(shard)

@@ -369,6 +369,13 @@ def test_blind_expert_fails_where_the_compensating_one_succeeds(su_achieved):
   assert out[True, "hard"][0].all() and out[True, "none"][0].all() and out[False, "none"][0].all()
   assert not out[False, "hard"][0].any()
   np.testing.assert_array_equal(out[True, "none"][1], out[False, "none"][1])
+  # Blind for the first 20 steps, then compensating: the same commands as the blind expert
+  # until the switch, and the episode still solved (the plan moved into the achieved frame).
+  late = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su_a, k, t, p, 160, render=False, blind_steps=20)))
+  _, actions, success, _ = late(keys, specs, hard)
+  np.testing.assert_array_equal(np.asarray(actions)[:, :20], out[False, "hard"][1][:, :20])
+  assert np.abs(np.asarray(actions)[:, 25, :3] - out[False, "hard"][1][:, 25, :3]).max() > 0.01
+  assert np.asarray(success).any(-1).all()
 
 
 # ----------------------------------------------------------------------------- expert

@@ -37,9 +37,10 @@ _CLOSE_STEPS, _RELEASE_STEPS = 8, 6
 class ExpertState:
   phase: at.Int[at.Array, ""]
   timer: at.Int[at.Array, ""]
-  goal: at.Float[at.Array, "3"]     # achieved-frame TCP goal (rate-limited)
+  goal: at.Float[at.Array, "3"]     # TCP goal (rate-limited), in the frame it plans in
   yaw: at.Float[at.Array, ""]
   grip: at.Float[at.Array, ""]
+  compensating: at.Bool[at.Array, ""]   # the goal's frame: achieved (True) or commanded
 
 
 def planning_pose(su: Suite, state: State, compensate: at.Bool[at.ArrayLike, ""] = True):
@@ -56,7 +57,8 @@ def init(su: Suite, state: State, compensate: at.Bool[at.ArrayLike, ""] = True) 
   """Expert memory at the start of an episode: the goal is where the TCP is (believed)."""
   pos, quat = planning_pose(su, state, compensate)
   return ExpertState(phase=jnp.int32(0), timer=jnp.int32(0), goal=pos,
-                     yaw=_yaw(quat), grip=jnp.float32(1.0))
+                     yaw=_yaw(quat), grip=jnp.float32(1.0),
+                     compensating=jnp.asarray(compensate, bool))
 
 
 def _yaw(q):
@@ -76,7 +78,12 @@ def _wrap(a):
 def act(su: Suite, state: State, es: ExpertState,
         compensate: at.Bool[at.ArrayLike, ""] = True) -> tuple[at.Float[at.Array, "7"], ExpertState]:
   """One expert command (float32[7], before the hidden bias) and the next memory;
-  ``compensate=False`` gives the bias-blind expert (module docstring)."""
+  ``compensate=False`` gives the bias-blind expert (module docstring). When
+  ``compensate`` changes from one call to the next, the goal moves into the new frame
+  (by +-t_b), so an expert that starts blind and then compensates keeps its plan."""
+  comp = jnp.asarray(compensate, bool)
+  switch = jnp.where(comp & ~es.compensating, 1.0, jnp.where(~comp & es.compensating, -1.0, 0.0))
+  es = es.replace(goal=es.goal + switch * state.perturbation.bias_pos, compensating=comp)
   spec = state.task
   objs = su.object_pos(state)
   fixes = su.fixture_pos(state)
@@ -147,7 +154,7 @@ def act(su: Suite, state: State, es: ExpertState,
   timeout = timer > jnp.where(is_push & (ph == CLOSE), 2 * PHASE_TIMEOUT, PHASE_TIMEOUT)
   advance = jnp.where(is_push, push_next, pick_next) | timeout & (ph < RETREAT)
   new = ExpertState(phase=ph + advance.astype(jnp.int32), timer=jnp.where(advance, 0, timer),
-                    goal=goal, yaw=yaw, grip=jnp.asarray(wp_grip, jnp.float32))
+                    goal=goal, yaw=yaw, grip=jnp.asarray(wp_grip, jnp.float32), compensating=comp)
   return command_for(state, goal, yaw, wp_grip, compensate), new
 
 
@@ -164,20 +171,25 @@ def command_for(state: State, goal, yaw, grip,
 
 
 def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturbation,
-            num_steps: int, render: bool = True, compensate: at.Bool[at.ArrayLike, ""] = True):
+            num_steps: int, render: bool = True, compensate: at.Bool[at.ArrayLike, ""] = True,
+            blind_steps: at.Int[at.ArrayLike, ""] = 0):
   """One expert episode (vmap it for batches). Returns per-step observations (before
   each action), actions f32[T, 7], success bool[T] (after each action), final State.
   With ``render=False`` the observations are {"proprio", "frame"}: the render inputs
-  (``suite.Frame``), to be rendered later with ``Suite.render`` (cheaper to compile)."""
+  (``suite.Frame``), to be rendered later with ``Suite.render`` (cheaper to compile).
+  ``blind_steps``: the expert plans bias-blind for the episode's first ``blind_steps``
+  steps, then compensates (an expert that corrects its calibration after seeing the
+  consequences of its first commands)."""
 
   def body(carry, _):
     state, es = carry
     obs = su.observe(state) if render else {"proprio": su.proprio(state), "frame": su.frame(state)}
-    action, es = act(su, state, es, compensate)
+    action, es = act(su, state, es, jnp.logical_and(compensate, state.step >= blind_steps))
     state = su.step(state, action)
     return (state, es), (obs, action, state.success)
 
   state = su.reset(rng, task, perturbation)
-  (state, _), (obs, actions, success) = jax.lax.scan(body, (state, init(su, state, compensate)), None,
+  es0 = init(su, state, jnp.logical_and(compensate, 0 >= jnp.asarray(blind_steps)))
+  (state, _), (obs, actions, success) = jax.lax.scan(body, (state, es0), None,
                                                      length=num_steps)
   return obs, actions, success, state
