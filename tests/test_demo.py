@@ -106,3 +106,10 @@ def test_eval_and_serve_load_a_shipped_policy_like_a_run_dir(shipped):
     assert desc["context_frames"] == cfg.model.context_frames
   with pytest.raises(ValueError, match="drop --step"):
     eval_run.load_policy(eval_run.EvalArgs(run_dir=shipped["reactive"], step=3, image_size=cfg.model.image_size), su)
+
+
+def test_probe_loads_a_shipped_policy_with_exact_eviction(shipped):
+  pol, desc = probe.load(shipped["reflective"], None, None, 32)
+  assert pol.eviction == "exact" and desc["context"] == "OAO'" and desc["context_frames"] == 4
+  with pytest.raises(ValueError, match="--run-dir is required"):
+    probe.load("", None, None, 32)
