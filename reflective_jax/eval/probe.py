@@ -125,13 +125,11 @@ def intervention_responses(predict: Callable, deltas_m: Sequence[float], kind: s
   if kind not in _SIGNS:
     raise ValueError(f"unknown intervention {kind!r}; valid: {KINDS}")
   sp, sa = _SIGNS[kind]
-  base = None
+  base = np.asarray(predict(None, None)).mean(1)                 # [N, 3]
   out = []
   for delta in deltas_m:
     row = []
     for x in range(axes):
-      if base is None:
-        base = np.asarray(predict(None, None)).mean(1)          # [N, 3]
       shift = np.zeros((base.shape[0], 3), np.float32)
       shift[:, x] = delta
       pos = np.asarray(predict(sp * shift, sa * shift)).mean(1)
