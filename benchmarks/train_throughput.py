@@ -82,14 +82,17 @@ def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
   if args.smoke:
     model = get_config("tiny", image_size=32, patch_size=16, context_frames=2, max_lang_tokens=6,
                        remat=args.remat, remat_policy=model.remat_policy, **overrides)
+  if args.blocks_from:
+    tuned = tuned_blocks(args.blocks_from).get(block_sizes.padded_head_dim(model.head_dim))
+    if tuned is not None:
+      model = model.replace(attention_blocks=repr(tuned))
   return cfg.replace(model=model, data=cfg.data.replace(path="", batch_size=batch), mesh=args.mesh,
                      grad_accum=1, ema_decay=0.0, fsdp_min_bytes=0 if args.smoke else cfg.fsdp_min_bytes)
 
 
-def use_tuned_blocks(path: str) -> dict[int, "block_sparse.BlockSizes"]:
-  """Makes the ``pallas`` attention use the blocks a ``mask_kernels.py --json`` run chose
-  (its ``"blocks"``: padded head dim -> ``repr(BlockSizes)``; untuned dims are skipped),
-  through ``block_sparse.TUNED``. Returns what it set."""
+def tuned_blocks(path: str) -> dict[int, "block_sparse.BlockSizes"]:
+  """The blocks a ``mask_kernels.py --json`` run chose (its ``"blocks"``: padded head dim
+  -> ``repr(BlockSizes)``; untuned dims are skipped), for ``ModelConfig.attention_blocks``."""
   try:
     with open(path) as f:
       chosen = json.load(f).get("blocks") or {}
@@ -101,7 +104,6 @@ def use_tuned_blocks(path: str) -> dict[int, "block_sparse.BlockSizes"]:
   if not tuned:
     raise SystemExit(f"--blocks-from {path}: it holds no tuned block sizes ('blocks': {chosen}); "
                      "run benchmarks/mask_kernels.py with --tune")
-  block_sizes.TUNED.update(tuned)
   return tuned
 
 
@@ -213,8 +215,8 @@ def section(rows: list[dict], args: Args, argv: list[str]) -> str:
       f"{args.remat}, policy per row), synthetic batches, {args.steps} timed steps after {args.warmup} warm-up; "
       "MFU = MaxText-style FLOPs (6 x matmul params x tokens + attention over allowed mask pairs, "
       "no remat recompute) / (devices x dense bf16 peak: H100/H200 989 TFLOP/s); n/a on CPU",
-      *([f"- pallas attention blocks (`--blocks-from`): {block_sizes.TUNED}"]
-        if block_sizes.TUNED else []),
+      *([f"- pallas attention blocks (`--blocks-from`): {tuned_blocks(args.blocks_from)}"]
+        if args.blocks_from else []),
       "", table(rows)])
 
 
@@ -227,7 +229,7 @@ def main(argv: list[str] | None = None) -> None:
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                f" --xla_dump_to={args.hlo_dir} --xla_dump_hlo_module_re=jit_step")
   if args.blocks_from:
-    print(f"pallas attention blocks from {args.blocks_from}: {use_tuned_blocks(args.blocks_from)}",
+    print(f"pallas attention blocks from {args.blocks_from}: {tuned_blocks(args.blocks_from)}",
           flush=True)
   if len(args.batch_sizes) != len(args.experiments):
     raise SystemExit(f"--batch-sizes {args.batch_sizes} needs one entry per experiment "

@@ -245,22 +245,24 @@ def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
   assert sum("[dkv]" in line for line in logged) == len(sweeps["dkv"])
 
 
-def test_train_throughput_blocks_from_a_tuner_json(tmp_path, monkeypatch):
-  from reflective_jax.kernels import block_sizes, block_sparse  # pylint: disable=import-outside-toplevel
+def test_train_throughput_blocks_from_a_tuner_json(tmp_path):
+  from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
   script = _load_script("train_throughput")
-  monkeypatch.setattr(block_sizes, "TUNED", {})
   chosen = block_sparse.BlockSizes(block_q_dkv=16, block_k_dkv=64, dkv_key_major=True,
                                    num_warps_dkv=4)
   path = tmp_path / "mask.json"
   path.write_text(json.dumps({"blocks": {"256": repr(chosen), "128": "None"}}))
-  assert script.use_tuned_blocks(str(path)) == {256: chosen}
-  assert block_sparse.BlockSizes.for_head_dim(256) == chosen
-  assert block_sparse.BlockSizes.for_head_dim(64) != chosen
+  assert script.tuned_blocks(str(path)) == {256: chosen}
+  args = script.Args(experiments=("base_pi05",), batch_sizes=(4,), blocks_from=str(path))
+  assert script._config("base_pi05", 4, args).model.blocks() == chosen   # head dim 256
+  small = script._config("reflective_k8", 32, args).model
+  assert small.attention_blocks == "" and small.blocks() == block_sparse.BlockSizes.for_head_dim(
+      small.head_dim) != chosen
   with pytest.raises(SystemExit, match="no such file"):
-    script.use_tuned_blocks(str(tmp_path / "missing.json"))
+    script.tuned_blocks(str(tmp_path / "missing.json"))
   path.write_text(json.dumps({"blocks": {"128": "None"}}))
   with pytest.raises(SystemExit, match="no tuned block sizes"):
-    script.use_tuned_blocks(str(path))
+    script.tuned_blocks(str(path))
   with pytest.raises(ValueError, match="unknown field 'block_z'.*valid"):
     block_sparse.BlockSizes.parse("BlockSizes(block_z=3)")
   with pytest.raises(ValueError, match="block_q='1.5'.*not an int or True/False"):

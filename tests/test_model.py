@@ -10,6 +10,8 @@ import pytest
 from reflective_jax.model import attention, batch as batch_lib, cache as cache_lib
 from reflective_jax.model import configs, layout as layout_lib, masks, policy
 from reflective_jax.model.masks import Role
+from reflective_jax.kernels.block_sizes import BlockSizes
+from reflective_jax.model import transformer
 
 K = 3
 CFG = configs.get_config("tiny", context_frames=K, max_lang_tokens=6, image_size=32, patch_size=16)
@@ -432,6 +434,15 @@ def test_config_errors_and_base_param_count():
   with pytest.raises(ValueError, match="act_attention='flash'; valid: None or .*'decode'"):
     dataclasses.replace(CFG, act_attention="flash")
   assert CFG.act_attention is None and CFG.act_backend == CFG.attention == "xla"
+  with pytest.raises(ValueError, match="unknown field 'block_z'"):
+    CFG.replace(attention_blocks="BlockSizes(block_z=16)")
+  assert CFG.blocks() == BlockSizes.for_head_dim(CFG.head_dim)
+  tuned = CFG.replace(attention="pallas", attention_blocks="BlockSizes(block_q=32, block_k=16)")
+  assert tuned.blocks() == BlockSizes(block_q=32, block_k=16)
+  ids = jnp.zeros((1, 24), jnp.int32)   # the config's blocks reach the kernel's plan
+  prepared = transformer.prepare(tuned, transformer.Tokens(ids, ids, ids), 0, "pallas")
+  assert tuned.blocks() != CFG.blocks()
+  assert prepared["plan"].fwd_rows.shape[1] == 128 // 32   # padded to 128 (block_q_dq's class default)
   assert CFG.replace(act_attention="decode").act_backend == "decode"
   with pytest.raises(ValueError, match="images"):
     bad = batch_lib.fake_batch(dataclasses.replace(CFG, image_size=48, patch_size=16), 1)
@@ -528,6 +539,11 @@ def test_pallas_backend_in_the_model(params):
   np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
   for g, r in zip(jax.tree.leaves(got[1]), jax.tree.leaves(ref[1])):
     np.testing.assert_allclose(g, r, atol=2e-5, rtol=2e-4)
+  # Tiles from the config (``attention_blocks``), not the head dim's defaults: same loss.
+  tiles = CFG.replace(attention="pallas", attention_blocks="BlockSizes(block_q=16, block_k=32, "
+                      "block_q_dq=16, block_k_dq=16, block_q_dkv=16, block_k_dkv=32)")
+  loss = jax.jit(lambda p: policy.loss(tiles, p, batch, jax.random.key(4))[0])(params)
+  np.testing.assert_allclose(loss, ref[0], rtol=1e-5)
 
 
 def test_pallas_plan_is_built_once_per_decode_call(params, monkeypatch):

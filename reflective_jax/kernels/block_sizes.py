@@ -1,9 +1,9 @@
 """Tile shapes and launch parameters of the block-sparse attention kernels.
 
-``BlockSizes`` is plain data: the model passes one through ``attention.prepare`` /
-``block_sparse.attend`` (``block_sizes=``), ``BlockSizes.for_head_dim`` gives the measured
-defaults, and ``BlockSizes.parse`` reads the ``repr`` a tuner run logs
-(benchmarks/mask_kernels.py) back.
+``BlockSizes`` is plain data: a model's ``ModelConfig.attention_blocks`` holds one as its
+``repr`` and passes it through ``attention.prepare`` / ``block_sparse.attend``
+(``block_sizes=``); ``BlockSizes.for_head_dim`` gives the measured defaults, and
+``BlockSizes.parse`` reads the ``repr`` a tuner run logs (benchmarks/mask_kernels.py) back.
 """
 
 from __future__ import annotations
@@ -51,11 +51,7 @@ class BlockSizes:
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
     """Defaults per head dim, the fastest of the tuner's candidates on an H100 at K=8,
     L=2304 (benchmarks/RESULTS.md).
-    E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the class defaults. ``TUNED`` entries
-    (keyed by padded head dim) take precedence."""
-    tuned = TUNED.get(padded_head_dim(head_dim))
-    if tuned is not None:
-      return tuned
+    E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the class defaults."""
     if head_dim <= 128:
       return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                  block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3)
@@ -99,8 +95,3 @@ class BlockSizes:
   def multiple(self) -> int:
     return max(dataclasses.astuple(self)[:6])
 
-
-# Blocks that ``BlockSizes.for_head_dim`` returns instead of its defaults, keyed by padded
-# head dim; empty unless a benchmark sets it from a tuner's run (train_throughput.py
-# --blocks-from). To become a ``ModelConfig`` field that ``attention.prepare`` receives.
-TUNED: dict[int, BlockSizes] = {}

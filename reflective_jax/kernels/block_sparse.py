@@ -37,11 +37,11 @@ from jax.experimental.pallas import triton as plgpu
 
 from reflective_jax import array_typing as at
 from reflective_jax.kernels import common, reference
-from reflective_jax.kernels.block_sizes import TUNED, BlockSizes, padded_head_dim  # noqa: F401
+from reflective_jax.kernels.block_sizes import BlockSizes, padded_head_dim  # noqa: F401
 from reflective_jax.kernels.plan import Layout, Plan, make_plan
 from reflective_jax.model.masks import range_form  # noqa: F401  (re-exported)
 
-__all__ = ["ATTENTION_QUERY", "ATTENTION_RESIDUAL", "TUNED", "BlockSizes", "Plan", "attend",
+__all__ = ["ATTENTION_QUERY", "ATTENTION_RESIDUAL", "BlockSizes", "Plan", "attend",
            "make_plan", "range_form"]
 
 ATTENTION_RESIDUAL = "attention_residual"   # checkpoint_name of the kernel's residuals
@@ -407,6 +407,10 @@ def attend(
   cfg = _Config(blocks=blocks, scale=float(e ** -0.5 if scale is None else scale),
                 groups=hq // hkv, interpret=bool(interpret), backward=backward)
   plan = make_plan(q_layout, k_layout, blocks) if plan is None else plan
+  if plan.fwd_rows.shape[1] * blocks.block_q != plan.k_end.shape[1]:
+    raise ValueError(f"block_sparse.attend: the plan's {plan.fwd_rows.shape[1]} query tiles over "
+                     f"{plan.k_end.shape[1]} padded queries were made for other blocks than "
+                     f"{blocks}; pass the block_sizes the plan was made with")
   qs = _permute(q, plan.q_perm, plan.q_inv, plan.q_id)
   ks = _permute(k, plan.k_perm, plan.k_inv, plan.k_id)
   vs = _permute(v, plan.k_perm, plan.k_inv, plan.k_id)

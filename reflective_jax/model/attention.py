@@ -124,16 +124,17 @@ BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas
             "splash": _splash}
 
 
-def prepare(backend: str, q_layout: Layout, k_layout: Layout, head_dim: int) -> dict:
+def prepare(backend: str, q_layout: Layout, k_layout: Layout,
+            blocks: block_sparse.BlockSizes) -> dict:
   """Backend keyword arguments that depend on the layouts only, built once and passed to
   every ``attend`` call over the same layouts (all layers of a model call): the dense
   mask for ``DENSE_MASK_BACKENDS``, the block-sparse kernel's ``plan`` for ``pallas``
-  (range order, ranges and tile lists: sorts that would otherwise run in every layer)."""
+  (range order, ranges and tile lists over ``blocks``' tiles: sorts that would otherwise
+  run in every layer)."""
   if backend in DENSE_MASK_BACKENDS:
     return {"mask": masks.block_causal_mask(*q_layout, *k_layout)}
   if backend == "pallas":
-    return {"plan": block_sparse.make_plan(q_layout, k_layout,
-                                           block_sparse.BlockSizes.for_head_dim(head_dim))}
+    return {"plan": block_sparse.make_plan(q_layout, k_layout, blocks)}
   return {}
 
 

@@ -13,6 +13,7 @@ import dataclasses
 from typing import Literal
 
 from reflective_jax.cameras import CAMERAS
+from reflective_jax.kernels.block_sizes import BlockSizes
 
 Context = Literal["none", "O", "OA", "OAO'"]
 CONTEXTS: tuple[str, ...] = ("none", "O", "OA", "OAO'")
@@ -92,6 +93,10 @@ class ModelConfig:
   # Training prefix padded with PAD tokens (invisible to every mask rule) to a multiple of
   # this, so the VLM's GEMMs see a round token count (1 = no padding; values unchanged).
   pad_prefix_to: int = 1
+  # Tile shapes of the pallas kernels as ``repr(BlockSizes)`` (fields left out keep their
+  # class defaults; ``benchmarks/mask_kernels.py --tune`` prints one); "" =
+  # ``BlockSizes.for_head_dim(head_dim)``, the measured defaults.
+  attention_blocks: str = ""
 
   def __post_init__(self):
     if self.context not in CONTEXTS:
@@ -117,12 +122,21 @@ class ModelConfig:
     if self.pad_prefix_to < 1:
       raise ValueError(f"ModelConfig.pad_prefix_to must be >= 1 (1 = no padding), got "
                        f"{self.pad_prefix_to}")
+    if self.attention_blocks:
+      self.blocks()   # raises a ValueError naming the bad field
     if self.remat_policy not in REMAT_POLICIES:
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r}; valid: {REMAT_POLICIES}")
     if self.remat_policy in _NAMED_POLICIES and self.attention != "pallas":
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r} names the residuals of the "
                        f"block-sparse kernel, which attention={self.attention!r} does not run; "
                        "set attention='pallas' or choose another remat_policy")
+
+  def blocks(self) -> BlockSizes:
+    """The pallas kernels' tile shapes: ``attention_blocks`` parsed, or the defaults for
+    ``head_dim``."""
+    if self.attention_blocks:
+      return BlockSizes.parse(self.attention_blocks)
+    return BlockSizes.for_head_dim(self.head_dim)
 
   def checkpointed(self, fn):
     """``fn`` under ``jax.checkpoint`` with ``remat_policy`` if ``remat``, else ``fn``.

@@ -139,6 +139,8 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   k = attention.apply_rope(jnp.concatenate(ks, axis=1), q_tok.pos)   # RoPE is per position
   v = jnp.concatenate(vs, axis=1)
   kw = dict(prepared or {})
+  if backend == "pallas":   # the tiles the plan was made with (``prepare``)
+    kw["block_sizes"] = cfg.blocks()
   split = ext_kv is not None and cfg.split_cache_attention and backend == "xla"
   if ext_kv is not None:
     ext_k = ext_kv[0].astype(dtype)
@@ -236,7 +238,7 @@ def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str) -> dict:
   """``attention.prepare`` for ``decode``'s layouts: queries are ``tokens`` after the first
   ``n_ext`` (the external cache), keys all of them."""
   return attention.prepare(backend, (tokens.frame[:, n_ext:], tokens.role[:, n_ext:]),
-                           (tokens.frame, tokens.role), cfg.head_dim)
+                           (tokens.frame, tokens.role), cfg.blocks())
 
 
 def rotate_cache_keys(k: at.Float[at.Array, "X B S Hkv E"], pos: at.Int[at.Array, "B S"]
