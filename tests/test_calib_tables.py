@@ -1,12 +1,15 @@
-"""experiments/calib_tables.py: the commands it lists and the report it writes, on
-synthetic evaluation and probe files whose numbers are known."""
+"""experiments/calib_tables.py and its report (experiments/calib_report.py): the commands
+it lists and the report it writes, on synthetic evaluation and probe files whose numbers
+are known."""
 
 import json
 
 import reflective_jax  # noqa: F401
 import pytest
 
+from experiments import calib_report as cr
 from experiments import calib_tables as ct
+from experiments.paper_report import run_name
 
 
 def _episodes(rates: dict[str, float], n: int, offset: int = 0) -> list[dict]:
@@ -40,13 +43,13 @@ def made(tmp_path):
   n = 40
   for s in args.seeds:
     for v, hard in (("calib_reactive_k1", 0.1), ("calib_oao_k4", 0.8 - 0.1 * s)):
-      run = tmp_path / ct.run_name(v, s)
+      run = tmp_path / run_name(v, s)
       _write(run / "eval" / "calib-main", _episodes({"nominal": 0.9, "calib_hard": hard}, n))
       _write(run / "eval" / "calib-extra", _episodes({"calib_extrap": hard / 2, "camera_hard": 0.8}, n))
-      _probe(run / "probe", {"proprio": 0.0, "actions": 0.0, "both": 0.0} if v == ct.BASELINE else
+      _probe(run / "probe", {"proprio": 0.0, "actions": 0.0, "both": 0.0} if v == cr.BASELINE else
              {"proprio": 0.95, "actions": 1.05, "both": 0.05})
       (run / "config.json").write_text(json.dumps({"data": {"batch_size": 64}}))
-  for b in ct.BOUNDS:
+  for b in cr.BOUNDS:
     rate = 0.0 if b == "blind_expert" else 1.0
     _write(tmp_path / "bounds" / b / "calib-main", _episodes({"nominal": 1.0, "calib_hard": rate}, n))
     _write(tmp_path / "bounds" / b / "calib-extra", _episodes({"calib_extrap": rate, "camera_hard": 1.0}, n))

@@ -1,6 +1,7 @@
-"""The issue-8 experiment driver (experiments/paper_tables.py) without running it: every
-variant's commands parse to matched-budget configs, and the report computes its tables
-and goal checks from the evaluation files (synthetic here, with known counts)."""
+"""The experiment driver (experiments/paper_tables.py) and its report
+(experiments/paper_report.py) without running them: every variant's commands parse to
+matched-budget configs, and the report computes its tables and goal checks from the
+evaluation files (synthetic here, with known counts)."""
 
 import dataclasses
 import json
@@ -8,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from experiments import paper_report as pr
 from experiments import paper_tables as pt
 from reflective_jax.eval import report
 from reflective_jax.train import loop
@@ -15,9 +17,9 @@ from reflective_jax.train import loop
 
 def test_variants_share_one_budget():
   args = pt.PaperArgs(out="/tmp/p", frames_per_batch=64, train_flags="--steps 12 --optim.lr 3e-4")
-  cfgs = {v: loop.parse(pt.train_argv(args, v)[1:]) for v in pt.VARIANTS}
+  cfgs = {v: loop.parse(pt.train_argv(args, v)[1:]) for v in pr.VARIANTS}
   for v, c in cfgs.items():
-    assert (c.model.context, c.model.context_frames) == pt.VARIANTS[v]
+    assert (c.model.context, c.model.context_frames) == pr.VARIANTS[v]
     assert c.data.batch_size * c.model.context_frames == 64
     assert c.run_dir == f"/tmp/p/{v}" and c.data.path == "/tmp/p/data"
   # Apart from context, K and batch size the configs are identical.
@@ -30,7 +32,7 @@ def test_variants_share_one_budget():
   e = tyro.cli(eval_run.EvalArgs, args=pt.eval_argv(args, "k4", "plus-hard")[1:])
   assert (e.run_dir, e.suite, e.episodes_per_task) == ("/tmp/p/k4", "plus-hard", 25)
   no_proprio = dataclasses.replace(args, extra_train_flags="--model.no-use-proprio")
-  assert all(not loop.parse(pt.train_argv(no_proprio, v)[1:]).model.use_proprio for v in pt.VARIANTS)
+  assert all(not loop.parse(pt.train_argv(no_proprio, v)[1:]).model.use_proprio for v in pr.VARIANTS)
   assert all(c.model.use_proprio for c in cfgs.values())
   with pytest.raises(ValueError, match="unknown variants \\['k3'\\]"):
     pt._check(dataclasses.replace(args, variants=("k3",)))
@@ -47,7 +49,7 @@ def test_match_real_frames_sizes_batches_by_valid_frames(monkeypatch, tmp_path):
     pt.batch_size(args, "k4")
   lengths = np.array([60, 61, 59, 75])
   monkeypatch.setattr(pt, "_episode_lengths", lambda a: lengths)
-  for v, (_, k) in pt.VARIANTS.items():
+  for v, (_, k) in pr.VARIANTS.items():
     cfg = loop.parse(pt.train_argv(args, v)[1:])
     valid = sampler.mean_valid_frames(lengths, k, cfg.model.chunk, 5)
     assert cfg.data.batch_size == round(60 / valid), v
@@ -73,7 +75,7 @@ def test_report_tables_and_goals(tmp_path):
     _write_eval(run_dir, "nominal", {"nominal": nom}, n)
     (run_dir / "metrics.jsonl").write_text("\n".join(
         json.dumps({"step": s, "loss": 4.0 / s, "valid_frames": 2.0}) for s in (10, 20, 30)))
-  _write_eval(tmp_path / "reflective_k8", pt.BLIND, {"camera_dagger": 60, "robot_calib_dagger": 75}, n)
+  _write_eval(tmp_path / "reflective_k8", pr.BLIND, {"camera_dagger": 60, "robot_calib_dagger": 75}, n)
   md = pt.report(args)
   lo, hi = report.wilson(150, n)
   # --blind-eval: plus-hard with and without context side by side, only for variants that have it.
@@ -82,14 +84,14 @@ def test_report_tables_and_goals(tmp_path):
   assert f"| reflective_k8 | OAO' | 8 | 46.7" in blind and f"25.0 [{100 * lo_b:.1f}, {100 * hi_b:.1f}]" in blind
   assert "ablation_O" not in blind
   assert pt.eval_names(dataclasses.replace(args, blind_eval=True), "reactive_k1") == ("nominal", "plus-hard")
-  argv = pt.eval_argv(args, "reflective_k8", pt.BLIND)
+  argv = pt.eval_argv(args, "reflective_k8", pr.BLIND)
   import tyro
   from reflective_jax.eval import run as eval_run
   e = tyro.cli(eval_run.EvalArgs, args=argv[1:])
   assert (e.suite, e.blind_context) == ("plus-hard", True)
-  assert e.out == str(tmp_path / "reflective_k8" / "eval" / pt.BLIND)
+  assert e.out == str(tmp_path / "reflective_k8" / "eval" / pr.BLIND)
   assert f"50.0 [{100 * lo:.1f}, {100 * hi:.1f}]" in md      # reflective_k8, Rob. Calib†
-  goals = pt.goal_checks({v: pt._load(args, v) for v in successes})
+  goals = pr.goal_checks({v: pr._load(args, v) for v in successes})
   assert goals[0].startswith("- Reflective K=8 ≥ 10 points") and ": met (+20.0 points" in goals[0]
   assert ": not met (-3.3 points)" in goals[1]                # 230 vs 240 of 300 nominally
   assert ": met (O 38.3, OA 39.2, OAO' 48.3)" in goals[2]
@@ -98,7 +100,7 @@ def test_report_tables_and_goals(tmp_path):
   assert summary["trained"]["reactive_k1"]["steps"] == 30
   assert "Matched budget: every variant trained 30 steps." in md
   # A missing variant is reported as not measured, not as a number.
-  assert pt.goal_checks({})[0] == "- Rob. Calib† gap: not measured."
+  assert pr.goal_checks({})[0] == "- Rob. Calib† gap: not measured."
 
 
 def test_report_describes_runs_with_their_stored_arguments(tmp_path):
@@ -139,10 +141,10 @@ def test_seeds_pool_per_cell_and_pair_with_the_baseline(tmp_path):
   calib = {("reactive_k1", 0): set(range(10)), ("reactive_k1", 1): set(range(8)),
            ("k4", 0): set(range(4, 16)), ("k4", 1): set(range(14))}
   for (v, s), ids in calib.items():
-    run_dir = tmp_path / pt.run_name(v, s)
+    run_dir = tmp_path / pr.run_name(v, s)
     _write_episodes(run_dir, "plus-hard", {"camera_dagger": set(range(5)), "robot_calib_dagger": ids}, n)
     _write_episodes(run_dir, "nominal", {"nominal": set(range(15))}, n)
-  pooled = pt._load(args, "k4")["robot_calib_dagger"]
+  pooled = pr._load(args, "k4")["robot_calib_dagger"]
   assert (pooled["successes"], pooled["n"], pooled["seeds"]) == (26, 40, 2)
   assert pooled["ci95"] == list(report.wilson(26, 40))
   md = pt.report(args)
@@ -158,20 +160,20 @@ def test_seeds_pool_per_cell_and_pair_with_the_baseline(tmp_path):
   assert "k4-seed1 --seed 1" not in md and "--run-dir " + str(tmp_path / "k4-seed1") in md
   assert "did not all train on the same data" not in md
   for v, s in calib:                               # one seed's dataset was regenerated elsewhere
-    (tmp_path / pt.run_name(v, s) / "norm_stats.json").write_text("{\"mean\": %d}" % (s == 1))
-  assert pt.data_groups(args) == [["reactive_k1", "k4"], ["reactive_k1-seed1", "k4-seed1"]]
+    (tmp_path / pr.run_name(v, s) / "norm_stats.json").write_text("{\"mean\": %d}" % (s == 1))
+  assert pr.data_groups(args) == [["reactive_k1", "k4"], ["reactive_k1-seed1", "k4-seed1"]]
   assert "did not all train on the same data" in pt.report(args)
   with pytest.raises(ValueError, match="distinct seeds"):
     pt._check(dataclasses.replace(args, seeds=(1, 1)))
   # Arguments stored before --seeds (one `seed`) are read as seed 0, and refused otherwise.
   pt._save_args(args)
-  stored = json.loads((tmp_path / pt.ARGS_FILE).read_text())
+  stored = json.loads((tmp_path / pr.ARGS_FILE).read_text())
   assert "seeds" not in stored
-  (tmp_path / pt.ARGS_FILE).write_text(json.dumps({**stored, "seed": 0}))
-  assert pt._made_with(args)[1] == []
-  (tmp_path / pt.ARGS_FILE).write_text(json.dumps({**stored, "seed": 3}))
+  (tmp_path / pr.ARGS_FILE).write_text(json.dumps({**stored, "seed": 0}))
+  assert pr.made_with(args)[1] == []
+  (tmp_path / pr.ARGS_FILE).write_text(json.dumps({**stored, "seed": 3}))
   with pytest.raises(ValueError, match="seed 3"):
-    pt._made_with(args)
+    pr.made_with(args)
 
 
 def test_worker_processes_get_their_variant_and_seed(monkeypatch):
@@ -186,9 +188,9 @@ def test_goal_thresholds_are_inclusive():
   def cell(k, n=300):
     return {"robot_calib_dagger": report.rate_summary(k, n), "nominal": report.rate_summary(k, n)}
   # 246 vs 252 of 300 is exactly -2.0 points (in floating point, -2.0000000000000018).
-  goals = pt.goal_checks({"reactive_k1": cell(252), "reflective_k8": cell(246)})
+  goals = pr.goal_checks({"reactive_k1": cell(252), "reflective_k8": cell(246)})
   assert ": met (-2.0 points)" in goals[1]
-  assert ": not met (-2.3 points)" in pt.goal_checks({"reactive_k1": cell(253), "reflective_k8": cell(246)})[1]
+  assert ": not met (-2.3 points)" in pr.goal_checks({"reactive_k1": cell(253), "reflective_k8": cell(246)})[1]
 
 
 def test_goals_pool_only_the_seeds_both_variants_have(tmp_path):
@@ -199,11 +201,11 @@ def test_goals_pool_only_the_seeds_both_variants_have(tmp_path):
   # worse, so pooling it in would flatter reflective_k8 by 10 points.
   calib = {("reactive_k1", 0): 10, ("reactive_k1", 1): 6, ("reflective_k8", 0): 12}
   for (v, s), k in calib.items():
-    run_dir = tmp_path / pt.run_name(v, s)
+    run_dir = tmp_path / pr.run_name(v, s)
     _write_episodes(run_dir, "plus-hard", {"camera_dagger": set(range(5)),
                                            "robot_calib_dagger": set(range(k))}, n)
     _write_episodes(run_dir, "nominal", {"nominal": set(range(k))}, n)
-  assert pt.common_seeds(args, ("reactive_k1", "reflective_k8")) == (0,)
+  assert pr.common_seeds(args, ("reactive_k1", "reflective_k8")) == (0,)
   md = pt.report(args)
   goals = md.split("### Goals")[1].split("###")[0]
   assert "not met (+10.0 points" in goals and "met (+10.0 points)" in goals
