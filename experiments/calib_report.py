@@ -21,7 +21,7 @@ import numpy as np
 
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 from experiments import calib_common
-from experiments.paper_report import run_name
+from experiments.paper_report import rate_cell, run_name
 
 if TYPE_CHECKING:
   from experiments.calib_tables import CalibArgs
@@ -102,14 +102,6 @@ def _pool_pairs(pairs: list[dict]) -> dict | None:
   n, a, b = (sum(p[k] for p in pairs) for k in ("n", "only_base", "only_other"))
   return {"n": n, "only_base": a, "only_other": b, "diff_points": 100 * (b - a) / n,
           "p": report_lib.mcnemar_exact(a, b)}
-
-
-def rate_cell(c: dict | None) -> str:
-  """A rate summary as 'success % [Wilson 95% interval]'; '–' for None."""
-  if c is None:
-    return "–"
-  lo, hi = c["ci95"]
-  return f"{100 * c['rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
 def _p(p: float) -> str:

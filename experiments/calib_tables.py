@@ -41,9 +41,9 @@ from pathlib import Path
 
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 from experiments import calib_common, calib_report, workers
-from experiments.calib_report import (BOUNDS, EVALS, FAST_CHECK, VARIANTS, bound_dir, rate_cell,
+from experiments.calib_report import (BOUNDS, EVALS, FAST_CHECK, VARIANTS, bound_dir,
                                       results_in, run_path)
-from experiments.paper_report import run_name
+from experiments.paper_report import rate_cell, run_name, shell_command
 
 STAGES = ("generate", "bounds", "train", "report")
 BOUNDS_JOB = "bounds"              # the bounds stage as a job of train_all
@@ -93,10 +93,6 @@ class CalibArgs:
 
 def _data(args: CalibArgs) -> Path:
   return Path(args.out) / "data"
-
-
-def _shell(argv: list[str]) -> str:
-  return "reflective-jax " + " ".join(shlex.quote(a) for a in argv)
 
 
 def driver_command(args: CalibArgs) -> str:
@@ -201,7 +197,7 @@ def _eval(argv: list[str], su, label: str) -> None:
   """Runs ``reflective-jax eval ARGV`` in this process on environment ``su``."""
   import tyro  # pylint: disable=import-outside-toplevel
   from reflective_jax.eval import run as eval_run  # pylint: disable=import-outside-toplevel
-  print(f"calib: {_shell(argv)}", flush=True)
+  print(f"calib: {shell_command(argv)}", flush=True)
   eargs = tyro.cli(eval_run.EvalArgs, args=argv[1:])
   eval_run.evaluate(dataclasses.replace(eargs, label=label, progress=False), su=su)
 
@@ -214,7 +210,7 @@ def generate(args: CalibArgs) -> None:
     return
   cmd = [sys.executable, "-m", "reflective_jax.cli", *generate_argv(args)]
   if subprocess.run(cmd, check=False).returncode:
-    raise RuntimeError(f"calib: generation failed: {_shell(generate_argv(args))}")
+    raise RuntimeError(f"calib: generation failed: {shell_command(generate_argv(args))}")
 
 
 def bounds(args: CalibArgs) -> None:
@@ -237,7 +233,7 @@ def train_and_eval_one(args: CalibArgs, name: str, seed: int) -> None:
   cfg = loop.parse(argv[1:])
   steps = checkpoint.existing_steps(str(run)) if run.is_dir() else []
   if not steps or max(steps) < cfg.steps:
-    print(f"[{run.name}] {_shell(argv)}", flush=True)
+    print(f"[{run.name}] {shell_command(argv)}", flush=True)
     loop.train(cfg.replace(resume=bool(steps), overwrite=not steps, progress=False))
   su = suites.environment(suites.get_suite("calib"), args.image_size)
   for group, out in _eval_dirs(args, name, seed).items():
@@ -248,7 +244,7 @@ def train_and_eval_one(args: CalibArgs, name: str, seed: int) -> None:
   if not (run / "probe" / "probe.json").is_file():
     import tyro  # pylint: disable=import-outside-toplevel
     argv = probe_argv(args, run)
-    print(f"calib: {_shell(argv)}", flush=True)
+    print(f"calib: {shell_command(argv)}", flush=True)
     probe.probe(tyro.cli(probe.ProbeArgs, args=argv[1:]), su=su)
   if run.name in args.export:
     export(args, run)
@@ -273,10 +269,10 @@ def export(args: CalibArgs, run: Path) -> Path:
            "- weights: bfloat16 (the final parameters), loaded back as float32", "",
            "Commands (from the repository root):", "", "```",
            driver_command(args) + "   # the whole family, or one step at a time:",
-           _shell(generate_argv(args)),
-           _shell(train_argv(args, run.name.split('-seed')[0], int(run.name.split('-seed')[1]) if '-seed' in run.name else 0)),
-           *(_shell(eval_argv(args, g, run / "eval" / f"calib-{g}", str(run))) for g in EVALS),
-           _shell(probe_argv(args, run)), "```", "",
+           shell_command(generate_argv(args)),
+           shell_command(train_argv(args, run.name.split('-seed')[0], int(run.name.split('-seed')[1]) if '-seed' in run.name else 0)),
+           *(shell_command(eval_argv(args, g, run / "eval" / f"calib-{g}", str(run))) for g in EVALS),
+           shell_command(probe_argv(args, run)), "```", "",
            "Evaluation at training time (success %, Wilson 95%):", "",
            "| category | N | success |", "|---|---:|---:|",
            *(f"| {c} | {r['n']} | {rate_cell(r)} |" for c, r in res.items()), "",
@@ -315,16 +311,16 @@ def commands(args: CalibArgs, runs: dict[str, list[int]]) -> list[str]:
   ``generate``, the bounds' evaluations, and each run's ``train`` (batch size from its
   config.json, '?' before it trained), evaluations and ``probe``."""
   cmds = [f"{driver_command(args)}  # all of the below",
-          _shell(generate_argv(args))]
-  cmds += [_shell(eval_argv(args, g, bound_dir(args, b, g), policy=b)) for b in BOUNDS for g in EVALS]
+          shell_command(generate_argv(args))]
+  cmds += [shell_command(eval_argv(args, g, bound_dir(args, b, g), policy=b)) for b in BOUNDS for g in EVALS]
   for v, seeds in runs.items():
     for s in seeds:
       run = run_path(args, v, s)
       cfg_file = run / "config.json"
       batch = json.loads(cfg_file.read_text())["data"]["batch_size"] if cfg_file.is_file() else "?"
-      cmds.append(_shell(_train_argv(args, v, batch, s)))
-      cmds += [_shell(eval_argv(args, g, run / "eval" / f"calib-{g}", str(run))) for g in EVALS]
-      cmds.append(_shell(probe_argv(args, run)))
+      cmds.append(shell_command(_train_argv(args, v, batch, s)))
+      cmds += [shell_command(eval_argv(args, g, run / "eval" / f"calib-{g}", str(run))) for g in EVALS]
+      cmds.append(shell_command(probe_argv(args, run)))
   return cmds
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -134,7 +135,13 @@ def _hard_avg(cats: dict[str, dict]) -> float | None:
   return sum(cats[h]["rate"] for h in HARD) / len(HARD) if all(h in cats for h in HARD) else None
 
 
-def _cell(c: dict | None) -> str:
+def shell_command(argv: list[str]) -> str:
+  """``reflective-jax ARGV`` as a shell line, each argument quoted where it needs it."""
+  return "reflective-jax " + " ".join(shlex.quote(a) for a in argv)
+
+
+def rate_cell(c: dict | None) -> str:
+  """A rate summary as 'success % [Wilson 95% interval]'; '–' for None."""
   if c is None:
     return "–"
   lo, hi = c["ci95"]
@@ -148,7 +155,7 @@ def _table(rows: list[tuple[str, dict]]) -> str:
     ctx, k = VARIANTS[name]
     hard = _hard_avg(cats)
     avg = "–" if hard is None else f"{100 * hard:.1f}"
-    lines.append("| " + " | ".join([name, ctx, str(k)] + [_cell(cats.get(c)) for c, _ in COLUMNS]
+    lines.append("| " + " | ".join([name, ctx, str(k)] + [rate_cell(cats.get(c)) for c, _ in COLUMNS]
                                    + [avg]) + " |")
   return "\n".join(lines)
 
@@ -169,7 +176,7 @@ def _blind_table(args: PaperArgs, res: dict[str, dict[str, dict]]) -> list[str]:
            "| " + " | ".join(head) + " |", "|---|---|---:|" + "---:|" * (len(head) - 3)]
   for v in rows:
     ctx, k = VARIANTS[v]
-    cells = [_cell(d.get(c)) for c in hard for d in (res[v], blind[v])]
+    cells = [rate_cell(d.get(c)) for c in hard for d in (res[v], blind[v])]
     lines.append("| " + " | ".join([v, ctx, str(k), *cells]) + " |")
   return lines + [""]
 

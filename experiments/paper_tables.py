@@ -40,7 +40,8 @@ from pathlib import Path
 
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 from experiments import paper_report, workers
-from experiments.paper_report import ARGS_FILE, BLIND, TRAIN_MIX, VARIANTS, made_with, run_name, run_path
+from experiments.paper_report import (ARGS_FILE, BLIND, TRAIN_MIX, VARIANTS, made_with, run_name,
+                                     run_path, shell_command)
 
 STAGES = ("generate", "train", "report")
 # A model between `tiny` and `small`, trained from scratch (so the VLM gets the full LR, no
@@ -196,10 +197,6 @@ def eval_argv(args: PaperArgs, name: str, suite: str, seed: int = 0) -> list[str
   return out + (["--horizon", str(args.horizon)] if args.horizon else [])
 
 
-def _shell(argv: list[str]) -> str:
-  return "reflective-jax " + " ".join(shlex.quote(a) for a in argv)
-
-
 # -------------------------------------------------------------------- stages
 
 
@@ -214,7 +211,7 @@ def generate(args: PaperArgs) -> None:
     return
   cmd = [sys.executable, "-m", "reflective_jax.cli", *generate_argv(args)]  # resumable per shard
   if subprocess.run(cmd, check=False).returncode:
-    raise RuntimeError(f"paper: generation failed: {_shell(generate_argv(args))}")
+    raise RuntimeError(f"paper: generation failed: {shell_command(generate_argv(args))}")
 
 
 def _evaluated(args: PaperArgs, name: str, seed: int) -> bool:
@@ -237,7 +234,7 @@ def train_and_eval_one(args: PaperArgs, name: str, seed: int = 0) -> None:
   if done is None or done < cfg.steps:
     # A directory without a checkpoint holds a run that died before its first save.
     cfg = cfg.replace(resume=done is not None, overwrite=done is None, progress=False)
-    print(f"[{label}] train: {_shell(['train'] + argv)}", flush=True)
+    print(f"[{label}] train: {shell_command(['train'] + argv)}", flush=True)
     loop.train(cfg)
   su = suite_lib.make(args.image_size)
   for suite in eval_names(args, name):
@@ -276,11 +273,11 @@ def commands(args: PaperArgs, batches: dict[str, int | None]) -> list[str]:
   ``eval`` commands; a comment for a run that is not there."""
   runs = [(v, s) for s in args.seeds for v in args.variants]
   return [f"python -m experiments.paper_tables --out {args.out}  # all of the below",
-          _shell(generate_argv(args))] + [c for v, s in runs for c in (
+          shell_command(generate_argv(args))] + [c for v, s in runs for c in (
       [f"# {run_name(v, s)}: not run"] if not run_path(args, v, s).is_dir() else
-      [(_shell(train_argv(args, v, batches[run_name(v, s)], s)) if batches[run_name(v, s)] else
+      [(shell_command(train_argv(args, v, batches[run_name(v, s)], s)) if batches[run_name(v, s)] else
         f"# {run_name(v, s)}: not trained; its batch size needs the dataset (--match-real-frames)"),
-       *(_shell(eval_argv(args, v, e, s)) for e in eval_names(args, v))])]
+       *(shell_command(eval_argv(args, v, e, s)) for e in eval_names(args, v))])]
 
 
 def report(args: PaperArgs) -> str:
