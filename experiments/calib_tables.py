@@ -63,6 +63,9 @@ class CalibArgs:
   blind_chunks: int = 0
   """> 0: demonstrations start bias-blind for U{0..blind_chunks} chunks, then compensate
   (``generate --blind-chunks``)"""
+  action_noise: float = 0.0
+  """> 0: std (m) of the per-chunk exploration offset on the executed commands, the
+  targets staying the expert's (``generate --action-noise``)"""
   image_size: int = 64
   max_steps: int = 160
   generate_batch: int = 256
@@ -137,7 +140,8 @@ def generate_argv(args: CalibArgs) -> list[str]:
           "--perturbations", *calib_common.CALIB_MIX, "--level", "train", "--proprio-frame",
           "achieved", "--tasks", *(args.tasks or suites.GRASP_TASKS), "--image-size", str(args.image_size),
           "--max-steps", str(args.max_steps), "--batch-size", str(args.generate_batch)] + (
-              ["--blind-chunks", str(args.blind_chunks)] if args.blind_chunks else [])
+              ["--blind-chunks", str(args.blind_chunks)] if args.blind_chunks else []) + (
+              ["--action-noise", str(args.action_noise)] if args.action_noise else [])
 
 
 def batch_size(args: CalibArgs, name: str) -> int:

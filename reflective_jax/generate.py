@@ -52,6 +52,11 @@ class GenerateArgs:
   chunks of 10 steps, then compensates: demonstrations of correcting a calibration bias
   after seeing the consequences of uncorrected commands (the regime a policy meets after
   its first, context-free chunk)"""
+  action_noise: float = 0.0
+  """> 0: std (m) of a position offset added to the executed commands, drawn once per
+  10-step chunk (``expert.rollout``); the episodes store the executed commands as actions
+  and the expert's own as targets, so continuing the context's commands cannot predict
+  a target while consequence minus command still measures the bias"""
   rollout_offset: int = 0
   """first rollout id (use a different one for evaluation seeds)"""
   image_size: int = 64
@@ -79,17 +84,18 @@ def _perturbation(args, task_id, rollout_id, family):
 
 
 def blind_steps(args: GenerateArgs, task_id: int, rollout_id: int) -> int:
-  """Steps episode (task, rollout) plans bias-blind: 10 x U{0..blind_chunks}, from its key."""
+  """Steps episode (task, rollout) plans bias-blind: ``expert.CHUNK_STEPS`` x
+  U{0..blind_chunks}, from its key."""
   if args.blind_chunks <= 0:
     return 0
   key = jax.random.fold_in(perturb.episode_key(args.suite, task_id, rollout_id), 7)
-  return 10 * int(jax.random.randint(key, (), 0, args.blind_chunks + 1))
+  return expert.CHUNK_STEPS * int(jax.random.randint(key, (), 0, args.blind_chunks + 1))
 
 
-def _episodes(args, plan, obs, actions, success) -> list[Episode]:
+def _episodes(args, plan, obs, actions, targets, success) -> list[Episode]:
   out = []
   obs = jax.tree.map(np.asarray, obs)
-  actions, success = np.asarray(actions), np.asarray(success)
+  actions, targets, success = np.asarray(actions), np.asarray(targets), np.asarray(success)
   for b, (t, r, fam) in enumerate(plan):
     if not success[b].any():
       continue
@@ -104,8 +110,9 @@ def _episodes(args, plan, obs, actions, success) -> list[Episode]:
         instruction=task.instruction(int(p.paraphrase)), task_id=t, task_name=task.name,
         perturbation=perturb.to_dict(p, fam, args.level) | {"rollout_id": r,
                                                              "proprio_frame": args.proprio_frame,
-                                                             "blind_steps": blind_steps(args, t, r)},
-        success=True))
+                                                             "blind_steps": blind_steps(args, t, r),
+                                                             "action_noise": args.action_noise},
+        success=True, targets=targets[b, :n].astype(np.float32) if args.action_noise > 0 else None))
   return out
 
 
@@ -113,6 +120,8 @@ def generate(args: GenerateArgs) -> Path:
   """Writes the dataset and returns its root."""
   if args.level not in perturb.LEVELS:
     raise ValueError(f"unknown level {args.level!r}; valid: {perturb.LEVELS}")
+  if args.action_noise < 0:
+    raise ValueError(f"--action-noise must be >= 0 (a std in m), got {args.action_noise}")
   plan = _plan(args)
   writer = store.DatasetWriter(str(args.out), overwrite=args.overwrite)
   shards = [plan[i:i + args.batch_size] for i in range(0, len(plan), args.batch_size)]
@@ -120,7 +129,8 @@ def generate(args: GenerateArgs) -> Path:
   # Physics first (frames recorded), pixels after: two small programs compile faster
   # than one scan with the renderer inside.
   run = jax.jit(jax.vmap(lambda k, t, p, b: expert.rollout(su, k, t, p, args.max_steps, render=False,
-                                                            blind_steps=b)))
+                                                            blind_steps=b,
+                                                            action_noise=args.action_noise)))
   draw = jax.jit(jax.vmap(lambda frames, p, k: jax.lax.map(lambda f: su.render(f, p, k), frames)))
   kept = attempted = skipped = 0
   t0 = time.time()
@@ -134,9 +144,10 @@ def generate(args: GenerateArgs) -> Path:
     specs = tasks.stack_specs([tasks.get_task(t) for t, _, _ in padded])
     perts = jax.tree.map(lambda *a: jnp.stack(a), *[_perturbation(args, *x) for x in padded])
     blind = jnp.asarray([blind_steps(args, t, r) for t, r, _ in padded], jnp.int32)
-    obs, actions, success, final = run(keys, specs, perts, blind)
-    obs["third_person"], obs["wrist"] = draw(obs.pop("frame"), perts, final.noise_key)
-    episodes = _episodes(args, shard, obs, actions, success)
+    r = run(keys, specs, perts, blind)
+    obs = dict(r.obs)
+    obs["third_person"], obs["wrist"] = draw(obs.pop("frame"), perts, r.state.noise_key)
+    episodes = _episodes(args, shard, obs, r.actions, r.targets, r.success)
     attempted += len(shard)
     kept += len(episodes)
     if not episodes:

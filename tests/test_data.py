@@ -4,6 +4,7 @@ Synthetic episodes carry their identity in the pixels (channel 0 = episode id, c
 step, channel 2 = camera), so packed batches can be checked against the source exactly.
 """
 
+import dataclasses
 import json
 import logging
 import os
@@ -233,7 +234,41 @@ def test_packed_batch_matches_source(data, caplog):
         assert (b.proprio[i, k, P:] == 0).all() and (b.actions[i, k, :, A:] == 0).all()
       n_tok = b.token_mask[i].sum()
       assert n_tok > 0 and (b.tokens[i, n_tok:] == 0).all()
+    np.testing.assert_array_equal(b.targets, b.actions)   # no targets stored: the executed chunks
   assert seen_padding
+
+
+def test_targets_apart_from_actions_roundtrip_into_batches(tmp_path):
+  """Episodes with targets (exploration noise on the executed commands): the store keeps
+  both, every episode of a dataset has them or none does, and a batch's ``targets`` are
+  the normalised targets while its ``actions`` (the context's A) stay the executed ones."""
+  rng = np.random.default_rng(3)
+  eps = [make_episode(e, t, rng) for e, t in enumerate((30, 22))]
+  for ep in eps:
+    ep.targets = ep.actions + rng.normal(size=ep.actions.shape).astype(np.float32)
+  root = str(tmp_path / "ds")
+  w = store.DatasetWriter(root)
+  with pytest.raises(ValueError, match="episode 1: shape mismatch .*targets absent != present"):
+    w.write_shard(0, [eps[0], dataclasses.replace(eps[1], targets=None)])
+  with pytest.raises(ValueError, match="targets must have the shape of actions"):
+    w.write_shard(0, [dataclasses.replace(eps[0], targets=eps[0].targets[:, :2])])
+  w.write_shard(0, eps)
+  w.finalize()
+  ds = store.Dataset(root)
+  for i, ep in enumerate(eps):
+    np.testing.assert_array_equal(ds.episode(i).targets, ep.targets)
+    np.testing.assert_array_equal(ds.episode(i).actions, ep.actions)
+  s = ds.stats
+  it = pipeline.make_train_iterator(data_cfg(root, batch_size=4), model_cfg())
+  for b in take(it, 2):
+    for i in range(b.batch_size):
+      ep, steps = eps[int(b.images[i, -1, 0, 0, 0, 0])], b.frame_step[i]
+      for k in np.flatnonzero(b.frame_valid[i]):
+        t = steps[k]
+        np.testing.assert_allclose(b.targets[i, k, :, :A], stats.normalize(ep.targets[t:t + C], s.actions),
+                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(b.actions[i, k, :, :A], stats.normalize(ep.actions[t:t + C], s.actions),
+                                   rtol=1e-5, atol=1e-6)
 
 
 def test_context_dropout_keeps_the_query_frame_and_the_stream(data):

@@ -328,9 +328,13 @@ def test_achieved_proprio_hides_the_bias_in_every_frame(su_achieved):
 
     def body(state, a):
       nxt = su_a.step(state, a)
-      return nxt, (su_a.observe(state), state.command)
+      return nxt, (su_a.frame(state), su_a.proprio(state), state.command)
 
-    return jax.lax.scan(body, s, commands)[1]
+    frames, proprio, cmds = jax.lax.scan(body, s, commands)[1]
+    # Rendered after the physics (what observe(state) computes: render(frame(state), ...)),
+    # two small programs that compile faster than one scan with the renderer inside.
+    third, wrist = jax.lax.map(lambda f: su_a.render(f, p, s.noise_key), frames)
+    return {"third_person": third, "wrist": wrist, "proprio": proprio}, cmds
 
   run = jax.jit(jax.vmap(episode))
   shifted = plan.at[:, :3].add(-t_b)
@@ -359,23 +363,37 @@ def test_blind_expert_fails_where_the_compensating_one_succeeds(su_achieved):
   specs = tasks.stack_specs([tasks.get_task(t) for t, _ in cases])
   hard = _stack([perturb.for_episode("test", t, r, "robot_calib_wide", "hard") for t, r in cases])
   none = _stack([perturb.nominal()] * len(cases))
+  # One compiled rollout; the expert's mode, blind steps and noise are traced inputs.
+  run = jax.jit(jax.vmap(lambda k, t, p, c, b, n: expert.rollout(
+      su_a, k, t, p, 160, render=False, compensate=c, blind_steps=b, action_noise=n),
+      in_axes=(0, 0, 0, None, None, None)))
   out = {}
   for comp in (True, False):
-    run = jax.jit(jax.vmap(lambda k, t, p, c=comp: expert.rollout(su_a, k, t, p, 160, render=False,
-                                                                  compensate=c)))
     for name, p in (("hard", hard), ("none", none)):
-      _, actions, success, _ = run(keys, specs, p)
-      out[comp, name] = (np.asarray(success).any(-1), np.asarray(actions))
+      r = run(keys, specs, p, comp, 0, 0.0)
+      np.testing.assert_array_equal(r.actions, r.targets)   # no exploration noise
+      out[comp, name] = (np.asarray(r.success).any(-1), np.asarray(r.actions))
   assert out[True, "hard"][0].all() and out[True, "none"][0].all() and out[False, "none"][0].all()
   assert not out[False, "hard"][0].any()
   np.testing.assert_array_equal(out[True, "none"][1], out[False, "none"][1])
   # Blind for the first 20 steps, then compensating: the same commands as the blind expert
   # until the switch, and the episode still solved (the plan moved into the achieved frame).
-  late = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su_a, k, t, p, 160, render=False, blind_steps=20)))
-  _, actions, success, _ = late(keys, specs, hard)
-  np.testing.assert_array_equal(np.asarray(actions)[:, :20], out[False, "hard"][1][:, :20])
-  assert np.abs(np.asarray(actions)[:, 25, :3] - out[False, "hard"][1][:, 25, :3]).max() > 0.01
-  assert np.asarray(success).any(-1).all()
+  r = run(keys, specs, hard, True, 20, 0.0)
+  actions = np.asarray(r.actions)
+  np.testing.assert_array_equal(actions[:, :20], out[False, "hard"][1][:, :20])
+  assert np.abs(actions[:, 25, :3] - out[False, "hard"][1][:, 25, :3]).max() > 0.01
+  assert np.asarray(r.success).any(-1).all()
+  # Exploration noise: executed = expert's command + one position offset per 10-step
+  # chunk; the expert's commands (targets) react to the states the offsets led to.
+  std = 0.005
+  noisy = run(keys, specs, hard, True, 20, std)
+  off = np.asarray(noisy.actions) - np.asarray(noisy.targets)        # [E, T, 7]
+  np.testing.assert_allclose(off[..., 3:], 0.0, atol=1e-6)
+  per_chunk = off[:, :, :3].reshape(len(cases), 16, 10, 3)
+  np.testing.assert_allclose(per_chunk, np.broadcast_to(per_chunk[:, :, :1], per_chunk.shape), atol=1e-6)
+  assert 0.6 * std < per_chunk[:, :, 0].std() < 1.4 * std
+  np.testing.assert_array_equal(np.asarray(noisy.targets)[:, 0], actions[:, 0])  # before any offset acted
+  assert np.abs(np.asarray(noisy.targets)[:, 1:] - actions[:, 1:]).max() > 1e-3
 
 
 # ----------------------------------------------------------------------------- expert
@@ -390,7 +408,8 @@ def expert_runs(su):
   perts = _stack([perturb.for_episode("test", t, 0, f, lv) if f != "none" else perturb.nominal()
                   for t, f, lv in cases])
   run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, 160, render=False)))
-  _, actions, success, final = run(keys, specs, perts)
+  r = run(keys, specs, perts)
+  actions, success, final = r.actions, r.success, r.state
   return cases, np.asarray(success), np.asarray(actions)
 
 
@@ -411,7 +430,7 @@ def test_generate_writes_resumes_and_refuses_overwrite(tmp_path, capsys):
   args = generate_lib.GenerateArgs(
       out=tmp_path / "ds", episodes_per_task=8, batch_size=16, max_steps=160,
       tasks=("push_green_cube_to_region", "put_green_cube_in_plate"),
-      perturbations=("none", "robot_calib_dagger", "camera_dagger", "language"))
+      perturbations=("none", "robot_calib_dagger", "camera_dagger", "language"), action_noise=0.003)
   generate_lib.generate(args)
   assert "dropped" in capsys.readouterr().out
   ds = store.Dataset(str(args.out))
@@ -420,6 +439,10 @@ def test_generate_writes_resumes_and_refuses_overwrite(tmp_path, capsys):
   t = ep.num_steps
   assert ep.images["third_person"].shape == (t, 64, 64, 3) and ep.images["wrist"].shape == (t, 64, 64, 3)
   assert ep.proprio.shape == (t, 7) and ep.actions.shape == (t, 7) and ep.success
+  # Executed commands carry the per-chunk exploration offsets; targets are the expert's.
+  off = ep.actions - ep.targets
+  assert ep.perturbation["action_noise"] == 0.003 and np.abs(off[:, :3]).max() > 1e-4
+  np.testing.assert_allclose(off[:, 3:], 0.0, atol=1e-6)
   fams = {ds.episode(i).perturbation["family"] for i in range(len(ds))}
   assert fams == {"none", "robot_calib_dagger", "camera_dagger", "language"}
   # The recorded observation equals what the suite observes on the same state.

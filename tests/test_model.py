@@ -219,9 +219,9 @@ def _packed_batch(cfg, ep, i):
   steps = [i - (k - 1 - j) for j in range(k)]
   idx = [max(s, 0) for s in steps]
   take = lambda a, off=0: np.stack([a[j + off] for j in idx], axis=1)
+  actions = np.stack([ep["actions"][j] for j in idx], axis=1)
   return batch_lib.Batch(
-      images=take(ep["images"]), proprio=take(ep["proprio"]),
-      actions=np.stack([ep["actions"][j] for j in idx], axis=1),
+      images=take(ep["images"]), proprio=take(ep["proprio"]), actions=actions, targets=actions,
       conseq_images=take(ep["images"], 1), conseq_proprio=take(ep["proprio"], 1),
       frame_valid=np.broadcast_to(np.array(steps) >= 0, (ep["noise"].shape[0], k)).copy(),
       frame_step=np.broadcast_to(np.array(idx, np.int32) * cfg.chunk, (ep["noise"].shape[0], k)).copy(),
@@ -384,6 +384,19 @@ def test_stacked_matmul_equals_its_einsum():
   np.testing.assert_allclose(np.stack(out), np.asarray(ref), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match=r"x \(2, 5, 7\) ends in 7 features .* D=8"):
     P.stacked_matmul(x[..., :7], w, jnp.float32)
+
+
+def test_loss_supervises_targets_and_reads_actions_as_context(params):
+  """The loss regresses ``targets``; ``actions`` enter only as the context's A: the last
+  frame's executed chunk is context of no frame, frame 0's is context of the later ones."""
+  batch = batch_lib.fake_batch(CFG, 2, seed=5)
+  loss = jax.jit(lambda b: policy.loss(CFG, params, b, jax.random.key(1))[0])
+  base = float(loss(batch))
+  bumped = lambda a, k: np.asarray(a).copy() + 1.0 * (np.arange(a.shape[1]) == k)[None, :, None, None]
+  np.testing.assert_allclose(float(loss(batch.replace(actions=bumped(batch.actions, K - 1)))), base,
+                             rtol=1e-6)
+  assert abs(float(loss(batch.replace(targets=bumped(batch.targets, K - 1)))) - base) > 1e-3
+  assert abs(float(loss(batch.replace(actions=bumped(batch.actions, 0)))) - base) > 1e-6
 
 
 def test_training_lowers_loss(params):

@@ -25,6 +25,9 @@ class Episode:
       metres, rotation, gripper opening), consistent with its commands.
     actions: float32[T, A]: the absolute end-effector command issued at step t
       (before any hidden calibration bias is applied by the environment).
+    targets: float32[T, A] or None: the command to learn at step t where it differs
+      from the executed one (demonstrations with exploration noise on the executed
+      commands: ``generate --action-noise``); None = ``actions``.
     instruction: the language instruction.
     task_id: index of the task in its suite.
     task_name: the task's registry name.
@@ -41,6 +44,7 @@ class Episode:
   task_name: str = ""
   perturbation: dict[str, Any] = dataclasses.field(default_factory=dict)
   success: bool = True
+  targets: np.ndarray | None = None
 
   @property
   def num_steps(self) -> int:
@@ -59,6 +63,13 @@ class Episode:
       if img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != t or img.shape[-1] != 3:
         raise ValueError(
             f"{where}: images[{cam!r}] must be uint8[T={t}, H, W, 3], got {img.dtype}{list(img.shape)}")
+    if self.targets is not None:
+      if self.targets.shape != self.actions.shape:
+        raise ValueError(f"{where}: targets must have the shape of actions {self.actions.shape}, "
+                         f"got {self.targets.shape}")
+      if not np.all(np.isfinite(self.targets)):
+        bad = int(np.argwhere(~np.isfinite(self.targets))[0, 0])
+        raise ValueError(f"{where}: NaN or inf in targets at step {bad}")
     if not np.all(np.isfinite(self.actions)):
       bad = int(np.argwhere(~np.isfinite(self.actions))[0, 0])
       raise ValueError(f"{where}: NaN or inf in actions at step {bad}")

@@ -129,16 +129,21 @@ class PackExample(grain.transforms.RandomMap):
       images[k - n:, i], conseq_images[k - n:, i] = both[:n], both[n:]
     prop = stats_lib.normalize(np.asarray(ep.proprio[rows], np.float32), self.norm.proprio,
                                self.mode)
-    chunk = ep.actions[steps[:, None] + np.arange(c)]      # [n, C, A_ds]
-    act = stats_lib.normalize(np.asarray(chunk, np.float32), self.norm.actions, self.mode)
+    chunk_rows = steps[:, None] + np.arange(c)            # [n, C]
+    act = stats_lib.normalize(np.asarray(ep.actions[chunk_rows], np.float32), self.norm.actions,
+                              self.mode)
+    tgt = act if ep.targets is None else stats_lib.normalize(
+        np.asarray(ep.targets[chunk_rows], np.float32), self.norm.actions, self.mode)
     proprio = np.zeros((k, self.p), np.float32)
     conseq_proprio = np.zeros((k, self.p), np.float32)
     actions = np.zeros((k, c, self.a), np.float32)
+    targets = np.zeros((k, c, self.a), np.float32)
     proprio[k - n:, :self.ds_p], conseq_proprio[k - n:, :self.ds_p] = prop[:n], prop[n:]
     actions[k - n:, :, :self.ds_a] = act
+    targets[k - n:, :, :self.ds_a] = tgt
     tokens, token_mask = self._instruction(episode)
     return {
-        "images": images, "proprio": proprio, "actions": actions,
+        "images": images, "proprio": proprio, "actions": actions, "targets": targets,
         "conseq_images": conseq_images, "conseq_proprio": conseq_proprio,
         "frame_valid": fr.valid.copy(), "frame_step": np.where(fr.valid, fr.steps, 0).astype(np.int32),
         "tokens": tokens, "token_mask": token_mask,

@@ -8,6 +8,8 @@ On-disk layout (format version 1; also in ``docs/DATASET.md``)::
     shard_00000/
       meta.json            spec + one record per episode (offset, length, instruction, ...)
       actions.npy          float32[S, A]   S = total steps of the shard's episodes
+      targets.npy          float32[S, A]   only where the spec says "targets": the commands
+                                           to learn, where they differ from the executed ones
       proprio.npy          float32[S, P]
       images.<camera>.npy  uint8[S, H, W, 3], one file per camera
     shard_00001/ ...
@@ -66,8 +68,13 @@ def _write_json_atomic(path: str, obj: Any) -> None:
 
 
 def _episode_spec(ep: Episode) -> dict:
-  return {"cameras": {c: list(img.shape[1:]) for c, img in sorted(ep.images.items())},
+  """Shapes every episode of a dataset shares; ``"targets": True`` only where episodes
+  carry targets apart from their actions (so datasets without them keep their spec)."""
+  spec = {"cameras": {c: list(img.shape[1:]) for c, img in sorted(ep.images.items())},
           "proprio_dim": int(ep.proprio.shape[1]), "action_dim": int(ep.actions.shape[1])}
+  if ep.targets is not None:
+    spec["targets"] = True
+  return spec
 
 
 def _spec_mismatch(spec: dict, ref: dict) -> str | None:
@@ -80,6 +87,9 @@ def _spec_mismatch(spec: dict, ref: dict) -> str | None:
   for key in ("proprio_dim", "action_dim"):
     if spec[key] != ref[key]:
       return f"{key} {spec[key]} != {ref[key]}"
+  if spec.get("targets", False) != ref.get("targets", False):
+    return (f"targets {'present' if spec.get('targets') else 'absent'} != "
+            f"{'present' if ref.get('targets') else 'absent'} (all episodes have them, or none)")
   return None
 
 
@@ -162,6 +172,8 @@ class DatasetWriter:
     try:
       fields = {"actions": (np.float32, [ref_spec["action_dim"]], lambda e: e.actions),
                 "proprio": (np.float32, [ref_spec["proprio_dim"]], lambda e: e.proprio)}
+      if ref_spec.get("targets", False):
+        fields["targets"] = (np.float32, [ref_spec["action_dim"]], lambda e: e.targets)
       for cam, shape in ref_spec["cameras"].items():
         fields[f"images.{cam}"] = (np.uint8, shape, lambda e, cam=cam: e.images[cam])
       for name, (dtype, shape, get) in fields.items():
@@ -345,10 +357,12 @@ class Dataset:
     return Episode(images={c: arrays[f"images.{c}"][sl] for c in self.cameras},
                    proprio=arrays["proprio"][sl], actions=arrays["actions"][sl],
                    instruction=info.instruction, task_id=info.task_id, task_name=info.task_name,
-                   perturbation=info.perturbation, success=info.success)
+                   perturbation=info.perturbation, success=info.success,
+                   targets=arrays["targets"][sl] if "targets" in arrays else None)
 
   def episode(self, i: int) -> Episode:
     """Episode ``i`` loaded into memory (copies)."""
     v = self.view(i)
     return dataclasses.replace(v, images={c: np.array(x) for c, x in v.images.items()},
-                               proprio=np.array(v.proprio), actions=np.array(v.actions))
+                               proprio=np.array(v.proprio), actions=np.array(v.actions),
+                               targets=None if v.targets is None else np.array(v.targets))

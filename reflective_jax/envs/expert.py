@@ -16,6 +16,8 @@ suite: what a policy that never infers the bias gets). It is a phase machine (``
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -31,6 +33,7 @@ _HALF = jnp.asarray([scene.OBJECT_HALF[n] for n in scene.OBJECTS])          # [N
 _RIM = jnp.asarray([scene.CONTAINER_RIM[n] for n in scene.FIXTURES])        # [F]
 (APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT) = range(8)
 _CLOSE_STEPS, _RELEASE_STEPS = 8, 6
+CHUNK_STEPS = 10   # the policies' action chunk: exploration offsets change at its boundaries
 
 
 @struct.dataclass
@@ -170,26 +173,55 @@ def command_for(state: State, goal, yaw, grip,
   return jnp.concatenate([pos, rot, jnp.reshape(grip, (1,))]).astype(jnp.float32)
 
 
+class ExpertRollout(NamedTuple):
+  """``rollout``'s outputs over T steps: observations before each action, the executed
+  commands f32[T, 7], success after each action bool[T], the final State, and the
+  expert's own commands f32[T, 7] (``targets``: equal to ``actions`` without
+  ``action_noise``)."""
+  obs: dict
+  actions: at.Float[at.Array, "T 7"]
+  success: at.Bool[at.Array, "T"]
+  state: State
+  targets: at.Float[at.Array, "T 7"]
+
+
+def chunk_offsets(rng: at.Key[at.Array, ""], num_steps: int, std: at.Float[at.ArrayLike, ""],
+                  chunk_steps: int = CHUNK_STEPS) -> at.Float[at.Array, "T 7"]:
+  """Per-step offsets of the executed commands: one N(0, std^2 I) position offset per
+  chunk of ``chunk_steps`` steps (constant inside a chunk, independent across chunks),
+  zero on rotation and gripper."""
+  n = -(-num_steps // chunk_steps)
+  pos = std * jax.random.normal(jax.random.fold_in(rng, 0x0FF5E7), (n, 3))
+  per_step = jnp.repeat(pos, chunk_steps, axis=0)[:num_steps]
+  return jnp.concatenate([per_step, jnp.zeros((num_steps, 4), per_step.dtype)], axis=1)
+
+
 def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturbation,
             num_steps: int, render: bool = True, compensate: at.Bool[at.ArrayLike, ""] = True,
-            blind_steps: at.Int[at.ArrayLike, ""] = 0):
-  """One expert episode (vmap it for batches). Returns per-step observations (before
-  each action), actions f32[T, 7], success bool[T] (after each action), final State.
+            blind_steps: at.Int[at.ArrayLike, ""] = 0,
+            action_noise: at.Float[at.ArrayLike, ""] = 0.0) -> ExpertRollout:
+  """One expert episode (vmap it for batches).
   With ``render=False`` the observations are {"proprio", "frame"}: the render inputs
   (``suite.Frame``), to be rendered later with ``Suite.render`` (cheaper to compile).
   ``blind_steps``: the expert plans bias-blind for the episode's first ``blind_steps``
   steps, then compensates (an expert that corrects its calibration after seeing the
-  consequences of its first commands)."""
+  consequences of its first commands).
+  ``action_noise``: the executed command is the expert's plus ``chunk_offsets`` of this
+  std (m), so the robot visits states off the expert's path and the expert corrects from
+  there (DART-style exploration); ``targets`` keep the expert's own commands. A policy
+  can then not predict a target by continuing its context's executed commands, while
+  the consequence minus the command still measures the bias exactly."""
+  offsets = chunk_offsets(rng, num_steps, action_noise)
 
-  def body(carry, _):
+  def body(carry, offset):
     state, es = carry
     obs = su.observe(state) if render else {"proprio": su.proprio(state), "frame": su.frame(state)}
-    action, es = act(su, state, es, jnp.logical_and(compensate, state.step >= blind_steps))
+    target, es = act(su, state, es, jnp.logical_and(compensate, state.step >= blind_steps))
+    action = target + offset
     state = su.step(state, action)
-    return (state, es), (obs, action, state.success)
+    return (state, es), (obs, action, state.success, target)
 
   state = su.reset(rng, task, perturbation)
   es0 = init(su, state, jnp.logical_and(compensate, 0 >= jnp.asarray(blind_steps)))
-  (state, _), (obs, actions, success) = jax.lax.scan(body, (state, es0), None,
-                                                     length=num_steps)
-  return obs, actions, success, state
+  (state, _), (obs, actions, success, targets) = jax.lax.scan(body, (state, es0), offsets)
+  return ExpertRollout(obs, actions, success, state, targets)

@@ -54,7 +54,8 @@ def pictures(args: PicturesArgs) -> tuple[Path, Path]:
                                                       render=False)))
   draw = jax.jit(jax.vmap(lambda fr, p, k: jax.lax.map(lambda f: su.render(f, p, k), fr)))
   perts = jax.tree.map(lambda *a: jnp.stack(a), *perts)
-  obs, _, success, final = run(keys, perts)
+  r = run(keys, perts)
+  obs, success, final = r.obs, r.success, r.state
   third, wrist = draw(obs["frame"], perts, final.noise_key)
   obs = {"third_person": np.asarray(third), "wrist": np.asarray(wrist)}
   cols = []

@@ -6,7 +6,11 @@ Shapes (legend in ``reflective_jax.array_typing``):
 
   images          uint8[B, K, N, H, W, 3]   O_k, cameras in ``ModelConfig.cameras`` order
   proprio         float32[B, K, P]          normalised proprio of O_k (padded dims zero)
-  actions         float32[B, K, C, A]       normalised action chunk A_k (padded dims zero)
+  actions         float32[B, K, C, A]       normalised action chunk A_k as executed (the
+                                            context's A; padded dims zero)
+  targets         float32[B, K, C, A]       normalised chunk the loss supervises at frame k:
+                                            ``actions`` unless the data holds other targets
+                                            (exploration noise on the executed commands)
   conseq_images   uint8[B, K, N, H, W, 3]   O'_k
   conseq_proprio  float32[B, K, P]          normalised proprio of O'_k
   frame_valid     bool[B, K]                False for padding frames (short episodes)
@@ -36,6 +40,7 @@ class Batch:
   images: at.UInt8[at.Array, "B K N H W 3"]
   proprio: at.Float[at.Array, "B K P"]
   actions: at.Float[at.Array, "B K C A"]
+  targets: at.Float[at.Array, "B K C A"]
   conseq_images: at.UInt8[at.Array, "B K N H W 3"]
   conseq_proprio: at.Float[at.Array, "B K P"]
   frame_valid: at.Bool[at.Array, "B K"]
@@ -58,6 +63,7 @@ def batch_spec(cfg, batch_size: int) -> Batch:
       images=sds((b, k, n, s, s, 3), jnp.uint8),
       proprio=sds((b, k, p), jnp.float32),
       actions=sds((b, k, c, a), jnp.float32),
+      targets=sds((b, k, c, a), jnp.float32),
       conseq_images=sds((b, k, n, s, s, 3), jnp.uint8),
       conseq_proprio=sds((b, k, p), jnp.float32),
       frame_valid=sds((b, k), jnp.bool_),
@@ -79,7 +85,8 @@ def fake_batch(cfg, batch_size: int, seed: int = 0) -> Batch:
   return Batch(
       images=rng.integers(0, 256, size=spec.images.shape, dtype=np.uint8),
       proprio=rng.normal(size=spec.proprio.shape).astype(np.float32),
-      actions=rng.normal(size=spec.actions.shape).astype(np.float32),
+      actions=(actions := rng.normal(size=spec.actions.shape).astype(np.float32)),
+      targets=actions.copy(),
       conseq_images=rng.integers(0, 256, size=spec.conseq_images.shape, dtype=np.uint8),
       conseq_proprio=rng.normal(size=spec.conseq_proprio.shape).astype(np.float32),
       frame_valid=np.ones((b, k), bool),

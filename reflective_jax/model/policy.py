@@ -197,14 +197,15 @@ def sample_time(key: jax.Array, shape) -> jax.Array:
 
 
 def loss(cfg: ModelConfig, params, batch: Batch, rng: jax.Array):
-  """Flow-matching loss summed over the K targets; returns (scalar, metrics).
+  """Flow-matching loss summed over the K targets (``batch.targets``; the context's
+  actions are ``batch.actions``); returns (scalar, metrics).
 
   metrics: ``loss`` (the total), ``loss_k{i}`` (mean over examples where frame i is
   valid), ``valid_frames`` (mean count per example).
   """
   check_batch(cfg, batch)
   noise_key, time_key = jax.random.split(rng)
-  actions = batch.actions.astype(jnp.float32)
+  actions = batch.targets.astype(jnp.float32)
   noise = jax.random.normal(noise_key, actions.shape, jnp.float32)
   t = sample_time(time_key, batch.frame_valid.shape)
   x_t = t[..., None, None] * noise + (1 - t[..., None, None]) * actions
