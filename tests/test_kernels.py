@@ -177,6 +177,7 @@ def test_errors_name_the_values():
     block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(dkv_splits=4))
 
 
+@pytest.mark.slow
 def test_splash_static_mask_with_dynamic_pad_equals_reference():
   """TPU path (interpret mode here): the static layout's mask plus PAD as segment ids
   equals the rule table on the dynamic roles, forward and gradients, with GQA, a length

@@ -399,6 +399,7 @@ def test_loss_supervises_targets_and_reads_actions_as_context(params):
   assert abs(float(loss(batch.replace(actions=bumped(batch.actions, 0)))) - base) > 1e-6
 
 
+@pytest.mark.slow
 def test_training_lowers_loss(params):
   import optax  # pylint: disable=import-outside-toplevel
   batch = batch_lib.fake_batch(CFG, 2, seed=8)
@@ -420,6 +421,7 @@ def test_training_lowers_loss(params):
   assert losses[-1] < 0.8 * losses[0], losses
 
 
+@pytest.mark.slow
 def test_remat_policies_change_memory_not_values(params):
   batch = batch_lib.fake_batch(CFG, 1, seed=3)
   grads = {}
@@ -532,6 +534,7 @@ def test_splash_backend_in_the_model(params):
   np.testing.assert_allclose(rollout(sp), rollout(CFG), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_pallas_backend_in_the_model(params):
   """attention='pallas' (interpret mode here), with the kernel's plan built once per
   decode call and shared by every layer, gives the xla backend's loss and gradients

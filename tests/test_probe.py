@@ -84,6 +84,7 @@ def _contexts(k: int, n: int = 2, c: int = 10) -> probe.Contexts:
                         bias=jnp.zeros((n, 3)))
 
 
+@pytest.mark.slow
 def test_probe_context_is_the_inference_path():
   """With no shift, the probe's chunk equals what VLAPolicy computes after committing the
   same K-1 triplets one by one (observe/act/commit, as in a rollout) with the same noise."""
@@ -108,6 +109,7 @@ def test_probe_context_is_the_inference_path():
     np.testing.assert_allclose(got[i], want, atol=2e-5)
 
 
+@pytest.mark.slow
 def test_what_cannot_respond_does_not():
   """K=1 has no context: every slope is exactly 0. Context "O" keeps no actions: the action
   intervention changes nothing. OAO' responds to the proprio of its consequences."""
