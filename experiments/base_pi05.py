@@ -2,8 +2,9 @@
 
 Goal: the paper's model size, for throughput/MFU benchmarks and for users with real data
   (e.g. LIBERO imported with `reflective-jax import-libero --image-size 224`).
-Expected figure: paper Table 1/2 (LIBERO, LIBERO-Plus) needs pretrained PaliGemma weights,
-  which this project does not load; from scratch, treat it as a benchmark config.
+Expected figure: paper Table 1/2 (LIBERO, LIBERO-Plus) needs pretrained pi0.5 or PaliGemma
+  weights (`reflective-jax import-weights`, README "Pretrained weights"); from scratch,
+  treat it as a benchmark config.
   Throughput: 35.7% MFU on one H100 at batch 4 with these defaults (attention "pallas",
   remat policy "attention_q_saveable", the fastest measured pair; benchmarks/RESULTS.md,
   2026-12-13).
