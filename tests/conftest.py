@@ -2,6 +2,11 @@
 
 * 8 fake CPU devices for the sharding tests;
 * the CPU scheduler flag that avoids a jaxlib 0.10 deadlock (also set by the package);
+* XLA's CPU backend without LLVM optimisation and with the classic loop emitters: the
+  suite's time is mostly compilation (~80% of it at the default settings), and these two
+  flags compile an MJX rollout ~2.5x and a training step ~3.5x faster while the tiny
+  programs run 2-3x slower (measured on 2 cores, jaxlib 0.10: 19.5 -> 7.5 s and
+  29.5 -> 7.5 s to compile, 0.15 -> 0.5 s and 0.07 -> 0.15 s to run);
 * a persistent compilation cache, since MJX functions take 20-30 s to compile on CPU.
 """
 
@@ -9,7 +14,9 @@ import os
 
 _flags = os.environ.get("XLA_FLAGS", "")
 for _flag in ("--xla_force_host_platform_device_count=8",
-              "--xla_cpu_enable_concurrency_optimized_scheduler=false"):
+              "--xla_cpu_enable_concurrency_optimized_scheduler=false",
+              "--xla_backend_optimization_level=0",
+              "--xla_cpu_use_fusion_emitters=false"):
   if _flag.split("=")[0] not in _flags:
     _flags = f"{_flags} {_flag}".strip()
 os.environ["XLA_FLAGS"] = _flags

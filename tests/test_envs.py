@@ -91,6 +91,12 @@ def test_bad_actions(su, fns):
   assert bool(flagged.invalid_action) and not bool(state.invalid_action)
   assert np.all(np.isfinite(np.asarray(flagged.data.qpos)))
   np.testing.assert_array_equal(flagged.command, state.command)
+  # Called on concrete arrays, step runs as one compiled program: the same state as
+  # under an outer jit.
+  a = state.command.at[2].add(-0.02)
+  eager, traced = su.step(state, a), fns["step"](state, a)
+  np.testing.assert_allclose(eager.data.qpos, traced.data.qpos, atol=1e-6)
+  np.testing.assert_array_equal(eager.command, traced.command)
 
 
 # ----------------------------------------------------------------------------- physics
@@ -312,7 +318,7 @@ def _achieved_plan(su_a, n=24):
 
 
 @pytest.mark.slow
-def test_achieved_proprio_hides_the_bias_in_every_frame(su_achieved):
+def test_achieved_proprio_hides_the_bias_in_every_frame(su_achieved, su, fns):
   """Under proprio_frame="achieved", an episode under bias t and one under bias 0, driven
   by the same achieved-frame plan (commands = plan - t), give identical images and proprio
   at every step, from the reset on: no reactive policy can infer t. Only the commands
@@ -346,17 +352,17 @@ def test_achieved_proprio_hides_the_bias_in_every_frame(su_achieved):
   assert np.abs(obs["proprio"][0, -1, :3] - obs["proprio"][0, 0, :3]).max() > 0.05
   assert obs["wrist"][0].std() > 5
   # Under believed proprio, the same bias shows in one frame: proprio is shifted by -t.
-  su_b = suite_lib.make()
-  s0 = su_b.reset(_key(5), task, perturb.nominal())
-  s1 = su_b.reset(_key(5), task, p_bias)
-  np.testing.assert_allclose(su_b.ee_pose(s1)[0] - su_b.ee_pose(s0)[0], t_b, atol=1e-6)
+  assert su.config.proprio_frame == "believed"
+  s0 = fns["reset"](_key(5), task, perturb.nominal())
+  s1 = fns["reset"](_key(5), task, p_bias)
+  np.testing.assert_allclose(su.ee_pose(s1)[0] - su.ee_pose(s0)[0], t_b, atol=1e-6)
 
 
 @pytest.mark.slow
 def test_blind_expert_fails_where_the_compensating_one_succeeds(su_achieved):
   """The bounds of a calibration suite: at a hard robot_calib_wide bias the compensating
   expert still solves grasp tasks and the bias-blind one (plans in the commanded frame)
-  does not; with no bias the two are the same expert."""
+  mostly does not; with no bias the two are the same expert."""
   su_a = su_achieved
   cases = [(0, 3), (1, 4), (9, 5)]
   keys = jnp.stack([jax.random.fold_in(perturb.episode_key("test", t, r), 0) for t, r in cases])
@@ -374,7 +380,11 @@ def test_blind_expert_fails_where_the_compensating_one_succeeds(su_achieved):
       np.testing.assert_array_equal(r.actions, r.targets)   # no exploration noise
       out[comp, name] = (np.asarray(r.success).any(-1), np.asarray(r.actions))
   assert out[True, "hard"][0].all() and out[True, "none"][0].all() and out[False, "none"][0].all()
-  assert not out[False, "hard"][0].any()
+  # Missing the grasp point by 20-30 mm per axis fails most episodes, not every one: a
+  # miss can still nudge the cube into place (1 of 20 hard episodes in the CPU-scale runs),
+  # and which marginal episode does depends on float rounding (it differs between XLA's
+  # CPU optimisation levels), so at most one of the three may succeed.
+  assert out[False, "hard"][0].sum() <= 1, out[False, "hard"][0]
   np.testing.assert_array_equal(out[True, "none"][1], out[False, "none"][1])
   # Blind for the first 20 steps, then compensating: the same commands as the blind expert
   # until the switch, and the episode still solved (the plan moved into the achieved frame).

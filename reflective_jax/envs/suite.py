@@ -30,6 +30,7 @@ action raises outside jit, and under jit it is replaced by the previous command 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -80,6 +81,24 @@ def yaw_quat(yaw):
   return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
 
 
+def _compiled_when_concrete(method):
+  """Runs ``method`` as one compiled program (made once per Suite) when no argument is
+  traced, and inline when traced. Op-by-op dispatch of an MJX forward compiles about
+  1,400 small programs: over a minute on a CPU, against ~10 s for the whole function."""
+  name = method.__name__
+
+  @functools.wraps(method)
+  def wrapper(self, *args):
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
+      return method(self, *args)
+    fn = self._compiled.get(name)
+    if fn is None:
+      fn = self._compiled[name] = jax.jit(functools.partial(method, self))
+    return fn(*args)
+
+  return wrapper
+
+
 # ----------------------------------------------------------------------------- state
 @struct.dataclass
 class State:
@@ -126,14 +145,20 @@ class Suite:
     self.geoms = render.GeomTable.from_model(self.mj_model, self.ids.render_geoms,
                                              self.ids.table_geom)
     self._layouts = jnp.asarray(perturb._LAYOUT_TABLE)
+    self._compiled = {}
 
   # --------------------------------------------------------------------------- reset
   def reset(self, rng: at.Key[at.Array, ""], task: TaskSpec, perturbation: Perturbation) -> State:
     """A fresh episode: item placement from the layout (+ jitter from ``rng``), the
     gripper at its (possibly perturbed) start pose, fingers open. The start pose is a
     command (the TCP starts at START + t_b) under "believed" proprio, and an achieved
-    pose (the TCP starts at START; the first command is START - t_b) under "achieved"."""
+    pose (the TCP starts at START; the first command is START - t_b) under "achieved".
+    A concrete perturbation outside its documented ranges raises ValueError."""
     perturb.validate(perturbation)
+    return self._reset(rng, task, perturbation)
+
+  @_compiled_when_concrete
+  def _reset(self, rng, task: TaskSpec, perturbation: Perturbation) -> State:
     ids, p = self.ids, perturbation
     k_xy, k_yaw, k_noise = jax.random.split(rng, 3)
     n_items = len(scene.ITEMS)
@@ -183,6 +208,10 @@ class Suite:
                        f"got {action.shape} (use jax.vmap for batches)")
     if not isinstance(action, jax.core.Tracer) and not bool(np.all(np.isfinite(np.asarray(action)))):
       raise ValueError(f"action contains NaN or inf: {np.asarray(action).tolist()}")
+    return self._step(state, action)
+
+  @_compiled_when_concrete
+  def _step(self, state: State, action) -> State:
     valid = jnp.all(jnp.isfinite(action))
     action = jnp.where(valid, action, state.command)
     action = jnp.concatenate([jnp.clip(action[:3], POS_LOW, POS_HIGH), action[3:6],
@@ -204,7 +233,11 @@ class Suite:
       raise ValueError(f"actions must have shape (C, {ACTION_DIM}), got {actions.shape}")
     if not isinstance(actions, jax.core.Tracer) and not bool(np.all(np.isfinite(np.asarray(actions)))):
       raise ValueError("actions contain NaN or inf")
-    return jax.lax.scan(lambda s, a: (self.step(s, a), None), state, actions)[0]
+    return self._step_chunk(state, actions)
+
+  @_compiled_when_concrete
+  def _step_chunk(self, state: State, actions) -> State:
+    return jax.lax.scan(lambda s, a: (self._step(s, a), None), state, actions)[0]
 
   # --------------------------------------------------------------------------- readouts
   def _biased_pose(self, command, p: Perturbation):
@@ -227,10 +260,12 @@ class Suite:
   def fixture_pos(self, state: State) -> at.Float[at.Array, "F 3"]:
     return state.data.mocap_pos[jnp.array(self.ids.fixture_mocap)]
 
+  @_compiled_when_concrete
   def success(self, state: State) -> at.Bool[at.Array, ""]:
     return tasks.success(state.task, self.object_pos(state), self.fixture_pos(state),
                          self.opening(state))
 
+  @_compiled_when_concrete
   def proprio(self, state: State) -> at.Float[at.Array, "7"]:
     """The believed pose (achieved pose with the calibration bias taken out) or the
     achieved pose, by ``SuiteConfig.proprio_frame``; then the achieved opening."""
@@ -255,6 +290,7 @@ class Suite:
     return render.render_cameras(self.geoms, frame.geom_xpos, frame.geom_xmat, frame.ee_pos,
                                  frame.ee_quat, perturbation, key, self.config.image_size)
 
+  @_compiled_when_concrete
   def observe(self, state: State) -> dict[str, at.Array]:
     """{"third_person": uint8[H, W, 3], "wrist": uint8[H, W, 3], "proprio": f32[7]}."""
     third, wrist = self.render(self.frame(state), state.perturbation, state.noise_key)
