@@ -21,8 +21,9 @@ class Episode:
 
   Attributes:
     images: camera name -> uint8[T, H, W, 3]; every camera has the same T.
-    proprio: float32[T, P]: the pose the robot believes it reached (EE position in
-      metres, rotation, gripper opening), consistent with its commands.
+    proprio: float32[T, P]: the end-effector pose (position in metres, rotation,
+      gripper opening) in the suite's proprio frame: believed (consistent with the
+      commands) or achieved (``SuiteConfig.proprio_frame``).
     actions: float32[T, A]: the absolute end-effector command issued at step t
       (before any hidden calibration bias is applied by the environment).
     targets: float32[T, A] or None: the command to learn at step t where it differs
