@@ -5,7 +5,10 @@ its ``blind_steps`` on, and each chunk's executed commands carry one exploration
 import numpy as np
 import pytest
 
+import json
+
 from experiments import context_signal
+from reflective_jax.data import store
 from reflective_jax.data.episode import Episode
 
 CHUNK, STEPS, BLIND, NOISE = 10, 40, 20, 0.004
@@ -48,3 +51,16 @@ def test_no_biased_windows_and_bad_chunk():
   assert table["switch"]["windows"] == 0 and np.isnan(table["other"]["copy_mm"])
   with pytest.raises(ValueError, match="--chunk must be >= 1"):
     context_signal.signal_table([], 0)
+
+
+def test_command_reads_a_dataset_and_writes_the_table(tmp_path, capsys):
+  rng = np.random.default_rng(1)
+  eps = [_episode(rng, rng.uniform(-0.03, 0.03, 3)) for _ in range(4)]
+  w = store.DatasetWriter(str(tmp_path / "ds"))
+  w.write_shard(0, eps)
+  w.finalize({})
+  out = tmp_path / "signal.json"
+  context_signal.main(["--data", str(tmp_path / "ds"), "--chunk", str(CHUNK), "--out", str(out)])
+  saved = json.loads(out.read_text())
+  assert saved["chunk"] == CHUNK and saved["switch"] == context_signal.signal_table(eps, CHUNK)["switch"]
+  assert "| blind -> compensating switch | 4 |" in capsys.readouterr().out

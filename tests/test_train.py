@@ -261,9 +261,9 @@ def test_resume_in_fresh_process_is_bit_exact(tmp_path):
 
 # ---------------------------------------------------------------------------- multi-host
 _PROCESS = """
-import os, sys, json
-os.environ["XLA_FLAGS"] = os.environ["XLA_FLAGS"].replace(
-    "--xla_force_host_platform_device_count=8", "--xla_force_host_platform_device_count=1")
+import os, re, sys, json
+os.environ["XLA_FLAGS"] = re.sub(r"--xla_force_host_platform_device_count=\d+",
+                                 "--xla_force_host_platform_device_count=1", os.environ["XLA_FLAGS"])
 import jax
 jax.config.update("jax_compilation_cache_dir", sys.argv[3])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
