@@ -66,6 +66,9 @@ class CalibArgs:
   action_noise: float = 0.0
   """> 0: std (m) of the per-chunk exploration offset on the executed commands, the
   targets staying the expert's (``generate --action-noise``)"""
+  bias_redraw: float = 0.0
+  """> 0: the calibration bias is redrawn at each chunk boundary with this probability and
+  the expert compensates one chunk late (``generate --bias-redraw``)"""
   image_size: int = 64
   max_steps: int = 160
   generate_batch: int = 256
@@ -141,7 +144,8 @@ def generate_argv(args: CalibArgs) -> list[str]:
           "achieved", "--tasks", *(args.tasks or suites.GRASP_TASKS), "--image-size", str(args.image_size),
           "--max-steps", str(args.max_steps), "--batch-size", str(args.generate_batch)] + (
               ["--blind-chunks", str(args.blind_chunks)] if args.blind_chunks else []) + (
-              ["--action-noise", str(args.action_noise)] if args.action_noise else [])
+              ["--action-noise", str(args.action_noise)] if args.action_noise else []) + (
+              ["--bias-redraw", str(args.bias_redraw)] if args.bias_redraw else [])
 
 
 def batch_size(args: CalibArgs, name: str) -> int:

@@ -3,18 +3,24 @@ boundaries, against copying the last executed command.
 
 For every biased episode and every chunk boundary t = C, 2C, ... (C = ``--chunk``) with a
 full chunk after it, with T the first target of the next chunk, A the last executed
-command before it and O' the achieved position (proprio) at t, all positions in metres:
+command before it, O' the achieved position (proprio) at t and r_t = O'_t - A_{t-1} the
+consequence's residual (r_0 = 0), all positions in metres:
 
-  fidelity  rms((O'_t - A_{t-1}) - t_b): how exactly the consequence shows the bias;
+  fidelity  rms(r_t - b): how exactly the consequence shows the bias b in force during
+            the chunk before t;
   copy      rms of T_t - A_{t-1} about its per-axis mean: the error of repeating the
             last command plus the average progress;
   read      the same error after a per-axis least-squares fit of T_t - A_{t-1} on
-            [1, O'_t - A_{t-1}] (the copy plus a linear read of the consequence).
+            [1, r_t] (the copy plus a linear read of the last consequence);
+  read2     the same on [1, r_t, r_{t-C}] (the last two consequences: what an expert
+            that compensates one chunk late needs where its estimate changed).
 
-The windows are split at the switch from bias-blind to compensating commands
-(t == the episode's ``blind_steps``: the situation of a biased evaluation episode after its
-first chunk) and all others. Where read is no better than copy, a policy gains nothing
-from the consequence in those windows.
+The windows are split into switches, where the bias the expert's commands compensate
+changes (t == the episode's ``blind_steps``, the switch from bias-blind to compensating
+commands: the situation of a biased evaluation episode after its first chunk; or, in data
+made with ``generate --bias-redraw``, every boundary whose estimate, the previous chunk's
+bias, differs from the one before), and all others. Where read is no better than copy, a
+policy gains nothing from the consequence in those windows.
 
   python -m experiments.context_signal --data runs/calib-cpu-noise/data [--out FILE.json]
 """
@@ -48,51 +54,75 @@ def _rms_mm(x: np.ndarray) -> float:
 
 
 def _linear_read_residual(y: np.ndarray, x: np.ndarray) -> np.ndarray:
-  """y - the per-axis least-squares fit of y[:, a] on [1, x[:, a]]; [N, 3] -> [N, 3]."""
+  """y - the per-axis least-squares fit of y[:, a] on [1, x[:, a, :]]; y [N, 3], x [N, 3, R]
+  (R regressors per axis) -> [N, 3]."""
   out = np.empty_like(y)
   for a in range(y.shape[1]):
-    design = np.stack([np.ones(len(y)), x[:, a]], 1)
+    design = np.concatenate([np.ones((len(y), 1)), x[:, a]], 1)
     w = np.linalg.lstsq(design, y[:, a], rcond=None)[0]
     out[:, a] = y[:, a] - design @ w
   return out
 
 
+def _bias_per_chunk(ep: Episode, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+  """(bias in force, bias the expert compensates) per chunk, float64[n, 3] each, from the
+  episode's perturbation record: a ``bias_schedule`` (compensated one chunk late), or a
+  constant ``bias_pos`` compensated from ``blind_steps`` on."""
+  n = -(-ep.num_steps // chunk)
+  rec = ep.perturbation
+  if "bias_schedule" in rec:
+    if int(rec.get("chunk_steps", chunk)) != chunk:
+      raise ValueError(f"--chunk {chunk} differs from the dataset's bias-schedule chunk "
+                       f"{rec['chunk_steps']}: pass --chunk {rec['chunk_steps']}")
+    true = np.asarray(rec["bias_schedule"], np.float64)[:n]
+    true = np.concatenate([true, np.repeat(true[-1:], n - len(true), 0)])
+    return true, np.concatenate([np.zeros((1, 3)), true[:-1]])
+  bias = np.asarray(rec.get("bias_pos", (0.0, 0.0, 0.0)), np.float64)
+  blind = int(rec.get("blind_steps", 0))
+  compensated = (np.arange(n) * chunk >= blind)[:, None]
+  return np.repeat(bias[None], n, 0), np.where(compensated, bias, 0.0)
+
+
 def signal_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str, float]]:
-  """{"switch" | "other": {"windows", "fidelity_mm", "copy_mm", "read_mm"}} over the
-  biased episodes' chunk boundaries (module docstring). Episodes without targets use
-  their actions as targets."""
+  """{"switch" | "other": {"windows", "fidelity_mm", "copy_mm", "read_mm", "read2_mm"}}
+  over the biased episodes' chunk boundaries (module docstring). Episodes without targets
+  use their actions as targets."""
   if chunk < 1:
     raise ValueError(f"--chunk must be >= 1, got {chunk}")
   rows = {"switch": [], "other": []}
   for ep in episodes:
-    bias = np.asarray(ep.perturbation.get("bias_pos", (0.0, 0.0, 0.0)), np.float64)
-    if not np.any(bias):
+    true, compensated = _bias_per_chunk(ep, chunk)
+    if not np.any(true):
       continue
     targets = ep.actions if ep.targets is None else ep.targets
-    blind = int(ep.perturbation.get("blind_steps", 0))
+    residual = lambda t: ep.proprio[t, :3] - ep.actions[t - 1, :3] if t > 0 else np.zeros(3)
     for t in range(chunk, ep.num_steps - chunk + 1, chunk):
+      j = t // chunk
       last = ep.actions[t - 1, :3].astype(np.float64)
-      row = (targets[t, :3] - last, ep.proprio[t, :3] - last, bias)
-      rows["switch" if t == blind else "other"].append(row)
+      row = (targets[t, :3] - last, residual(t), residual(t - chunk), true[j - 1])
+      rows["switch" if np.any(compensated[j] != compensated[j - 1]) else "other"].append(row)
   table = {}
   for name, rs in rows.items():
     if not rs:
       table[name] = {"windows": 0, "fidelity_mm": float("nan"), "copy_mm": float("nan"),
-                     "read_mm": float("nan")}
+                     "read_mm": float("nan"), "read2_mm": float("nan")}
       continue
-    y, consequence, bias = (np.stack(c) for c in zip(*rs))
+    y, consequence, previous, bias = (np.stack(c).astype(np.float64) for c in zip(*rs))
     table[name] = {"windows": len(rs), "fidelity_mm": _rms_mm(consequence - bias),
-                   "copy_mm": _rms_mm(y - y.mean(0)), "read_mm": _rms_mm(_linear_read_residual(y, consequence))}
+                   "copy_mm": _rms_mm(y - y.mean(0)),
+                   "read_mm": _rms_mm(_linear_read_residual(y, consequence[..., None])),
+                   "read2_mm": _rms_mm(_linear_read_residual(y, np.stack([consequence, previous], -1)))}
   return table
 
 
 def markdown(table: dict[str, dict[str, float]]) -> str:
-  lines = ["| windows | N | rms((O'-A) - t_b) mm | copy A (+ mean step): rms error mm | and a linear read of O'-A: mm |",
-           "|---|---:|---:|---:|---:|"]
-  names = {"switch": "blind -> compensating switch", "other": "all other biased windows"}
+  lines = ["| windows | N | rms((O'-A) - t_b) mm | copy A (+ mean step): rms error mm | "
+           "and a linear read of O'-A: mm | of the last two O'-A: mm |",
+           "|---|---:|---:|---:|---:|---:|"]
+  names = {"switch": "switches of the compensated bias", "other": "all other biased windows"}
   for key, row in table.items():
     lines.append(f"| {names[key]} | {row['windows']} | {row['fidelity_mm']:.1f} | "
-                 f"{row['copy_mm']:.1f} | {row['read_mm']:.1f} |")
+                 f"{row['copy_mm']:.1f} | {row['read_mm']:.1f} | {row['read2_mm']:.1f} |")
   return "\n".join(lines)
 
 

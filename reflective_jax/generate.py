@@ -25,6 +25,7 @@ import numpy as np
 import tqdm
 import tyro
 
+from reflective_jax import array_typing as at
 from reflective_jax.cameras import CAMERAS
 from reflective_jax.data import store
 from reflective_jax.data.episode import Episode
@@ -57,6 +58,13 @@ class GenerateArgs:
   10-step chunk (``expert.rollout``); the episodes store the executed commands as actions
   and the expert's own as targets, so continuing the context's commands cannot predict
   a target while consequence minus command still measures the bias"""
+  bias_redraw: float = 0.0
+  """> 0: at each 10-step chunk boundary of a calibration episode, the probability that
+  its bias is redrawn from the family's band at ``level`` (``perturb.bias_schedule``); the
+  expert then compensates one chunk late (``expert.late_estimate``; chunk 0 uncorrected),
+  so each change is a window where continuing the last command misses by the change and
+  the consequence O' - A of the chunk before gives the correction. Excludes
+  ``blind_chunks``"""
   rollout_offset: int = 0
   """first rollout id (use a different one for evaluation seeds)"""
   image_size: int = 64
@@ -92,7 +100,11 @@ def blind_steps(args: GenerateArgs, task_id: int, rollout_id: int) -> int:
   return expert.CHUNK_STEPS * int(jax.random.randint(key, (), 0, args.blind_chunks + 1))
 
 
-def _episodes(args, plan, obs, actions, targets, success) -> list[Episode]:
+def schedule_key(args: GenerateArgs, task_id: int, rollout_id: int) -> at.Key[at.Array, ""]:
+  return jax.random.fold_in(perturb.episode_key(args.suite, task_id, rollout_id), 11)
+
+
+def _episodes(args, plan, obs, actions, targets, success, schedules) -> list[Episode]:
   out = []
   obs = jax.tree.map(np.asarray, obs)
   actions, targets, success = np.asarray(actions), np.asarray(targets), np.asarray(success)
@@ -104,6 +116,8 @@ def _episodes(args, plan, obs, actions, targets, success) -> list[Episode]:
       continue
     p = _perturbation(args, t, r, fam)
     task = tasks.get_task(t)
+    late = {"bias_redraw": args.bias_redraw, "chunk_steps": expert.CHUNK_STEPS, "bias_schedule":
+            schedules[b, :-(-n // expert.CHUNK_STEPS)].tolist()} if args.bias_redraw > 0 else {}
     out.append(Episode(
         images={c: obs[c][b, :n] for c in CAMERAS},
         proprio=obs["proprio"][b, :n].astype(np.float32), actions=actions[b, :n].astype(np.float32),
@@ -111,7 +125,7 @@ def _episodes(args, plan, obs, actions, targets, success) -> list[Episode]:
         perturbation=perturb.to_dict(p, fam, args.level) | {"rollout_id": r,
                                                              "proprio_frame": args.proprio_frame,
                                                              "blind_steps": blind_steps(args, t, r),
-                                                             "action_noise": args.action_noise},
+                                                             "action_noise": args.action_noise} | late,
         success=True, targets=targets[b, :n].astype(np.float32) if args.action_noise > 0 else None))
   return out
 
@@ -122,15 +136,23 @@ def generate(args: GenerateArgs) -> Path:
     raise ValueError(f"unknown level {args.level!r}; valid: {perturb.LEVELS}")
   if args.action_noise < 0:
     raise ValueError(f"--action-noise must be >= 0 (a std in m), got {args.action_noise}")
+  if not 0 <= args.bias_redraw <= 1:
+    raise ValueError(f"--bias-redraw must be a probability in [0, 1], got {args.bias_redraw}")
+  if args.bias_redraw > 0 and args.blind_chunks > 0:
+    raise ValueError("--bias-redraw and --blind-chunks exclude each other: with redraws the "
+                     "expert is already uncorrected in chunk 0 and after every change; drop one")
   plan = _plan(args)
   writer = store.DatasetWriter(str(args.out), overwrite=args.overwrite)
   shards = [plan[i:i + args.batch_size] for i in range(0, len(plan), args.batch_size)]
   su = suite_lib.make(args.image_size, max_steps=args.max_steps, proprio_frame=args.proprio_frame)
   # Physics first (frames recorded), pixels after: two small programs compile faster
   # than one scan with the renderer inside.
-  run = jax.jit(jax.vmap(lambda k, t, p, b: expert.rollout(su, k, t, p, args.max_steps, render=False,
-                                                            blind_steps=b,
-                                                            action_noise=args.action_noise)))
+  late = args.bias_redraw > 0
+  run = jax.jit(jax.vmap(lambda k, t, p, b, s: expert.rollout(
+      su, k, t, p, args.max_steps, render=False, blind_steps=b, action_noise=args.action_noise,
+      bias_schedule=s if late else None)))
+  num_chunks = -(-args.max_steps // expert.CHUNK_STEPS)
+  schedule = jax.jit(perturb.bias_schedule, static_argnums=(1, 2, 4, 5))
   draw = jax.jit(jax.vmap(lambda frames, p, k: jax.lax.map(lambda f: su.render(f, p, k), frames)))
   kept = attempted = skipped = 0
   t0 = time.time()
@@ -142,12 +164,15 @@ def generate(args: GenerateArgs) -> Path:
     keys = jnp.stack([jax.random.fold_in(perturb.episode_key(args.suite, t, r), 0)
                       for t, r, _ in padded])
     specs = tasks.stack_specs([tasks.get_task(t) for t, _, _ in padded])
-    perts = jax.tree.map(lambda *a: jnp.stack(a), *[_perturbation(args, *x) for x in padded])
+    perts_list = [_perturbation(args, *x) for x in padded]
+    perts = jax.tree.map(lambda *a: jnp.stack(a), *perts_list)
     blind = jnp.asarray([blind_steps(args, t, r) for t, r, _ in padded], jnp.int32)
-    r = run(keys, specs, perts, blind)
+    schedules = jnp.stack([schedule(schedule_key(args, t, r), fam, args.level, p.bias_pos, num_chunks,
+                                    args.bias_redraw) for (t, r, fam), p in zip(padded, perts_list)])
+    r = run(keys, specs, perts, blind, schedules)
     obs = dict(r.obs)
     obs["third_person"], obs["wrist"] = draw(obs.pop("frame"), perts, r.state.noise_key)
-    episodes = _episodes(args, shard, obs, r.actions, r.targets, r.success)
+    episodes = _episodes(args, shard, obs, r.actions, r.targets, r.success, np.asarray(schedules))
     attempted += len(shard)
     kept += len(episodes)
     if not episodes:

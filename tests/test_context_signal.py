@@ -43,7 +43,7 @@ def test_the_consequence_pays_only_at_the_switch():
   assert other["read_mm"] == pytest.approx(other["copy_mm"], rel=0.05)
   # At the switch the copy also misses the bias (rms 17 mm); the read removes it.
   assert sw["copy_mm"] > 3 * sw["read_mm"] and sw["read_mm"] == pytest.approx(NOISE * 1000, rel=0.15)
-  assert "| blind -> compensating switch | 200 |" in context_signal.markdown(table)
+  assert "| switches of the compensated bias | 200 |" in context_signal.markdown(table)
 
 
 def test_no_biased_windows_and_bad_chunk():
@@ -63,4 +63,46 @@ def test_command_reads_a_dataset_and_writes_the_table(tmp_path, capsys):
   context_signal.main(["--data", str(tmp_path / "ds"), "--chunk", str(CHUNK), "--out", str(out)])
   saved = json.loads(out.read_text())
   assert saved["chunk"] == CHUNK and saved["switch"] == context_signal.signal_table(eps, CHUNK)["switch"]
-  assert "| blind -> compensating switch | 4 |" in capsys.readouterr().out
+  assert "| switches of the compensated bias | 4 |" in capsys.readouterr().out
+
+
+def _late_episode(rng, schedule, noise=NOISE):
+  """The achieved pose follows the last command plus the bias of its chunk; the expert
+  compensates one chunk late (chunk j's commands subtract chunk j-1's bias)."""
+  steps = CHUNK * len(schedule)
+  plan = np.zeros((steps, 7), np.float32)
+  plan[:, :3] = np.linspace(0.0, 0.1, steps)[:, None]
+  estimate = np.concatenate([np.zeros((1, 3)), schedule[:-1]])
+  targets = plan.copy()
+  targets[:, :3] -= np.repeat(estimate, CHUNK, 0)
+  actions = targets.copy()
+  actions[:, :3] += np.repeat(rng.normal(0.0, noise, (len(schedule), 3)), CHUNK, 0)
+  proprio = np.zeros_like(actions)
+  proprio[1:, :3] = actions[:-1, :3] + np.repeat(schedule, CHUNK, 0)[:-1]
+  return Episode(images={"wrist": np.zeros((steps, 2, 2, 3), np.uint8)}, proprio=proprio,
+                 actions=actions, targets=targets, instruction="",
+                 perturbation={"bias_pos": schedule[0].tolist(), "bias_schedule": schedule.tolist(),
+                               "chunk_steps": CHUNK})
+
+
+def test_redrawn_biases_make_every_change_a_switch_the_last_two_consequences_explain():
+  rng = np.random.default_rng(2)
+  eps, switches = [], 0
+  for _ in range(200):
+    s = rng.uniform(-0.03, 0.03, (6, 3))
+    keep = rng.random(6) < 0.6                                       # no redraw at these boundaries
+    for j in range(1, 6):
+      s[j] = s[j - 1] if keep[j] else s[j]
+    eps.append(_late_episode(rng, s))
+    switches += 1 + int(np.sum(~keep[1:5]))                          # t = C, and redraws before the last chunk
+  table = context_signal.signal_table(eps, CHUNK)
+  sw, other = table["switch"], table["other"]
+  assert sw["windows"] == switches and sw["windows"] + other["windows"] == 5 * 200
+  assert sw["fidelity_mm"] == pytest.approx(0.0, abs=1e-3)
+  # A change of the compensated bias moves the next target by the change: the copy misses
+  # it, the last consequence alone explains the first switch, the last two every switch.
+  assert sw["copy_mm"] > 3 * sw["read2_mm"] and sw["read2_mm"] < 0.8 * sw["read_mm"]
+  assert sw["read2_mm"] == pytest.approx(NOISE * 1000, rel=0.15)
+  assert other["read2_mm"] == pytest.approx(other["copy_mm"], rel=0.05)
+  with pytest.raises(ValueError, match="pass --chunk 10"):
+    context_signal.signal_table(eps[:1], 5)

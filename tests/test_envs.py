@@ -297,6 +297,22 @@ def test_hard_level_is_the_top_of_the_train_band():
   assert perturb.hard_band((0.0, 0.03)) == pytest.approx((0.02, 0.03))
 
 
+def test_bias_schedule_redraws_in_band_at_chunk_boundaries():
+  first = perturb.sample(_key(2), "robot_calib_wide", "train").bias_pos
+  s = np.asarray(perturb.bias_schedule(_key(3), "robot_calib_wide", "train", first, 400, 0.25))
+  np.testing.assert_array_equal(s[0], first)
+  changed = np.any(s[1:] != s[:-1], axis=1)
+  assert 0.18 < changed.mean() < 0.32                      # a redraw at about 1 boundary in 4
+  assert np.abs(s).max() <= 0.030 + 1e-7 and len(np.unique(s[:, 0])) == 1 + changed.sum()
+  hard = np.asarray(perturb.bias_schedule(_key(3), "robot_calib_wide", "hard", first, 50, 1.0))
+  assert np.all(np.abs(hard[1:]) >= 0.020 - 1e-7) and np.all(np.any(hard[1:] != hard[:-1], axis=1))
+  for fam, prob in (("robot_calib_wide", 0.0), ("camera_dagger", 1.0), ("none", 1.0)):
+    np.testing.assert_array_equal(perturb.bias_schedule(_key(3), fam, "train", first, 8, prob),
+                                  np.broadcast_to(first, (8, 3)))
+  with pytest.raises(ValueError, match="probability must be in"):
+    perturb.bias_schedule(_key(3), "robot_calib_wide", "train", first, 8, 1.5)
+
+
 # ----------------------------------------------------------------------------- achieved proprio
 @pytest.fixture(scope="module")
 def su_achieved():

@@ -196,10 +196,28 @@ def chunk_offsets(rng: at.Key[at.Array, ""], num_steps: int, std: at.Float[at.Ar
   return jnp.concatenate([per_step, jnp.zeros((num_steps, 4), per_step.dtype)], axis=1)
 
 
+def late_estimate(state: State, bias_schedule: at.Float[at.Array, "N 3"],
+                  chunk_steps: int = CHUNK_STEPS) -> tuple[State, State]:
+  """The episode under a per-chunk bias schedule, and the expert's view of it.
+
+  Returns (state with the bias of the current chunk j = step // chunk_steps in force,
+  the same state with the bias the expert compensates: that of chunk j - 1, zero in
+  chunk 0). The estimate is what the consequence of the previous chunk shows (O' - A
+  under achieved proprio), so the expert is one chunk late, as a policy reading its
+  context can be at best. Chunks past the schedule's end keep its last bias."""
+  n = bias_schedule.shape[0]
+  j = jnp.minimum(state.step // chunk_steps, n - 1)
+  true = bias_schedule[j]
+  estimate = jnp.where(j > 0, bias_schedule[jnp.maximum(j - 1, 0)], jnp.zeros_like(true))
+  state = state.replace(perturbation=state.perturbation.replace(bias_pos=true))
+  return state, state.replace(perturbation=state.perturbation.replace(bias_pos=estimate))
+
+
 def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturbation,
             num_steps: int, render: bool = True, compensate: at.Bool[at.ArrayLike, ""] = True,
             blind_steps: at.Int[at.ArrayLike, ""] = 0,
-            action_noise: at.Float[at.ArrayLike, ""] = 0.0) -> ExpertRollout:
+            action_noise: at.Float[at.ArrayLike, ""] = 0.0,
+            bias_schedule: at.Float[at.ArrayLike, "N 3"] | None = None) -> ExpertRollout:
   """One expert episode (vmap it for batches).
   With ``render=False`` the observations are {"proprio", "frame"}: the render inputs
   (``suite.Frame``), to be rendered later with ``Suite.render`` (cheaper to compile).
@@ -210,18 +228,34 @@ def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturba
   std (m), so the robot visits states off the expert's path and the expert corrects from
   there (DART-style exploration); ``targets`` keep the expert's own commands. A policy
   can then not predict a target by continuing its context's executed commands, while
-  the consequence minus the command still measures the bias exactly."""
+  the consequence minus the command still measures the bias exactly.
+  ``bias_schedule`` (f32[N, 3], chunk j's translation bias; row 0 replaces the
+  perturbation's): the bias changes at chunk boundaries and the expert compensates one
+  chunk late (``late_estimate``), so every change is followed by one chunk of commands
+  that miss by the change and then by commands the consequence of that chunk
+  determines. It replaces ``compensate`` and ``blind_steps`` (chunk 0 is uncompensated)."""
   offsets = chunk_offsets(rng, num_steps, action_noise)
+  late = bias_schedule is not None
+  if late:
+    bias_schedule = jnp.asarray(bias_schedule, jnp.float32)
+    perturbation = perturbation.replace(bias_pos=bias_schedule[0])
 
   def body(carry, offset):
     state, es = carry
     obs = su.observe(state) if render else {"proprio": su.proprio(state), "frame": su.frame(state)}
-    target, es = act(su, state, es, jnp.logical_and(compensate, state.step >= blind_steps))
+    if late:
+      state, view = late_estimate(state, bias_schedule)
+      target, es = act(su, view, es, True)
+    else:
+      target, es = act(su, state, es, jnp.logical_and(compensate, state.step >= blind_steps))
     action = target + offset
     state = su.step(state, action)
     return (state, es), (obs, action, state.success, target)
 
   state = su.reset(rng, task, perturbation)
-  es0 = init(su, state, jnp.logical_and(compensate, 0 >= jnp.asarray(blind_steps)))
+  if late:
+    es0 = init(su, late_estimate(state, bias_schedule)[1], True)
+  else:
+    es0 = init(su, state, jnp.logical_and(compensate, 0 >= jnp.asarray(blind_steps)))
   (state, _), (obs, actions, success, targets) = jax.lax.scan(body, (state, es0), offsets)
   return ExpertRollout(obs, actions, success, state, targets)

@@ -245,6 +245,25 @@ def for_episode(suite: str, task_id: int, rollout_id: int, family: str,
   return sample(key, family, level)
 
 
+def bias_schedule(key: at.Key[at.Array, ""], family: str, level: str, first: at.Float[at.ArrayLike, "3"],
+                  num_chunks: int, redraw_prob: float) -> at.Float[at.Array, "N 3"]:
+  """A translation bias per chunk (``expert.rollout``'s ``bias_schedule``): ``first`` in
+  chunk 0; at each later chunk boundary, with probability ``redraw_prob``, a fresh draw of
+  ``family``'s bias at ``level``, else the previous chunk's. A family without a bias
+  (or "none") keeps ``first`` throughout."""
+  check_name(family, level)
+  if not 0.0 <= redraw_prob <= 1.0:
+    raise ValueError(f"redraw probability must be in [0, 1], got {redraw_prob}")
+  first = jnp.broadcast_to(jnp.asarray(first, jnp.float32), (num_chunks, 3))
+  if family not in ("robot_calib_wide", "robot_calib_dagger"):
+    return first
+  k_draw, k_when = jax.random.split(jax.random.fold_in(key, 0xB1A5))
+  draws = jax.vmap(lambda k: sample(k, family, level).bias_pos)(jax.random.split(k_draw, num_chunks))
+  redraw = jax.random.bernoulli(k_when, redraw_prob, (num_chunks,)).at[0].set(False)
+  last = jax.lax.cummax(jnp.where(redraw, jnp.arange(num_chunks), 0))   # latest redraw <= j
+  return jnp.where((last > 0)[:, None], draws[last], first)
+
+
 def validate(p: Perturbation) -> None:
   """Refuses (ValueError) concrete values outside the documented RANGES."""
   for field, (lo, hi) in RANGES.items():
