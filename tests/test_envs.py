@@ -4,6 +4,7 @@ MJX compiles slowly on CPU, so every jitted function is built once per module
 (fixtures below) and batches stay small.
 """
 
+import dataclasses
 import json
 import os
 
@@ -422,6 +423,37 @@ def test_blind_expert_fails_where_the_compensating_one_succeeds(su_achieved):
   assert np.abs(np.asarray(noisy.targets)[:, 1:] - actions[:, 1:]).max() > 1e-3
 
 
+@pytest.mark.slow
+def test_late_expert_compensates_the_previous_chunks_bias(su_achieved):
+  """Under a bias schedule the expert compensates one chunk late: after a change of the
+  bias at chunk 5 its commands keep the old compensation for that chunk and jump by the
+  change at chunk 6, where the consequence of chunk 5 shows the new bias; it solves the
+  hard episodes (constant bias, and a sign flip mid-episode), and with no bias it is the
+  compensating expert."""
+  cases = [(0, 3), (1, 4), (9, 5)]
+  keys = jnp.stack([jax.random.fold_in(perturb.episode_key("test", t, r), 0) for t, r in cases])
+  specs = tasks.stack_specs([tasks.get_task(t) for t, _ in cases])
+  hard = _stack([perturb.for_episode("test", t, r, "robot_calib_wide", "hard") for t, r in cases])
+  run = jax.jit(jax.vmap(lambda k, t, p, s: expert.rollout(su_achieved, k, t, p, 160, render=False,
+                                                           bias_schedule=s)))
+  t1 = np.asarray(hard.bias_pos)
+  constant = np.repeat(t1[:, None], 16, 1)
+  flipped = constant.copy()
+  flipped[:, 5:] = -t1[:, None]
+  runs = {name: run(keys, specs, hard, jnp.asarray(s, jnp.float32))
+          for name, s in (("constant", constant), ("flipped", flipped), ("zero", 0 * constant))}
+  for name in ("constant", "flipped"):
+    assert np.asarray(runs[name].success).any(-1).all(), name
+  a = np.asarray(runs["flipped"].actions)[..., :3]
+  step = np.asarray([0.0155, 0.0155, 0.0125])                       # the rate limits, per axis
+  assert np.all(np.abs(a[:, 50] - a[:, 49]) <= step)
+  assert np.all(np.abs((a[:, 60] - a[:, 59]) - 2 * t1) <= step)      # t1 - t2 = 2 t1
+  np.testing.assert_allclose(np.asarray(runs["flipped"].obs["proprio"])[:, 60, :3] - a[:, 59], -t1, atol=0.005)
+  ref = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su_achieved, k, t, p, 160, render=False)))(
+      keys, specs, _stack([perturb.nominal()] * len(cases)))
+  np.testing.assert_allclose(runs["zero"].actions, ref.actions, atol=1e-5)
+
+
 # ----------------------------------------------------------------------------- expert
 @pytest.fixture(scope="module")
 def expert_runs(su):
@@ -456,7 +488,10 @@ def test_generate_writes_resumes_and_refuses_overwrite(tmp_path, capsys):
   args = generate_lib.GenerateArgs(
       out=tmp_path / "ds", episodes_per_task=8, batch_size=16, max_steps=160,
       tasks=("push_green_cube_to_region", "put_green_cube_in_plate"),
-      perturbations=("none", "robot_calib_dagger", "camera_dagger", "language"), action_noise=0.003)
+      perturbations=("none", "robot_calib_dagger", "camera_dagger", "language"), action_noise=0.003,
+      bias_redraw=0.5)
+  with pytest.raises(ValueError, match="exclude each other"):
+    generate_lib.generate(dataclasses.replace(args, blind_chunks=2))
   generate_lib.generate(args)
   assert "dropped" in capsys.readouterr().out
   ds = store.Dataset(str(args.out))
@@ -471,6 +506,19 @@ def test_generate_writes_resumes_and_refuses_overwrite(tmp_path, capsys):
   np.testing.assert_allclose(off[:, 3:], 0.0, atol=1e-6)
   fams = {ds.episode(i).perturbation["family"] for i in range(len(ds))}
   assert fams == {"none", "robot_calib_dagger", "camera_dagger", "language"}
+  # Each episode records the bias of every chunk it ran: calibration ones start at their
+  # bias_pos and change at some boundary, the others stay unbiased.
+  changes = 0
+  for i in range(len(ds)):
+    e = ds.episode(i)
+    sched = np.asarray(e.perturbation["bias_schedule"])
+    assert sched.shape == (-(-e.num_steps // 10), 3) and e.perturbation["bias_redraw"] == 0.5
+    np.testing.assert_array_equal(sched[0], e.perturbation.get("bias_pos", np.zeros(3)))
+    if e.perturbation["family"] == "robot_calib_dagger":
+      changes += int(np.any(sched[1:] != sched[:-1]))
+    else:
+      assert not np.any(sched)
+  assert changes >= 1
   # The recorded observation equals what the suite observes on the same state.
   su = suite_lib.make()
   p = generate_lib._perturbation(args, ep.task_id, 0, "none")

@@ -6,7 +6,9 @@ c_pos = g_pos - t_b, c_rot = R_b^T R_g, which is how its demonstrations compensa
 for the bias. With ``compensate=False`` it is the bias-blind expert: it believes its
 TCP is where it commanded it (the achieved pose minus t_b), plans from there and sends
 its goals as commands, so every command lands t_b away (the floor of a calibration
-suite: what a policy that never infers the bias gets). It is a phase machine (``ExpertState``), rate-limited to 1.5 cm per step:
+suite: what a policy that never infers the bias gets). Under a per-chunk bias schedule
+(``rollout(bias_schedule=...)``) it compensates one chunk late: the bias the previous
+chunk's consequence showed (``late_estimate``). It is a phase machine (``ExpertState``), rate-limited to 1.5 cm per step:
 
   pick_place / stack: approach above the object (yaw aligned with its faces), descend,
     close, lift, carry above the target, lower, release, retreat.
