@@ -33,7 +33,9 @@ VARIANTS: dict[str, tuple[str, int]] = {
 BASELINE, HEADLINE = "calib_reactive_k1", "calib_oao_k4"
 TABLE3A = ("calib_o_k4", "calib_oa_k4", "calib_oao_k4")
 TABLE3B = ("calib_reactive_k1", "calib_oao_k2", "calib_oao_k4", "calib_oao_k8")
-BOUNDS = {"blind_expert": "Bias-blind expert (floor)", "expert": "Compensating expert (ceiling)"}
+BOUNDS = {"blind_expert": "Bias-blind expert (floor)",
+          "late_expert": "One-chunk-late expert (what reading the context can reach)",
+          "expert": "Compensating expert (ceiling)"}
 # Evaluation groups of the calib suite: name -> (categories, which episodes-per-task field).
 EVALS = {"main": (("nominal", "calib_hard"), "eval_episodes_per_task"),
          "extra": (("calib_extrap", "camera_hard"), "extra_episodes_per_task")}
@@ -236,7 +238,9 @@ def report(args: CalibArgs, commands: list[str]) -> str:
          f"{jax.__version__}",
          f"- data: {args.episodes_per_task} attempted compensating-expert episodes x "
          f"{len(args.tasks) or 9} grasp tasks, "
-         f"mix {', '.join(calib_common.CALIB_MIX)}, achieved-pose proprio, {args.image_size}² images",
+         f"mix {', '.join(calib_common.CALIB_MIX)}, achieved-pose proprio, {args.image_size}² images"
+         + "".join(f", --{f.replace('_', '-')} {getattr(args, f)}" for f in
+                   ("blind_chunks", "action_noise", "bias_redraw") if getattr(args, f, 0)),
          f"- budget: experiments/calib_common.py ({args.steps or calib_common.STEPS} steps, "
          f"{args.frames_per_batch} {'valid' if args.match_real_frames else 'supervised'} frames per step); "
          f"evaluation with {args.eviction} eviction, horizon 160",

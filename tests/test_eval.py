@@ -11,6 +11,7 @@ import pytest
 
 from reflective_jax.data import stats as stats_lib
 from reflective_jax.envs import expert, perturb, suite as suite_lib
+from reflective_jax.eval import run as eval_run
 from reflective_jax.eval import policies, report, rollout, suites
 from reflective_jax.model import configs, policy as policy_lib
 
@@ -50,7 +51,7 @@ def vla_run(su, vla):
 @pytest.mark.slow
 def test_expert_reaches_its_own_success_rate(su):
   ev = suites.get_suite("plus-hard", categories=["robot_calib_dagger"], horizon=EXPERT_HORIZON)
-  pol = policies.ExpertPolicy(su, chunk=10)
+  pol = policies.ExpertPolicy.create(su, chunk=10)   # array leaves: the late expert reuses its program
   eps = suites.make_episodes(ev, suites.instances(ev, EXPERT_TASKS, 1), pol)
   res = rollout.rollout(su, pol, eps, EXPERT_HORIZON)
   ref = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, EXPERT_HORIZON, render=False)[2]))(
@@ -60,6 +61,14 @@ def test_expert_reaches_its_own_success_rate(su):
   assert np.asarray(res.success).all(), "the expert should solve these tasks under a calibration bias"
   # The episode stops at its first success.
   np.testing.assert_array_equal(np.asarray(res.steps), ref.argmax(1) + 1)
+  # The one-chunk-late expert (`--policy late_expert`) is the rollout's blind_steps=10.
+  late, desc = eval_run.load_policy(eval_run.EvalArgs(policy="late_expert"), su)
+  assert desc["kind"] == "late_expert" and int(late.blind_steps) == 10
+  res = rollout.rollout(su, late, eps, EXPERT_HORIZON)
+  ref = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su, k, t, p, EXPERT_HORIZON, render=False,
+                                                        blind_steps=10)[2]))(
+      eps.reset_key, eps.task, eps.perturbation)
+  np.testing.assert_array_equal(np.asarray(res.success), np.asarray(ref).any(1))
 
 
 @pytest.mark.slow

@@ -224,29 +224,38 @@ class ExpertPolicy:
   reproduces ``expert.rollout`` step for step. Costs a second physics pass per chunk.
   ``compensate=False``: the bias-blind expert (plans in the commanded frame, never
   compensates the calibration bias): the floor of a calibration suite, where the
-  compensating expert is the ceiling. ``compensate`` is a leaf, so both experts run one
-  compiled rollout."""
+  compensating expert is the ceiling. ``blind_steps`` > 0: bias-blind for the episode's
+  first ``blind_steps`` steps, then compensating (``expert.rollout``'s ``blind_steps``);
+  with one chunk, the best a policy that infers the bias from its context's consequences
+  can do, since its first chunk is decided with an empty context. ``compensate`` and
+  ``blind_steps`` are leaves, so every expert runs one compiled rollout."""
   suite: suite_lib.Suite = struct.field(pytree_node=False)
   chunk: int = struct.field(pytree_node=False, default=10)
   compensate: at.Bool[at.Array, ""] = True
+  blind_steps: at.Int[at.Array, ""] = 0
 
   def prepare(self, instructions: Sequence[str]) -> dict[str, np.ndarray]:
     return {"dummy": np.zeros((len(instructions),), np.int32)}
 
   @classmethod
-  def create(cls, su: suite_lib.Suite, chunk: int = 10, compensate: bool = True) -> "ExpertPolicy":
-    return cls(suite=su, chunk=chunk, compensate=jnp.asarray(compensate))
+  def create(cls, su: suite_lib.Suite, chunk: int = 10, compensate: bool = True,
+             blind_steps: int = 0) -> "ExpertPolicy":
+    return cls(suite=su, chunk=chunk, compensate=jnp.asarray(compensate),
+               blind_steps=jnp.asarray(blind_steps, jnp.int32))
+
+  def _compensating(self, env: suite_lib.State) -> at.Bool[at.Array, ""]:
+    return jnp.logical_and(self.compensate, env.step >= self.blind_steps)
 
   def init_state(self, prepared, obs, env: suite_lib.State) -> expert_lib.ExpertState:
     del prepared, obs
-    return expert_lib.init(self.suite, env, self.compensate)
+    return expert_lib.init(self.suite, env, self._compensating(env))
 
   def act(self, state, obs, env: suite_lib.State, rng):
     del obs, rng
 
     def one(carry, _):
       s, es = carry
-      a, es = expert_lib.act(self.suite, s, es, self.compensate)
+      a, es = expert_lib.act(self.suite, s, es, self._compensating(s))
       return (self.suite.step(s, a), es), a
 
     (_, es), actions = jax.lax.scan(one, (env, state), None, length=self.chunk)

@@ -49,8 +49,9 @@ class EvalArgs:
   """first rollout id; instances are a function of (task, rollout id)"""
   policy: str = "vla"
   """vla (the checkpoint), expert (the privileged scripted expert, which compensates the
-  calibration bias: the ceiling) or blind_expert (the same expert planning in the
-  commanded frame, never compensating: the floor)"""
+  calibration bias: the ceiling), blind_expert (the same expert planning in the
+  commanded frame, never compensating: the floor) or late_expert (bias-blind for the
+  first chunk, compensating from the second: what reading the context can reach)"""
   step: int | None = None
   """checkpoint step (default: the latest)"""
   eviction: str = "fast"
@@ -83,9 +84,8 @@ def load_policy(args: EvalArgs, su: suite_lib.Suite):
   if args.policy != "vla" and args.blind_context:
     raise ValueError("--blind-context empties a VLA's context window; the expert has none "
                      "(drop the flag or pass --policy vla)")
-  if args.policy in ("expert", "blind_expert"):
-    comp = args.policy == "expert"
-    return (policies.ExpertPolicy.create(su, chunk=10, compensate=comp),
+  if args.policy in EXPERTS:
+    return (policies.ExpertPolicy.create(su, chunk=10, **EXPERTS[args.policy]),
             {"kind": args.policy, "chunk": 10, "context_frames": 1})
   if not args.run_dir:
     raise ValueError("--run-dir is required for --policy vla (or pass --policy expert)")
@@ -112,7 +112,9 @@ def load_policy(args: EvalArgs, su: suite_lib.Suite):
   return pol, desc
 
 
-POLICIES = ("vla", "expert", "blind_expert")
+EXPERTS = {"expert": {"compensate": True}, "blind_expert": {"compensate": False},
+           "late_expert": {"compensate": True, "blind_steps": 10}}   # ExpertPolicy.create's arguments
+POLICIES = ("vla", *EXPERTS)
 
 
 def _label(desc: dict) -> str:
@@ -120,6 +122,8 @@ def _label(desc: dict) -> str:
     return "Scripted expert (privileged, compensates the bias)"
   if desc["kind"] == "blind_expert":
     return "Bias-blind expert (privileged, never compensates)"
+  if desc["kind"] == "late_expert":
+    return "One-chunk-late expert (privileged, compensates from the second chunk)"
   blind = ", context emptied every chunk" if desc.get("blind_context") else ""
   return f"{desc['experiment']} ({desc['context']}, K={desc['context_frames']}{blind})"
 
