@@ -17,15 +17,31 @@ from reflective_jax.model import configs, policy as policy_lib
 DELTAS = [d / 1e3 for d in (-20, -10, 0, 10, 20)]
 
 
+def _shifts(n, *xs):
+  return [np.zeros((n, 3)) if x is None else np.asarray(x) for x in xs]
+
+
 def _synthetic(gain: float, n: int = 5, c: int = 4):
-  """A policy that commands goal - gain * (O' - A): shifting context proprio by ps and
-  actions by sa moves its estimate by ps - sa."""
+  """A policy that commands goal - gain * (O' - A): shifting context proprio by ps,
+  actions by sa and the last consequence by sc moves its estimate by ps - sa + sc."""
   base = np.random.default_rng(0).normal(size=(n, c, 3)).astype(np.float32)
 
-  def predict(ps, sa):
-    ps = np.zeros((n, 3)) if ps is None else np.asarray(ps)
-    sa = np.zeros((n, 3)) if sa is None else np.asarray(sa)
-    return base - gain * (ps - sa)[:, None, :]
+  def predict(ps, sa, sc):
+    ps, sa, sc = _shifts(n, ps, sa, sc)
+    return base - gain * (ps - sa + sc)[:, None, :]
+  return predict
+
+
+def _continuing(reads_change: bool, n: int = 5, c: int = 4):
+  """A policy that commands its last context command plus a step, minus (if
+  ``reads_change``) the change of the residual O' - A between the last two triplets: the
+  one-chunk-late expert's rule. Uniform shifts move both residuals alike."""
+  base = np.random.default_rng(1).normal(size=(n, c, 3)).astype(np.float32)
+
+  def predict(ps, sa, sc):
+    ps, sa, sc = _shifts(n, ps, sa, sc)
+    r_last, r_prev = ps - sa + sc, ps - sa                        # each residual's shift
+    return base + (sa - (r_last - r_prev) * reads_change)[:, None, :]
   return predict
 
 
@@ -39,6 +55,14 @@ def test_slopes_of_a_policy_with_a_known_gain(gain):
     assert s["slope"] == pytest.approx(expected, abs=1e-6), kind
     np.testing.assert_allclose(s["slope_per_axis"], expected, atol=1e-6)
     assert s["stderr"] == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("reads_change", [True, False])
+def test_uniform_shifts_cannot_tell_continuation_from_reading_the_change(reads_change):
+  slopes = {kind: probe.fit_slopes(DELTAS, probe.intervention_responses(
+      _continuing(reads_change), DELTAS, kind))["slope"] for kind in probe.KINDS}
+  want = {"proprio": 0.0, "actions": 1.0, "both": -1.0, "consequence": float(reads_change)}
+  assert slopes == pytest.approx(want, abs=1e-6)
 
 
 def test_slope_noise_and_bad_input():
@@ -95,7 +119,7 @@ def test_probe_context_is_the_inference_path():
   noise = jnp.concatenate([jax.random.normal(kk, (1, pol.cfg.chunk, pol.cfg.action_dim)) for kk in keys])
   zero = jnp.zeros((2, 3))
   got = jax.jit(probe.predict_chunk)(pol, ctx, jnp.asarray(prep["tokens"]), jnp.asarray(prep["token_mask"]),
-                                     noise, zero, zero)
+                                     noise, zero, zero, zero)
   init, act, commit = jax.jit(pol.init_state), jax.jit(pol.act), jax.jit(pol.commit)
   for i in range(2):
     obs = lambda j: {"third_person": ctx.frames["third_person"][i, j], "wrist": ctx.frames["wrist"][i, j],
@@ -122,13 +146,13 @@ def test_what_cannot_respond_does_not():
     elif ctxname == "O":
       assert res["actions"]["slope"] == 0.0 and res["actions"]["slope_per_axis"] == [0.0] * 3
     else:
-      assert abs(res["proprio"]["slope"]) > 0 and abs(res["actions"]["slope"]) > 0
+      assert min(abs(res[kind]["slope"]) for kind in ("proprio", "actions", "consequence")) > 0
 
 
 @pytest.mark.slow
 def test_probe_command_end_to_end(tmp_path):
   """``probe`` on a tiny random K=2 model: recorded expert contexts in the calib suite,
-  the three slopes, the bias switch; the report files."""
+  every slope, the bias switch; the report files."""
   pol = _policy(2)
   args = probe.ProbeArgs(examples=2, deltas_mm=(-10.0, 10.0), tasks=("put_red_cube_in_bowl",),
                          switch_episodes=2, switch_chunk=1, chunks_after_switch=1,
