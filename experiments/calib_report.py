@@ -22,6 +22,7 @@ import numpy as np
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 from experiments import calib_common
 from experiments.paper_report import rate_cell, run_name
+from reflective_jax.eval.probe import KINDS as PROBE_KINDS
 
 if TYPE_CHECKING:
   from experiments.calib_tables import CalibArgs
@@ -280,15 +281,20 @@ def report(args: CalibArgs, commands: list[str]) -> str:
     md += ["### Does the policy read its context? (`reflective-jax probe`)", "",
            "Slope beta of the commanded position against a context shift delta (module docstring of "
            "`reflective_jax/eval/probe.py`): a policy that reads A - O' gives 1 (proprio), 1 (actions), "
-           "0 (both); a reactive one exactly 0. Mean ± sd over seeds; the bias switch: chunks after the "
+           "0 (both), 1 (the last consequence alone); one that continues its last command 0, 1, -1, 0; "
+           "a reactive one exactly 0. Mean ± sd over seeds; the bias switch: chunks after the "
            "switch until the achieved paths are within 0.3 of the bias difference.", "",
-           "| run | proprio | actions | both | switch: chunks to re-converge |", "|---|---:|---:|---:|---:|"]
+           "| run | proprio | actions | both | last consequence | switch: chunks to re-converge |",
+           "|---|---:|---:|---:|---:|---:|"]
     for v in names:
       if not slopes[v]:
         continue
       cols = []
-      for k in ("proprio", "actions", "both"):
-        x = [s[k]["slope"] for s in slopes[v]]
+      for k in PROBE_KINDS:
+        x = [s[k]["slope"] for s in slopes[v] if k in s]
+        if not x:
+          cols.append("–")
+          continue
         cols.append(f"{np.mean(x):.2f}" + (f" ± {np.std(x, ddof=1):.2f}" if len(x) > 1 else
                                            f" (s.e. {slopes[v][0][k]['stderr']:.2f})"))
       conv = [s["chunks_to_converge"] for s in switch[v]]
@@ -317,7 +323,7 @@ def report(args: CalibArgs, commands: list[str]) -> str:
               str(out / "success_vs_bias.png"), size=(620, 380))
   slope_panels = [Panel(f"{k}: -(change of command) mm vs shift mm",
                         {v: list(zip(slopes[v][0][k]["deltas_mm"], slopes[v][0][k]["mean_response_mm"]))
-                         for v in names if slopes[v]}) for k in ("proprio", "actions", "both")]
+                         for v in names if slopes[v] and k in slopes[v][0]}) for k in PROBE_KINDS]
   line_panels(slope_panels, str(out / "probe_slopes.png"), size=(420, 340))
   md += ["![success against bias magnitude](success_vs_bias.png)", "",
          "![probe responses (seed 0 of each variant)](probe_slopes.png)", ""]
