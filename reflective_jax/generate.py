@@ -101,6 +101,7 @@ def blind_steps(args: GenerateArgs, task_id: int, rollout_id: int) -> int:
 
 
 def schedule_key(args: GenerateArgs, task_id: int, rollout_id: int) -> at.Key[at.Array, ""]:
+  """The key of episode (task, rollout)'s bias schedule (``--bias-redraw``)."""
   return jax.random.fold_in(perturb.episode_key(args.suite, task_id, rollout_id), 11)
 
 
@@ -167,8 +168,9 @@ def generate(args: GenerateArgs) -> Path:
     perts_list = [_perturbation(args, *x) for x in padded]
     perts = jax.tree.map(lambda *a: jnp.stack(a), *perts_list)
     blind = jnp.asarray([blind_steps(args, t, r) for t, r, _ in padded], jnp.int32)
-    schedules = jnp.stack([schedule(schedule_key(args, t, r), fam, args.level, p.bias_pos, num_chunks,
-                                    args.bias_redraw) for (t, r, fam), p in zip(padded, perts_list)])
+    schedules = (jnp.stack([schedule(schedule_key(args, t, r), fam, args.level, p.bias_pos, num_chunks,
+                                     args.bias_redraw) for (t, r, fam), p in zip(padded, perts_list)])
+                 if late else jnp.zeros((len(padded), num_chunks, 3), jnp.float32))   # unused
     r = run(keys, specs, perts, blind, schedules)
     obs = dict(r.obs)
     obs["third_person"], obs["wrist"] = draw(obs.pop("frame"), perts, r.state.noise_key)

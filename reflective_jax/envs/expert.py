@@ -48,6 +48,13 @@ class ExpertState:
   compensating: at.Bool[at.Array, ""]   # the goal's frame: achieved (True) or commanded
 
 
+def compensating_at(step: at.Int[at.ArrayLike, ""], compensate: at.Bool[at.ArrayLike, ""] = True,
+                    blind_steps: at.Int[at.ArrayLike, ""] = 0) -> at.Bool[at.Array, ""]:
+  """Whether the expert compensates at ``step``: ``compensate`` from step ``blind_steps``
+  on, bias-blind before it (all arguments may be traced)."""
+  return jnp.logical_and(compensate, jnp.asarray(step) >= blind_steps)
+
+
 def planning_pose(su: Suite, state: State, compensate: at.Bool[at.ArrayLike, ""] = True):
   """Where the expert believes its TCP is: the achieved pose (``compensate``), or the
   pose it commanded (achieved minus the bias) for the bias-blind expert. ``compensate``
@@ -249,7 +256,7 @@ def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturba
       state, view = late_estimate(state, bias_schedule)
       target, es = act(su, view, es, True)
     else:
-      target, es = act(su, state, es, jnp.logical_and(compensate, state.step >= blind_steps))
+      target, es = act(su, state, es, compensating_at(state.step, compensate, blind_steps))
     action = target + offset
     state = su.step(state, action)
     return (state, es), (obs, action, state.success, target)
@@ -258,6 +265,6 @@ def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturba
   if late:
     es0 = init(su, late_estimate(state, bias_schedule)[1], True)
   else:
-    es0 = init(su, state, jnp.logical_and(compensate, 0 >= jnp.asarray(blind_steps)))
+    es0 = init(su, state, compensating_at(0, compensate, blind_steps))
   (state, _), (obs, actions, success, targets) = jax.lax.scan(body, (state, es0), offsets)
   return ExpertRollout(obs, actions, success, state, targets)

@@ -255,7 +255,7 @@ def bias_schedule(key: at.Key[at.Array, ""], family: str, level: str, first: at.
   if not 0.0 <= redraw_prob <= 1.0:
     raise ValueError(f"redraw probability must be in [0, 1], got {redraw_prob}")
   first = jnp.broadcast_to(jnp.asarray(first, jnp.float32), (num_chunks, 3))
-  if family not in ("robot_calib_wide", "robot_calib_dagger"):
+  if "bias_pos" not in {field for field, *_ in _BANDS.get(family, [])}:
     return first
   k_draw, k_when = jax.random.split(jax.random.fold_in(key, 0xB1A5))
   draws = jax.vmap(lambda k: sample(k, family, level).bias_pos)(jax.random.split(k_draw, num_chunks))

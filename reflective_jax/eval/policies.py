@@ -244,7 +244,7 @@ class ExpertPolicy:
                blind_steps=jnp.asarray(blind_steps, jnp.int32))
 
   def _compensating(self, env: suite_lib.State) -> at.Bool[at.Array, ""]:
-    return jnp.logical_and(self.compensate, env.step >= self.blind_steps)
+    return expert_lib.compensating_at(env.step, self.compensate, self.blind_steps)
 
   def init_state(self, prepared, obs, env: suite_lib.State) -> expert_lib.ExpertState:
     del prepared, obs
