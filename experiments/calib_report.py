@@ -22,7 +22,7 @@ import numpy as np
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 from experiments import calib_common
 from experiments.paper_report import rate_cell, run_name
-from reflective_jax.eval.probe import KINDS as PROBE_KINDS
+from reflective_jax.eval.probe import CONTEXT_KINDS, KINDS as PROBE_KINDS
 
 if TYPE_CHECKING:
   from experiments.calib_tables import CalibArgs
@@ -191,7 +191,7 @@ def goal_lines(cells: dict[str, dict], pairs: dict[str, dict[str, dict | None]],
                f"both {m['both']:.2f}; mean over {len(s)} seed(s)).")
   for v in (BASELINE, "calib_o_k4"):
     if slopes.get(v):
-      worst = max(abs(x[k]["slope"]) for x in slopes[v] for k in x)
+      worst = max(abs(x[k]["slope"]) for x in slopes[v] for k in x if k in CONTEXT_KINDS)
       out.append(f"- |slope| < 0.15 for {v}: {'met' if worst < 0.15 else 'not met'} (largest {worst:.3f}).")
   for cat in ("nominal", "camera_hard"):
     p = pairs.get(HEADLINE, {}).get(cat)
@@ -281,11 +281,13 @@ def report(args: CalibArgs, commands: list[str]) -> str:
     md += ["### Does the policy read its context? (`reflective-jax probe`)", "",
            "Slope beta of the commanded position against a context shift delta (module docstring of "
            "`reflective_jax/eval/probe.py`): a policy that reads A - O' gives 1 (proprio), 1 (actions), "
-           "0 (both), 1 (the last consequence alone); one that continues its last command 0, 1, -1, 0; "
-           "a reactive one exactly 0. Mean ± sd over seeds; the bias switch: chunks after the "
+           "0 (both), 1 (the last consequence alone), 1 (outcome: the last consequence and the current "
+           "frame's proprio together); one that continues its last command 0, 1, -1, 0, 0; "
+           "a reactive one exactly 0 in the first four, and in outcome its own response to the current "
+           "frame. Mean ± sd over seeds; the bias switch: chunks after the "
            "switch until the achieved paths are within 0.3 of the bias difference.", "",
-           "| run | proprio | actions | both | last consequence | switch: chunks to re-converge |",
-           "|---|---:|---:|---:|---:|---:|"]
+           "| run | proprio | actions | both | last consequence | outcome | switch: chunks to re-converge |",
+           "|---|---:|---:|---:|---:|---:|---:|"]
     for v in names:
       if not slopes[v]:
         continue

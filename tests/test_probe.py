@@ -23,12 +23,24 @@ def _shifts(n, *xs):
 
 def _synthetic(gain: float, n: int = 5, c: int = 4):
   """A policy that commands goal - gain * (O' - A): shifting context proprio by ps,
-  actions by sa and the last consequence by sc moves its estimate by ps - sa + sc."""
+  actions by sa and the last consequence by sc moves its estimate by ps - sa + sc; the
+  current frame (cur) does not enter it."""
   base = np.random.default_rng(0).normal(size=(n, c, 3)).astype(np.float32)
 
-  def predict(ps, sa, sc):
-    ps, sa, sc = _shifts(n, ps, sa, sc)
+  def predict(ps, sa, sc, cur):
+    ps, sa, sc, _ = _shifts(n, ps, sa, sc, cur)
     return base - gain * (ps - sa + sc)[:, None, :]
+  return predict
+
+
+def _current_frame_reader(n: int = 5, c: int = 4):
+  """A policy that commands goal - (O_t - A_{t-1}): the residual through the current
+  frame's proprio (the same number as O' - A under achieved proprio)."""
+  base = np.random.default_rng(2).normal(size=(n, c, 3)).astype(np.float32)
+
+  def predict(ps, sa, sc, cur):
+    _, sa, _, cur = _shifts(n, ps, sa, sc, cur)
+    return base - (cur - sa)[:, None, :]
   return predict
 
 
@@ -38,8 +50,8 @@ def _continuing(reads_change: bool, n: int = 5, c: int = 4):
   one-chunk-late expert's rule. Uniform shifts move both residuals alike."""
   base = np.random.default_rng(1).normal(size=(n, c, 3)).astype(np.float32)
 
-  def predict(ps, sa, sc):
-    ps, sa, sc = _shifts(n, ps, sa, sc)
+  def predict(ps, sa, sc, cur):
+    ps, sa, sc, _ = _shifts(n, ps, sa, sc, cur)
     r_last, r_prev = ps - sa + sc, ps - sa                        # each residual's shift
     return base + (sa - (r_last - r_prev) * reads_change)[:, None, :]
   return predict
@@ -61,8 +73,18 @@ def test_slopes_of_a_policy_with_a_known_gain(gain):
 def test_uniform_shifts_cannot_tell_continuation_from_reading_the_change(reads_change):
   slopes = {kind: probe.fit_slopes(DELTAS, probe.intervention_responses(
       _continuing(reads_change), DELTAS, kind))["slope"] for kind in probe.KINDS}
-  want = {"proprio": 0.0, "actions": 1.0, "both": -1.0, "consequence": float(reads_change)}
+  want = {"proprio": 0.0, "actions": 1.0, "both": -1.0, "consequence": float(reads_change),
+          "outcome": float(reads_change)}
   assert slopes == pytest.approx(want, abs=1e-6)
+
+
+def test_outcome_tells_a_current_frame_reader_from_continuation():
+  """Reading the residual through the current frame looks like continuation in the four
+  context shifts (0, 1, -1, 0); only ``outcome`` (1 against 0) tells them apart."""
+  slopes = {kind: probe.fit_slopes(DELTAS, probe.intervention_responses(
+      _current_frame_reader(), DELTAS, kind))["slope"] for kind in probe.KINDS}
+  assert slopes == pytest.approx({"proprio": 0.0, "actions": 1.0, "both": -1.0,
+                                  "consequence": 0.0, "outcome": 1.0}, abs=1e-6)
 
 
 def test_slope_noise_and_bad_input():
@@ -119,7 +141,7 @@ def test_probe_context_is_the_inference_path():
   noise = jnp.concatenate([jax.random.normal(kk, (1, pol.cfg.chunk, pol.cfg.action_dim)) for kk in keys])
   zero = jnp.zeros((2, 3))
   got = jax.jit(probe.predict_chunk)(pol, ctx, jnp.asarray(prep["tokens"]), jnp.asarray(prep["token_mask"]),
-                                     noise, zero, zero, zero)
+                                     noise, zero, zero, zero, zero)
   init, act, commit = jax.jit(pol.init_state), jax.jit(pol.act), jax.jit(pol.commit)
   for i in range(2):
     obs = lambda j: {"third_person": ctx.frames["third_person"][i, j], "wrist": ctx.frames["wrist"][i, j],
@@ -135,14 +157,16 @@ def test_probe_context_is_the_inference_path():
 
 @pytest.mark.slow
 def test_what_cannot_respond_does_not():
-  """K=1 has no context: every slope is exactly 0. Context "O" keeps no actions: the action
+  """K=1 has no context: every context shift's slope is exactly 0 (``outcome`` moves the
+  current frame, which any policy sees). Context "O" keeps no actions: the action
   intervention changes nothing. OAO' responds to the proprio of its consequences."""
   for k, ctxname in ((1, "none"), (3, "O"), (3, "OAO'")):
     pol, ctx = _policy(k, ctxname), _contexts(k)
     prep = pol.prepare(["put the red cube in the bowl"] * 2)
     res = probe.intervention_slopes(pol, ctx, prep, (-20.0, 0.0, 20.0), jax.random.key(0))
     if k == 1:
-      assert all(s["slope"] == 0.0 for s in res.values())
+      assert all(s["slope"] == 0.0 for kind, s in res.items() if kind != "outcome")
+      assert res["outcome"]["slope"] != 0.0
     elif ctxname == "O":
       assert res["actions"]["slope"] == 0.0 and res["actions"]["slope_per_axis"] == [0.0] * 3
     else:

@@ -14,20 +14,29 @@ by delta (metres, along one axis at a time, x, y and z in turn):
   actions      every context action position -= delta;
   both         the whole context translated: proprio += delta and actions += delta;
   consequence  only the last triplet's consequence O' += delta (its residual alone
-               changes, as after a change of the bias).
+               changes, as after a change of the bias);
+  outcome      the last consequence O' and the current frame's proprio += delta
+               together: the last chunk ended elsewhere. Under achieved proprio the two
+               are one reading (at inference the current frame's tokens are the
+               consequence's), so this is the consistent form of ``consequence``.
 
-The current frame is never touched. With achieved proprio the bias is t = O' - A (plus
-tracking lag), and a policy that reads it commands c = goal - t: the first two move its
-estimate by +delta, so its commands by -delta, the third leaves the residual and so the
-commands unchanged. The reported slope is beta = -d(mean commanded position)/d(delta),
-fitted by least squares over every delta, axis and example: 1, 1, 0 and 1 for a policy
-that reads A - O'; exactly 0 for a reactive policy (it has no context) and for one whose
-context has no actions. A policy that continues its last command gives 0, 1, -1 and 0.
+Only ``outcome`` touches the current frame. With achieved proprio the bias is t = O' - A
+(plus tracking lag), and a policy that reads it commands c = goal - t: the first two move
+its estimate by +delta, so its commands by -delta, the third leaves the residual and so
+the commands unchanged. The reported slope is beta = -d(mean commanded position)/d(delta),
+fitted by least squares over every delta, axis and example: 1, 1, 0, 1 and 1 for a policy
+that reads A - O'; exactly 0 for a reactive policy in the four context shifts (it has no
+context) and for one whose context has no actions under ``actions``. A policy that
+continues its last command gives 0, 1, -1, 0 and 0.
 The same three uniform shifts cannot tell continuation from the other way to read the
 context, the last command plus the *change* of the residual (what an expert that
 compensates one chunk late does, ``expert.late_estimate``): with the residual constant
 over the context, both give 0, 1, -1. ``consequence`` does: reading the change gives 1
-there too, continuation 0. Under achieved proprio a context recorded under bias t' differs
+there too, continuation 0. Nor can they tell continuation from a policy that reads the
+residual through the current frame, O_t - A_{t-1} (the same number under achieved
+proprio), which gives 0, 1, -1, 0 too; ``outcome`` gives 1 for every such reader and 0
+for continuation. A reactive policy sees the current frame, so its ``outcome`` slope is
+its own response to where the gripper is, not 0: read a context policy's against it. Under achieved proprio a context recorded under bias t' differs
 from one recorded under t only in its actions, by t - t': the ``actions`` intervention
 is also the context transplant.
 
@@ -67,12 +76,14 @@ from reflective_jax.model import cache as cache_lib
 from reflective_jax.model import policy as policy_lib
 
 NAMESPACE = "tabletop-probe"
-KINDS = ("proprio", "actions", "both", "consequence")
-# (proprio, action, last-consequence shift sign) per unit delta, and the slope a policy
-# that reads A - O' has (beta, as defined in the module docstring).
-_SIGNS = {"proprio": (1.0, 0.0, 0.0), "actions": (0.0, -1.0, 0.0), "both": (1.0, 1.0, 0.0),
-          "consequence": (0.0, 0.0, 1.0)}
-EXPECTED = {"proprio": 1.0, "actions": 1.0, "both": 0.0, "consequence": 1.0}
+KINDS = ("proprio", "actions", "both", "consequence", "outcome")
+CONTEXT_KINDS = KINDS[:4]   # shifts of the context alone: exactly 0 for a reactive policy
+# (context proprio, context action, last consequence, current proprio) shift sign per
+# unit delta, and the slope a policy that reads A - O' has (beta, module docstring).
+_SIGNS = {"proprio": (1.0, 0.0, 0.0, 0.0), "actions": (0.0, -1.0, 0.0, 0.0),
+          "both": (1.0, 1.0, 0.0, 0.0), "consequence": (0.0, 0.0, 1.0, 0.0),
+          "outcome": (0.0, 0.0, 1.0, 1.0)}
+EXPECTED = {"proprio": 1.0, "actions": 1.0, "both": 0.0, "consequence": 1.0, "outcome": 1.0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,19 +139,20 @@ def fit_slopes(deltas: at.Float[at.ArrayLike, "D"],
 def intervention_responses(predict: Callable, deltas_m: Sequence[float], kind: str,
                            axes: int = 3) -> np.ndarray:
   """responses[d, n, x] (metres) of ``predict(proprio_shift [N, 3], action_shift [N, 3],
-  consequence_shift [N, 3]) -> positions [N, C, 3]`` (the predicted chunk's positions) for
-  the intervention ``kind``: the mean over the chunk of the change against no shift."""
+  consequence_shift [N, 3], current_shift [N, 3]) -> positions [N, C, 3]`` (the predicted
+  chunk's positions; None: no shift) for the intervention ``kind``: the mean over the
+  chunk of the change against no shift."""
   if kind not in _SIGNS:
     raise ValueError(f"unknown intervention {kind!r}; valid: {KINDS}")
-  sp, sa, sc = _SIGNS[kind]
-  base = np.asarray(predict(None, None, None)).mean(1)           # [N, 3]
+  sp, sa, sc, scur = _SIGNS[kind]
+  base = np.asarray(predict(None, None, None, None)).mean(1)     # [N, 3]
   out = []
   for delta in deltas_m:
     row = []
     for x in range(axes):
       shift = np.zeros((base.shape[0], 3), np.float32)
       shift[:, x] = delta
-      pos = np.asarray(predict(sp * shift, sa * shift, sc * shift)).mean(1)
+      pos = np.asarray(predict(sp * shift, sa * shift, sc * shift, scur * shift)).mean(1)
       row.append(pos[:, x] - base[:, x])
     out.append(np.stack(row, -1))
   return np.stack(out)                                           # [D, N, X]
@@ -186,12 +198,13 @@ def record_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts, k: int, c
 
 
 def predict_chunk(pol: policies.VLAPolicy, ctx: Contexts, tokens, token_mask, noise,
-                  proprio_shift, action_shift, consequence_shift) -> at.Float[at.Array, "N C 7"]:
+                  proprio_shift, action_shift, consequence_shift,
+                  current_shift=None) -> at.Float[at.Array, "N C 7"]:
   """The policy's chunk (robot units) for the current frame K-1 after a context of the
   K-1 recorded triplets, shifted: ``proprio_shift`` f32[N, 3] added to the position of
   every context proprio (O_j, and O'_j = frame j+1 as the consequence), ``action_shift``
   added to every context action's position, ``consequence_shift`` to the last triplet's
-  O' only. The current frame is not shifted. Built
+  O' only, ``current_shift`` (None: none) to the current frame's proprio. Built
   with the cache as at inference (observe, commit, ..., observe, act; exact eviction:
   the window never evicts)."""
   cfg, params = pol.cfg, pol.params
@@ -212,7 +225,8 @@ def predict_chunk(pol: policies.VLAPolicy, ctx: Contexts, tokens, token_mask, no
     acts = stats_lib.normalize(acts, pol.action_stats, pol.normalization)
     last = consequence_shift if j == k - 2 else jnp.zeros_like(consequence_shift)
     kv = cache_lib.commit(cfg, params, kv, acts, encode(j + 1, proprio_shift + last))
-  kv = cache_lib.observe(cfg, params, kv, encode(k - 1, jnp.zeros((n, 3))), tokens, token_mask,
+  current = jnp.zeros((n, 3)) if current_shift is None else current_shift
+  kv = cache_lib.observe(cfg, params, kv, encode(k - 1, current), tokens, token_mask,
                          ctx.steps[:, k - 1], "exact")
   a = cache_lib.act(cfg, params, kv, noise, pol.num_steps)
   return stats_lib.unnormalize(a, pol.action_stats, pol.normalization)
@@ -228,7 +242,8 @@ def intervention_slopes(pol: policies.VLAPolicy, ctx: Contexts, prepared: dict,
   fn = jax.jit(predict_chunk)
   zero = jnp.zeros((n, 3), jnp.float32)
   arr = lambda x: zero if x is None else jnp.asarray(x)
-  predict = lambda ps, sa, sc: fn(pol, ctx, tokens, mask, noise, arr(ps), arr(sa), arr(sc))[..., :3]
+  predict = lambda ps, sa, sc, cur: fn(pol, ctx, tokens, mask, noise, arr(ps), arr(sa), arr(sc),
+                                       arr(cur))[..., :3]
   deltas_m = [d / 1e3 for d in deltas_mm]
   out = {}
   for kind in KINDS:
@@ -354,7 +369,8 @@ def markdown(result: dict) -> str:
            f"K={pol.get('context_frames', '?')})", "",
            f"{result['examples']} recorded expert contexts ({result['category']}); slope beta = "
            "-d(commanded position)/d(delta), pooled over x, y, z; a policy that reads A - O' "
-           "has 1, 1, 0, 1, one that continues its last command 0, 1, -1, 0.", "",
+           "has 1, 1, 0, 1, 1, one that continues its last command 0, 1, -1, 0, 0 (outcome "
+           "shifts the current frame too: a reactive policy's is its response to it).", "",
            "| intervention | beta | s.e. | per axis (x, y, z) | expected |", "|---|---:|---:|---|---:|"]
   for kind, s in result["slopes"].items():
     axes = ", ".join(f"{v:.2f}" for v in s["slope_per_axis"])
