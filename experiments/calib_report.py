@@ -30,7 +30,8 @@ if TYPE_CHECKING:
 # name -> (context, K)
 VARIANTS: dict[str, tuple[str, int]] = {
     "calib_reactive_k1": ("none", 1), "calib_o_k4": ("O", 4), "calib_oa_k4": ("OA", 4),
-    "calib_oao_k4": ("OAO'", 4), "calib_oao_k2": ("OAO'", 2), "calib_oao_k8": ("OAO'", 8)}
+    "calib_oao_k4": ("OAO'", 4), "calib_oao_k2": ("OAO'", 2), "calib_oao_k8": ("OAO'", 8),
+    "calib_oao_cmd_k4": ("OAO', O' paired with its command", 4)}
 BASELINE, HEADLINE = "calib_reactive_k1", "calib_oao_k4"
 TABLE3A = ("calib_o_k4", "calib_oa_k4", "calib_oao_k4")
 TABLE3B = ("calib_reactive_k1", "calib_oao_k2", "calib_oao_k4", "calib_oao_k8")

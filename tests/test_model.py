@@ -502,6 +502,38 @@ def test_prefill_equals_incremental(params, cache_fns):
                              np.asarray(vel(params, c, ep["noise"], ep["t"])), atol=1e-5)
 
 
+def test_conseq_command_pairs_the_consequence_with_its_last_command():
+  """``conseq_command``: the consequence's proprio token changes with the chunk's last
+  command (off: it does not), and the cached path (observe/commit, with an eviction)
+  still equals the packed training forward."""
+  cfg = CFG.replace(conseq_command=True)
+  p = policy.init(cfg, jax.random.key(5))
+  assert "conseq_command_proj" in p and "conseq_command_proj" not in policy.init(CFG, jax.random.key(5))
+  ep = _episode(cfg, K + 2)
+  tok = policy.encode_observation(cfg, p, ep["images"][1], ep["proprio"][1])
+  a = jnp.asarray(ep["actions"][0])
+  moved = a.at[:, -1, 0].add(0.5)                  # the last command only
+  for c, want_change in ((cfg, True), (CFG, False)):
+    before, after = (policy.triplet_parts(c, p, x, tok)["conseq_proprio"] for x in (a, moved))
+    assert bool(np.any(np.asarray(before) != np.asarray(after))) == want_change, c.conseq_command
+  enc = jax.jit(lambda pp, im, pr: policy.encode_observation(cfg, pp, im, pr))
+  obs = jax.jit(lambda pp, c, o, tk, tm, st: cache_lib.observe(cfg, pp, c, o, tk, tm, st, "exact"))
+  com = jax.jit(lambda pp, c, x, o: cache_lib.commit(cfg, pp, c, x, o))
+  vel = jax.jit(lambda pp, c, x, t: cache_lib.velocity(cfg, pp, c, x, t))
+  packed = jax.jit(lambda pp, b, x, t: policy.predict_velocity(cfg, pp, b, x, t))
+  c = cache_lib.reset(cfg, 2)
+  for i in range(K + 2):
+    c = obs(p, c, enc(p, ep["images"][i], ep["proprio"][i]), ep["tokens"], ep["token_mask"],
+            np.full((2,), i * cfg.chunk, np.int32))
+    batch = _packed_batch(cfg, ep, i)
+    x = np.zeros(batch.actions.shape, np.float32)
+    x[:, -1] = ep["noise"]
+    t = np.broadcast_to(ep["t"][:, None], (2, K)).copy()
+    np.testing.assert_allclose(np.asarray(vel(p, c, ep["noise"], ep["t"])),
+                               np.asarray(packed(p, batch, x, t))[:, -1], atol=1e-5, err_msg=f"step {i}")
+    c = com(p, c, ep["actions"][i], enc(p, ep["images"][i + 1], ep["proprio"][i + 1]))
+
+
 @pytest.mark.slow
 def test_splash_backend_in_the_model(params):
   """attention='splash' (TPU kernel, interpret mode here) gives the xla backend's packed

@@ -53,6 +53,10 @@ class ModelConfig:
   # Context.
   context_frames: int = 8       # K
   context: str = "OAO'"         # which parts of past frames enter the prefix
+  # OAO': the consequence's proprio token also encodes the last command of its chunk
+  # (an MLP of [O', A_last], both normalised, added to the token), so the residual
+  # O' - A is a function of one token's input instead of two tokens'.
+  conseq_command: bool = False
   # Vision (SigLIP-style ViT, one per camera; weights shared across cameras).
   patch_size: int = 16
   vit_width: int = 64

@@ -11,6 +11,8 @@ over the batch), ignoring padded action dims.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,6 +36,8 @@ def policy_spec(cfg: ModelConfig):
       "time_token": vision.mlp_spec(d, d, d),
       "proprio_proj": vision.mlp_spec(cfg.proprio_dim, d, d),
       "action_proj": vision.mlp_spec(cfg.chunk * cfg.action_dim, d, cfg.num_action_tokens * d),
+      **({"conseq_command_proj": vision.mlp_spec(cfg.proprio_dim + cfg.action_dim, d, d)}
+         if cfg.conseq_command and cfg.context == "OAO'" else {}),
       "decoder": transformer.decoder_spec(cfg),
       "action_in": P.dense(cfg.action_dim, (cfg.action_dim, dq), (None, None)),
       "query_pos": P.ParamSpec((cfg.chunk, dq), (None, None), std=0.02),
@@ -72,11 +76,20 @@ def openpi_sincos(t: at.Float[at.Array, "*b"], dim: int, min_period: float = 4e-
 # ---------------------------------------------------------------------------- embeddings
 
 
-def encode_observation(cfg: ModelConfig, params, images, proprio):
+class ObsTokens(NamedTuple):
+  """One observation's embeddings: ``images`` [..., N*Np, D], ``proprio`` [..., 1, D], and
+  the (normalised) proprio vector ``state`` f32[..., P] it was made from, which a
+  consequence token with ``cfg.conseq_command`` pairs with its chunk's last command."""
+  images: at.Array
+  proprio: at.Array
+  state: at.Array
+
+
+def encode_observation(cfg: ModelConfig, params, images, proprio) -> ObsTokens:
   """Observation tokens: images uint8[..., N, H, W, 3] -> [..., N*Np, D] and proprio
   f32[..., P] -> [..., 1, D]. Encoded once per image and reused (e.g. as consequence).
   With ``cfg.use_proprio`` False the proprio token is computed from zeros, so it carries
-  no state (the layout is unchanged)."""
+  no state (the layout is unchanged), and so is ``state``."""
   if proprio.shape[-1] != cfg.proprio_dim:
     raise ValueError(f"proprio: expected last dim {cfg.proprio_dim} for config {cfg.name!r}, "
                      f"got shape {tuple(proprio.shape)}")
@@ -85,7 +98,7 @@ def encode_observation(cfg: ModelConfig, params, images, proprio):
   if not cfg.use_proprio:
     proprio = jnp.zeros_like(proprio)
   prop = vision.mlp(params["proprio_proj"], proprio.astype(dtype))[..., None, :]
-  return img, prop
+  return ObsTokens(img, prop, proprio.astype(jnp.float32))
 
 
 def _special(cfg, params, name, lead):
@@ -97,7 +110,7 @@ def level0_parts(cfg: ModelConfig, params, obs_tokens, tokens, frame_step):
   """Embeddings of (L, tau, O): tokens int32[B, T] (shared by all frames of an example),
   frame_step int32[B, ...]; obs_tokens from ``encode_observation`` with the same lead."""
   dtype = jnp.dtype(cfg.dtype)
-  img, prop = obs_tokens
+  img, prop = obs_tokens.images, obs_tokens.proprio
   lead = img.shape[:-2]
   lang = jnp.take(params["lang_embed"], tokens, axis=0).astype(dtype) * np.sqrt(cfg.width)
   lang = jnp.broadcast_to(lang.reshape(lang.shape[0], *([1] * (len(lead) - 1)), *lang.shape[1:]),
@@ -107,8 +120,9 @@ def level0_parts(cfg: ModelConfig, params, obs_tokens, tokens, frame_step):
           "obs_images": img, "obs_proprio": prop}
 
 
-def triplet_parts(cfg: ModelConfig, params, actions, conseq_tokens):
-  """Embeddings of (A, O', closing tokens): actions f32[..., C, A]."""
+def triplet_parts(cfg: ModelConfig, params, actions, conseq_tokens: ObsTokens | None):
+  """Embeddings of (A, O', closing tokens): actions f32[..., C, A] (normalised);
+  ``conseq_tokens`` from ``encode_observation`` of the consequence (None: no O')."""
   dtype = jnp.dtype(cfg.dtype)
   lead = actions.shape[:-2]
   a = vision.mlp(params["action_proj"], actions.reshape(*lead, -1).astype(dtype))
@@ -118,7 +132,11 @@ def triplet_parts(cfg: ModelConfig, params, actions, conseq_tokens):
            "frame_end": _special(cfg, params, "frame_end", lead),
            "frame_sep": _special(cfg, params, "frame_sep", lead)}
   if conseq_tokens is not None:
-    parts["conseq_images"], parts["conseq_proprio"] = conseq_tokens
+    prop = conseq_tokens.proprio
+    if cfg.conseq_command:
+      pair = jnp.concatenate([conseq_tokens.state, actions[..., -1, :].astype(jnp.float32)], -1)
+      prop = prop + vision.mlp(params["conseq_command_proj"], pair.astype(dtype))[..., None, :]
+    parts["conseq_images"], parts["conseq_proprio"] = conseq_tokens.images, prop
   return parts
 
 
