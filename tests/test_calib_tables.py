@@ -95,3 +95,17 @@ def test_commands_and_bad_input(made):
     ct.check(ct.CalibArgs(export=("oao",)))
   with pytest.raises(FileNotFoundError, match="generate stage"):
     ct.batch_size(ct.CalibArgs(out=made.out), "calib_oao_k4")
+
+
+def test_every_variant_is_a_registered_experiment_of_its_context_and_k():
+  """Each variant the driver accepts trains as ``reflective-jax train NAME`` (a module in
+  ``experiments.EXPERIMENTS``) with the K the report files it under; every experiment
+  module on disk is registered."""
+  import pathlib  # pylint: disable=import-outside-toplevel
+  import experiments  # pylint: disable=import-outside-toplevel
+  on_disk = {p.stem for p in pathlib.Path(experiments.__file__).parent.glob("*.py")
+             if "def get_config" in p.read_text()}
+  assert on_disk == set(experiments.EXPERIMENTS)
+  for name, (_, k) in cr.VARIANTS.items():
+    cfg = experiments.get_experiment(name)()
+    assert cfg.name == name and cfg.model.context_frames == k, name
