@@ -75,6 +75,16 @@ def test_report_pools_pairs_and_checks_goals(made):
     assert (made.out and __import__("pathlib").Path(made.out, name).is_file())
 
 
+def test_a_variant_outside_tables_3a_and_3b_gets_a_table_2_row(made):
+  run = __import__("pathlib").Path(made.out) / "calib_oao_cmd_k4"
+  _write(run / "eval" / "calib-main", _episodes({"nominal": 0.5, "calib_hard": 0.25}, 40))
+  (run / "config.json").write_text(json.dumps({"data": {"batch_size": 64}}))
+  md = ct.report(made)
+  table2 = md[md.index("### Table 2"):md.index("N per cell:")]
+  assert "| calib_oao_cmd_k4 (1 seed) | OAO', O' paired with its command, K=4 | 50.0" in table2
+  assert table2.index("calib_oao_k4 (3 seeds)") < table2.index("calib_oao_cmd_k4")
+
+
 def test_commands_and_bad_input(made):
   assert ct.generate_argv(made)[:3] == ["generate", "--out", f"{made.out}/data"]
   cmd = ct.driver_command(ct.CalibArgs(out="runs/c", seeds=(1, 2), match_real_frames=False,
