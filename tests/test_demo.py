@@ -55,8 +55,8 @@ def test_shipped_policies_act_and_the_probe_runs(shipped):
     res = probe.intervention_slopes(pol, ctx, pol.prepare(["put the red cube in the bowl"] * 2),
                                     (-10.0, 10.0), jax.random.key(0))
     assert all(np.isfinite(s["slope"]) for s in res.values())
-    if k == 1:
-      assert all(s["slope"] == 0.0 for s in res.values())
+    if k == 1:   # no context: every context shift is exactly 0 (outcome moves the current frame)
+      assert all(res[kind]["slope"] == 0.0 for kind in probe.CONTEXT_KINDS)
 
 
 def test_bad_checkpoints_and_out(tmp_path, shipped):
