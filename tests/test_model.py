@@ -442,6 +442,8 @@ def test_config_errors_and_base_param_count():
     configs.get_config("tiny", widht=3)
   with pytest.raises(ValueError, match="context"):
     configs.with_context(CFG, "OAX")
+  with pytest.raises(ValueError, match="conseq_command .* context='OA' keeps no O'; use context"):
+    configs.with_context(CFG.replace(conseq_command=True), "OA")
   with pytest.raises(ValueError, match="remat_policy='dots'; valid: \\('nothing_saveable'"):
     dataclasses.replace(CFG, remat_policy="dots")
   with pytest.raises(ValueError, match="attention='decode'; valid: \\('xla'"):

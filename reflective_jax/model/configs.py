@@ -108,6 +108,10 @@ class ModelConfig:
     if self.context == "none" and self.context_frames != 1:
       raise ValueError("ModelConfig.context='none' is the reactive baseline and needs "
                        f"context_frames=1, got {self.context_frames}")
+    if self.conseq_command and self.context != "OAO'":
+      raise ValueError(f"ModelConfig.conseq_command pairs the consequence O' with its command, "
+                       f"and context={self.context!r} keeps no O'; use context \"OAO'\" or "
+                       "leave conseq_command off")
     if self.context_frames < 1:
       raise ValueError(f"ModelConfig.context_frames must be >= 1, got {self.context_frames}")
     if self.attention not in ATTENTION_BACKENDS:

@@ -37,7 +37,7 @@ def policy_spec(cfg: ModelConfig):
       "proprio_proj": vision.mlp_spec(cfg.proprio_dim, d, d),
       "action_proj": vision.mlp_spec(cfg.chunk * cfg.action_dim, d, cfg.num_action_tokens * d),
       **({"conseq_command_proj": vision.mlp_spec(cfg.proprio_dim + cfg.action_dim, d, d)}
-         if cfg.conseq_command and cfg.context == "OAO'" else {}),
+         if cfg.conseq_command else {}),
       "decoder": transformer.decoder_spec(cfg),
       "action_in": P.dense(cfg.action_dim, (cfg.action_dim, dq), (None, None)),
       "query_pos": P.ParamSpec((cfg.chunk, dq), (None, None), std=0.02),
