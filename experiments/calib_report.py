@@ -247,10 +247,10 @@ def report(args: CalibArgs, commands: list[str]) -> str:
          f"{args.frames_per_batch} {'valid' if args.match_real_frames else 'supervised'} frames per step); "
          f"evaluation with {args.eviction} eviction, horizon 160",
          "- cells: success % [Wilson 95%], pooled over seeds; N per cell below each table", ""]
+  in_table2 = (BASELINE, HEADLINE) + tuple(
+      v for v in names if v not in (BASELINE, HEADLINE) + TABLE3A + TABLE3B)
   rows = [(f"{v} ({len(seeds[v])} seed{'s' * (len(seeds[v]) != 1)})", label(v), cells[v])
-          for v in (BASELINE, HEADLINE) + tuple(v for v in names if v not in
-                                                   (BASELINE, HEADLINE) + TABLE3A + TABLE3B)
-          if v in cells]
+          for v in in_table2 if v in cells]
   rows += [(BOUNDS[b], "privileged", bound_cells[b]) for b in BOUNDS if b in bound_cells]
   md += ["### Table 2: reactive vs reflective, with the bounds", "", *_table(rows), ""]
   ns = sorted({c["n"] for cs in list(cells.values()) + list(bound_cells.values()) for c in cs.values() if c})

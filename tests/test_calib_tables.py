@@ -3,6 +3,7 @@ it lists and the report it writes, on synthetic evaluation and probe files whose
 are known."""
 
 import json
+import pathlib
 
 import reflective_jax  # noqa: F401
 import pytest
@@ -76,7 +77,7 @@ def test_report_pools_pairs_and_checks_goals(made):
 
 
 def test_a_variant_outside_tables_3a_and_3b_gets_a_table_2_row(made):
-  run = __import__("pathlib").Path(made.out) / "calib_oao_cmd_k4"
+  run = pathlib.Path(made.out) / "calib_oao_cmd_k4"
   _write(run / "eval" / "calib-main", _episodes({"nominal": 0.5, "calib_hard": 0.25}, 40))
   (run / "config.json").write_text(json.dumps({"data": {"batch_size": 64}}))
   md = ct.report(made)
@@ -111,7 +112,6 @@ def test_every_variant_is_a_registered_experiment_of_its_context_and_k():
   """Each variant the driver accepts trains as ``reflective-jax train NAME`` (a module in
   ``experiments.EXPERIMENTS``) with the K the report files it under; every experiment
   module on disk is registered."""
-  import pathlib  # pylint: disable=import-outside-toplevel
   import experiments  # pylint: disable=import-outside-toplevel
   on_disk = {p.stem for p in pathlib.Path(experiments.__file__).parent.glob("*.py")
              if "def get_config" in p.read_text()}

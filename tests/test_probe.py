@@ -165,7 +165,7 @@ def test_what_cannot_respond_does_not():
     prep = pol.prepare(["put the red cube in the bowl"] * 2)
     res = probe.intervention_slopes(pol, ctx, prep, (-20.0, 0.0, 20.0), jax.random.key(0))
     if k == 1:
-      assert all(s["slope"] == 0.0 for kind, s in res.items() if kind != "outcome")
+      assert all(res[kind]["slope"] == 0.0 for kind in probe.CONTEXT_KINDS)
       assert res["outcome"]["slope"] != 0.0
     elif ctxname == "O":
       assert res["actions"]["slope"] == 0.0 and res["actions"]["slope_per_axis"] == [0.0] * 3

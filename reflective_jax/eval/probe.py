@@ -36,9 +36,10 @@ there too, continuation 0. Nor can they tell continuation from a policy that rea
 residual through the current frame, O_t - A_{t-1} (the same number under achieved
 proprio), which gives 0, 1, -1, 0 too; ``outcome`` gives 1 for every such reader and 0
 for continuation. A reactive policy sees the current frame, so its ``outcome`` slope is
-its own response to where the gripper is, not 0: read a context policy's against it. Under achieved proprio a context recorded under bias t' differs
-from one recorded under t only in its actions, by t - t': the ``actions`` intervention
-is also the context transplant.
+its own response to where the gripper is, not 0: read a context policy's against it.
+Under achieved proprio a context recorded under bias t' differs from one recorded under
+t only in its actions, by t - t': the ``actions`` intervention is also the context
+transplant.
 
 **Bias switch** (closed loop). The same episodes run twice with the same noise: A under
 bias t2 throughout, B under t1 until chunk ``switch_chunk`` and t2 from then on
