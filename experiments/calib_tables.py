@@ -232,8 +232,10 @@ def bounds(args: CalibArgs) -> None:
 
 
 def train_and_eval_one(args: CalibArgs, name: str, seed: int) -> None:
-  """Trains (resuming a run that has a checkpoint), evaluates, probes, exports; the
-  evaluations and the probe share one environment (one compiled rollout)."""
+  """Trains (resuming a run that has a checkpoint), probes, evaluates, exports; the probe
+  and the evaluations share one environment (one compiled rollout). The probe, the
+  cheaper measurement, comes first, so a run cut during its evaluations still says
+  whether the policy reads its context."""
   from reflective_jax.eval import probe, suites  # pylint: disable=import-outside-toplevel
   from reflective_jax.train import checkpoint, loop  # pylint: disable=import-outside-toplevel
   run = run_path(args, name, seed)
@@ -244,16 +246,16 @@ def train_and_eval_one(args: CalibArgs, name: str, seed: int) -> None:
     print(f"[{run.name}] {shell_command(argv)}", flush=True)
     loop.train(cfg.replace(resume=bool(steps), overwrite=not steps, progress=False))
   su = suites.environment(suites.get_suite("calib"), args.image_size)
-  for group, out in _eval_dirs(args, name, seed).items():
-    if not (out / "results.json").is_file():
-      fast = group == FAST_CHECK
-      _eval(eval_argv(args, "main" if fast else group, out, str(run), eviction="fast" if fast else None),
-            su, run.name)
   if not (run / "probe" / "probe.json").is_file():
     import tyro  # pylint: disable=import-outside-toplevel
     argv = probe_argv(args, run)
     print(f"calib: {shell_command(argv)}", flush=True)
     probe.probe(tyro.cli(probe.ProbeArgs, args=argv[1:]), su=su)
+  for group, out in _eval_dirs(args, name, seed).items():
+    if not (out / "results.json").is_file():
+      fast = group == FAST_CHECK
+      _eval(eval_argv(args, "main" if fast else group, out, str(run), eviction="fast" if fast else None),
+            su, run.name)
   if run.name in args.export:
     export(args, run)
 
