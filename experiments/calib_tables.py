@@ -14,11 +14,11 @@ Stages (each skips what ``--out`` already holds, so calls can add seeds or varia
             evaluation instances every variant gets;
   train     each (variant, seed) in its own process, ``--parallel`` at a time: train at
             one matched budget (experiments/calib_*.py: model, steps, optimizer; batch =
-            ``frames_per_batch`` valid frames per step), then evaluate (``main``: nominal
-            and hard Rob. Calib-dagger, N = ``eval_episodes_per_task`` x 9 per cell;
-            ``extra``: extrapolation Rob. Calib-dagger and hard Camera-dagger, fewer), then
-            ``reflective-jax probe``; names in ``--export`` are packaged (bf16) into
-            OUT/export/NAME;
+            ``frames_per_batch`` valid frames per step), then ``reflective-jax probe``,
+            then evaluate (``main``: nominal and hard Rob. Calib-dagger, N =
+            ``eval_episodes_per_task`` x 9 per cell; ``extra``: extrapolation Rob.
+            Calib-dagger and hard Camera-dagger, fewer); names in ``--export`` are
+            packaged (bf16) into OUT/export/NAME;
   report    ``experiments/calib_report.py``: OUT/RESULTS.md (Table 2 with the bounds,
             Tables 3a/3b, every variant paired with the reactive one on the same episodes
             (exact McNemar), per-seed rates, probe slopes, the goals), OUT/success_vs_bias.png
