@@ -15,7 +15,8 @@ import importlib
 
 EXPERIMENTS = ("tiny_demo", "reactive_k1", "k2", "k4", "reflective_k8", "ablation_O",
                "ablation_OA", "base_pi05", "calib_reactive_k1", "calib_o_k4", "calib_oa_k4",
-               "calib_oao_k4", "calib_oao_k2", "calib_oao_k8", "calib_oao_cmd_k4")
+               "calib_oao_k4", "calib_oao_k2", "calib_oao_k8", "calib_oao_cmd_k4",
+               "calib_reactive_rel_k1", "calib_oao_rel_k4")
 
 
 def get_experiment(name: str):

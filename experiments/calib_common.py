@@ -27,6 +27,7 @@ FRAMES_PER_BATCH = 256
 STEPS = 3000
 DATA_PATH = "data/calib"
 CALIB_MIX = ("robot_calib_wide", "none", "robot_calib_wide", "camera_dagger")
+POSITION_DIMS = (0, 1, 2)   # the TCP position in actions and proprio: relative-action variants
 REDUCED_MODEL = dict(patch_size=16, width=256, depth=4, mlp_dim=1024, num_heads=4, head_dim=64,
                      vit_width=128, vit_depth=2, vit_heads=2, vit_mlp_dim=512, expert_width=128,
                      expert_mlp_dim=512)

@@ -31,8 +31,12 @@ if TYPE_CHECKING:
 VARIANTS: dict[str, tuple[str, int]] = {
     "calib_reactive_k1": ("none", 1), "calib_o_k4": ("O", 4), "calib_oa_k4": ("OA", 4),
     "calib_oao_k4": ("OAO'", 4), "calib_oao_k2": ("OAO'", 2), "calib_oao_k8": ("OAO'", 8),
-    "calib_oao_cmd_k4": ("OAO', O' paired with its command", 4)}
+    "calib_oao_cmd_k4": ("OAO', O' paired with its command", 4),
+    "calib_reactive_rel_k1": ("none, relative actions", 1),
+    "calib_oao_rel_k4": ("OAO', relative actions", 4)}
 BASELINE, HEADLINE = "calib_reactive_k1", "calib_oao_k4"
+# Each variant is paired with the reactive policy of its own action space.
+BASELINE_OF = {"calib_oao_rel_k4": "calib_reactive_rel_k1"}
 TABLE3A = ("calib_o_k4", "calib_oa_k4", "calib_oao_k4")
 TABLE3B = ("calib_reactive_k1", "calib_oao_k2", "calib_oao_k4", "calib_oao_k8")
 BOUNDS = {"blind_expert": "Bias-blind expert (floor)",
@@ -220,14 +224,16 @@ def report(args: CalibArgs, commands: list[str]) -> str:
     if eps:
       bound_cells[b] = {c: pooled([eps], c) for c, _ in COLUMNS}
   label = lambda v: f"{VARIANTS[v][0]}, K={VARIANTS[v][1]}"
-  # Paired against the baseline, seed with seed.
+  # Paired against the variant's baseline, seed with seed.
   pair_cols = {}
   per_seed_hard = {}
+  baselines = {BASELINE, *BASELINE_OF.values()}
   for v in names:
-    if v == BASELINE:
+    base = BASELINE_OF.get(v, BASELINE)
+    if v in baselines or not seeds.get(base):
       continue
-    common = [s for s in seeds.get(v, []) if s in seeds.get(BASELINE, [])]
-    by_seed = [(run_episodes(args, BASELINE, s), run_episodes(args, v, s)) for s in common]
+    common = [s for s in seeds.get(v, []) if s in seeds.get(base, [])]
+    by_seed = [(run_episodes(args, base, s), run_episodes(args, v, s)) for s in common]
     pair_cols[v] = {c: _pool_pairs([paired(b, o, c) for b, o in by_seed]) for c, _ in COLUMNS}
     per_seed_hard[v] = [paired(b, o, HARD) for b, o in by_seed]
   slopes = {v: [p["slopes"] for s in seeds[v] for p in [_probe(args, v, s)] if p] for v in names}
@@ -261,14 +267,16 @@ def report(args: CalibArgs, commands: list[str]) -> str:
     if len(r3) > 1:
       md += [f"### {title}", "", *_table(r3), ""]
   if pair_cols:
-    md += [f"### Paired against {BASELINE} (same episodes, seed with seed)", "",
-           "Per cell: difference in points; (episodes only the baseline solved / only the variant), "
-           "exact two-sided McNemar p.", "",
-           "| Method | " + " | ".join(l for _, l in COLUMNS) + " |", "|---|" + "---:|" * len(COLUMNS)]
+    md += ["### Paired against the reactive policy (same episodes, seed with seed)", "",
+           f"Each variant against {BASELINE}, or the reactive policy of its own action space "
+           "(`BASELINE_OF`). Per cell: difference in points; (episodes only the baseline solved / "
+           "only the variant), exact two-sided McNemar p.", "",
+           "| Method | baseline | " + " | ".join(l for _, l in COLUMNS) + " |",
+           "|---|---|" + "---:|" * len(COLUMNS)]
     for v, cols in pair_cols.items():
       cs = [("–" if p is None else f"{p['diff_points']:+.1f} ({p['only_base']}/{p['only_other']}, {_p(p['p'])})")
             for p in (cols[c] for c, _ in COLUMNS)]
-      md.append(f"| {v} | " + " | ".join(cs) + " |")
+      md.append(f"| {v} | {BASELINE_OF.get(v, BASELINE)} | " + " | ".join(cs) + " |")
     md.append("")
   multi = [v for v in names if len(seeds[v]) > 1]
   if multi:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from reflective_jax.cameras import CAMERAS
-from reflective_jax.data import libero, pipeline, sampler, stats, stats_command, store
+from reflective_jax.data import libero, pipeline, relative, sampler, stats, stats_command, store
 from reflective_jax.data.episode import Episode
 from reflective_jax.model.batch import check_batch
 from reflective_jax.model.configs import get_config
@@ -269,6 +269,58 @@ def test_targets_apart_from_actions_roundtrip_into_batches(tmp_path):
                                    rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(b.actions[i, k, :, :A], stats.normalize(ep.actions[t:t + C], s.actions),
                                    rtol=1e-5, atol=1e-6)
+
+
+def test_relative_actions_in_batches_and_their_stats(data, tmp_path):
+  """``relative_action_dims``: each chunk's actions on those dims minus its frame's proprio
+  (the other dims and proprio untouched), normalised with statistics over every chunk the
+  sampler can draw, computed here by a plain loop."""
+  root, eps = data
+  dims = (0, 2, 4)
+  dc = data_cfg(root, batch_size=8, relative_action_dims=dims)
+  cfg = model_cfg()
+  on_dims = np.isin(np.arange(A), dims)
+  rows = np.stack([ep.actions[t + j] - np.where(on_dims, ep.proprio[t, :A], 0)
+                   for ep in eps for t in range(ep.num_steps - C) for j in range(C)])
+  s = pipeline.norm_stats_for(dc, cfg)
+  np.testing.assert_allclose(s.actions.mean, rows.mean(0), rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(s.actions.q01, np.quantile(rows, 0.01, 0), rtol=1e-5, atol=1e-6)
+  absolute = store.Dataset(root).stats
+  np.testing.assert_array_equal(s.proprio.mean, absolute.proprio.mean)
+  assert not np.allclose(s.actions.mean[list(dims)], absolute.actions.mean[list(dims)])
+  for b in take(pipeline.make_train_iterator(dc, cfg), 2):
+    for i in range(b.batch_size):
+      ep, steps = eps[int(b.images[i, -1, 0, 0, 0, 0])], b.frame_step[i]
+      for k in np.flatnonzero(b.frame_valid[i]):
+        t = steps[k]
+        want = ep.actions[t:t + C].copy()
+        want[:, list(dims)] -= ep.proprio[t, list(dims)]
+        np.testing.assert_allclose(b.actions[i, k, :, :A], stats.normalize(want, s.actions),
+                                   rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(b.proprio[i, k, :P], stats.normalize(ep.proprio[t], s.proprio),
+                                   rtol=1e-6)
+  with pytest.raises(ValueError, match="not dims of both proprio"):
+    pipeline.make_dataset(data_cfg(root, relative_action_dims=(5,)), cfg)
+  with pytest.raises(ValueError, match="distinct"):
+    pipeline.make_dataset(data_cfg(root, relative_action_dims=(1, 1)), cfg)
+  w = store.DatasetWriter(str(tmp_path / "deltas"))
+  w.write_shard(0, eps[:2])
+  w.finalize({"delta_actions": True})
+  with pytest.raises(ValueError, match="already deltas"):
+    pipeline.make_dataset(data_cfg(str(tmp_path / "deltas"), relative_action_dims=(0,)), cfg)
+
+
+def test_relative_and_absolute_are_inverses_in_numpy_and_under_jit():
+  rng = np.random.default_rng(5)
+  a = rng.normal(size=(3, 4, 7)).astype(np.float32)
+  p = rng.normal(size=(3, 7)).astype(np.float32)
+  rel = relative.to_relative(a, p, (0, 1, 2))
+  np.testing.assert_array_equal(rel[..., 3:], a[..., 3:])
+  np.testing.assert_allclose(rel[..., :3], a[..., :3] - p[:, None, :3], rtol=0, atol=1e-7)
+  np.testing.assert_allclose(relative.to_absolute(rel, p, (0, 1, 2)), a, rtol=0, atol=1e-6)
+  got = jax.jit(lambda x, q: relative.to_relative(x, q, (0, 1, 2)))(a, p)
+  np.testing.assert_allclose(np.asarray(got), rel, rtol=0, atol=1e-7)
+  assert relative.to_relative(a, p, ()) is a
 
 
 def test_context_dropout_keeps_the_query_frame_and_the_stream(data):

@@ -37,8 +37,7 @@ def test_shipped_policies_act_and_the_probe_runs(shipped):
   su = suites.environment(ev, demo.check_shipped(str(CHECKPOINTS))[1])
   for role, path in shipped.items():
     tcfg, params, norm = checkpoint.load_for_inference(path)
-    pol = policies.VLAPolicy.create(tcfg.model, params, norm, normalization=tcfg.data.normalization,
-                                    eviction="exact")
+    pol = policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction="exact")
     eps = suites.make_episodes(ev, suites.instances(ev, (0, 9), 1), pol)
     res = jax.device_get(rollout.rollout(su, pol, eps, 20))
     assert np.isfinite(res.actions).all() and res.actions.shape == (2, 2, pol.chunk, 7)

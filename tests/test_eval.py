@@ -168,6 +168,37 @@ def test_blind_context_acts_as_at_an_episodes_start(vla):
   assert np.abs(np.asarray(seen) - np.asarray(fresh)).max() > 1e-4
 
 
+def test_relative_actions_leave_act_absolute_and_commit_relative(vla):
+  """A policy trained on relative positions: its first chunk is the absolute policy's
+  (the same network on the same inputs) plus the frame's proprio on dims 0..2; ``commit``
+  hands the cache the executed chunk relative to the frame it was decided at, so after a
+  commit the two policies see the same context exactly when that chunk is shifted."""
+  rel = vla.replace(relative_action_dims=(0, 1, 2))
+  rng = np.random.default_rng(1)
+
+  def obs(step):
+    o = {c: jnp.asarray(rng.integers(0, 255, (CFG.image_size, CFG.image_size, 3)), jnp.uint8)
+         for c in policies.ENV_CAMERAS}
+    return {**o, "proprio": jnp.asarray(rng.normal(size=7) * 0.05, jnp.float32),
+            "step": jnp.int32(step)}
+
+  prep = {k: v[0] for k, v in vla.prepare(["put the red cube in the bowl"]).items() if k != "truncated"}
+  o0, o1 = obs(0), obs(CFG.chunk)
+  key = jax.random.key(3)
+  a_abs, s_abs = jax.jit(vla.act)(vla.init_state(prep, o0), o0, None, key)
+  a_rel, s_rel = jax.jit(rel.act)(rel.init_state(prep, o0), o0, None, key)
+  shift = np.concatenate([np.asarray(o0["proprio"][:3]), np.zeros(4)])
+  np.testing.assert_allclose(np.asarray(a_rel), np.asarray(a_abs) + shift, rtol=0, atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(s_rel.chunk_origin), np.asarray(o0["proprio"]))
+  executed = a_rel
+  c_rel = jax.jit(rel.commit)(s_rel, executed, o1)
+  c_abs = jax.jit(vla.commit)(s_abs, executed - shift, o1)
+  np.testing.assert_allclose(np.asarray(c_rel.prev_actions), np.asarray(c_abs.prev_actions),
+                             rtol=0, atol=1e-5)
+  with pytest.raises(ValueError, match="not dims of both"):
+    policies.VLAPolicy.create(CFG, vla.params, _norm(), relative_action_dims=(7,))
+
+
 @pytest.mark.slow
 def test_latency_is_measured(su, vla, vla_run):
   eps, _ = vla_run

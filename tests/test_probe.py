@@ -112,11 +112,11 @@ def _norm():
   return stats_lib.NormStats(d, d)
 
 
-def _policy(k: int, context: str = "OAO'"):
+def _policy(k: int, context: str = "OAO'", relative_action_dims=()):
   cfg = configs.with_context(configs.get_config("tiny", context_frames=k, num_denoise_steps=2),
                              context if k > 1 else "none")
   return policies.VLAPolicy.create(cfg, policy_lib.init(cfg, jax.random.key(k)), _norm(),
-                                   eviction="exact")
+                                   eviction="exact", relative_action_dims=relative_action_dims)
 
 
 def _contexts(k: int, n: int = 2, c: int = 10) -> probe.Contexts:
@@ -131,11 +131,13 @@ def _contexts(k: int, n: int = 2, c: int = 10) -> probe.Contexts:
 
 
 @pytest.mark.slow
-def test_probe_context_is_the_inference_path():
+@pytest.mark.parametrize("relative_action_dims", [(), (0, 1, 2)])
+def test_probe_context_is_the_inference_path(relative_action_dims):
   """With no shift, the probe's chunk equals what VLAPolicy computes after committing the
-  same K-1 triplets one by one (observe/act/commit, as in a rollout) with the same noise."""
+  same K-1 triplets one by one (observe/act/commit, as in a rollout) with the same noise,
+  for absolute and for relative actions."""
   k = 3
-  pol, ctx = _policy(k), _contexts(k)
+  pol, ctx = _policy(k, relative_action_dims=relative_action_dims), _contexts(k)
   prep = pol.prepare(["put the red cube in the bowl", "stack the blue block on the red cube"])
   keys = jax.random.split(jax.random.key(7), 2)
   noise = jnp.concatenate([jax.random.normal(kk, (1, pol.cfg.chunk, pol.cfg.action_dim)) for kk in keys])

@@ -11,6 +11,10 @@ uniform over query steps and one epoch visits each once. The pipeline is::
     .batch(batch_size // shard_count)    # MapDataset: batch s is a pure function of s
   -> to_iter_dataset -> mp_prefetch(num_workers) -> Batch
 
+With ``relative_action_dims`` set, every chunk's actions (and targets) are taken relative
+to the raw proprio of their frame on those dims (``data.relative``) before normalisation,
+with the statistics of ``norm_stats_for``.
+
 Because randomness depends on the *global* record index only, the global batch at step s
 does not depend on the number of processes or workers, and ``make_dataset(...)[s]``
 recomputes it directly (the tests use this as the oracle).
@@ -26,6 +30,7 @@ import jax
 import numpy as np
 
 from reflective_jax import array_typing as at
+from reflective_jax.data import relative
 from reflective_jax.data import sampler as sampler_lib
 from reflective_jax.data import stats as stats_lib
 from reflective_jax.data import store
@@ -52,6 +57,9 @@ class DataConfig:
   prefetch_batches: int = 4       # per-process buffer, in batches (a batch can be MBs)
   allow_short_episodes: bool = False  # allow a dataset where no episode holds K frames
   context_dropout: float = 0.0    # P(an example keeps only its query frame); 0 = never
+  # Action dims the model sees and predicts relative to the same proprio dim of the chunk's
+  # frame (openpi's DeltaActions; data/relative.py), e.g. (0, 1, 2): positions. () = absolute.
+  relative_action_dims: tuple[int, ...] = ()
 
   def replace(self, **kw) -> "DataConfig":
     return dataclasses.replace(self, **kw)
@@ -97,7 +105,7 @@ class PackExample(grain.transforms.RandomMap):
                norm_stats: stats_lib.NormStats):
     self.ds, self.norm, self.mode = dataset, norm_stats, data_cfg.normalization
     self.k, self.c, self.g = model_cfg.context_frames, model_cfg.chunk, data_cfg.max_gap
-    self.dropout = data_cfg.context_dropout
+    self.dropout, self.rel = data_cfg.context_dropout, tuple(data_cfg.relative_action_dims)
     self.cameras, self.size = tuple(model_cfg.cameras), model_cfg.image_size
     self.p, self.a, self.t = model_cfg.proprio_dim, model_cfg.action_dim, model_cfg.max_lang_tokens
     self.ds_p, self.ds_a = dataset.spec["proprio_dim"], dataset.spec["action_dim"]
@@ -127,13 +135,14 @@ class PackExample(grain.transforms.RandomMap):
     for i, cam in enumerate(self.cameras):
       both = ep.images[cam][rows]                         # memmap: reads 2n rows only
       images[k - n:, i], conseq_images[k - n:, i] = both[:n], both[n:]
-    prop = stats_lib.normalize(np.asarray(ep.proprio[rows], np.float32), self.norm.proprio,
-                               self.mode)
+    raw_prop = np.asarray(ep.proprio[rows], np.float32)
+    prop = stats_lib.normalize(raw_prop, self.norm.proprio, self.mode)
     chunk_rows = steps[:, None] + np.arange(c)            # [n, C]
-    act = stats_lib.normalize(np.asarray(ep.actions[chunk_rows], np.float32), self.norm.actions,
-                              self.mode)
-    tgt = act if ep.targets is None else stats_lib.normalize(
-        np.asarray(ep.targets[chunk_rows], np.float32), self.norm.actions, self.mode)
+    chunks = lambda x: stats_lib.normalize(
+        relative.to_relative(np.asarray(x[chunk_rows], np.float32), raw_prop[:n], self.rel),
+        self.norm.actions, self.mode)
+    act = chunks(ep.actions)
+    tgt = act if ep.targets is None else chunks(ep.targets)
     proprio = np.zeros((k, self.p), np.float32)
     conseq_proprio = np.zeros((k, self.p), np.float32)
     actions = np.zeros((k, c, self.a), np.float32)
@@ -162,6 +171,9 @@ def _resolve(data_cfg: DataConfig, model_cfg) -> None:
   if not 0.0 <= data_cfg.context_dropout <= 1.0:
     raise ValueError(f"DataConfig.context_dropout must be a probability in [0, 1], got "
                      f"{data_cfg.context_dropout}")
+  if not isinstance(data_cfg.relative_action_dims, (tuple, list)):
+    raise ValueError("DataConfig.relative_action_dims must be a tuple of ints, got "
+                     f"{data_cfg.relative_action_dims!r}")
   if data_cfg.normalization not in stats_lib.MODES:
     raise ValueError(f"DataConfig.normalization={data_cfg.normalization!r}; valid: "
                      f"{stats_lib.MODES}")
@@ -181,6 +193,12 @@ def _check_dataset(ds: store.Dataset, model_cfg, data_cfg: DataConfig) -> None:
     if ds_dim > cfg_dim:
       raise ValueError(f"{where}: dataset {name}={ds_dim} exceeds ModelConfig.{name}={cfg_dim}; "
                        f"raise ModelConfig.{name} (padded dims are masked)")
+  if data_cfg.relative_action_dims:
+    relative.check_dims(data_cfg.relative_action_dims, spec["proprio_dim"], spec["action_dim"],
+                        where)
+    if ds.delta_actions:
+      raise ValueError(f"{where}: its actions are already deltas (metadata delta_actions); "
+                       "DataConfig.relative_action_dims applies to absolute commands: leave it empty")
   need = sampler_lib.max_span(model_cfg.context_frames, model_cfg.chunk)
   longest = int(ds.episode_lengths.max())
   if longest < need and not data_cfg.allow_short_episodes:
@@ -191,13 +209,25 @@ def _check_dataset(ds: store.Dataset, model_cfg, data_cfg: DataConfig) -> None:
                      "DataConfig.allow_short_episodes=True")
 
 
+def norm_stats_for(data_cfg: DataConfig, model_cfg) -> stats_lib.NormStats:
+  """The statistics a run on ``data_cfg.path`` trains with: the dataset's own
+  (``stats.json``), their actions replaced by those of relative actions when
+  ``relative_action_dims`` is set (``stats.relative_action_stats``)."""
+  ds = store.Dataset(data_cfg.path)
+  if not data_cfg.relative_action_dims:
+    return ds.stats
+  _check_dataset(ds, model_cfg, data_cfg)
+  actions = stats_lib.relative_action_stats(ds, model_cfg.chunk, data_cfg.relative_action_dims)
+  return dataclasses.replace(ds.stats, actions=actions)
+
+
 def make_dataset(data_cfg: DataConfig, model_cfg, *, shard_index: int | None = None,
                  shard_count: int | None = None,
                  norm_stats: stats_lib.NormStats | None = None) -> grain.MapDataset:
   """The batched MapDataset of this shard: element s is the dict of batch s's fields.
 
   ``shard_index/shard_count`` default to ``jax.process_index()/process_count()``;
-  ``norm_stats`` defaults to the dataset's own (pass a checkpoint's to fine-tune).
+  ``norm_stats`` defaults to ``norm_stats_for`` (pass a checkpoint's to fine-tune).
   """
   _resolve(data_cfg, model_cfg)
   shard_index = jax.process_index() if shard_index is None else shard_index
@@ -209,7 +239,7 @@ def make_dataset(data_cfg: DataConfig, model_cfg, *, shard_index: int | None = N
                      f"shard_count={shard_count}")
   ds = store.Dataset(data_cfg.path)
   _check_dataset(ds, model_cfg, data_cfg)
-  norm_stats = ds.stats if norm_stats is None else norm_stats
+  norm_stats = norm_stats_for(data_cfg, model_cfg) if norm_stats is None else norm_stats
   source = EpisodeSource(ds, model_cfg.chunk)
   records = grain.MapDataset.source(source)
   if data_cfg.shuffle:

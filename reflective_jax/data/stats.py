@@ -13,6 +13,9 @@ Modes (``normalize``/``unnormalize``), openpi's conventions:
   'none'      x' = x
 Quantiles are exact for up to ``max_quantile_rows`` steps; above that they come from an
 evenly strided subsample (deterministic, no RNG).
+
+``relative_action_stats`` gives the action statistics of a run that trains on actions
+relative to their chunk's proprio (``data.relative``); the trainer saves them as the run's.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import os
 import numpy as np
 
 from reflective_jax import array_typing as at
+from reflective_jax.data import relative
 
 EPS = 1e-6
 MODES = ("quantile", "mean_std", "none")
@@ -127,3 +131,25 @@ def compute_stats(dataset, max_quantile_rows: int = 2_000_000) -> NormStats:
   proprio, n = _field_stats(dataset.iter_shard_arrays("proprio"), max_quantile_rows)
   actions, _ = _field_stats(dataset.iter_shard_arrays("actions"), max_quantile_rows)
   return NormStats(proprio=proprio, actions=actions, num_steps=n)
+
+
+def relative_action_stats(dataset, chunk: int, dims, max_rows: int = 4_000_000) -> DimStats:
+  """Action statistics over every chunk the pipeline can sample (query steps t with
+  t + chunk < T, all ``chunk`` actions of each), relative to the chunk's first proprio on
+  ``dims`` (``relative.to_relative``). Above ``max_rows`` (steps x chunk) the query steps
+  are evenly strided, the same stride in every episode."""
+  lengths = np.asarray(dataset.episode_lengths)
+  n_query = np.maximum(lengths - chunk, 0)
+  stride = max(1, -(-int(n_query.sum()) * chunk // max_rows))
+
+  def chunks():
+    for i in np.flatnonzero(n_query):
+      ep = dataset.view(int(i))
+      win = relative.chunk_windows(ep.actions, ep.proprio, chunk,
+                                   np.arange(0, n_query[i], stride), dims)
+      yield win.reshape(-1, win.shape[-1])
+
+  if not n_query.any():
+    raise ValueError(f"{dataset.root}: no episode has more than {chunk} steps, so no chunk "
+                     "to take relative action statistics over")
+  return _field_stats(chunks(), max_rows)[0]

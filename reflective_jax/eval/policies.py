@@ -34,6 +34,7 @@ from flax import struct
 
 from reflective_jax import array_typing as at
 from reflective_jax.cameras import CAMERAS
+from reflective_jax.data import relative
 from reflective_jax.data import stats as stats_lib
 from reflective_jax.envs import expert as expert_lib
 from reflective_jax.envs import suite as suite_lib
@@ -106,13 +107,15 @@ class VLAState:
   tokens (encoded once: by ``init_state`` or, as the consequence, by ``commit``);
   prev_actions: the last executed chunk (normalised), which ``act`` encodes into the
   cache together with the new observation (``cache.advance``); has_prev: False until
-  the first ``commit``."""
+  the first ``commit``; chunk_origin: the raw proprio of the frame the last chunk was decided
+  at (what relative actions are relative to)."""
   cache: cache_lib.KVCache
   obs_tokens: Any
   tokens: at.Int[at.Array, "T"]
   token_mask: at.Bool[at.Array, "T"]
   prev_actions: at.Float[at.Array, "1 C A"]
   has_prev: at.Bool[at.Array, "1"]
+  chunk_origin: at.Float[at.Array, "P"]
 
 
 @functools.lru_cache(maxsize=8)
@@ -125,7 +128,11 @@ class VLAPolicy:
   """Reflective VLA (any K, any context ablation) behind the ``Policy`` interface.
 
   Proprio is normalised and actions unnormalised with the training statistics and
-  mode; the instruction is tokenised on the host by ``prepare``.
+  mode; with ``relative_action_dims`` (the run's ``data.relative_action_dims``) the model's
+  chunks are relative to the proprio of the frame they are decided at, and are made
+  absolute before they leave ``act`` (and relative again when ``commit`` keeps them). The
+  instruction is tokenised on the host by ``prepare``. ``from_train_config`` reads these
+  settings from a run's config.
   """
   params: Any
   proprio_stats: NormArrays
@@ -136,6 +143,7 @@ class VLAPolicy:
   eviction: str = struct.field(pytree_node=False, default="fast")
   num_steps: int | None = struct.field(pytree_node=False, default=None)
   blind_context: bool = struct.field(pytree_node=False, default=False)
+  relative_action_dims: tuple[int, ...] = struct.field(pytree_node=False, default=())
   """True: the context window (and the pending chunk) is emptied before every chunk, so
   each decision sees only the current frame, as at an episode's first step except that
   the step index tau is the real one (a test of whether a K>1 model reads its context)."""
@@ -144,7 +152,8 @@ class VLAPolicy:
   def create(cls, cfg: ModelConfig, params, norm: stats_lib.NormStats, *,
              normalization: str = "quantile", tokenizer: str = "builtin",
              eviction: str = "fast", num_steps: int | None = None,
-             blind_context: bool = False) -> "VLAPolicy":
+             blind_context: bool = False,
+             relative_action_dims: Sequence[int] = ()) -> "VLAPolicy":
     if eviction not in EVICTION_MODES:
       raise ValueError(f"unknown eviction mode {eviction!r}; valid: {EVICTION_MODES}")
     if normalization not in stats_lib.MODES:
@@ -154,10 +163,20 @@ class VLAPolicy:
       if s.dim != dim:
         raise ValueError(f"normalisation statistics of {name} have {s.dim} dims, the model "
                          f"config {cfg.name!r} has {dim}")
+    relative.check_dims(relative_action_dims, cfg.proprio_dim, cfg.action_dim, "VLAPolicy")
     return cls(params=params, proprio_stats=NormArrays.from_stats(norm.proprio),
                action_stats=NormArrays.from_stats(norm.actions), cfg=cfg,
                normalization=normalization, tokenizer=tokenizer, eviction=eviction,
-               num_steps=num_steps, blind_context=blind_context)
+               num_steps=num_steps, blind_context=blind_context,
+               relative_action_dims=tuple(relative_action_dims))
+
+  @classmethod
+  def from_train_config(cls, tcfg, params, norm: stats_lib.NormStats, **kw) -> "VLAPolicy":
+    """``create`` with the normalisation, tokenizer and action space of the run whose
+    ``TrainConfig`` is ``tcfg``; ``kw``: eviction, num_steps, blind_context."""
+    return cls.create(tcfg.model, params, norm, normalization=tcfg.data.normalization,
+                      tokenizer=tcfg.data.tokenizer,
+                      relative_action_dims=tcfg.data.relative_action_dims, **kw)
 
   @property
   def chunk(self) -> int:
@@ -184,12 +203,26 @@ class VLAPolicy:
                                   self.normalization)[None]
     return policy_lib.encode_observation(self.cfg, self.params, images, proprio)
 
+  def actions_to_model(self, actions: at.Float[at.Array, "... C A"],
+                       origin: at.Float[at.Array, "... P"]) -> at.Float[at.Array, "... C A"]:
+    """Absolute commands -> the model's space (relative to ``origin`` if the run's are, then
+    normalised)."""
+    rel = relative.to_relative(actions.astype(jnp.float32), origin, self.relative_action_dims)
+    return stats_lib.normalize(rel, self.action_stats, self.normalization)
+
+  def actions_from_model(self, actions: at.Float[at.Array, "... C A"],
+                         origin: at.Float[at.Array, "... P"]) -> at.Float[at.Array, "... C A"]:
+    """Inverse of ``actions_to_model``: a predicted chunk as absolute commands."""
+    raw = stats_lib.unnormalize(actions, self.action_stats, self.normalization)
+    return relative.to_absolute(raw, origin, self.relative_action_dims).astype(jnp.float32)
+
   def init_state(self, prepared, obs: Obs, env=None) -> VLAState:
     return VLAState(cache=cache_lib.reset(self.cfg, 1), obs_tokens=self._encode(obs),
                     tokens=jnp.asarray(prepared["tokens"]),
                     token_mask=jnp.asarray(prepared["token_mask"]),
                     prev_actions=jnp.zeros((1, self.cfg.chunk, self.cfg.action_dim), jnp.float32),
-                    has_prev=jnp.zeros((1,), bool))
+                    has_prev=jnp.zeros((1,), bool),
+                    chunk_origin=obs["proprio"].astype(jnp.float32))
 
   def act(self, state: VLAState, obs: Obs, env, rng) -> tuple[at.Float[at.Array, "C 7"], VLAState]:
     """commit the previous chunk and its consequence and observe (L, tau_t, O_t) in one
@@ -204,15 +237,15 @@ class VLAPolicy:
                               self.eviction)
     noise = jax.random.normal(rng, (1, self.cfg.chunk, self.cfg.action_dim), jnp.float32)
     a = cache_lib.act(self.cfg, self.params, cache, noise, self.num_steps)[0]
-    a = stats_lib.unnormalize(a, self.action_stats, self.normalization)
-    return a.astype(jnp.float32), state.replace(cache=cache)
+    origin = obs["proprio"].astype(jnp.float32)
+    return self.actions_from_model(a, origin), state.replace(cache=cache, chunk_origin=origin)
 
   def commit(self, state: VLAState, actions, next_obs: Obs) -> VLAState:
     """Keeps the executed chunk and encodes its consequence O_{t+C}, whose tokens are also
     the next observation's (gap 0: encoded once); the next ``act`` writes the triplet's
     tail into the cache."""
     nxt = self._encode(next_obs)
-    a = stats_lib.normalize(actions.astype(jnp.float32), self.action_stats, self.normalization)
+    a = self.actions_to_model(actions, state.chunk_origin)
     return state.replace(obs_tokens=nxt, prev_actions=a[None], has_prev=jnp.ones((1,), bool))
 
 

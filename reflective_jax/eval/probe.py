@@ -205,32 +205,35 @@ def predict_chunk(pol: policies.VLAPolicy, ctx: Contexts, tokens, token_mask, no
   K-1 recorded triplets, shifted: ``proprio_shift`` f32[N, 3] added to the position of
   every context proprio (O_j, and O'_j = frame j+1 as the consequence), ``action_shift``
   added to every context action's position, ``consequence_shift`` to the last triplet's
-  O' only, ``current_shift`` (None: none) to the current frame's proprio. Built
+  O' only, ``current_shift`` (None: none) to the current frame's proprio. The shifts are
+  of absolute quantities: a policy on relative actions sees each context action relative
+  to its frame's shifted proprio, and its chunk is made absolute at the current frame's. Built
   with the cache as at inference (observe, commit, ..., observe, act; exact eviction:
   the window never evicts)."""
   cfg, params = pol.cfg, pol.params
   n, k = ctx.proprio.shape[:2]
   pad = lambda s: jnp.concatenate([s, jnp.zeros((n, ctx.proprio.shape[-1] - 3), s.dtype)], -1)
 
+  shifted = lambda frame_idx, shift: ctx.proprio[:, frame_idx] + pad(shift)
+
   def encode(frame_idx, shift):
     images = jnp.stack([ctx.frames[cam][:, frame_idx] for cam in cfg.cameras], 1)
-    prop = ctx.proprio[:, frame_idx] + pad(shift)
-    prop = stats_lib.normalize(prop, pol.proprio_stats, pol.normalization)
+    prop = stats_lib.normalize(shifted(frame_idx, shift), pol.proprio_stats, pol.normalization)
     return policy_lib.encode_observation(cfg, params, images, prop)
 
   kv = cache_lib.reset(cfg, n)
   for j in range(k - 1):
     kv = cache_lib.observe(cfg, params, kv, encode(j, proprio_shift), tokens, token_mask,
                            ctx.steps[:, j], "exact")
-    acts = ctx.actions[:, j] + pad(action_shift)[:, None]
-    acts = stats_lib.normalize(acts, pol.action_stats, pol.normalization)
+    acts = pol.actions_to_model(ctx.actions[:, j] + pad(action_shift)[:, None],
+                                shifted(j, proprio_shift))
     last = consequence_shift if j == k - 2 else jnp.zeros_like(consequence_shift)
     kv = cache_lib.commit(cfg, params, kv, acts, encode(j + 1, proprio_shift + last))
   current = jnp.zeros((n, 3)) if current_shift is None else current_shift
   kv = cache_lib.observe(cfg, params, kv, encode(k - 1, current), tokens, token_mask,
                          ctx.steps[:, k - 1], "exact")
   a = cache_lib.act(cfg, params, kv, noise, pol.num_steps)
-  return stats_lib.unnormalize(a, pol.action_stats, pol.normalization)
+  return pol.actions_from_model(a, shifted(k - 1, current))
 
 
 def intervention_slopes(pol: policies.VLAPolicy, ctx: Contexts, prepared: dict,
@@ -304,9 +307,8 @@ def load(run_dir: str, step: int | None, num_steps: int | None, image_size: int)
     raise ValueError("--run-dir is required (a training run directory or a packaged checkpoint)")
   tcfg, params, norm = checkpoint.load_for_inference(run_dir, step)
   policies.check_compatible(tcfg.model, image_size)
-  pol = policies.VLAPolicy.create(tcfg.model, params, norm, normalization=tcfg.data.normalization,
-                                  tokenizer=tcfg.data.tokenizer, eviction="exact",
-                                  num_steps=num_steps)
+  pol = policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction="exact",
+                                             num_steps=num_steps)
   return pol, {"experiment": tcfg.name, "context": tcfg.model.context,
                "context_frames": tcfg.model.context_frames}
 

@@ -99,10 +99,9 @@ def load_policy(args: EvalArgs, su: suite_lib.Suite):
   tcfg, params, norm = checkpoint.load_for_inference(args.run_dir, args.step)
   cfg = tcfg.model
   policies.check_compatible(cfg, su.config.image_size)
-  pol = policies.VLAPolicy.create(cfg, params, norm, normalization=tcfg.data.normalization,
-                                  tokenizer=tcfg.data.tokenizer, eviction=args.eviction,
-                                  num_steps=args.num_denoise_steps,
-                                  blind_context=args.blind_context)
+  pol = policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction=args.eviction,
+                                             num_steps=args.num_denoise_steps,
+                                             blind_context=args.blind_context)
   steps = checkpoint.existing_steps(args.run_dir)
   desc = {"kind": "vla", "experiment": tcfg.name, "model": cfg.name, "context": cfg.context,
           "context_frames": cfg.context_frames, "chunk": cfg.chunk, "eviction": args.eviction,

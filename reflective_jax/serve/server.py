@@ -78,9 +78,8 @@ def load_policy(run_dir: str, step: int | None = None, eviction: str = "fast",
     raise ValueError("--run-dir is required: the training run directory to serve")
   from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
   tcfg, params, norm = checkpoint.load_for_inference(run_dir, step)
-  return policies.VLAPolicy.create(tcfg.model, params, norm, normalization=tcfg.data.normalization,
-                                   tokenizer=tcfg.data.tokenizer, eviction=eviction,
-                                   num_steps=num_denoise_steps)
+  return policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction=eviction,
+                                              num_steps=num_denoise_steps)
 
 
 @dataclasses.dataclass

@@ -17,7 +17,6 @@ import numpy as np
 
 from reflective_jax.data import pipeline
 from reflective_jax.data import stats as stats_lib
-from reflective_jax.data import store
 from reflective_jax.model.batch import Batch, fake_batch
 from reflective_jax.train import mesh as mesh_lib
 
@@ -78,7 +77,7 @@ def make_input(cfg, mesh: jax.sharding.Mesh):
     log.warning("data.path is empty: training on synthetic random batches (smoke run)")
     return (SyntheticIterator(cfg.model, cfg.data.batch_size // n, cfg.data.seed, i),
             identity_stats(cfg.model))
-  stats = store.Dataset(cfg.data.path).stats
+  stats = pipeline.norm_stats_for(cfg.data, cfg.model)
   it = pipeline.make_train_iterator(cfg.data, cfg.model, shard_index=i, shard_count=n,
                                     norm_stats=stats)
   return it, stats
