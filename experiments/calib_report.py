@@ -293,7 +293,8 @@ def report(args: CalibArgs, commands: list[str]) -> str:
            "Slope beta of the commanded position against a context shift delta (module docstring of "
            "`reflective_jax/eval/probe.py`): a policy that reads A - O' gives 1 (proprio), 1 (actions), "
            "0 (both), 1 (the last consequence alone), 1 (outcome: the last consequence and the current "
-           "frame's proprio together); one that continues its last command 0, 1, -1, 0, 0; "
+           "frame's proprio together); one that continues its last command 0, 1, -1, 0, 0; one that "
+           "repeats its last chunk relative to the current frame 1, 1, 0, 0, -1; "
            "a reactive one exactly 0 in the first four, and in outcome its own response to the current "
            "frame. Mean ± sd over seeds; the bias switch: chunks after the "
            "switch until the achieved paths are within 0.3 of the bias difference.", "",

@@ -20,8 +20,8 @@ Stages (each skips what ``--out`` already holds, so calls can add seeds or varia
             Calib-dagger and hard Camera-dagger, fewer); names in ``--export`` are
             packaged (bf16) into OUT/export/NAME;
   report    ``experiments/calib_report.py``: OUT/RESULTS.md (Table 2 with the bounds,
-            Tables 3a/3b, every variant paired with the reactive one on the same episodes
-            (exact McNemar), per-seed rates, probe slopes, the goals), OUT/success_vs_bias.png
+            Tables 3a/3b, every variant paired with the reactive one of its action space
+            on the same episodes (exact McNemar), per-seed rates, probe slopes, the goals), OUT/success_vs_bias.png
             and OUT/probe_slopes.png.
 
 Every figure's commands are in RESULTS.md: one ``generate``, one ``train`` and two

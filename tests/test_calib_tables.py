@@ -86,6 +86,19 @@ def test_a_variant_outside_tables_3a_and_3b_gets_a_table_2_row(made):
   assert table2.index("calib_oao_k4 (3 seeds)") < table2.index("calib_oao_cmd_k4")
 
 
+def test_a_relative_action_variant_is_paired_with_the_reactive_one_of_its_space(made):
+  for v, hard in (("calib_reactive_rel_k1", 0.2), ("calib_oao_rel_k4", 0.5)):
+    run = pathlib.Path(made.out) / v
+    _write(run / "eval" / "calib-main", _episodes({"nominal": 0.9, "calib_hard": hard}, 40))
+    (run / "config.json").write_text(json.dumps({"data": {"batch_size": 64}}))
+  md = ct.report(made)
+  pairs = md[md.index("### Paired against"):]
+  # 20 hard episodes against 8 on the same rollout ids: 12 only the variant solved.
+  assert "| calib_oao_rel_k4 | calib_reactive_rel_k1 | +0.0 (0/0, p=1.000) | +30.0 (0/12, p<0.001) |" in pairs
+  assert "\n| calib_reactive_rel_k1 |" not in pairs    # a baseline is not paired
+  assert "| calib_oao_k4 | calib_reactive_k1 |" in pairs
+
+
 def test_commands_and_bad_input(made):
   assert ct.generate_argv(made)[:3] == ["generate", "--out", f"{made.out}/data"]
   cmd = ct.driver_command(ct.CalibArgs(out="runs/c", seeds=(1, 2), match_real_frames=False,

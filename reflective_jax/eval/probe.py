@@ -37,6 +37,12 @@ residual through the current frame, O_t - A_{t-1} (the same number under achieve
 proprio), which gives 0, 1, -1, 0 too; ``outcome`` gives 1 for every such reader and 0
 for continuation. A reactive policy sees the current frame, so its ``outcome`` slope is
 its own response to where the gripper is, not 0: read a context policy's against it.
+Every shift is of absolute quantities, so the slopes of a function of the context do not
+depend on the action space the policy was trained in (``data.relative``); one function
+is only natural in relative actions: repeating the last chunk relative to the current
+frame (c = O_t + A_{t-1} - O_{t-1}), which gives 1, 1, 0, 0, -1, the reader's slopes in the
+first three. ``consequence`` and ``outcome`` tell them apart. A reactive policy on
+relative actions moves its commands with the current frame: its ``outcome`` is near -1.
 Under achieved proprio a context recorded under bias t' differs from one recorded under
 t only in its actions, by t - t': the ``actions`` intervention is also the context
 transplant.
