@@ -41,8 +41,9 @@ Every shift is of absolute quantities, so the slopes of a function of the contex
 depend on the action space the policy was trained in (``data.relative``); one function
 is only natural in relative actions: repeating the last chunk relative to the current
 frame (c = O_t + A_{t-1} - O_{t-1}), which gives 1, 1, 0, 0, -1, the reader's slopes in the
-first three. ``consequence`` and ``outcome`` tell them apart. A reactive policy on
-relative actions moves its commands with the current frame: its ``outcome`` is near -1.
+first three. ``consequence`` and ``outcome`` tell them apart. A policy on relative
+actions whose relative chunk ignored the current proprio would move its commands with
+it (``outcome`` -1); how far from -1 its ``outcome`` lies is how much it corrects for it.
 Under achieved proprio a context recorded under bias t' differs from one recorded under
 t only in its actions, by t - t': the ``actions`` intervention is also the context
 transplant.
@@ -316,7 +317,8 @@ def load(run_dir: str, step: int | None, num_steps: int | None, image_size: int)
   pol = policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction="exact",
                                              num_steps=num_steps)
   return pol, {"experiment": tcfg.name, "context": tcfg.model.context,
-               "context_frames": tcfg.model.context_frames}
+               "context_frames": tcfg.model.context_frames,
+               "relative_action_dims": list(tcfg.data.relative_action_dims)}
 
 
 def probe(args: ProbeArgs, pol=None, desc: dict | None = None, su=None) -> dict:
@@ -378,8 +380,11 @@ def markdown(result: dict) -> str:
            f"K={pol.get('context_frames', '?')})", "",
            f"{result['examples']} recorded expert contexts ({result['category']}); slope beta = "
            "-d(commanded position)/d(delta), pooled over x, y, z; a policy that reads A - O' "
-           "has 1, 1, 0, 1, 1, one that continues its last command 0, 1, -1, 0, 0 (outcome "
-           "shifts the current frame too: a reactive policy's is its response to it).", "",
+           "has 1, 1, 0, 1, 1, one that continues its last command 0, 1, -1, 0, 0, one that "
+           "repeats its last chunk relative to the current frame 1, 1, 0, 0, -1 (outcome "
+           "shifts the current frame too: a reactive policy's is its response to it)."
+           + (f" Actions relative to the frame's proprio on dims {pol['relative_action_dims']}."
+              if pol.get("relative_action_dims") else ""), "",
            "| intervention | beta | s.e. | per axis (x, y, z) | expected |", "|---|---:|---:|---|---:|"]
   for kind, s in result["slopes"].items():
     axes = ", ".join(f"{v:.2f}" for v in s["slope_per_axis"])
