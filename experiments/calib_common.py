@@ -33,12 +33,15 @@ REDUCED_MODEL = dict(patch_size=16, width=256, depth=4, mlp_dim=1024, num_heads=
                      expert_mlp_dim=512)
 
 
-def calib_family(name: str, context: str, k: int, **overrides) -> TrainConfig:
+def calib_family(name: str, context: str, k: int, *, relative_actions: bool = False,
+                 **overrides) -> TrainConfig:
+  """``relative_actions``: positions relative to the chunk's proprio (``POSITION_DIMS``)."""
   model = with_context(model_config("small", **REDUCED_MODEL), context, k)
   cfg = TrainConfig(
       name=name, model=model,
       data=DataConfig(path=DATA_PATH, batch_size=FRAMES_PER_BATCH // k, max_gap=0, num_workers=2,
-                      allow_short_episodes=True),
+                      allow_short_episodes=True,
+                      relative_action_dims=POSITION_DIMS if relative_actions else ()),
       optim=OptimConfig(lr=3e-4, vlm_lr_mult=1.0, freeze_vlm_steps=0, warmup_steps=100),
       steps=STEPS, log_every=25, ckpt_every=STEPS, keep=1)
   return apply_overrides(cfg, **overrides)

@@ -16,5 +16,4 @@ from experiments import calib_common
 
 
 def get_config(**overrides):
-  data = dict(overrides.pop("data", {}) or {}, relative_action_dims=calib_common.POSITION_DIMS)
-  return calib_common.calib_family("calib_oao_rel_k4", "OAO'", 4, data=data, **overrides)
+  return calib_common.calib_family("calib_oao_rel_k4", "OAO'", 4, relative_actions=True, **overrides)

@@ -11,5 +11,4 @@ from experiments import calib_common
 
 
 def get_config(**overrides):
-  data = dict(overrides.pop("data", {}) or {}, relative_action_dims=calib_common.POSITION_DIMS)
-  return calib_common.calib_family("calib_reactive_rel_k1", "none", 1, data=data, **overrides)
+  return calib_common.calib_family("calib_reactive_rel_k1", "none", 1, relative_actions=True, **overrides)

@@ -142,19 +142,26 @@ def test_episodes_do_not_share_context(su, vla, vla_run):
   assert np.abs(res2.actions[1] - res.actions[1]).max() > 1e-6   # it did see its own change
 
 
+def _random_obs(rng, step: int, proprio_scale: float) -> dict:
+  """One episode's observation: random images, proprio ~ N(0, proprio_scale)."""
+  o = {c: jnp.asarray(rng.integers(0, 255, (CFG.image_size, CFG.image_size, 3)), jnp.uint8)
+       for c in policies.ENV_CAMERAS}
+  return {**o, "proprio": jnp.asarray(rng.normal(size=7) * proprio_scale, jnp.float32),
+          "step": jnp.int32(step)}
+
+
+def _prepared(vla) -> dict:
+  """``prepare`` of one instruction, without the batch axis."""
+  return {k: v[0] for k, v in vla.prepare(["put the red cube in the bowl"]).items() if k != "truncated"}
+
+
 def test_blind_context_acts_as_at_an_episodes_start(vla):
   """--blind-context: after a committed chunk, the blind policy acts exactly as a fresh
   episode would on the same frame (the context and the pending chunk are dropped), while
   the normal policy acts differently (it reads its context)."""
   rng = np.random.default_rng(0)
-
-  def obs(step):
-    o = {c: jnp.asarray(rng.integers(0, 255, (CFG.image_size, CFG.image_size, 3)), jnp.uint8)
-         for c in policies.ENV_CAMERAS}
-    return {**o, "proprio": jnp.asarray(rng.normal(size=7) * 0.02, jnp.float32),
-            "step": jnp.int32(step)}
-
-  prep = {k: v[0] for k, v in vla.prepare(["put the red cube in the bowl"]).items() if k != "truncated"}
+  obs = lambda step: _random_obs(rng, step, 0.02)
+  prep = _prepared(vla)
   blind = vla.replace(blind_context=True)
   o0, o1 = obs(0), obs(CFG.chunk)
   k0, k1 = jax.random.key(1), jax.random.key(2)
@@ -175,14 +182,8 @@ def test_relative_actions_leave_act_absolute_and_commit_relative(vla):
   commit the two policies see the same context exactly when that chunk is shifted."""
   rel = vla.replace(relative_action_dims=(0, 1, 2))
   rng = np.random.default_rng(1)
-
-  def obs(step):
-    o = {c: jnp.asarray(rng.integers(0, 255, (CFG.image_size, CFG.image_size, 3)), jnp.uint8)
-         for c in policies.ENV_CAMERAS}
-    return {**o, "proprio": jnp.asarray(rng.normal(size=7) * 0.05, jnp.float32),
-            "step": jnp.int32(step)}
-
-  prep = {k: v[0] for k, v in vla.prepare(["put the red cube in the bowl"]).items() if k != "truncated"}
+  obs = lambda step: _random_obs(rng, step, 0.05)
+  prep = _prepared(vla)
   o0, o1 = obs(0), obs(CFG.chunk)
   key = jax.random.key(3)
   a_abs, s_abs = jax.jit(vla.act)(vla.init_state(prep, o0), o0, None, key)

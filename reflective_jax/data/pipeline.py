@@ -135,12 +135,10 @@ class PackExample(grain.transforms.RandomMap):
     for i, cam in enumerate(self.cameras):
       both = ep.images[cam][rows]                         # memmap: reads 2n rows only
       images[k - n:, i], conseq_images[k - n:, i] = both[:n], both[n:]
-    raw_prop = np.asarray(ep.proprio[rows], np.float32)
-    prop = stats_lib.normalize(raw_prop, self.norm.proprio, self.mode)
-    chunk_rows = steps[:, None] + np.arange(c)            # [n, C]
-    chunks = lambda x: stats_lib.normalize(
-        relative.to_relative(np.asarray(x[chunk_rows], np.float32), raw_prop[:n], self.rel),
-        self.norm.actions, self.mode)
+    prop = stats_lib.normalize(np.asarray(ep.proprio[rows], np.float32), self.norm.proprio,
+                               self.mode)
+    chunks = lambda x: stats_lib.normalize(                # [n, C, A]
+        relative.chunk_windows(x, ep.proprio, c, steps, self.rel), self.norm.actions, self.mode)
     act = chunks(ep.actions)
     tgt = act if ep.targets is None else chunks(ep.targets)
     proprio = np.zeros((k, self.p), np.float32)
@@ -214,9 +212,14 @@ def norm_stats_for(data_cfg: DataConfig, model_cfg) -> stats_lib.NormStats:
   (``stats.json``), their actions replaced by those of relative actions when
   ``relative_action_dims`` is set (``stats.relative_action_stats``)."""
   ds = store.Dataset(data_cfg.path)
+  _check_dataset(ds, model_cfg, data_cfg)
+  return _norm_stats(ds, data_cfg, model_cfg)
+
+
+def _norm_stats(ds: store.Dataset, data_cfg: DataConfig, model_cfg) -> stats_lib.NormStats:
+  """``norm_stats_for`` of a dataset already opened and checked."""
   if not data_cfg.relative_action_dims:
     return ds.stats
-  _check_dataset(ds, model_cfg, data_cfg)
   actions = stats_lib.relative_action_stats(ds, model_cfg.chunk, data_cfg.relative_action_dims)
   return dataclasses.replace(ds.stats, actions=actions)
 
@@ -239,7 +242,7 @@ def make_dataset(data_cfg: DataConfig, model_cfg, *, shard_index: int | None = N
                      f"shard_count={shard_count}")
   ds = store.Dataset(data_cfg.path)
   _check_dataset(ds, model_cfg, data_cfg)
-  norm_stats = norm_stats_for(data_cfg, model_cfg) if norm_stats is None else norm_stats
+  norm_stats = _norm_stats(ds, data_cfg, model_cfg) if norm_stats is None else norm_stats
   source = EpisodeSource(ds, model_cfg.chunk)
   records = grain.MapDataset.source(source)
   if data_cfg.shuffle:

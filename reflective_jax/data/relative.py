@@ -67,7 +67,11 @@ def to_absolute(actions: at.Float[at.ArrayLike, "... C A"], proprio: at.Float[at
 def chunk_windows(actions: at.Float[np.ndarray, "T A"], proprio: at.Float[np.ndarray, "T P"],
                   chunk: int, steps: at.Int[np.ndarray, "N"], dims: Sequence[int]
                   ) -> at.Float[np.ndarray, "N C A"]:
-  """The relative chunks of one episode that start at ``steps`` (each < T - chunk + 1)."""
-  rows = np.asarray(steps)[:, None] + np.arange(chunk)
+  """The chunks of one episode that start at ``steps`` (each < T - chunk + 1), relative to
+  the proprio at their start on ``dims`` (absolute if ``dims`` is empty): what the pipeline
+  packs and what ``stats.relative_action_stats`` averages. ``actions`` may be memmaps:
+  only the rows read are loaded."""
+  steps = np.asarray(steps)
+  rows = steps[:, None] + np.arange(chunk)
   return to_relative(np.asarray(actions[rows], np.float32),
-                     np.asarray(proprio[np.asarray(steps)], np.float32), dims)
+                     np.asarray(proprio[steps], np.float32), dims)
