@@ -1,0 +1,221 @@
+"""Can the policy learn to read its context at all? A synthetic dataset where the read
+is the only way to predict the command, trained and scored with the project's own model,
+pipeline and trainer.
+
+Every episode has a hidden offset ``b`` (the calibration bias: uniform over +-``bias_m``
+per position axis, drawn once per episode) and a goal position that jumps to a fresh
+uniform point every ``goal_hold`` steps or fewer (1: at every step). At step t:
+
+  proprio[t] = [x_t (3), g_t (3), 0]        x_t: the achieved position; g_t: the goal
+  actions[t] = [g_t + b (3), 0, 0, 0, 0]    the command that reaches the goal under b
+  x_{t+1}    = actions[t, :3] - b = g_t     the environment removes b (instant tracking)
+
+Images are black. So one frame (x_t, g_t) never shows b; the consequence of every past
+chunk does: its last command minus the achieved position after it is exactly b. Because
+the goal jumps at every step (by default), continuing the context's last command is no
+better than guessing (its error is that of two independent goals).
+A policy that reads A - O' predicts the command exactly; the best reactive policy
+predicts g_t and misses by b.
+
+Scored on held-out episodes (the first command of the query frame's chunk, sampled from
+zero noise), in mm:
+
+  rms          rms(command - target)
+  reactive     rms(g_t - target) = rms(b): the best any policy without context can do
+  continue     rms(last context command - target): repeating the context's last command
+  slope        least-squares slope of (command - g_t) on (target - g_t) = b, pooled over
+               axes: 1 for a reader, 0 for a reactive policy
+
+  python -m experiments.read_check --out runs/read-check [--steps 1200] [--variants ...]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import shlex
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from reflective_jax.data.episode import Episode
+
+CAMERA = "third_person"
+POSITION = slice(0, 3)
+GOAL = slice(3, 6)
+# The CPU-scale model of the calibration runs (experiments/RESULTS.md, Commands).
+CPU_MODEL_FLAGS = ("--model.patch-size 8 --model.width 128 --model.depth 2 --model.mlp-dim 256 "
+                   "--model.num-heads 2 --model.head-dim 64 --model.vit-width 64 --model.vit-depth 1 "
+                   "--model.vit-heads 1 --model.vit-mlp-dim 128 --model.expert-width 64 "
+                   "--model.expert-mlp-dim 128")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReadCheckArgs:
+  out: str = "runs/read-check"
+  """folder for the two datasets, the runs and results.json / results.md"""
+  variants: tuple[str, ...] = ("calib_oao_k4", "calib_reactive_k1")
+  """experiments to train (calibration-family names; their model is overridden by
+  ``--train-flags``)"""
+  episodes: int = 256
+  """training episodes (the held-out set has a quarter as many, from another seed)"""
+  steps_per_episode: int = 80
+  bias_m: float = 0.03
+  """half-range of the hidden offset per axis, metres (the calibration suite's training band)"""
+  goal_m: float = 0.15
+  """half-range of the goal per axis, metres"""
+  goal_hold: int = 1
+  """most steps a goal holds (each hold is uniform over 1..this); 1: a fresh goal every step"""
+  image_size: int = 16
+  frames_per_batch: int = 128
+  """supervised frames per step: batch size = this / K"""
+  steps: int = 1200
+  eval_every: int = 0
+  """also keep and score a checkpoint every this many steps (the learning curve); 0: the last only"""
+  seed: int = 0
+  eval_examples: int = 512
+  train_flags: str = CPU_MODEL_FLAGS + " --data.num-workers 0 --log-every 50"
+  """extra ``reflective-jax train`` flags"""
+
+
+def synthetic_episode(rng: np.random.Generator, steps: int, goal_hold: int, bias_m: float,
+                      goal_m: float, image_size: int) -> Episode:
+  """One episode of the module docstring's process; ``perturbation['bias']`` is b."""
+  bias = rng.uniform(-bias_m, bias_m, 3).astype(np.float32)
+  goals = np.empty((steps, 3), np.float32)
+  t = 0
+  while t < steps:
+    n = int(rng.integers(1, goal_hold + 1))
+    goals[t:t + n] = rng.uniform(-goal_m, goal_m, 3)
+    t += n
+  achieved = np.concatenate([rng.uniform(-goal_m, goal_m, (1, 3)), goals[:-1]]).astype(np.float32)
+  proprio = np.zeros((steps, 7), np.float32)
+  proprio[:, POSITION], proprio[:, GOAL] = achieved, goals
+  actions = np.zeros((steps, 7), np.float32)
+  actions[:, POSITION] = goals + bias
+  return Episode(images={CAMERA: np.zeros((steps, image_size, image_size, 3), np.uint8)},
+                 proprio=proprio, actions=actions, instruction="reach the goal",
+                 task_name="read_check", perturbation={"bias": bias.tolist()})
+
+
+def write_dataset(root: str, episodes: int, seed: int, args: ReadCheckArgs) -> str:
+  """Writes (or reuses, when finished) the dataset of ``episodes`` synthetic episodes."""
+  from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
+  if (Path(root) / store.INDEX_FILE).is_file():
+    return root
+  rng = np.random.default_rng(seed)
+  writer = store.DatasetWriter(root)
+  per_shard = 64
+  for i, start in enumerate(range(0, episodes, per_shard)):
+    writer.write_shard(i, [synthetic_episode(rng, args.steps_per_episode, args.goal_hold, args.bias_m,
+                                             args.goal_m, args.image_size)
+                           for _ in range(min(per_shard, episodes - start))])
+  writer.finalize({"generator": "experiments.read_check", "seed": seed})
+  return root
+
+
+def score(command: np.ndarray, target: np.ndarray, goal: np.ndarray,
+          last_context_command: np.ndarray | None) -> dict[str, float]:
+  """The module docstring's scores; every argument float[N, 3] in metres (the last
+  context command None for K=1)."""
+  bias = (target - goal).ravel()
+  offset = (command - goal).ravel()
+  rms = lambda x: float(np.sqrt(np.mean(np.square(x))) * 1000)
+  out = {"rms_mm": rms(command - target), "reactive_mm": rms(target - goal),
+         "slope": float(bias @ offset / max(float(bias @ bias), 1e-12)), "examples": len(target)}
+  if last_context_command is not None:
+    out["continue_mm"] = rms(last_context_command - target)
+  return out
+
+
+def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
+             seed: int = 1) -> dict[str, float]:
+  """Scores checkpoint ``step`` (default: the latest) of ``run_dir`` on ``examples``
+  windows of the dataset ``data``."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from reflective_jax.data import pipeline  # pylint: disable=import-outside-toplevel
+  from reflective_jax.data import stats as stats_lib  # pylint: disable=import-outside-toplevel
+  from reflective_jax.model import policy  # pylint: disable=import-outside-toplevel
+  from reflective_jax.model.batch import Batch  # pylint: disable=import-outside-toplevel
+  from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
+  tcfg, params, norm = checkpoint.load_for_inference(run_dir, step)
+  cfg, mode = tcfg.model, tcfg.data.normalization
+  dcfg = tcfg.data.replace(path=data, seed=seed, num_workers=0, context_dropout=0.0)
+  ds = pipeline.make_dataset(dcfg, cfg, shard_index=0, shard_count=1, norm_stats=norm)
+  sample = jax.jit(functools.partial(policy.sample_actions_uncached, cfg, num_steps=10))
+  parts: dict[str, list[np.ndarray]] = {"command": [], "target": [], "goal": [], "last": []}
+  for s in range(-(-examples // dcfg.batch_size)):
+    batch = Batch(**ds[s])
+    noise = jnp.zeros((batch.batch_size, cfg.chunk, cfg.action_dim), jnp.float32)
+    chunk = np.asarray(sample(params, batch, noise))
+    act = lambda x: stats_lib.unnormalize(x[..., :norm.actions.dim], norm.actions, mode)
+    parts["command"].append(act(chunk)[:, 0, POSITION])
+    parts["target"].append(act(batch.targets[:, -1])[:, 0, POSITION])
+    prop = stats_lib.unnormalize(batch.proprio[:, -1, :norm.proprio.dim], norm.proprio, mode)
+    parts["goal"].append(prop[:, GOAL])
+    if cfg.context_frames > 1:
+      parts["last"].append(act(batch.actions[:, -2])[:, -1, POSITION])
+  cat = {k: np.concatenate(v)[:examples] for k, v in parts.items() if v}
+  return score(cat["command"], cat["target"], cat["goal"], cat.get("last"))
+
+
+def train_argv(args: ReadCheckArgs, name: str, data: str) -> list[str]:
+  from experiments.calib_tables import VARIANTS  # pylint: disable=import-outside-toplevel
+  k = VARIANTS[name][1]
+  every = args.eval_every or args.steps
+  return [name, "--data.path", data, "--run-dir", str(Path(args.out) / name),
+          "--data.batch-size", str(args.frames_per_batch // k), "--model.image-size",
+          str(args.image_size), "--model.cameras", CAMERA, "--seed", str(args.seed),
+          "--steps", str(args.steps), "--ckpt-every", str(every),
+          "--keep", str(-(-args.steps // every)), *shlex.split(args.train_flags)]
+
+
+def markdown(results: dict) -> str:
+  lines = ["| variant | rms (mm) | reactive bound (mm) | continue (mm) | slope on b |",
+           "|---|---:|---:|---:|---:|"]
+  for name, r in results["variants"].items():
+    cont = f"{r['continue_mm']:.1f}" if "continue_mm" in r else "-"
+    lines.append(f"| {name} | {r['rms_mm']:.1f} | {r['reactive_mm']:.1f} | {cont} | "
+                 f"{r['slope']:.2f} |")
+  for name, curve in results.get("curves", {}).items():
+    lines += ["", f"{name}, by training step:", "", "| step | rms (mm) | slope on b |",
+              "|---:|---:|---:|"]
+    lines += [f"| {s} | {r['rms_mm']:.1f} | {r['slope']:.2f} |" for s, r in curve.items()]
+  return "\n".join(lines) + "\n"
+
+
+def run(args: ReadCheckArgs) -> dict:
+  from reflective_jax.train import checkpoint, loop  # pylint: disable=import-outside-toplevel
+  out = Path(args.out)
+  train_data = write_dataset(str(out / "data"), args.episodes, args.seed, args)
+  held_out = write_dataset(str(out / "held_out"), max(1, args.episodes // 4), args.seed + 1000, args)
+  results = {"args": dataclasses.asdict(args), "variants": {}}
+  for name in args.variants:
+    argv = train_argv(args, name, train_data)
+    run_dir = out / name
+    done = run_dir.is_dir() and max(checkpoint.existing_steps(str(run_dir)) or [0]) >= args.steps
+    if not done:
+      print(f"read_check: reflective-jax train {shlex.join(argv)}", flush=True)
+      loop.train(loop.parse(argv).replace(overwrite=True, progress=False))
+    results["variants"][name] = evaluate(str(run_dir), held_out, args.eval_examples)
+    print(f"read_check: {name}: {results['variants'][name]}", flush=True)
+    if args.eval_every:
+      steps = sorted(checkpoint.existing_steps(str(run_dir)))
+      results.setdefault("curves", {})[name] = {
+          s: evaluate(str(run_dir), held_out, args.eval_examples, s) for s in steps}
+  (out / "results.json").write_text(json.dumps(results, indent=1))
+  (out / "results.md").write_text(markdown(results))
+  print(markdown(results), flush=True)
+  return results
+
+
+def main(argv: list[str] | None = None) -> None:
+  run(tyro.cli(ReadCheckArgs, args=argv, prog="python -m experiments.read_check",
+               description=__doc__))
+
+
+if __name__ == "__main__":
+  main()

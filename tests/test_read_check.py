@@ -1,0 +1,93 @@
+"""experiments/read_check.py: its synthetic episodes hide the offset from every single
+frame and show it exactly in every consequence, the packed batches the model trains on
+keep that, and its scores give known answers for a reader, a reactive and a continuing
+policy."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from experiments import read_check
+from reflective_jax.data import pipeline
+from reflective_jax.data import stats as stats_lib
+from reflective_jax.model.batch import Batch
+from reflective_jax.model.configs import get_config, with_context
+
+ARGS = read_check.ReadCheckArgs(episodes=8, steps_per_episode=40, image_size=16)
+CHUNK = 10
+
+
+def _episode(seed, bias_m, hold=1):
+  return read_check.synthetic_episode(np.random.default_rng(seed), 40, hold, bias_m, 0.15, 16)
+
+
+def test_one_frame_never_shows_the_offset_and_every_consequence_shows_it_exactly():
+  biased, unbiased = _episode(3, 0.03), _episode(3, 0.0)
+  bias = np.asarray(biased.perturbation["bias"])
+  assert np.abs(bias).max() > 1e-3 and np.abs(bias).max() <= 0.03
+  # The same draws with and without the offset: everything a frame shows is identical.
+  np.testing.assert_array_equal(biased.proprio, unbiased.proprio)
+  np.testing.assert_array_equal(biased.images["third_person"], unbiased.images["third_person"])
+  np.testing.assert_allclose(biased.actions[:, :3] - unbiased.actions[:, :3],
+                             np.broadcast_to(bias, (40, 3)), atol=1e-6)
+  # Command minus the achieved position one step later is the offset, at every step.
+  np.testing.assert_allclose(biased.actions[:-1, :3] - biased.proprio[1:, :3],
+                             np.broadcast_to(bias, (39, 3)), atol=1e-6)
+  # The command is the goal the frame shows plus the offset.
+  np.testing.assert_allclose(biased.actions[:, :3] - biased.proprio[:, 3:6],
+                             np.broadcast_to(bias, (40, 3)), atol=1e-6)
+
+
+@pytest.mark.parametrize("hold", [1, 5])
+def test_goals_hold_at_most_goal_hold_steps(hold):
+  goals = _episode(4, 0.03, hold).proprio[:, 3:6]
+  changes = np.flatnonzero(np.any(np.diff(goals, axis=0) != 0, axis=1)) + 1
+  runs = np.diff(np.concatenate([[0], changes, [40]]))
+  assert runs.max() <= hold
+  if hold == 1:
+    assert len(changes) == 39
+
+
+def test_packed_batches_keep_the_offset_in_the_consequence(tmp_path):
+  data = read_check.write_dataset(str(tmp_path / "data"), 8, 0, ARGS)
+  cfg = with_context(get_config("tiny", image_size=16, cameras=(read_check.CAMERA,)), "OAO'", 4)
+  dcfg = pipeline.DataConfig(path=data, batch_size=4, max_gap=0, allow_short_episodes=True)
+  ds = pipeline.make_dataset(dcfg, cfg, shard_index=0, shard_count=1)
+  norm = pipeline.norm_stats_for(dcfg, cfg)
+  batch = Batch(**ds[0])
+  act = lambda x: stats_lib.unnormalize(x[..., :7], norm.actions)
+  prop = lambda x: stats_lib.unnormalize(x[..., :7], norm.proprio)
+  target = act(batch.targets[:, -1])[:, 0, :3]
+  bias = target - prop(batch.proprio[:, -1])[:, 3:6]
+  valid = batch.frame_valid[:, -2]
+  assert valid.any()
+  residual = act(batch.actions[:, -2])[:, -1, :3] - prop(batch.conseq_proprio[:, -2])[:, :3]
+  np.testing.assert_allclose(residual[valid], bias[valid], atol=2e-4)
+
+
+def test_scores_of_a_reader_a_reactive_and_a_continuing_policy():
+  rng = np.random.default_rng(0)
+  goal = rng.uniform(-0.15, 0.15, (400, 3))
+  bias = rng.uniform(-0.03, 0.03, (400, 3))
+  target, last = goal + bias, rng.uniform(-0.15, 0.15, (400, 3)) + bias
+  reader = read_check.score(target, target, goal, last)
+  assert reader["rms_mm"] == pytest.approx(0.0, abs=1e-6) and reader["slope"] == pytest.approx(1.0)
+  reactive = read_check.score(goal, target, goal, last)
+  assert reactive["slope"] == pytest.approx(0.0)
+  assert reactive["rms_mm"] == pytest.approx(reactive["reactive_mm"])
+  assert reactive["reactive_mm"] == pytest.approx(30 / np.sqrt(3), rel=0.1)   # U(+-30 mm)
+  half = read_check.score(goal + bias / 2, target, goal, None)
+  assert half["slope"] == pytest.approx(0.5) and "continue_mm" not in half
+  assert reader["continue_mm"] > 5 * reader["reactive_mm"]           # a fresh goal every step
+
+
+@pytest.mark.slow
+def test_run_trains_scores_and_writes_the_table(tmp_path):
+  args = dataclasses.replace(ARGS, out=str(tmp_path), variants=("calib_oao_k4",), steps=2,
+                             eval_examples=8, frames_per_batch=16,
+                             train_flags=read_check.CPU_MODEL_FLAGS + " --data.num-workers 0")
+  results = read_check.run(args)
+  r = results["variants"]["calib_oao_k4"]
+  assert r["examples"] == 8 and np.isfinite(r["rms_mm"]) and "continue_mm" in r
+  assert "| calib_oao_k4 |" in (tmp_path / "results.md").read_text()
