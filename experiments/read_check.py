@@ -25,6 +25,10 @@ zero noise), in mm:
   continue     rms(last context command - target): repeating the context's last command
   slope        least-squares slope of (command - g_t) on (target - g_t) = b, pooled over
                axes: 1 for a reader, 0 for a reactive policy
+  at jumps     on the windows whose goal changed after the last context command (every
+               window with a context frame when goals never hold), the slopes of a joint
+               fit on b and on the jump (last context command - target): a reader gives
+               1, 0; continuing the last command 1, 1; a reactive policy 0, 0
 
   python -m experiments.read_check --out runs/read-check [--steps 1200] [--variants ...]
 """
@@ -116,17 +120,37 @@ def write_dataset(root: str, episodes: int, seed: int, args: ReadCheckArgs) -> s
   return root
 
 
+def _scores(command, target, goal, last=None) -> dict[str, float]:
+  """rms and the least-squares slopes of (command - goal) on b = target - goal and, with
+  ``last``, jointly on the jump last - target (pooled over axes)."""
+  offset, bias = (command - goal).ravel(), (target - goal).ravel()
+  x = bias[:, None] if last is None else np.stack([bias, (last - target).ravel()], 1)
+  coef = np.linalg.lstsq(x, offset, rcond=None)[0] if len(offset) else np.full(x.shape[1], np.nan)
+  out = {"rms_mm": _rms_mm(command - target), "reactive_mm": _rms_mm(target - goal),
+         "slope": float(coef[0]), "examples": len(target)}
+  if last is not None:
+    out["copy_slope"] = float(coef[1])
+  return out
+
+
+def _rms_mm(x: np.ndarray) -> float:
+  return float(np.sqrt(np.mean(np.square(x))) * 1000) if x.size else float("nan")
+
+
 def score(command: np.ndarray, target: np.ndarray, goal: np.ndarray,
-          last_context_command: np.ndarray | None) -> dict[str, float]:
+          last_context_command: np.ndarray | None) -> dict:
   """The module docstring's scores; every argument float[N, 3] in metres (the last
-  context command None for K=1)."""
-  bias = (target - goal).ravel()
-  offset = (command - goal).ravel()
-  rms = lambda x: float(np.sqrt(np.mean(np.square(x))) * 1000)
-  out = {"rms_mm": rms(command - target), "reactive_mm": rms(target - goal),
-         "slope": float(bias @ offset / max(float(bias @ bias), 1e-12)), "examples": len(target)}
+  context command None for K=1, NaN where that frame is padding). With context,
+  ``at_jumps`` scores the windows whose goal changed after the last context command (all
+  of them when goals never hold): there continuing it carries no information and only the
+  read gives the offset, and the fit on b and on the jump tells a reader (slopes 1, 0)
+  from a policy that continues the command (1, 1) and a reactive one (0, 0)."""
+  out = _scores(command, target, goal)
   if last_context_command is not None:
-    out["continue_mm"] = rms(last_context_command - target)
+    valid = np.all(np.isfinite(last_context_command), axis=1)
+    out["continue_mm"] = _rms_mm(last_context_command[valid] - target[valid])
+    jump = valid & np.any(np.abs(last_context_command - target) > 1e-5, axis=1)
+    out["at_jumps"] = _scores(command[jump], target[jump], goal[jump], last_context_command[jump])
   return out
 
 
@@ -157,7 +181,8 @@ def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
     prop = stats_lib.unnormalize(batch.proprio[:, -1, :norm.proprio.dim], norm.proprio, mode)
     parts["goal"].append(prop[:, GOAL])
     if cfg.context_frames > 1:
-      parts["last"].append(act(batch.actions[:, -2])[:, -1, POSITION])
+      last = act(batch.actions[:, -2])[:, -1, POSITION]
+      parts["last"].append(np.where(batch.frame_valid[:, -2, None], last, np.nan))
   cat = {k: np.concatenate(v)[:examples] for k, v in parts.items() if v}
   return score(cat["command"], cat["target"], cat["goal"], cat.get("last"))
 
@@ -174,16 +199,22 @@ def train_argv(args: ReadCheckArgs, name: str, data: str) -> list[str]:
 
 
 def markdown(results: dict) -> str:
-  lines = ["| variant | rms (mm) | reactive bound (mm) | continue (mm) | slope on b |",
-           "|---|---:|---:|---:|---:|"]
+  lines = ["| variant | rms (mm) | reactive bound (mm) | continue (mm) | slope on b | "
+           "goal jumps: windows | rms (mm) | slope on b | slope on the jump |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
   for name, r in results["variants"].items():
+    j = r.get("at_jumps")
     cont = f"{r['continue_mm']:.1f}" if "continue_mm" in r else "-"
+    jumps = (f"{j['examples']} | {j['rms_mm']:.1f} | {j['slope']:.2f} | {j['copy_slope']:.2f}"
+             if j else "- | - | - | -")
     lines.append(f"| {name} | {r['rms_mm']:.1f} | {r['reactive_mm']:.1f} | {cont} | "
-                 f"{r['slope']:.2f} |")
+                 f"{r['slope']:.2f} | {jumps} |")
   for name, curve in results.get("curves", {}).items():
-    lines += ["", f"{name}, by training step:", "", "| step | rms (mm) | slope on b |",
-              "|---:|---:|---:|"]
-    lines += [f"| {s} | {r['rms_mm']:.1f} | {r['slope']:.2f} |" for s, r in curve.items()]
+    lines += ["", f"{name}, by training step:", "", "| step | rms (mm) | at goal jumps: "
+              "rms (mm) | slope on b | slope on the jump |", "|---:|---:|---:|---:|---:|"]
+    lines += [f"| {s} | {r['rms_mm']:.1f} | {r['at_jumps']['rms_mm']:.1f} | "
+              f"{r['at_jumps']['slope']:.2f} | {r['at_jumps']['copy_slope']:.2f} |"
+              for s, r in curve.items() if "at_jumps" in r]
   return "\n".join(lines) + "\n"
 
 

@@ -80,6 +80,29 @@ def test_scores_of_a_reader_a_reactive_and_a_continuing_policy():
   half = read_check.score(goal + bias / 2, target, goal, None)
   assert half["slope"] == pytest.approx(0.5) and "continue_mm" not in half
   assert reader["continue_mm"] > 5 * reader["reactive_mm"]           # a fresh goal every step
+  jumps = reader["at_jumps"]
+  assert jumps["examples"] == 400
+  assert jumps["slope"] == pytest.approx(1.0) and jumps["copy_slope"] == pytest.approx(0.0, abs=1e-9)
+  guess = read_check.score(goal, target, goal, last)["at_jumps"]
+  assert guess["slope"] == pytest.approx(0.0, abs=1e-9) and guess["copy_slope"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_continuing_scores_like_a_reader_where_goals_hold_and_not_at_jumps():
+  rng = np.random.default_rng(1)
+  goal = rng.uniform(-0.15, 0.15, (400, 3))
+  bias = rng.uniform(-0.03, 0.03, (400, 3))
+  target = goal + bias
+  jumped = np.arange(400) % 4 == 0
+  previous_goal = np.where(jumped[:, None], rng.uniform(-0.15, 0.15, (400, 3)), goal)
+  last = previous_goal + bias
+  last[1] = np.nan                                                   # a padded context frame
+  cont = read_check.score(np.where(np.isnan(last), goal, last), target, goal, last)
+  assert cont["at_jumps"]["examples"] == 100
+  held = ~jumped & np.all(np.isfinite(last), axis=1)
+  assert read_check.score(last[held], target[held], goal[held], None)["slope"] == pytest.approx(1.0)
+  assert cont["at_jumps"]["slope"] == pytest.approx(1.0)
+  assert cont["at_jumps"]["copy_slope"] == pytest.approx(1.0)       # it carries the jump
+  assert cont["at_jumps"]["rms_mm"] > 3 * cont["reactive_mm"]        # no better than guessing
 
 
 @pytest.mark.slow
