@@ -399,6 +399,42 @@ def test_loss_supervises_targets_and_reads_actions_as_context(params):
   assert abs(float(loss(batch.replace(actions=bumped(batch.actions, 0)))) - base) > 1e-6
 
 
+def test_continuation_weights_count_the_frames_continuing_gets_wrong():
+  """Frame 1's target continues frame 0's last command (e = 0: weight 1), frame 2's is off
+  by 0.3 on every real dim (the batch mean of e is 0.15: weight 1 + w * 2); frame 0 and
+  frames after an invalid one count as the mean (1 + w); padded action dims do not count."""
+  batch = batch_lib.fake_batch(CFG, 2, seed=5)
+  acts, tgts = np.asarray(batch.actions).copy(), np.asarray(batch.targets).copy()
+  dims = np.ones((2, CFG.action_dim), bool)
+  dims[:, -1] = False
+  tgts[:, 1, 0] = acts[:, 0, -1]
+  tgts[:, 2, 0] = acts[:, 1, -1] + 0.3
+  tgts[:, 1:, 0, -1] += 5.0                                          # a padded dim
+  valid = np.ones((2, K), bool)
+  b = batch.replace(actions=acts, targets=tgts, action_dim_mask=dims, frame_valid=valid)
+  np.testing.assert_allclose(policy.continuation_weights(b, 0.5), [[1.5, 1, 2]] * 2, rtol=1e-5)
+  np.testing.assert_array_equal(policy.continuation_weights(b, 0.0), np.ones((2, K)))
+  valid[1, 1] = False                                                # example 1: no frame 1
+  w = np.asarray(policy.continuation_weights(b.replace(frame_valid=valid), 0.5))
+  np.testing.assert_allclose(w, [[1.5, 1, 1 + 0.5 * 0.3 / (0.3 / 2)], [1.5, 1.5, 1.5]], rtol=1e-5)
+
+
+def test_keyframe_weighted_loss_keeps_equal_weights_unchanged_and_moves_with_the_weights(params):
+  batch = batch_lib.fake_batch(CFG, 2, seed=5)
+  loss = jax.jit(lambda b, w: policy.loss(CFG, params, b, jax.random.key(1), keyframe_weight=w)[0],
+                 static_argnums=1)
+  acts, tgts = np.asarray(batch.actions), np.asarray(batch.targets).copy()
+  tgts[:, 1:, 0] = acts[:, :-1, -1] + 0.2                            # every e equal
+  even = batch.replace(targets=tgts)
+  np.testing.assert_allclose(float(loss(even, 1.0)), float(loss(even, 0.0)), rtol=1e-5)
+  # Unequal e: a different objective, while the logged loss stays the unweighted one.
+  tgts[:, 2, 0] = acts[:, 1, -1]
+  uneven = batch.replace(targets=tgts)
+  assert abs(float(loss(uneven, 1.0)) - float(loss(uneven, 0.0))) > 1e-4
+  metrics = policy.loss(CFG, params, uneven, jax.random.key(1), keyframe_weight=1.0)[1]
+  np.testing.assert_allclose(float(metrics["loss"]), float(loss(uneven, 0.0)), rtol=1e-5)
+
+
 @pytest.mark.slow
 def test_training_lowers_loss(params):
   import optax  # pylint: disable=import-outside-toplevel

@@ -214,12 +214,36 @@ def sample_time(key: jax.Array, shape) -> jax.Array:
   return jax.random.beta(key, 1.5, 1.0, shape) * 0.999 + 0.001
 
 
-def loss(cfg: ModelConfig, params, batch: Batch, rng: jax.Array):
+def continuation_weights(batch: Batch, keyframe_weight: float) -> at.Float[at.Array, "B K"]:
+  """Per-frame loss weights 1 + w * e / mean(e) (keyframe weighting against copycat
+  policies): e[b, k] is the rms over real action dims of frame k's first target minus the
+  last command of frame k-1's executed chunk (the command just before frame k when
+  ``max_gap`` is 0), both in the model's normalised action space; the mean is over the
+  frames of the batch that have a valid previous frame. A frame whose target continuing
+  that command gets right has weight 1; one without a valid previous frame (frame 0 among
+  them) counts as the mean (1 + w), so uniform e leaves the normalised loss unchanged.
+  Weights are constants (no gradient)."""
+  b, k = batch.frame_valid.shape
+  if keyframe_weight <= 0 or k == 1:
+    return jnp.ones((b, k), jnp.float32)
+  dims = batch.action_dim_mask[:, None, :].astype(jnp.float32)                  # [B, 1, A]
+  gap = batch.targets[:, 1:, 0] - batch.actions[:, :-1, -1]                     # [B, K-1, A]
+  e = jnp.sqrt(jnp.sum(gap ** 2 * dims, -1) / jnp.maximum(jnp.sum(dims, -1), 1.0))
+  has_prev = batch.frame_valid[:, 1:] & batch.frame_valid[:, :-1]
+  mean = jnp.maximum(jnp.sum(jnp.where(has_prev, e, 0.0)) / jnp.maximum(jnp.sum(has_prev), 1), 1e-6)
+  ratio = jnp.concatenate([jnp.ones((b, 1), jnp.float32), jnp.where(has_prev, e / mean, 1.0)], 1)
+  return jax.lax.stop_gradient(1.0 + keyframe_weight * ratio)
+
+
+def loss(cfg: ModelConfig, params, batch: Batch, rng: jax.Array, keyframe_weight: float = 0.0):
   """Flow-matching loss summed over the K targets (``batch.targets``; the context's
   actions are ``batch.actions``); returns (scalar, metrics).
 
-  metrics: ``loss`` (the total), ``loss_k{i}`` (mean over examples where frame i is
-  valid), ``valid_frames`` (mean count per example).
+  With ``keyframe_weight`` > 0 the scalar weights each frame by ``continuation_weights``,
+  normalised by their mean over valid frames (the loss keeps its scale).
+
+  metrics: ``loss`` (the unweighted total), ``loss_k{i}`` (mean over examples where frame
+  i is valid), ``valid_frames`` (mean count per example).
   """
   check_batch(cfg, batch)
   noise_key, time_key = jax.random.split(rng)
@@ -237,7 +261,11 @@ def loss(cfg: ModelConfig, params, batch: Batch, rng: jax.Array):
   per_k = jnp.sum(per_frame * valid, axis=0) / jnp.maximum(jnp.sum(valid, axis=0), 1.0)
   metrics = {"loss": total, "valid_frames": jnp.mean(jnp.sum(valid, axis=1))}
   metrics.update({f"loss_k{i}": per_k[i] for i in range(per_k.shape[0])})
-  return total, metrics
+  if keyframe_weight <= 0:
+    return total, metrics
+  w = continuation_weights(batch, keyframe_weight) * valid
+  w = w / jnp.maximum(jnp.sum(w) / jnp.maximum(jnp.sum(valid), 1.0), 1e-6)
+  return jnp.mean(jnp.sum(per_frame * w, axis=1)), metrics
 
 
 def sample_actions_uncached(cfg: ModelConfig, params, batch: Batch, noise: at.Float[at.Array, "B C A"],

@@ -39,6 +39,11 @@ class TrainConfig:
   gather_params: bool = True
   grad_accum: int = 1              # micro-batches per step (scan; batch_size must divide)
   ema_decay: float = 0.0           # 0 = no EMA of the parameters
+  # > 0: each frame's loss is weighted by 1 + this x (how far its first target is from the
+  # last command executed before it) / (the batch's mean of that distance), so the frames
+  # where continuing the context's last command is wrong count more (keyframe weighting
+  # against copycat policies; ``policy.continuation_weights``). 0 = unweighted.
+  keyframe_weight: float = 0.0
   # A directory from `reflective-jax import-weights`: its params replace the fresh ones
   # at step 0 (the rest, e.g. frame tokens and projectors, stay freshly initialised).
   init_from: str = ""

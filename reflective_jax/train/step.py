@@ -93,7 +93,7 @@ def _grads(cfg: TrainConfig, mesh, params, batch: Batch, rng):
   def loss_fn(p, b, r):
     if cfg.gather_params:            # one all-gather per step; grads reduce-scatter back
       p = jax.lax.with_sharding_constraint(p, jax.tree.map(lambda _: mesh_lib.replicated(mesh), p))
-    return policy.loss(cfg.model, p, b, r)
+    return policy.loss(cfg.model, p, b, r, keyframe_weight=cfg.keyframe_weight)
 
   grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
   n = cfg.grad_accum
