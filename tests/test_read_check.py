@@ -108,7 +108,7 @@ def test_continuing_scores_like_a_reader_where_goals_hold_and_not_at_jumps():
 @pytest.mark.slow
 def test_run_trains_scores_and_writes_the_table(tmp_path):
   args = dataclasses.replace(ARGS, out=str(tmp_path), variants=("calib_oao_k4",), steps=2,
-                             eval_examples=8, frames_per_batch=16,
+                             eval_examples=8, frames_per_batch=32,
                              train_flags=read_check.CPU_MODEL_FLAGS + " --data.num-workers 0")
   results = read_check.run(args)
   r = results["variants"]["calib_oao_k4"]
