@@ -155,7 +155,7 @@ def score(command: np.ndarray, target: np.ndarray, goal: np.ndarray,
 
 
 def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
-             seed: int = 1) -> dict[str, float]:
+             seed: int = 1) -> dict:
   """Scores checkpoint ``step`` (default: the latest) of ``run_dir`` on ``examples``
   windows of the dataset ``data``."""
   import jax  # pylint: disable=import-outside-toplevel
@@ -170,12 +170,12 @@ def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
   dcfg = tcfg.data.replace(path=data, seed=seed, num_workers=0, context_dropout=0.0)
   ds = pipeline.make_dataset(dcfg, cfg, shard_index=0, shard_count=1, norm_stats=norm)
   sample = jax.jit(functools.partial(policy.sample_actions_uncached, cfg, num_steps=10))
+  act = lambda x: stats_lib.unnormalize(x[..., :norm.actions.dim], norm.actions, mode)
   parts: dict[str, list[np.ndarray]] = {"command": [], "target": [], "goal": [], "last": []}
   for s in range(-(-examples // dcfg.batch_size)):
     batch = Batch(**ds[s])
     noise = jnp.zeros((batch.batch_size, cfg.chunk, cfg.action_dim), jnp.float32)
     chunk = np.asarray(sample(params, batch, noise))
-    act = lambda x: stats_lib.unnormalize(x[..., :norm.actions.dim], norm.actions, mode)
     parts["command"].append(act(chunk)[:, 0, POSITION])
     parts["target"].append(act(batch.targets[:, -1])[:, 0, POSITION])
     prop = stats_lib.unnormalize(batch.proprio[:, -1, :norm.proprio.dim], norm.proprio, mode)
@@ -218,11 +218,29 @@ def markdown(results: dict) -> str:
   return "\n".join(lines) + "\n"
 
 
+def check(args: ReadCheckArgs) -> None:
+  """Raises ValueError naming the argument and the fix."""
+  from experiments.calib_tables import VARIANTS  # pylint: disable=import-outside-toplevel
+  unknown = [v for v in args.variants if v not in VARIANTS]
+  if unknown:
+    raise ValueError(f"--variants: unknown {unknown}; valid: {', '.join(VARIANTS)}")
+  for name in args.variants:
+    k = VARIANTS[name][1]
+    if args.frames_per_batch % k:
+      raise ValueError(f"--frames-per-batch {args.frames_per_batch} is not divisible by K={k} of "
+                       f"{name}; use a multiple of {k}")
+  for field, low in (("goal_hold", 1), ("episodes", 4), ("steps", 1), ("eval_every", 0),
+                     ("eval_examples", 1)):
+    if getattr(args, field) < low:
+      raise ValueError(f"--{field.replace('_', '-')} must be >= {low}, got {getattr(args, field)}")
+
+
 def run(args: ReadCheckArgs) -> dict:
   from reflective_jax.train import checkpoint, loop  # pylint: disable=import-outside-toplevel
+  check(args)
   out = Path(args.out)
   train_data = write_dataset(str(out / "data"), args.episodes, args.seed, args)
-  held_out = write_dataset(str(out / "held_out"), max(1, args.episodes // 4), args.seed + 1000, args)
+  held_out = write_dataset(str(out / "held_out"), args.episodes // 4, args.seed + 1000, args)
   results = {"args": dataclasses.asdict(args), "variants": {}}
   for name in args.variants:
     argv = train_argv(args, name, train_data)

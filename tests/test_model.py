@@ -417,6 +417,8 @@ def test_continuation_weights_count_the_frames_continuing_gets_wrong():
   valid[1, 1] = False                                                # example 1: no frame 1
   w = np.asarray(policy.continuation_weights(b.replace(frame_valid=valid), 0.5))
   np.testing.assert_allclose(w, [[1.5, 1, 1 + 0.5 * 0.3 / (0.3 / 2)], [1.5, 1.5, 1.5]], rtol=1e-5)
+  with pytest.raises(ValueError, match=r"keyframe_weight=-1.0 is negative; use 0"):
+    policy.continuation_weights(b, -1.0)
 
 
 def test_keyframe_weighted_loss_keeps_equal_weights_unchanged_and_moves_with_the_weights(params):

@@ -15,7 +15,6 @@ from reflective_jax.model.batch import Batch
 from reflective_jax.model.configs import get_config, with_context
 
 ARGS = read_check.ReadCheckArgs(episodes=8, steps_per_episode=40, image_size=16)
-CHUNK = 10
 
 
 def _episode(seed, bias_m, hold=1):
@@ -103,6 +102,17 @@ def test_continuing_scores_like_a_reader_where_goals_hold_and_not_at_jumps():
   assert cont["at_jumps"]["slope"] == pytest.approx(1.0)
   assert cont["at_jumps"]["copy_slope"] == pytest.approx(1.0)       # it carries the jump
   assert cont["at_jumps"]["rms_mm"] > 3 * cont["reactive_mm"]        # no better than guessing
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(variants=("calib_oao_k5",)), r"--variants: unknown \['calib_oao_k5'\]; valid: .*calib_oao_k4"),
+    (dict(frames_per_batch=30), r"--frames-per-batch 30 is not divisible by K=4 of calib_oao_k4"),
+    (dict(goal_hold=0), r"--goal-hold must be >= 1, got 0"),
+    (dict(episodes=2), r"--episodes must be >= 4, got 2"),
+])
+def test_bad_arguments_are_named_with_the_fix(change, message):
+  with pytest.raises(ValueError, match=message):
+    read_check.run(dataclasses.replace(ARGS, out="/nonexistent/never-written", **change))
 
 
 @pytest.mark.slow

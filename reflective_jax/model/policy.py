@@ -223,8 +223,11 @@ def continuation_weights(batch: Batch, keyframe_weight: float) -> at.Float[at.Ar
   that command gets right has weight 1; one without a valid previous frame (frame 0 among
   them) counts as the mean (1 + w), so uniform e leaves the normalised loss unchanged.
   Weights are constants (no gradient)."""
+  if keyframe_weight < 0:
+    raise ValueError(f"keyframe_weight={keyframe_weight} is negative; use 0 (unweighted) or a "
+                     "positive weight, e.g. --keyframe-weight 1")
   b, k = batch.frame_valid.shape
-  if keyframe_weight <= 0 or k == 1:
+  if keyframe_weight == 0 or k == 1:
     return jnp.ones((b, k), jnp.float32)
   dims = batch.action_dim_mask[:, None, :].astype(jnp.float32)                  # [B, 1, A]
   gap = batch.targets[:, 1:, 0] - batch.actions[:, :-1, -1]                     # [B, K-1, A]
@@ -261,7 +264,7 @@ def loss(cfg: ModelConfig, params, batch: Batch, rng: jax.Array, keyframe_weight
   per_k = jnp.sum(per_frame * valid, axis=0) / jnp.maximum(jnp.sum(valid, axis=0), 1.0)
   metrics = {"loss": total, "valid_frames": jnp.mean(jnp.sum(valid, axis=1))}
   metrics.update({f"loss_k{i}": per_k[i] for i in range(per_k.shape[0])})
-  if keyframe_weight <= 0:
+  if keyframe_weight == 0:
     return total, metrics
   w = continuation_weights(batch, keyframe_weight) * valid
   w = w / jnp.maximum(jnp.sum(w) / jnp.maximum(jnp.sum(valid), 1.0), 1e-6)
