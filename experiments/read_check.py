@@ -17,18 +17,33 @@ better than guessing (its error is that of two independent goals).
 A policy that reads A - O' predicts the command exactly; the best reactive policy
 predicts g_t and misses by b.
 
+Two options bring the process nearer the calibration suite's redraw data, where the
+bias changes mid-episode, the expert compensates late, and the plan comes from images:
+
+  bias_redraw q   at each step t >= 1 the offset b_t is redrawn with probability q, and
+                  the command compensates the offset one step late:
+                  actions[t, :3] = g_t + b_{t-1}, x_{t+1} = actions[t, :3] - b_t. The
+                  last consequence before step t still shows b_{t-1} exactly, so the read
+                  g_t + (A - O') stays exact, while continuing the last command misses by
+                  b_{t-1} - b_{t-2} in the windows right after a redraw.
+  goal_noise_m s  the proprio shows the goal plus fresh N(0, s^2) noise per axis at every
+                  step (the plan known only roughly); scores use the true goal, from a
+                  noise-free copy of the held-out episodes read in lockstep.
+
 Scored on held-out episodes (the first command of the query frame's chunk, sampled from
 zero noise), in mm:
 
   rms          rms(command - target)
   reactive     rms(g_t - target) = rms(b): the best any policy without context can do
+               (with exact goals)
   continue     rms(last context command - target): repeating the context's last command
   slope        least-squares slope of (command - g_t) on (target - g_t) = b, pooled over
                axes: 1 for a reader, 0 for a reactive policy
-  at jumps     on the windows whose goal changed after the last context command (every
-               window with a context frame when goals never hold), the slopes of a joint
-               fit on b and on the jump (last context command - target): a reader gives
-               1, 0; continuing the last command 1, 1; a reactive policy 0, 0
+  at jumps     on the windows whose target differs from the last context command (a goal
+               jump or a change of the compensated offset; every window with a context
+               frame when goals never hold), the slopes of a joint fit on b and on the
+               jump (last context command - target): a reader gives 1, 0; continuing the
+               last command 1, 1; a reactive policy 0, 0
 
   python -m experiments.read_check --out runs/read-check [--steps 1200] [--variants ...]
 """
@@ -72,6 +87,11 @@ class ReadCheckArgs:
   """half-range of the goal per axis, metres"""
   goal_hold: int = 1
   """most steps a goal holds (each hold is uniform over 1..this); 1: a fresh goal every step"""
+  bias_redraw: float = 0.0
+  """probability that the offset is redrawn at a step, compensated one step late (module
+  docstring); 0: one offset per episode"""
+  goal_noise_m: float = 0.0
+  """std (m) of the noise on the goal the proprio shows, fresh at every step; 0: exact"""
   image_size: int = 16
   frames_per_batch: int = 128
   """supervised frames per step: batch size = this / K"""
@@ -85,8 +105,11 @@ class ReadCheckArgs:
 
 
 def synthetic_episode(rng: np.random.Generator, steps: int, goal_hold: int, bias_m: float,
-                      goal_m: float, image_size: int) -> Episode:
-  """One episode of the module docstring's process; ``perturbation['bias']`` is b."""
+                      goal_m: float, image_size: int, bias_redraw: float = 0.0,
+                      goal_noise_m: float = 0.0) -> tuple[Episode, np.ndarray]:
+  """One episode of the module docstring's process, and its true goals float[T, 3] (the
+  proprio's goal dims are these plus the noise). ``perturbation['bias']`` is the offset
+  at step 0; with redraws, ``perturbation['redraws']`` counts its changes."""
   bias = rng.uniform(-bias_m, bias_m, 3).astype(np.float32)
   goals = np.empty((steps, 3), np.float32)
   t = 0
@@ -94,30 +117,56 @@ def synthetic_episode(rng: np.random.Generator, steps: int, goal_hold: int, bias
     n = int(rng.integers(1, goal_hold + 1))
     goals[t:t + n] = rng.uniform(-goal_m, goal_m, 3)
     t += n
-  achieved = np.concatenate([rng.uniform(-goal_m, goal_m, (1, 3)), goals[:-1]]).astype(np.float32)
+  biases = np.broadcast_to(bias, (steps, 3)).copy()          # b_t, in force at step t
+  redraws = 0
+  if bias_redraw > 0:
+    for t in np.flatnonzero(rng.random(steps) < bias_redraw):
+      if t > 0:
+        biases[t:] = rng.uniform(-bias_m, bias_m, 3)
+        redraws += 1
+  compensated = np.concatenate([biases[:1], biases[:-1]])    # b_{t-1}: one step late
+  actions = np.zeros((steps, 7), np.float32)
+  actions[:, POSITION] = goals + compensated
+  start = rng.uniform(-goal_m, goal_m, (1, 3)).astype(np.float32)
+  # x_{t+1} = actions[t] - b_t, written so that a constant offset leaves x_{t+1} = g_t exactly
+  achieved = np.concatenate([start, goals[:-1] + (compensated[:-1] - biases[:-1])])
   proprio = np.zeros((steps, 7), np.float32)
   proprio[:, POSITION], proprio[:, GOAL] = achieved, goals
-  actions = np.zeros((steps, 7), np.float32)
-  actions[:, POSITION] = goals + bias
+  if goal_noise_m > 0:
+    proprio[:, GOAL] += rng.normal(0.0, goal_noise_m, (steps, 3)).astype(np.float32)
+  perturbation = {"bias": bias.tolist()} | ({"redraws": redraws} if bias_redraw > 0 else {})
   return Episode(images={CAMERA: np.zeros((steps, image_size, image_size, 3), np.uint8)},
                  proprio=proprio, actions=actions, instruction="reach the goal",
-                 task_name="read_check", perturbation={"bias": bias.tolist()})
+                 task_name="read_check", perturbation=perturbation), goals
 
 
-def write_dataset(root: str, episodes: int, seed: int, args: ReadCheckArgs) -> str:
-  """Writes (or reuses, when finished) the dataset of ``episodes`` synthetic episodes."""
+def write_dataset(root: str, episodes: int, seed: int, args: ReadCheckArgs,
+                  clean_root: str | None = None) -> str:
+  """Writes (or reuses, when finished) the dataset of ``episodes`` synthetic episodes and,
+  with ``clean_root``, the same episodes with the true goals in the proprio there."""
   from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
-  if (Path(root) / store.INDEX_FILE).is_file():
+  roots = [root] + ([clean_root] if clean_root else [])
+  if all((Path(r) / store.INDEX_FILE).is_file() for r in roots):
     return root
   rng = np.random.default_rng(seed)
-  writer = store.DatasetWriter(root)
+  writers = [store.DatasetWriter(r) for r in roots]
   per_shard = 64
   for i, start in enumerate(range(0, episodes, per_shard)):
-    writer.write_shard(i, [synthetic_episode(rng, args.steps_per_episode, args.goal_hold, args.bias_m,
-                                             args.goal_m, args.image_size)
-                           for _ in range(min(per_shard, episodes - start))])
-  writer.finalize({"generator": "experiments.read_check", "seed": seed})
+    drawn = [synthetic_episode(rng, args.steps_per_episode, args.goal_hold, args.bias_m,
+                               args.goal_m, args.image_size, args.bias_redraw, args.goal_noise_m)
+             for _ in range(min(per_shard, episodes - start))]
+    writers[0].write_shard(i, [ep for ep, _ in drawn])
+    if clean_root:
+      writers[1].write_shard(i, [_with_goals(ep, goals) for ep, goals in drawn])
+  for w in writers:
+    w.finalize({"generator": "experiments.read_check", "seed": seed})
   return root
+
+
+def _with_goals(ep: Episode, goals: np.ndarray) -> Episode:
+  proprio = ep.proprio.copy()
+  proprio[:, GOAL] = goals
+  return dataclasses.replace(ep, proprio=proprio)
 
 
 def _scores(command, target, goal, last=None) -> dict[str, float]:
@@ -141,10 +190,11 @@ def score(command: np.ndarray, target: np.ndarray, goal: np.ndarray,
           last_context_command: np.ndarray | None) -> dict:
   """The module docstring's scores; every argument float[N, 3] in metres (the last
   context command None for K=1, NaN where that frame is padding). With context,
-  ``at_jumps`` scores the windows whose goal changed after the last context command (all
-  of them when goals never hold): there continuing it carries no information and only the
-  read gives the offset, and the fit on b and on the jump tells a reader (slopes 1, 0)
-  from a policy that continues the command (1, 1) and a reactive one (0, 0)."""
+  ``at_jumps`` scores the windows whose target differs from the last context command (the
+  goal jumped or the compensated offset changed; all of them when goals never hold):
+  there continuing it is wrong and only the read gives the offset, and the fit on b and
+  on the jump tells a reader (slopes 1, 0) from a policy that continues the command
+  (1, 1) and a reactive one (0, 0)."""
   out = _scores(command, target, goal)
   if last_context_command is not None:
     valid = np.all(np.isfinite(last_context_command), axis=1)
@@ -155,9 +205,11 @@ def score(command: np.ndarray, target: np.ndarray, goal: np.ndarray,
 
 
 def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
-             seed: int = 1) -> dict:
+             seed: int = 1, clean_data: str | None = None) -> dict:
   """Scores checkpoint ``step`` (default: the latest) of ``run_dir`` on ``examples``
-  windows of the dataset ``data``."""
+  windows of the dataset ``data``; with ``clean_data`` (the same episodes with the true
+  goals, ``write_dataset``'s ``clean_root``) the goal is read from its windows, drawn in
+  lockstep. Raises if the two streams' windows differ."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from reflective_jax.data import pipeline  # pylint: disable=import-outside-toplevel
@@ -169,6 +221,8 @@ def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
   cfg, mode = tcfg.model, tcfg.data.normalization
   dcfg = tcfg.data.replace(path=data, seed=seed, num_workers=0, context_dropout=0.0)
   ds = pipeline.make_dataset(dcfg, cfg, shard_index=0, shard_count=1, norm_stats=norm)
+  clean = ds if clean_data is None else pipeline.make_dataset(
+      dcfg.replace(path=clean_data), cfg, shard_index=0, shard_count=1, norm_stats=norm)
   sample = jax.jit(functools.partial(policy.sample_actions_uncached, cfg, num_steps=10))
   act = lambda x: stats_lib.unnormalize(x[..., :norm.actions.dim], norm.actions, mode)
   parts: dict[str, list[np.ndarray]] = {"command": [], "target": [], "goal": [], "last": []}
@@ -178,7 +232,11 @@ def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
     chunk = np.asarray(sample(params, batch, noise))
     parts["command"].append(act(chunk)[:, 0, POSITION])
     parts["target"].append(act(batch.targets[:, -1])[:, 0, POSITION])
-    prop = stats_lib.unnormalize(batch.proprio[:, -1, :norm.proprio.dim], norm.proprio, mode)
+    truth = batch if clean is ds else Batch(**clean[s])
+    if not np.array_equal(truth.targets, batch.targets):
+      raise ValueError(f"{clean_data}: its windows differ from those of {data}; write both "
+                       f"with write_dataset(..., clean_root=) from one seed")
+    prop = stats_lib.unnormalize(truth.proprio[:, -1, :norm.proprio.dim], norm.proprio, mode)
     parts["goal"].append(prop[:, GOAL])
     if cfg.context_frames > 1:
       last = act(batch.actions[:, -2])[:, -1, POSITION]
@@ -200,7 +258,7 @@ def train_argv(args: ReadCheckArgs, name: str, data: str) -> list[str]:
 
 def markdown(results: dict) -> str:
   lines = ["| variant | rms (mm) | reactive bound (mm) | continue (mm) | slope on b | "
-           "goal jumps: windows | rms (mm) | slope on b | slope on the jump |",
+           "at jumps: windows | rms (mm) | slope on b | slope on the jump |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
   for name, r in results["variants"].items():
     j = r.get("at_jumps")
@@ -210,7 +268,7 @@ def markdown(results: dict) -> str:
     lines.append(f"| {name} | {r['rms_mm']:.1f} | {r['reactive_mm']:.1f} | {cont} | "
                  f"{r['slope']:.2f} | {jumps} |")
   for name, curve in results.get("curves", {}).items():
-    lines += ["", f"{name}, by training step:", "", "| step | rms (mm) | at goal jumps: "
+    lines += ["", f"{name}, by training step:", "", "| step | rms (mm) | at jumps: "
               "rms (mm) | slope on b | slope on the jump |", "|---:|---:|---:|---:|---:|"]
     lines += [f"| {s} | {r['rms_mm']:.1f} | {r['at_jumps']['rms_mm']:.1f} | "
               f"{r['at_jumps']['slope']:.2f} | {r['at_jumps']['copy_slope']:.2f} |"
@@ -233,6 +291,10 @@ def check(args: ReadCheckArgs) -> None:
                      ("eval_examples", 1)):
     if getattr(args, field) < low:
       raise ValueError(f"--{field.replace('_', '-')} must be >= {low}, got {getattr(args, field)}")
+  if not 0.0 <= args.bias_redraw <= 1.0:
+    raise ValueError(f"--bias-redraw must be a probability in [0, 1], got {args.bias_redraw}")
+  if args.goal_noise_m < 0:
+    raise ValueError(f"--goal-noise-m must be >= 0 (a std in metres), got {args.goal_noise_m}")
 
 
 def run(args: ReadCheckArgs) -> dict:
@@ -240,7 +302,8 @@ def run(args: ReadCheckArgs) -> dict:
   check(args)
   out = Path(args.out)
   train_data = write_dataset(str(out / "data"), args.episodes, args.seed, args)
-  held_out = write_dataset(str(out / "held_out"), args.episodes // 4, args.seed + 1000, args)
+  clean = str(out / "held_out_clean") if args.goal_noise_m > 0 else None
+  held_out = write_dataset(str(out / "held_out"), args.episodes // 4, args.seed + 1000, args, clean)
   results = {"args": dataclasses.asdict(args), "variants": {}}
   for name in args.variants:
     argv = train_argv(args, name, train_data)
@@ -249,12 +312,14 @@ def run(args: ReadCheckArgs) -> dict:
     if not done:
       print(f"read_check: reflective-jax train {shlex.join(argv)}", flush=True)
       loop.train(loop.parse(argv).replace(overwrite=True, progress=False))
-    results["variants"][name] = evaluate(str(run_dir), held_out, args.eval_examples)
+    results["variants"][name] = evaluate(str(run_dir), held_out, args.eval_examples,
+                                         clean_data=clean)
     print(f"read_check: {name}: {results['variants'][name]}", flush=True)
     if args.eval_every:
       steps = sorted(checkpoint.existing_steps(str(run_dir)))
       results.setdefault("curves", {})[name] = {
-          s: evaluate(str(run_dir), held_out, args.eval_examples, s) for s in steps}
+          s: evaluate(str(run_dir), held_out, args.eval_examples, s, clean_data=clean)
+          for s in steps}
   (out / "results.json").write_text(json.dumps(results, indent=1))
   (out / "results.md").write_text(markdown(results))
   print(markdown(results), flush=True)

@@ -17,8 +17,9 @@ from reflective_jax.model.configs import get_config, with_context
 ARGS = read_check.ReadCheckArgs(episodes=8, steps_per_episode=40, image_size=16)
 
 
-def _episode(seed, bias_m, hold=1):
-  return read_check.synthetic_episode(np.random.default_rng(seed), 40, hold, bias_m, 0.15, 16)
+def _episode(seed, bias_m, hold=1, redraw=0.0, noise=0.0):
+  return read_check.synthetic_episode(np.random.default_rng(seed), 40, hold, bias_m, 0.15, 16,
+                                      redraw, noise)[0]
 
 
 def test_one_frame_never_shows_the_offset_and_every_consequence_shows_it_exactly():
@@ -46,6 +47,59 @@ def test_goals_hold_at_most_goal_hold_steps(hold):
   assert runs.max() <= hold
   if hold == 1:
     assert len(changes) == 39
+
+
+def test_with_redraws_the_command_compensates_what_the_last_consequence_showed():
+  ep, goals = read_check.synthetic_episode(np.random.default_rng(5), 40, 30, 0.03, 0.15, 16, 0.25)
+  assert ep.perturbation["redraws"] >= 3
+  np.testing.assert_array_equal(ep.proprio[:, 3:6], goals)
+  residual = ep.actions[:-1, :3] - ep.proprio[1:, :3]             # b_t, the offset at step t
+  compensated = ep.actions[:, :3] - goals                           # what command t corrects
+  np.testing.assert_allclose(compensated[0], ep.perturbation["bias"], atol=1e-6)
+  # One step late: command t compensates b_{t-1}, what the consequence before it showed.
+  np.testing.assert_allclose(compensated[1:], residual, atol=1e-6)
+  changed = np.any(np.abs(np.diff(residual, axis=0)) > 1e-6, axis=1)
+  # Every redraw at steps 1..38 shows (one at the last step, 39, has no consequence).
+  assert changed.sum() in (ep.perturbation["redraws"], ep.perturbation["redraws"] - 1)
+  # Right after a change, the last command misses the target by the change; the read does not.
+  after = np.flatnonzero(changed) + 2                               # the step after a redraw
+  after = after[np.all(goals[after] == goals[after - 1], axis=1)]    # where the goal held
+  assert len(after) >= 2
+  miss = ep.actions[after - 1, :3] - ep.actions[after, :3]
+  np.testing.assert_allclose(miss, residual[after - 2] - residual[after - 1], atol=1e-6)
+  assert np.abs(miss).max() > 1e-3
+
+
+def test_goal_noise_changes_only_the_goal_the_proprio_shows():
+  noisy, exact = _episode(6, 0.03, hold=5, noise=0.02), _episode(6, 0.03, hold=5)
+  np.testing.assert_array_equal(noisy.actions, exact.actions)
+  np.testing.assert_array_equal(noisy.proprio[:, :3], exact.proprio[:, :3])
+  error = noisy.proprio[:, 3:6] - exact.proprio[:, 3:6]
+  assert 0.01 < error.std() < 0.03 and abs(error.mean()) < 0.01
+
+
+def test_the_clean_copy_has_the_same_windows_and_the_true_goals(tmp_path):
+  args = dataclasses.replace(ARGS, goal_noise_m=0.02, bias_redraw=0.25, goal_hold=10)
+  data = read_check.write_dataset(str(tmp_path / "noisy"), 8, 0, args, str(tmp_path / "clean"))
+  cfg = with_context(get_config("tiny", image_size=16, cameras=(read_check.CAMERA,)), "OAO'", 4)
+  dcfg = pipeline.DataConfig(path=data, batch_size=8, max_gap=0, allow_short_episodes=True)
+  norm = pipeline.norm_stats_for(dcfg, cfg)
+  make = lambda path: pipeline.make_dataset(dcfg.replace(path=path), cfg, shard_index=0,
+                                            shard_count=1, norm_stats=norm)
+  noisy, clean = Batch(**make(data)[0]), Batch(**make(str(tmp_path / "clean"))[0])
+  np.testing.assert_array_equal(noisy.targets, clean.targets)
+  np.testing.assert_array_equal(noisy.actions, clean.actions)
+  prop = lambda b: stats_lib.unnormalize(b.proprio[:, -1, :7], norm.proprio)
+  act = lambda x: stats_lib.unnormalize(x[..., :7], norm.actions)
+  np.testing.assert_array_equal(prop(noisy)[:, :3], prop(clean)[:, :3])
+  assert np.abs(prop(noisy)[:, 3:6] - prop(clean)[:, 3:6]).max() > 5e-3
+  # The true goal plus the last consequence's residual is the target (the read is exact).
+  valid = noisy.frame_valid[:, -2]
+  assert valid.any()
+  residual = act(noisy.actions[:, -2])[:, -1, :3] - stats_lib.unnormalize(
+      noisy.conseq_proprio[:, -2, :7], norm.proprio)[:, :3]
+  target = act(noisy.targets[:, -1])[:, 0, :3]
+  np.testing.assert_allclose((prop(clean)[:, 3:6] + residual)[valid], target[valid], atol=3e-4)
 
 
 def test_packed_batches_keep_the_offset_in_the_consequence(tmp_path):
@@ -109,6 +163,8 @@ def test_continuing_scores_like_a_reader_where_goals_hold_and_not_at_jumps():
     (dict(frames_per_batch=30), r"--frames-per-batch 30 is not divisible by K=4 of calib_oao_k4"),
     (dict(goal_hold=0), r"--goal-hold must be >= 1, got 0"),
     (dict(episodes=2), r"--episodes must be >= 4, got 2"),
+    (dict(bias_redraw=1.5), r"--bias-redraw must be a probability in \[0, 1\], got 1.5"),
+    (dict(goal_noise_m=-0.01), r"--goal-noise-m must be >= 0 \(a std in metres\), got -0.01"),
 ])
 def test_bad_arguments_are_named_with_the_fix(change, message):
   with pytest.raises(ValueError, match=message):
@@ -118,9 +174,11 @@ def test_bad_arguments_are_named_with_the_fix(change, message):
 @pytest.mark.slow
 def test_run_trains_scores_and_writes_the_table(tmp_path):
   args = dataclasses.replace(ARGS, out=str(tmp_path), variants=("calib_oao_k4",), steps=2,
-                             eval_examples=8, frames_per_batch=32,
+                             eval_examples=8, frames_per_batch=32, bias_redraw=0.25,
+                             goal_noise_m=0.02,
                              train_flags=read_check.CPU_MODEL_FLAGS + " --data.num-workers 0")
   results = read_check.run(args)
   r = results["variants"]["calib_oao_k4"]
   assert r["examples"] == 8 and np.isfinite(r["rms_mm"]) and "continue_mm" in r
   assert "| calib_oao_k4 |" in (tmp_path / "results.md").read_text()
+  assert (tmp_path / "held_out_clean").is_dir()                   # scored against true goals
