@@ -159,7 +159,8 @@ def batch_size(args: CalibArgs, name: str) -> int:
                             "generate stage first")
   cfg = loop.parse(_train_argv(args, name, 1, 0)[1:])
   valid = sampler.mean_valid_frames(store.Dataset(str(_data(args))).episode_lengths, k,
-                                    cfg.model.chunk, cfg.data.max_gap, cfg.data.context_dropout)
+                                    cfg.model.chunk, cfg.data.max_gap, cfg.data.context_dropout,
+                                    cfg.data.query_stride)
   return max(1, round(args.frames_per_batch / valid))
 
 

@@ -413,6 +413,31 @@ def test_two_shards_disjoint_and_cover(data):
     assert shards[0][s] | shards[1][s] == whole
 
 
+def test_query_stride_puts_every_window_on_the_evaluation_grid(data):
+  # One epoch with query_stride=C and max_gap=0 visits each query step 0, C, 2C, ... < T-C
+  # of every episode once (19 records: batches of 2 drop the last one), and every context
+  # frame of it lies on the same grid.
+  root, _ = data
+  cfg = model_cfg()
+  dcfg = data_cfg(root, batch_size=2, num_epochs=1, max_gap=0, query_stride=C)
+  seen = []
+  for b in pipeline.make_train_iterator(dcfg, cfg):
+    for i in range(b.batch_size):
+      steps = b.frame_step[i][b.frame_valid[i]]
+      assert (steps % C == 0).all() and (np.diff(steps) == C).all()
+      seen.append((int(b.images[i, -1, 0, 0, 0, 0]), int(steps[-1])))
+  everything = [(e, t) for e, T in enumerate(LENGTHS) for t in range(0, max(0, T - C), C)]
+  assert len(everything) == 19 and len(set(seen)) == len(seen) == 18
+  assert set(seen) <= set(everything)
+  lengths = np.array(LENGTHS)
+  assert sampler.mean_valid_frames(lengths, K, C, 0, query_stride=C) == pytest.approx(
+      np.mean([sampler.sample_frames(LENGTHS[e], K, C, 0, query_step=t).num_valid
+               for e, t in everything]))
+  with pytest.raises(ValueError, match=r"DataConfig.query_stride must be >= 1 \(1: every step; "
+                                       r"C=3: the evaluation's phase\), got 0"):
+    pipeline.make_train_iterator(data_cfg(root, query_stride=0), cfg)
+
+
 def test_global_batch_on_mesh(data):
   root, _ = data
   cfg = model_cfg()

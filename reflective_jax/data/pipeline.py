@@ -47,6 +47,10 @@ class DataConfig:
   context_frames: int | None = None  # K; None: ModelConfig.context_frames (must agree if set)
   chunk: int | None = None        # C; None: ModelConfig.chunk (must agree if set)
   max_gap: int = 15               # G: adjacent frames are C + U{0..G} apart; 0 = eval stride
+  # Query steps are the multiples of this inside the episode. C: the phase a policy acts at
+  # (its chunks start at steps 0, C, 2C, ...; with max_gap 0 every context frame is on that
+  # grid too, as in evaluation); 1: every step.
+  query_stride: int = 1
   seed: int = 0
   shuffle: bool = True
   num_epochs: int | None = None   # None: repeat forever
@@ -66,14 +70,16 @@ class DataConfig:
 
 
 class EpisodeSource(grain.sources.RandomAccessDataSource):
-  """Random access over records: record r -> (episode, query step) as int64[2].
+  """Random access over records: record r -> (episode, query step) as int64[2], the query
+  steps of an episode being 0, S, 2S, ... < T - C (S = ``query_stride``).
 
   Episodes with no query step (T <= C) are skipped and logged by name and count.
   """
 
-  def __init__(self, dataset: store.Dataset, chunk: int):
+  def __init__(self, dataset: store.Dataset, chunk: int, query_stride: int = 1):
     lengths = dataset.episode_lengths
-    n_query = np.maximum(lengths - chunk, 0)
+    self._stride = int(query_stride)
+    n_query = -(-np.maximum(lengths - chunk, 0) // self._stride)
     short = np.flatnonzero(n_query == 0)
     if len(short):
       names = ", ".join(dataset.where(int(i)) for i in short[:5])
@@ -92,7 +98,7 @@ class EpisodeSource(grain.sources.RandomAccessDataSource):
   def __getitem__(self, record: int) -> np.ndarray:
     j = int(np.searchsorted(self._ends, record, side="right"))
     start = int(self._ends[j - 1]) if j else 0
-    return np.array([self._episodes[j], record - start], np.int64)
+    return np.array([self._episodes[j], (record - start) * self._stride], np.int64)
 
   def __repr__(self) -> str:
     return f"EpisodeSource({len(self._episodes)} episodes, {len(self)} records)"
@@ -166,6 +172,9 @@ def _resolve(data_cfg: DataConfig, model_cfg) -> None:
                        f"{getattr(model_cfg, model_field)}; leave DataConfig.{field}=None")
   if data_cfg.max_gap < 0:
     raise ValueError(f"DataConfig.max_gap must be >= 0, got {data_cfg.max_gap}")
+  if data_cfg.query_stride < 1:
+    raise ValueError(f"DataConfig.query_stride must be >= 1 (1: every step; C={model_cfg.chunk}: "
+                     f"the evaluation's phase), got {data_cfg.query_stride}")
   if not 0.0 <= data_cfg.context_dropout <= 1.0:
     raise ValueError(f"DataConfig.context_dropout must be a probability in [0, 1], got "
                      f"{data_cfg.context_dropout}")
@@ -243,7 +252,7 @@ def make_dataset(data_cfg: DataConfig, model_cfg, *, shard_index: int | None = N
   ds = store.Dataset(data_cfg.path)
   _check_dataset(ds, model_cfg, data_cfg)
   norm_stats = _norm_stats(ds, data_cfg, model_cfg) if norm_stats is None else norm_stats
-  source = EpisodeSource(ds, model_cfg.chunk)
+  source = EpisodeSource(ds, model_cfg.chunk, data_cfg.query_stride)
   records = grain.MapDataset.source(source)
   if data_cfg.shuffle:
     records = records.shuffle(seed=data_cfg.seed)

@@ -116,9 +116,10 @@ def drop_context(fr: FrameIndices) -> FrameIndices:
 
 
 def mean_valid_frames(episode_lengths: at.Int[np.ndarray, "N"], context_frames: int, chunk: int,
-                      max_gap: int, context_dropout: float = 0.0) -> float:
+                      max_gap: int, context_dropout: float = 0.0, query_stride: int = 1) -> float:
   """E[valid frames per example] when examples are drawn as the pipeline draws them:
-  uniform over (episode, query step) records, gaps U{0..G}, and with probability
+  uniform over (episode, query step) records (query steps the multiples of
+  ``query_stride``), gaps U{0..G}, and with probability
   ``context_dropout`` only the query frame kept. Exact (the gap sum's distribution by
   convolution), no sampling. Frame K-1-m is valid iff m*C + (sum of m gaps) <= t_K.
 
@@ -134,7 +135,7 @@ def mean_valid_frames(episode_lengths: at.Int[np.ndarray, "N"], context_frames: 
   if not n_query.any():
     raise ValueError(f"mean_valid_frames: no episode has more than C={c} steps; lower the chunk "
                      "or generate longer episodes")
-  query = np.concatenate([np.arange(n) for n in n_query if n])
+  query = np.concatenate([np.arange(0, n, int(query_stride)) for n in n_query if n])
   expected = np.ones(query.shape, np.float64)             # the query frame itself
   pmf, uniform = np.ones(1), np.full(g + 1, 1.0 / (g + 1))
   for m in range(1, k):
