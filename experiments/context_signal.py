@@ -22,6 +22,13 @@ made with ``generate --bias-redraw``, every boundary whose estimate, the previou
 bias, differs from the one before), and all others. Where read is no better than copy, a
 policy gains nothing from the consequence in those windows.
 
+The training sampler draws its query step t from every step, not only the boundaries
+(``DataConfig.query_stride`` 1), while a policy in evaluation acts at t = 0, C, 2C, ...
+The second table (``phase_table``) scores the same copy and reads at every t with a
+context frame (C <= t < T - C), split by phase: on the grid (t % C == 0, the windows of
+the first table) or off it, and by where the compensated bias changes: at the first
+target (only possible on the grid), later inside the target chunk, or not at all.
+
   python -m experiments.context_signal --data runs/calib-cpu-noise/data [--out FILE.json]
 """
 
@@ -115,6 +122,61 @@ def signal_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str,
   return table
 
 
+PHASES = ("on the grid, switch at the first target", "on the grid, no switch",
+          "off the grid, switch later in the target chunk", "off the grid, no switch")
+
+
+def phase_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str, float]]:
+  """{PHASES[i]: {"windows", "share", "copy_mm", "read_mm", "read2_mm"}} over every query
+  step of the biased episodes that has a context frame (module docstring), for the first
+  target command; ``share`` is the fraction of those windows."""
+  if chunk < 1:
+    raise ValueError(f"--chunk must be >= 1, got {chunk}")
+  rows: dict[str, list] = {name: [] for name in PHASES}
+  for ep in episodes:
+    true, compensated = _bias_per_chunk(ep, chunk)
+    if not np.any(true):
+      continue
+    targets = ep.actions if ep.targets is None else ep.targets
+    t = np.arange(chunk, ep.num_steps - chunk)
+    if not len(t):
+      continue
+    last_chunk = np.minimum((t + chunk - 1) // chunk, len(compensated) - 1)
+    first = np.any(compensated[t // chunk] != compensated[(t - 1) // chunk], axis=1)
+    later = np.any(compensated[last_chunk] != compensated[(t - 1) // chunk], axis=1) & ~first
+    on_grid = t % chunk == 0
+    kind = np.where(on_grid, np.where(first, 0, 1), np.where(later, 2, 3))
+    residual = ep.proprio[t, :3] - ep.actions[t - 1, :3]
+    prev = t - chunk
+    previous = np.where((prev > 0)[:, None], ep.proprio[prev, :3] - ep.actions[np.maximum(prev - 1, 0), :3], 0.0)
+    y = targets[t, :3] - ep.actions[t - 1, :3]
+    for i, name in enumerate(PHASES):
+      m = kind == i
+      rows[name] += list(zip(y[m], residual[m], previous[m]))
+  total = sum(len(r) for r in rows.values())
+  table = {}
+  for name, rs in rows.items():
+    if not rs:
+      table[name] = {"windows": 0, "share": 0.0, "copy_mm": float("nan"), "read_mm": float("nan"),
+                     "read2_mm": float("nan")}
+      continue
+    y, consequence, previous = (np.stack(c).astype(np.float64) for c in zip(*rs))
+    table[name] = {"windows": len(rs), "share": len(rs) / total, "copy_mm": _rms_mm(y - y.mean(0)),
+                   "read_mm": _rms_mm(_linear_read_residual(y, consequence[..., None])),
+                   "read2_mm": _rms_mm(_linear_read_residual(y, np.stack([consequence, previous], -1)))}
+  return table
+
+
+def phase_markdown(table: dict[str, dict[str, float]]) -> str:
+  lines = ["| query steps with a context frame | N | share | copy A (+ mean step): mm | "
+           "and a linear read of O'-A: mm | of the last two O'-A: mm |",
+           "|---|---:|---:|---:|---:|---:|"]
+  for name, row in table.items():
+    lines.append(f"| {name} | {row['windows']} | {row['share']:.1%} | {row['copy_mm']:.1f} | "
+                 f"{row['read_mm']:.1f} | {row['read2_mm']:.1f} |")
+  return "\n".join(lines)
+
+
 def markdown(table: dict[str, dict[str, float]]) -> str:
   lines = ["| windows | N | rms((O'-A) - t_b) mm | copy A (+ mean step): rms error mm | "
            "and a linear read of O'-A: mm | of the last two O'-A: mm |",
@@ -129,11 +191,13 @@ def markdown(table: dict[str, dict[str, float]]) -> str:
 def main(argv: list[str] | None = None) -> None:
   args = tyro.cli(SignalArgs, args=argv)
   ds = store.Dataset(args.data)
-  table = signal_table((ds.episode(i) for i in range(len(ds))), args.chunk)
-  print(markdown(table))
+  episodes = [ds.episode(i) for i in range(len(ds))]
+  table = signal_table(episodes, args.chunk)
+  phases = phase_table(episodes, args.chunk)
+  print(markdown(table) + "\n\n" + phase_markdown(phases))
   if args.out:
     with open(args.out, "w") as f:
-      json.dump({"data": args.data, "chunk": args.chunk, **table}, f, indent=1)
+      json.dump({"data": args.data, "chunk": args.chunk, **table, "phases": phases}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -106,3 +106,33 @@ def test_redrawn_biases_make_every_change_a_switch_the_last_two_consequences_exp
   assert other["read2_mm"] == pytest.approx(other["copy_mm"], rel=0.05)
   with pytest.raises(ValueError, match="pass --chunk 10"):
     context_signal.signal_table(eps[:1], 5)
+
+
+def test_off_the_chunk_grid_the_first_target_never_needs_the_consequence():
+  # Query steps at every step (the training sampler's default): only those on the grid
+  # t = C, 2C, ... see the compensated bias change at their first target; off the grid
+  # the change falls later in the target chunk, and copying the last command is as good
+  # as any read for the first target.
+  rng = np.random.default_rng(3)
+  eps = []
+  for _ in range(100):
+    s = rng.uniform(-0.03, 0.03, (6, 3))
+    for j in range(1, 6):
+      s[j] = s[j - 1] if rng.random() < 0.6 else s[j]
+    eps.append(_late_episode(rng, s))
+  table = context_signal.phase_table(eps, CHUNK)
+  names = context_signal.PHASES
+  grid_switch, grid, off_switch, off = (table[n] for n in names)
+  # On the grid: t = 10, 20, 30, 40 of 60 steps (the boundary table's t = 50 has its
+  # consequence at step 60, past the episode, so the sampler never draws it).
+  assert grid_switch["windows"] + grid["windows"] == 4 * 100
+  assert 100 < grid_switch["windows"] < context_signal.signal_table(eps, CHUNK)["switch"]["windows"]
+  assert off_switch["windows"] + off["windows"] == (60 - 2 * CHUNK - 4) * 100
+  assert sum(r["share"] for r in table.values()) == pytest.approx(1.0)
+  assert grid_switch["copy_mm"] > 3 * grid_switch["read2_mm"]
+  for row in (off_switch, off):
+    assert row["copy_mm"] == pytest.approx(NOISE * 1000, rel=0.2)
+    assert row["read2_mm"] == pytest.approx(row["copy_mm"], rel=0.05)
+  assert "| off the grid, switch later in the target chunk |" in context_signal.phase_markdown(table)
+  with pytest.raises(ValueError, match="--chunk must be >= 1"):
+    context_signal.phase_table([], 0)
