@@ -102,7 +102,7 @@ def signal_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str,
     if not np.any(true):
       continue
     targets = ep.actions if ep.targets is None else ep.targets
-    residual = lambda t: ep.proprio[t, :3] - ep.actions[t - 1, :3] if t > 0 else np.zeros(3)
+    residual = lambda t: _residuals(ep, np.array([t]))[0]
     for t in range(chunk, ep.num_steps - chunk + 1, chunk):
       j = t // chunk
       last = ep.actions[t - 1, :3].astype(np.float64)
@@ -111,15 +111,29 @@ def signal_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str,
   table = {}
   for name, rs in rows.items():
     if not rs:
-      table[name] = {"windows": 0, "fidelity_mm": float("nan"), "copy_mm": float("nan"),
-                     "read_mm": float("nan"), "read2_mm": float("nan")}
+      table[name] = {"windows": 0, "fidelity_mm": float("nan"), **_copy_and_reads(None)}
       continue
     y, consequence, previous, bias = (np.stack(c).astype(np.float64) for c in zip(*rs))
     table[name] = {"windows": len(rs), "fidelity_mm": _rms_mm(consequence - bias),
-                   "copy_mm": _rms_mm(y - y.mean(0)),
-                   "read_mm": _rms_mm(_linear_read_residual(y, consequence[..., None])),
-                   "read2_mm": _rms_mm(_linear_read_residual(y, np.stack([consequence, previous], -1)))}
+                   **_copy_and_reads(y, consequence, previous)}
   return table
+
+
+def _residuals(ep: Episode, t: np.ndarray) -> np.ndarray:
+  """r_t = O'_t - A_{t-1} at the steps ``t`` (int[N]), r_0 = 0 -> float[N, 3]."""
+  r = ep.proprio[t, :3] - ep.actions[np.maximum(t - 1, 0), :3]
+  return np.where((t > 0)[:, None], r, 0.0)
+
+
+def _copy_and_reads(y: np.ndarray | None, consequence: np.ndarray | None = None,
+                    previous: np.ndarray | None = None) -> dict[str, float]:
+  """{"copy_mm", "read_mm", "read2_mm"} for the targets minus the last command ``y`` [N, 3]
+  given the last and the previous residual ([N, 3] each); all NaN for ``y`` None."""
+  if y is None:
+    return {"copy_mm": float("nan"), "read_mm": float("nan"), "read2_mm": float("nan")}
+  return {"copy_mm": _rms_mm(y - y.mean(0)),
+          "read_mm": _rms_mm(_linear_read_residual(y, consequence[..., None])),
+          "read2_mm": _rms_mm(_linear_read_residual(y, np.stack([consequence, previous], -1)))}
 
 
 PHASES = ("on the grid, switch at the first target", "on the grid, no switch",
@@ -146,9 +160,7 @@ def phase_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str, 
     later = np.any(compensated[last_chunk] != compensated[(t - 1) // chunk], axis=1) & ~first
     on_grid = t % chunk == 0
     kind = np.where(on_grid, np.where(first, 0, 1), np.where(later, 2, 3))
-    residual = ep.proprio[t, :3] - ep.actions[t - 1, :3]
-    prev = t - chunk
-    previous = np.where((prev > 0)[:, None], ep.proprio[prev, :3] - ep.actions[np.maximum(prev - 1, 0), :3], 0.0)
+    residual, previous = _residuals(ep, t), _residuals(ep, t - chunk)
     y = targets[t, :3] - ep.actions[t - 1, :3]
     for i, name in enumerate(PHASES):
       m = kind == i
@@ -157,13 +169,11 @@ def phase_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str, 
   table = {}
   for name, rs in rows.items():
     if not rs:
-      table[name] = {"windows": 0, "share": 0.0, "copy_mm": float("nan"), "read_mm": float("nan"),
-                     "read2_mm": float("nan")}
+      table[name] = {"windows": 0, "share": 0.0, **_copy_and_reads(None)}
       continue
     y, consequence, previous = (np.stack(c).astype(np.float64) for c in zip(*rs))
-    table[name] = {"windows": len(rs), "share": len(rs) / total, "copy_mm": _rms_mm(y - y.mean(0)),
-                   "read_mm": _rms_mm(_linear_read_residual(y, consequence[..., None])),
-                   "read2_mm": _rms_mm(_linear_read_residual(y, np.stack([consequence, previous], -1)))}
+    table[name] = {"windows": len(rs), "share": len(rs) / total,
+                   **_copy_and_reads(y, consequence, previous)}
   return table
 
 

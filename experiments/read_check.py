@@ -233,7 +233,7 @@ def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
     parts["command"].append(act(chunk)[:, 0, POSITION])
     parts["target"].append(act(batch.targets[:, -1])[:, 0, POSITION])
     truth = batch if clean is ds else Batch(**clean[s])
-    if not np.array_equal(truth.targets, batch.targets):
+    if truth is not batch and not np.array_equal(truth.targets, batch.targets):
       raise ValueError(f"{clean_data}: its windows differ from those of {data}; write both "
                        f"with write_dataset(..., clean_root=) from one seed")
     prop = stats_lib.unnormalize(truth.proprio[:, -1, :norm.proprio.dim], norm.proprio, mode)

@@ -433,6 +433,8 @@ def test_query_stride_puts_every_window_on_the_evaluation_grid(data):
   assert sampler.mean_valid_frames(lengths, K, C, 0, query_stride=C) == pytest.approx(
       np.mean([sampler.sample_frames(LENGTHS[e], K, C, 0, query_step=t).num_valid
                for e, t in everything]))
+  with pytest.raises(ValueError, match=r"query_stride=0 must be >= 1 \(1: every step; C=3"):
+    sampler.mean_valid_frames(lengths, K, C, 0, query_stride=0)
   with pytest.raises(ValueError, match=r"DataConfig.query_stride must be >= 1 \(1: every step; "
                                        r"C=3: the evaluation's phase\), got 0"):
     pipeline.make_train_iterator(data_cfg(root, query_stride=0), cfg)

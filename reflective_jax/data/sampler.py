@@ -124,13 +124,17 @@ def mean_valid_frames(episode_lengths: at.Int[np.ndarray, "N"], context_frames: 
   convolution), no sampling. Frame K-1-m is valid iff m*C + (sum of m gaps) <= t_K.
 
   Raises:
-    ValueError: K < 1, C < 1 or G < 0, or no episode has a query step (all have <= C steps).
+    ValueError: K < 1, C < 1, G < 0 or query_stride < 1, or no episode has a query step (all
+      have <= C steps).
   """
   k, c, g = int(context_frames), int(chunk), int(max_gap)
   if k < 1 or c < 1 or g < 0:
     raise ValueError(f"mean_valid_frames: need K >= 1, C >= 1, G >= 0; got K={k}, C={c}, G={g}")
   if not 0.0 <= context_dropout <= 1.0:
     raise ValueError(f"mean_valid_frames: context_dropout={context_dropout} is not a probability")
+  if int(query_stride) < 1:
+    raise ValueError(f"mean_valid_frames: query_stride={query_stride} must be >= 1 (1: every "
+                     f"step; C={c}: the evaluation's phase)")
   n_query = np.maximum(np.asarray(episode_lengths, np.int64) - c, 0)
   if not n_query.any():
     raise ValueError(f"mean_valid_frames: no episode has more than C={c} steps; lower the chunk "
