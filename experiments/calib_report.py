@@ -248,7 +248,7 @@ def report(args: CalibArgs, commands: list[str]) -> str:
          f"{len(args.tasks) or 9} grasp tasks, "
          f"mix {', '.join(calib_common.CALIB_MIX)}, achieved-pose proprio, {args.image_size}² images"
          + "".join(f", --{f.replace('_', '-')} {getattr(args, f)}" for f in
-                   ("blind_chunks", "action_noise", "bias_redraw") if getattr(args, f, 0)),
+                   ("blind_chunks", "action_noise", "bias_redraw", "blind_mix") if getattr(args, f, 0)),
          f"- budget: experiments/calib_common.py ({args.steps or calib_common.STEPS} steps, "
          f"{args.frames_per_batch} {'valid' if args.match_real_frames else 'supervised'} frames per step); "
          f"evaluation with {args.eviction} eviction, horizon 160",

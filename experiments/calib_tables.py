@@ -69,6 +69,9 @@ class CalibArgs:
   bias_redraw: float = 0.0
   """> 0: the calibration bias is redrawn at each chunk boundary with this probability and
   the expert compensates one chunk late (``generate --bias-redraw``)"""
+  blind_mix: float = 0.0
+  """> 0: each chunk executes bias-blind commands in free space with this probability, the
+  targets staying the compensating expert's (``generate --blind-mix``)"""
   image_size: int = 64
   max_steps: int = 160
   generate_batch: int = 256
@@ -145,7 +148,8 @@ def generate_argv(args: CalibArgs) -> list[str]:
           "--max-steps", str(args.max_steps), "--batch-size", str(args.generate_batch)] + (
               ["--blind-chunks", str(args.blind_chunks)] if args.blind_chunks else []) + (
               ["--action-noise", str(args.action_noise)] if args.action_noise else []) + (
-              ["--bias-redraw", str(args.bias_redraw)] if args.bias_redraw else [])
+              ["--bias-redraw", str(args.bias_redraw)] if args.bias_redraw else []) + (
+              ["--blind-mix", str(args.blind_mix)] if args.blind_mix else [])
 
 
 def batch_size(args: CalibArgs, name: str) -> int:

@@ -15,19 +15,23 @@ consequence's residual (r_0 = 0), all positions in metres:
   read2     the same on [1, r_t, r_{t-C}] (the last two consequences: what an expert
             that compensates one chunk late needs where its estimate changed).
 
-The windows are split into switches, where the bias the expert's commands compensate
-changes (t == the episode's ``blind_steps``, the switch from bias-blind to compensating
-commands: the situation of a biased evaluation episode after its first chunk; or, in data
-made with ``generate --bias-redraw``, every boundary whose estimate, the previous chunk's
-bias, differs from the one before), and all others. Where read is no better than copy, a
+The windows are split into switches, where the bias the target compensates differs from
+the one the last executed command compensated (t == the episode's ``blind_steps``, the
+switch from bias-blind to compensating commands: the situation of a biased evaluation
+episode after its first chunk; in data made with ``generate --bias-redraw``, every
+boundary whose estimate, the previous chunk's bias, differs from the one before; with
+``generate --blind-mix``, every boundary after a chunk that ended bias-blind), and all
+others. Where read is no better than copy, a
 policy gains nothing from the consequence in those windows.
 
 The training sampler draws its query step t from every step, not only the boundaries
 (``DataConfig.query_stride`` 1), while a policy in evaluation acts at t = 0, C, 2C, ...
 The second table (``phase_table``) scores the same copy and reads at every t with a
 context frame (C <= t < T - C), split by phase: on the grid (t % C == 0, the windows of
-the first table) or off it, and by where the compensated bias changes: at the first
-target (only possible on the grid), later inside the target chunk, or not at all.
+the first table) or off it, and by where the bias the targets compensate first differs
+from the one the last executed command compensated: at the first target (off the grid
+only in data whose executed commands are bias-blind in some chunks, ``--blind-mix``),
+later inside the target chunk, or nowhere in it.
 
   python -m experiments.context_signal --data runs/calib-cpu-noise/data [--out FILE.json]
 """
@@ -71,23 +75,29 @@ def _linear_read_residual(y: np.ndarray, x: np.ndarray) -> np.ndarray:
   return out
 
 
-def _bias_per_chunk(ep: Episode, chunk: int) -> tuple[np.ndarray, np.ndarray]:
-  """(bias in force, bias the expert compensates) per chunk, float64[n, 3] each, from the
-  episode's perturbation record: a ``bias_schedule`` (compensated one chunk late), or a
-  constant ``bias_pos`` compensated from ``blind_steps`` on."""
-  n = -(-ep.num_steps // chunk)
+def _bias_per_step(ep: Episode, chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(bias in force, bias the executed commands compensate, bias the targets compensate)
+  per step, float64[T, 3] each, from the episode's perturbation record: a
+  ``bias_schedule`` (compensated one chunk late), or a constant ``bias_pos`` compensated
+  from ``blind_steps`` on; with ``executed_blind`` (``generate --blind-mix``) the
+  executed commands at those steps compensate nothing while the targets do."""
+  steps = ep.num_steps
   rec = ep.perturbation
   if "bias_schedule" in rec:
     if int(rec.get("chunk_steps", chunk)) != chunk:
       raise ValueError(f"--chunk {chunk} differs from the dataset's bias-schedule chunk "
                        f"{rec['chunk_steps']}: pass --chunk {rec['chunk_steps']}")
+    n = -(-steps // chunk)
     true = np.asarray(rec["bias_schedule"], np.float64)[:n]
     true = np.concatenate([true, np.repeat(true[-1:], n - len(true), 0)])
-    return true, np.concatenate([np.zeros((1, 3)), true[:-1]])
-  bias = np.asarray(rec.get("bias_pos", (0.0, 0.0, 0.0)), np.float64)
-  blind = int(rec.get("blind_steps", 0))
-  compensated = (np.arange(n) * chunk >= blind)[:, None]
-  return np.repeat(bias[None], n, 0), np.where(compensated, bias, 0.0)
+    late = np.concatenate([np.zeros((1, 3)), true[:-1]])
+    true, late = (np.repeat(a, chunk, 0)[:steps] for a in (true, late))
+    return true, late, late
+  bias = np.broadcast_to(np.asarray(rec.get("bias_pos", (0.0, 0.0, 0.0)), np.float64), (steps, 3))
+  targets = np.where((np.arange(steps) >= int(rec.get("blind_steps", 0)))[:, None], bias, 0.0)
+  executed = targets.copy()
+  executed[np.asarray(rec.get("executed_blind", []), np.int64)] = 0.0
+  return bias, executed, targets
 
 
 def signal_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str, float]]:
@@ -98,16 +108,15 @@ def signal_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str,
     raise ValueError(f"--chunk must be >= 1, got {chunk}")
   rows = {"switch": [], "other": []}
   for ep in episodes:
-    true, compensated = _bias_per_chunk(ep, chunk)
+    true, executed, compensated = _bias_per_step(ep, chunk)
     if not np.any(true):
       continue
     targets = ep.actions if ep.targets is None else ep.targets
     residual = lambda t: _residuals(ep, np.array([t]))[0]
     for t in range(chunk, ep.num_steps - chunk + 1, chunk):
-      j = t // chunk
       last = ep.actions[t - 1, :3].astype(np.float64)
-      row = (targets[t, :3] - last, residual(t), residual(t - chunk), true[j - 1])
-      rows["switch" if np.any(compensated[j] != compensated[j - 1]) else "other"].append(row)
+      row = (targets[t, :3] - last, residual(t), residual(t - chunk), true[t - 1])
+      rows["switch" if np.any(compensated[t] != executed[t - 1]) else "other"].append(row)
   table = {}
   for name, rs in rows.items():
     if not rs:
@@ -137,6 +146,7 @@ def _copy_and_reads(y: np.ndarray | None, consequence: np.ndarray | None = None,
 
 
 PHASES = ("on the grid, switch at the first target", "on the grid, no switch",
+          "off the grid, switch at the first target",
           "off the grid, switch later in the target chunk", "off the grid, no switch")
 
 
@@ -148,18 +158,17 @@ def phase_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str, 
     raise ValueError(f"--chunk must be >= 1, got {chunk}")
   rows: dict[str, list] = {name: [] for name in PHASES}
   for ep in episodes:
-    true, compensated = _bias_per_chunk(ep, chunk)
+    true, executed, compensated = _bias_per_step(ep, chunk)
     if not np.any(true):
       continue
     targets = ep.actions if ep.targets is None else ep.targets
     t = np.arange(chunk, ep.num_steps - chunk)
     if not len(t):
       continue
-    last_chunk = np.minimum((t + chunk - 1) // chunk, len(compensated) - 1)
-    first = np.any(compensated[t // chunk] != compensated[(t - 1) // chunk], axis=1)
-    later = np.any(compensated[last_chunk] != compensated[(t - 1) // chunk], axis=1) & ~first
+    differs = np.any(compensated[t[:, None] + np.arange(chunk)] != executed[t - 1][:, None], axis=2)
+    first, later = differs[:, 0], differs[:, 1:].any(1) & ~differs[:, 0]
     on_grid = t % chunk == 0
-    kind = np.where(on_grid, np.where(first, 0, 1), np.where(later, 2, 3))
+    kind = np.where(on_grid, np.where(first, 0, 1), np.where(first, 2, np.where(later, 3, 4)))
     residual, previous = _residuals(ep, t), _residuals(ep, t - chunk)
     y = targets[t, :3] - ep.actions[t - 1, :3]
     for i, name in enumerate(PHASES):

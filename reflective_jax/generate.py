@@ -65,6 +65,12 @@ class GenerateArgs:
   so each change is a window where continuing the last command misses by the change and
   the consequence O' - A of the chunk before gives the correction. Excludes
   ``blind_chunks``"""
+  blind_mix: float = 0.0
+  """> 0: the probability that a 10-step chunk of an episode executes bias-blind commands
+  where the expert moves through free space, while the stored targets stay the
+  compensating expert's (``expert.rollout``'s ``blind_executed``): after each such chunk
+  continuing the context's commands misses the target by the bias, and the consequence
+  O' - A of any chunk gives it. Excludes ``blind_chunks`` and ``bias_redraw``"""
   rollout_offset: int = 0
   """first rollout id (use a different one for evaluation seeds)"""
   image_size: int = 64
@@ -105,10 +111,16 @@ def schedule_key(args: GenerateArgs, task_id: int, rollout_id: int) -> at.Key[at
   return jax.random.fold_in(perturb.episode_key(args.suite, task_id, rollout_id), 11)
 
 
-def _episodes(args, plan, obs, actions, targets, success, schedules) -> list[Episode]:
+def blind_mix_key(args: GenerateArgs, task_id: int, rollout_id: int) -> at.Key[at.Array, ""]:
+  """The key of episode (task, rollout)'s bias-blind chunks (``--blind-mix``)."""
+  return jax.random.fold_in(perturb.episode_key(args.suite, task_id, rollout_id), 13)
+
+
+def _episodes(args, plan, obs, actions, targets, success, schedules, executed_blind) -> list[Episode]:
   out = []
   obs = jax.tree.map(np.asarray, obs)
   actions, targets, success = np.asarray(actions), np.asarray(targets), np.asarray(success)
+  executed_blind = np.asarray(executed_blind)
   for b, (t, r, fam) in enumerate(plan):
     if not success[b].any():
       continue
@@ -119,6 +131,8 @@ def _episodes(args, plan, obs, actions, targets, success, schedules) -> list[Epi
     task = tasks.get_task(t)
     late = {"bias_redraw": args.bias_redraw, "chunk_steps": expert.CHUNK_STEPS, "bias_schedule":
             schedules[b, :-(-n // expert.CHUNK_STEPS)].tolist()} if args.bias_redraw > 0 else {}
+    mix = {"blind_mix": args.blind_mix, "executed_blind": np.flatnonzero(executed_blind[b, :n]).tolist()
+           } if args.blind_mix > 0 else {}
     out.append(Episode(
         images={c: obs[c][b, :n] for c in CAMERAS},
         proprio=obs["proprio"][b, :n].astype(np.float32), actions=actions[b, :n].astype(np.float32),
@@ -126,8 +140,9 @@ def _episodes(args, plan, obs, actions, targets, success, schedules) -> list[Epi
         perturbation=perturb.to_dict(p, fam, args.level) | {"rollout_id": r,
                                                              "proprio_frame": args.proprio_frame,
                                                              "blind_steps": blind_steps(args, t, r),
-                                                             "action_noise": args.action_noise} | late,
-        success=True, targets=targets[b, :n].astype(np.float32) if args.action_noise > 0 else None))
+                                                             "action_noise": args.action_noise} | late | mix,
+        success=True, targets=targets[b, :n].astype(np.float32)
+        if args.action_noise > 0 or args.blind_mix > 0 else None))
   return out
 
 
@@ -142,16 +157,21 @@ def generate(args: GenerateArgs) -> Path:
   if args.bias_redraw > 0 and args.blind_chunks > 0:
     raise ValueError("--bias-redraw and --blind-chunks exclude each other: with redraws the "
                      "expert is already uncorrected in chunk 0 and after every change; drop one")
+  if not 0 <= args.blind_mix <= 1:
+    raise ValueError(f"--blind-mix must be a probability in [0, 1], got {args.blind_mix}")
+  if args.blind_mix > 0 and (args.bias_redraw > 0 or args.blind_chunks > 0):
+    raise ValueError("--blind-mix excludes --bias-redraw and --blind-chunks: its targets always "
+                     "compensate a constant bias; drop one")
   plan = _plan(args)
   writer = store.DatasetWriter(str(args.out), overwrite=args.overwrite)
   shards = [plan[i:i + args.batch_size] for i in range(0, len(plan), args.batch_size)]
   su = suite_lib.make(args.image_size, max_steps=args.max_steps, proprio_frame=args.proprio_frame)
   # Physics first (frames recorded), pixels after: two small programs compile faster
   # than one scan with the renderer inside.
-  late = args.bias_redraw > 0
-  run = jax.jit(jax.vmap(lambda k, t, p, b, s: expert.rollout(
+  late, mixed = args.bias_redraw > 0, args.blind_mix > 0
+  run = jax.jit(jax.vmap(lambda k, t, p, b, s, m: expert.rollout(
       su, k, t, p, args.max_steps, render=False, blind_steps=b, action_noise=args.action_noise,
-      bias_schedule=s if late else None)))
+      bias_schedule=s if late else None, blind_executed=m if mixed else None)))
   num_chunks = -(-args.max_steps // expert.CHUNK_STEPS)
   schedule = jax.jit(perturb.bias_schedule, static_argnums=(1, 2, 4, 5))
   draw = jax.jit(jax.vmap(lambda frames, p, k: jax.lax.map(lambda f: su.render(f, p, k), frames)))
@@ -171,10 +191,13 @@ def generate(args: GenerateArgs) -> Path:
     schedules = (jnp.stack([schedule(schedule_key(args, t, r), fam, args.level, p.bias_pos, num_chunks,
                                      args.bias_redraw) for (t, r, fam), p in zip(padded, perts_list)])
                  if late else jnp.zeros((len(padded), num_chunks, 3), jnp.float32))   # unused
-    r = run(keys, specs, perts, blind, schedules)
+    mix = jnp.stack([expert.blind_mix_chunks(blind_mix_key(args, t, r), args.max_steps, args.blind_mix)
+                     for t, r, _ in padded])
+    r = run(keys, specs, perts, blind, schedules, mix)
     obs = dict(r.obs)
     obs["third_person"], obs["wrist"] = draw(obs.pop("frame"), perts, r.state.noise_key)
-    episodes = _episodes(args, shard, obs, r.actions, r.targets, r.success, np.asarray(schedules))
+    episodes = _episodes(args, shard, obs, r.actions, r.targets, r.success, np.asarray(schedules),
+                         r.executed_blind)
     attempted += len(shard)
     kept += len(episodes)
     if not episodes:

@@ -121,8 +121,8 @@ def test_off_the_chunk_grid_the_first_target_never_needs_the_consequence():
       s[j] = s[j - 1] if rng.random() < 0.6 else s[j]
     eps.append(_late_episode(rng, s))
   table = context_signal.phase_table(eps, CHUNK)
-  names = context_signal.PHASES
-  grid_switch, grid, off_switch, off = (table[n] for n in names)
+  grid_switch, grid, off_first, off_switch, off = (table[n] for n in context_signal.PHASES)
+  assert off_first["windows"] == 0                                   # the executed commands are the targets
   # On the grid: t = 10, 20, 30, 40 of 60 steps (the boundary table's t = 50 has its
   # consequence at step 60, past the episode, so the sampler never draws it).
   assert grid_switch["windows"] + grid["windows"] == 4 * 100
@@ -136,3 +136,46 @@ def test_off_the_chunk_grid_the_first_target_never_needs_the_consequence():
   assert "| off the grid, switch later in the target chunk |" in context_signal.phase_markdown(table)
   with pytest.raises(ValueError, match="--chunk must be >= 1"):
     context_signal.phase_table([], 0)
+
+
+def _mixed_episode(rng, bias, blind_chunks):
+  """A constant bias; the targets compensate it at every step, the executed commands of
+  the chunks ``blind_chunks`` do not (``generate --blind-mix``)."""
+  plan = np.zeros((STEPS, 7), np.float32)
+  plan[:, :3] = np.linspace(0.0, 0.1, STEPS)[:, None]
+  targets = plan.copy()
+  targets[:, :3] -= bias
+  blind = np.concatenate([np.arange(j * CHUNK, (j + 1) * CHUNK) for j in blind_chunks] or [[]]).astype(int)
+  actions = targets.copy()
+  actions[blind, :3] += bias
+  actions[:, :3] += np.repeat(rng.normal(0.0, NOISE, (STEPS // CHUNK, 3)), CHUNK, 0)
+  proprio = np.zeros_like(actions)
+  proprio[1:, :3] = actions[:-1, :3] + bias
+  return Episode(images={"wrist": np.zeros((STEPS, 2, 2, 3), np.uint8)}, proprio=proprio,
+                 actions=actions, targets=targets, instruction="",
+                 perturbation={"bias_pos": bias.tolist(), "blind_mix": 0.5,
+                               "executed_blind": blind.tolist()})
+
+
+def test_blind_executed_chunks_make_a_switch_at_every_step_after_them():
+  # After a bias-blind chunk the first target compensates what its last command did not,
+  # on the grid and off it: copying misses by the bias, the last consequence removes it.
+  rng = np.random.default_rng(4)
+  eps, after_blind, sampled, inside = [], 0, 0, 0
+  for _ in range(200):
+    chunks = [j for j in range(STEPS // CHUNK) if rng.random() < 0.5]
+    eps.append(_mixed_episode(rng, rng.uniform(-0.03, 0.03, 3), chunks))
+    after_blind += sum(j in chunks for j in (0, 1, 2))               # boundaries t = 10, 20, 30
+    sampled += sum(j in chunks for j in (0, 1))                      # the query steps t = 10, 20
+    inside += sum(j in chunks for j in (1, 2))                       # t = 11..19, 21..29 after t - 1 in them
+  table = context_signal.signal_table(eps, CHUNK)
+  assert table["switch"]["windows"] == after_blind
+  assert table["switch"]["copy_mm"] > 3 * table["switch"]["read_mm"]
+  assert table["switch"]["read_mm"] == pytest.approx(NOISE * 1000, rel=0.2)
+  phases = context_signal.phase_table(eps, CHUNK)
+  grid_switch, grid, off_first, off_later, off = (phases[n] for n in context_signal.PHASES)
+  assert grid_switch["windows"] == sampled and grid["windows"] == 2 * 200 - sampled
+  assert off_first["windows"] == 9 * inside and off_later["windows"] == 0
+  for row in (grid_switch, off_first):
+    assert row["copy_mm"] > 3 * row["read_mm"], row
+  assert "| off the grid, switch at the first target |" in context_signal.phase_markdown(phases)

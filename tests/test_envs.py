@@ -454,6 +454,40 @@ def test_late_expert_compensates_the_previous_chunks_bias(su_achieved):
   np.testing.assert_allclose(runs["zero"].actions, ref.actions, atol=1e-5)
 
 
+@pytest.mark.slow
+def test_blind_mixed_chunks_execute_the_uncompensated_command_in_free_space(su_achieved):
+  """``blind_executed``: in the chosen chunks, where the expert moves through free space,
+  the executed command is its compensating command plus the bias (what a bias-blind
+  controller sends), the targets stay compensating, the consequence minus the executed
+  command still shows the bias, and the contact phases stay compensated: the hard
+  episodes are still solved."""
+  cases = [(0, 3), (1, 4), (9, 5)]
+  keys = jnp.stack([jax.random.fold_in(perturb.episode_key("test", t, r), 0) for t, r in cases])
+  specs = tasks.stack_specs([tasks.get_task(t) for t, _ in cases])
+  hard = _stack([perturb.for_episode("test", t, r, "robot_calib_wide", "hard") for t, r in cases])
+  mask = np.zeros(16, bool)
+  mask[[0, 1, 3, 6, 9, 12]] = True
+  run = jax.jit(jax.vmap(lambda k, t, p: expert.rollout(su_achieved, k, t, p, 160, render=False,
+                                                        blind_executed=mask)))
+  r = run(keys, specs, hard)
+  blind = np.asarray(r.executed_blind)
+  t_b = np.asarray(hard.bias_pos)
+  off = np.asarray(r.actions) - np.asarray(r.targets)
+  np.testing.assert_allclose(off[..., :3], np.where(blind[..., None], t_b[:, None], 0.0), atol=1e-6)
+  np.testing.assert_allclose(off[..., 3:], 0.0, atol=1e-6)
+  assert blind[:, :10].all(axis=1).all()                             # chunk 0 approaches in free space
+  assert not blind[:, np.repeat(~mask, 10)].any()                    # never outside the chosen chunks
+  assert np.asarray(r.success).any(-1).all()
+  # At the end of a blind chunk the achieved pose is the executed command plus the bias.
+  proprio = np.asarray(r.obs["proprio"])[..., :3]
+  a = np.asarray(r.actions)[..., :3]
+  np.testing.assert_allclose(proprio[:, 10] - a[:, 9], t_b, atol=0.005)
+  with pytest.raises(ValueError, match="must be in \\[0, 1\\]"):
+    expert.blind_mix_chunks(jax.random.key(0), 160, 1.5)
+  drawn = np.asarray(expert.blind_mix_chunks(jax.random.key(0), 160, 0.5))
+  assert drawn.shape == (16,) and 0 < drawn.sum() < 16
+
+
 # ----------------------------------------------------------------------------- expert
 @pytest.fixture(scope="module")
 def expert_runs(su):
@@ -492,6 +526,10 @@ def test_generate_writes_resumes_and_refuses_overwrite(tmp_path, capsys):
       bias_redraw=0.5)
   with pytest.raises(ValueError, match="exclude each other"):
     generate_lib.generate(dataclasses.replace(args, blind_chunks=2))
+  with pytest.raises(ValueError, match="--blind-mix excludes --bias-redraw"):
+    generate_lib.generate(dataclasses.replace(args, blind_mix=0.5))
+  with pytest.raises(ValueError, match="--blind-mix must be a probability"):
+    generate_lib.generate(dataclasses.replace(args, bias_redraw=0.0, blind_mix=2.0))
   generate_lib.generate(args)
   assert "dropped" in capsys.readouterr().out
   ds = store.Dataset(str(args.out))

@@ -184,14 +184,16 @@ def command_for(state: State, goal, yaw, grip,
 
 class ExpertRollout(NamedTuple):
   """``rollout``'s outputs over T steps: observations before each action, the executed
-  commands f32[T, 7], success after each action bool[T], the final State, and the
-  expert's own commands f32[T, 7] (``targets``: equal to ``actions`` without
-  ``action_noise``)."""
+  commands f32[T, 7], success after each action bool[T], the final State, the expert's
+  own commands f32[T, 7] (``targets``: equal to ``actions`` without ``action_noise`` and
+  ``blind_executed``), and bool[T]: whether the executed command was the bias-blind one
+  (``blind_executed``)."""
   obs: dict
   actions: at.Float[at.Array, "T 7"]
   success: at.Bool[at.Array, "T"]
   state: State
   targets: at.Float[at.Array, "T 7"]
+  executed_blind: at.Bool[at.Array, "T"]
 
 
 def chunk_offsets(rng: at.Key[at.Array, ""], num_steps: int, std: at.Float[at.ArrayLike, ""],
@@ -222,11 +224,24 @@ def late_estimate(state: State, bias_schedule: at.Float[at.Array, "N 3"],
   return state, state.replace(perturbation=state.perturbation.replace(bias_pos=estimate))
 
 
+FREE_PHASES = (APPROACH, CARRY, RETREAT)   # moves through free space: no contact is made or broken
+
+
+def blind_mix_chunks(rng: at.Key[at.Array, ""], num_steps: int, prob: float,
+                     chunk_steps: int = CHUNK_STEPS) -> at.Bool[at.Array, "N"]:
+  """Which chunks of an episode execute bias-blind commands (``rollout``'s
+  ``blind_executed``): independent Bernoulli(``prob``) per chunk of ``chunk_steps``."""
+  if not 0.0 <= prob <= 1.0:
+    raise ValueError(f"blind-chunk probability must be in [0, 1], got {prob}")
+  return jax.random.bernoulli(jax.random.fold_in(rng, 0xB11D), prob, (-(-num_steps // chunk_steps),))
+
+
 def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturbation,
             num_steps: int, render: bool = True, compensate: at.Bool[at.ArrayLike, ""] = True,
             blind_steps: at.Int[at.ArrayLike, ""] = 0,
             action_noise: at.Float[at.ArrayLike, ""] = 0.0,
-            bias_schedule: at.Float[at.ArrayLike, "N 3"] | None = None) -> ExpertRollout:
+            bias_schedule: at.Float[at.ArrayLike, "N 3"] | None = None,
+            blind_executed: at.Bool[at.ArrayLike, "N"] | None = None) -> ExpertRollout:
   """One expert episode (vmap it for batches).
   With ``render=False`` the observations are {"proprio", "frame"}: the render inputs
   (``suite.Frame``), to be rendered later with ``Suite.render`` (cheaper to compile).
@@ -242,9 +257,20 @@ def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturba
   perturbation's): the bias changes at chunk boundaries and the expert compensates one
   chunk late (``late_estimate``), so every change is followed by one chunk of commands
   that miss by the change and then by commands the consequence of that chunk
-  determines. It replaces ``compensate`` and ``blind_steps`` (chunk 0 is uncompensated)."""
+  determines. It replaces ``compensate`` and ``blind_steps`` (chunk 0 is uncompensated).
+  ``blind_executed`` (bool[N], per chunk; ``blind_mix_chunks``): in those chunks, at the
+  steps whose phase moves through free space (``FREE_PHASES``), the executed command is
+  the bias-blind one, the expert's plus the translation bias, while ``targets`` keep the
+  compensating expert's (DAgger-style relabelling: the robot visits the states an
+  uncorrected controller reaches, the labels correct them). Continuing the context's
+  commands then misses a target by the bias after every blind chunk, and the consequence
+  minus the command shows the bias after every chunk; the contact phases stay
+  compensated, so the episode is still solved."""
   offsets = chunk_offsets(rng, num_steps, action_noise)
   late = bias_schedule is not None
+  mixed = blind_executed is not None
+  if mixed:
+    blind_executed = jnp.asarray(blind_executed, bool)
   if late:
     bias_schedule = jnp.asarray(bias_schedule, jnp.float32)
     perturbation = perturbation.replace(bias_pos=bias_schedule[0])
@@ -252,19 +278,25 @@ def rollout(su: Suite, rng: at.Key[at.Array, ""], task: tasks.TaskSpec, perturba
   def body(carry, offset):
     state, es = carry
     obs = su.observe(state) if render else {"proprio": su.proprio(state), "frame": su.frame(state)}
+    phase = es.phase
     if late:
       state, view = late_estimate(state, bias_schedule)
       target, es = act(su, view, es, True)
     else:
       target, es = act(su, state, es, compensating_at(state.step, compensate, blind_steps))
+    blind = jnp.zeros((), bool)
+    if mixed:
+      j = jnp.minimum(state.step // CHUNK_STEPS, blind_executed.shape[0] - 1)
+      blind = blind_executed[j] & jnp.isin(phase, jnp.asarray(FREE_PHASES))
+      offset = offset.at[:3].add(jnp.where(blind, state.perturbation.bias_pos, 0.0))
     action = target + offset
     state = su.step(state, action)
-    return (state, es), (obs, action, state.success, target)
+    return (state, es), (obs, action, state.success, target, blind)
 
   state = su.reset(rng, task, perturbation)
   if late:
     es0 = init(su, late_estimate(state, bias_schedule)[1], True)
   else:
     es0 = init(su, state, compensating_at(0, compensate, blind_steps))
-  (state, _), (obs, actions, success, targets) = jax.lax.scan(body, (state, es0), offsets)
-  return ExpertRollout(obs, actions, success, state, targets)
+  (state, _), (obs, actions, success, targets, blind) = jax.lax.scan(body, (state, es0), offsets)
+  return ExpertRollout(obs, actions, success, state, targets, blind)
