@@ -8,7 +8,9 @@ TCP is where it commanded it (the achieved pose minus t_b), plans from there and
 its goals as commands, so every command lands t_b away (the floor of a calibration
 suite: what a policy that never infers the bias gets). Under a per-chunk bias schedule
 (``rollout(bias_schedule=...)``) it compensates one chunk late: the bias the previous
-chunk's consequence showed (``late_estimate``). It is a phase machine (``ExpertState``), rate-limited to 1.5 cm per step:
+chunk's consequence showed (``late_estimate``); with ``blind_executed`` chosen chunks
+execute the bias-blind commands in free space while the returned targets compensate
+(``blind_mix_chunks``). It is a phase machine (``ExpertState``), rate-limited to 1.5 cm per step:
 
   pick_place / stack: approach above the object (yaw aligned with its faces), descend,
     close, lift, carry above the target, lower, release, retreat.
