@@ -191,8 +191,9 @@ def generate(args: GenerateArgs) -> Path:
     schedules = (jnp.stack([schedule(schedule_key(args, t, r), fam, args.level, p.bias_pos, num_chunks,
                                      args.bias_redraw) for (t, r, fam), p in zip(padded, perts_list)])
                  if late else jnp.zeros((len(padded), num_chunks, 3), jnp.float32))   # unused
-    mix = jnp.stack([expert.blind_mix_chunks(blind_mix_key(args, t, r), args.max_steps, args.blind_mix)
-                     for t, r, _ in padded])
+    mix = (jnp.stack([expert.blind_mix_chunks(blind_mix_key(args, t, r), args.max_steps, args.blind_mix)
+                      for t, r, _ in padded])
+           if mixed else jnp.zeros((len(padded), num_chunks), bool))                  # unused
     r = run(keys, specs, perts, blind, schedules, mix)
     obs = dict(r.obs)
     obs["third_person"], obs["wrist"] = draw(obs.pop("frame"), perts, r.state.noise_key)
