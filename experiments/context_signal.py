@@ -27,11 +27,20 @@ policy gains nothing from the consequence in those windows.
 The training sampler draws its query step t from every step, not only the boundaries
 (``DataConfig.query_stride`` 1), while a policy in evaluation acts at t = 0, C, 2C, ...
 The second table (``phase_table``) scores the same copy and reads at every t with a
-context frame (C <= t < T - C), split by phase: on the grid (t % C == 0, the windows of
-the first table) or off it, and by where the bias the targets compensate first differs
+context frame (C <= t < T - C) that the sampler draws at a query stride S (t % S == 0;
+S = C: the grid alone), split by phase: on the grid (t % C == 0, the windows of the
+first table) or off it, and by where the bias the targets compensate first differs
 from the one the last executed command compensated: at the first target (off the grid
 only in data whose executed commands are bias-blind in some chunks, ``--blind-mix``),
 later inside the target chunk, or nowhere in it.
+
+The reads above are fitted within each row, so they know the row: which windows are
+switches. A policy sees only its context. The pooled reads fit one read over all rows
+of the phase table and score it per row: what the commands and consequences alone give.
+Where a row's pooled read is near its copy, the switch is not visible in the context's
+commands and consequences (with ``--blind-mix`` the consequence shows the bias after
+every chunk, blind or not; only the plan, from the images, tells a blind chunk), and
+the data rewards a read of the plan, not of the consequence.
 
   python -m experiments.context_signal --data runs/calib-cpu-noise/data [--out FILE.json]
 """
@@ -56,8 +65,10 @@ class SignalArgs:
   """dataset folder (``generate`` output with achieved-pose proprio)"""
   chunk: int = expert.CHUNK_STEPS
   """steps per chunk (the policies' action chunk)"""
+  query_stride: tuple[int, ...] = (1, expert.CHUNK_STEPS)
+  """the phase table once per query stride (the trainer's ``--data.query-stride``)"""
   out: str = ""
-  """also write the table as JSON here"""
+  """also write the tables as JSON here"""
 
 
 def _rms_mm(x: np.ndarray) -> float:
@@ -150,49 +161,72 @@ PHASES = ("on the grid, switch at the first target", "on the grid, no switch",
           "off the grid, switch later in the target chunk", "off the grid, no switch")
 
 
-def phase_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str, float]]:
-  """{PHASES[i]: {"windows", "share", "copy_mm", "read_mm", "read2_mm"}} over every query
-  step of the biased episodes that has a context frame (module docstring), for the first
-  target command; ``share`` is the fraction of those windows."""
+def phase_table(episodes: Iterable[Episode], chunk: int,
+                query_stride: int = 1) -> dict[str, dict[str, float]]:
+  """{PHASES[i]: {"windows", "share", "copy_mm", "read_mm", "read2_mm", "pooled_copy_mm",
+  "pooled_read_mm", "pooled_read2_mm"}} over the query steps t % ``query_stride`` == 0 of
+  the biased episodes that have a context frame (module docstring), for the first target
+  command; ``share`` is the fraction of those windows, the pooled scores are those of one
+  copy and one read fitted over all of them."""
   if chunk < 1:
     raise ValueError(f"--chunk must be >= 1, got {chunk}")
-  rows: dict[str, list] = {name: [] for name in PHASES}
+  if query_stride < 1:
+    raise ValueError(f"--query-stride must be >= 1 (1: every step), got {query_stride}")
+  parts: dict[str, list] = {"y": [], "residual": [], "previous": [], "kind": []}
   for ep in episodes:
     true, executed, compensated = _bias_per_step(ep, chunk)
     if not np.any(true):
       continue
     targets = ep.actions if ep.targets is None else ep.targets
     t = np.arange(chunk, ep.num_steps - chunk)
+    t = t[t % query_stride == 0]
     if not len(t):
       continue
     differs = np.any(compensated[t[:, None] + np.arange(chunk)] != executed[t - 1][:, None], axis=2)
     first, later = differs[:, 0], differs[:, 1:].any(1) & ~differs[:, 0]
     on_grid = t % chunk == 0
-    kind = np.where(on_grid, np.where(first, 0, 1), np.where(first, 2, np.where(later, 3, 4)))
-    residual, previous = _residuals(ep, t), _residuals(ep, t - chunk)
-    y = targets[t, :3] - ep.actions[t - 1, :3]
-    for i, name in enumerate(PHASES):
-      m = kind == i
-      rows[name] += list(zip(y[m], residual[m], previous[m]))
-  total = sum(len(r) for r in rows.values())
+    parts["kind"].append(np.where(on_grid, np.where(first, 0, 1),
+                                  np.where(first, 2, np.where(later, 3, 4))))
+    parts["residual"].append(_residuals(ep, t))
+    parts["previous"].append(_residuals(ep, t - chunk))
+    parts["y"].append(targets[t, :3] - ep.actions[t - 1, :3])
+  if not parts["y"]:
+    return {name: {"windows": 0, "share": 0.0, **_copy_and_reads(None), **_pooled(None)}
+            for name in PHASES}
+  y, consequence, previous = (np.concatenate(parts[k]).astype(np.float64)
+                              for k in ("y", "residual", "previous"))
+  kind = np.concatenate(parts["kind"])
+  pooled = {"pooled_copy_mm": y - y.mean(0),
+            "pooled_read_mm": _linear_read_residual(y, consequence[..., None]),
+            "pooled_read2_mm": _linear_read_residual(y, np.stack([consequence, previous], -1))}
   table = {}
-  for name, rs in rows.items():
-    if not rs:
-      table[name] = {"windows": 0, "share": 0.0, **_copy_and_reads(None)}
+  for i, name in enumerate(PHASES):
+    m = kind == i
+    if not m.any():
+      table[name] = {"windows": 0, "share": 0.0, **_copy_and_reads(None), **_pooled(None)}
       continue
-    y, consequence, previous = (np.stack(c).astype(np.float64) for c in zip(*rs))
-    table[name] = {"windows": len(rs), "share": len(rs) / total,
-                   **_copy_and_reads(y, consequence, previous)}
+    table[name] = {"windows": int(m.sum()), "share": float(m.mean()),
+                   **_copy_and_reads(y[m], consequence[m], previous[m]),
+                   **_pooled({k: v[m] for k, v in pooled.items()})}
   return table
+
+
+def _pooled(residuals: dict[str, np.ndarray] | None) -> dict[str, float]:
+  keys = ("pooled_copy_mm", "pooled_read_mm", "pooled_read2_mm")
+  if residuals is None:
+    return dict.fromkeys(keys, float("nan"))
+  return {k: _rms_mm(residuals[k]) for k in keys}
 
 
 def phase_markdown(table: dict[str, dict[str, float]]) -> str:
   lines = ["| query steps with a context frame | N | share | copy A (+ mean step): mm | "
-           "and a linear read of O'-A: mm | of the last two O'-A: mm |",
-           "|---|---:|---:|---:|---:|---:|"]
+           "and a linear read of O'-A: mm | of the last two O'-A: mm | "
+           "pooled: copy | read | read of two |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
   for name, row in table.items():
     lines.append(f"| {name} | {row['windows']} | {row['share']:.1%} | {row['copy_mm']:.1f} | "
-                 f"{row['read_mm']:.1f} | {row['read2_mm']:.1f} |")
+                 f"{row['read_mm']:.1f} | {row['read2_mm']:.1f} | {row['pooled_copy_mm']:.1f} | "
+                 f"{row['pooled_read_mm']:.1f} | {row['pooled_read2_mm']:.1f} |")
   return "\n".join(lines)
 
 
@@ -212,11 +246,15 @@ def main(argv: list[str] | None = None) -> None:
   ds = store.Dataset(args.data)
   episodes = [ds.episode(i) for i in range(len(ds))]
   table = signal_table(episodes, args.chunk)
-  phases = phase_table(episodes, args.chunk)
-  print(markdown(table) + "\n\n" + phase_markdown(phases))
+  phases = {stride: phase_table(episodes, args.chunk, stride) for stride in args.query_stride}
+  print(markdown(table))
+  for stride, rows in phases.items():
+    print(f"\nquery stride {stride}:\n" + phase_markdown(rows))
   if args.out:
+    saved = {"data": args.data, "chunk": args.chunk, **table, "phases": phases.get(1, {}),
+             "phases_by_query_stride": {str(k): v for k, v in phases.items()}}
     with open(args.out, "w") as f:
-      json.dump({"data": args.data, "chunk": args.chunk, **table, "phases": phases}, f, indent=1)
+      json.dump(saved, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -179,3 +179,52 @@ def test_blind_executed_chunks_make_a_switch_at_every_step_after_them():
   for row in (grid_switch, off_first):
     assert row["copy_mm"] > 3 * row["read_mm"], row
   assert "| off the grid, switch at the first target |" in context_signal.phase_markdown(phases)
+
+
+def test_pooled_reads_tell_a_switch_the_context_shows_from_one_it_hides():
+  # One read fitted over every window sees only the commands and consequences. With late
+  # compensation the last two consequences show every switch: on the grid the pooled
+  # read is as good as the one fitted on the switches alone. After a bias-blind chunk the
+  # consequence shows the same bias as after a compensating one, so no read of it finds
+  # the switches: the pooled read, one coefficient for blind and compensating chunks
+  # alike, removes only part of the bias there.
+  rng = np.random.default_rng(5)
+  late = []
+  for _ in range(150):
+    s = rng.uniform(-0.03, 0.03, (6, 3))
+    for j in range(1, 6):
+      s[j] = s[j - 1] if rng.random() < 0.6 else s[j]
+    late.append(_late_episode(rng, s))
+  grid = context_signal.phase_table(late, CHUNK, query_stride=CHUNK)
+  switch, other = grid[context_signal.PHASES[0]], grid[context_signal.PHASES[1]]
+  assert all(grid[n]["windows"] == 0 for n in context_signal.PHASES[2:])
+  assert switch["windows"] + other["windows"] == 4 * 150
+  assert switch["pooled_read2_mm"] == pytest.approx(NOISE * 1000, rel=0.2)
+  assert switch["pooled_copy_mm"] > 3 * switch["pooled_read2_mm"]
+  assert switch["pooled_read2_mm"] < 1.1 * switch["read2_mm"]
+  mixed = [_mixed_episode(rng, rng.uniform(-0.03, 0.03, 3),
+                          [j for j in range(STEPS // CHUNK) if rng.random() < 0.5]) for _ in range(300)]
+  phases = context_signal.phase_table(mixed, CHUNK)
+  for name in (context_signal.PHASES[0], context_signal.PHASES[2]):
+    row = phases[name]
+    assert row["copy_mm"] > 3 * row["read_mm"]                       # the row's own fit knows the row
+    assert row["pooled_read2_mm"] > 2 * row["read2_mm"], row         # the context alone does not
+    assert row["pooled_read2_mm"] > 0.4 * row["pooled_copy_mm"], row
+  with pytest.raises(ValueError, match="--query-stride must be >= 1"):
+    context_signal.phase_table(mixed, CHUNK, query_stride=0)
+
+
+def test_command_writes_one_phase_table_per_query_stride(tmp_path, capsys):
+  rng = np.random.default_rng(6)
+  eps = [_mixed_episode(rng, rng.uniform(-0.03, 0.03, 3), [0, 2]) for _ in range(3)]
+  w = store.DatasetWriter(str(tmp_path / "ds"))
+  w.write_shard(0, eps)
+  w.finalize({})
+  out = tmp_path / "signal.json"
+  context_signal.main(["--data", str(tmp_path / "ds"), "--query-stride", "1", "10", "--out", str(out)])
+  saved = json.loads(out.read_text())
+  assert set(saved["phases_by_query_stride"]) == {"1", "10"}
+  assert saved["phases_by_query_stride"]["10"] == json.loads(json.dumps(
+      context_signal.phase_table(eps, CHUNK, 10)))
+  assert saved["phases"] == saved["phases_by_query_stride"]["1"]
+  assert "query stride 10:" in capsys.readouterr().out
