@@ -29,6 +29,18 @@ bias changes mid-episode, the expert compensates late, and the plan comes from i
   goal_noise_m s  the proprio shows the goal plus fresh N(0, s^2) noise per axis at every
                   step (the plan known only roughly); scores use the true goal, from a
                   noise-free copy of the held-out episodes read in lockstep.
+  redraw_every C  the offset may change only at steps C, 2C, ... (each with probability
+                  bias_redraw) and the commands compensate it C steps late: the commands
+                  of block j compensate block j-1's offset, block 0's nothing (the suite's
+                  ``generate --bias-redraw`` with its one-chunk-late expert, C = the
+                  chunk). With bias_redraw 0 the episode keeps one offset and starts
+                  bias-blind for C steps (``generate --blind-chunks 1``). At the first
+                  step of block j the last consequence shows block j-1's offset exactly,
+                  which every command of the block compensates: on that grid the read
+                  g_t + (A - O') is exact for a whole chunk of C commands, and continuing
+                  the last command misses after every change (and at block 1). Inside a
+                  block after a change the consequence already shows the new offset.
+                  Train with ``--data.query-stride C`` for windows on the grid alone.
 
 Scored on held-out episodes (the first command of the query frame's chunk, sampled from
 zero noise), in mm:
@@ -92,6 +104,9 @@ class ReadCheckArgs:
   docstring); 0: one offset per episode"""
   goal_noise_m: float = 0.0
   """std (m) of the noise on the goal the proprio shows, fresh at every step; 0: exact"""
+  redraw_every: int = 1
+  """steps between the offset's possible changes, compensated this many steps late (module
+  docstring); 1: at every step, one step late"""
   image_size: int = 16
   frames_per_batch: int = 128
   """supervised frames per step: batch size = this / K"""
@@ -106,10 +121,12 @@ class ReadCheckArgs:
 
 def synthetic_episode(rng: np.random.Generator, steps: int, goal_hold: int, bias_m: float,
                       goal_m: float, image_size: int, bias_redraw: float = 0.0,
-                      goal_noise_m: float = 0.0) -> tuple[Episode, np.ndarray]:
+                      goal_noise_m: float = 0.0,
+                      redraw_every: int = 1) -> tuple[Episode, np.ndarray]:
   """One episode of the module docstring's process, and its true goals float[T, 3] (the
   proprio's goal dims are these plus the noise). ``perturbation['bias']`` is the offset
-  at step 0; with redraws, ``perturbation['redraws']`` counts its changes."""
+  at step 0; with redraws, ``perturbation['redraws']`` counts its changes; with
+  ``redraw_every`` > 1, ``perturbation['blind_steps']`` is that block length."""
   bias = rng.uniform(-bias_m, bias_m, 3).astype(np.float32)
   goals = np.empty((steps, 3), np.float32)
   t = 0
@@ -121,10 +138,13 @@ def synthetic_episode(rng: np.random.Generator, steps: int, goal_hold: int, bias
   redraws = 0
   if bias_redraw > 0:
     for t in np.flatnonzero(rng.random(steps) < bias_redraw):
-      if t > 0:
+      if t > 0 and t % redraw_every == 0:
         biases[t:] = rng.uniform(-bias_m, bias_m, 3)
         redraws += 1
-  compensated = np.concatenate([biases[:1], biases[:-1]])    # b_{t-1}: one step late
+  if redraw_every == 1:
+    compensated = np.concatenate([biases[:1], biases[:-1]])  # b_{t-1}: one step late
+  else:                                                      # one block late, block 0 blind
+    compensated = np.concatenate([np.zeros((redraw_every, 3), np.float32), biases[:-redraw_every]])[:steps]
   actions = np.zeros((steps, 7), np.float32)
   actions[:, POSITION] = goals + compensated
   start = rng.uniform(-goal_m, goal_m, (1, 3)).astype(np.float32)
@@ -134,7 +154,8 @@ def synthetic_episode(rng: np.random.Generator, steps: int, goal_hold: int, bias
   proprio[:, POSITION], proprio[:, GOAL] = achieved, goals
   if goal_noise_m > 0:
     proprio[:, GOAL] += rng.normal(0.0, goal_noise_m, (steps, 3)).astype(np.float32)
-  perturbation = {"bias": bias.tolist()} | ({"redraws": redraws} if bias_redraw > 0 else {})
+  perturbation = ({"bias": bias.tolist()} | ({"redraws": redraws} if bias_redraw > 0 else {})
+                  | ({"blind_steps": redraw_every} if redraw_every > 1 else {}))
   return Episode(images={CAMERA: np.zeros((steps, image_size, image_size, 3), np.uint8)},
                  proprio=proprio, actions=actions, instruction="reach the goal",
                  task_name="read_check", perturbation=perturbation), goals
@@ -153,7 +174,8 @@ def write_dataset(root: str, episodes: int, seed: int, args: ReadCheckArgs,
   per_shard = 64
   for i, start in enumerate(range(0, episodes, per_shard)):
     drawn = [synthetic_episode(rng, args.steps_per_episode, args.goal_hold, args.bias_m,
-                               args.goal_m, args.image_size, args.bias_redraw, args.goal_noise_m)
+                               args.goal_m, args.image_size, args.bias_redraw, args.goal_noise_m,
+                               args.redraw_every)
              for _ in range(min(per_shard, episodes - start))]
     writers[0].write_shard(i, [ep for ep, _ in drawn])
     if clean_root:
@@ -288,13 +310,16 @@ def check(args: ReadCheckArgs) -> None:
       raise ValueError(f"--frames-per-batch {args.frames_per_batch} is not divisible by K={k} of "
                        f"{name}; use a multiple of {k}")
   for field, low in (("goal_hold", 1), ("episodes", 4), ("steps", 1), ("eval_every", 0),
-                     ("eval_examples", 1)):
+                     ("eval_examples", 1), ("redraw_every", 1)):
     if getattr(args, field) < low:
       raise ValueError(f"--{field.replace('_', '-')} must be >= {low}, got {getattr(args, field)}")
   if not 0.0 <= args.bias_redraw <= 1.0:
     raise ValueError(f"--bias-redraw must be a probability in [0, 1], got {args.bias_redraw}")
   if args.goal_noise_m < 0:
     raise ValueError(f"--goal-noise-m must be >= 0 (a std in metres), got {args.goal_noise_m}")
+  if args.redraw_every >= args.steps_per_episode:
+    raise ValueError(f"--redraw-every {args.redraw_every} leaves no step after the first block of "
+                     f"a {args.steps_per_episode}-step episode; use fewer than --steps-per-episode")
 
 
 def run(args: ReadCheckArgs) -> dict:

@@ -70,6 +70,33 @@ def test_with_redraws_the_command_compensates_what_the_last_consequence_showed()
   assert np.abs(miss).max() > 1e-3
 
 
+def test_block_redraws_are_compensated_one_block_late_from_a_blind_start():
+  block = 10
+  ep, goals = read_check.synthetic_episode(np.random.default_rng(8), 60, 30, 0.03, 0.15, 16, 0.5,
+                                           redraw_every=block)
+  assert ep.perturbation["blind_steps"] == block and ep.perturbation["redraws"] >= 1
+  residual = ep.actions[:-1, :3] - ep.proprio[1:, :3]             # b_t at steps 0..58
+  offsets = residual[::block]                                       # one per block
+  # The offset changes only at block starts.
+  np.testing.assert_allclose(residual, np.repeat(offsets, block, 0)[:59], atol=1e-6)
+  assert np.any(np.abs(np.diff(offsets, axis=0)) > 1e-3)
+  compensated = ep.actions[:, :3] - goals
+  np.testing.assert_allclose(compensated[:block], 0.0, atol=1e-7)  # block 0: bias-blind
+  np.testing.assert_allclose(compensated[block:], np.repeat(offsets[:-1], block, 0), atol=1e-6)
+  # On the grid the last consequence gives the whole chunk's compensation; continuing the
+  # last command misses at block 1 and after every change.
+  starts = np.arange(block, 60, block)
+  for t in starts:
+    np.testing.assert_allclose(compensated[t:t + block], np.broadcast_to(residual[t - 1], (block, 3)),
+                               atol=1e-6)
+  assert np.abs(compensated[block] - compensated[block - 1]).max() > 1e-3
+  # A constant offset with blocks: one blind block, then compensated.
+  const, g = read_check.synthetic_episode(np.random.default_rng(9), 40, 30, 0.03, 0.15, 16,
+                                          redraw_every=block)
+  np.testing.assert_allclose((const.actions[:, :3] - g)[block:],
+                             np.broadcast_to(const.perturbation["bias"], (30, 3)), atol=1e-6)
+
+
 def test_goal_noise_changes_only_the_goal_the_proprio_shows():
   noisy, exact = _episode(6, 0.03, hold=5, noise=0.02), _episode(6, 0.03, hold=5)
   np.testing.assert_array_equal(noisy.actions, exact.actions)
@@ -165,6 +192,8 @@ def test_continuing_scores_like_a_reader_where_goals_hold_and_not_at_jumps():
     (dict(episodes=2), r"--episodes must be >= 4, got 2"),
     (dict(bias_redraw=1.5), r"--bias-redraw must be a probability in \[0, 1\], got 1.5"),
     (dict(goal_noise_m=-0.01), r"--goal-noise-m must be >= 0 \(a std in metres\), got -0.01"),
+    (dict(redraw_every=0), r"--redraw-every must be >= 1, got 0"),
+    (dict(redraw_every=40), r"--redraw-every 40 leaves no step after the first block"),
 ])
 def test_bad_arguments_are_named_with_the_fix(change, message):
   with pytest.raises(ValueError, match=message):
