@@ -251,7 +251,8 @@ def main(argv: list[str] | None = None) -> None:
   for stride, rows in phases.items():
     print(f"\nquery stride {stride}:\n" + phase_markdown(rows))
   if args.out:
-    saved = {"data": args.data, "chunk": args.chunk, **table, "phases": phases.get(1, {}),
+    every_step = phases.get(1, next(iter(phases.values()), {}))    # stride 1, else the first
+    saved = {"data": args.data, "chunk": args.chunk, **table, "phases": every_step,
              "phases_by_query_stride": {str(k): v for k, v in phases.items()}}
     with open(args.out, "w") as f:
       json.dump(saved, f, indent=1)
