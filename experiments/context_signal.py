@@ -191,8 +191,7 @@ def phase_table(episodes: Iterable[Episode], chunk: int,
     parts["previous"].append(_residuals(ep, t - chunk))
     parts["y"].append(targets[t, :3] - ep.actions[t - 1, :3])
   if not parts["y"]:
-    return {name: {"windows": 0, "share": 0.0, **_copy_and_reads(None), **_pooled(None)}
-            for name in PHASES}
+    return {name: _empty_phase_row() for name in PHASES}
   y, consequence, previous = (np.concatenate(parts[k]).astype(np.float64)
                               for k in ("y", "residual", "previous"))
   kind = np.concatenate(parts["kind"])
@@ -203,12 +202,16 @@ def phase_table(episodes: Iterable[Episode], chunk: int,
   for i, name in enumerate(PHASES):
     m = kind == i
     if not m.any():
-      table[name] = {"windows": 0, "share": 0.0, **_copy_and_reads(None), **_pooled(None)}
+      table[name] = _empty_phase_row()
       continue
     table[name] = {"windows": int(m.sum()), "share": float(m.mean()),
                    **_copy_and_reads(y[m], consequence[m], previous[m]),
                    **_pooled({k: v[m] for k, v in pooled.items()})}
   return table
+
+
+def _empty_phase_row() -> dict[str, float]:
+  return {"windows": 0, "share": 0.0, **_copy_and_reads(None), **_pooled(None)}
 
 
 def _pooled(residuals: dict[str, np.ndarray] | None) -> dict[str, float]:

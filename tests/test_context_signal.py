@@ -56,11 +56,9 @@ def test_no_biased_windows_and_bad_chunk():
 def test_command_reads_a_dataset_and_writes_the_table(tmp_path, capsys):
   rng = np.random.default_rng(1)
   eps = [_episode(rng, rng.uniform(-0.03, 0.03, 3)) for _ in range(4)]
-  w = store.DatasetWriter(str(tmp_path / "ds"))
-  w.write_shard(0, eps)
-  w.finalize({})
   out = tmp_path / "signal.json"
-  context_signal.main(["--data", str(tmp_path / "ds"), "--chunk", str(CHUNK), "--out", str(out)])
+  context_signal.main(["--data", _write_dataset(tmp_path / "ds", eps), "--chunk", str(CHUNK),
+                       "--out", str(out)])
   saved = json.loads(out.read_text())
   assert saved["chunk"] == CHUNK and saved["switch"] == context_signal.signal_table(eps, CHUNK)["switch"]
   assert "| switches of the compensated bias | 4 |" in capsys.readouterr().out
@@ -83,6 +81,25 @@ def _late_episode(rng, schedule, noise=NOISE):
                  actions=actions, targets=targets, instruction="",
                  perturbation={"bias_pos": schedule[0].tolist(), "bias_schedule": schedule.tolist(),
                                "chunk_steps": CHUNK})
+
+
+def _late_episodes(rng, n):
+  """``n`` six-chunk late-compensation episodes whose bias is kept at each later boundary
+  with probability 0.6 and redrawn otherwise."""
+  eps = []
+  for _ in range(n):
+    s = rng.uniform(-0.03, 0.03, (6, 3))
+    for j in range(1, 6):
+      s[j] = s[j - 1] if rng.random() < 0.6 else s[j]
+    eps.append(_late_episode(rng, s))
+  return eps
+
+
+def _write_dataset(root, episodes):
+  w = store.DatasetWriter(str(root))
+  w.write_shard(0, episodes)
+  w.finalize({})
+  return str(root)
 
 
 def test_redrawn_biases_make_every_change_a_switch_the_last_two_consequences_explain():
@@ -113,13 +130,7 @@ def test_off_the_chunk_grid_the_first_target_never_needs_the_consequence():
   # t = C, 2C, ... see the compensated bias change at their first target; off the grid
   # the change falls later in the target chunk, and copying the last command is as good
   # as any read for the first target.
-  rng = np.random.default_rng(3)
-  eps = []
-  for _ in range(100):
-    s = rng.uniform(-0.03, 0.03, (6, 3))
-    for j in range(1, 6):
-      s[j] = s[j - 1] if rng.random() < 0.6 else s[j]
-    eps.append(_late_episode(rng, s))
+  eps = _late_episodes(np.random.default_rng(3), 100)
   table = context_signal.phase_table(eps, CHUNK)
   grid_switch, grid, off_first, off_switch, off = (table[n] for n in context_signal.PHASES)
   assert off_first["windows"] == 0                                   # the executed commands are the targets
@@ -189,12 +200,7 @@ def test_pooled_reads_tell_a_switch_the_context_shows_from_one_it_hides():
   # the switches: the pooled read, one coefficient for blind and compensating chunks
   # alike, removes only part of the bias there.
   rng = np.random.default_rng(5)
-  late = []
-  for _ in range(150):
-    s = rng.uniform(-0.03, 0.03, (6, 3))
-    for j in range(1, 6):
-      s[j] = s[j - 1] if rng.random() < 0.6 else s[j]
-    late.append(_late_episode(rng, s))
+  late = _late_episodes(rng, 150)
   grid = context_signal.phase_table(late, CHUNK, query_stride=CHUNK)
   switch, other = grid[context_signal.PHASES[0]], grid[context_signal.PHASES[1]]
   assert all(grid[n]["windows"] == 0 for n in context_signal.PHASES[2:])
@@ -217,11 +223,9 @@ def test_pooled_reads_tell_a_switch_the_context_shows_from_one_it_hides():
 def test_command_writes_one_phase_table_per_query_stride(tmp_path, capsys):
   rng = np.random.default_rng(6)
   eps = [_mixed_episode(rng, rng.uniform(-0.03, 0.03, 3), [0, 2]) for _ in range(3)]
-  w = store.DatasetWriter(str(tmp_path / "ds"))
-  w.write_shard(0, eps)
-  w.finalize({})
   out = tmp_path / "signal.json"
-  context_signal.main(["--data", str(tmp_path / "ds"), "--query-stride", "1", "10", "--out", str(out)])
+  context_signal.main(["--data", _write_dataset(tmp_path / "ds", eps), "--query-stride", "1", "10",
+                       "--out", str(out)])
   saved = json.loads(out.read_text())
   assert set(saved["phases_by_query_stride"]) == {"1", "10"}
   assert saved["phases_by_query_stride"]["10"] == json.loads(json.dumps(
