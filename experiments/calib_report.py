@@ -6,7 +6,8 @@ against exact eviction, the goals, the commands it is given), ``OUT/success_vs_b
 
 The output root holds the bounds' evaluations, ``bound_dir``, and one run directory per
 (variant, seed), ``run_path``: its ``eval/calib-GROUP/results.json`` for the ``EVALS``
-groups (and ``eval/FAST_CHECK``), ``probe/probe.json`` and ``config.json``.
+groups (and ``eval/FAST_CHECK``), ``probe/probe.json`` (and ``probe_step_dir``'s for earlier
+checkpoints) and ``config.json``.
 """
 
 from __future__ import annotations
@@ -130,6 +131,24 @@ def reported_runs(args: CalibArgs) -> dict[str, list[int]]:
 def _probe(args: CalibArgs, name: str, seed: int) -> dict | None:
   f = run_path(args, name, seed) / "probe" / "probe.json"
   return json.loads(f.read_text()) if f.is_file() else None
+
+
+def probe_step_dir(run: Path, step: int) -> Path:
+  """Where the probe of checkpoint ``step`` of ``run`` goes (``calib_tables --probe-every``)."""
+  return run / "probe" / f"step-{step}"
+
+
+def probes_over_training(args: CalibArgs, name: str, seed: int) -> list[tuple[int | None, dict]]:
+  """(step, probe.json) of every probed checkpoint of a run, in step order, the final one
+  last; empty unless earlier checkpoints were probed."""
+  run = run_path(args, name, seed)
+  earlier = sorted((int(d.name.removeprefix("step-")), d) for d in run.glob("probe/step-*")
+                   if (d / "probe.json").is_file())
+  final = _probe(args, name, seed)
+  if not earlier or final is None:
+    return []
+  return ([(step, json.loads((d / "probe.json").read_text())) for step, d in earlier]
+          + [(final.get("policy", {}).get("checkpoint_step"), final)])
 
 
 def _table(rows: list[tuple[str, str, dict[str, dict | None]]]) -> list[str]:
@@ -315,6 +334,18 @@ def report(args: CalibArgs, commands: list[str]) -> str:
       cols.append(", ".join("never" if c is None else str(c) for c in conv) or "–")
       md.append(f"| {v} | " + " | ".join(cols) + " |")
     md.append("")
+  over_training = {run_name(v, s): probes for v in names for s in seeds[v]
+                   for probes in [probes_over_training(args, v, s)] if probes}
+  if over_training:
+    md += ["### The probe over training (`--probe-every`)", "",
+           "The same probe on the run's earlier checkpoints: slopes still moving towards 1, 1, 0, 1, 1 "
+           "at the last step say the budget ended before the read was learned.", "",
+           "| run | step | " + " | ".join(PROBE_KINDS) + " |", "|---|---:|" + "---:|" * len(PROBE_KINDS)]
+    for run, probes in over_training.items():
+      for step, p in probes:
+        md.append(f"| {run} | {'final' if step is None else step} | " + " | ".join(
+            f"{p['slopes'][k]['slope']:.2f}" if k in p["slopes"] else "–" for k in PROBE_KINDS) + " |")
+    md.append("")
   fast = {v: episodes_of([run_path(args, v, 0) / "eval" / FAST_CHECK]) for v in names}
   fast = {v: e for v, e in fast.items() if e}
   if fast:
@@ -346,6 +377,8 @@ def report(args: CalibArgs, commands: list[str]) -> str:
   (out / "RESULTS.md").write_text(text)
   (out / "summary.json").write_text(json.dumps(
       {"args": dataclasses.asdict(args), "cells": cells, "bounds": bound_cells, "paired": pair_cols,
-       "slopes": slopes, "switch": switch, "goals": goals}, indent=1, default=float))
+       "slopes": slopes, "switch": switch, "goals": goals,
+       "slopes_over_training": {run: [[step, {k: v["slope"] for k, v in p["slopes"].items()}]
+                                      for step, p in probes] for run, probes in over_training.items()}}, indent=1, default=float))
   print(text)
   return text

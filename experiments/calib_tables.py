@@ -17,7 +17,8 @@ Stages (each skips what ``--out`` already holds, so calls can add seeds or varia
             ``frames_per_batch`` valid frames per step), then ``reflective-jax probe``,
             then evaluate (``main``: nominal and hard Rob. Calib-dagger, N =
             ``eval_episodes_per_task`` x 9 per cell; ``extra``: extrapolation Rob.
-            Calib-dagger and hard Camera-dagger, fewer); names in ``--export`` are
+            Calib-dagger and hard Camera-dagger, fewer); with ``--probe-every N`` each
+            earlier checkpoint (every N steps) is probed too; names in ``--export`` are
             packaged (bf16) into OUT/export/NAME;
   report    ``experiments/calib_report.py``: OUT/RESULTS.md (Table 2 with the bounds,
             Tables 3a/3b, every variant paired with the reactive one of its action space
@@ -42,7 +43,7 @@ from pathlib import Path
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 from experiments import calib_common, calib_report, workers
 from experiments.calib_report import (BOUNDS, EVALS, FAST_CHECK, VARIANTS, bound_dir,
-                                      results_in, run_path)
+                                      probe_step_dir, results_in, run_path)
 from experiments.paper_report import rate_cell, run_name, shell_command
 
 STAGES = ("generate", "bounds", "train", "report")
@@ -95,6 +96,10 @@ class CalibArgs:
   """also evaluate K > 1 variants' main cells with fast eviction (seed 0 only)"""
   probe_examples: int = 48
   switch_episodes: int = 32
+  probe_every: int = 0
+  """> 0: save a checkpoint every N steps (it sets ``--ckpt-every N`` and keeps them all) and
+  probe each earlier one too (RUN/probe/step-S/, after the evaluations); the report shows
+  the slopes over training, i.e. whether the read is still being learned when the budget ends"""
   parallel: int = 2
   export: tuple[str, ...] = ()
   """run names (VARIANT or VARIANT-seedS) to package as bf16 checkpoints in OUT/export/"""
@@ -131,6 +136,9 @@ def check(args: CalibArgs) -> None:
   bad = [s for s in args.stages if s not in STAGES]
   if bad:
     raise ValueError(f"unknown stages {bad}; valid: {list(STAGES)}")
+  if args.probe_every < 0:
+    raise ValueError(f"--probe-every {args.probe_every}: give a step interval > 0, or 0 to probe "
+                     "only the final checkpoint")
   if not args.seeds or len(set(args.seeds)) != len(args.seeds) or min(args.seeds) < 0:
     raise ValueError(f"--seeds {list(args.seeds)}: give distinct seeds >= 0, e.g. --seeds 0 1 2")
   runs = {run_name(v, s) for v in VARIANTS for s in range(100)}
@@ -169,10 +177,17 @@ def batch_size(args: CalibArgs, name: str) -> int:
 
 
 def _train_argv(args: CalibArgs, name: str, batch: int, seed: int) -> list[str]:
-  return (["train", name, "--data.path", str(_data(args)), "--run-dir", str(run_path(args, name, seed)),
+  """With ``probe_every`` its checkpoint flags come last, overriding any in ``train_flags``:
+  a checkpoint every ``probe_every`` steps, all kept (one more for a time-limit cut)."""
+  argv = (["train", name, "--data.path", str(_data(args)), "--run-dir", str(run_path(args, name, seed)),
            "--data.batch-size", str(batch), "--model.image-size", str(args.image_size),
            "--seed", str(seed)] + (["--steps", str(args.steps), "--ckpt-every", str(args.steps)]
                                    if args.steps > 0 else []) + shlex.split(args.train_flags))
+  if args.probe_every > 0:
+    from reflective_jax.train import loop  # pylint: disable=import-outside-toplevel
+    steps = loop.parse(argv[1:]).steps
+    argv += ["--ckpt-every", str(args.probe_every), "--keep", str(steps // args.probe_every + 2)]
+  return argv
 
 
 def train_argv(args: CalibArgs, name: str, seed: int = 0) -> list[str]:
@@ -191,10 +206,21 @@ def eval_argv(args: CalibArgs, group: str, out: Path, run_dir: str = "", policy:
   return argv
 
 
-def probe_argv(args: CalibArgs, run_dir: Path) -> list[str]:
-  return ["probe", "--run-dir", str(run_dir), "--examples", str(args.probe_examples),
-          "--switch-episodes", str(args.switch_episodes), "--image-size", str(args.image_size),
-          "--out", str(run_dir / "probe")] + (["--tasks", *args.tasks] if args.tasks else [])
+def probe_argv(args: CalibArgs, run_dir: Path, step: int | None = None) -> list[str]:
+  """The final checkpoint's probe (into RUN/probe), or checkpoint ``step``'s (RUN/probe/step-S)."""
+  out = run_dir / "probe" if step is None else probe_step_dir(run_dir, step)
+  return (["probe", "--run-dir", str(run_dir), "--examples", str(args.probe_examples),
+           "--switch-episodes", str(args.switch_episodes), "--image-size", str(args.image_size),
+           "--out", str(out)] + (["--step", str(step)] if step is not None else [])
+          + (["--tasks", *args.tasks] if args.tasks else []))
+
+
+def earlier_steps(args: CalibArgs, run_dir: Path) -> list[int]:
+  """The checkpoints before the final one that ``probe_every`` has probed (none without it)."""
+  from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
+  if args.probe_every <= 0 or not run_dir.is_dir():
+    return []
+  return sorted(checkpoint.existing_steps(str(run_dir)))[:-1]
 
 
 def _eval_dirs(args: CalibArgs, name: str, seed: int) -> dict[str, Path]:
@@ -251,8 +277,8 @@ def train_and_eval_one(args: CalibArgs, name: str, seed: int) -> None:
     print(f"[{run.name}] {shell_command(argv)}", flush=True)
     loop.train(cfg.replace(resume=bool(steps), overwrite=not steps, progress=False))
   su = suites.environment(suites.get_suite("calib"), args.image_size)
+  import tyro  # pylint: disable=import-outside-toplevel
   if not (run / "probe" / "probe.json").is_file():
-    import tyro  # pylint: disable=import-outside-toplevel
     argv = probe_argv(args, run)
     print(f"calib: {shell_command(argv)}", flush=True)
     probe.probe(tyro.cli(probe.ProbeArgs, args=argv[1:]), su=su)
@@ -261,6 +287,11 @@ def train_and_eval_one(args: CalibArgs, name: str, seed: int) -> None:
       fast = group == FAST_CHECK
       _eval(eval_argv(args, "main" if fast else group, out, str(run), eviction="fast" if fast else None),
             su, run.name)
+  for step in earlier_steps(args, run):
+    if not (probe_step_dir(run, step) / "probe.json").is_file():
+      argv = probe_argv(args, run, step)
+      print(f"calib: {shell_command(argv)}", flush=True)
+      probe.probe(tyro.cli(probe.ProbeArgs, args=argv[1:]), su=su)
   if run.name in args.export:
     export(args, run)
 
@@ -301,6 +332,7 @@ def export(args: CalibArgs, run: Path) -> Path:
 def _evaluated(args: CalibArgs, name: str, seed: int) -> bool:
   run = run_path(args, name, seed)
   done = all((d / "results.json").is_file() for d in _eval_dirs(args, name, seed).values())
+  done = done and all((probe_step_dir(run, s) / "probe.json").is_file() for s in earlier_steps(args, run))
   return done and (run / "probe" / "probe.json").is_file() and (
       run.name not in args.export or (Path(args.out) / "export" / run.name / "PROVENANCE.md").is_file())
 
@@ -336,6 +368,7 @@ def commands(args: CalibArgs, runs: dict[str, list[int]]) -> list[str]:
       cmds.append(shell_command(_train_argv(args, v, batch, s)))
       cmds += [shell_command(eval_argv(args, g, run / "eval" / f"calib-{g}", str(run))) for g in EVALS]
       cmds.append(shell_command(probe_argv(args, run)))
+      cmds += [shell_command(probe_argv(args, run, step)) for step in earlier_steps(args, run)]
   return cmds
 
 

@@ -132,3 +132,38 @@ def test_every_variant_is_a_registered_experiment_of_its_context_and_k():
   for name, (_, k) in cr.VARIANTS.items():
     cfg = experiments.get_experiment(name)()
     assert cfg.name == name and cfg.model.context_frames == k, name
+
+
+def test_probe_every_keeps_the_checkpoints_probes_each_and_reports_the_slopes_over_training(made):
+  args = ct.dataclasses.replace(made, probe_every=1000, train_flags="--ckpt-every 500")
+  argv = ct._train_argv(args, "calib_oao_k4", 64, 0)
+  from reflective_jax.train import loop
+  cfg = loop.parse(argv[1:])
+  assert (cfg.ckpt_every, cfg.keep) == (1000, cfg.steps // 1000 + 2)   # overrides the train flags
+  run = pathlib.Path(made.out) / "calib_oao_k4"
+  assert ct.earlier_steps(args, run) == [] and ct._evaluated(args, "calib_oao_k4", 0)
+  for step in (1000, 2000, 3000):
+    (run / "checkpoints" / str(step)).mkdir(parents=True)
+  assert ct.earlier_steps(args, run) == [1000, 2000] and ct.earlier_steps(made, run) == []
+  assert not ct._evaluated(args, "calib_oao_k4", 0)       # the earlier probes are still to run
+  argv = ct.probe_argv(args, run, 2000)
+  assert argv[argv.index("--step") + 1] == "2000"
+  assert argv[argv.index("--out") + 1] == str(cr.probe_step_dir(run, 2000))
+  assert "--step" not in ct.probe_argv(args, run)
+  for step, gain in ((1000, 0.1), (2000, 0.4)):
+    _probe(cr.probe_step_dir(run, step), {"proprio": gain, "actions": 1.0, "both": gain - 1.0})
+  assert ct._evaluated(args, "calib_oao_k4", 0)
+  final = json.loads((run / "probe" / "probe.json").read_text())
+  (run / "probe" / "probe.json").write_text(json.dumps({**final, "policy": {"checkpoint_step": 3000}}))
+  assert [s for s, _ in cr.probes_over_training(args, "calib_oao_k4", 0)] == [1000, 2000, 3000]
+  assert cr.probes_over_training(args, "calib_oao_k4", 1) == []       # no earlier probes
+  text = ct.report(args)
+  assert "### The probe over training" in text
+  assert "| calib_oao_k4 | 2000 | 0.40 | 1.00 | -0.60 | – | – |" in text
+  assert "| calib_oao_k4 | 3000 | 0.95 | 1.05 | 0.05 | – | – |" in text
+  assert "--step 1000" in text                              # the earlier probes' commands
+  summary = json.loads((pathlib.Path(made.out) / "summary.json").read_text())
+  assert summary["slopes_over_training"]["calib_oao_k4"][0] == [1000, {"proprio": 0.1, "actions": 1.0,
+                                                                       "both": -0.9}]
+  with pytest.raises(ValueError, match="--probe-every"):
+    ct.check(ct.CalibArgs(probe_every=-1))

@@ -357,3 +357,12 @@ def test_bad_input_and_cli(capsys):
   assert flops.train_flops_per_example(padded) == flops.train_flops_per_example(MODEL)
   assert flops.tokens_per_example(padded) == flops.tokens_per_example(MODEL)
   assert flops.throughput(MODEL, 8, 1.0, jax.devices())["mfu"] is None
+
+
+def test_loaded_step_is_the_asked_or_the_latest_checkpoint(tmp_path):
+  for step in (100, 300, 20):
+    (tmp_path / ckpt_lib.CKPT_DIR / str(step)).mkdir(parents=True)
+  (tmp_path / ckpt_lib.CKPT_DIR / "300.orbax-checkpoint-tmp").mkdir()   # not a finished step
+  assert ckpt_lib.loaded_step(str(tmp_path)) == 300
+  assert ckpt_lib.loaded_step(str(tmp_path), 20) == 20
+  assert ckpt_lib.loaded_step(str(tmp_path / "elsewhere")) is None

@@ -308,7 +308,8 @@ def chunks_to_converge(d_mean: Sequence[float], switch_chunk: int, below: float)
 
 # ----------------------------------------------------------------------------- command
 def load(run_dir: str, step: int | None, num_steps: int | None, image_size: int):
-  """(VLAPolicy with exact eviction, description) of a checkpoint, checked against the suite."""
+  """(VLAPolicy with exact eviction, description) of a checkpoint, checked against the suite;
+  the description names the step loaded (None for a packaged checkpoint)."""
   from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
   if not run_dir:
     raise ValueError("--run-dir is required (a training run directory or a packaged checkpoint)")
@@ -316,7 +317,8 @@ def load(run_dir: str, step: int | None, num_steps: int | None, image_size: int)
   policies.check_compatible(tcfg.model, image_size)
   pol = policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction="exact",
                                              num_steps=num_steps)
-  return pol, {"experiment": tcfg.name, "context": tcfg.model.context,
+  return pol, {"experiment": tcfg.name, "checkpoint_step": checkpoint.loaded_step(run_dir, step),
+               "context": tcfg.model.context,
                "context_frames": tcfg.model.context_frames,
                "relative_action_dims": list(tcfg.data.relative_action_dims)}
 

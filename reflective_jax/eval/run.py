@@ -102,11 +102,10 @@ def load_policy(args: EvalArgs, su: suite_lib.Suite):
   pol = policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction=args.eviction,
                                              num_steps=args.num_denoise_steps,
                                              blind_context=args.blind_context)
-  steps = checkpoint.existing_steps(args.run_dir)
   desc = {"kind": "vla", "experiment": tcfg.name, "model": cfg.name, "context": cfg.context,
           "context_frames": cfg.context_frames, "chunk": cfg.chunk, "eviction": args.eviction,
           "num_denoise_steps": args.num_denoise_steps or cfg.num_denoise_steps,
-          "checkpoint_step": args.step if args.step is not None else (steps[-1] if steps else None),
+          "checkpoint_step": checkpoint.loaded_step(args.run_dir, args.step),
           "blind_context": args.blind_context}
   return pol, desc
 

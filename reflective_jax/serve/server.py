@@ -334,14 +334,9 @@ class Running:
     self.stop()
 
 
-def _latest_step(run_dir: str) -> int | None:
-  from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
-  steps = checkpoint.existing_steps(run_dir)
-  return steps[-1] if steps else None
-
-
 def main(argv: list[str] | None = None) -> None:
   import tyro  # pylint: disable=import-outside-toplevel
+  from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
   args = tyro.cli(ServeArgs, args=sys.argv[1:] if argv is None else argv,
                   prog="reflective-jax serve", description=__doc__)
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
@@ -349,8 +344,8 @@ def main(argv: list[str] | None = None) -> None:
   server = PolicyServer(policy, max_sessions=args.max_sessions, max_batch=args.max_batch,
                         batch_sizes=args.batch_sizes, batch_window_ms=args.batch_window_ms, seed=args.seed,
                         max_frame_mb=args.max_frame_mb, idle_timeout_s=args.idle_timeout_s,
-                        metadata={"run_dir": args.run_dir, "checkpoint_step": args.step
-                                  if args.step is not None else _latest_step(args.run_dir)})
+                        metadata={"run_dir": args.run_dir,
+                                  "checkpoint_step": checkpoint.loaded_step(args.run_dir, args.step)})
   t0 = time.perf_counter()
   times = server.warmup()
   log.info("compiled and warmed up batch sizes %s in %.1f s", list(times), time.perf_counter() - t0)

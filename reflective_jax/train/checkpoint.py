@@ -52,6 +52,13 @@ def existing_steps(run_dir: str) -> list[int]:
   return sorted(int(d) for d in os.listdir(path) if d.isdigit())
 
 
+def loaded_step(run_dir: str, step: int | None = None) -> int | None:
+  """The step ``load_for_inference(run_dir, step)`` restores: ``step``, else the latest
+  checkpoint's (None for a packaged checkpoint, which has no steps)."""
+  steps = existing_steps(run_dir)
+  return step if step is not None else (steps[-1] if steps else None)
+
+
 def holds_run(run_dir: str) -> bool:
   return bool(existing_steps(run_dir)) or os.path.exists(os.path.join(run_dir, "metrics.jsonl"))
 
