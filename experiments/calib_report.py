@@ -25,6 +25,9 @@ from experiments import calib_common
 from experiments.paper_report import rate_cell, run_name
 from reflective_jax.eval.probe import CONTEXT_KINDS, KINDS as PROBE_KINDS
 
+PROBE_LABELS = {"proprio": "proprio", "actions": "actions", "both": "both",
+                "consequence": "last consequence", "outcome": "outcome"}   # column heads, by probe kind
+
 if TYPE_CHECKING:
   from experiments.calib_tables import CalibArgs
 
@@ -317,8 +320,8 @@ def report(args: CalibArgs, commands: list[str]) -> str:
            "a reactive one exactly 0 in the first four, and in outcome its own response to the current "
            "frame. Mean ± sd over seeds; the bias switch: chunks after the "
            "switch until the achieved paths are within 0.3 of the bias difference.", "",
-           "| run | proprio | actions | both | last consequence | outcome | switch: chunks to re-converge |",
-           "|---|---:|---:|---:|---:|---:|---:|"]
+           "| run | " + " | ".join(PROBE_LABELS[k] for k in PROBE_KINDS) + " | switch: chunks to re-converge |",
+           "|---|" + "---:|" * (len(PROBE_KINDS) + 1)]
     for v in names:
       if not slopes[v]:
         continue
@@ -340,7 +343,7 @@ def report(args: CalibArgs, commands: list[str]) -> str:
     md += ["### The probe over training (`--probe-every`)", "",
            "The same probe on the run's earlier checkpoints: slopes still moving towards 1, 1, 0, 1, 1 "
            "at the last step say the budget ended before the read was learned.", "",
-           "| run | step | " + " | ".join(PROBE_KINDS) + " |", "|---|---:|" + "---:|" * len(PROBE_KINDS)]
+           "| run | step | " + " | ".join(PROBE_LABELS[k] for k in PROBE_KINDS) + " |", "|---|---:|" + "---:|" * len(PROBE_KINDS)]
     for run, probes in over_training.items():
       for step, p in probes:
         md.append(f"| {run} | {'final' if step is None else step} | " + " | ".join(
