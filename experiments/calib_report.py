@@ -343,7 +343,8 @@ def report(args: CalibArgs, commands: list[str]) -> str:
     md += ["### The probe over training (`--probe-every`)", "",
            "The same probe on the run's earlier checkpoints: slopes still moving towards 1, 1, 0, 1, 1 "
            "at the last step say the budget ended before the read was learned.", "",
-           "| run | step | " + " | ".join(PROBE_LABELS[k] for k in PROBE_KINDS) + " |", "|---|---:|" + "---:|" * len(PROBE_KINDS)]
+           "| run | step | " + " | ".join(PROBE_LABELS[k] for k in PROBE_KINDS) + " |",
+           "|---|---:|" + "---:|" * len(PROBE_KINDS)]
     for run, probes in over_training.items():
       for step, p in probes:
         md.append(f"| {run} | {'final' if step is None else step} | " + " | ".join(
@@ -382,6 +383,7 @@ def report(args: CalibArgs, commands: list[str]) -> str:
       {"args": dataclasses.asdict(args), "cells": cells, "bounds": bound_cells, "paired": pair_cols,
        "slopes": slopes, "switch": switch, "goals": goals,
        "slopes_over_training": {run: [[step, {k: v["slope"] for k, v in p["slopes"].items()}]
-                                      for step, p in probes] for run, probes in over_training.items()}}, indent=1, default=float))
+                                      for step, p in probes] for run, probes in over_training.items()}},
+      indent=1, default=float))
   print(text)
   return text

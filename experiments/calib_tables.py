@@ -241,6 +241,14 @@ def _eval(argv: list[str], su, label: str) -> None:
   eval_run.evaluate(dataclasses.replace(eargs, label=label, progress=False), su=su)
 
 
+def _probe(argv: list[str], su) -> None:
+  """Runs ``reflective-jax probe ARGV`` in this process on environment ``su``."""
+  import tyro  # pylint: disable=import-outside-toplevel
+  from reflective_jax.eval import probe  # pylint: disable=import-outside-toplevel
+  print(f"calib: {shell_command(argv)}", flush=True)
+  probe.probe(tyro.cli(probe.ProbeArgs, args=argv[1:]), su=su)
+
+
 def generate(args: CalibArgs) -> None:
   """In a child process, so the GPU memory MJX took is released before training starts."""
   from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
@@ -267,7 +275,7 @@ def train_and_eval_one(args: CalibArgs, name: str, seed: int) -> None:
   and the evaluations share one environment (one compiled rollout). The probe, the
   cheaper measurement, comes first, so a run cut during its evaluations still says
   whether the policy reads its context."""
-  from reflective_jax.eval import probe, suites  # pylint: disable=import-outside-toplevel
+  from reflective_jax.eval import suites  # pylint: disable=import-outside-toplevel
   from reflective_jax.train import checkpoint, loop  # pylint: disable=import-outside-toplevel
   run = run_path(args, name, seed)
   argv = train_argv(args, name, seed)
@@ -277,11 +285,8 @@ def train_and_eval_one(args: CalibArgs, name: str, seed: int) -> None:
     print(f"[{run.name}] {shell_command(argv)}", flush=True)
     loop.train(cfg.replace(resume=bool(steps), overwrite=not steps, progress=False))
   su = suites.environment(suites.get_suite("calib"), args.image_size)
-  import tyro  # pylint: disable=import-outside-toplevel
   if not (run / "probe" / "probe.json").is_file():
-    argv = probe_argv(args, run)
-    print(f"calib: {shell_command(argv)}", flush=True)
-    probe.probe(tyro.cli(probe.ProbeArgs, args=argv[1:]), su=su)
+    _probe(probe_argv(args, run), su)
   for group, out in _eval_dirs(args, name, seed).items():
     if not (out / "results.json").is_file():
       fast = group == FAST_CHECK
@@ -289,9 +294,7 @@ def train_and_eval_one(args: CalibArgs, name: str, seed: int) -> None:
             su, run.name)
   for step in earlier_steps(args, run):
     if not (probe_step_dir(run, step) / "probe.json").is_file():
-      argv = probe_argv(args, run, step)
-      print(f"calib: {shell_command(argv)}", flush=True)
-      probe.probe(tyro.cli(probe.ProbeArgs, args=argv[1:]), su=su)
+      _probe(probe_argv(args, run, step), su)
   if run.name in args.export:
     export(args, run)
 
@@ -332,7 +335,8 @@ def export(args: CalibArgs, run: Path) -> Path:
 def _evaluated(args: CalibArgs, name: str, seed: int) -> bool:
   run = run_path(args, name, seed)
   done = all((d / "results.json").is_file() for d in _eval_dirs(args, name, seed).values())
-  done = done and all((probe_step_dir(run, s) / "probe.json").is_file() for s in earlier_steps(args, run))
+  done = done and all((probe_step_dir(run, s) / "probe.json").is_file()
+                      for s in earlier_steps(args, run))
   return done and (run / "probe" / "probe.json").is_file() and (
       run.name not in args.export or (Path(args.out) / "export" / run.name / "PROVENANCE.md").is_file())
 

@@ -2,6 +2,7 @@
 it lists and the report it writes, on synthetic evaluation and probe files whose numbers
 are known."""
 
+import dataclasses
 import json
 import pathlib
 
@@ -135,7 +136,7 @@ def test_every_variant_is_a_registered_experiment_of_its_context_and_k():
 
 
 def test_probe_every_keeps_the_checkpoints_probes_each_and_reports_the_slopes_over_training(made):
-  args = ct.dataclasses.replace(made, probe_every=1000, train_flags="--ckpt-every 500")
+  args = dataclasses.replace(made, probe_every=1000, train_flags="--ckpt-every 500")
   argv = ct._train_argv(args, "calib_oao_k4", 64, 0)
   from reflective_jax.train import loop
   cfg = loop.parse(argv[1:])
