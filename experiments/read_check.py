@@ -91,7 +91,10 @@ class ReadCheckArgs:
   """experiments to train (calibration-family names; their model is overridden by
   ``--train-flags``)"""
   episodes: int = 256
-  """training episodes (the held-out set has a quarter as many, from another seed)"""
+  """training episodes"""
+  held_out_episodes: int = 0
+  """held-out episodes, from another seed; 0: a quarter of ``episodes``. Runs with the same
+  count and seed score on the same held-out episodes, whatever their training set"""
   steps_per_episode: int = 80
   bias_m: float = 0.03
   """half-range of the hidden offset per axis, metres (the calibration suite's training band)"""
@@ -310,7 +313,7 @@ def check(args: ReadCheckArgs) -> None:
       raise ValueError(f"--frames-per-batch {args.frames_per_batch} is not divisible by K={k} of "
                        f"{name}; use a multiple of {k}")
   for field, low in (("goal_hold", 1), ("episodes", 4), ("steps", 1), ("eval_every", 0),
-                     ("eval_examples", 1), ("redraw_every", 1)):
+                     ("eval_examples", 1), ("redraw_every", 1), ("held_out_episodes", 0)):
     if getattr(args, field) < low:
       raise ValueError(f"--{field.replace('_', '-')} must be >= {low}, got {getattr(args, field)}")
   if not 0.0 <= args.bias_redraw <= 1.0:
@@ -328,7 +331,8 @@ def run(args: ReadCheckArgs) -> dict:
   out = Path(args.out)
   train_data = write_dataset(str(out / "data"), args.episodes, args.seed, args)
   clean = str(out / "held_out_clean") if args.goal_noise_m > 0 else None
-  held_out = write_dataset(str(out / "held_out"), args.episodes // 4, args.seed + 1000, args, clean)
+  held_out = write_dataset(str(out / "held_out"), args.held_out_episodes or args.episodes // 4,
+                           args.seed + 1000, args, clean)
   results = {"args": dataclasses.asdict(args), "variants": {}}
   for name in args.variants:
     argv = train_argv(args, name, train_data)

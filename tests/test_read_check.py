@@ -4,6 +4,7 @@ keep that, and its scores give known answers for a reader, a reactive and a cont
 policy."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -193,6 +194,7 @@ def test_continuing_scores_like_a_reader_where_goals_hold_and_not_at_jumps():
     (dict(bias_redraw=1.5), r"--bias-redraw must be a probability in \[0, 1\], got 1.5"),
     (dict(goal_noise_m=-0.01), r"--goal-noise-m must be >= 0 \(a std in metres\), got -0.01"),
     (dict(redraw_every=0), r"--redraw-every must be >= 1, got 0"),
+    (dict(held_out_episodes=-1), r"--held-out-episodes must be >= 0, got -1"),
     (dict(redraw_every=40), r"--redraw-every 40 leaves no step after the first block"),
 ])
 def test_bad_arguments_are_named_with_the_fix(change, message):
@@ -204,10 +206,12 @@ def test_bad_arguments_are_named_with_the_fix(change, message):
 def test_run_trains_scores_and_writes_the_table(tmp_path):
   args = dataclasses.replace(ARGS, out=str(tmp_path), variants=("calib_oao_k4",), steps=2,
                              eval_examples=8, frames_per_batch=32, bias_redraw=0.25,
-                             goal_noise_m=0.02,
+                             goal_noise_m=0.02, held_out_episodes=3,
                              train_flags=read_check.CPU_MODEL_FLAGS + " --data.num-workers 0")
   results = read_check.run(args)
   r = results["variants"]["calib_oao_k4"]
   assert r["examples"] == 8 and np.isfinite(r["rms_mm"]) and "continue_mm" in r
   assert "| calib_oao_k4 |" in (tmp_path / "results.md").read_text()
   assert (tmp_path / "held_out_clean").is_dir()                   # scored against true goals
+  index = json.loads((tmp_path / "held_out" / "index.json").read_text())
+  assert sum(s["num_episodes"] for s in index["shards"]) == 3     # --held-out-episodes, not a quarter
