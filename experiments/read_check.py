@@ -29,6 +29,10 @@ bias changes mid-episode, the expert compensates late, and the plan comes from i
   goal_noise_m s  the proprio shows the goal plus fresh N(0, s^2) noise per axis at every
                   step (the plan known only roughly); scores use the true goal, from a
                   noise-free copy of the held-out episodes read in lockstep.
+  goal_in_image   the proprio's goal dims are zero and the image shows the goal instead
+                  (``goal_image``: a red spot at its (x, y) and a green one at its (x, z)),
+                  so the plan has to be learned from pixels, as in the suite; scores use
+                  the true goal from the held-out episodes' copy, as with goal noise.
   redraw_every C  the offset may change only at steps C, 2C, ... (each with probability
                   bias_redraw) and the commands compensate it C steps late: the commands
                   of block j compensate block j-1's offset, block 0's nothing (the suite's
@@ -107,6 +111,8 @@ class ReadCheckArgs:
   docstring); 0: one offset per episode"""
   goal_noise_m: float = 0.0
   """std (m) of the noise on the goal the proprio shows, fresh at every step; 0: exact"""
+  goal_in_image: bool = False
+  """the goal drawn in the image instead of given in the proprio (module docstring)"""
   redraw_every: int = 1
   """steps between the offset's possible changes, compensated this many steps late (module
   docstring); 1: at every step, one step late"""
@@ -124,10 +130,11 @@ class ReadCheckArgs:
 
 def synthetic_episode(rng: np.random.Generator, steps: int, goal_hold: int, bias_m: float,
                       goal_m: float, image_size: int, bias_redraw: float = 0.0,
-                      goal_noise_m: float = 0.0,
-                      redraw_every: int = 1) -> tuple[Episode, np.ndarray]:
+                      goal_noise_m: float = 0.0, redraw_every: int = 1,
+                      goal_in_image: bool = False) -> tuple[Episode, np.ndarray]:
   """One episode of the module docstring's process, and its true goals float[T, 3] (the
-  proprio's goal dims are these plus the noise). ``perturbation['bias']`` is the offset
+  proprio's goal dims are these plus the noise; with ``goal_in_image`` they are zero and
+  the image is ``goal_image`` of them). ``perturbation['bias']`` is the offset
   at step 0; with redraws, ``perturbation['redraws']`` counts its changes; with
   ``redraw_every`` > 1, ``perturbation['blind_steps']`` is that block length."""
   bias = rng.uniform(-bias_m, bias_m, 3).astype(np.float32)
@@ -157,11 +164,31 @@ def synthetic_episode(rng: np.random.Generator, steps: int, goal_hold: int, bias
   proprio[:, POSITION], proprio[:, GOAL] = achieved, goals
   if goal_noise_m > 0:
     proprio[:, GOAL] += rng.normal(0.0, goal_noise_m, (steps, 3)).astype(np.float32)
+  if goal_in_image:
+    images = goal_image(proprio[:, GOAL], goal_m, image_size)
+    proprio[:, GOAL] = 0.0
+  else:
+    images = np.zeros((steps, image_size, image_size, 3), np.uint8)
   perturbation = ({"bias": bias.tolist()} | ({"redraws": redraws} if bias_redraw > 0 else {})
                   | ({"blind_steps": redraw_every} if redraw_every > 1 else {}))
-  return Episode(images={CAMERA: np.zeros((steps, image_size, image_size, 3), np.uint8)},
-                 proprio=proprio, actions=actions, instruction="reach the goal",
+  return Episode(images={CAMERA: images}, proprio=proprio, actions=actions, instruction="reach the goal",
                  task_name="read_check", perturbation=perturbation), goals
+
+
+def goal_image(goals: np.ndarray, goal_m: float, image_size: int,
+               spot_px: float = 1.0) -> np.ndarray:
+  """uint8[T, S, S, 3] from goals float[T, 3] in +-``goal_m``: a Gaussian spot of std
+  ``spot_px`` pixels, peak 255, in red at column x, row y and in green at column x, row z
+  (each axis's range spanning pixel centres 0..S-1, so the spot's intensities place it
+  below a pixel); blue is zero."""
+  px = (np.clip(goals, -goal_m, goal_m) / goal_m + 1.0) / 2.0 * (image_size - 1)   # [T, 3]
+  grid = np.arange(image_size, dtype=np.float32)
+  bump = lambda c: np.exp(-0.5 * np.square((grid - c[:, None]) / spot_px))       # [T, S]
+  x, y, z = bump(px[:, 0]), bump(px[:, 1]), bump(px[:, 2])
+  image = np.zeros((len(goals), image_size, image_size, 3), np.float32)
+  image[..., 0] = y[:, :, None] * x[:, None, :]
+  image[..., 1] = z[:, :, None] * x[:, None, :]
+  return np.round(image * 255).astype(np.uint8)
 
 
 def write_dataset(root: str, episodes: int, seed: int, args: ReadCheckArgs,
@@ -178,7 +205,7 @@ def write_dataset(root: str, episodes: int, seed: int, args: ReadCheckArgs,
   for i, start in enumerate(range(0, episodes, per_shard)):
     drawn = [synthetic_episode(rng, args.steps_per_episode, args.goal_hold, args.bias_m,
                                args.goal_m, args.image_size, args.bias_redraw, args.goal_noise_m,
-                               args.redraw_every)
+                               args.redraw_every, args.goal_in_image)
              for _ in range(min(per_shard, episodes - start))]
     writers[0].write_shard(i, [ep for ep, _ in drawn])
     if clean_root:
@@ -330,7 +357,7 @@ def run(args: ReadCheckArgs) -> dict:
   check(args)
   out = Path(args.out)
   train_data = write_dataset(str(out / "data"), args.episodes, args.seed, args)
-  clean = str(out / "held_out_clean") if args.goal_noise_m > 0 else None
+  clean = str(out / "held_out_clean") if args.goal_noise_m > 0 or args.goal_in_image else None
   held_out = write_dataset(str(out / "held_out"), args.held_out_episodes or args.episodes // 4,
                            args.seed + 1000, args, clean)
   results = {"args": dataclasses.asdict(args), "variants": {}}

@@ -106,6 +106,38 @@ def test_goal_noise_changes_only_the_goal_the_proprio_shows():
   assert 0.01 < error.std() < 0.03 and abs(error.mean()) < 0.01
 
 
+def test_the_goal_image_places_the_goal_below_a_pixel():
+  goals = np.random.default_rng(0).uniform(-0.15, 0.15, (64, 3)).astype(np.float32)
+  image = read_check.goal_image(goals, 0.15, 16).astype(np.float32)
+  assert image.shape == (64, 16, 16, 3) and np.all(image[..., 2] == 0)
+  grid = np.arange(16, dtype=np.float32)
+  centre = lambda w: (w * grid).sum(1) / w.sum(1)                # intensity-weighted centre
+  to_m = lambda px: (px / 15 * 2 - 1) * 0.15
+  red, green = image[..., 0], image[..., 1]
+  inside = np.all(np.abs(goals) < 0.1, axis=1)                    # spots 2.5 px from the edge
+  decoded = np.stack([to_m(centre(red.sum(1))), to_m(centre(red.sum(2))),
+                      to_m(centre(green.sum(2)))], 1)
+  pixel = 0.3 / 15
+  assert np.abs(decoded - goals)[inside].max() < 0.1 * pixel      # far below one pixel
+  assert np.abs(to_m(centre(green.sum(1))) - goals[:, 0])[inside].max() < 0.1 * pixel
+
+
+def test_with_the_goal_in_the_image_the_proprio_never_shows_it():
+  rng = lambda: np.random.default_rng(7)
+  drawn, goals = read_check.synthetic_episode(rng(), 40, 5, 0.03, 0.15, 16, 0.25,
+                                              redraw_every=10, goal_in_image=True)
+  given, _ = read_check.synthetic_episode(rng(), 40, 5, 0.03, 0.15, 16, 0.25, redraw_every=10)
+  unbiased, _ = read_check.synthetic_episode(rng(), 40, 5, 0.0, 0.15, 16, 0.25, redraw_every=10,
+                                             goal_in_image=True)
+  np.testing.assert_array_equal(drawn.actions, given.actions)
+  np.testing.assert_array_equal(drawn.proprio[:, :3], given.proprio[:, :3])
+  assert np.all(drawn.proprio[:, 3:6] == 0)
+  np.testing.assert_array_equal(drawn.images["third_person"],
+                                read_check.goal_image(goals, 0.15, 16))
+  # The image shows the goal only: an episode without the offset draws the same pixels.
+  np.testing.assert_array_equal(drawn.images["third_person"], unbiased.images["third_person"])
+
+
 def test_the_clean_copy_has_the_same_windows_and_the_true_goals(tmp_path):
   args = dataclasses.replace(ARGS, goal_noise_m=0.02, bias_redraw=0.25, goal_hold=10)
   data = read_check.write_dataset(str(tmp_path / "noisy"), 8, 0, args, str(tmp_path / "clean"))
