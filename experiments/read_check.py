@@ -171,8 +171,9 @@ def synthetic_episode(rng: np.random.Generator, steps: int, goal_hold: int, bias
     images = np.zeros((steps, image_size, image_size, 3), np.uint8)
   perturbation = ({"bias": bias.tolist()} | ({"redraws": redraws} if bias_redraw > 0 else {})
                   | ({"blind_steps": redraw_every} if redraw_every > 1 else {}))
-  return Episode(images={CAMERA: images}, proprio=proprio, actions=actions, instruction="reach the goal",
-                 task_name="read_check", perturbation=perturbation), goals
+  return Episode(images={CAMERA: images}, proprio=proprio, actions=actions,
+                 instruction="reach the goal", task_name="read_check",
+                 perturbation=perturbation), goals
 
 
 def goal_image(goals: np.ndarray, goal_m: float, image_size: int,
@@ -180,7 +181,12 @@ def goal_image(goals: np.ndarray, goal_m: float, image_size: int,
   """uint8[T, S, S, 3] from goals float[T, 3] in +-``goal_m``: a Gaussian spot of std
   ``spot_px`` pixels, peak 255, in red at column x, row y and in green at column x, row z
   (each axis's range spanning pixel centres 0..S-1, so the spot's intensities place it
-  below a pixel); blue is zero."""
+  below a pixel); blue is zero. Raises ValueError for a range, size or spot that draws
+  nothing."""
+  if goal_m <= 0 or spot_px <= 0 or image_size < 2:
+    raise ValueError(f"goal_image needs goal_m > 0, spot_px > 0 and image_size >= 2, got "
+                     f"goal_m={goal_m}, spot_px={spot_px}, image_size={image_size}; pass the "
+                     f"goals' half-range in metres and a spot std in pixels")
   px = (np.clip(goals, -goal_m, goal_m) / goal_m + 1.0) / 2.0 * (image_size - 1)   # [T, 3]
   grid = np.arange(image_size, dtype=np.float32)
   bump = lambda c: np.exp(-0.5 * np.square((grid - c[:, None]) / spot_px))       # [T, S]

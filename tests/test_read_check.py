@@ -122,6 +122,13 @@ def test_the_goal_image_places_the_goal_below_a_pixel():
   assert np.abs(to_m(centre(green.sum(1))) - goals[:, 0])[inside].max() < 0.1 * pixel
 
 
+@pytest.mark.parametrize("change", [dict(goal_m=0.0), dict(spot_px=0.0), dict(image_size=1)])
+def test_the_goal_image_names_a_range_size_or_spot_that_draws_nothing(change):
+  kwargs = dict(goal_m=0.15, image_size=16, spot_px=1.0) | change
+  with pytest.raises(ValueError, match=r"goal_image needs goal_m > 0, spot_px > 0 and image_size >= 2"):
+    read_check.goal_image(np.zeros((2, 3), np.float32), **kwargs)
+
+
 def test_with_the_goal_in_the_image_the_proprio_never_shows_it():
   rng = lambda: np.random.default_rng(7)
   drawn, goals = read_check.synthetic_episode(rng(), 40, 5, 0.03, 0.15, 16, 0.25,
