@@ -227,20 +227,20 @@ def _with_goals(ep: Episode, goals: np.ndarray) -> Episode:
   return dataclasses.replace(ep, proprio=proprio)
 
 
-def _scores(command, target, goal, last=None) -> dict[str, float]:
+def fit_scores(command, target, goal, last=None) -> dict[str, float]:
   """rms and the least-squares slopes of (command - goal) on b = target - goal and, with
   ``last``, jointly on the jump last - target (pooled over axes)."""
   offset, bias = (command - goal).ravel(), (target - goal).ravel()
   x = bias[:, None] if last is None else np.stack([bias, (last - target).ravel()], 1)
   coef = np.linalg.lstsq(x, offset, rcond=None)[0] if len(offset) else np.full(x.shape[1], np.nan)
-  out = {"rms_mm": _rms_mm(command - target), "reactive_mm": _rms_mm(target - goal),
+  out = {"rms_mm": rms_mm(command - target), "reactive_mm": rms_mm(target - goal),
          "slope": float(coef[0]), "examples": len(target)}
   if last is not None:
     out["copy_slope"] = float(coef[1])
   return out
 
 
-def _rms_mm(x: np.ndarray) -> float:
+def rms_mm(x: np.ndarray) -> float:
   return float(np.sqrt(np.mean(np.square(x))) * 1000) if x.size else float("nan")
 
 
@@ -253,12 +253,12 @@ def score(command: np.ndarray, target: np.ndarray, goal: np.ndarray,
   there continuing it is wrong and only the read gives the offset, and the fit on b and
   on the jump tells a reader (slopes 1, 0) from a policy that continues the command
   (1, 1) and a reactive one (0, 0)."""
-  out = _scores(command, target, goal)
+  out = fit_scores(command, target, goal)
   if last_context_command is not None:
     valid = np.all(np.isfinite(last_context_command), axis=1)
-    out["continue_mm"] = _rms_mm(last_context_command[valid] - target[valid])
+    out["continue_mm"] = rms_mm(last_context_command[valid] - target[valid])
     jump = valid & np.any(np.abs(last_context_command - target) > 1e-5, axis=1)
-    out["at_jumps"] = _scores(command[jump], target[jump], goal[jump], last_context_command[jump])
+    out["at_jumps"] = fit_scores(command[jump], target[jump], goal[jump], last_context_command[jump])
   return out
 
 
