@@ -64,6 +64,8 @@ class PlanOracleArgs:
   eval_every: int = 0
   """also keep and score a checkpoint every this many steps; 0: the last only"""
   seed: int = 0
+  score_only: bool = False
+  """score the checkpoints the runs have, without training (a run stopped before ``steps``)"""
   train_flags: str = (read_check.CPU_MODEL_FLAGS
                       + " --data.num-workers 0 --log-every 50 --data.query-stride 10")
   """extra ``reflective-jax train`` flags (by default windows on the chunk grid, as scored)"""
@@ -231,7 +233,11 @@ def run(args: PlanOracleArgs) -> dict:
   for copy in args.copies:
     run_dir = str(Path(args.out) / copy / args.variant)
     argv = train_argv(args, paths[f"{copy}/train"], run_dir)
-    if max(checkpoint.existing_steps(run_dir) or [0]) < args.steps:
+    have = checkpoint.existing_steps(run_dir)
+    if args.score_only and not have:
+      raise ValueError(f"--score-only: {run_dir} has no checkpoint; train it first (drop "
+                       f"--score-only)")
+    if not args.score_only and max(have or [0]) < args.steps:
       print(f"plan_oracle: reflective-jax train {shlex.join(argv)}", flush=True)
       loop.train(loop.parse(argv).replace(overwrite=True, progress=False))
     held_out = paths[f"{copy}/held_out"]

@@ -36,6 +36,13 @@ def _redraw_episode(seed: int, steps: int = 60, size: int = 8) -> tuple[Episode,
   return ep, plan
 
 
+def _write(root, eps: list[Episode]) -> str:
+  writer = store.DatasetWriter(str(root))
+  writer.write_shard(0, eps)
+  writer.finalize({})
+  return str(root)
+
+
 def test_the_plan_is_the_command_plus_the_bias_it_compensates():
   ep, plan = _redraw_episode(0)
   np.testing.assert_allclose(plan_oracle.plan_positions(ep), plan, atol=1e-6)
@@ -68,10 +75,7 @@ def test_an_episode_without_a_schedule_is_refused_by_name():
 
 def test_derive_holds_out_every_nth_episode_in_both_copies(tmp_path):
   eps = [_redraw_episode(s)[0] for s in range(7)]
-  writer = store.DatasetWriter(str(tmp_path / "src"))
-  writer.write_shard(0, eps)
-  writer.finalize({})
-  paths = plan_oracle.derive(str(tmp_path / "src"), str(tmp_path / "out"), held_out_every=3)
+  paths = plan_oracle.derive(_write(tmp_path / "src", eps), str(tmp_path / "out"), held_out_every=3)
   for copy in plan_oracle.COPIES:
     train, held = store.Dataset(paths[f"{copy}/train"]), store.Dataset(paths[f"{copy}/held_out"])
     assert (len(train), len(held)) == (4, 3)                  # held out: episodes 0, 3, 6
@@ -84,10 +88,7 @@ def test_derive_holds_out_every_nth_episode_in_both_copies(tmp_path):
 
 def test_scores_of_a_reader_a_planner_and_a_continuing_policy(tmp_path):
   eps = [_redraw_episode(s)[0] for s in range(6)]
-  writer = store.DatasetWriter(str(tmp_path / "d"))
-  writer.write_shard(0, eps)
-  writer.finalize({})
-  ds = store.Dataset(str(tmp_path / "d"))
+  ds = store.Dataset(_write(tmp_path / "d", eps))
   windows = plan_oracle.grid_windows(ds, CHUNK)
   assert len(windows) == 6 * 5 and all(q % CHUNK == 0 for _, q in windows)
   truth = plan_oracle.truths(ds, windows, CHUNK)
@@ -118,11 +119,8 @@ def test_bad_arguments_are_refused_with_the_fix(change, message):
 @pytest.mark.slow
 def test_run_trains_both_copies_and_scores_the_held_out_windows(tmp_path):
   eps = [_redraw_episode(s, steps=60, size=16)[0] for s in range(6)]
-  writer = store.DatasetWriter(str(tmp_path / "src"))
-  writer.write_shard(0, eps)
-  writer.finalize({})
   args = plan_oracle.PlanOracleArgs(
-      data=str(tmp_path / "src"), out=str(tmp_path / "out"), held_out_every=3, steps=2,
+      data=_write(tmp_path / "src", eps), out=str(tmp_path / "out"), held_out_every=3, steps=2,
       frames_per_batch=32, train_flags=read_check.CPU_MODEL_FLAGS + " --data.num-workers 0")
   results = plan_oracle.run(args)
   for copy in plan_oracle.COPIES:
@@ -130,3 +128,14 @@ def test_run_trains_both_copies_and_scores_the_held_out_windows(tmp_path):
     assert r["examples"] == 2 * 5 and np.isfinite(r["rms_mm"])
     assert r["at_changes"]["examples"] == 2 * 3
   assert "| visible | 2 |" in (tmp_path / "out" / "results.md").read_text()
+  # Scoring again without training gives the same numbers from the same checkpoints.
+  again = plan_oracle.run(dataclasses.replace(args, score_only=True, steps=1000))
+  assert again["copies"]["blank"][2] == results["copies"]["blank"][2]
+
+
+def test_score_only_refuses_a_run_without_checkpoints(tmp_path):
+  eps = [_redraw_episode(s)[0] for s in range(4)]
+  args = plan_oracle.PlanOracleArgs(data=_write(tmp_path / "src", eps), out=str(tmp_path / "out"),
+                                    held_out_every=2, score_only=True)
+  with pytest.raises(ValueError, match="--score-only: .* has no checkpoint; train it first"):
+    plan_oracle.run(args)
