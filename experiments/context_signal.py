@@ -54,6 +54,7 @@ from collections.abc import Iterable
 import numpy as np
 import tyro
 
+from experiments.read_check import rms_mm
 from reflective_jax.data import store
 from reflective_jax.data.episode import Episode
 from reflective_jax.envs import expert
@@ -71,10 +72,6 @@ class SignalArgs:
   """also write the tables as JSON here"""
 
 
-def _rms_mm(x: np.ndarray) -> float:
-  return float(np.sqrt(np.mean(np.square(x))) * 1000) if x.size else float("nan")
-
-
 def _linear_read_residual(y: np.ndarray, x: np.ndarray) -> np.ndarray:
   """y - the per-axis least-squares fit of y[:, a] on [1, x[:, a, :]]; y [N, 3], x [N, 3, R]
   (R regressors per axis) -> [N, 3]."""
@@ -86,26 +83,25 @@ def _linear_read_residual(y: np.ndarray, x: np.ndarray) -> np.ndarray:
   return out
 
 
-def _bias_per_step(ep: Episode, chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def bias_per_step(perturbation: dict, num_steps: int,
+                  chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(bias in force, bias the executed commands compensate, bias the targets compensate)
-  per step, float64[T, 3] each, from the episode's perturbation record: a
-  ``bias_schedule`` (compensated one chunk late), or a constant ``bias_pos`` compensated
+  per step, float64[T, 3] each, from an episode's perturbation record: a
+  ``bias_schedule`` (chunk j's bias, compensated one chunk late, chunks past the
+  schedule's end as in ``expert.late_estimate``), or a constant ``bias_pos`` compensated
   from ``blind_steps`` on; with ``executed_blind`` (``generate --blind-mix``) the
   executed commands at those steps compensate nothing while the targets do."""
-  steps = ep.num_steps
-  rec = ep.perturbation
+  rec = perturbation
   if "bias_schedule" in rec:
     if int(rec.get("chunk_steps", chunk)) != chunk:
       raise ValueError(f"--chunk {chunk} differs from the dataset's bias-schedule chunk "
                        f"{rec['chunk_steps']}: pass --chunk {rec['chunk_steps']}")
-    n = -(-steps // chunk)
-    true = np.asarray(rec["bias_schedule"], np.float64)[:n]
-    true = np.concatenate([true, np.repeat(true[-1:], n - len(true), 0)])
-    late = np.concatenate([np.zeros((1, 3)), true[:-1]])
-    true, late = (np.repeat(a, chunk, 0)[:steps] for a in (true, late))
-    return true, late, late
-  bias = np.broadcast_to(np.asarray(rec.get("bias_pos", (0.0, 0.0, 0.0)), np.float64), (steps, 3))
-  targets = np.where((np.arange(steps) >= int(rec.get("blind_steps", 0)))[:, None], bias, 0.0)
+    schedule = np.asarray(rec["bias_schedule"], np.float64).reshape(-1, 3)
+    j = np.minimum(np.arange(num_steps) // chunk, len(schedule) - 1)
+    late = np.where((j > 0)[:, None], schedule[np.maximum(j - 1, 0)], 0.0)
+    return schedule[j], late, late
+  bias = np.broadcast_to(np.asarray(rec.get("bias_pos", (0.0, 0.0, 0.0)), np.float64), (num_steps, 3))
+  targets = np.where((np.arange(num_steps) >= int(rec.get("blind_steps", 0)))[:, None], bias, 0.0)
   executed = targets.copy()
   executed[np.asarray(rec.get("executed_blind", []), np.int64)] = 0.0
   return bias, executed, targets
@@ -119,10 +115,10 @@ def signal_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str,
     raise ValueError(f"--chunk must be >= 1, got {chunk}")
   rows = {"switch": [], "other": []}
   for ep in episodes:
-    true, executed, compensated = _bias_per_step(ep, chunk)
+    true, executed, compensated = bias_per_step(ep.perturbation, ep.num_steps, chunk)
     if not np.any(true):
       continue
-    targets = ep.actions if ep.targets is None else ep.targets
+    targets = ep.target_actions
     residual = lambda t: _residuals(ep, np.array([t]))[0]
     for t in range(chunk, ep.num_steps - chunk + 1, chunk):
       last = ep.actions[t - 1, :3].astype(np.float64)
@@ -134,7 +130,7 @@ def signal_table(episodes: Iterable[Episode], chunk: int) -> dict[str, dict[str,
       table[name] = {"windows": 0, "fidelity_mm": float("nan"), **_copy_and_reads(None)}
       continue
     y, consequence, previous, bias = (np.stack(c).astype(np.float64) for c in zip(*rs))
-    table[name] = {"windows": len(rs), "fidelity_mm": _rms_mm(consequence - bias),
+    table[name] = {"windows": len(rs), "fidelity_mm": rms_mm(consequence - bias),
                    **_copy_and_reads(y, consequence, previous)}
   return table
 
@@ -151,9 +147,9 @@ def _copy_and_reads(y: np.ndarray | None, consequence: np.ndarray | None = None,
   given the last and the previous residual ([N, 3] each); all NaN for ``y`` None."""
   if y is None:
     return {"copy_mm": float("nan"), "read_mm": float("nan"), "read2_mm": float("nan")}
-  return {"copy_mm": _rms_mm(y - y.mean(0)),
-          "read_mm": _rms_mm(_linear_read_residual(y, consequence[..., None])),
-          "read2_mm": _rms_mm(_linear_read_residual(y, np.stack([consequence, previous], -1)))}
+  return {"copy_mm": rms_mm(y - y.mean(0)),
+          "read_mm": rms_mm(_linear_read_residual(y, consequence[..., None])),
+          "read2_mm": rms_mm(_linear_read_residual(y, np.stack([consequence, previous], -1)))}
 
 
 PHASES = ("on the grid, switch at the first target", "on the grid, no switch",
@@ -174,10 +170,10 @@ def phase_table(episodes: Iterable[Episode], chunk: int,
     raise ValueError(f"--query-stride must be >= 1 (1: every step), got {query_stride}")
   parts: dict[str, list] = {"y": [], "residual": [], "previous": [], "kind": []}
   for ep in episodes:
-    true, executed, compensated = _bias_per_step(ep, chunk)
+    true, executed, compensated = bias_per_step(ep.perturbation, ep.num_steps, chunk)
     if not np.any(true):
       continue
-    targets = ep.actions if ep.targets is None else ep.targets
+    targets = ep.target_actions
     t = np.arange(chunk, ep.num_steps - chunk)
     t = t[t % query_stride == 0]
     if not len(t):
@@ -218,7 +214,7 @@ def _pooled(residuals: dict[str, np.ndarray] | None) -> dict[str, float]:
   keys = ("pooled_copy_mm", "pooled_read_mm", "pooled_read2_mm")
   if residuals is None:
     return dict.fromkeys(keys, float("nan"))
-  return {k: _rms_mm(residuals[k]) for k in keys}
+  return {k: rms_mm(residuals[k]) for k in keys}
 
 
 def phase_markdown(table: dict[str, dict[str, float]]) -> str:

@@ -34,6 +34,7 @@ The closed-loop probe and evaluation need the plan at inference, so they do not 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import shlex
 from pathlib import Path
@@ -41,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from experiments import read_check
+from experiments import context_signal, read_check
 from reflective_jax.data.episode import Episode
 
 PLAN = slice(7, 10)
@@ -77,16 +78,13 @@ def compensated_bias(perturbation: dict, num_steps: int, where: str = "episode")
   if "bias_schedule" not in perturbation:
     raise ValueError(f"{where}: no bias_schedule in its perturbation; the plan oracle needs "
                      f"data written with `reflective-jax generate --bias-redraw P`")
-  schedule = np.asarray(perturbation["bias_schedule"], np.float32).reshape(-1, 3)
   chunk = int(perturbation["chunk_steps"])
-  j = np.minimum(np.arange(num_steps) // chunk, len(schedule) - 1)
-  return np.where((j > 0)[:, None], schedule[np.maximum(j - 1, 0)], 0.0).astype(np.float32)
+  return context_signal.bias_per_step(perturbation, num_steps, chunk)[2].astype(np.float32)
 
 
 def plan_positions(ep: Episode, where: str = "episode") -> np.ndarray:
-  """float32[T, 3]: the expert's plan g_t = (targets or actions)[t, :3] + e_t."""
-  commands = ep.actions if ep.targets is None else ep.targets
-  return commands[:, :3] + compensated_bias(ep.perturbation, ep.num_steps, where)
+  """float32[T, 3]: the expert's plan g_t = target_actions[t, :3] + e_t."""
+  return ep.target_actions[:, :3] + compensated_bias(ep.perturbation, ep.num_steps, where)
 
 
 def with_plan(ep: Episode, visible: bool, where: str = "episode") -> Episode:
@@ -100,7 +98,14 @@ def derive(src: str, out: str, held_out_every: int) -> dict[str, str]:
   copies under ``out``; returns their paths by '{copy}/{split}'."""
   from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
   paths = {f"{c}/{s}": str(Path(out) / c / s) for c in COPIES for s in ("train", "held_out")}
+  metadata = {"generator": "experiments.plan_oracle", "source": src,
+              "held_out_every": held_out_every}
   if all((Path(p) / store.INDEX_FILE).is_file() for p in paths.values()):
+    written = store.Dataset(paths["visible/train"]).metadata
+    if written != metadata:
+      raise ValueError(f"{out} holds copies of {written.get('source')} with held_out_every="
+                       f"{written.get('held_out_every')}, not of {src} with {held_out_every}; "
+                       f"pass another --out")
     return paths
   ds = store.Dataset(src)
   if ds.spec["proprio_dim"] != PLAN.start:
@@ -115,8 +120,7 @@ def derive(src: str, out: str, held_out_every: int) -> dict[str, str]:
         writers[f"{copy}/{split}"].write_shard(
             shard, [with_plan(ep, copy == "visible", where) for ep, where in eps])
   for w in writers.values():
-    w.finalize({"generator": "experiments.plan_oracle", "source": src,
-                "held_out_every": held_out_every})
+    w.finalize(metadata)
   return paths
 
 
@@ -130,14 +134,15 @@ def truths(ds, windows: list[tuple[int, int]], chunk: int) -> dict[str, np.ndarr
   """float[N, 3] target, plan, last context command (NaN in chunk 0) and bool[N] change
   (the compensated bias differs from the last context command's) of ``windows``."""
   out = {k: [] for k in ("target", "plan", "last", "change")}
-  for i, q in windows:
+  for i, group in itertools.groupby(windows, key=lambda w: w[0]):
     ep = ds.view(i)
-    commands = np.asarray(ep.actions if ep.targets is None else ep.targets)
+    commands = np.asarray(ep.target_actions)
     bias = compensated_bias(ep.perturbation, ep.num_steps, ds.where(i))
-    out["target"].append(commands[q, :3])
-    out["plan"].append(commands[q, :3] + bias[q])
-    out["last"].append(np.asarray(ep.actions[q - 1, :3]) if q >= chunk else np.full(3, np.nan))
-    out["change"].append(q >= chunk and bool(np.any(np.abs(bias[q] - bias[q - 1]) > 1e-6)))
+    for _, q in group:
+      out["target"].append(commands[q, :3])
+      out["plan"].append(commands[q, :3] + bias[q])
+      out["last"].append(np.asarray(ep.actions[q - 1, :3]) if q >= chunk else np.full(3, np.nan))
+      out["change"].append(q >= chunk and bool(np.any(np.abs(bias[q] - bias[q - 1]) > 1e-6)))
   return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -157,35 +162,27 @@ def predict_first_commands(run_dir: str, data: str, windows: list[tuple[int, int
                            step: int | None = None, batch_size: int = 64) -> np.ndarray:
   """float[N, 3]: the first command position of checkpoint ``step``'s chunk at each window
   (contexts at the evaluation stride, zero noise)."""
-  import functools  # pylint: disable=import-outside-toplevel
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from reflective_jax.data import pipeline, store  # pylint: disable=import-outside-toplevel
-  from reflective_jax.data import stats as stats_lib  # pylint: disable=import-outside-toplevel
-  from reflective_jax.model import policy  # pylint: disable=import-outside-toplevel
   from reflective_jax.model.batch import Batch  # pylint: disable=import-outside-toplevel
   from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
   tcfg, params, norm = checkpoint.load_for_inference(run_dir, step)
   cfg = tcfg.model
   pack = pipeline.PackExample(store.Dataset(data), cfg,
                               tcfg.data.replace(path=data, max_gap=0, context_dropout=0.0), norm)
-  sample = jax.jit(functools.partial(policy.sample_actions_uncached, cfg, num_steps=10))
+  first_command = read_check.first_command_sampler(cfg, params, norm, tcfg.data.normalization)
   out = []
   for start in range(0, len(windows), batch_size):
     part = windows[start:start + batch_size]
     examples = [pack.random_map(np.array(w, np.int64), np.random.default_rng(0)) for w in part]
-    batch = Batch(**{k: np.stack([e[k] for e in examples]) for k in examples[0]})
-    noise = jnp.zeros((len(part), cfg.chunk, cfg.action_dim), jnp.float32)
-    chunk = np.asarray(sample(params, batch, noise))[:, 0, :norm.actions.dim]
-    out.append(stats_lib.unnormalize(chunk, norm.actions, tcfg.data.normalization)[:, :3])
+    out.append(first_command(Batch(**{k: np.stack([e[k] for e in examples]) for k in examples[0]})))
   return np.concatenate(out)
 
 
 def train_argv(args: PlanOracleArgs, data: str, run_dir: str) -> list[str]:
   from experiments.calib_tables import VARIANTS  # pylint: disable=import-outside-toplevel
+  from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
   k = VARIANTS[args.variant][1]
   every = args.eval_every or args.steps
-  from reflective_jax.data import store  # pylint: disable=import-outside-toplevel
   size = store.Dataset(data).spec["cameras"]["third_person"][0]
   return [args.variant, "--data.path", data, "--run-dir", run_dir, "--data.batch-size",
           str(args.frames_per_batch // k), "--model.image-size", str(size),
@@ -216,9 +213,7 @@ def check(args: PlanOracleArgs) -> None:
                      f"(K >= 2); valid: {', '.join(v for v in VARIANTS if VARIANTS[v][1] > 1)}")
   if bad := [c for c in args.copies if c not in COPIES]:
     raise ValueError(f"--copies: unknown {bad}; valid: {', '.join(COPIES)}")
-  for field, low in (("held_out_every", 2), ("steps", 1), ("eval_every", 0)):
-    if getattr(args, field) < low:
-      raise ValueError(f"--{field.replace('_', '-')} must be >= {low}, got {getattr(args, field)}")
+  read_check.check_at_least(args, (("held_out_every", 2), ("steps", 1), ("eval_every", 0)))
   if args.frames_per_batch % VARIANTS[args.variant][1]:
     raise ValueError(f"--frames-per-batch {args.frames_per_batch} is not divisible by the "
                      f"variant's K={VARIANTS[args.variant][1]}")
@@ -242,7 +237,7 @@ def run(args: PlanOracleArgs) -> dict:
       loop.train(loop.parse(argv).replace(overwrite=True, progress=False))
     held_out = paths[f"{copy}/held_out"]
     ds = store.Dataset(held_out)
-    chunk = checkpoint.load_for_inference(run_dir)[0].model.chunk
+    chunk = json.loads((Path(run_dir) / "config.json").read_text())["model"]["chunk"]
     windows = grid_windows(ds, chunk)
     truth = truths(ds, windows, chunk)
     results["copies"][copy] = {

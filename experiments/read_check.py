@@ -262,17 +262,31 @@ def score(command: np.ndarray, target: np.ndarray, goal: np.ndarray,
   return out
 
 
+def first_command_sampler(cfg, params, norm, normalization: str):
+  """batch -> float[B, 3]: the position of the first command of the query frame's chunk,
+  sampled from zero noise (10 Euler steps, full recomputation) and unnormalised."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from reflective_jax.data import stats as stats_lib  # pylint: disable=import-outside-toplevel
+  from reflective_jax.model import policy  # pylint: disable=import-outside-toplevel
+  sample = jax.jit(functools.partial(policy.sample_actions_uncached, cfg, num_steps=10))
+
+  def first_command(batch) -> np.ndarray:
+    noise = jnp.zeros((batch.batch_size, cfg.chunk, cfg.action_dim), jnp.float32)
+    chunk = np.asarray(sample(params, batch, noise))[:, 0, :norm.actions.dim]
+    return stats_lib.unnormalize(chunk, norm.actions, normalization)[:, POSITION]
+
+  return first_command
+
+
 def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
              seed: int = 1, clean_data: str | None = None) -> dict:
   """Scores checkpoint ``step`` (default: the latest) of ``run_dir`` on ``examples``
   windows of the dataset ``data``; with ``clean_data`` (the same episodes with the true
   goals, ``write_dataset``'s ``clean_root``) the goal is read from its windows, drawn in
   lockstep. Raises if the two streams' windows differ."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from reflective_jax.data import pipeline  # pylint: disable=import-outside-toplevel
   from reflective_jax.data import stats as stats_lib  # pylint: disable=import-outside-toplevel
-  from reflective_jax.model import policy  # pylint: disable=import-outside-toplevel
   from reflective_jax.model.batch import Batch  # pylint: disable=import-outside-toplevel
   from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
   tcfg, params, norm = checkpoint.load_for_inference(run_dir, step)
@@ -281,14 +295,12 @@ def evaluate(run_dir: str, data: str, examples: int, step: int | None = None,
   ds = pipeline.make_dataset(dcfg, cfg, shard_index=0, shard_count=1, norm_stats=norm)
   clean = ds if clean_data is None else pipeline.make_dataset(
       dcfg.replace(path=clean_data), cfg, shard_index=0, shard_count=1, norm_stats=norm)
-  sample = jax.jit(functools.partial(policy.sample_actions_uncached, cfg, num_steps=10))
+  first_command = first_command_sampler(cfg, params, norm, mode)
   act = lambda x: stats_lib.unnormalize(x[..., :norm.actions.dim], norm.actions, mode)
   parts: dict[str, list[np.ndarray]] = {"command": [], "target": [], "goal": [], "last": []}
   for s in range(-(-examples // dcfg.batch_size)):
     batch = Batch(**ds[s])
-    noise = jnp.zeros((batch.batch_size, cfg.chunk, cfg.action_dim), jnp.float32)
-    chunk = np.asarray(sample(params, batch, noise))
-    parts["command"].append(act(chunk)[:, 0, POSITION])
+    parts["command"].append(first_command(batch))
     parts["target"].append(act(batch.targets[:, -1])[:, 0, POSITION])
     truth = batch if clean is ds else Batch(**clean[s])
     if truth is not batch and not np.array_equal(truth.targets, batch.targets):
@@ -334,6 +346,14 @@ def markdown(results: dict) -> str:
   return "\n".join(lines) + "\n"
 
 
+def check_at_least(args, bounds: tuple[tuple[str, int], ...]) -> None:
+  """Raises ValueError naming the first ``(field, low)`` of ``bounds`` where ``args.field``
+  is below ``low``, as its command-line flag."""
+  for field, low in bounds:
+    if getattr(args, field) < low:
+      raise ValueError(f"--{field.replace('_', '-')} must be >= {low}, got {getattr(args, field)}")
+
+
 def check(args: ReadCheckArgs) -> None:
   """Raises ValueError naming the argument and the fix."""
   from experiments.calib_tables import VARIANTS  # pylint: disable=import-outside-toplevel
@@ -345,10 +365,8 @@ def check(args: ReadCheckArgs) -> None:
     if args.frames_per_batch % k:
       raise ValueError(f"--frames-per-batch {args.frames_per_batch} is not divisible by K={k} of "
                        f"{name}; use a multiple of {k}")
-  for field, low in (("goal_hold", 1), ("episodes", 4), ("steps", 1), ("eval_every", 0),
-                     ("eval_examples", 1), ("redraw_every", 1), ("held_out_episodes", 0)):
-    if getattr(args, field) < low:
-      raise ValueError(f"--{field.replace('_', '-')} must be >= {low}, got {getattr(args, field)}")
+  check_at_least(args, (("goal_hold", 1), ("episodes", 4), ("steps", 1), ("eval_every", 0),
+                        ("eval_examples", 1), ("redraw_every", 1), ("held_out_episodes", 0)))
   if not 0.0 <= args.bias_redraw <= 1.0:
     raise ValueError(f"--bias-redraw must be a probability in [0, 1], got {args.bias_redraw}")
   if args.goal_noise_m < 0:

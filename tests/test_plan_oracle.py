@@ -55,6 +55,13 @@ def test_the_plan_is_the_command_plus_the_bias_it_compensates():
   np.testing.assert_array_equal(long[-1], np.asarray(ep.perturbation["bias_schedule"][-2], np.float32))
 
 
+def test_the_plan_is_taken_from_the_targets_where_the_episode_has_them():
+  ep, plan = _redraw_episode(3)
+  noisy = dataclasses.replace(ep, targets=ep.actions.copy(), actions=ep.actions + 0.01)
+  np.testing.assert_allclose(plan_oracle.plan_positions(noisy), plan, atol=1e-6)
+  np.testing.assert_array_equal(noisy.target_actions, ep.actions)
+
+
 def test_copies_differ_only_in_the_plan_dims():
   ep, plan = _redraw_episode(1)
   visible, blank = plan_oracle.with_plan(ep, True), plan_oracle.with_plan(ep, False)
@@ -84,6 +91,14 @@ def test_derive_holds_out_every_nth_episode_in_both_copies(tmp_path):
       np.testing.assert_array_equal(got.images["wrist"], want.images["wrist"])
   np.testing.assert_allclose(store.Dataset(paths["visible/held_out"]).episode(2).proprio[:, 7:],
                              plan_oracle.plan_positions(eps[6]), atol=1e-6)
+
+
+def test_derive_refuses_copies_of_another_dataset_or_split(tmp_path):
+  src = _write(tmp_path / "src", [_redraw_episode(s)[0] for s in range(4)])
+  plan_oracle.derive(src, str(tmp_path / "out"), held_out_every=2)
+  plan_oracle.derive(src, str(tmp_path / "out"), held_out_every=2)        # reused as written
+  with pytest.raises(ValueError, match="held_out_every=2, not of .* with 3; pass another --out"):
+    plan_oracle.derive(src, str(tmp_path / "out"), held_out_every=3)
 
 
 def test_scores_of_a_reader_a_planner_and_a_continuing_policy(tmp_path):

@@ -51,6 +51,11 @@ class Episode:
   def num_steps(self) -> int:
     return int(self.actions.shape[0])
 
+  @property
+  def target_actions(self) -> np.ndarray:
+    """float32[T, A]: the commands to learn, ``targets`` where given, else ``actions``."""
+    return self.actions if self.targets is None else self.targets
+
   def validate(self, where: str = "episode") -> None:
     """Raises ValueError naming ``where`` and the field if shapes or values are off."""
     t = self.num_steps
