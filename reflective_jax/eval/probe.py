@@ -46,7 +46,12 @@ actions whose relative chunk ignored the current proprio would move its commands
 it (``outcome`` -1); how far from -1 its ``outcome`` lies is how much it corrects for it.
 Under achieved proprio a context recorded under bias t' differs from one recorded under
 t only in its actions, by t - t': the ``actions`` intervention is also the context
-transplant.
+transplant, and its slope is the share of the bias the policy takes from its context.
+Every shift leaves the images as recorded. A policy that takes the positions from the
+images instead of the proprio, reading a share r of A - O', gives 0, r, -r, 0 and 0: the
+continuation pattern scaled by r. Closed-loop success tells the two apart: continuing
+commands never compensates a constant bias, so above the bias-blind floor on the same
+episodes the policy reads (the bias switch below measures it directly).
 
 **Bias switch** (closed loop). The same episodes run twice with the same noise: A under
 bias t2 throughout, B under t1 until chunk ``switch_chunk`` and t2 from then on
