@@ -167,11 +167,12 @@ def _variant_cells(args: CalibArgs, name: str, seeds: list[int]) -> dict[str, di
   return {c: pooled(eps, c) for c, _ in COLUMNS}
 
 
-def _bias_bins(eps: dict[tuple, dict]) -> list[tuple[float, float]]:
-  """(bin centre in mm, success rate) of calibration episodes binned by max |t| per axis."""
+def bias_bins(eps_by_seed: list[dict[tuple, dict]]) -> list[tuple[float, float]]:
+  """(bin centre in mm, success rate) of the calibration episodes of every seed (each
+  seed's episodes counted: seeds share their instances) binned by max |t| per axis."""
   edges = np.arange(20, 45, 5)
-  rows = [(max(abs(v) for v in e["bias_pos_mm"]), e["success"]) for k, e in eps.items()
-          if k[0] in ("calib_hard", "calib_extrap") and "bias_pos_mm" in e]
+  rows = [(max(abs(v) for v in e["bias_pos_mm"]), e["success"]) for eps in eps_by_seed
+          for k, e in eps.items() if k[0] in ("calib_hard", "calib_extrap") and "bias_pos_mm" in e]
   out = []
   for lo, hi in zip(edges[:-1], edges[1:]):
     sel = [s for m, s in rows if lo <= m < hi]
@@ -364,10 +365,10 @@ def report(args: CalibArgs, commands: list[str]) -> str:
   goals = goal_lines(cells, pair_cols, per_seed_hard, slopes)
   md += ["### Goals", "", *goals, ""]
   # Plots.
-  bias_series = {v: _bias_bins({k: e for s in seeds[v] for k, e in run_episodes(args, v, s).items()})
+  bias_series = {v: bias_bins([run_episodes(args, v, s) for s in seeds[v]])
                  for v in names if seeds[v]}
   for b in bound_cells:
-    bias_series[b] = _bias_bins(episodes_of([bound_dir(args, b, g) for g in EVALS]))
+    bias_series[b] = bias_bins([episodes_of([bound_dir(args, b, g) for g in EVALS])])
   line_panels([Panel("success % vs max |bias| per axis (mm), hard + extrapolation", bias_series)],
               str(out / "success_vs_bias.png"), size=(620, 380))
   slope_panels = [Panel(f"{k}: -(change of command) mm vs shift mm",

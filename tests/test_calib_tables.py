@@ -168,3 +168,14 @@ def test_probe_every_keeps_the_checkpoints_probes_each_and_reports_the_slopes_ov
                                                                        "both": -0.9}]
   with pytest.raises(ValueError, match="--probe-every"):
     ct.check(ct.CalibArgs(probe_every=-1))
+
+
+def test_success_against_bias_pools_every_seed_on_the_shared_instances():
+  # Two seeds on the same (category, task, rollout) keys: seed 0 solves none, seed 1 all,
+  # so the pooled rate is 50% in every bin; non-calibration episodes are left out.
+  seed0 = {("calib_hard", 0, r): {"bias_pos_mm": [21.0 + 5 * (r % 2), 0, 0], "success": False}
+           for r in range(4)}
+  seed1 = {k: {**e, "success": True} for k, e in seed0.items()}
+  nominal = {("nominal", 0, 0): {"bias_pos_mm": [0, 0, 0], "success": True}}
+  assert cr.bias_bins([{**seed0, **nominal}, seed1]) == [(22.5, 50.0), (27.5, 50.0)]
+  assert cr.bias_bins([seed1]) == [(22.5, 100.0), (27.5, 100.0)]
