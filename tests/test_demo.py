@@ -108,7 +108,8 @@ def test_eval_and_serve_load_a_shipped_policy_like_a_run_dir(shipped):
 
 
 def test_probe_loads_a_shipped_policy_with_exact_eviction(shipped):
-  pol, desc = probe.load(shipped["reflective"], None, None, 32)
+  image_size = demo.check_shipped(str(CHECKPOINTS))[1]
+  pol, desc = probe.load(shipped["reflective"], None, None, image_size)
   assert pol.eviction == "exact" and desc["context"] == "OAO'" and desc["context_frames"] == 4
   assert desc["checkpoint_step"] is None             # a package has one set of weights, no steps
   with pytest.raises(ValueError, match="--run-dir is required"):
