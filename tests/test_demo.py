@@ -19,8 +19,19 @@ CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 
 
 @pytest.fixture(scope="module")
-def shipped():
-  return demo.check_shipped(str(CHECKPOINTS))[0]
+def shipped_pair():
+  """(role -> package path, image size) of the shipped policies, validated once."""
+  return demo.check_shipped(str(CHECKPOINTS))
+
+
+@pytest.fixture(scope="module")
+def shipped(shipped_pair):
+  return shipped_pair[0]
+
+
+@pytest.fixture(scope="module")
+def shipped_image_size(shipped_pair):
+  return shipped_pair[1]
 
 
 def test_shipped_checkpoints_have_provenance(shipped):
@@ -32,9 +43,9 @@ def test_shipped_checkpoints_have_provenance(shipped):
 
 
 @pytest.mark.slow
-def test_shipped_policies_act_and_the_probe_runs(shipped):
+def test_shipped_policies_act_and_the_probe_runs(shipped, shipped_image_size):
   ev = suites.get_suite("calib", categories=["calib_hard"], horizon=20)
-  su = suites.environment(ev, demo.check_shipped(str(CHECKPOINTS))[1])
+  su = suites.environment(ev, shipped_image_size)
   for role, path in shipped.items():
     tcfg, params, norm = checkpoint.load_for_inference(path)
     pol = policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction="exact")
@@ -107,9 +118,8 @@ def test_eval_and_serve_load_a_shipped_policy_like_a_run_dir(shipped):
     eval_run.load_policy(eval_run.EvalArgs(run_dir=shipped["reactive"], step=3, image_size=cfg.model.image_size), su)
 
 
-def test_probe_loads_a_shipped_policy_with_exact_eviction(shipped):
-  image_size = demo.check_shipped(str(CHECKPOINTS))[1]
-  pol, desc = probe.load(shipped["reflective"], None, None, image_size)
+def test_probe_loads_a_shipped_policy_with_exact_eviction(shipped, shipped_image_size):
+  pol, desc = probe.load(shipped["reflective"], None, None, shipped_image_size)
   assert pol.eviction == "exact" and desc["context"] == "OAO'" and desc["context_frames"] == 4
   assert desc["checkpoint_step"] is None             # a package has one set of weights, no steps
   with pytest.raises(ValueError, match="--run-dir is required"):
