@@ -23,10 +23,11 @@ import numpy as np
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 from experiments import calib_common
 from experiments.paper_report import rate_cell, run_name
-from reflective_jax.eval.probe import CONTEXT_KINDS, KINDS as PROBE_KINDS
+from reflective_jax.eval.probe import ALL_KINDS as PROBE_KINDS, CONTEXT_KINDS
 
 PROBE_LABELS = {"proprio": "proprio", "actions": "actions", "both": "both",
-                "consequence": "last consequence", "outcome": "outcome"}   # column heads, by probe kind
+                "consequence": "last consequence", "outcome": "outcome",
+                "rebias": "re-biased replay"}   # column heads, by probe kind
 
 if TYPE_CHECKING:
   from experiments.calib_tables import CalibArgs
@@ -319,7 +320,10 @@ def report(args: CalibArgs, commands: list[str]) -> str:
            "frame's proprio together); one that continues its last command 0, 1, -1, 0, 0; one that "
            "repeats its last chunk relative to the current frame 1, 1, 0, 0, -1; "
            "a reactive one exactly 0 in the first four, and in outcome its own response to the current "
-           "frame. Mean ± sd over seeds; the bias switch: chunks after the "
+           "frame. The re-biased replay re-simulates and re-renders the context's commands under the "
+           "bias moved by delta (images too): 1 for a reader of A - O' from proprio or images, 0 for "
+           "continuation, the reactive policy's its response to the moved current frame ('–': probed "
+           "before it existed). Mean ± sd over seeds; the bias switch: chunks after the "
            "switch until the achieved paths are within 0.3 of the bias difference.", "",
            "| run | " + " | ".join(PROBE_LABELS[k] for k in PROBE_KINDS) + " | switch: chunks to re-converge |",
            "|---|" + "---:|" * (len(PROBE_KINDS) + 1)]

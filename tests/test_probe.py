@@ -1,6 +1,7 @@
 """The context probe: slope arithmetic on synthetic policies with known slopes, the
-probe's context = the inference path's, what cannot respond does not, and the command
-end to end on a tiny model."""
+probe's context = the inference path's, what cannot respond does not, the re-biased
+replay = the recording at the recorded bias and moved with it otherwise, and the
+command end to end on a tiny model."""
 
 import json
 
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 
 from reflective_jax.data import stats as stats_lib
-from reflective_jax.eval import policies, probe
+from reflective_jax.eval import policies, probe, suites
 from reflective_jax.model import configs, policy as policy_lib
 
 DELTAS = [d / 1e3 for d in (-20, -10, 0, 10, 20)]
@@ -104,6 +105,74 @@ def test_slope_noise_and_bad_input():
   assert probe.chunks_to_converge([1, 0.1, 0.2, 1.0, 0.2, 0.6], 3, 0.3) is None   # not for good
 
 
+def _replayed(n: int = 4, k: int = 3, c: int = 4, lag: float = 0.8):
+  """A stand-in for the simulator: recorded commands A and achieved proprio O = A + t
+  (frame 0 at the start, whatever the bias); replay(shift) moves the bias by ``shift``,
+  the later frames following it by ``lag`` of it (the tracking), the actions unchanged."""
+  rng = np.random.default_rng(3)
+  actions = rng.normal(size=(n, k - 1, c, 7)).astype(np.float32)
+  bias = rng.normal(scale=0.02, size=(n, 3)).astype(np.float32)
+  start = rng.normal(size=(n, 7)).astype(np.float32)
+
+  def replay(shift):
+    prop = np.repeat(start[:, None], k, 1)
+    moved = np.zeros((n, 7), np.float32)
+    moved[:, :3] = bias + lag * np.broadcast_to(shift, (n, 3))
+    prop[:, 1:] = actions[:, :, -1] + moved[:, None]
+    return probe.Contexts(frames={}, proprio=prop, steps=np.zeros((n, k), np.int32),
+                          actions=actions, bias=bias + shift)
+  return replay
+
+
+def test_rebias_tells_a_reader_from_continuation():
+  """Under the re-simulated shift a policy that reads O' - A (whatever the frames it
+  takes positions from) moves its commands by the realized shift; one that continues
+  its last command does not move at all."""
+  goal = np.random.default_rng(4).normal(size=(4, 4, 3)).astype(np.float32)
+  reader = lambda ctx: goal - (ctx.proprio[:, -1, :3] - ctx.actions[:, -1, -1, :3])[:, None]
+  continuing = lambda ctx: np.repeat(ctx.actions[:, -1, -1:, :3], 4, 1)
+  resp, realized = probe.rebias_responses(reader, _replayed(lag=0.8), DELTAS)
+  assert resp.shape == realized.shape == (len(DELTAS), 4, 3)
+  assert probe.fit_slopes(DELTAS, resp)["slope"] == pytest.approx(0.8, abs=1e-5)
+  assert probe.fit_slopes(DELTAS, -realized)["slope"] == pytest.approx(0.8, abs=1e-5)
+  resp, _ = probe.rebias_responses(continuing, _replayed(), DELTAS)
+  assert probe.fit_slopes(DELTAS, resp)["slope"] == 0.0
+
+
+@pytest.fixture(scope="module")
+def calib_su():
+  return suites.environment(suites.get_suite("calib"), 64)
+
+
+@pytest.mark.slow
+def test_replay_is_the_recording_and_moves_with_the_bias(calib_su):
+  """The expert's commands replayed open loop under the recorded bias give the recorded
+  context (the same frames, proprio and actions); under the bias moved by 20 mm along x,
+  the first frame (the start) stays, the current frame's position moves along x by most
+  of the 20 mm and its images change, and the actions stay as recorded."""
+  ev = suites.get_suite("calib")
+  cat = next(c for c in ev.categories if c.name == "calib_hard")
+  tid, rid, perts = probe.episode_specs(cat, suites.resolve_tasks(("put_red_cube_in_bowl",), ev), 2)
+  k, c, cams = 3, 10, ("third_person", "wrist")
+  obs, executed = probe.expert_run(calib_su, tid, rid, perts, 2 * c + 1)
+  executed = executed[:, :2 * c]
+  rec = probe.contexts_from(obs, executed, k, c, cams, perts.bias_pos)
+  again = probe.replay_contexts(calib_su, tid, rid, perts, executed, k, c, cams)
+  np.testing.assert_allclose(again.proprio, rec.proprio, atol=1e-5)
+  for cam in cams:
+    assert np.mean(np.asarray(again.frames[cam]) != np.asarray(rec.frames[cam])) < 1e-3
+  moved = probe.replay_contexts(calib_su, tid, rid,
+                                perts.replace(bias_pos=perts.bias_pos + jnp.asarray([0.02, 0.0, 0.0])),
+                                executed, k, c, cams)
+  np.testing.assert_array_equal(moved.actions, rec.actions)
+  np.testing.assert_allclose(moved.proprio[:, 0], rec.proprio[:, 0], atol=1e-5)
+  dx = np.asarray(moved.proprio[:, -1, :3] - rec.proprio[:, -1, :3])
+  assert np.all(dx[:, 0] > 0.012) and np.all(dx[:, 0] < 0.024) and np.all(np.abs(dx[:, 1:]) < 0.004)
+  assert np.mean(np.asarray(moved.frames["third_person"][:, -1]) != np.asarray(rec.frames["third_person"][:, -1])) > 1e-3
+  with pytest.raises(ValueError, match="J >= K - 1"):
+    probe.contexts_from(obs, executed[:, :c], k, c, cams, perts.bias_pos)
+
+
 # ----------------------------------------------------------------------------- on a tiny model
 def _norm():
   lo = np.array([-0.2, -0.2, 0.0, -0.2, -0.2, -0.2, 0.0], np.float32)
@@ -176,15 +245,18 @@ def test_what_cannot_respond_does_not():
 
 
 @pytest.mark.slow
-def test_probe_command_end_to_end(tmp_path):
+def test_probe_command_end_to_end(tmp_path, calib_su):
   """``probe`` on a tiny random K=2 model: recorded expert contexts in the calib suite,
-  every slope, the bias switch; the report files."""
+  every slope, the re-biased replay, the bias switch; the report files."""
   pol = _policy(2)
   args = probe.ProbeArgs(examples=2, deltas_mm=(-10.0, 10.0), tasks=("put_red_cube_in_bowl",),
-                         switch_episodes=2, switch_chunk=1, chunks_after_switch=1,
+                         switch_episodes=2, switch_chunk=1, chunks_after_switch=1, rebias_chunks=2,
                          out=str(tmp_path / "probe"))
-  res = probe.probe(args, pol=pol, desc={"experiment": "tiny", "context": "OAO'", "context_frames": 2})
-  assert set(res["slopes"]) == set(probe.KINDS)
+  res = probe.probe(args, pol=pol, desc={"experiment": "tiny", "context": "OAO'", "context_frames": 2},
+                    su=calib_su)
+  assert set(res["slopes"]) == set(probe.ALL_KINDS)
+  rebias = res["slopes"][probe.REBIAS]
+  assert rebias["chunks"] == 2 and 0.5 < rebias["realized"] <= 1.1 and np.isfinite(rebias["slope"])
   assert len(res["switch"]["distance_mean"]) == 3 and np.isfinite(res["switch"]["distance_mean"]).all()
   # The achieved frame places the start whatever the bias: at chunk 0 A and B coincide.
   assert res["switch"]["distance_mean"][0] == pytest.approx(0.0, abs=1e-6)
@@ -195,3 +267,5 @@ def test_probe_command_end_to_end(tmp_path):
     probe.probe(probe.ProbeArgs(category="nominal"), pol=pol, desc={})
   with pytest.raises(ValueError, match="examples"):
     probe.probe(probe.ProbeArgs(examples=1), pol=pol, desc={})
+  with pytest.raises(ValueError, match="rebias-chunks"):
+    probe.probe(probe.ProbeArgs(rebias_chunks=-1), pol=pol, desc={})

@@ -53,6 +53,16 @@ continuation pattern scaled by r. Closed-loop success tells the two apart: conti
 commands never compensates a constant bias, so above the bias-blind floor on the same
 episodes the policy reads (the bias switch below measures it directly).
 
+**Re-biased replay** (``rebias``, the image-consistent shift). The expert's executed
+commands of the first J = max(``rebias_chunks``, K-1) chunks are replayed open loop from
+the same start under bias t + delta, re-simulated and re-rendered: the context's actions
+are as recorded, its images and proprio show the arm where those commands now lead
+(delta further once the tracking has caught up; ``realized`` is the current frame's
+position change per unit delta). The policy sees the last K of the J + 1 frames. A
+reader of A - O' gives 1 whichever source its positions come from (proprio or images);
+continuation gives 0. A reactive policy sees the current frame (moved too), so its
+slope is its own response to where the gripper is, the reference for the others.
+
 **Bias switch** (closed loop). The same episodes run twice with the same noise: A under
 bias t2 throughout, B under t1 until chunk ``switch_chunk`` and t2 from then on
 (t2 = -t1). A policy that infers the bias from context brings B's achieved TCP back onto
@@ -96,7 +106,10 @@ CONTEXT_KINDS = KINDS[:4]   # shifts of the context alone: exactly 0 for a react
 _SIGNS = {"proprio": (1.0, 0.0, 0.0, 0.0), "actions": (0.0, -1.0, 0.0, 0.0),
           "both": (1.0, 1.0, 0.0, 0.0), "consequence": (0.0, 0.0, 1.0, 0.0),
           "outcome": (0.0, 0.0, 1.0, 1.0)}
-EXPECTED = {"proprio": 1.0, "actions": 1.0, "both": 0.0, "consequence": 1.0, "outcome": 1.0}
+EXPECTED = {"proprio": 1.0, "actions": 1.0, "both": 0.0, "consequence": 1.0, "outcome": 1.0,
+            "rebias": 1.0}
+REBIAS = "rebias"                 # the re-simulated shift (module docstring)
+ALL_KINDS = KINDS + (REBIAS,)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,6 +125,9 @@ class ProbeArgs:
   """category of the calib suite whose perturbation the probe episodes draw"""
   tasks: tuple[str, ...] = ()
   """task names (default: the calib suite's grasp tasks)"""
+  rebias_chunks: int = 3
+  """chunks the re-biased replay runs before the current frame (at least K-1 are run; 0:
+  skip it)"""
   switch_episodes: int = 32
   """closed-loop episodes of the bias switch (0: skip it)"""
   switch_chunk: int = 3
@@ -193,21 +209,61 @@ def episode_specs(category: suites.Category, task_ids: Sequence[int], n: int):
   return tid, rid, jax.jit(jax.vmap(fn))(jnp.asarray(tid), jnp.asarray(rid))
 
 
+def _reset_keys(task_ids, rollout_ids) -> jax.Array:
+  return jnp.stack([jax.random.fold_in(perturb.episode_key(NAMESPACE, int(t), int(r)), 0)
+                    for t, r in zip(task_ids, rollout_ids)])
+
+
+def _specs(task_ids):
+  return tasks_lib.stack_specs([tasks_lib.TASKS[int(t)] for t in task_ids])
+
+
+def expert_run(su: suite_lib.Suite, task_ids, rollout_ids, perts, num_steps: int):
+  """(observations {key: [N, num_steps, ...]}, executed commands f32[N, num_steps, 7]) of
+  the compensating expert on the probe episodes."""
+  run = jax.jit(jax.vmap(lambda kk, t, p: expert_lib.rollout(su, kk, t, p, num_steps)[:2]))
+  return run(_reset_keys(task_ids, rollout_ids), _specs(task_ids), perts)
+
+
+@functools.partial(jax.jit, static_argnames=("su",))
+def _replay(su: suite_lib.Suite, keys, specs, perts, executed):
+  """Observations {key: [N, T + 1, ...]} before each of the T commands of ``executed``
+  [N, T, 7] and after the last, run open loop from each episode's start."""
+  def one(key, task, pert, commands):
+    state = su.reset(key, task, pert)
+    state, obs = jax.lax.scan(lambda st, a: (su.step(st, a), su.observe(st)), state, commands)
+    return jax.tree.map(lambda o, last: jnp.concatenate([o, last[None]]), obs, su.observe(state))
+  return jax.vmap(one)(keys, specs, perts, executed)
+
+
+def contexts_from(obs: dict, executed, k: int, c: int, cameras: Sequence[str], bias) -> Contexts:
+  """The last K frames C apart of an episode's J * C + 1 observations (J = executed's
+  steps / C >= K - 1), with the K - 1 executed chunks between them."""
+  n, t = executed.shape[:2]
+  j = t // c
+  if t != j * c or j < k - 1:
+    raise ValueError(f"contexts_from: {t} executed steps must be J * C with J >= K - 1 "
+                     f"(C={c}, K={k})")
+  idx = (np.arange(k) + j - (k - 1)) * c
+  return Contexts(frames={cam: obs[cam][:, idx] for cam in cameras}, proprio=obs["proprio"][:, idx],
+                  steps=jnp.broadcast_to(jnp.asarray(idx, jnp.int32), (n, k)),
+                  actions=executed[:, idx[0]:idx[-1]].reshape(n, k - 1, c, executed.shape[-1]),
+                  bias=bias)
+
+
 def record_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts, k: int, c: int,
                     cameras: Sequence[str]) -> Contexts:
   """Runs the compensating expert for (K-1) * C steps + 1 and keeps K frames C apart."""
-  steps = (k - 1) * c + 1
-  keys = jnp.stack([jax.random.fold_in(perturb.episode_key(NAMESPACE, int(t), int(r)), 0)
-                    for t, r in zip(task_ids, rollout_ids)])
-  specs = tasks_lib.stack_specs([tasks_lib.TASKS[int(t)] for t in task_ids])
-  run = jax.jit(jax.vmap(lambda kk, t, p: expert_lib.rollout(su, kk, t, p, steps)[:2]))
-  obs, actions = run(keys, specs, perts)
-  idx = np.arange(k) * c
-  n = len(task_ids)
-  return Contexts(frames={cam: obs[cam][:, idx] for cam in cameras}, proprio=obs["proprio"][:, idx],
-                  steps=jnp.broadcast_to(jnp.asarray(idx, jnp.int32), (n, k)),
-                  actions=actions[:, :(k - 1) * c].reshape(n, k - 1, c, actions.shape[-1]),
-                  bias=perts.bias_pos)
+  obs, actions = expert_run(su, task_ids, rollout_ids, perts, (k - 1) * c + 1)
+  return contexts_from(obs, actions[:, :(k - 1) * c], k, c, cameras, perts.bias_pos)
+
+
+def replay_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts, executed, k: int, c: int,
+                    cameras: Sequence[str]) -> Contexts:
+  """The contexts (``contexts_from``) of the commands ``executed`` [N, J * C, 7] replayed
+  open loop from the probe episodes' starts under ``perts`` (re-simulated, re-rendered)."""
+  obs = _replay(su, _reset_keys(task_ids, rollout_ids), _specs(task_ids), perts, executed)
+  return contexts_from(obs, executed, k, c, cameras, perts.bias_pos)
 
 
 def predict_chunk(pol: policies.VLAPolicy, ctx: Contexts, tokens, token_mask, noise,
@@ -268,6 +324,56 @@ def intervention_slopes(pol: policies.VLAPolicy, ctx: Contexts, prepared: dict,
                  "deltas_mm": list(deltas_mm),
                  "mean_response_mm": (-1e3 * resp.mean((1, 2))).tolist()}
   return out
+
+
+def rebias_responses(predict: Callable, replay: Callable, deltas_m: Sequence[float],
+                     axes: int = 3) -> tuple[np.ndarray, np.ndarray]:
+  """(responses, realized), each [D, N, X] (metres): the change of the mean commanded
+  position of ``predict(Contexts) -> positions [N, C, 3]`` along axis x, and of the
+  current frame's proprio position, when the context is ``replay(bias_shift [N, 3])``
+  (the commands re-simulated under the bias moved by deltas[d] along x) against
+  ``replay(0)``."""
+  base_ctx = replay(np.zeros((1, 3), np.float32))
+  n = base_ctx.proprio.shape[0]
+  base = np.asarray(predict(base_ctx)).mean(1)
+  base_cur = np.asarray(base_ctx.proprio[:, -1, :3])
+  resp, real = [], []
+  for delta in deltas_m:
+    r_row, p_row = [], []
+    for x in range(axes):
+      shift = np.zeros((n, 3), np.float32)
+      shift[:, x] = delta
+      ctx = replay(shift)
+      r_row.append(np.asarray(predict(ctx)).mean(1)[:, x] - base[:, x])
+      p_row.append(np.asarray(ctx.proprio[:, -1, x]) - base_cur[:, x])
+    resp.append(np.stack(r_row, -1))
+    real.append(np.stack(p_row, -1))
+  return np.stack(resp), np.stack(real)
+
+
+def rebias_slope(pol: policies.VLAPolicy, su: suite_lib.Suite, task_ids, rollout_ids, perts,
+                 prepared: dict, deltas_mm: Sequence[float], rng, chunks: int) -> dict:
+  """The ``rebias`` entry of the slopes (module docstring): {"slope", "slope_per_axis",
+  "stderr", "expected", "deltas_mm", "mean_response_mm", "realized" (the current frame's
+  position change per unit delta, pooled), "chunks" (J)}."""
+  k, c = pol.cfg.context_frames, pol.chunk
+  j = max(chunks, k - 1)
+  _, executed = expert_run(su, task_ids, rollout_ids, perts, j * c + 1)
+  executed = executed[:, :j * c]
+  n = executed.shape[0]
+  noise = jax.random.normal(rng, (n, pol.cfg.chunk, pol.cfg.action_dim), jnp.float32)
+  tokens, mask = jnp.asarray(prepared["tokens"]), jnp.asarray(prepared["token_mask"])
+  zero = jnp.zeros((n, 3), jnp.float32)
+  fn = jax.jit(predict_chunk)
+  predict = lambda ctx: fn(pol, ctx, tokens, mask, noise, zero, zero, zero, zero)[..., :3]
+  replay = lambda shift: replay_contexts(
+      su, task_ids, rollout_ids, perts.replace(bias_pos=perts.bias_pos + jnp.asarray(shift)),
+      executed, k, c, pol.cfg.cameras)
+  deltas_m = [d / 1e3 for d in deltas_mm]
+  resp, realized = rebias_responses(predict, replay, deltas_m)
+  return {**fit_slopes(deltas_m, resp), "expected": EXPECTED[REBIAS], "deltas_mm": list(deltas_mm),
+          "mean_response_mm": (-1e3 * resp.mean((1, 2))).tolist(),
+          "realized": fit_slopes(deltas_m, -realized)["slope"], "chunks": j}
 
 
 # ----------------------------------------------------------------------------- bias switch
@@ -337,6 +443,8 @@ def probe(args: ProbeArgs, pol=None, desc: dict | None = None, su=None) -> dict:
   if args.category not in cats or cats[args.category].family == "none":
     raise ValueError(f"--category {args.category!r}: pick a perturbed category of the calib suite: "
                      f"{[c for c in cats if cats[c].family != 'none']}")
+  if args.rebias_chunks < 0:
+    raise ValueError(f"--rebias-chunks must be >= 0 (0 skips the re-biased replay), got {args.rebias_chunks}")
   if args.examples < 2:
     raise ValueError(f"--examples must be >= 2 (a slope's standard error needs two), got {args.examples}")
   if len(set(args.deltas_mm)) < 2:
@@ -352,6 +460,9 @@ def probe(args: ProbeArgs, pol=None, desc: dict | None = None, su=None) -> dict:
   ctx = record_contexts(su, tid, rid, perts, k, c, pol.cfg.cameras)
   prepared = pol.prepare([tasks_lib.TASKS[int(t)].instruction(0) for t in tid])
   slopes = intervention_slopes(pol, ctx, prepared, args.deltas_mm, jax.random.key(0))
+  if args.rebias_chunks > 0:
+    slopes[REBIAS] = rebias_slope(pol, su, tid, rid, perts, prepared, args.deltas_mm,
+                                  jax.random.key(0), args.rebias_chunks)
   result = {"format": 1, "run_dir": args.run_dir, "policy": desc or {}, "category": args.category,
             "examples": args.examples, "slopes": slopes,
             "date": datetime.date.today().isoformat(),
@@ -389,7 +500,13 @@ def markdown(result: dict) -> str:
            "-d(commanded position)/d(delta), pooled over x, y, z; a policy that reads A - O' "
            "has 1, 1, 0, 1, 1, one that continues its last command 0, 1, -1, 0, 0, one that "
            "repeats its last chunk relative to the current frame 1, 1, 0, 0, -1 (outcome "
-           "shifts the current frame too: a reactive policy's is its response to it)."
+           "shifts the current frame too: a reactive policy's is its response to it). rebias: "
+           "the context's commands re-simulated and re-rendered under the bias moved by delta "
+           "(images too): 1 for a reader of A - O' from proprio or images, 0 for continuation; "
+           "a reactive policy's is its response to the moved current frame."
+           + (f" The current frame moved by {result['slopes'][REBIAS]['realized']:.2f} per unit delta "
+              f"after {result['slopes'][REBIAS]['chunks']} replayed chunks."
+              if REBIAS in result["slopes"] else "")
            + (f" Actions relative to the frame's proprio on dims {pol['relative_action_dims']}."
               if pol.get("relative_action_dims") else ""), "",
            "| intervention | beta | s.e. | per axis (x, y, z) | expected |", "|---|---:|---:|---|---:|"]
