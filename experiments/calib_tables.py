@@ -246,7 +246,7 @@ def _probe(argv: list[str], su) -> None:
   import tyro  # pylint: disable=import-outside-toplevel
   from reflective_jax.eval import probe  # pylint: disable=import-outside-toplevel
   print(f"calib: {shell_command(argv)}", flush=True)
-  probe.probe(tyro.cli(probe.ProbeArgs, args=argv[1:]), su=su)
+  probe.probe(dataclasses.replace(tyro.cli(probe.ProbeArgs, args=argv[1:]), progress=False), su=su)
 
 
 def generate(args: CalibArgs) -> None:

@@ -88,6 +88,7 @@ import reflective_jax  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tqdm
 
 from reflective_jax import array_typing as at
 from reflective_jax.data import stats as stats_lib
@@ -135,6 +136,8 @@ class ProbeArgs:
   converged_below: float = 0.3
   num_denoise_steps: int | None = None
   image_size: int = 64
+  progress: bool = True
+  """a progress bar over the predicted chunks"""
   out: str = ""
   """output directory (default RUN_DIR/probe)"""
 
@@ -304,18 +307,34 @@ def predict_chunk(pol: policies.VLAPolicy, ctx: Contexts, tokens, token_mask, no
   return pol.actions_from_model(a, shifted(k - 1, current))
 
 
+def counted(fn: Callable, bar) -> Callable:
+  """``fn`` that advances the progress bar ``bar`` (None: none) by one per call."""
+  def call(*a):
+    out = fn(*a)
+    if bar is not None:
+      bar.update(1)
+    return out
+  return call
+
+
+def predictions_per_kind(deltas_mm: Sequence[float], axes: int = 3) -> int:
+  """Chunks one intervention kind predicts: the unshifted one and one per delta and axis."""
+  return 1 + len(deltas_mm) * axes
+
+
 def intervention_slopes(pol: policies.VLAPolicy, ctx: Contexts, prepared: dict,
-                        deltas_mm: Sequence[float], rng) -> dict:
+                        deltas_mm: Sequence[float], rng, bar=None) -> dict:
   """{kind: {"slope", "slope_per_axis", "stderr", "expected", "deltas_mm",
-  "mean_response_mm": [D] (the pooled -response per delta)}} for every kind of ``KINDS``."""
+  "mean_response_mm": [D] (the pooled -response per delta)}} for every kind of ``KINDS``;
+  ``bar`` (a tqdm bar or None) advances by one per predicted chunk."""
   n = ctx.proprio.shape[0]
   noise = jax.random.normal(rng, (n, pol.cfg.chunk, pol.cfg.action_dim), jnp.float32)
   tokens, mask = jnp.asarray(prepared["tokens"]), jnp.asarray(prepared["token_mask"])
   fn = jax.jit(predict_chunk)
   zero = jnp.zeros((n, 3), jnp.float32)
   arr = lambda x: zero if x is None else jnp.asarray(x)
-  predict = lambda ps, sa, sc, cur: fn(pol, ctx, tokens, mask, noise, arr(ps), arr(sa), arr(sc),
-                                       arr(cur))[..., :3]
+  predict = counted(lambda ps, sa, sc, cur: fn(pol, ctx, tokens, mask, noise, arr(ps), arr(sa),
+                                               arr(sc), arr(cur))[..., :3], bar)
   deltas_m = [d / 1e3 for d in deltas_mm]
   out = {}
   for kind in KINDS:
@@ -352,10 +371,11 @@ def rebias_responses(predict: Callable, replay: Callable, deltas_m: Sequence[flo
 
 
 def rebias_slope(pol: policies.VLAPolicy, su: suite_lib.Suite, task_ids, rollout_ids, perts,
-                 prepared: dict, deltas_mm: Sequence[float], rng, chunks: int) -> dict:
+                 prepared: dict, deltas_mm: Sequence[float], rng, chunks: int, bar=None) -> dict:
   """The ``rebias`` entry of the slopes (module docstring): {"slope", "slope_per_axis",
   "stderr", "expected", "deltas_mm", "mean_response_mm", "realized" (the current frame's
-  position change per unit delta, pooled), "chunks" (J)}."""
+  position change per unit delta, pooled), "chunks" (J)}; ``bar`` as in
+  ``intervention_slopes``."""
   k, c = pol.cfg.context_frames, pol.chunk
   j = max(chunks, k - 1)
   _, executed = expert_run(su, task_ids, rollout_ids, perts, j * c + 1)
@@ -365,7 +385,7 @@ def rebias_slope(pol: policies.VLAPolicy, su: suite_lib.Suite, task_ids, rollout
   tokens, mask = jnp.asarray(prepared["tokens"]), jnp.asarray(prepared["token_mask"])
   zero = jnp.zeros((n, 3), jnp.float32)
   fn = jax.jit(predict_chunk)
-  predict = lambda ctx: fn(pol, ctx, tokens, mask, noise, zero, zero, zero, zero)[..., :3]
+  predict = counted(lambda ctx: fn(pol, ctx, tokens, mask, noise, zero, zero, zero, zero)[..., :3], bar)
   replay = lambda shift: replay_contexts(
       su, task_ids, rollout_ids, perts.replace(bias_pos=perts.bias_pos + jnp.asarray(shift)),
       executed, k, c, pol.cfg.cameras)
@@ -459,10 +479,13 @@ def probe(args: ProbeArgs, pol=None, desc: dict | None = None, su=None) -> dict:
   tid, rid, perts = first(tid_all), first(rid_all), jax.tree.map(first, perts_all)
   ctx = record_contexts(su, tid, rid, perts, k, c, pol.cfg.cameras)
   prepared = pol.prepare([tasks_lib.TASKS[int(t)].instruction(0) for t in tid])
-  slopes = intervention_slopes(pol, ctx, prepared, args.deltas_mm, jax.random.key(0))
-  if args.rebias_chunks > 0:
-    slopes[REBIAS] = rebias_slope(pol, su, tid, rid, perts, prepared, args.deltas_mm,
-                                  jax.random.key(0), args.rebias_chunks)
+  kinds = len(KINDS) + (args.rebias_chunks > 0)
+  with tqdm.tqdm(total=kinds * predictions_per_kind(args.deltas_mm), desc="probe", unit="chunk",
+                 disable=not args.progress) as bar:
+    slopes = intervention_slopes(pol, ctx, prepared, args.deltas_mm, jax.random.key(0), bar)
+    if args.rebias_chunks > 0:
+      slopes[REBIAS] = rebias_slope(pol, su, tid, rid, perts, prepared, args.deltas_mm,
+                                    jax.random.key(0), args.rebias_chunks, bar)
   result = {"format": 1, "run_dir": args.run_dir, "policy": desc or {}, "category": args.category,
             "examples": args.examples, "slopes": slopes,
             "date": datetime.date.today().isoformat(),
