@@ -46,12 +46,12 @@ actions whose relative chunk ignored the current proprio would move its commands
 it (``outcome`` -1); how far from -1 its ``outcome`` lies is how much it corrects for it.
 Under achieved proprio a context recorded under bias t' differs from one recorded under
 t only in its actions, by t - t': the ``actions`` intervention is also the context
-transplant, and its slope is the share of the bias the policy takes from its context.
-Every shift leaves the images as recorded. A policy that takes the positions from the
-images instead of the proprio, reading a share r of A - O', gives 0, r, -r, 0 and 0: the
-continuation pattern scaled by r. Closed-loop success tells the two apart: continuing
-commands never compensates a constant bias, so above the bias-blind floor on the same
-episodes the policy reads (the bias switch below measures it directly).
+transplant. Its slope is the share of the bias a reader takes from its context, and 1
+for continuation too.
+Every shift above leaves the images as recorded. A policy that takes the positions from
+the images instead of the proprio, reading a share r of A - O', gives 0, r, -r, 0 and 0:
+the continuation pattern scaled by r. ``rebias`` tells the two apart: it moves the
+images with the proprio.
 
 **Re-biased replay** (``rebias``, the image-consistent shift). The expert's executed
 commands of the first J = max(``rebias_chunks``, K-1) chunks are replayed open loop from
