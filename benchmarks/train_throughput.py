@@ -145,12 +145,13 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
   profile = _profile(train_step, state, device_batch, args, f"{name}-b{batch}-{_remat(cfg)}",
                      new_dumps[-1] if new_dumps else None) if args.profile_dir else None
   rates = flops.throughput(cfg.model, batch, dt, mesh.devices.flatten().tolist())
-  flops = flops.train_flops_per_example(cfg.model)
+  per_example = flops.train_flops_per_example(cfg.model)
   return {"experiment": _label(name, cfg), "model": cfg.model.name, "K": cfg.model.context_frames,
           "params_M": policy.param_count(cfg.model) / 1e6, "batch": batch,
           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "remat": _remat(cfg),
           "tokens_per_example": flops.tokens_per_example(cfg.model),
-          "gflops_per_example": flops["total"] / 1e9, "attn_share": flops["attention"] / flops["total"],
+          "gflops_per_example": per_example["total"] / 1e9,
+          "attn_share": per_example["attention"] / per_example["total"],
           "step_ms": 1e3 * dt, "step_ms_min": 1e3 * min(times), "compile_s": compile_s,
           "peak_mem_gib": common.peak_memory_gib(mesh.devices.flatten().tolist()),
           "loss": float(m["loss"]), "profile": profile, **rates}

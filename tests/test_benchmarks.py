@@ -267,3 +267,16 @@ def test_train_throughput_blocks_from_a_tuner_json(tmp_path):
     block_sparse.BlockSizes.parse("BlockSizes(block_z=3)")
   with pytest.raises(ValueError, match="block_q='1.5'.*not an int or True/False"):
     block_sparse.BlockSizes.parse("BlockSizes(block_q=1.5)")
+
+
+@pytest.mark.slow
+def test_train_throughput_smoke_row_has_every_figure(capsys):
+  """A row that ran carries its FLOP accounting, timings and memory, not a failure."""
+  script = _load_script("train_throughput")
+  script.main(["--smoke", "--experiments", "reflective_k8", "--batch-sizes", "8", "--steps", "1",
+               "--warmup", "1", "--no-write"])
+  printed = capsys.readouterr().out
+  row = next(line for line in printed.splitlines() if line.startswith("| reflective_k8"))
+  assert "failed" not in printed and "Error" not in printed
+  cells = [c.strip() for c in row.strip("|").split("|")]
+  assert len(cells) == 15 and all(cells[7:12]), row
