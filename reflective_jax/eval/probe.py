@@ -221,7 +221,8 @@ def _specs(task_ids):
   return tasks_lib.stack_specs([tasks_lib.TASKS[int(t)] for t in task_ids])
 
 
-def expert_run(su: suite_lib.Suite, task_ids, rollout_ids, perts, num_steps: int):
+def expert_run(su: suite_lib.Suite, task_ids, rollout_ids, perts,
+               num_steps: int) -> tuple[dict, at.Float[at.Array, "N T 7"]]:
   """(observations {key: [N, num_steps, ...]}, executed commands f32[N, num_steps, 7]) of
   the compensating expert on the probe episodes."""
   run = jax.jit(jax.vmap(lambda kk, t, p: expert_lib.rollout(su, kk, t, p, num_steps)[:2]))
@@ -239,7 +240,8 @@ def _replay(su: suite_lib.Suite, keys, specs, perts, executed):
   return jax.vmap(one)(keys, specs, perts, executed)
 
 
-def contexts_from(obs: dict, executed, k: int, c: int, cameras: Sequence[str], bias) -> Contexts:
+def contexts_from(obs: dict, executed: at.Float[at.ArrayLike, "N T 7"], k: int, c: int,
+                  cameras: Sequence[str], bias: at.Float[at.ArrayLike, "N 3"]) -> Contexts:
   """The last K frames C apart of an episode's J * C + 1 observations (J = executed's
   steps / C >= K - 1), with the K - 1 executed chunks between them."""
   n, t = executed.shape[:2]
@@ -261,7 +263,8 @@ def record_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts, k: int, c
   return contexts_from(obs, actions[:, :(k - 1) * c], k, c, cameras, perts.bias_pos)
 
 
-def replay_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts, executed, k: int, c: int,
+def replay_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts,
+                    executed: at.Float[at.ArrayLike, "N T 7"], k: int, c: int,
                     cameras: Sequence[str]) -> Contexts:
   """The contexts (``contexts_from``) of the commands ``executed`` [N, J * C, 7] replayed
   open loop from the probe episodes' starts under ``perts`` (re-simulated, re-rendered)."""
@@ -346,7 +349,7 @@ def intervention_slopes(pol: policies.VLAPolicy, ctx: Contexts, prepared: dict,
 
 
 def rebias_responses(predict: Callable, replay: Callable, deltas_m: Sequence[float],
-                     axes: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                     axes: int = 3) -> tuple[at.Float[np.ndarray, "D N X"], at.Float[np.ndarray, "D N X"]]:
   """(responses, realized), each [D, N, X] (metres): the change of the mean commanded
   position of ``predict(Contexts) -> positions [N, C, 3]`` along axis x, and of the
   current frame's proprio position, when the context is ``replay(bias_shift [N, 3])``
