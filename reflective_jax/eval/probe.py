@@ -168,26 +168,35 @@ def fit_slopes(deltas: at.Float[at.ArrayLike, "D"],
           "stderr": float(per_example.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")}
 
 
+def _shift_responses(measure: Callable, deltas_m: Sequence[float], axes: int) -> list[np.ndarray]:
+  """For each of the arrays [N, 3] that ``measure(shift f32[N, 3] or None)`` returns: its
+  change along axis x when shifted by deltas[d] along x against ``measure(None)``, [D, N, X]."""
+  base = [np.asarray(b) for b in measure(None)]
+  out = [[] for _ in base]
+  for delta in deltas_m:
+    rows = [[] for _ in base]
+    for x in range(axes):
+      shift = np.zeros((base[0].shape[0], 3), np.float32)
+      shift[:, x] = delta
+      for row, b, m in zip(rows, base, measure(shift)):
+        row.append(np.asarray(m)[:, x] - b[:, x])
+    for o, row in zip(out, rows):
+      o.append(np.stack(row, -1))
+  return [np.stack(o) for o in out]
+
+
 def intervention_responses(predict: Callable, deltas_m: Sequence[float], kind: str,
-                           axes: int = 3) -> np.ndarray:
+                           axes: int = 3) -> at.Float[np.ndarray, "D N X"]:
   """responses[d, n, x] (metres) of ``predict(proprio_shift [N, 3], action_shift [N, 3],
   consequence_shift [N, 3], current_shift [N, 3]) -> positions [N, C, 3]`` (the predicted
   chunk's positions; None: no shift) for the intervention ``kind``: the mean over the
   chunk of the change against no shift."""
   if kind not in _SIGNS:
     raise ValueError(f"unknown intervention {kind!r}; valid: {KINDS}")
-  sp, sa, sc, scur = _SIGNS[kind]
-  base = np.asarray(predict(None, None, None, None)).mean(1)     # [N, 3]
-  out = []
-  for delta in deltas_m:
-    row = []
-    for x in range(axes):
-      shift = np.zeros((base.shape[0], 3), np.float32)
-      shift[:, x] = delta
-      pos = np.asarray(predict(sp * shift, sa * shift, sc * shift, scur * shift)).mean(1)
-      row.append(pos[:, x] - base[:, x])
-    out.append(np.stack(row, -1))
-  return np.stack(out)                                           # [D, N, X]
+  signs = _SIGNS[kind]
+  measure = lambda shift: [np.asarray(predict(*(None if shift is None else sign * shift
+                                                 for sign in signs))).mean(1)]
+  return _shift_responses(measure, deltas_m, axes)[0]
 
 
 # ----------------------------------------------------------------------------- contexts
@@ -257,10 +266,16 @@ def contexts_from(obs: dict, executed: at.Float[at.ArrayLike, "N T 7"], k: int, 
 
 
 def record_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts, k: int, c: int,
-                    cameras: Sequence[str]) -> Contexts:
-  """Runs the compensating expert for (K-1) * C steps + 1 and keeps K frames C apart."""
-  obs, actions = expert_run(su, task_ids, rollout_ids, perts, (k - 1) * c + 1)
-  return contexts_from(obs, actions[:, :(k - 1) * c], k, c, cameras, perts.bias_pos)
+                    cameras: Sequence[str], chunks: int = 0
+                    ) -> tuple[Contexts, at.Float[at.Array, "N T 7"]]:
+  """Runs the compensating expert for J = max(``chunks``, K-1) chunks and one step; returns
+  the contexts of its first K frames C apart and its executed commands of the J chunks
+  (T = J * C, what ``rebias_slope`` replays)."""
+  j = max(chunks, k - 1)
+  obs, actions = expert_run(su, task_ids, rollout_ids, perts, j * c + 1)
+  first = jax.tree.map(lambda o: o[:, :(k - 1) * c + 1], obs)
+  return (contexts_from(first, actions[:, :(k - 1) * c], k, c, cameras, perts.bias_pos),
+          actions[:, :j * c])
 
 
 def replay_contexts(su: suite_lib.Suite, task_ids, rollout_ids, perts,
@@ -310,14 +325,32 @@ def predict_chunk(pol: policies.VLAPolicy, ctx: Contexts, tokens, token_mask, no
   return pol.actions_from_model(a, shifted(k - 1, current))
 
 
-def counted(fn: Callable, bar) -> Callable:
-  """``fn`` that advances the progress bar ``bar`` (None: none) by one per call."""
-  def call(*a):
-    out = fn(*a)
+_predict_chunk = jax.jit(predict_chunk)
+
+
+def chunk_predictor(pol: policies.VLAPolicy, prepared: dict, n: int, rng, bar=None) -> Callable:
+  """``predict(ctx, proprio_shift=None, action_shift=None, consequence_shift=None,
+  current_shift=None) -> positions f32[N, C, 3]``: ``predict_chunk`` with one noise draw
+  from ``rng`` for all calls (None: no shift); ``bar`` (a tqdm bar or None) advances by
+  one per call."""
+  noise = jax.random.normal(rng, (n, pol.cfg.chunk, pol.cfg.action_dim), jnp.float32)
+  tokens, mask = jnp.asarray(prepared["tokens"]), jnp.asarray(prepared["token_mask"])
+  zero = jnp.zeros((n, 3), jnp.float32)
+  arr = lambda x: zero if x is None else jnp.asarray(x)
+
+  def predict(ctx, *shifts):
+    shifts = [arr(x) for x in shifts] + [zero] * (4 - len(shifts))
+    out = _predict_chunk(pol, ctx, tokens, mask, noise, *shifts)[..., :3]
     if bar is not None:
       bar.update(1)
     return out
-  return call
+  return predict
+
+
+def _slope_entry(kind: str, deltas_mm: Sequence[float], resp: np.ndarray) -> dict:
+  deltas_m = [d / 1e3 for d in deltas_mm]
+  return {**fit_slopes(deltas_m, resp), "expected": EXPECTED[kind], "deltas_mm": list(deltas_mm),
+          "mean_response_mm": (-1e3 * resp.mean((1, 2))).tolist()}
 
 
 def predictions_per_kind(deltas_mm: Sequence[float], axes: int = 3) -> int:
@@ -330,22 +363,10 @@ def intervention_slopes(pol: policies.VLAPolicy, ctx: Contexts, prepared: dict,
   """{kind: {"slope", "slope_per_axis", "stderr", "expected", "deltas_mm",
   "mean_response_mm": [D] (the pooled -response per delta)}} for every kind of ``KINDS``;
   ``bar`` (a tqdm bar or None) advances by one per predicted chunk."""
-  n = ctx.proprio.shape[0]
-  noise = jax.random.normal(rng, (n, pol.cfg.chunk, pol.cfg.action_dim), jnp.float32)
-  tokens, mask = jnp.asarray(prepared["tokens"]), jnp.asarray(prepared["token_mask"])
-  fn = jax.jit(predict_chunk)
-  zero = jnp.zeros((n, 3), jnp.float32)
-  arr = lambda x: zero if x is None else jnp.asarray(x)
-  predict = counted(lambda ps, sa, sc, cur: fn(pol, ctx, tokens, mask, noise, arr(ps), arr(sa),
-                                               arr(sc), arr(cur))[..., :3], bar)
+  predict = chunk_predictor(pol, prepared, ctx.proprio.shape[0], rng, bar)
   deltas_m = [d / 1e3 for d in deltas_mm]
-  out = {}
-  for kind in KINDS:
-    resp = intervention_responses(predict, deltas_m, kind)
-    out[kind] = {**fit_slopes(deltas_m, resp), "expected": EXPECTED[kind],
-                 "deltas_mm": list(deltas_mm),
-                 "mean_response_mm": (-1e3 * resp.mean((1, 2))).tolist()}
-  return out
+  return {kind: _slope_entry(kind, deltas_mm, intervention_responses(
+      lambda *shifts: predict(ctx, *shifts), deltas_m, kind)) for kind in KINDS}
 
 
 def rebias_responses(predict: Callable, replay: Callable, deltas_m: Sequence[float],
@@ -355,48 +376,29 @@ def rebias_responses(predict: Callable, replay: Callable, deltas_m: Sequence[flo
   current frame's proprio position, when the context is ``replay(bias_shift [N, 3])``
   (the commands re-simulated under the bias moved by deltas[d] along x) against
   ``replay(0)``."""
-  base_ctx = replay(np.zeros((1, 3), np.float32))
-  n = base_ctx.proprio.shape[0]
-  base = np.asarray(predict(base_ctx)).mean(1)
-  base_cur = np.asarray(base_ctx.proprio[:, -1, :3])
-  resp, real = [], []
-  for delta in deltas_m:
-    r_row, p_row = [], []
-    for x in range(axes):
-      shift = np.zeros((n, 3), np.float32)
-      shift[:, x] = delta
-      ctx = replay(shift)
-      r_row.append(np.asarray(predict(ctx)).mean(1)[:, x] - base[:, x])
-      p_row.append(np.asarray(ctx.proprio[:, -1, x]) - base_cur[:, x])
-    resp.append(np.stack(r_row, -1))
-    real.append(np.stack(p_row, -1))
-  return np.stack(resp), np.stack(real)
+  def measure(shift):
+    ctx = replay(np.zeros((1, 3), np.float32) if shift is None else shift)
+    return [np.asarray(predict(ctx)).mean(1), ctx.proprio[:, -1, :3]]
+  resp, realized = _shift_responses(measure, deltas_m, axes)
+  return resp, realized
 
 
 def rebias_slope(pol: policies.VLAPolicy, su: suite_lib.Suite, task_ids, rollout_ids, perts,
-                 prepared: dict, deltas_mm: Sequence[float], rng, chunks: int, bar=None) -> dict:
-  """The ``rebias`` entry of the slopes (module docstring): {"slope", "slope_per_axis",
+                 executed: at.Float[at.ArrayLike, "N T 7"], prepared: dict,
+                 deltas_mm: Sequence[float], rng, bar=None) -> dict:
+  """The ``rebias`` entry of the slopes (module docstring) for the expert's commands
+  ``executed`` of J = T / C chunks (``record_contexts``): {"slope", "slope_per_axis",
   "stderr", "expected", "deltas_mm", "mean_response_mm", "realized" (the current frame's
   position change per unit delta, pooled), "chunks" (J)}; ``bar`` as in
   ``intervention_slopes``."""
   k, c = pol.cfg.context_frames, pol.chunk
-  j = max(chunks, k - 1)
-  _, executed = expert_run(su, task_ids, rollout_ids, perts, j * c + 1)
-  executed = executed[:, :j * c]
-  n = executed.shape[0]
-  noise = jax.random.normal(rng, (n, pol.cfg.chunk, pol.cfg.action_dim), jnp.float32)
-  tokens, mask = jnp.asarray(prepared["tokens"]), jnp.asarray(prepared["token_mask"])
-  zero = jnp.zeros((n, 3), jnp.float32)
-  fn = jax.jit(predict_chunk)
-  predict = counted(lambda ctx: fn(pol, ctx, tokens, mask, noise, zero, zero, zero, zero)[..., :3], bar)
+  predict = chunk_predictor(pol, prepared, executed.shape[0], rng, bar)
   replay = lambda shift: replay_contexts(
       su, task_ids, rollout_ids, perts.replace(bias_pos=perts.bias_pos + jnp.asarray(shift)),
       executed, k, c, pol.cfg.cameras)
-  deltas_m = [d / 1e3 for d in deltas_mm]
-  resp, realized = rebias_responses(predict, replay, deltas_m)
-  return {**fit_slopes(deltas_m, resp), "expected": EXPECTED[REBIAS], "deltas_mm": list(deltas_mm),
-          "mean_response_mm": (-1e3 * resp.mean((1, 2))).tolist(),
-          "realized": fit_slopes(deltas_m, -realized)["slope"], "chunks": j}
+  resp, realized = rebias_responses(predict, replay, [d / 1e3 for d in deltas_mm])
+  return {**_slope_entry(REBIAS, deltas_mm, resp), "chunks": executed.shape[1] // c,
+          "realized": fit_slopes([d / 1e3 for d in deltas_mm], -realized)["slope"]}
 
 
 # ----------------------------------------------------------------------------- bias switch
@@ -480,15 +482,15 @@ def probe(args: ProbeArgs, pol=None, desc: dict | None = None, su=None) -> dict:
   tid_all, rid_all, perts_all = episode_specs(cats[args.category], task_ids, n_all)
   first = lambda x: x[:args.examples]
   tid, rid, perts = first(tid_all), first(rid_all), jax.tree.map(first, perts_all)
-  ctx = record_contexts(su, tid, rid, perts, k, c, pol.cfg.cameras)
+  ctx, executed = record_contexts(su, tid, rid, perts, k, c, pol.cfg.cameras, args.rebias_chunks)
   prepared = pol.prepare([tasks_lib.TASKS[int(t)].instruction(0) for t in tid])
   kinds = len(KINDS) + (args.rebias_chunks > 0)
   with tqdm.tqdm(total=kinds * predictions_per_kind(args.deltas_mm), desc="probe", unit="chunk",
                  disable=not args.progress) as bar:
     slopes = intervention_slopes(pol, ctx, prepared, args.deltas_mm, jax.random.key(0), bar)
     if args.rebias_chunks > 0:
-      slopes[REBIAS] = rebias_slope(pol, su, tid, rid, perts, prepared, args.deltas_mm,
-                                    jax.random.key(0), args.rebias_chunks, bar)
+      slopes[REBIAS] = rebias_slope(pol, su, tid, rid, perts, executed, prepared, args.deltas_mm,
+                                    jax.random.key(0), bar)
   result = {"format": 1, "run_dir": args.run_dir, "policy": desc or {}, "category": args.category,
             "examples": args.examples, "slopes": slopes,
             "date": datetime.date.today().isoformat(),
