@@ -23,11 +23,22 @@ import numpy as np
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 from experiments import calib_common
 from experiments.paper_report import rate_cell, run_name
-from reflective_jax.eval.probe import ALL_KINDS as PROBE_KINDS, CONTEXT_KINDS
+from reflective_jax.eval import probe as probe_lib
+from reflective_jax.eval.probe import CONTEXT_KINDS
 
 PROBE_LABELS = {"proprio": "proprio", "actions": "actions", "both": "both",
-                "consequence": "last consequence", "outcome": "outcome",
-                "rebias": "re-biased replay"}   # column heads, by probe kind
+                "consequence": "last consequence", "outcome": "outcome"}   # column heads, by probe kind
+
+
+def probe_kinds(slopes: list[dict]) -> list[str]:
+  """The probe's fixed kinds, then the re-biased replays any of ``slopes`` holds, by J."""
+  rebias = {k for s in slopes for k in s if probe_lib.is_rebias(k)}
+  return list(probe_lib.KINDS) + sorted(rebias, key=lambda k: int(k.rsplit("-", 1)[1]))
+
+
+def probe_label(kind: str) -> str:
+  return (f"re-biased replay, J = {kind.rsplit('-', 1)[1]}" if probe_lib.is_rebias(kind)
+          else PROBE_LABELS[kind])
 
 if TYPE_CHECKING:
   from experiments.calib_tables import CalibArgs
@@ -134,7 +145,7 @@ def reported_runs(args: CalibArgs) -> dict[str, list[int]]:
 
 def _probe(args: CalibArgs, name: str, seed: int) -> dict | None:
   f = run_path(args, name, seed) / "probe" / "probe.json"
-  return json.loads(f.read_text()) if f.is_file() else None
+  return probe_lib.read_result(str(f)) if f.is_file() else None
 
 
 def probe_step_dir(run: Path, step: int) -> Path:
@@ -151,7 +162,7 @@ def probes_over_training(args: CalibArgs, name: str, seed: int) -> list[tuple[in
   final = _probe(args, name, seed)
   if not earlier or final is None:
     return []
-  return ([(step, json.loads((d / "probe.json").read_text())) for step, d in earlier]
+  return ([(step, probe_lib.read_result(str(d / "probe.json"))) for step, d in earlier]
           + [(final.get("policy", {}).get("checkpoint_step"), final)])
 
 
@@ -263,6 +274,7 @@ def report(args: CalibArgs, commands: list[str]) -> str:
   slopes = {v: [p["slopes"] for s in seeds[v] for p in [_probe(args, v, s)] if p] for v in names}
   switch = {v: [p["switch"] for s in seeds[v] for p in [_probe(args, v, s)] if p and p.get("switch")]
             for v in names}
+  kinds = probe_kinds([x for v in names for x in slopes[v]])
   md = [f"## Identifiable calibration shift ({time.strftime('%Y-%m-%d')})", ""]
   devs = sorted({f"{r['device']['platform']} ({r['device']['kind']})" for v in names for s in seeds[v]
                  for g in EVALS for r in results_in(run_path(args, v, s) / "eval" / f"calib-{g}")})
@@ -325,13 +337,13 @@ def report(args: CalibArgs, commands: list[str]) -> str:
            "continuation, the reactive policy's its response to the moved current frame ('–': probed "
            "before it existed). Mean ± sd over seeds; the bias switch: chunks after the "
            "switch until the achieved paths are within 0.3 of the bias difference.", "",
-           "| run | " + " | ".join(PROBE_LABELS[k] for k in PROBE_KINDS) + " | switch: chunks to re-converge |",
-           "|---|" + "---:|" * (len(PROBE_KINDS) + 1)]
+           "| run | " + " | ".join(probe_label(k) for k in kinds) + " | switch: chunks to re-converge |",
+           "|---|" + "---:|" * (len(kinds) + 1)]
     for v in names:
       if not slopes[v]:
         continue
       cols = []
-      for k in PROBE_KINDS:
+      for k in kinds:
         x = [s[k]["slope"] for s in slopes[v] if k in s]
         if not x:
           cols.append("–")
@@ -348,12 +360,12 @@ def report(args: CalibArgs, commands: list[str]) -> str:
     md += ["### The probe over training (`--probe-every`)", "",
            "The same probe on the run's earlier checkpoints: slopes still moving towards 1, 1, 0, 1, 1 "
            "at the last step say the budget ended before the read was learned.", "",
-           "| run | step | " + " | ".join(PROBE_LABELS[k] for k in PROBE_KINDS) + " |",
-           "|---|---:|" + "---:|" * len(PROBE_KINDS)]
+           "| run | step | " + " | ".join(probe_label(k) for k in kinds) + " |",
+           "|---|---:|" + "---:|" * len(kinds)]
     for run, probes in over_training.items():
       for step, p in probes:
         md.append(f"| {run} | {'final' if step is None else step} | " + " | ".join(
-            f"{p['slopes'][k]['slope']:.2f}" if k in p["slopes"] else "–" for k in PROBE_KINDS) + " |")
+            f"{p['slopes'][k]['slope']:.2f}" if k in p["slopes"] else "–" for k in kinds) + " |")
     md.append("")
   fast = {v: episodes_of([run_path(args, v, 0) / "eval" / FAST_CHECK]) for v in names}
   fast = {v: e for v, e in fast.items() if e}
@@ -377,7 +389,7 @@ def report(args: CalibArgs, commands: list[str]) -> str:
               str(out / "success_vs_bias.png"), size=(620, 380))
   slope_panels = [Panel(f"{k}: -(change of command) mm vs shift mm",
                         {v: list(zip(slopes[v][0][k]["deltas_mm"], slopes[v][0][k]["mean_response_mm"]))
-                         for v in names if slopes[v] and k in slopes[v][0]}) for k in PROBE_KINDS]
+                         for v in names if slopes[v] and k in slopes[v][0]}) for k in kinds]
   line_panels(slope_panels, str(out / "probe_slopes.png"), size=(420, 340))
   md += ["![success against bias magnitude](success_vs_bias.png)", "",
          "![probe responses (seed 0 of each variant)](probe_slopes.png)", ""]

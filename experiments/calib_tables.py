@@ -207,11 +207,12 @@ def eval_argv(args: CalibArgs, group: str, out: Path, run_dir: str = "", policy:
 
 
 def probe_argv(args: CalibArgs, run_dir: Path, step: int | None = None) -> list[str]:
-  """The final checkpoint's probe (into RUN/probe), or checkpoint ``step``'s (RUN/probe/step-S)."""
+  """The final checkpoint's probe (into RUN/probe), or checkpoint ``step``'s (RUN/probe/step-S,
+  without the re-biased replay: the slopes over training come from the cheaper shifts)."""
   out = run_dir / "probe" if step is None else probe_step_dir(run_dir, step)
   return (["probe", "--run-dir", str(run_dir), "--examples", str(args.probe_examples),
            "--switch-episodes", str(args.switch_episodes), "--image-size", str(args.image_size),
-           "--out", str(out)] + (["--step", str(step)] if step is not None else [])
+           "--out", str(out)] + (["--step", str(step), "--rebias-chunks", "0"] if step is not None else [])
           + (["--tasks", *args.tasks] if args.tasks else []))
 
 

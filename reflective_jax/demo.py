@@ -179,7 +179,7 @@ def run_shipped(args: DemoArgs) -> dict:
   ts = time.time()
   prb = probe.probe(probe.ProbeArgs(run_dir=paths["reflective"], examples=args.probe_examples,
                                     tasks=args.tasks,
-                                    deltas_mm=(-20.0, 0.0, 20.0), switch_episodes=0, rebias_chunks=0,
+                                    deltas_mm=(-20.0, 0.0, 20.0), switch_episodes=0, rebias_chunks=(),
                                     image_size=image_size, out=str(out / "probe")), su=su)
   stages["probe_s"] = time.time() - ts
   cats = {role: {c["name"]: c for c in r["categories"]} for role, r in evals.items()}

@@ -77,6 +77,27 @@ def test_report_pools_pairs_and_checks_goals(made):
     assert (made.out and __import__("pathlib").Path(made.out, name).is_file())
 
 
+def test_report_has_a_column_per_replay_length_and_reads_the_single_replay_format(made):
+  """Seed 0 probed at J = 3 and 6, seed 1 in the format with one replay keyed ``rebias``
+  (J = 3): the J = 3 column pools both seeds, J = 6 has seed 0 alone, reactive has '–'."""
+  oao = {"proprio": 0.95, "actions": 1.05, "both": 0.05}
+  run0, run1 = (pathlib.Path(made.out) / run_name("calib_oao_k4", s) for s in (0, 1))
+  _probe(run0 / "probe", {**oao, "rebias-3": 0.1, "rebias-6": 0.3})
+  _probe(run1 / "probe", {**oao, "rebias": 0.2})
+  f = run1 / "probe" / "probe.json"
+  old = json.loads(f.read_text())
+  old["slopes"]["rebias"]["chunks"] = 3
+  f.write_text(json.dumps(old))
+  md = ct.report(made)
+  head = next(l for l in md.splitlines() if l.startswith("| run | proprio"))
+  assert head.endswith("| re-biased replay, J = 3 | re-biased replay, J = 6 | switch: chunks to re-converge |")
+  row = next(l for l in md.splitlines() if l.startswith("| calib_oao_k4 | 0.95"))
+  cells = [c.strip() for c in row.strip("|").split("|")]
+  assert cells[-3:-1] == ["0.15 ± 0.07", "0.30 (s.e. 0.01)"]
+  reactive = next(l for l in md.splitlines() if l.startswith("| calib_reactive_k1 | 0.00"))
+  assert [c.strip() for c in reactive.strip("|").split("|")][-3:-1] == ["–", "–"]
+
+
 def test_a_variant_outside_tables_3a_and_3b_gets_a_table_2_row(made):
   run = pathlib.Path(made.out) / "calib_oao_cmd_k4"
   _write(run / "eval" / "calib-main", _episodes({"nominal": 0.5, "calib_hard": 0.25}, 40))

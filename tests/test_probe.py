@@ -124,6 +124,21 @@ def _replayed(n: int = 4, k: int = 3, c: int = 4, lag: float = 0.8):
   return replay
 
 
+def test_rebias_points_and_the_single_replay_format(tmp_path):
+  """One slope per distinct replay length J = max(j, K-1), 0 skipped; a probe.json written
+  with one replay keyed ``rebias`` reads back keyed by its J."""
+  assert probe.rebias_points((3, 6), k=4) == [3, 6]
+  assert probe.rebias_points((3, 6), k=8) == [7]
+  assert probe.rebias_points((0,), k=4) == [] and probe.rebias_points((), k=4) == []
+  assert probe.rebias_points((6, 0, 3, 3), k=2) == [3, 6]
+  entry = {"slope": 0.2, "chunks": 6}
+  (tmp_path / "probe.json").write_text(json.dumps({"slopes": {"actions": {"slope": 0.6},
+                                                              "rebias": entry}}))
+  assert probe.read_result(str(tmp_path / "probe.json"))["slopes"] == {
+      "actions": {"slope": 0.6}, "rebias-6": entry}
+  assert probe.is_rebias("rebias-6") and not probe.is_rebias("actions")
+
+
 def test_rebias_tells_a_reader_from_continuation():
   """Under the re-simulated shift a policy that reads O' - A (whatever the frames it
   takes positions from) moves its commands by the realized shift; one that continues
@@ -250,12 +265,12 @@ def test_probe_command_end_to_end(tmp_path, calib_su):
   every slope, the re-biased replay, the bias switch; the report files."""
   pol = _policy(2)
   args = probe.ProbeArgs(examples=2, deltas_mm=(-10.0, 10.0), tasks=("put_red_cube_in_bowl",),
-                         switch_episodes=2, switch_chunk=1, chunks_after_switch=1, rebias_chunks=2,
+                         switch_episodes=2, switch_chunk=1, chunks_after_switch=1, rebias_chunks=(2,),
                          out=str(tmp_path / "probe"))
   res = probe.probe(args, pol=pol, desc={"experiment": "tiny", "context": "OAO'", "context_frames": 2},
                     su=calib_su)
-  assert set(res["slopes"]) == set(probe.ALL_KINDS)
-  rebias = res["slopes"][probe.REBIAS]
+  assert set(res["slopes"]) == {*probe.KINDS, probe.rebias_kind(2)}
+  rebias = res["slopes"][probe.rebias_kind(2)]
   assert rebias["chunks"] == 2 and 0.5 < rebias["realized"] <= 1.1 and np.isfinite(rebias["slope"])
   assert len(res["switch"]["distance_mean"]) == 3 and np.isfinite(res["switch"]["distance_mean"]).all()
   # The achieved frame places the start whatever the bias: at chunk 0 A and B coincide.
@@ -268,4 +283,4 @@ def test_probe_command_end_to_end(tmp_path, calib_su):
   with pytest.raises(ValueError, match="examples"):
     probe.probe(probe.ProbeArgs(examples=1), pol=pol, desc={})
   with pytest.raises(ValueError, match="rebias-chunks"):
-    probe.probe(probe.ProbeArgs(rebias_chunks=-1), pol=pol, desc={})
+    probe.probe(probe.ProbeArgs(rebias_chunks=(3, -1)), pol=pol, desc={})

@@ -53,8 +53,9 @@ the images instead of the proprio, reading a share r of A - O', gives 0, r, -r, 
 the continuation pattern scaled by r. ``rebias`` tells the two apart: it moves the
 images with the proprio.
 
-**Re-biased replay** (``rebias``, the image-consistent shift). The expert's executed
-commands of the first J = max(``rebias_chunks``, K-1) chunks are replayed open loop from
+**Re-biased replay** (``rebias-J``, the image-consistent shift, one entry per J of
+``rebias_chunks``). The expert's executed commands of the first J (at least K-1) chunks are
+replayed open loop from
 the same start under bias t + delta, re-simulated and re-rendered: the context's actions
 are as recorded, its images and proprio show the arm where those commands now lead
 (delta further once the tracking has caught up; ``realized`` is the current frame's
@@ -109,8 +110,32 @@ _SIGNS = {"proprio": (1.0, 0.0, 0.0, 0.0), "actions": (0.0, -1.0, 0.0, 0.0),
           "outcome": (0.0, 0.0, 1.0, 1.0)}
 EXPECTED = {"proprio": 1.0, "actions": 1.0, "both": 0.0, "consequence": 1.0, "outcome": 1.0,
             "rebias": 1.0}
-REBIAS = "rebias"                 # the re-simulated shift (module docstring)
-ALL_KINDS = KINDS + (REBIAS,)
+REBIAS = "rebias"                 # the re-simulated shift (module docstring), prefix of its kinds
+
+
+def rebias_kind(chunks: int) -> str:
+  """The slopes' key of the re-biased replay after ``chunks`` replayed chunks."""
+  return f"{REBIAS}-{chunks}"
+
+
+def is_rebias(kind: str) -> bool:
+  return kind.startswith(REBIAS + "-")
+
+
+def read_result(path: str) -> dict:
+  """A written ``probe.json``; a single re-biased replay keyed ``rebias`` (the format before
+  one slope per J) is keyed ``rebias_kind(J)`` like the others."""
+  with open(path) as f:
+    result = json.load(f)
+  if REBIAS in result["slopes"]:
+    entry = result["slopes"].pop(REBIAS)
+    result["slopes"][rebias_kind(entry["chunks"])] = entry
+  return result
+
+
+def rebias_points(chunks: Sequence[int], k: int) -> list[int]:
+  """The distinct replay lengths J = max(j, K-1) of ``chunks`` (0 skips), ascending."""
+  return sorted({max(j, k - 1) for j in chunks if j > 0})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,9 +151,9 @@ class ProbeArgs:
   """category of the calib suite whose perturbation the probe episodes draw"""
   tasks: tuple[str, ...] = ()
   """task names (default: the calib suite's grasp tasks)"""
-  rebias_chunks: int = 3
-  """chunks the re-biased replay runs before the current frame (at least K-1 are run; 0:
-  skip it)"""
+  rebias_chunks: tuple[int, ...] = (3, 6)
+  """chunks the re-biased replay runs before the current frame, one slope per value (at
+  least K-1 are run; 0 alone skips it)"""
   switch_episodes: int = 32
   """closed-loop episodes of the bias switch (0: skip it)"""
   switch_chunk: int = 3
@@ -349,7 +374,7 @@ def chunk_predictor(pol: policies.VLAPolicy, prepared: dict, n: int, rng, bar=No
 
 def _slope_entry(kind: str, deltas_mm: Sequence[float], resp: np.ndarray) -> dict:
   deltas_m = [d / 1e3 for d in deltas_mm]
-  return {**fit_slopes(deltas_m, resp), "expected": EXPECTED[kind], "deltas_mm": list(deltas_mm),
+  return {**fit_slopes(deltas_m, resp), "expected": EXPECTED[REBIAS if is_rebias(kind) else kind], "deltas_mm": list(deltas_mm),
           "mean_response_mm": (-1e3 * resp.mean((1, 2))).tolist()}
 
 
@@ -397,7 +422,8 @@ def rebias_slope(pol: policies.VLAPolicy, su: suite_lib.Suite, task_ids, rollout
       su, task_ids, rollout_ids, perts.replace(bias_pos=perts.bias_pos + jnp.asarray(shift)),
       executed, k, c, pol.cfg.cameras)
   resp, realized = rebias_responses(predict, replay, [d / 1e3 for d in deltas_mm])
-  return {**_slope_entry(REBIAS, deltas_mm, resp), "chunks": executed.shape[1] // c,
+  j = executed.shape[1] // c
+  return {**_slope_entry(rebias_kind(j), deltas_mm, resp), "chunks": j,
           "realized": fit_slopes([d / 1e3 for d in deltas_mm], -realized)["slope"]}
 
 
@@ -468,8 +494,9 @@ def probe(args: ProbeArgs, pol=None, desc: dict | None = None, su=None) -> dict:
   if args.category not in cats or cats[args.category].family == "none":
     raise ValueError(f"--category {args.category!r}: pick a perturbed category of the calib suite: "
                      f"{[c for c in cats if cats[c].family != 'none']}")
-  if args.rebias_chunks < 0:
-    raise ValueError(f"--rebias-chunks must be >= 0 (0 skips the re-biased replay), got {args.rebias_chunks}")
+  if min(args.rebias_chunks, default=0) < 0:
+    raise ValueError(f"--rebias-chunks must be >= 0 (0 skips the re-biased replay), "
+                     f"got {list(args.rebias_chunks)}")
   if args.examples < 2:
     raise ValueError(f"--examples must be >= 2 (a slope's standard error needs two), got {args.examples}")
   if len(set(args.deltas_mm)) < 2:
@@ -482,15 +509,15 @@ def probe(args: ProbeArgs, pol=None, desc: dict | None = None, su=None) -> dict:
   tid_all, rid_all, perts_all = episode_specs(cats[args.category], task_ids, n_all)
   first = lambda x: x[:args.examples]
   tid, rid, perts = first(tid_all), first(rid_all), jax.tree.map(first, perts_all)
-  ctx, executed = record_contexts(su, tid, rid, perts, k, c, pol.cfg.cameras, args.rebias_chunks)
+  points = rebias_points(args.rebias_chunks, k)
+  ctx, executed = record_contexts(su, tid, rid, perts, k, c, pol.cfg.cameras, max(points, default=0))
   prepared = pol.prepare([tasks_lib.TASKS[int(t)].instruction(0) for t in tid])
-  kinds = len(KINDS) + (args.rebias_chunks > 0)
-  with tqdm.tqdm(total=kinds * predictions_per_kind(args.deltas_mm), desc="probe", unit="chunk",
-                 disable=not args.progress) as bar:
+  with tqdm.tqdm(total=(len(KINDS) + len(points)) * predictions_per_kind(args.deltas_mm),
+                 desc="probe", unit="chunk", disable=not args.progress) as bar:
     slopes = intervention_slopes(pol, ctx, prepared, args.deltas_mm, jax.random.key(0), bar)
-    if args.rebias_chunks > 0:
-      slopes[REBIAS] = rebias_slope(pol, su, tid, rid, perts, executed, prepared, args.deltas_mm,
-                                    jax.random.key(0), bar)
+    for j in points:
+      slopes[rebias_kind(j)] = rebias_slope(pol, su, tid, rid, perts, executed[:, :j * c], prepared,
+                                            args.deltas_mm, jax.random.key(0), bar)
   result = {"format": 1, "run_dir": args.run_dir, "policy": desc or {}, "category": args.category,
             "examples": args.examples, "slopes": slopes,
             "date": datetime.date.today().isoformat(),
@@ -532,9 +559,9 @@ def markdown(result: dict) -> str:
            "the context's commands re-simulated and re-rendered under the bias moved by delta "
            "(images too): 1 for a reader of A - O' from proprio or images, 0 for continuation; "
            "a reactive policy's is its response to the moved current frame."
-           + (f" The current frame moved by {result['slopes'][REBIAS]['realized']:.2f} per unit delta "
-              f"after {result['slopes'][REBIAS]['chunks']} replayed chunks."
-              if REBIAS in result["slopes"] else "")
+           + "".join(f" After {s['chunks']} replayed chunks the current frame moved by "
+                     f"{s['realized']:.2f} per unit delta." for kind, s in result["slopes"].items()
+                     if is_rebias(kind))
            + (f" Actions relative to the frame's proprio on dims {pol['relative_action_dims']}."
               if pol.get("relative_action_dims") else ""), "",
            "| intervention | beta | s.e. | per axis (x, y, z) | expected |", "|---|---:|---:|---|---:|"]
