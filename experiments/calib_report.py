@@ -344,12 +344,15 @@ def report(args: CalibArgs, commands: list[str]) -> str:
         continue
       cols = []
       for k in kinds:
-        x = [s[k]["slope"] for s in slopes[v] if k in s]
+        entries = [s[k] for s in slopes[v] if k in s]
+        x = [e["slope"] for e in entries]
         if not x:
           cols.append("–")
           continue
-        cols.append(f"{np.mean(x):.2f}" + (f" ± {np.std(x, ddof=1):.2f}" if len(x) > 1 else
-                                           f" (s.e. {slopes[v][0][k]['stderr']:.2f})"))
+        some = f"{len(x)} seed{'s' if len(x) > 1 else ''}" if len(x) < len(slopes[v]) else ""
+        cols.append(f"{np.mean(x):.2f}" + (f" ± {np.std(x, ddof=1):.2f}" + (f" ({some})" if some else "")
+                                           if len(x) > 1 else
+                                           f" (s.e. {entries[0]['stderr']:.2f}{', ' + some if some else ''})"))
       conv = [s["chunks_to_converge"] for s in switch[v]]
       cols.append(", ".join("never" if c is None else str(c) for c in conv) or "–")
       md.append(f"| {v} | " + " | ".join(cols) + " |")

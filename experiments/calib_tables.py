@@ -342,6 +342,21 @@ def _evaluated(args: CalibArgs, name: str, seed: int) -> bool:
       run.name not in args.export or (Path(args.out) / "export" / run.name / "PROVENANCE.md").is_file())
 
 
+def unfinishable(args: CalibArgs, jobs: list[tuple[str, str, int]]) -> list[str]:
+  """The runs among ``jobs`` (unfinished) that hold a probe or an evaluation but no
+  checkpoint (a report folder copied into ``--out``): finishing one would train it again
+  and mix two trainings' figures in one run, since training is not bit-reproducible
+  from machine to machine."""
+  from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
+  out = []
+  for name, variant, seed in jobs:
+    run = run_path(args, variant, seed)
+    made = [*run.glob("probe/probe.json"), *run.glob("eval/*/results.json")]
+    if made and not checkpoint.existing_steps(str(run)):
+      out.append(name)
+  return out
+
+
 def _bounds_done(args: CalibArgs) -> bool:
   return all((bound_dir(args, b, g) / "results.json").is_file() for b in BOUNDS for g in EVALS)
 
@@ -351,6 +366,11 @@ def train_all(args: CalibArgs, with_bounds: bool = False) -> None:
   ``with_bounds`` the bounds' evaluations are one more job, started first and taking no
   slot (they are light: they overlap the first runs' training)."""
   jobs = [(run_name(v, s), v, s) for s in args.seeds for v in args.variants if not _evaluated(args, v, s)]
+  stale = unfinishable(args, jobs)
+  if stale:
+    raise ValueError(f"calib: runs {stale} hold probes or evaluations but no checkpoint, and "
+                     "finishing them would train them again; delete those run directories to "
+                     "retrain them, or leave out what they lack (--eviction-check, --probe-every, --export)")
   if with_bounds and not _bounds_done(args):
     jobs.insert(0, (BOUNDS_JOB, BOUNDS_JOB, 0))
   workers.run_pool("experiments.calib_tables", jobs, dataclasses.asdict(args), args.parallel,

@@ -93,7 +93,11 @@ def test_report_has_a_column_per_replay_length_and_reads_the_single_replay_forma
   assert head.endswith("| re-biased replay, J = 3 | re-biased replay, J = 6 | switch: chunks to re-converge |")
   row = next(l for l in md.splitlines() if l.startswith("| calib_oao_k4 | 0.95"))
   cells = [c.strip() for c in row.strip("|").split("|")]
-  assert cells[-3:-1] == ["0.15 ± 0.07", "0.30 (s.e. 0.01)"]
+  assert cells[-3:-1] == ["0.15 ± 0.07 (2 seeds)", "0.30 (s.e. 0.01, 1 seed)"]
+  _probe(run0 / "probe", oao)                     # seed 0 without the replay, seed 1 with it
+  md = ct.report(made)
+  row = next(l for l in md.splitlines() if l.startswith("| calib_oao_k4 | 0.95"))
+  assert [c.strip() for c in row.strip("|").split("|")][-2] == "0.20 (s.e. 0.01, 1 seed)"
   reactive = next(l for l in md.splitlines() if l.startswith("| calib_reactive_k1 | 0.00"))
   assert [c.strip() for c in reactive.strip("|").split("|")][-3:-1] == ["–", "–"]
 
@@ -200,3 +204,19 @@ def test_success_against_bias_pools_every_seed_on_the_shared_instances():
   nominal = {("nominal", 0, 0): {"bias_pos_mm": [0, 0, 0], "success": True}}
   assert cr.bias_bins([{**seed0, **nominal}, seed1]) == [(22.5, 50.0), (27.5, 50.0)]
   assert cr.bias_bins([seed1]) == [(22.5, 100.0), (27.5, 100.0)]
+
+
+def test_a_finished_run_without_its_checkpoint_is_not_trained_again(made, monkeypatch):
+  """A report folder's run (evaluations and probe, no checkpoint) that a flag asks more of
+  (here the fast-eviction check) is refused before any job starts, not retrained."""
+  started = []
+  monkeypatch.setattr(ct.workers, "run_pool", lambda *a, **k: started.append(a))
+  ct.train_all(made)                                   # every run finished: nothing to do
+  assert started and started[-1][1] == []
+  check = dataclasses.replace(made, eviction_check=True)
+  assert ct.unfinishable(check, [("calib_oao_k4", "calib_oao_k4", 0)]) == ["calib_oao_k4"]
+  with pytest.raises(ValueError, match=r"calib_oao_k4'\] hold probes or evaluations but no checkpoint"):
+    ct.train_all(check)
+  assert len(started) == 1
+  fresh = dataclasses.replace(made, seeds=(3,))         # nothing made yet: trained as usual
+  assert ct.unfinishable(fresh, [("calib_oao_k4-seed3", "calib_oao_k4", 3)]) == []
