@@ -10,7 +10,9 @@ the block-sparse Pallas attention kernel (one kernel per layer-step) instead of 
 fused attention with the dense mask only for advance; "..., decode" runs act's
 attention through the split-key kernel (``kernels/decode.py``); "fast, split" attends to the
 cache's and the new tokens' keys as two parts under one softmax instead of concatenating them
-in every layer-step (``ModelConfig.split_cache_attention``).
+in every layer-step (``ModelConfig.split_cache_attention``); "fast, ring" keeps the cache
+as a ring of K slots, so eviction moves an index instead of copying the window
+(``ModelConfig.ring_cache``), and "fast, ring, split" adds the split attention.
 No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
 once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
@@ -52,7 +54,7 @@ from reflective_jax.model import batch as batch_lib, cache, configs, policy  # n
 
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
          "fast, pallas advance", "fast, cudnn advance", "fast, decode", "fast, unrolled, decode", "fast, split",
-         "prefix per chunk", "full")
+         "fast, ring", "fast, ring, split", "prefix per chunk", "full")
 
 
 # XLA:GPU command buffers for all op kinds, WHILE and CONDITIONAL included (on-device loops via
@@ -76,6 +78,7 @@ class CachedMode(NamedTuple):
   attention: str | None = None    # attention backend; None = the config's
   act_attention: str | None = None  # backend of act's denoising steps (ModelConfig.act_attention)
   split: bool = False             # ModelConfig.split_cache_attention: no cache/new key concat
+  ring: bool = False              # ModelConfig.ring_cache: eviction moves an index, no copy
 
 
 _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
@@ -86,7 +89,9 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
            "fast, cudnn advance": CachedMode("fast", attention="cudnn", act_attention="xla"),
            "fast, decode": CachedMode("fast", act_attention="decode"),
            "fast, unrolled, decode": CachedMode("fast", unroll=True, act_attention="decode"),
-           "fast, split": CachedMode("fast", split=True)}
+           "fast, split": CachedMode("fast", split=True),
+           "fast, ring": CachedMode("fast", ring=True),
+           "fast, ring, split": CachedMode("fast", split=True, ring=True)}
 
 
 def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
@@ -127,7 +132,8 @@ def _steady_state(cfg, params, m: CachedMode, num_steps, ex, noise):
 def _mode_config(cfg, m: CachedMode):
   return dataclasses.replace(cfg, attention=m.attention or cfg.attention,
                              act_attention=m.act_attention or cfg.act_attention,
-                             split_cache_attention=m.split or cfg.split_cache_attention)
+                             split_cache_attention=m.split or cfg.split_cache_attention,
+                             ring_cache=m.ring or cfg.ring_cache)
 
 
 def measure(cfg, params, mode, num_steps, iters):

@@ -163,7 +163,7 @@ def test_eval_throughput_rows_keep_throughput_when_only_the_latency_failed():
 def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   script = _load_script("kv_cache")
   modes = ("fast", "fast, unrolled", "fast, pallas", "fast, pallas advance", "fast, decode",
-           "fast, unrolled, decode", "fast, split")
+           "fast, unrolled, decode", "fast, split", "fast, ring", "fast, ring, split")
   gpu_only = "fast, cudnn advance"    # on the CPU: a failed row, and the other rows still run
   script.main(["--models", "tiny", "--ks", "1", "--modes", gpu_only, *modes,
                "--iters", "1", "--plot", str(tmp_path / "kv.png")])

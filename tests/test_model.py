@@ -342,6 +342,56 @@ def test_advance_is_commit_then_observe(params, cache_fns):
         assert not np.allclose(np.asarray(fused[m].k), np.asarray(seq[m].k), atol=1e-3)
 
 
+def test_ring_cache_computes_what_the_fifo_cache_does(params, cache_fns):
+  """``ring_cache``: through two evictions, with exact and fast eviction, ``advance`` leaves
+  a ring whose slots read from ``head`` are the FIFO cache's (roles, and keys and values
+  where live), whose velocity and ``act`` equal the FIFO's, and whose head has moved one
+  slot per shift (every step); ``observe`` + ``commit`` on the ring give the same velocities."""
+  enc = cache_fns[0]
+  ring_cfg = dataclasses.replace(CFG, ring_cache=True)
+  lay = layout_lib.make_layout(CFG)
+
+  def fns(cfg):
+    return (jax.jit(lambda p, c, a, h, o, tk, tm, st, m: cache_lib.advance(cfg, p, c, a, h, o, tk, tm, st, m),
+                    static_argnums=8),
+            jax.jit(lambda p, c, o, tk, tm, st, m: cache_lib.observe(cfg, p, c, o, tk, tm, st, m),
+                    static_argnums=6),
+            jax.jit(lambda p, c, a, o: cache_lib.commit(cfg, p, c, a, o)),
+            jax.jit(lambda p, c, x, t: cache_lib.velocity(cfg, p, c, x, t)),
+            jax.jit(lambda p, c, n: cache_lib.act(cfg, p, c, n, num_steps=2)))
+  fifo, ring = fns(CFG), fns(ring_cfg)
+  ep = _episode(CFG, K + 2)
+  for m in ("exact", "fast"):
+    c_fifo, c_ring, c_two = cache_lib.reset(CFG, 2), cache_lib.reset(ring_cfg, 2), cache_lib.reset(ring_cfg, 2)
+    for i in range(K + 2):
+      tok = enc(params, ep["images"][i], ep["proprio"][i])
+      args = (ep["actions"][max(i - 1, 0)], np.full((2,), i > 0), tok, ep["tokens"], ep["token_mask"],
+              np.full((2,), i * CFG.chunk, np.int32))
+      c_fifo, c_ring = fifo[0](params, c_fifo, *args, m), ring[0](params, c_ring, *args, m)
+      if i:
+        c_two = ring[2](params, c_two, ep["actions"][i - 1], tok)
+      c_two = ring[1](params, c_two, tok, *args[3:], m)
+      head = int(c_ring.head[0])
+      assert head == (i + 1) % K, f"{m}, step {i}: head {head}"       # one slot per observe
+      roll = lambda a, axis: np.roll(np.asarray(a, np.float32), -head * lay.F, axis=axis)
+      np.testing.assert_array_equal(roll(c_ring.roles, 1), np.asarray(c_fifo.roles), err_msg=f"{m}, {i}")
+      live = (np.asarray(c_fifo.roles) != Role.PAD)[None, :, :, None, None]
+      for name in ("k", "v"):
+        np.testing.assert_allclose(np.where(live, roll(getattr(c_ring, name), 2), 0),
+                                   np.where(live, np.asarray(getattr(c_fifo, name), np.float32), 0),
+                                   atol=1e-5, err_msg=f"{m}, step {i}: {name}")
+      v_fifo = np.asarray(fifo[3](params, c_fifo, ep["noise"], ep["t"]))
+      np.testing.assert_allclose(np.asarray(ring[3](params, c_ring, ep["noise"], ep["t"])), v_fifo,
+                                 atol=1e-5, err_msg=f"{m}, step {i}: velocity")
+      if m == "exact" or i < K:      # fast: advance and commit + observe differ after eviction
+        np.testing.assert_allclose(np.asarray(ring[3](params, c_two, ep["noise"], ep["t"])), v_fifo,
+                                   atol=1e-5, err_msg=f"{m}, step {i}: observe + commit on the ring")
+    np.testing.assert_allclose(np.asarray(ring[4](params, c_ring, ep["noise"])),
+                               np.asarray(fifo[4](params, c_fifo, ep["noise"])), atol=1e-5, err_msg=f"{m}: act")
+  with pytest.raises(ValueError, match="ring_cache"):
+    dataclasses.replace(CFG, ring_cache=True, attention="splash")
+
+
 # ----------------------------------------------------------------------------- backends, training
 
 

@@ -10,10 +10,18 @@ evicted. Eviction ``exact`` recomputes the remaining window from the stored inpu
 embeddings (equals full recomputation); ``fast`` keeps the cached keys/values, whose
 RoPE rotation follows the new positions because keys are stored before RoPE.
 
+With ``cfg.ring_cache`` the K slots are a ring: ``head`` is the physical slot of the
+oldest frame, the shift moves it by one and frees the slot it leaves (roles PAD) instead
+of copying the window, and every frame id the mask and RoPE see is the logical one,
+(physical slot - head) mod K. Attention does not depend on where a token is stored,
+only on its frame id, role and position, so the ring computes what the FIFO computes.
+
 Every function is pure and jittable with static shapes; the cache goes in and out.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -30,11 +38,13 @@ from reflective_jax.model.masks import Role
 @struct.dataclass
 class KVCache:
   """k, v: [X, B, K*F, Hkv, E] (keys before RoPE); roles int32[B, K*F] (PAD = empty);
-  embeds [B, K*F, D]: the layer-0 inputs, kept for exact eviction."""
+  embeds [B, K*F, D]: the layer-0 inputs, kept for exact eviction; head int32[B]: the
+  physical slot of logical slot 0 (0 unless ``cfg.ring_cache``; equal over the batch)."""
   k: at.Float[at.Array, "X B S Hkv E"]
   v: at.Float[at.Array, "X B S Hkv E"]
   roles: at.Int[at.Array, "B S"]
   embeds: at.Float[at.Array, "B S D"]
+  head: at.Int[at.Array, "B"]
 
 
 def reset(cfg: ModelConfig, batch_size: int) -> KVCache:
@@ -44,38 +54,69 @@ def reset(cfg: ModelConfig, batch_size: int) -> KVCache:
   dtype = jnp.dtype(cfg.dtype)
   shape = (cfg.depth, batch_size, s, cfg.num_kv_heads, cfg.head_dim)
   return KVCache(k=jnp.zeros(shape, dtype), v=jnp.zeros(shape, dtype), roles=jnp.zeros((batch_size, s), jnp.int32),
-                 embeds=jnp.zeros((batch_size, s, cfg.width), dtype))
+                 embeds=jnp.zeros((batch_size, s, cfg.width), dtype),
+                 head=jnp.zeros((batch_size,), jnp.int32))
 
 
-def _cache_tokens(cfg: ModelConfig, roles) -> transformer.Tokens:
+def _frame_ids(cfg: ModelConfig, cache: KVCache) -> at.Int[at.Array, "B S"]:
+  """The logical frame id of every cache position: its slot, or with ``ring_cache`` its
+  slot counted from ``head``."""
   lay = layout_lib.make_layout(cfg)
-  frame = jnp.broadcast_to(jnp.asarray(lay.cache[0]), roles.shape)
-  return transformer.Tokens(frame, roles, masks.positions(frame, roles, lay.K))
+  slot = jnp.broadcast_to(jnp.asarray(lay.cache[0]), cache.roles.shape)
+  return (slot - cache.head[:, None]) % lay.K if cfg.ring_cache else slot
+
+
+def _cache_tokens(cfg: ModelConfig, cache: KVCache, roles=None) -> transformer.Tokens:
+  """The cache's tokens (its roles, or ``roles``) with their frame ids and positions."""
+  roles = cache.roles if roles is None else roles
+  frame = _frame_ids(cfg, cache)
+  return transformer.Tokens(frame, roles, masks.positions(frame, roles, layout_lib.make_layout(cfg).K))
+
+
+def _pieces(cfg: ModelConfig, cache: KVCache, start: int, n: int) -> list[tuple[int, int, jax.Array | int]]:
+  """(offset in the written tokens, length, physical start) of logical positions
+  [start, start + n): one piece, or with ``ring_cache`` one per logical slot the range
+  touches (the slots of a ring need not be adjacent)."""
+  if not cfg.ring_cache:
+    return [(0, n, start)]
+  f, k = layout_lib.make_layout(cfg).F, cfg.context_frames
+  out, pos = [], start
+  while pos < start + n:
+    length = min(start + n, (pos // f + 1) * f) - pos
+    out.append((pos - start, length, ((pos // f + cache.head[0]) % k) * f + pos % f))
+    pos += length
+  return out
 
 
 def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCache:
-  """Encodes tokens ``embeds [B, n, D]`` into cache positions [start, start + n)."""
+  """Encodes tokens ``embeds [B, n, D]`` into logical cache positions [start, start + n)."""
   n = embeds.shape[1]
-  roles_after = jax.lax.dynamic_update_slice_in_dim(cache.roles, roles_new, start, axis=1)
-  full = _cache_tokens(cfg, roles_after)
+  pieces = _pieces(cfg, cache, start, n)
+  put = lambda a, new, axis: functools.reduce(
+      lambda acc, pc: jax.lax.dynamic_update_slice_in_dim(
+          acc, jax.lax.slice_in_dim(new, pc[0], pc[0] + pc[1], axis=axis), pc[2], axis=axis),
+      pieces, a)
+  take = lambda a: jnp.concatenate([jax.lax.dynamic_slice_in_dim(a, pc[2], pc[1], axis=1)
+                                    for pc in pieces], axis=1)
+  roles_after = put(cache.roles, roles_new, 1)
+  full = _cache_tokens(cfg, cache, roles_after)
   # The cache part still shows the new positions as PAD, so nothing is seen twice.
   ext = transformer.Tokens(full.frame, cache.roles, full.pos)
-  new = transformer.Tokens(*(a[:, start:start + n] for a in full))
+  new = transformer.Tokens(*(take(a) for a in full))
   tokens = transformer.concat_tokens(ext, new)
   lay = layout_lib.make_layout(cfg)
-  static = tuple(np.concatenate([a, a[start:start + n]]) for a in lay.cache[:2])
+  static = None if cfg.ring_cache else tuple(np.concatenate([a, a[start:start + n]]) for a in lay.cache[:2])
   _, _, kv = transformer.decode(cfg, params["decoder"], embeds, None, None, tokens,
                                 ext_kv=(cache.k, cache.v), static=static)
-  k = jax.lax.dynamic_update_slice_in_dim(cache.k, kv[0].astype(cache.k.dtype), start, axis=2)
-  v = jax.lax.dynamic_update_slice_in_dim(cache.v, kv[1].astype(cache.v.dtype), start, axis=2)
-  emb = jax.lax.dynamic_update_slice_in_dim(cache.embeds, embeds.astype(cache.embeds.dtype), start, axis=1)
-  return KVCache(k=k, v=v, roles=roles_after, embeds=emb)
+  return cache.replace(k=put(cache.k, kv[0].astype(cache.k.dtype), 2),
+                       v=put(cache.v, kv[1].astype(cache.v.dtype), 2), roles=roles_after,
+                       embeds=put(cache.embeds, embeds.astype(cache.embeds.dtype), 1))
 
 
 def recompute(cfg: ModelConfig, params, cache: KVCache) -> KVCache:
   """Recomputes every key/value of the window from the stored embeddings."""
-  tokens = _cache_tokens(cfg, cache.roles)
-  static = layout_lib.make_layout(cfg).cache[:2]
+  tokens = _cache_tokens(cfg, cache)
+  static = None if cfg.ring_cache else layout_lib.make_layout(cfg).cache[:2]
   _, _, kv = transformer.decode(cfg, params["decoder"], cache.embeds, None, None, tokens,
                                 static=static)
   return cache.replace(k=kv[0].astype(cache.k.dtype), v=kv[1].astype(cache.v.dtype))
@@ -105,12 +146,20 @@ def _shift(cfg: ModelConfig, params, cache: KVCache, eviction: str) -> KVCache:
   if eviction not in EVICTION_MODES:
     raise ValueError(f"unknown eviction mode {eviction!r}; valid: {EVICTION_MODES}")
   f = layout_lib.make_layout(cfg).F
-  evicted = jnp.any(cache.roles[:, :f] != Role.PAD)
-  roll = lambda a, axis: jnp.concatenate(
-      [jax.lax.slice_in_dim(a, f, a.shape[axis], axis=axis),
-       jnp.zeros_like(jax.lax.slice_in_dim(a, 0, f, axis=axis))], axis=axis)
-  shifted = KVCache(k=roll(cache.k, 2), v=roll(cache.v, 2), roles=roll(cache.roles, 1),
-                    embeds=roll(cache.embeds, 1))
+  if cfg.ring_cache:        # the oldest slot becomes the newest: free its roles, move head
+    oldest = cache.head[0] * f
+    evicted = jnp.any(jax.lax.dynamic_slice_in_dim(cache.roles, oldest, f, axis=1) != Role.PAD)
+    shifted = cache.replace(
+        roles=jax.lax.dynamic_update_slice_in_dim(
+            cache.roles, jnp.full((cache.roles.shape[0], f), int(Role.PAD), cache.roles.dtype), oldest, axis=1),
+        head=(cache.head + 1) % cfg.context_frames)
+  else:
+    evicted = jnp.any(cache.roles[:, :f] != Role.PAD)
+    roll = lambda a, axis: jnp.concatenate(
+        [jax.lax.slice_in_dim(a, f, a.shape[axis], axis=axis),
+         jnp.zeros_like(jax.lax.slice_in_dim(a, 0, f, axis=axis))], axis=axis)
+    shifted = cache.replace(k=roll(cache.k, 2), v=roll(cache.v, 2), roles=roll(cache.roles, 1),
+                            embeds=roll(cache.embeds, 1))
   if eviction == "exact" and cfg.context_frames > 1:
     shifted = jax.lax.cond(evicted, lambda c: recompute(cfg, params, c), lambda c: c, shifted)
   return shifted
@@ -205,10 +254,12 @@ def _query_layout(cfg: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _query_tokens(cfg: ModelConfig, cache: KVCache) -> transformer.Tokens:
-  """``_query_layout`` with the cache part's roles as the cache holds them (PAD if empty)."""
+  """``_query_layout`` with the cache part's roles as the cache holds them (PAD if empty)
+  and its logical frame ids."""
   static_frame, static_role = _query_layout(cfg)
   b = cache.roles.shape[0]
-  frame = jnp.broadcast_to(jnp.asarray(static_frame), (b, static_frame.size))
+  frame = jnp.concatenate([_frame_ids(cfg, cache),
+                           jnp.broadcast_to(static_frame[-cfg.chunk:], (b, cfg.chunk))], 1)
   role = jnp.concatenate([cache.roles, jnp.broadcast_to(static_role[-cfg.chunk:], (b, cfg.chunk))], 1)
   return transformer.Tokens(frame, role, masks.positions(frame, role, layout_lib.make_layout(cfg).K))
 

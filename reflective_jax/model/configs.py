@@ -90,6 +90,10 @@ class ModelConfig:
   # With a KV cache and the xla backend: attend to the cache's keys and the new
   # tokens' keys as two parts under one softmax, instead of concatenating them per layer.
   split_cache_attention: bool = False
+  # The KV cache as a ring of K slots: eviction moves the index of the oldest slot
+  # instead of copying the window one slot left, and the frame ids of the mask and RoPE
+  # follow that index (backends that read the layout from the ids: xla, cudnn, decode).
+  ring_cache: bool = False
   dtype: str = "float32"        # compute dtype; params, softmax and norms stay float32
   scan_layers: bool = True
   remat: bool = False
@@ -119,6 +123,10 @@ class ModelConfig:
     if self.act_attention is not None and self.act_attention not in ACT_ATTENTION_BACKENDS:
       raise ValueError(f"ModelConfig.act_attention={self.act_attention!r}; valid: None or "
                        f"{ACT_ATTENTION_BACKENDS}")
+    if self.ring_cache and {self.attention, self.act_backend} - {"xla", "cudnn", "decode"}:
+      raise ValueError(f"ModelConfig.ring_cache needs attention backends that take the layout "
+                       f"from the frame ids (xla, cudnn, decode for act), got attention="
+                       f"{self.attention!r}, act_attention={self.act_attention!r}; turn ring_cache off")
     if self.image_size % self.patch_size:
       raise ValueError(f"ModelConfig.image_size={self.image_size} is not divisible by "
                        f"patch_size={self.patch_size}")
