@@ -374,8 +374,8 @@ def chunk_predictor(pol: policies.VLAPolicy, prepared: dict, n: int, rng, bar=No
 
 def _slope_entry(kind: str, deltas_mm: Sequence[float], resp: np.ndarray) -> dict:
   deltas_m = [d / 1e3 for d in deltas_mm]
-  return {**fit_slopes(deltas_m, resp), "expected": EXPECTED[REBIAS if is_rebias(kind) else kind], "deltas_mm": list(deltas_mm),
-          "mean_response_mm": (-1e3 * resp.mean((1, 2))).tolist()}
+  return {**fit_slopes(deltas_m, resp), "expected": EXPECTED[REBIAS if is_rebias(kind) else kind],
+          "deltas_mm": list(deltas_mm), "mean_response_mm": (-1e3 * resp.mean((1, 2))).tolist()}
 
 
 def predictions_per_kind(deltas_mm: Sequence[float], axes: int = 3) -> int:

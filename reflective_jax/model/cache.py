@@ -21,8 +21,6 @@ Every function is pure and jittable with static shapes; the cache goes in and ou
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,12 +90,15 @@ def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCach
   """Encodes tokens ``embeds [B, n, D]`` into logical cache positions [start, start + n)."""
   n = embeds.shape[1]
   pieces = _pieces(cfg, cache, start, n)
-  put = lambda a, new, axis: functools.reduce(
-      lambda acc, pc: jax.lax.dynamic_update_slice_in_dim(
-          acc, jax.lax.slice_in_dim(new, pc[0], pc[0] + pc[1], axis=axis), pc[2], axis=axis),
-      pieces, a)
-  take = lambda a: jnp.concatenate([jax.lax.dynamic_slice_in_dim(a, pc[2], pc[1], axis=1)
-                                    for pc in pieces], axis=1)
+
+  def put(a, new, axis):          # the written tokens' values into their physical positions
+    for offset, length, at_ in pieces:
+      a = jax.lax.dynamic_update_slice_in_dim(a, jax.lax.slice_in_dim(new, offset, offset + length, axis=axis),
+                                              at_, axis=axis)
+    return a
+
+  take = lambda a: jnp.concatenate([jax.lax.dynamic_slice_in_dim(a, at_, length, axis=1)
+                                    for _, length, at_ in pieces], axis=1)
   roles_after = put(cache.roles, roles_new, 1)
   full = _cache_tokens(cfg, cache, roles_after)
   # The cache part still shows the new positions as PAD, so nothing is seen twice.
