@@ -33,12 +33,24 @@ PROBE_LABELS = {"proprio": "proprio", "actions": "actions", "both": "both",
 def probe_kinds(slopes: list[dict]) -> list[str]:
   """The probe's fixed kinds, then the re-biased replays any of ``slopes`` holds, by J."""
   rebias = {k for s in slopes for k in s if probe_lib.is_rebias(k)}
-  return list(probe_lib.KINDS) + sorted(rebias, key=lambda k: int(k.rsplit("-", 1)[1]))
+  return list(probe_lib.KINDS) + sorted(rebias, key=probe_lib.rebias_length)
 
 
 def probe_label(kind: str) -> str:
-  return (f"re-biased replay, J = {kind.rsplit('-', 1)[1]}" if probe_lib.is_rebias(kind)
+  return (f"re-biased replay, J = {probe_lib.rebias_length(kind)}" if probe_lib.is_rebias(kind)
           else PROBE_LABELS[kind])
+
+
+def slope_cell(entries: list[dict], seeds: int) -> str:
+  """One probe kind's table cell over a variant's seeds: mean ± sd (s.e. for one entry),
+  '–' without entries, and how many seeds where ``entries`` has fewer than ``seeds``."""
+  if not entries:
+    return "–"
+  x = [e["slope"] for e in entries]
+  some = f"{len(x)} seed{'s' if len(x) > 1 else ''}" if len(x) < seeds else ""
+  if len(x) > 1:
+    return f"{np.mean(x):.2f} ± {np.std(x, ddof=1):.2f}" + (f" ({some})" if some else "")
+  return f"{x[0]:.2f} (s.e. {entries[0]['stderr']:.2f}{', ' + some if some else ''})"
 
 if TYPE_CHECKING:
   from experiments.calib_tables import CalibArgs
@@ -342,17 +354,7 @@ def report(args: CalibArgs, commands: list[str]) -> str:
     for v in names:
       if not slopes[v]:
         continue
-      cols = []
-      for k in kinds:
-        entries = [s[k] for s in slopes[v] if k in s]
-        x = [e["slope"] for e in entries]
-        if not x:
-          cols.append("–")
-          continue
-        some = f"{len(x)} seed{'s' if len(x) > 1 else ''}" if len(x) < len(slopes[v]) else ""
-        cols.append(f"{np.mean(x):.2f}" + (f" ± {np.std(x, ddof=1):.2f}" + (f" ({some})" if some else "")
-                                           if len(x) > 1 else
-                                           f" (s.e. {entries[0]['stderr']:.2f}{', ' + some if some else ''})"))
+      cols = [slope_cell([s[k] for s in slopes[v] if k in s], len(slopes[v])) for k in kinds]
       conv = [s["chunks_to_converge"] for s in switch[v]]
       cols.append(", ".join("never" if c is None else str(c) for c in conv) or "–")
       md.append(f"| {v} | " + " | ".join(cols) + " |")

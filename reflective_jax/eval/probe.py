@@ -122,6 +122,11 @@ def is_rebias(kind: str) -> bool:
   return kind.startswith(REBIAS + "-")
 
 
+def rebias_length(kind: str) -> int:
+  """J of a ``rebias_kind(J)`` key."""
+  return int(kind.removeprefix(REBIAS + "-"))
+
+
 def read_result(path: str) -> dict:
   """A written ``probe.json``; a single re-biased replay keyed ``rebias`` (the format before
   one slope per J) is keyed ``rebias_kind(J)`` like the others."""
@@ -421,10 +426,11 @@ def rebias_slope(pol: policies.VLAPolicy, su: suite_lib.Suite, task_ids, rollout
   replay = lambda shift: replay_contexts(
       su, task_ids, rollout_ids, perts.replace(bias_pos=perts.bias_pos + jnp.asarray(shift)),
       executed, k, c, pol.cfg.cameras)
-  resp, realized = rebias_responses(predict, replay, [d / 1e3 for d in deltas_mm])
+  deltas_m = [d / 1e3 for d in deltas_mm]
+  resp, realized = rebias_responses(predict, replay, deltas_m)
   j = executed.shape[1] // c
   return {**_slope_entry(rebias_kind(j), deltas_mm, resp), "chunks": j,
-          "realized": fit_slopes([d / 1e3 for d in deltas_mm], -realized)["slope"]}
+          "realized": fit_slopes(deltas_m, -realized)["slope"]}
 
 
 # ----------------------------------------------------------------------------- bias switch
