@@ -12,7 +12,10 @@ attention through the split-key kernel (``kernels/decode.py``); "fast, split" at
 cache's and the new tokens' keys as two parts under one softmax instead of concatenating them
 in every layer-step (``ModelConfig.split_cache_attention``); "fast, ring" keeps the cache
 as a ring of K slots, so eviction moves an index instead of copying the window
-(``ModelConfig.ring_cache``), and "fast, ring, split" adds the split attention.
+(``ModelConfig.ring_cache``), and "fast, ring, split" adds the split attention;
+"fast, cudnn act" runs act's attention (the 10 queries of each layer-step against the
+cache) as one cuDNN fused kernel with the dense mask instead of XLA's ~8 small ones,
+"fast, ring, cudnn act" on the ring, and "fast, cudnn" advance's attention too.
 No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
 once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
@@ -54,7 +57,8 @@ from reflective_jax.model import batch as batch_lib, cache, configs, policy  # n
 
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
          "fast, pallas advance", "fast, cudnn advance", "fast, decode", "fast, unrolled, decode", "fast, split",
-         "fast, ring", "fast, ring, split", "prefix per chunk", "full")
+         "fast, ring", "fast, ring, split", "fast, cudnn act", "fast, ring, cudnn act", "fast, cudnn",
+         "prefix per chunk", "full")
 
 
 # XLA:GPU command buffers for all op kinds, WHILE and CONDITIONAL included (on-device loops via
@@ -91,7 +95,10 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
            "fast, unrolled, decode": CachedMode("fast", unroll=True, act_attention="decode"),
            "fast, split": CachedMode("fast", split=True),
            "fast, ring": CachedMode("fast", ring=True),
-           "fast, ring, split": CachedMode("fast", split=True, ring=True)}
+           "fast, ring, split": CachedMode("fast", split=True, ring=True),
+           "fast, cudnn act": CachedMode("fast", act_attention="cudnn"),
+           "fast, ring, cudnn act": CachedMode("fast", act_attention="cudnn", ring=True),
+           "fast, cudnn": CachedMode("fast", attention="cudnn")}
 
 
 def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):

@@ -137,22 +137,15 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 
 # --------------------------------------------------------------------------- tuning
 
-CANDIDATES = {
-    128: [block_sparse.BlockSizes(),
-          block_sparse.BlockSizes(block_q=128, block_k=128, num_stages=2, block_q_dq=128,
-                                  block_k_dq=64, block_q_dkv=64, block_k_dkv=128),
-          block_sparse.BlockSizes(block_q=64, block_k=64, num_warps=4, block_q_dq=64,
-                                  block_k_dq=64, block_q_dkv=64, block_k_dkv=64,
-                                  num_warps_bwd=4, num_stages_bwd=3)],
-}
-# E=256: sweeps around the default (BlockSizes.for_head_dim(256)), each varying one
+# Sweeps per head dim around its default (BlockSizes.for_head_dim(E)), each varying one
 # kernel's fields while the others keep the default's, so the change in time is that
 # kernel's alone; ``tune`` combines the best of each sweep.
-# Round 1 (H100, 2026-12-13, RESULTS.md): around the query-major 32x32 dK/dV default
+# E=256, round 1 (H100, 2026-12-13, RESULTS.md): around the query-major 32x32 dK/dV default
 # (23.4 ms fwd+bwd), key-major dK/dV (scores k q^T: the key tile is every matmul's M, as
 # Hopper's wgmma wants >= 64 per warp group) with 64x64 tiles and 8 warps won (19.5 ms),
 # and dq 64x64 with 4 warps (21.1 ms); together 17.2 ms, now the default. Round 2 (below)
-# varies stages and tile shapes around those winners, and the forward's tiles.
+# varies stages and tile shapes around those winners, and the forward's tiles (its winner,
+# 3 dK/dV stages, is now the default and left the sweep).
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
@@ -161,8 +154,20 @@ _fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, sta
 _dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages)))
 _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True: dict(zip(
     _DKV_FIELDS, (bq, bk, warps, stages, splits, key_major)))
+# E=128 (2026-12-22): the default is the all-64x64, 4-warp candidate of 2026-12-12's three
+# (forward 0.69 ms at K=8 against tokamax's 0.39, the whole of our fwd+bwd gap to it):
+# larger forward tiles with 8 warps, and the key-major dK/dV kernel, which won at E=256 but was
+# never timed at E=128.
 SWEEPS = {
-    256: {"dkv": [_dkv(64, 64, 8, stages=3), _dkv(64, 64, 8, stages=1), _dkv(128, 64, 8),
+    128: {"fwd": [_fwd(128, 64, 8, stages=3), _fwd(128, 128, 8), _fwd(128, 64, 4, stages=3),
+                  _fwd(64, 128, 4, stages=3), _fwd(128, 32, 4, stages=3), _fwd(64, 64, 4, stages=4),
+                  _fwd(128, 128, 8, stages=3)],
+          "dq": [_dq(128, 64, 8), _dq(128, 64, 8, stages=3), _dq(64, 128, 4), _dq(128, 32, 4, stages=3),
+                 _dq(64, 64, 8, stages=3), _dq(64, 32, 4, stages=3)],
+          "dkv": [_dkv(64, 64, 4, stages=3), _dkv(64, 64, 8, stages=3), _dkv(32, 64, 4, stages=3),
+                  _dkv(64, 128, 8), _dkv(32, 128, 8, stages=3), _dkv(128, 64, 8),
+                  _dkv(64, 128, 8, key_major=False), _dkv(32, 128, 4, stages=3, key_major=False)]},
+    256: {"dkv": [_dkv(64, 64, 8, stages=1), _dkv(128, 64, 8),
                   _dkv(64, 32, 8), _dkv(128, 32, 8), _dkv(64, 128, 8, splits=2, stages=1),
                   _dkv(64, 64, 8, splits=2, stages=1), _dkv(128, 64, 8, stages=1)],
           "dq": [_dq(64, 64, 4, stages=3), _dq(64, 64, 4, stages=1), _dq(128, 64, 8),
@@ -176,27 +181,26 @@ def _fields(blocks, names) -> dict:
 
 
 def candidates(head_dim: int) -> list[tuple[str, "block_sparse.BlockSizes"]]:
-  """[(kind, BlockSizes)] to time: with sweeps, the default ('default', its dK/dV launch
-  pinned so a dq sweep leaves that kernel alone) and each sweep's members ('fwd', 'dq',
-  'dkv'); else the head dim's candidate list ('all')."""
-  if head_dim in SWEEPS:
-    base = block_sparse.BlockSizes.for_head_dim(head_dim)
-    warps, stages = base.dkv_launch
-    base = dataclasses.replace(base, num_warps_dkv=warps, num_stages_dkv=stages)
-    return [("default", base)] + [(kind, dataclasses.replace(base, **fields))
-                                  for kind, sweep in SWEEPS[head_dim].items() for fields in sweep]
-  return [("all", c) for c in CANDIDATES.get(head_dim, [])]
+  """[(kind, BlockSizes)] to time: the default ('default', its dK/dV launch pinned so a dq
+  sweep leaves that kernel alone) and each sweep's members ('fwd', 'dq', 'dkv'); none for
+  a head dim without sweeps."""
+  if head_dim not in SWEEPS:
+    return []
+  base = block_sparse.BlockSizes.for_head_dim(head_dim)
+  warps, stages = base.dkv_launch
+  base = dataclasses.replace(base, num_warps_dkv=warps, num_stages_dkv=stages)
+  return [("default", base)] + [(kind, dataclasses.replace(base, **fields))
+                                for kind, sweep in SWEEPS[head_dim].items() for fields in sweep]
 
 
 def tune(head_dim, args, log):
   """Best block sizes among ``candidates`` (None: there are none for this head dim, so
-  the kernel's defaults are timed). The forward's fields come from the fastest forward;
-  with sweeps, the dQ and dK/dV fields each from the fastest fwd+bwd of their sweep and
-  the default, else all backward fields from the fastest backward."""
+  the kernel's defaults are timed). The forward's fields come from the fastest forward,
+  the dQ and dK/dV fields each from the fastest fwd+bwd of their sweep and the default."""
   cands = candidates(head_dim)
   if not cands:
     log(f"tune E={head_dim}: no candidate block sizes (they exist for "
-        f"{sorted(set(CANDIDATES) | set(SWEEPS))}); timing the defaults")
+        f"{sorted(SWEEPS)}); timing the defaults")
     return None
   lay = shape_layout(args, 8)
   hkv = getattr(args, "model_kv_heads", args.heads)   # set by main with --model
@@ -216,14 +220,11 @@ def tune(head_dim, args, log):
     return None
   fastest = lambda kinds, key: min((r for r in res if r[0] in kinds), key=key, default=None)
   best_f = min(res, key=lambda r: r[2])[1]
-  if head_dim in SWEEPS:
-    best = cands[0][1]
-    for kind, names in (("dq", _DQ_FIELDS), ("dkv", _DKV_FIELDS)):
-      part = fastest({"default", kind}, lambda r: r[3])
-      if part is not None:
-        best = dataclasses.replace(best, **_fields(part[1], names))
-  else:
-    best = fastest({"all"}, lambda r: r[3] - r[2])[1]
+  best = cands[0][1]
+  for kind, names in (("dq", _DQ_FIELDS), ("dkv", _DKV_FIELDS)):
+    part = fastest({"default", kind}, lambda r: r[3])
+    if part is not None:
+      best = dataclasses.replace(best, **_fields(part[1], names))
   best = dataclasses.replace(best, **_fields(best_f, _FWD_FIELDS))
   log(f"tune E={head_dim} chosen {best}")
   return best

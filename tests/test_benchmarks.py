@@ -237,11 +237,13 @@ def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
   assert all(matches(chosen, fields) for fields in best.values()), chosen
   # Each sweep left the other kernels as the default has them, the dK/dV launch included
   # (pinned, so a dq sweep's warps do not reach it through num_warps_dkv=0).
-  default = script.candidates(256)[0][1]
-  for kind, c in script.candidates(256)[1:]:
-    others = [f for k, f in (("fwd", script._FWD_FIELDS), ("dq", script._DQ_FIELDS),
-                             ("dkv", script._DKV_FIELDS)) if k != kind]
-    assert all(getattr(c, f) == getattr(default, f) for names in others for f in names)
+  for head_dim in script.SWEEPS:
+    default = script.candidates(head_dim)[0][1]
+    for kind, c in script.candidates(head_dim)[1:]:
+      others = [f for k, f in (("fwd", script._FWD_FIELDS), ("dq", script._DQ_FIELDS),
+                               ("dkv", script._DKV_FIELDS)) if k != kind]
+      assert all(getattr(c, f) == getattr(default, f) for names in others for f in names)
+      assert c != default, (head_dim, kind, c)       # every member changes something
   assert sum("[dkv]" in line for line in logged) == len(sweeps["dkv"])
 
 
