@@ -145,15 +145,16 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 # Hopper's wgmma wants >= 64 per warp group) with 64x64 tiles and 8 warps won (19.5 ms),
 # and dq 64x64 with 4 warps (21.1 ms); together 17.2 ms, now the default. Round 2 (below)
 # varies stages and tile shapes around those winners, and the forward's tiles (its winner,
-# 3 dK/dV stages, is now the default and left the sweep).
+# 3 dK/dV stages, is now the default and left the sweep). Round 3 (2026-12-22): the dK/dV
+# program per KV head that loops over its query heads (``dkv_group_loop``; base has 8 per KV head).
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
-               "dkv_key_major")
+               "dkv_key_major", "dkv_group_loop")
 _fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, stages)))
 _dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages)))
-_dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True: dict(zip(
-    _DKV_FIELDS, (bq, bk, warps, stages, splits, key_major)))
+_dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=False: dict(zip(
+    _DKV_FIELDS, (bq, bk, warps, stages, splits, key_major, group_loop)))
 # E=128 (2026-12-22): the default is the all-64x64, 4-warp candidate of 2026-12-12's three
 # (forward 0.69 ms at K=8 against tokamax's 0.39, the whole of our fwd+bwd gap to it):
 # larger forward tiles with 8 warps, and the key-major dK/dV kernel, which won at E=256 but was
@@ -167,7 +168,8 @@ SWEEPS = {
           "dkv": [_dkv(64, 64, 4, stages=3), _dkv(64, 64, 8, stages=3), _dkv(32, 64, 4, stages=3),
                   _dkv(64, 128, 8), _dkv(32, 128, 8, stages=3), _dkv(128, 64, 8),
                   _dkv(64, 128, 8, key_major=False), _dkv(32, 128, 4, stages=3, key_major=False)]},
-    256: {"dkv": [_dkv(64, 64, 8, stages=1), _dkv(128, 64, 8),
+    256: {"dkv": [_dkv(64, 64, 8, stages=3, group_loop=True), _dkv(64, 128, 8, group_loop=True),
+                  _dkv(64, 64, 8, stages=1), _dkv(128, 64, 8),
                   _dkv(64, 32, 8), _dkv(128, 32, 8), _dkv(64, 128, 8, splits=2, stages=1),
                   _dkv(64, 64, 8, splits=2, stages=1), _dkv(128, 64, 8, stages=1)],
           "dq": [_dq(64, 64, 4, stages=3), _dq(64, 64, 4, stages=1), _dq(128, 64, 8),
@@ -197,7 +199,8 @@ def tune(head_dim, args, log):
   """Best block sizes among ``candidates`` (None: there are none for this head dim, so
   the kernel's defaults are timed). The forward's fields come from the fastest forward,
   the dQ and dK/dV fields each from the fastest fwd+bwd of their sweep and the default."""
-  cands = candidates(head_dim)
+  cands = [(kind, c) for kind, c in candidates(head_dim)
+           if kind == "default" or kind in (getattr(args, "sweeps", None) or (kind,))]
   if not cands:
     log(f"tune E={head_dim}: no candidate block sizes (they exist for "
         f"{sorted(SWEEPS)}); timing the defaults")
@@ -347,6 +350,8 @@ def main(argv=None):
   p.add_argument("--backends", type=lambda s: s.split(","),
                  default=["pallas", "cudnn", "xla", "tokamax"])
   p.add_argument("--tune", action=argparse.BooleanOptionalAction, default=True)
+  p.add_argument("--sweeps", type=lambda s: s.split(","), default=None,
+                 help="tune only these kernels' sweeps (of fwd,dq,dkv; default all)")
   p.add_argument("--matmul-n", type=int, default=8192, help="size of the rate probe")
   p.add_argument("--json", default=None, help="write rows here")
   p.add_argument("--results", default=None, help="update this RESULTS.md section")
@@ -355,6 +360,8 @@ def main(argv=None):
                  help="time (and tune at) this model config's training shape instead of the "
                       "synthetic frames; sets --ks, --head-dims, --heads, --kv-heads from it")
   args = p.parse_args(argv)
+  if set(args.sweeps or ()) - {"fwd", "dq", "dkv"}:
+    p.error(f"--sweeps {','.join(args.sweeps)}: valid names are fwd, dq, dkv")
   if args.model:
     try:
       _, kf, hq, hkv, e = model_shape(args.model, 1)

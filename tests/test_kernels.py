@@ -96,14 +96,17 @@ def _loss_and_grads(fn, q, k, v, ct):
   return out, vjp(ct)
 
 
-@pytest.mark.parametrize("order,hkv,e,sizes,length,splits,key_major",
-                         [("range", 4, 32, BIG, 128, 1, False),
-                          ("model", 2, 24, SMALL, 72, 2, True),
-                          ("range", 2, 32, BIG, 128, 1, True)])
-def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major):
+@pytest.mark.parametrize("order,hkv,e,sizes,length,splits,key_major,group_loop",
+                         [("range", 4, 32, BIG, 128, 1, False, False),
+                          ("model", 2, 24, SMALL, 72, 2, True, False),
+                          ("range", 2, 32, BIG, 128, 1, True, False),
+                          ("model", 2, 24, SMALL, 72, 2, True, True),
+                          ("range", 1, 32, BIG, 128, 1, False, True)])
+def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, group_loop):
   """Forward and gradients in f32; the second case is GQA, non-range order, E=24 (padded
-  to 32), with the dK/dV kernel's head dim split over two programs; the last two run
-  that kernel key-major (``BlockSizes.dkv_key_major``)."""
+  to 32), with the dK/dV kernel's head dim split over two programs; the third runs that
+  kernel key-major (``BlockSizes.dkv_key_major``); the last two loop over each KV head's
+  query heads in one dK/dV program (``dkv_group_loop``; 2 and 4 query heads per KV head)."""
   b, hq = 3, 4
   lay = batch_layout(4, b, 3, length, order, sizes)
   # Example 2 is all PAD: every row attends to nothing.
@@ -115,8 +118,8 @@ def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major):
   ct = jax.random.normal(ks[3], q.shape)
   ours = jax.jit(lambda *a: _loss_and_grads(
       lambda q_, k_, v_: block_sparse.attend(
-          q_, k_, v_, lay, lay, block_sizes=dataclasses.replace(TILES, dkv_splits=splits,
-                                                          dkv_key_major=key_major)),
+          q_, k_, v_, lay, lay, block_sizes=dataclasses.replace(
+              TILES, dkv_splits=splits, dkv_key_major=key_major, dkv_group_loop=group_loop)),
       *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay),
                         q, k, v, ct)
@@ -334,6 +337,22 @@ def test_gpu_kernels_match_xla(case):
   assert max(errs) < tol, errs
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
   assert bool(jnp.all(jnp.where((lay[1] == R.PAD)[..., None, None], o1, 0) == 0))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("e", [128, 256])
+def test_gpu_grouped_dkv_matches_xla(e):
+  """The dK/dV program per KV head (``dkv_group_loop``), 8 query heads per KV head as base."""
+  lay = _bench_layout(3, 2)
+  length = lay[0].shape[1]
+  q, k, v, do = _gpu_inputs((2, length, 8, e), (2, length, 1, e), jnp.bfloat16, 7)
+  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(e), dkv_group_loop=True)
+  grads = {}
+  for backend, kw in (("xla", {}), ("pallas", {"block_sizes": blocks})):
+    fn = lambda a, b_, c, backend=backend, kw=kw: attention.attend(a, b_, c, lay, lay, backend=backend, **kw)
+    grads[backend] = jax.vjp(jax.jit(fn), q, k, v)[1](do)
+  for got, want in zip(grads["pallas"], grads["xla"]):
+    assert _rel(got, want) < 2e-2 and bool(jnp.all(jnp.isfinite(got)))
 
 
 @pytest.mark.gpu

@@ -31,6 +31,9 @@ class BlockSizes:
   scores as [block_k_dkv, block_q_dkv] (k q^T), so all four of its matmuls have the key
   tile as M (Hopper's wgmma needs M >= 64 per warp group) and none takes a transposed
   register operand; False: [block_q_dkv, block_k_dkv] (q k^T), P^T dO and dS^T Q.
+  ``dkv_group_loop`` (GQA only): one dK/dV program per KV head loops over its query
+  heads and sums their contributions in registers, instead of one program per query
+  head writing a float32 partial that XLA sums (Hq / Hkv times fewer programs, no partials).
   """
   block_q: int = 128
   block_k: int = 64
@@ -46,6 +49,7 @@ class BlockSizes:
   num_stages_dkv: int = 0
   dkv_splits: int = 1
   dkv_key_major: bool = False
+  dkv_group_loop: bool = False
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":

@@ -146,10 +146,13 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
 
 def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
                 lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool,
-                key_major: bool):
+                key_major: bool, group: int):
   # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
   # ``key_major``: scores and dP as [bk, bq] (k q^T, v dO^T), so every matmul has the key
   # tile as its M dimension and P^T, dS^T need no transpose; else [bq, bk] (q k^T).
+  # ``group`` > 1: the query-side refs hold the ``group`` query heads of this program's KV
+  # head (q/dO [Lq, group, E], lse/delta [group, Lq]), looped over here, so dK/dV are
+  # summed over the group in registers; 1: one query head (q/dO [Lq, E], lse/delta [Lq]).
   qp_ref, dop_ref, dk_ref, dv_ref = refs if split else (q_ref, do_ref, *refs)
   j = pl.program_id(0)
   k, v = k_ref[...], v_ref[...]
@@ -160,15 +163,17 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   # along the query axis, and P^T dO, dS^T Q contract the tile's query axis with dO's, Q's.
   per_query = (lambda x: x[None, :]) if key_major else (lambda x: x[:, None])
   acc = "nn" if key_major else "tn"
+  rows_of = (lambda ref, h, r: ref[r, h, :]) if group > 1 else (lambda ref, h, r: ref[r, :])
+  vec_of = (lambda ref, h, r: ref[h, r]) if group > 1 else (lambda ref, h, r: ref[r])
 
-  def body(t, carry, masked: bool):
+  def body(t, carry, h, masked: bool):
     dk, dv = carry
     i = list_ref[t + 2]
     start = pl.multiple_of(i * bq, bq)
     rows = pl.ds(start, bq)
-    q, do = q_ref[rows, :], do_ref[rows, :]
-    qp, dop = (qp_ref[rows, :], dop_ref[rows, :]) if split else (q, do)
-    lse, delta = lse_ref[rows], delta_ref[rows]
+    q, do = rows_of(q_ref, h, rows), rows_of(do_ref, h, rows)
+    qp, dop = (rows_of(qp_ref, h, rows), rows_of(dop_ref, h, rows)) if split else (q, do)
+    lse, delta = vec_of(lse_ref, h, rows), vec_of(delta_ref, h, rows)
     s = (_dot(k, q, "nt") if key_major else _dot(q, k, "nt")) * qk_scale
     if masked:
       mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end,
@@ -181,11 +186,16 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     dk = dk + _dot(ds.astype(q.dtype), qp, acc)
     return dk, dv
 
-  zeros = jnp.zeros(dk_ref.shape, jnp.float32)                      # [bk, E / splits]
   n_partial = list_ref[1]
-  carry = lax.fori_loop(0, n_partial, functools.partial(body, masked=True), (zeros, zeros))
-  dk, dv = lax.fori_loop(n_partial, list_ref[0], functools.partial(body, masked=False),
+
+  def head(h, carry):
+    carry = lax.fori_loop(0, n_partial, functools.partial(body, h=h, masked=True), carry)
+    return lax.fori_loop(n_partial, list_ref[0], functools.partial(body, h=h, masked=False),
                          carry)
+
+  zeros = jnp.zeros(dk_ref.shape, jnp.float32)                      # [bk, E / splits]
+  dk, dv = (lax.fori_loop(0, group, head, (zeros, zeros)) if group > 1
+            else head(0, (zeros, zeros)))
   dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
   dv_ref[...] = dv.astype(dv_ref.dtype)
 
@@ -260,37 +270,41 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
 
   bq, bk, ns = bs.block_q_dkv, bs.block_k_dkv, bs.dkv_splits
   cols = dkv_cols
-  # One program per (k tile, batch, q head, part of E); with GQA each writes its own
-  # partial sum. Grid axis 2 counts (head, part) pairs: head = h // ns, part = h % ns.
-  part = jnp.float32 if g > 1 else k.dtype
+  # One program per (k tile, batch, head, part of E); grid axis 2 counts (head, part)
+  # pairs: head = h // ns, part = h % ns. With ``dkv_group_loop`` the head is a KV head
+  # whose g query heads the program loops over; else a query head, and with GQA each
+  # program writes its own partial sum, summed by XLA below.
+  grouped = bs.dkv_group_loop and g > 1
   head = lambda h: lax.div(h, ns)
+  kv_head = head if grouped else (lambda h: lax.div(head(h), g))
   ep = e // ns
-  e_part_specs = [pl.BlockSpec((None, lq, None, ep),
-                               lambda j, z, h: (z, 0, head(h), lax.rem(h, ns)))] * 2
+  qh = g if grouped else None                        # query heads in a program's blocks
+  q_spec = lambda width: pl.BlockSpec((None, lq, qh, width),
+                                      lambda j, z, h: (z, 0, head(h), lax.rem(h, ns) if width < e else 0))
+  vec_spec = pl.BlockSpec((None, qh, lq) if grouped else (None, None, lq),
+                          lambda j, z, h: (z, head(h), 0))
+  kv_spec = pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, kv_head(h), 0))
+  out_heads = hkv if grouped else hq
+  part = jnp.float32 if g > 1 and not grouped else k.dtype
   dk, dv = pl.pallas_call(
       functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
-                        key_major=bs.dkv_key_major),
-      grid=(lk // bk, b, hq * ns),
+                        key_major=bs.dkv_key_major, group=g if grouped else 1),
+      grid=(lk // bk, b, out_heads * ns),
       in_specs=[
           pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
           pl.BlockSpec((None, lq), lambda j, z, h: (z, 0)),
           pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
           pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
-          pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, head(h), 0)),
-          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, lax.div(head(h), g), 0)),
-          pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, lax.div(head(h), g), 0)),
-          pl.BlockSpec((None, lq, None, e), lambda j, z, h: (z, 0, head(h), 0)),
-          pl.BlockSpec((None, None, lq), lambda j, z, h: (z, head(h), 0)),
-          pl.BlockSpec((None, None, lq), lambda j, z, h: (z, head(h), 0)),
-      ] + (e_part_specs if ns > 1 else []),
+          q_spec(e), kv_spec, kv_spec, q_spec(e), vec_spec, vec_spec,
+      ] + ([q_spec(ep)] * 2 if ns > 1 else []),
       out_specs=[pl.BlockSpec((None, bk, None, ep),
                               lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))] * 2,
-      out_shape=[jax.ShapeDtypeStruct((b, lk, hq, e), part)] * 2,
+      out_shape=[jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * 2,
       name="block_sparse_dkv",
       compiler_params=_params(*bs.dkv_launch),
       **launch,
   )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))
-  if g > 1:
+  if g > 1 and not grouped:
     dk = dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
     dv = dv.reshape(b, lk, hkv, g, e).sum(3).astype(v.dtype)
   return dq, dk, dv
