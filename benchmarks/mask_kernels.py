@@ -199,8 +199,10 @@ def tune(head_dim, args, log):
   """Best block sizes among ``candidates`` (None: there are none for this head dim, so
   the kernel's defaults are timed). The forward's fields come from the fastest forward,
   the dQ and dK/dV fields each from the fastest fwd+bwd of their sweep and the default."""
-  cands = [(kind, c) for kind, c in candidates(head_dim)
-           if kind == "default" or kind in (getattr(args, "sweeps", None) or (kind,))]
+  cands = candidates(head_dim)
+  sweeps = getattr(args, "sweeps", None)         # --sweeps: only these kernels' members
+  if sweeps:
+    cands = [(kind, c) for kind, c in cands if kind in ("default", *sweeps)]
   if not cands:
     log(f"tune E={head_dim}: no candidate block sizes (they exist for "
         f"{sorted(SWEEPS)}); timing the defaults")

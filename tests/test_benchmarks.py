@@ -247,6 +247,24 @@ def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
   assert sum("[dkv]" in line for line in logged) == len(sweeps["dkv"])
 
 
+def test_mask_kernels_sweeps_option_times_only_the_named_kernels(monkeypatch, capsys):
+  """``--sweeps dkv`` times the default and the dK/dV sweep only; an unknown name is refused."""
+  import argparse  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  script = _load_script("mask_kernels")
+  monkeypatch.setattr(script, "make_fns", lambda fn, *_: (None, None))
+  monkeypatch.setattr(script, "timeit", lambda fn, *args: 1.0)
+  monkeypatch.setattr(script, "shape_layout", lambda *_: (jnp.zeros((1, 8)),) * 2)
+  monkeypatch.setattr(script, "inputs", lambda *_: (None,) * 4)
+  logged = []
+  script.tune(256, argparse.Namespace(batch=1, heads=8, sweeps=["dkv"]), logged.append)
+  timed = [line.split("[")[1].split("]")[0] for line in logged if line.startswith("tune E=256 [")]
+  assert timed == ["default"] + ["dkv"] * len(script.SWEEPS[256]["dkv"])
+  with pytest.raises(SystemExit):
+    script.main(["--sweeps", "dkv,bwd"])
+  assert "--sweeps dkv,bwd: valid names are fwd, dq, dkv" in capsys.readouterr().err
+
+
 def test_train_throughput_blocks_from_a_tuner_json(tmp_path):
   from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
   script = _load_script("train_throughput")
