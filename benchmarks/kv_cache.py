@@ -58,6 +58,7 @@ from reflective_jax.model import batch as batch_lib, cache, configs, policy  # n
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
          "fast, pallas advance", "fast, cudnn advance", "fast, decode", "fast, unrolled, decode", "fast, split",
          "fast, ring", "fast, ring, split", "fast, cudnn act", "fast, ring, cudnn act", "fast, cudnn",
+         "fast, ring, pallas advance", "fast, ring, pallas advance, cudnn act",
          "prefix per chunk", "full")
 
 
@@ -98,7 +99,11 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
            "fast, ring, split": CachedMode("fast", split=True, ring=True),
            "fast, cudnn act": CachedMode("fast", act_attention="cudnn"),
            "fast, ring, cudnn act": CachedMode("fast", act_attention="cudnn", ring=True),
-           "fast, cudnn": CachedMode("fast", attention="cudnn")}
+           "fast, cudnn": CachedMode("fast", attention="cudnn"),
+           "fast, ring, pallas advance": CachedMode("fast", attention="pallas",
+                                                    act_attention="xla", ring=True),
+           "fast, ring, pallas advance, cudnn act": CachedMode(
+               "fast", attention="pallas", act_attention="cudnn", ring=True)}
 
 
 def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):

@@ -178,6 +178,10 @@ SWEEPS = {
 }
 
 
+DEFAULT_BLOCKS = "pallas (default blocks)"   # row name of the kernel at its default tiles
+FINALISTS = 3   # measured candidates timed again beside the per-kernel combination
+
+
 def _fields(blocks, names) -> dict:
   return {f: getattr(blocks, f) for f in names}
 
@@ -197,8 +201,10 @@ def candidates(head_dim: int) -> list[tuple[str, "block_sparse.BlockSizes"]]:
 
 def tune(head_dim, args, log):
   """Best block sizes among ``candidates`` (None: there are none for this head dim, so
-  the kernel's defaults are timed). The forward's fields come from the fastest forward,
-  the dQ and dK/dV fields each from the fastest fwd+bwd of their sweep and the default."""
+  the kernel's defaults are timed). A combination takes the forward's fields from the
+  fastest forward, the dQ and dK/dV fields each from the fastest fwd+bwd of their sweep
+  and the default; it and the ``FINALISTS`` fastest candidates are timed again, and the
+  fastest fwd+bwd of that final round is returned."""
   cands = candidates(head_dim)
   sweeps = getattr(args, "sweeps", None)         # --sweeps: only these kernels' members
   if sweeps:
@@ -231,6 +237,21 @@ def tune(head_dim, args, log):
     if part is not None:
       best = dataclasses.replace(best, **_fields(part[1], names))
   best = dataclasses.replace(best, **_fields(best_f, _FWD_FIELDS))
+  # The per-kernel combination need not be the fastest whole (on an H100, 2026-12-23, the
+  # E=128 combination took 1.54 ms where its dQ sweep's best alone took 1.38): it is timed
+  # again beside the fastest measured candidates, and the fastest of these is chosen.
+  ranked = [(kind, c) for kind, c, _, _ in sorted(res, key=lambda r: r[3]) if c != best]
+  final = []
+  for kind, c in [("combined", best)] + ranked[:FINALISTS]:
+    try:
+      ms = timeit(make_fns(backend_fn("pallas", 8, c), lay, lay)[1], q, k, v, do, samples=9)
+    except Exception as e:  # pylint: disable=broad-except
+      log(f"tune E={head_dim} final [{kind}] {c}: FAILED {type(e).__name__}: {str(e)[:300]}")
+      continue
+    final.append((ms, kind, c))
+    log(f"tune E={head_dim} final [{kind}] {c}: fwd+bwd {ms:.3f} ms")
+  if final:
+    best = min(final, key=lambda f: f[0])[2]
   log(f"tune E={head_dim} chosen {best}")
   return best
 
@@ -263,7 +284,9 @@ def run(args, log):
       length = lay[0].shape[1]
       pairs = int(masks.allowed_pairs(lay[0][:1], lay[1][:1])[0]) * args.batch * args.heads
       q, k, v, do = inputs(args.batch, length, args.heads, hkv, e)
-      names = ("pallas",) if model_order else args.backends
+      names = ("pallas",) if model_order else tuple(args.backends)
+      if blocks.get(e) is not None and "pallas" in names and not model_order:
+        names += (DEFAULT_BLOCKS,)   # the tuned set was chosen at K=8: the defaults beside it
       for name in names:
         if name == "tokamax" and hkv != args.heads:
           continue
@@ -272,7 +295,9 @@ def run(args, log):
                    + (f" ({args.model} layout)" if args.model else ""), pairs=pairs,
                    density=pairs / (args.batch * args.heads * length ** 2))
         try:
-          fwd, fb = make_fns(backend_fn(name, kf, blocks.get(e)), lay, lay)
+          fn = (backend_fn("pallas", kf) if name == DEFAULT_BLOCKS
+                else backend_fn(name, kf, blocks.get(e)))
+          fwd, fb = make_fns(fn, lay, lay)
           row["fwd_ms"] = timeit(fwd, q, k, v)
           row["fwdbwd_ms"] = timeit(fb, q, k, v, do)
         except Exception as ex:  # pylint: disable=broad-except
@@ -307,7 +332,9 @@ def section(data) -> str:
          "TFLOP/s over allowed pairs: fwd 4·pairs·E, fwd+bwd ×3.5. "
          "'×limit' = time ÷ (allowed-pair FLOPs ÷ measured matmul rate). "
          "'(model order)': the model's [prefix | query] memory order, which our wrapper "
-         "permutes into range order and back.", "",
+         "permutes into range order and back. 'pallas' rows use the block sizes below "
+         f"(with --tune, chosen at K=8); '{DEFAULT_BLOCKS}' uses BlockSizes.for_head_dim(E).",
+         "",
          "| K | L | E | Hkv | backend | fwd ms | fwd TFLOP/s | fwd ×limit | fwd+bwd ms | "
          "fwd+bwd TFLOP/s | fwd+bwd ×limit |",
          "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -2,7 +2,7 @@
 
 * 8 fake CPU devices for the sharding tests;
 * the CPU scheduler flag that avoids a jaxlib 0.10 deadlock (also set by the package);
-* XLA's CPU backend without LLVM optimisation and with the classic loop emitters: the
+* XLA's CPU backend without LLVM optimisation and (jaxlib < 0.11) with the classic loop emitters: the
   suite's time is mostly compilation (~80% of it at the default settings), and these two
   flags compile an MJX rollout ~2.5x and a training step ~3.5x faster while the tiny
   programs run 2-3x slower (measured on 2 cores, jaxlib 0.10: 19.5 -> 7.5 s and
@@ -10,13 +10,17 @@
 * a persistent compilation cache, since MJX functions take 20-30 s to compile on CPU.
 """
 
+import importlib.metadata
 import os
 
+_FLAGS = ["--xla_force_host_platform_device_count=8",
+          "--xla_cpu_enable_concurrency_optimized_scheduler=false",
+          "--xla_backend_optimization_level=0"]
+# jaxlib 0.11 no longer knows the emitter flag and aborts on an unknown XLA flag.
+if tuple(int(p) for p in importlib.metadata.version("jaxlib").split(".")[:2]) < (0, 11):
+  _FLAGS.append("--xla_cpu_use_fusion_emitters=false")
 _flags = os.environ.get("XLA_FLAGS", "")
-for _flag in ("--xla_force_host_platform_device_count=8",
-              "--xla_cpu_enable_concurrency_optimized_scheduler=false",
-              "--xla_backend_optimization_level=0",
-              "--xla_cpu_use_fusion_emitters=false"):
+for _flag in _FLAGS:
   if _flag.split("=")[0] not in _flags:
     _flags = f"{_flags} {_flag}".strip()
 os.environ["XLA_FLAGS"] = _flags

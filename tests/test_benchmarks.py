@@ -222,7 +222,8 @@ def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
   matches = lambda c, fields: all(getattr(c, f) == v for f, v in fields.items())
   cost = lambda c, kind, fast, slow: fast if matches(c, best[kind]) else slow
 
-  def fake_timeit(fn, *args):
+  def fake_timeit(fn, *args, samples=5):
+    del samples
     kind, c = fn
     fwd = cost(c, "fwd", 0.5, 1.0)
     return fwd if kind == "fwd" else fwd + cost(c, "dq", 1.0, 3.0) + cost(c, "dkv", 1.0, 5.0)
@@ -244,7 +245,31 @@ def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
                                ("dkv", script._DKV_FIELDS)) if k != kind]
       assert all(getattr(c, f) == getattr(default, f) for names in others for f in names)
       assert c != default, (head_dim, kind, c)       # every member changes something
-  assert sum("[dkv]" in line for line in logged) == len(sweeps["dkv"])
+  assert sum("E=256 [dkv]" in line for line in logged) == len(sweeps["dkv"])
+
+
+def test_mask_kernels_tune_keeps_a_single_candidate_that_beats_the_combination(monkeypatch):
+  """When the per-kernel combination is slower as a whole than one measured candidate (the
+  kernels' times do not add), the final round re-times both and returns the candidate."""
+  import argparse  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  script = _load_script("mask_kernels")
+  default = script.candidates(256)[0][1]
+  winner = script.candidates(256)[1][1]          # the first dK/dV member
+  # Every member is faster than the default in its own sweep, but any set of block sizes
+  # that changes more than one kernel is slow: the combination loses.
+  changed = lambda c: sum(any(getattr(c, f) != getattr(default, f) for f in names)
+                          for names in (script._FWD_FIELDS, script._DQ_FIELDS, script._DKV_FIELDS))
+  fake = lambda c: 9.0 if changed(c) > 1 else (1.0 if c == winner else 2.0 if changed(c) else 3.0)
+  monkeypatch.setattr(script, "make_fns", lambda fn, *_: (fn.keywords["block_sizes"],) * 2)
+  monkeypatch.setattr(script, "timeit", lambda c, *args, samples=5: fake(c))
+  monkeypatch.setattr(script, "shape_layout", lambda *_: (jnp.zeros((1, 8)),) * 2)
+  monkeypatch.setattr(script, "inputs", lambda *_: (None,) * 4)
+  logged = []
+  chosen = script.tune(256, argparse.Namespace(batch=1, heads=8), logged.append)
+  assert chosen == winner, chosen
+  final = [line for line in logged if " final [" in line]
+  assert len(final) == 1 + script.FINALISTS and "final [combined]" in final[0]
 
 
 def test_mask_kernels_sweeps_option_times_only_the_named_kernels(monkeypatch, capsys):
@@ -253,7 +278,7 @@ def test_mask_kernels_sweeps_option_times_only_the_named_kernels(monkeypatch, ca
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   script = _load_script("mask_kernels")
   monkeypatch.setattr(script, "make_fns", lambda fn, *_: (None, None))
-  monkeypatch.setattr(script, "timeit", lambda fn, *args: 1.0)
+  monkeypatch.setattr(script, "timeit", lambda fn, *args, samples=5: 1.0)
   monkeypatch.setattr(script, "shape_layout", lambda *_: (jnp.zeros((1, 8)),) * 2)
   monkeypatch.setattr(script, "inputs", lambda *_: (None,) * 4)
   logged = []
