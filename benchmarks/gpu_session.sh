@@ -27,6 +27,8 @@
 # base_pi05 rows that ran out of memory 140 s; `mask` tuning at E=256 (5 candidates, K=1/8)
 # about 100 s. H100, 2026-12-13 run b: `mask --model base --tune` with 19 sweep candidates took ~190 s,
 # a base_pi05 `train` row with a profile ~100 s (compile 57-83 s), `train.small` ~70 s.
+# GPU memory: jax takes $XLA_PYTHON_CLIENT_MEM_FRACTION of the card, 0.95 unless set: a
+#   base_pi05 step (72.0 GiB peak) does not fit an H100 at 0.9 (2026-12-23).
 # A stage cut by its limit keeps only what it printed: every script prints each row as it
 # is measured.
 set -u
@@ -37,7 +39,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --tar
 # tokamax imports xprof but never uses it here (a 30 MB wheel): stub it.
 mkdir -p "$S/xprof/cli"; touch "$S/xprof/__init__.py" "$S/xprof/cli/__init__.py"
 echo 'get_kernel_stats_tool = None' > "$S/xprof/cli/tools.py"
-export PYTHONPATH="$S:$PWD" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.9}
+export PYTHONPATH="$S:$PWD" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.95}
 nvidia-smi -L | tee "$OUT/device.txt"
 for spec in "$@"; do
   stage=${spec%%:*}; limit=${spec#*:}; tag=""

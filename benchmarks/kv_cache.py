@@ -15,7 +15,10 @@ as a ring of K slots, so eviction moves an index instead of copying the window
 (``ModelConfig.ring_cache``), and "fast, ring, split" adds the split attention;
 "fast, cudnn act" runs act's attention (the 10 queries of each layer-step against the
 cache) as one cuDNN fused kernel with the dense mask instead of XLA's ~8 small ones,
-"fast, ring, cudnn act" on the ring, and "fast, cudnn" advance's attention too.
+"fast, ring, cudnn act" on the ring, and "fast, cudnn" advance's attention too;
+"..., layers unrolled" runs the layers as straight-line code inside the Euler-step loop
+(``scan_layers=False``), so each layer's weights are a static, loop-invariant slice instead
+of a dynamic slice per loop iteration, which XLA may copy out of the stacked weights.
 No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
 once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
@@ -58,7 +61,7 @@ from reflective_jax.model import batch as batch_lib, cache, configs, policy  # n
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
          "fast, pallas advance", "fast, cudnn advance", "fast, decode", "fast, unrolled, decode", "fast, split",
          "fast, ring", "fast, ring, split", "fast, cudnn act", "fast, ring, cudnn act", "fast, cudnn",
-         "fast, ring, pallas advance", "fast, ring, pallas advance, cudnn act",
+         "fast, layers unrolled", "fast, pallas advance, layers unrolled",
          "prefix per chunk", "full")
 
 
@@ -84,6 +87,8 @@ class CachedMode(NamedTuple):
   act_attention: str | None = None  # backend of act's denoising steps (ModelConfig.act_attention)
   split: bool = False             # ModelConfig.split_cache_attention: no cache/new key concat
   ring: bool = False              # ModelConfig.ring_cache: eviction moves an index, no copy
+  layers_unrolled: bool = False   # scan_layers=False, Euler steps still a loop: each layer's
+                                  # weights a static, loop-invariant slice (no per-step copy)
 
 
 _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
@@ -100,10 +105,10 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
            "fast, cudnn act": CachedMode("fast", act_attention="cudnn"),
            "fast, ring, cudnn act": CachedMode("fast", act_attention="cudnn", ring=True),
            "fast, cudnn": CachedMode("fast", attention="cudnn"),
-           "fast, ring, pallas advance": CachedMode("fast", attention="pallas",
-                                                    act_attention="xla", ring=True),
-           "fast, ring, pallas advance, cudnn act": CachedMode(
-               "fast", attention="pallas", act_attention="cudnn", ring=True)}
+           "fast, layers unrolled": CachedMode("fast", layers_unrolled=True),
+           "fast, pallas advance, layers unrolled": CachedMode(
+               "fast", attention="pallas", act_attention="xla", layers_unrolled=True)}
+
 
 
 def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
@@ -145,7 +150,8 @@ def _mode_config(cfg, m: CachedMode):
   return dataclasses.replace(cfg, attention=m.attention or cfg.attention,
                              act_attention=m.act_attention or cfg.act_attention,
                              split_cache_attention=m.split or cfg.split_cache_attention,
-                             ring_cache=m.ring or cfg.ring_cache)
+                             ring_cache=m.ring or cfg.ring_cache,
+                             scan_layers=cfg.scan_layers and not m.layers_unrolled)
 
 
 def measure(cfg, params, mode, num_steps, iters):
