@@ -16,6 +16,8 @@ Layout per frame (range order): 16 LANG, 1 TIME, 130 OBS, 10 QUERY, 10 ACTION, 1
   python benchmarks/mask_kernels.py                    # full table (GPU), writes JSON
   python -m pytest -m gpu tests/test_kernels.py        # correctness on this GPU (JAX_PLATFORMS=)
   python benchmarks/mask_kernels.py --results benchmarks/RESULTS.md --from-json F.json
+  python benchmarks/mask_kernels.py --ks 1,2,8 --no-tune --profile-dir /tmp/mkprof  # + where
+      # each row's fwd+bwd time goes, by op (profile_summary.py)
   python benchmarks/mask_kernels.py --model base --backends pallas,cudnn   # a model's own
       # training shape (its layout in memory order, heads, KV heads, head dim; --batch
       # examples), tuned there: the shape the train step runs
@@ -37,6 +39,7 @@ import jax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  (benchmarks/common.py)
+import profile_summary  # noqa: E402  (benchmarks/profile_summary.py)
 import jax.numpy as jnp
 import numpy as np
 
@@ -83,6 +86,20 @@ def shape_layout(args, num_frames: int, model_order: bool = False):
   if args.model:
     return model_shape(args.model, args.batch)[0]
   return layout(num_frames, args.batch, model_order=model_order)
+
+
+PROFILE_CALLS = 5   # fwd+bwd calls per --profile-dir trace
+
+
+def profile_fwdbwd(fb, args, out_dir: str) -> str:
+  """Traces ``PROFILE_CALLS`` calls of the compiled ``fb(*args)`` into ``out_dir``; returns
+  ``profile_summary``'s markdown of the trace (ms per call by kind of op, the top ops)."""
+  jax.block_until_ready(fb(*args))
+  with jax.profiler.trace(out_dir, create_perfetto_trace=True):
+    for _ in range(PROFILE_CALLS):
+      out = fb(*args)
+    jax.block_until_ready(out)
+  return profile_summary.summarize(out_dir, steps=PROFILE_CALLS, top=12)
 
 
 def timeit(fn, *args, samples: int = 5, inner: int = 3) -> float:
@@ -259,7 +276,7 @@ def tune(head_dim, args, log):
 # --------------------------------------------------------------------------- main
 
 def run(args, log):
-  rows = []
+  rows, profiles = [], []
   rate = matmul_tflops(args.matmul_n)
   log(f"bf16 matmul {args.matmul_n}^3: {rate:.0f} TFLOP/s")
   blocks = {}
@@ -300,6 +317,11 @@ def run(args, log):
           fwd, fb = make_fns(fn, lay, lay)
           row["fwd_ms"] = timeit(fwd, q, k, v)
           row["fwdbwd_ms"] = timeit(fb, q, k, v, do)
+          if getattr(args, "profile_dir", "") and not model_order:
+            tag = f"K{kf}-E{e}-Hkv{hkv}-{name.replace(' ', '_').strip('()')}"
+            text = profile_fwdbwd(fb, (q, k, v, do), os.path.join(args.profile_dir, tag))
+            profiles.append((f"{name}, K={kf}, E={e}, Hkv={hkv}", text))
+            log(f"Profile of fwd+bwd, {profiles[-1][0]} (per call):\n{text}")
         except Exception as ex:  # pylint: disable=broad-except
           row["error"] = f"{type(ex).__name__}: {str(ex).splitlines()[0][:200]}"
           log(traceback.format_exc()[-1500:])
@@ -314,7 +336,8 @@ def run(args, log):
           with open(args.json + "l", "a") as f:
             f.write(json.dumps(row) + "\n")
   return dict(rows=rows, matmul_tflops=rate, batch=args.batch, heads=args.heads,
-              blocks={str(e): str(b) for e, b in blocks.items()}, model=args.model)
+              blocks={str(e): str(b) for e, b in blocks.items()}, model=args.model,
+              profiles=profiles)
 
 
 def section(data) -> str:
@@ -365,6 +388,9 @@ def section(data) -> str:
              if "fwdbwd_ms" in by.get((kf, e, hkv, other), {})]
     out.append(f"- K={kf}, E={e}: vs " + ", ".join(parts))
   out += ["", f"Block sizes used: {data['blocks']}"]
+  for title, text in data.get("profiles", ()):
+    out += ["", f"Where fwd+bwd goes, {title} (self time per call, {PROFILE_CALLS} calls "
+            "traced; `--profile-dir`):", "", text]
   return "\n".join(out)
 
 
@@ -385,6 +411,8 @@ def main(argv=None):
   p.add_argument("--json", default=None, help="write rows here")
   p.add_argument("--results", default=None, help="update this RESULTS.md section")
   p.add_argument("--from-json", default=None, help="render --results from a saved run")
+  p.add_argument("--profile-dir", default="",
+                 help="also trace each row's fwd+bwd here and tabulate its ops")
   p.add_argument("--model", default="",
                  help="time (and tune at) this model config's training shape instead of the "
                       "synthetic frames; sets --ks, --head-dims, --heads, --kv-heads from it")

@@ -188,14 +188,21 @@ def test_mask_kernels_model_shape_times_that_models_training_layout(tmp_path, ca
   assert "unknown model config 'nope'" in capsys.readouterr().err
   out = tmp_path / "rows.json"
   assert script.main(["--model", "tiny", "--batch", "1", "--backends", "xla",
-                      "--no-tune", "--matmul-n", "64", "--json", str(out)]) == 0
+                      "--no-tune", "--matmul-n", "64", "--json", str(out),
+                      "--profile-dir", str(tmp_path / "prof")]) == 0
   import json  # pylint: disable=import-outside-toplevel
-  (row,) = json.loads(out.read_text())["rows"]
+  data = json.loads(out.read_text())
+  (row,) = data["rows"]
+  # --profile-dir: the row's fwd+bwd traced and its ops tabulated, in the JSON and the section
+  (title, text), = data["profiles"]
+  assert title.startswith("xla, K=") and "| op (top 12) |" in text
   cfg = configs.get_config("tiny")
   length = layout_lib.make_layout(cfg).training_sequence[0].size
   assert (row["backend"], row["L"], row["Hq"], row["Hkv"], row["E"]) == (
       "xla (tiny layout)", length, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim)
-  assert row["fwdbwd_ms"] > 0 and "the `tiny` model's training layout" in capsys.readouterr().out
+  printed = capsys.readouterr().out
+  assert row["fwdbwd_ms"] > 0 and "the `tiny` model's training layout" in printed
+  assert f"Where fwd+bwd goes, {title}" in printed
 
 
 def test_gemm_shapes_counts_each_stream_of_a_training_example():
