@@ -17,8 +17,8 @@ as a ring of K slots, so eviction moves an index instead of copying the window
 cache) as one cuDNN fused kernel with the dense mask instead of XLA's ~8 small ones,
 "fast, ring, cudnn act" on the ring, and "fast, cudnn" advance's attention too;
 "..., layers unrolled" runs the layers as straight-line code inside the Euler-step loop
-(``scan_layers=False``), so each layer's weights are a static, loop-invariant slice instead
-of a dynamic slice per loop iteration, which XLA may copy out of the stacked weights.
+(``scan_layers=False``), so each layer's weights and cached keys/values are static slices
+that do not change between Euler steps, instead of a dynamic slice per loop iteration.
 No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
 once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
@@ -88,7 +88,7 @@ class CachedMode(NamedTuple):
   split: bool = False             # ModelConfig.split_cache_attention: no cache/new key concat
   ring: bool = False              # ModelConfig.ring_cache: eviction moves an index, no copy
   layers_unrolled: bool = False   # scan_layers=False, Euler steps still a loop: each layer's
-                                  # weights a static, loop-invariant slice (no per-step copy)
+                                  # weights and cache a static slice, the same every step
 
 
 _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
