@@ -25,6 +25,8 @@ sequence at every denoising step.
 
   python benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --write
   python benchmarks/kv_cache.py --models small --ks 1 8 --modes fast --profile-dir /tmp/kvprof
+  python benchmarks/kv_cache.py --models base --ks 8 --modes fast --profile-dir /tmp/kvprof \
+      --hlo-dir /tmp/kvhlo          # + each top op's HLO instruction (shapes, JAX op, source)
 
 ``--cuda-graphs`` runs everything with XLA's command buffers (CUDA graphs) for every kind of
 op, loops and conditionals included (``CUDA_GRAPH_FLAGS``): the host launches one graph per
@@ -41,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import glob
 import os
 import shlex
 import sys
@@ -71,12 +74,23 @@ CUDA_GRAPH_FLAGS = ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUST
                     "WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1")
 
 
-def use_cuda_graphs() -> None:
-  """Appends ``CUDA_GRAPH_FLAGS`` to XLA_FLAGS; must run before jax creates its backends."""
+def add_xla_flags(flags: str, option: str) -> None:
+  """Appends ``flags`` to XLA_FLAGS for command-line ``option``; XLA reads them only when jax
+  creates its backends, so this must run before that."""
   from jax._src import xla_bridge  # pylint: disable=import-outside-toplevel
   if xla_bridge.backends_are_initialized():
-    raise RuntimeError("--cuda-graphs must be set before jax initialises its backends")
-  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CUDA_GRAPH_FLAGS}".strip()
+    raise RuntimeError(f"{option} must be set before jax initialises its backends")
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
+
+
+def use_cuda_graphs() -> None:
+  """Appends ``CUDA_GRAPH_FLAGS`` to XLA_FLAGS; must run before jax creates its backends."""
+  add_xla_flags(CUDA_GRAPH_FLAGS, "--cuda-graphs")
+
+
+def _hlo_dumps(hlo_dir: str) -> set[str]:
+  """The optimized-HLO files of cached steps that XLA has dumped under ``hlo_dir`` so far."""
+  return set(glob.glob(os.path.join(hlo_dir, "*jit_step*after_optimizations.txt"))) if hlo_dir else set()
 
 
 class CachedMode(NamedTuple):
@@ -197,30 +211,39 @@ def measure_parts(cfg, params, eviction, num_steps, iters) -> dict[str, float]:
   return {name: common.timeit_ms(fn, *a, iters=iters) for name, (fn, a) in fns.items()}
 
 
-def profile_step(cfg, params, num_steps, iters, out_dir, mode: str = "fast") -> list:
+def profile_step(cfg, params, num_steps, iters, out_dir, mode: str = "fast", hlo_dir: str = ""
+                 ) -> tuple[list, str, dict | None]:
   """Traces ``iters`` steady-state cached steps of ``mode`` (batch 1) into ``out_dir``;
-  returns (``profile_summary.op_times`` of the trace's device lanes, what the lanes are)."""
+  returns (``profile_summary.op_times`` of the trace's device lanes, what the lanes are,
+  the step's HLO instructions from XLA's dump under ``hlo_dir``, None without one)."""
   ex = batch_lib.fake_batch(cfg, 1)
   noise = jnp.zeros((1, cfg.chunk, cfg.action_dim), jnp.float32)
+  dumped_before = _hlo_dumps(hlo_dir)
   step, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
   with jax.profiler.trace(out_dir, create_perfetto_trace=True):
     for _ in range(iters):
       kv, out = step(params, kv, *args)
     jax.block_until_ready(out)
-  return profile_summary.trace_ops(out_dir)
+  new_dumps = sorted(_hlo_dumps(hlo_dir) - dumped_before, key=os.path.getsize)
+  hlo = None
+  if new_dumps:
+    with open(new_dumps[-1]) as f:
+      hlo = profile_summary.hlo_instructions(f.read())
+  return (*profile_summary.trace_ops(out_dir), hlo)
 
 
 def profile_text(profiles: dict, iters: int) -> str:
   """Markdown: ms per step of each kind of op for every (model, K), then each one's top ops."""
-  kinds = sorted({kd for ops, _ in profiles.values() for kd in profile_summary.kind_ms(ops)} - {"total"})
+  kinds = sorted({kd for ops, *_ in profiles.values() for kd in profile_summary.kind_ms(ops)} - {"total"})
   lines = ["Device self time per cached step (fast eviction unless the model names a mode), by kind of op (ms; "
            f"`--profile-dir`, {iters} steps traced):", "",
            "| model | K | total | " + " | ".join(kinds) + " |", "|---|---:|---:|" + "---:|" * len(kinds)]
-  for (m, k), (ops, _) in profiles.items():
+  for (m, k), (ops, *_) in profiles.items():
     ms = profile_summary.kind_ms(ops, iters)
     lines.append(f"| {m} | {k} | {ms['total']:.3f} | " + " | ".join(f"{ms.get(kd, 0.0):.3f}" for kd in kinds) + " |")
-  for (m, k), (ops, label) in profiles.items():
-    lines += ["", f"Top ops, {m} K={k}:", "", profile_summary.markdown(ops, iters, top=12, lanes_label=label)]
+  for (m, k), (ops, label, hlo) in profiles.items():
+    lines += ["", f"Top ops, {m} K={k}:", "",
+              profile_summary.markdown(ops, iters, top=12, lanes_label=label, hlo=hlo)]
   return "\n".join(lines)
 
 
@@ -253,9 +276,16 @@ def main(argv=None):
   ap.add_argument("--decode-blocks", type=int, nargs=2, metavar=("BLOCK_K", "KEYS_PER_SPLIT"),
                   help="tiles of the decode kernel (modes '..., decode'); default "
                   f"{decode.DEFAULT_BLOCKS.block_k} {decode.DEFAULT_BLOCKS.keys_per_split}")
+  ap.add_argument("--hlo-dir", default="",
+                  help="with --profile-dir: XLA dumps each traced step's optimized HLO here, and "
+                       "the top ops list their HLO instructions")
   ap.add_argument("--cuda-graphs", action="store_true",
                   help="XLA command buffers (CUDA graphs) for all ops, loops included (GPU)")
   args = ap.parse_args(argv)
+  if args.hlo_dir and not args.profile_dir:
+    ap.error("--hlo-dir annotates the profile: pass --profile-dir as well")
+  if args.hlo_dir:
+    add_xla_flags(f"--xla_dump_to={args.hlo_dir} --xla_dump_hlo_module_re=jit_step", "--hlo-dir")
   if args.cuda_graphs:
     use_cuda_graphs()
   if args.decode_blocks:
@@ -285,7 +315,8 @@ def main(argv=None):
         label = model if mode == "fast" else f"{model} ({mode})"
         profiles[(label, k)] = profile_step(
             cfg, params, args.num_steps, args.iters,
-            os.path.join(args.profile_dir, f"{model}-{mode.replace(', ', '-')}-k{k}"), mode)
+            os.path.join(args.profile_dir, f"{model}-{mode.replace(', ', '-')}-k{k}"), mode,
+            args.hlo_dir)
     del params
   rows = []
   for model in args.models:

@@ -163,7 +163,8 @@ def test_eval_throughput_rows_keep_throughput_when_only_the_latency_failed():
 def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   script = _load_script("kv_cache")
   modes = ("fast", "fast, unrolled", "fast, pallas", "fast, pallas advance", "fast, decode",
-           "fast, unrolled, decode", "fast, split", "fast, ring", "fast, ring, split")
+           "fast, unrolled, decode", "fast, split", "fast, ring", "fast, ring, split",
+           "fast, layers unrolled")
   gpu_only = "fast, cudnn advance"    # on the CPU: a failed row, and the other rows still run
   script.main(["--models", "tiny", "--ks", "1", "--modes", gpu_only, *modes,
                "--iters", "1", "--plot", str(tmp_path / "kv.png")])
@@ -177,6 +178,29 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   # XLA reads its flags when jax creates its backends: too late here, and said so.
   with pytest.raises(RuntimeError, match="--cuda-graphs must be set before jax initialises"):
     script.main(["--models", "tiny", "--ks", "1", "--cuda-graphs", "--plot", str(tmp_path / "g.png")])
+  with pytest.raises(SystemExit):
+    script.main(["--models", "tiny", "--hlo-dir", str(tmp_path / "hlo")])
+  assert "--hlo-dir annotates the profile: pass --profile-dir as well" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_kv_cache_profile_names_the_top_ops_hlo_instructions(tmp_path):
+  """``--profile-dir`` with ``--hlo-dir`` (a fresh process: XLA reads the dump flag when jax
+  starts): the top ops of the traced step come with their instructions from XLA's dump."""
+  import os  # pylint: disable=import-outside-toplevel
+  import subprocess  # pylint: disable=import-outside-toplevel
+  import sys  # pylint: disable=import-outside-toplevel
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+  done = subprocess.run(
+      [sys.executable, str(_PATH.parent / "kv_cache.py"), "--models", "tiny", "--ks", "1",
+       "--modes", "fast", "--iters", "2", "--plot", str(tmp_path / "kv.png"),
+       "--profile-dir", str(tmp_path / "prof"), "--hlo-dir", str(tmp_path / "hlo")],
+      capture_output=True, text=True, env=env, timeout=600, check=True)
+  table = done.stdout.split("| op | HLO instruction (shapes · target · JAX op · source) |")[1]
+  rows = [line for line in table.splitlines() if line.startswith("| `")]
+  # every top op found in the dump, with its operands' shapes
+  assert len(rows) == 12 and not any("(not in the dump)" in row for row in rows), table
+  assert sum(" fusion(" in row for row in rows) >= 6, table
 
 
 @pytest.mark.slow
