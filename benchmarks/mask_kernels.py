@@ -220,8 +220,8 @@ def tune(head_dim, args, log):
   """Best block sizes among ``candidates`` (None: there are none for this head dim, so
   the kernel's defaults are timed). A combination takes the forward's fields from the
   fastest forward, the dQ and dK/dV fields each from the fastest fwd+bwd of their sweep
-  and the default; it and the ``FINALISTS`` fastest candidates are timed again, and the
-  fastest fwd+bwd of that final round is returned."""
+  and the default; it, the ``FINALISTS`` fastest other candidates and the default are timed
+  again, and the fastest fwd+bwd of that final round is returned."""
   cands = candidates(head_dim)
   sweeps = getattr(args, "sweeps", None)         # --sweeps: only these kernels' members
   if sweeps:
@@ -255,11 +255,17 @@ def tune(head_dim, args, log):
       best = dataclasses.replace(best, **_fields(part[1], names))
   best = dataclasses.replace(best, **_fields(best_f, _FWD_FIELDS))
   # The per-kernel combination need not be the fastest whole (on an H100, 2026-12-23, the
-  # E=128 combination took 1.54 ms where its dQ sweep's best alone took 1.38): it is timed
-  # again beside the fastest measured candidates, and the fastest of these is chosen.
-  ranked = [(kind, c) for kind, c, _, _ in sorted(res, key=lambda r: r[3]) if c != best]
+  # E=128 combination took 1.54 ms where its dQ sweep's best alone took 1.38), and sweep
+  # times spread by ~5%: the combination is timed again beside the fastest measured
+  # candidates and the default, and the fastest of these is chosen.
+  default = cands[0][1]
+  ranked = [(kind, c) for kind, c, _, _ in sorted(res, key=lambda r: r[3])
+            if c not in (best, default)]
   final = []
-  for kind, c in [("combined", best)] + ranked[:FINALISTS]:
+  finalists = [("combined", best)] + ranked[:FINALISTS]
+  if best != default:
+    finalists.append(("default", default))
+  for kind, c in finalists:
     try:
       ms = timeit(make_fns(backend_fn("pallas", 8, c), lay, lay)[1], q, k, v, do, samples=9)
     except Exception as e:  # pylint: disable=broad-except

@@ -300,7 +300,32 @@ def test_mask_kernels_tune_keeps_a_single_candidate_that_beats_the_combination(m
   chosen = script.tune(256, argparse.Namespace(batch=1, heads=8), logged.append)
   assert chosen == winner, chosen
   final = [line for line in logged if " final [" in line]
-  assert len(final) == 1 + script.FINALISTS and "final [combined]" in final[0]
+  # the combination, the FINALISTS fastest others and the default, each timed once more
+  assert len(final) == 2 + script.FINALISTS and "final [combined]" in final[0]
+  assert "final [default]" in final[-1]
+
+
+def test_mask_kernels_tune_keeps_the_default_when_a_sweep_win_does_not_repeat(monkeypatch):
+  """A member that led its sweep by chance (slower when timed again) loses the final round
+  to the default, which is timed again there too."""
+  import argparse  # pylint: disable=import-outside-toplevel
+  import collections  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  script = _load_script("mask_kernels")
+  default = script.candidates(256)[0][1]
+  lucky = script.candidates(256)[1][1]
+  calls = collections.Counter()
+
+  def fake(c):
+    calls[c] += 1
+    if c == lucky:
+      return 1.0 if calls[c] == 1 else 3.0       # fast in its sweep, slow when timed again
+    return 2.0 if c == default else 2.5
+  monkeypatch.setattr(script, "make_fns", lambda fn, *_: (fn.keywords["block_sizes"],) * 2)
+  monkeypatch.setattr(script, "timeit", lambda c, *args, samples=5: fake(c))
+  monkeypatch.setattr(script, "shape_layout", lambda *_: (jnp.zeros((1, 8)),) * 2)
+  monkeypatch.setattr(script, "inputs", lambda *_: (None,) * 4)
+  assert script.tune(256, argparse.Namespace(batch=1, heads=8), lambda _: None) == default
 
 
 def test_mask_kernels_sweeps_option_times_only_the_named_kernels(monkeypatch, capsys):
