@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import glob
 import os
 import shlex
 import sys
@@ -86,11 +85,6 @@ def add_xla_flags(flags: str, option: str) -> None:
 def use_cuda_graphs() -> None:
   """Appends ``CUDA_GRAPH_FLAGS`` to XLA_FLAGS; must run before jax creates its backends."""
   add_xla_flags(CUDA_GRAPH_FLAGS, "--cuda-graphs")
-
-
-def _hlo_dumps(hlo_dir: str) -> set[str]:
-  """The optimized-HLO files of cached steps that XLA has dumped under ``hlo_dir`` so far."""
-  return set(glob.glob(os.path.join(hlo_dir, "*jit_step*after_optimizations.txt"))) if hlo_dir else set()
 
 
 class CachedMode(NamedTuple):
@@ -218,16 +212,15 @@ def profile_step(cfg, params, num_steps, iters, out_dir, mode: str = "fast", hlo
   the step's HLO instructions from XLA's dump under ``hlo_dir``, None without one)."""
   ex = batch_lib.fake_batch(cfg, 1)
   noise = jnp.zeros((1, cfg.chunk, cfg.action_dim), jnp.float32)
-  dumped_before = _hlo_dumps(hlo_dir)
+  dumped_before = profile_summary.hlo_dumps(hlo_dir)
   step, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
   with jax.profiler.trace(out_dir, create_perfetto_trace=True):
     for _ in range(iters):
       kv, out = step(params, kv, *args)
     jax.block_until_ready(out)
-  new_dumps = sorted(_hlo_dumps(hlo_dir) - dumped_before, key=os.path.getsize)
-  hlo = None
-  if new_dumps:
-    with open(new_dumps[-1]) as f:
+  dump, hlo = profile_summary.newest_hlo_dump(hlo_dir, dumped_before), None
+  if dump:
+    with open(dump) as f:
       hlo = profile_summary.hlo_instructions(f.read())
   return (*profile_summary.trace_ops(out_dir), hlo)
 
@@ -285,7 +278,7 @@ def main(argv=None):
   if args.hlo_dir and not args.profile_dir:
     ap.error("--hlo-dir annotates the profile: pass --profile-dir as well")
   if args.hlo_dir:
-    add_xla_flags(f"--xla_dump_to={args.hlo_dir} --xla_dump_hlo_module_re=jit_step", "--hlo-dir")
+    add_xla_flags(profile_summary.hlo_dump_flags(args.hlo_dir), "--hlo-dir")
   if args.cuda_graphs:
     use_cuda_graphs()
   if args.decode_blocks:

@@ -308,7 +308,8 @@ def run(args, log):
       pairs = int(masks.allowed_pairs(lay[0][:1], lay[1][:1])[0]) * args.batch * args.heads
       q, k, v, do = inputs(args.batch, length, args.heads, hkv, e)
       names = ("pallas",) if model_order else tuple(args.backends)
-      if blocks.get(e) is not None and "pallas" in names and not model_order:
+      tuned_off_default = blocks.get(e) is not None and blocks[e] != candidates(e)[0][1]
+      if tuned_off_default and "pallas" in names and not model_order:
         names += (DEFAULT_BLOCKS,)   # the tuned set was chosen at K=8: the defaults beside it
       for name in names:
         if name == "tokamax" and hkv != args.heads:
@@ -362,7 +363,8 @@ def section(data) -> str:
          "'×limit' = time ÷ (allowed-pair FLOPs ÷ measured matmul rate). "
          "'(model order)': the model's [prefix | query] memory order, which our wrapper "
          "permutes into range order and back. 'pallas' rows use the block sizes below "
-         f"(with --tune, chosen at K=8); '{DEFAULT_BLOCKS}' uses BlockSizes.for_head_dim(E).",
+         f"(with --tune, chosen at K=8); '{DEFAULT_BLOCKS}', there when those differ from "
+         "the defaults, uses BlockSizes.for_head_dim(E).",
          "",
          "| K | L | E | Hkv | backend | fwd ms | fwd TFLOP/s | fwd ×limit | fwd+bwd ms | "
          "fwd+bwd TFLOP/s | fwd+bwd ×limit |",

@@ -190,6 +190,26 @@ def idle_markdown(idle: Idle, steps: int = 1) -> str:
   return "\n".join(lines)
 
 
+def hlo_dump_flags(path: str) -> str:
+  """XLA_FLAGS that dump, under ``path``, the optimized HLO of every jitted function named
+  ``step`` (XLA module ``jit_step``): the files ``--hlo`` and ``newest_hlo_dump`` read. XLA
+  reads them only when jax creates its backends."""
+  return f"--xla_dump_to={path} --xla_dump_hlo_module_re=jit_step"
+
+
+def hlo_dumps(path: str) -> set[str]:
+  """The ``*after_optimizations.txt`` files XLA has dumped under ``path`` so far (none
+  for ``""``, no dump asked for)."""
+  return set(glob.glob(os.path.join(path, "*after_optimizations.txt"))) if path else set()
+
+
+def newest_hlo_dump(path: str, before: set[str]) -> str | None:
+  """The largest of ``hlo_dumps(path)`` not in ``before`` (taken before a compile): that
+  compile's optimized HLO, or None if it dumped none."""
+  new = hlo_dumps(path) - before
+  return max(new, key=os.path.getsize) if new else None
+
+
 def find_hlo(path: str) -> str:
   """The largest ``*after_optimizations.txt`` under ``path`` (a file is returned as is)."""
   if os.path.isfile(path):

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import glob
 import json
 import os
 import platform
@@ -122,7 +121,7 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
   mesh = mesh_lib.make_mesh(cfg.mesh)
   inputs.check_batch_size(batch, mesh)
   tx = step_lib.make_optimizer(cfg)
-  dumped_before = set(_hlo_dumps(args))
+  dumped_before = profile_summary.hlo_dumps(args.hlo_dir)
   t = time.perf_counter()
   state = step_lib.init_state(cfg, mesh, tx)
   train_step = step_lib.make_train_step(cfg, mesh, tx)
@@ -141,9 +140,9 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
     jax.block_until_ready(m)
     times.append(time.perf_counter() - t)
   dt = float(np.median(times))
-  new_dumps = sorted(set(_hlo_dumps(args)) - dumped_before, key=os.path.getsize)
   profile = _profile(train_step, state, device_batch, args, f"{name}-b{batch}-{_remat(cfg)}",
-                     new_dumps[-1] if new_dumps else None) if args.profile_dir else None
+                     profile_summary.newest_hlo_dump(args.hlo_dir, dumped_before)
+                     ) if args.profile_dir else None
   rates = flops.throughput(cfg.model, batch, dt, mesh.devices.flatten().tolist())
   per_example = flops.train_flops_per_example(cfg.model)
   return {"experiment": _label(name, cfg), "model": cfg.model.name, "K": cfg.model.context_frames,
@@ -155,13 +154,6 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
           "step_ms": 1e3 * dt, "step_ms_min": 1e3 * min(times), "compile_s": compile_s,
           "peak_mem_gib": common.peak_memory_gib(mesh.devices.flatten().tolist()),
           "loss": float(m["loss"]), "profile": profile, **rates}
-
-
-def _hlo_dumps(args: Args) -> list[str]:
-  """The optimized-HLO files XLA has dumped under ``--hlo-dir`` so far."""
-  if not args.hlo_dir:
-    return []
-  return glob.glob(os.path.join(args.hlo_dir, "*after_optimizations.txt"))
 
 
 def _profile(train_step, state, device_batch, args: Args, tag: str, hlo: str | None) -> str:
@@ -227,8 +219,8 @@ def main(argv: list[str] | None = None) -> None:
   if args.hlo_dir:   # before the first compile: XLA reads its flags when the backend starts
     if not args.profile_dir:
       raise SystemExit("--hlo-dir annotates the profile: pass --profile-dir as well")
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_dump_to={args.hlo_dir} --xla_dump_hlo_module_re=jit_step")
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " "
+                               + profile_summary.hlo_dump_flags(args.hlo_dir))
   if args.blocks_from:
     print(f"pallas attention blocks from {args.blocks_from}: {tuned_blocks(args.blocks_from)}",
           flush=True)

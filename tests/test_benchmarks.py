@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import os
 import pathlib
 
 import pytest
@@ -132,6 +133,22 @@ def test_peak_memory_gib_takes_the_largest_device_peak_and_none_without_statisti
   assert common.peak_memory_gib([Dev({"peak_bytes_in_use": 2 ** 30}), Dev({"peak_bytes_in_use": 3 * 2 ** 30})]) == 3.0
   assert common.peak_memory_gib([Dev(None), Dev({})]) is None                  # CPU: no statistics
   assert common.peak_memory_gib([Dev(RuntimeError("unsupported"))]) is None
+
+
+def test_profile_summary_finds_the_dump_of_the_latest_compile(tmp_path):
+  ps = _load_script("profile_summary")
+  assert ps.hlo_dumps("") == set() and ps.newest_hlo_dump("", set()) is None
+  (tmp_path / "module_1.jit_step.cpu_after_optimizations.txt").write_text("old")
+  (tmp_path / "module_1.jit_step.cpu_after_optimizations-memory-usage-report.txt").write_text("x" * 99)
+  before = ps.hlo_dumps(str(tmp_path))
+  assert [os.path.basename(p) for p in before] == ["module_1.jit_step.cpu_after_optimizations.txt"]
+  assert ps.newest_hlo_dump(str(tmp_path), before) is None        # nothing compiled since
+  for name, text in (("module_2.jit_step.cpu_after_optimizations.txt", "a" * 50),
+                     ("module_3.jit_step.cpu_after_optimizations.txt", "b" * 10)):
+    (tmp_path / name).write_text(text)
+  assert os.path.basename(ps.newest_hlo_dump(str(tmp_path), before)) == (
+      "module_2.jit_step.cpu_after_optimizations.txt")            # the largest new one
+  assert ps.hlo_dump_flags("/d") == "--xla_dump_to=/d --xla_dump_hlo_module_re=jit_step"
 
 
 def test_profile_summary_names_a_missing_trace(tmp_path):
