@@ -16,6 +16,9 @@ as a ring of K slots, so eviction moves an index instead of copying the window
 "fast, cudnn act" runs act's attention (the 10 queries of each layer-step against the
 cache) as one cuDNN fused kernel with the dense mask instead of XLA's ~8 small ones,
 "fast, ring, cudnn act" on the ring, and "fast, cudnn" advance's attention too;
+"fast, decode advance" runs advance's attention (one frame's tokens against the window)
+through the split-key kernel, tiled over the queries (act stays on XLA), and
+"fast, ring, decode advance" on the ring, which the block-sparse kernel cannot serve;
 "..., layers unrolled" runs the layers as straight-line code inside the Euler-step loop
 (``scan_layers=False``), so each layer's weights and cached keys/values are static slices
 that do not change between Euler steps, instead of a dynamic slice per loop iteration.
@@ -63,7 +66,9 @@ from reflective_jax.model import batch as batch_lib, cache, configs, policy  # n
 MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
          "fast, pallas advance", "fast, cudnn advance", "fast, decode", "fast, unrolled, decode", "fast, split",
          "fast, ring", "fast, ring, split", "fast, cudnn act", "fast, ring, cudnn act", "fast, cudnn",
-         "fast, layers unrolled", "fast, pallas advance, layers unrolled",
+         "fast, layers unrolled", "fast, ring, layers unrolled", "fast, pallas advance, layers unrolled",
+         "fast, decode advance", "fast, decode advance, layers unrolled", "fast, ring, decode advance",
+         "fast, ring, decode advance, layers unrolled",
          "prefix per chunk", "full")
 
 
@@ -93,6 +98,7 @@ class CachedMode(NamedTuple):
   unroll: bool = False            # no loop over layers or Euler steps
   attention: str | None = None    # attention backend; None = the config's
   act_attention: str | None = None  # backend of act's denoising steps (ModelConfig.act_attention)
+  advance_attention: str | None = None  # backend of the cache-writing passes (ModelConfig.advance_attention)
   split: bool = False             # ModelConfig.split_cache_attention: no cache/new key concat
   ring: bool = False              # ModelConfig.ring_cache: eviction moves an index, no copy
   layers_unrolled: bool = False   # scan_layers=False, Euler steps still a loop: each layer's
@@ -114,8 +120,15 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
            "fast, ring, cudnn act": CachedMode("fast", act_attention="cudnn", ring=True),
            "fast, cudnn": CachedMode("fast", attention="cudnn"),
            "fast, layers unrolled": CachedMode("fast", layers_unrolled=True),
+           "fast, ring, layers unrolled": CachedMode("fast", ring=True, layers_unrolled=True),
            "fast, pallas advance, layers unrolled": CachedMode(
-               "fast", attention="pallas", act_attention="xla", layers_unrolled=True)}
+               "fast", attention="pallas", act_attention="xla", layers_unrolled=True),
+           "fast, decode advance": CachedMode("fast", advance_attention="decode"),
+           "fast, decode advance, layers unrolled": CachedMode(
+               "fast", advance_attention="decode", layers_unrolled=True),
+           "fast, ring, decode advance": CachedMode("fast", ring=True, advance_attention="decode"),
+           "fast, ring, decode advance, layers unrolled": CachedMode(
+               "fast", ring=True, advance_attention="decode", layers_unrolled=True)}
 
 
 
@@ -157,6 +170,7 @@ def _steady_state(cfg, params, m: CachedMode, num_steps, ex, noise):
 def _mode_config(cfg, m: CachedMode):
   return dataclasses.replace(cfg, attention=m.attention or cfg.attention,
                              act_attention=m.act_attention or cfg.act_attention,
+                             advance_attention=m.advance_attention or cfg.advance_attention,
                              split_cache_attention=m.split or cfg.split_cache_attention,
                              ring_cache=m.ring or cfg.ring_cache,
                              scan_layers=cfg.scan_layers and not m.layers_unrolled)
@@ -266,9 +280,11 @@ def main(argv=None):
   ap.add_argument("--profile-dir", default="", help="also trace a cached step per K here")
   ap.add_argument("--profile-modes", nargs="+", default=["fast"], choices=tuple(_CACHED),
                   help="the cached modes --profile-dir traces")
-  ap.add_argument("--decode-blocks", type=int, nargs=2, metavar=("BLOCK_K", "KEYS_PER_SPLIT"),
-                  help="tiles of the decode kernel (modes '..., decode'); default "
-                  f"{decode.DEFAULT_BLOCKS.block_k} {decode.DEFAULT_BLOCKS.keys_per_split}")
+  ap.add_argument("--decode-blocks", type=int, nargs="+", metavar="N",
+                  help="tiles of the decode kernel (modes '...decode...'): BLOCK_K KEYS_PER_SPLIT "
+                  "[ROWS_PER_TILE [NUM_WARPS]]; default "
+                  f"{decode.DEFAULT_BLOCKS.block_k} {decode.DEFAULT_BLOCKS.keys_per_split} "
+                  f"{decode.DEFAULT_BLOCKS.rows_per_tile} {decode.DEFAULT_BLOCKS.num_warps}")
   ap.add_argument("--hlo-dir", default="",
                   help="with --profile-dir: XLA dumps each traced step's optimized HLO here, and "
                        "the top ops list their HLO instructions")
@@ -282,8 +298,11 @@ def main(argv=None):
   if args.cuda_graphs:
     use_cuda_graphs()
   if args.decode_blocks:
-    decode.DEFAULT_BLOCKS = dataclasses.replace(decode.DEFAULT_BLOCKS, block_k=args.decode_blocks[0],
-                                                keys_per_split=args.decode_blocks[1])
+    if not 2 <= len(args.decode_blocks) <= 4:
+      ap.error("--decode-blocks takes BLOCK_K KEYS_PER_SPLIT [ROWS_PER_TILE [NUM_WARPS]]")
+    fields = ("block_k", "keys_per_split", "rows_per_tile", "num_warps")
+    decode.DEFAULT_BLOCKS = dataclasses.replace(decode.DEFAULT_BLOCKS,
+                                                **dict(zip(fields, args.decode_blocks)))
   results, errors, parts, profiles = {}, {}, {}, {}
   for model in args.models:
     base = configs.get_config(model)
@@ -326,8 +345,10 @@ def main(argv=None):
           "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`"
           + (f"; XLA_FLAGS += `{CUDA_GRAPH_FLAGS}`" if args.cuda_graphs else "")
           + (f"; decode kernel tiles: block_k {decode.DEFAULT_BLOCKS.block_k}, "
-             f"{decode.DEFAULT_BLOCKS.keys_per_split} keys per split"
-             if any(m.endswith("decode") for m in args.modes) else "") + "\n\n"
+             f"{decode.DEFAULT_BLOCKS.keys_per_split} keys per split, at most "
+             f"{decode.DEFAULT_BLOCKS.rows_per_tile} rows per tile, "
+             f"{decode.DEFAULT_BLOCKS.num_warps} warps"
+             if any("decode" in m for m in args.modes) else "") + "\n\n"
           "| model | mode | " + " | ".join(f"K={k} (ms)" for k in args.ks) + " | K=8 / K=1 |\n"
           "|---|---|" + "---:|" * (len(args.ks) + 1) + "\n" + "\n".join(rows))
   if errors:

@@ -255,9 +255,28 @@ def test_decode_kernel_matches_reference():
   np.testing.assert_allclose(via_entry, ref, atol=2e-5, rtol=2e-5)
   with pytest.raises(ValueError, match=r"decode.attend: k_layout arrays \(3, 149\).*\(3, 150\)"):
     decode.attend(q, k, v, qlay, (lay[0][:, 1:], lay[1][:, 1:]))
-  with pytest.raises(ValueError, match="at most 64 queries.*'pallas'"):
-    decode.attend(jnp.zeros((1, 65, 4, 32)), k[:1], v[:1],
-                  (jnp.zeros((1, 65), int), jnp.zeros((1, 65), int)), (lay[0][:1], lay[1][:1]))
+  with pytest.raises(ValueError, match="rows_per_tile=24 must be a power of two"):
+    decode.attend(q, k, v, qlay, lay, blocks=decode.DecodeBlocks(rows_per_tile=24))
+
+
+def test_decode_kernel_tiles_many_queries():
+  """The advance's shape: a whole frame of queries (more than one tile, the last one
+  partly padding) against the cache and themselves, in model order; tiles of 16 rows
+  (8 tokens x 2 heads) and splits of 32 keys give the reference's values."""
+  from reflective_jax.kernels import decode
+  b, length, hq, hkv, e = 2, 150, 4, 2, 32
+  lay = batch_layout(6, b, 4, length, "model", BIG)
+  qlay = tuple(x[:, 50:] for x in lay)                      # 100 queries: 13 tiles of 8
+  ks = jax.random.split(jax.random.PRNGKey(3), 3)
+  q = jax.random.normal(ks[0], (b, 100, hq, e))
+  k = jax.random.normal(ks[1], (b, length, hkv, e))
+  v = jax.random.normal(ks[2], (b, length, hkv, e))
+  blocks = decode.DecodeBlocks(block_k=16, keys_per_split=32, rows_per_tile=16)
+  assert blocks.queries_per_tile(100, hq // hkv) == 8
+  ours = jax.jit(lambda *a: decode.attend(*a, qlay, lay, blocks=blocks))(q, k, v)
+  ref = reference.attend_reference(q, k, v, qlay, lay)
+  np.testing.assert_allclose(ours, ref, atol=2e-5, rtol=2e-5)
+  assert np.asarray(jnp.abs(ref).sum(axis=(2, 3)) > 0).mean() > 0.5   # rows really see keys
 
 
 def test_backward_kernels_launch_with_their_own_warps(monkeypatch):
@@ -366,5 +385,20 @@ def test_gpu_cache_attention_matches_xla():
   q, k, v, _ = _gpu_inputs((2, length, 8, 128), (2, length, 2, 128), jnp.bfloat16, 5)
   q = q[:, sel]
   o1 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="pallas"))(q, k, v)
+  o2 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="xla"))(q, k, v)
+  assert _rel(o1, o2) < 2e-2 and bool(jnp.all(jnp.isfinite(o1)))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("e", [128, 256])
+def test_gpu_decode_kernel_many_queries_matches_xla(e):
+  """The decode kernel on a frame's worth of queries (several query tiles) in bf16, with
+  base's grouping (8 query heads per key head), against XLA."""
+  lay = _bench_layout(3, 2)
+  length = lay[0].shape[1]
+  qlay = tuple(x[:, length // 3:] for x in lay)
+  q, k, v, _ = _gpu_inputs((2, length, 8, e), (2, length, 1, e), jnp.bfloat16, 9)
+  q = q[:, length // 3:]
+  o1 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="decode"))(q, k, v)
   o2 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="xla"))(q, k, v)
   assert _rel(o1, o2) < 2e-2 and bool(jnp.all(jnp.isfinite(o1)))

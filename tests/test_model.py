@@ -392,6 +392,44 @@ def test_ring_cache_computes_what_the_fifo_cache_does(params, cache_fns):
     dataclasses.replace(CFG, ring_cache=True, attention="splash")
 
 
+def test_decode_kernel_writes_the_cache_xla_writes(params, cache_fns):
+  """``advance_attention='decode'``: the split-key kernel (interpret mode) in the passes
+  that write the cache gives, through two evictions of either mode, the keys and values
+  the xla backend gives where live, and the same actions; so does a ring cache with the
+  kernel in every cache pass (the training backend left at 'pallas', which the ring
+  alone would refuse)."""
+  enc = cache_fns[0]
+  cfgs = {"xla": CFG, "decode": CFG.replace(advance_attention="decode"),
+          "ring": CFG.replace(ring_cache=True, attention="pallas", advance_attention="decode",
+                              act_attention="decode")}
+  adv = {n: jax.jit(lambda p, c, a, h, o, tk, tm, st, m, cfg=cfg: cache_lib.advance(cfg, p, c, a, h, o, tk, tm, st, m),
+                    static_argnums=8) for n, cfg in cfgs.items()}
+  act = {n: jax.jit(lambda p, c, n_, cfg=cfg: cache_lib.act(cfg, p, c, n_, num_steps=2)) for n, cfg in cfgs.items()}
+  ep = _episode(CFG, K + 2)
+  for m in ("exact", "fast"):
+    caches = {n: cache_lib.reset(cfg, 2) for n, cfg in cfgs.items()}
+    for i in range(K + 2):
+      tok = enc(params, ep["images"][i], ep["proprio"][i])
+      args = (ep["actions"][max(i - 1, 0)], np.full((2,), i > 0), tok, ep["tokens"], ep["token_mask"],
+              np.full((2,), i * CFG.chunk, np.int32))
+      caches = {n: adv[n](params, c, *args, m) for n, c in caches.items()}
+      live = (np.asarray(caches["xla"].roles) != Role.PAD)[None, :, :, None, None]
+      np.testing.assert_array_equal(np.asarray(caches["decode"].roles), np.asarray(caches["xla"].roles))
+      for name in ("k", "v"):
+        np.testing.assert_allclose(np.where(live, np.asarray(getattr(caches["decode"], name), np.float32), 0),
+                                   np.where(live, np.asarray(getattr(caches["xla"], name), np.float32), 0),
+                                   atol=1e-5, err_msg=f"{m}, step {i}: {name}")
+    want = np.asarray(act["xla"](params, caches["xla"], ep["noise"]))
+    for n in ("decode", "ring"):
+      np.testing.assert_allclose(np.asarray(act[n](params, caches[n], ep["noise"])), want,
+                                 atol=1e-5, err_msg=f"{m}: act, {n}")
+  with pytest.raises(ValueError, match="ring_cache.*advance_attention='pallas'"):
+    CFG.replace(ring_cache=True, advance_attention="pallas")
+  with pytest.raises(ValueError, match="advance_attention='flash'; valid: None or .*'decode'"):
+    CFG.replace(advance_attention="flash")
+  assert CFG.advance_backend == "xla" and cfgs["decode"].advance_backend == "decode"
+
+
 # ----------------------------------------------------------------------------- backends, training
 
 

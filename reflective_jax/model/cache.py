@@ -16,6 +16,10 @@ of copying the window, and every frame id the mask and RoPE see is the logical o
 (physical slot - head) mod K. Attention does not depend on where a token is stored,
 only on its frame id, role and position, so the ring computes what the FIFO computes.
 
+Attention backends: the passes that write the cache (``advance``, ``commit``,
+``observe``, ``recompute``) run ``cfg.advance_backend``, ``act``'s denoising steps
+``cfg.act_backend``; both default to ``cfg.attention``.
+
 Every function is pure and jittable with static shapes; the cache goes in and out.
 """
 
@@ -108,7 +112,8 @@ def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCach
   lay = layout_lib.make_layout(cfg)
   static = None if cfg.ring_cache else tuple(np.concatenate([a, a[start:start + n]]) for a in lay.cache[:2])
   _, _, kv = transformer.decode(cfg, params["decoder"], embeds, None, None, tokens,
-                                ext_kv=(cache.k, cache.v), static=static)
+                                ext_kv=(cache.k, cache.v), static=static,
+                                backend=cfg.advance_backend)
   return cache.replace(k=put(cache.k, kv[0].astype(cache.k.dtype), 2),
                        v=put(cache.v, kv[1].astype(cache.v.dtype), 2), roles=roles_after,
                        embeds=put(cache.embeds, embeds.astype(cache.embeds.dtype), 1))
@@ -119,7 +124,7 @@ def recompute(cfg: ModelConfig, params, cache: KVCache) -> KVCache:
   tokens = _cache_tokens(cfg, cache)
   static = None if cfg.ring_cache else layout_lib.make_layout(cfg).cache[:2]
   _, _, kv = transformer.decode(cfg, params["decoder"], cache.embeds, None, None, tokens,
-                                static=static)
+                                static=static, backend=cfg.advance_backend)
   return cache.replace(k=kv[0].astype(cache.k.dtype), v=kv[1].astype(cache.v.dtype))
 
 

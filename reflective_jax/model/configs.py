@@ -18,7 +18,7 @@ from reflective_jax.kernels.block_sizes import BlockSizes
 Context = Literal["none", "O", "OA", "OAO'"]
 CONTEXTS: tuple[str, ...] = ("none", "O", "OA", "OAO'")
 ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas", "splash")
-# The cached denoising step (few queries, forward only) may also use the split-key kernel.
+# The cache's inference passes (forward only) may also use the split-key kernel.
 ACT_ATTENTION_BACKENDS: tuple[str, ...] = ATTENTION_BACKENDS + ("decode",)
 EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
 # jax.checkpoint_policies by name: from least memory (recompute all) to most, and
@@ -87,6 +87,9 @@ class ModelConfig:
   # Performance knobs.
   attention: str = "xla"
   act_attention: str | None = None  # backend of the cached denoising steps; None: attention
+  # Backend of the passes that write the KV cache at inference (advance, commit, observe,
+  # recompute: one frame's tokens against the window); None: attention.
+  advance_attention: str | None = None
   # With a KV cache and the xla backend: attend to the cache's keys and the new
   # tokens' keys as two parts under one softmax, instead of concatenating them per layer.
   split_cache_attention: bool = False
@@ -120,13 +123,15 @@ class ModelConfig:
       raise ValueError(f"ModelConfig.context_frames must be >= 1, got {self.context_frames}")
     if self.attention not in ATTENTION_BACKENDS:
       raise ValueError(f"ModelConfig.attention={self.attention!r}; valid: {ATTENTION_BACKENDS}")
-    if self.act_attention is not None and self.act_attention not in ACT_ATTENTION_BACKENDS:
-      raise ValueError(f"ModelConfig.act_attention={self.act_attention!r}; valid: None or "
-                       f"{ACT_ATTENTION_BACKENDS}")
-    if self.ring_cache and {self.attention, self.act_backend} - {"xla", "cudnn", "decode"}:
-      raise ValueError(f"ModelConfig.ring_cache needs attention backends that take the layout "
-                       f"from the frame ids (xla, cudnn, decode for act), got attention="
-                       f"{self.attention!r}, act_attention={self.act_attention!r}; turn ring_cache off")
+    for field in ("act_attention", "advance_attention"):
+      if getattr(self, field) not in (None, *ACT_ATTENTION_BACKENDS):
+        raise ValueError(f"ModelConfig.{field}={getattr(self, field)!r}; valid: None or "
+                         f"{ACT_ATTENTION_BACKENDS}")
+    if self.ring_cache and {self.advance_backend, self.act_backend} - {"xla", "cudnn", "decode"}:
+      raise ValueError(f"ModelConfig.ring_cache needs cache attention backends that take the "
+                       f"layout from the frame ids (xla, cudnn, decode), got attention="
+                       f"{self.attention!r}, advance_attention={self.advance_attention!r}, "
+                       f"act_attention={self.act_attention!r}; turn ring_cache off")
     if self.image_size % self.patch_size:
       raise ValueError(f"ModelConfig.image_size={self.image_size} is not divisible by "
                        f"patch_size={self.patch_size}")
@@ -170,6 +175,12 @@ class ModelConfig:
   def act_backend(self) -> str:
     """The attention backend of the cached denoising steps: ``act_attention``, else ``attention``."""
     return self.act_attention or self.attention
+
+  @property
+  def advance_backend(self) -> str:
+    """The attention backend of the cache-writing passes: ``advance_attention``, else
+    ``attention``."""
+    return self.advance_attention or self.attention
 
   @property
   def num_patches(self) -> int:
