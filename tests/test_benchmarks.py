@@ -399,3 +399,23 @@ def test_train_throughput_smoke_row_has_every_figure(capsys):
   assert "failed" not in printed and "Error" not in printed
   cells = [c.strip() for c in row.strip("|").split("|")]
   assert len(cells) == 15 and all(cells[7:12]), row
+
+
+@pytest.mark.slow
+def test_decode_kernel_times_each_call_and_writes_the_fastest_advance_tiles(tmp_path, capsys):
+  script = _load_script("decode_kernel")
+  best = tmp_path / "best"
+  script.main(["--model", "tiny", "--ks", "2", "--candidates", "16,32,16,4", "32,64,32,4",
+               "--iters", "1", "--best", str(best)])
+  printed = capsys.readouterr().out
+  for row in ("| 2 | advance | xla |", "| 2 | advance | pallas |", "| 2 | act | xla |",
+              "| 2 | advance | decode 16,32,16,4 |", "| 2 | act | decode 32,64,32,4 |"):
+    assert row in printed
+  assert "| 2 | act | pallas |" not in printed           # act runs xla or the decode kernel
+  assert "FAILED" not in printed
+  bk, split, rows, warps = (int(x) for x in best.read_text().split())
+  assert (bk, split, rows, warps) in ((16, 32, 16, 4), (32, 64, 32, 4))
+  assert f"fastest decode tiles, K=2 advance: decode {bk},{split},{rows},{warps}" in printed
+  with pytest.raises(SystemExit):
+    script.main(["--model", "tiny", "--candidates", "16,32,16"])
+  assert "candidate '16,32,16' is not BLOCK_K,SPLIT,ROWS,WARPS" in capsys.readouterr().err

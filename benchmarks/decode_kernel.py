@@ -1,0 +1,148 @@
+"""The cache's attention calls alone, at a model's shapes: XLA (dense mask), the
+block-sparse kernel and the split-key decode kernel over a sweep of its tiles.
+
+Two calls per K, each one layer's attention of the fast cached step (batch 1, bf16):
+  advance  one frame's new tokens (the previous frame's tail and the current frame's
+           head, logical positions [(K-2) F + F0, K F); for K=1 the frame) against the
+           window's keys and their own;
+  act      the C query tokens of one Euler step against the window and themselves.
+Layouts are the model's (``layout.make_layout``), the window full. A step runs the
+advance ``depth`` times and act ``depth * num_denoise_steps`` times: the "per step"
+column is the call's time scaled so. Each decode candidate is ``DecodeBlocks``
+(block_k, keys_per_split, rows_per_tile, num_warps). ``--best`` writes the fastest
+candidate of the advance at the largest K as ``BLOCK_K SPLIT ROWS WARPS`` (the form
+``kv_cache.py --decode-blocks`` takes).
+
+  python benchmarks/decode_kernel.py --model base --ks 1 8
+  python benchmarks/decode_kernel.py --model small --ks 1 8 --best /tmp/best_tiles
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import os
+import shlex
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402  (benchmarks/common.py)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from reflective_jax.kernels import decode  # noqa: E402
+from reflective_jax.model import attention, configs, masks  # noqa: E402
+from reflective_jax.model import layout as layout_lib  # noqa: E402
+
+
+def default_candidates() -> list[decode.DecodeBlocks]:
+  """The default tiles, then (block_k, split) x rows x warps."""
+  out = [decode.DEFAULT_BLOCKS]
+  for (bk, split), rows, warps in itertools.product(((64, 256), (64, 1024)),
+                                                    (32, 64, 128), (4, 8)):
+    c = decode.DecodeBlocks(block_k=bk, keys_per_split=split, rows_per_tile=rows, num_warps=warps)
+    if c not in out:
+      out.append(c)
+  return out
+
+
+def parse_candidate(text: str) -> decode.DecodeBlocks:
+  """``BLOCK_K,SPLIT,ROWS,WARPS`` -> DecodeBlocks."""
+  try:
+    bk, split, rows, warps = (int(x) for x in text.split(","))
+  except ValueError as e:
+    raise argparse.ArgumentTypeError(
+        f"candidate {text!r} is not BLOCK_K,SPLIT,ROWS,WARPS (four integers)") from e
+  return decode.DecodeBlocks(block_k=bk, keys_per_split=split, rows_per_tile=rows, num_warps=warps)
+
+
+def shapes(cfg) -> dict[str, tuple]:
+  """name -> (query layout, key layout) [1, L] int32, and the calls per step."""
+  lay = layout_lib.make_layout(cfg)
+  frame, role = (np.asarray(a, np.int32) for a in lay.cache[:2])
+  start = (lay.K - 2) * lay.F + lay.F0 if lay.K > 1 else 0
+  adv_q = (frame[start:], role[start:])
+  adv_k = (np.concatenate([frame, frame[start:]]), np.concatenate([role, role[start:]]))
+  act_q = (np.full(cfg.chunk, lay.K - 1, np.int32), np.full(cfg.chunk, int(masks.Role.QUERY), np.int32))
+  act_k = tuple(np.concatenate([a, b]) for a, b in zip((frame, role), act_q))
+  as_batch = lambda t: tuple(jnp.asarray(a[None]) for a in t)
+  return {"advance": (as_batch(adv_q), as_batch(adv_k), cfg.depth),
+          "act": (as_batch(act_q), as_batch(act_k), cfg.depth * cfg.num_denoise_steps)}
+
+
+def timed(cfg, q_lay, k_lay, backend, blocks, iters, seed=0):
+  """ms of one attention call (jitted; inputs random bf16)."""
+  ks = jax.random.split(jax.random.key(seed), 3)
+  lq, lk = q_lay[0].shape[1], k_lay[0].shape[1]
+  q = jax.random.normal(ks[0], (1, lq, cfg.num_heads, cfg.head_dim), jnp.bfloat16)
+  k = jax.random.normal(ks[1], (1, lk, cfg.num_kv_heads, cfg.head_dim), jnp.bfloat16)
+  v = jax.random.normal(ks[2], (1, lk, cfg.num_kv_heads, cfg.head_dim), jnp.bfloat16)
+  if backend == "decode":
+    fn = jax.jit(lambda q_, k_, v_: decode.attend(q_, k_, v_, q_lay, k_lay, blocks=blocks))
+    return common.timeit_ms(fn, q, k, v, iters=iters, inner=10)
+  prepared = attention.prepare(backend, q_lay, k_lay, cfg.blocks())   # as the model: once per step
+  static = {"block_sizes": cfg.blocks()} if backend == "pallas" else {}
+  fn = jax.jit(lambda q_, k_, v_, p: attention.attend(q_, k_, v_, q_lay, k_lay, backend=backend,
+                                                     **p, **static))
+  return common.timeit_ms(fn, q, k, v, prepared, iters=iters, inner=10)
+
+
+def name(c: decode.DecodeBlocks) -> str:
+  return f"decode {c.block_k},{c.keys_per_split},{c.rows_per_tile},{c.num_warps}"
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--model", default="base")
+  ap.add_argument("--ks", type=int, nargs="+", default=[1, 8])
+  ap.add_argument("--candidates", type=parse_candidate, nargs="+", default=None,
+                  help="decode tiles as BLOCK_K,SPLIT,ROWS,WARPS (default: a sweep)")
+  ap.add_argument("--iters", type=int, default=5)
+  ap.add_argument("--best", default="", help="write the advance's fastest tiles at the largest K here")
+  ap.add_argument("--results", default="", help="update this RESULTS.md's section")
+  args = ap.parse_args(argv)
+  candidates = args.candidates or default_candidates()
+  base = configs.get_config(args.model)
+  rows, best = [], {}
+  for k in args.ks:
+    cfg = dataclasses.replace(base, context_frames=k, context="none" if k == 1 else base.context)
+    for call, (q_lay, k_lay, per_step) in shapes(cfg).items():
+      backends = [("xla", None), *([("pallas", None)] if call == "advance" else []),
+                  *(("decode", c) for c in candidates)]
+      for backend, blocks in backends:
+        label = name(blocks) if blocks else backend
+        try:
+          ms = timed(cfg, q_lay, k_lay, backend, blocks, args.iters)
+        except Exception as e:  # pylint: disable=broad-except  # a candidate that fails keeps the rest
+          print(f"{args.model} K={k} {call} {label}: FAILED {common.failure_text(e)}", flush=True)
+          rows.append((k, call, label, None, None))
+          continue
+        print(f"{args.model} K={k} {call} {label}: {ms * 1e3:.1f} us/call, "
+              f"{ms * per_step:.2f} ms/step", flush=True)
+        rows.append((k, call, label, ms, ms * per_step))
+        if blocks and (best.get((k, call)) is None or ms < best[(k, call)][0]):
+          best[(k, call)] = (ms, blocks)
+  for (k, call), (ms, blocks) in best.items():
+    print(f"fastest decode tiles, K={k} {call}: {name(blocks)} ({ms * 1e3:.1f} us)")
+  if args.best and best:
+    k_max = max(args.ks)
+    c = best[(k_max, "advance")][1]
+    with open(args.best, "w") as f:
+      f.write(f"{c.block_k} {c.keys_per_split} {c.rows_per_tile} {c.num_warps}\n")
+  cmd = "python benchmarks/decode_kernel.py " + shlex.join(argv if argv is not None else sys.argv[1:])
+  text = ("## Cache attention calls alone (`benchmarks/decode_kernel.py`)\n\n" + common.header(cmd)
+          + f"- {args.model}: one layer's call, batch 1, bf16, median of {args.iters} samples of 10 "
+          "calls; per step = x depth (advance) or x depth x Euler steps (act)\n\n"
+          "| K | call | backend | us / call | ms / step |\n|---:|---|---|---:|---:|\n"
+          + "\n".join(f"| {k} | {call} | {label} | " + ("failed | failed |" if ms is None else
+                                                     f"{ms * 1e3:.1f} | {step:.2f} |")
+                      for k, call, label, ms, step in rows))
+  print(text)
+  if args.results:
+    common.update_results("Cache attention calls alone", text, args.results)
+
+
+if __name__ == "__main__":
+  main()
