@@ -8,7 +8,12 @@ Two calls per K, each one layer's attention of the fast cached step (batch 1, bf
   act      the C query tokens of one Euler step against the window and themselves.
 Layouts are the model's (``layout.make_layout``), the window full. A step runs the
 advance ``depth`` times and act ``depth * num_denoise_steps`` times: the "per step"
-column is the call's time scaled so. Each decode candidate is ``DecodeBlocks``
+column is the call's time scaled so. Each sample runs ``--reps`` calls in one compiled
+loop, each call's queries the previous call's output added to the inputs' (so no call
+can be hoisted or skipped): device time per call plus one elementwise add, without the
+host's dispatch of every call, which alone exceeds a small call's device time (a
+2026-12-23 H100 run that dispatched each call: act at base, 73 us per call).
+Each decode candidate is ``DecodeBlocks``
 (block_k, keys_per_split, rows_per_tile, num_warps). ``--best`` writes the fastest
 candidate of the advance at the largest K as ``BLOCK_K SPLIT ROWS WARPS`` (the form
 ``kv_cache.py --decode-blocks`` takes).
@@ -72,21 +77,31 @@ def shapes(cfg) -> dict[str, tuple]:
           "act": (as_batch(act_q), as_batch(act_k), cfg.depth * cfg.num_denoise_steps)}
 
 
-def timed(cfg, q_lay, k_lay, backend, blocks, iters, seed=0):
-  """ms of one attention call (jitted; inputs random bf16)."""
+def repeated(call, reps: int):
+  """``call(q, k, v, *rest)`` ``reps`` times in one jitted loop; call i's queries are
+  ``q + 1e-3 * out_{i-1}``, a data dependency that keeps every call."""
+  def run(q, k, v, *rest):
+    def body(_, q_i):
+      return q + (1e-3 * call(q_i, k, v, *rest)).astype(q.dtype)
+    return jax.lax.fori_loop(0, reps, body, q)
+  return jax.jit(run)
+
+
+def timed(cfg, q_lay, k_lay, backend, blocks, iters, reps, seed=0):
+  """ms per attention call (``reps`` per compiled loop; inputs random bf16)."""
   ks = jax.random.split(jax.random.key(seed), 3)
   lq, lk = q_lay[0].shape[1], k_lay[0].shape[1]
   q = jax.random.normal(ks[0], (1, lq, cfg.num_heads, cfg.head_dim), jnp.bfloat16)
   k = jax.random.normal(ks[1], (1, lk, cfg.num_kv_heads, cfg.head_dim), jnp.bfloat16)
   v = jax.random.normal(ks[2], (1, lk, cfg.num_kv_heads, cfg.head_dim), jnp.bfloat16)
   if backend == "decode":
-    fn = jax.jit(lambda q_, k_, v_: decode.attend(q_, k_, v_, q_lay, k_lay, blocks=blocks))
-    return common.timeit_ms(fn, q, k, v, iters=iters, inner=10)
+    fn = repeated(lambda q_, k_, v_: decode.attend(q_, k_, v_, q_lay, k_lay, blocks=blocks), reps)
+    return common.timeit_ms(fn, q, k, v, iters=iters) / reps
   prepared = attention.prepare(backend, q_lay, k_lay, cfg.blocks())   # as the model: once per step
   static = {"block_sizes": cfg.blocks()} if backend == "pallas" else {}
-  fn = jax.jit(lambda q_, k_, v_, p: attention.attend(q_, k_, v_, q_lay, k_lay, backend=backend,
-                                                     **p, **static))
-  return common.timeit_ms(fn, q, k, v, prepared, iters=iters, inner=10)
+  fn = repeated(lambda q_, k_, v_, p: attention.attend(q_, k_, v_, q_lay, k_lay, backend=backend,
+                                                       **p, **static), reps)
+  return common.timeit_ms(fn, q, k, v, prepared, iters=iters) / reps
 
 
 def name(c: decode.DecodeBlocks) -> str:
@@ -100,6 +115,7 @@ def main(argv=None):
   ap.add_argument("--candidates", type=parse_candidate, nargs="+", default=None,
                   help="decode tiles as BLOCK_K,SPLIT,ROWS,WARPS (default: a sweep)")
   ap.add_argument("--iters", type=int, default=5)
+  ap.add_argument("--reps", type=int, default=20, help="calls per compiled loop (one sample)")
   ap.add_argument("--best", default="", help="write the advance's fastest tiles at the largest K here")
   ap.add_argument("--results", default="", help="update this RESULTS.md's section")
   args = ap.parse_args(argv)
@@ -114,7 +130,7 @@ def main(argv=None):
       for backend, blocks in backends:
         label = name(blocks) if blocks else backend
         try:
-          ms = timed(cfg, q_lay, k_lay, backend, blocks, args.iters)
+          ms = timed(cfg, q_lay, k_lay, backend, blocks, args.iters, args.reps)
         except Exception as e:  # pylint: disable=broad-except  # a candidate that fails keeps the rest
           print(f"{args.model} K={k} {call} {label}: FAILED {common.failure_text(e)}", flush=True)
           rows.append((k, call, label, None, None))
@@ -133,8 +149,9 @@ def main(argv=None):
       f.write(f"{c.block_k} {c.keys_per_split} {c.rows_per_tile} {c.num_warps}\n")
   cmd = "python benchmarks/decode_kernel.py " + shlex.join(argv if argv is not None else sys.argv[1:])
   text = ("## Cache attention calls alone (`benchmarks/decode_kernel.py`)\n\n" + common.header(cmd)
-          + f"- {args.model}: one layer's call, batch 1, bf16, median of {args.iters} samples of 10 "
-          "calls; per step = x depth (advance) or x depth x Euler steps (act)\n\n"
+          + f"- {args.model}: one layer's call, batch 1, bf16, median of {args.iters} samples of "
+          f"{args.reps} calls in one compiled loop; per step = x depth (advance) or x depth x "
+          "Euler steps (act)\n\n"
           "| K | call | backend | us / call | ms / step |\n|---:|---|---|---:|---:|\n"
           + "\n".join(f"| {k} | {call} | {label} | " + ("failed | failed |" if ms is None else
                                                      f"{ms * 1e3:.1f} | {step:.2f} |")

@@ -406,7 +406,7 @@ def test_decode_kernel_times_each_call_and_writes_the_fastest_advance_tiles(tmp_
   script = _load_script("decode_kernel")
   best = tmp_path / "best"
   script.main(["--model", "tiny", "--ks", "2", "--candidates", "16,32,16,4", "32,64,32,4",
-               "--iters", "1", "--best", str(best)])
+               "--iters", "1", "--reps", "2", "--best", str(best)])
   printed = capsys.readouterr().out
   for row in ("| 2 | advance | xla |", "| 2 | advance | pallas |", "| 2 | act | xla |",
               "| 2 | advance | decode 16,32,16,4 |", "| 2 | act | decode 32,64,32,4 |"):
