@@ -12,9 +12,9 @@ mask is the block-causal rule table of ``masks.block_causal_mask`` evaluated on 
            layouts on the fly: never an Lq x Lk mask.
   pallas   the block-sparse kernel of ``reflective_jax.kernels`` (range form; GPU, or
            interpret mode elsewhere).
-  decode   split-key attention for a few queries (<= 64) against a long cache
-           (``kernels.decode``; the cached denoising step; forward only; GPU, or
-           interpret mode elsewhere).
+  decode   split-key attention of queries against a long cache, tiled over the
+           queries (``kernels.decode``; the cache's inference passes, act and
+           advance; forward only; GPU, or interpret mode elsewhere).
   splash   TPU splash attention with a static mask from the layout and PAD as segment
            ids (``kernels.splash``; interpret mode off TPU). Needs ``static_q_layout``
            and ``static_k_layout``, which ``transformer.decode`` passes.
