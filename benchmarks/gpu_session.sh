@@ -3,7 +3,7 @@
 # mujoco, grain and tyro: carry a .whl/ folder of wheels for them and for
 # docstring-parser, typeguard, shtab and tokamax). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
-# Stages: checks mask mask8 kv_small kv_graphs kv_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
+# Stages: checks mask mask8 decode kv_small kv_graphs kv_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
 # $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
 #   to a stage's command; each stage's full command is the first line of $OUT/STAGE.log.
 # A stage may carry a tag, STAGE.TAG (e.g. train.cublas), to run it again in another process:
@@ -27,6 +27,8 @@
 # base_pi05 rows that ran out of memory 140 s; `mask` tuning at E=256 (5 candidates, K=1/8)
 # about 100 s. H100, 2026-12-13 run b: `mask --model base --tune` with 19 sweep candidates took ~190 s,
 # a base_pi05 `train` row with a profile ~100 s (compile 57-83 s), `train.small` ~70 s.
+# H100, 2026-12-23: `decode` (base, K=1/8, 12 tile candidates, one call per dispatch) 142 s;
+#   `base` in kv_cache.py compiles each (mode, K) in ~25-35 s.
 # GPU memory: jax takes $XLA_PYTHON_CLIENT_MEM_FRACTION of the card, 0.95 unless set: a
 #   base_pi05 step (72.0 GiB peak) does not fit an H100 at 0.9 (2026-12-23).
 # A stage cut by its limit keeps only what it printed: every script prints each row as it
@@ -46,7 +48,7 @@ for spec in "$@"; do
   case $stage in *.*) tag=${stage#*.}; stage=${stage%%.*} ;; esac
   if [ "$limit" = "$spec" ]; then   # default limits, from H100 runs on 2026-12-12 (see header)
     case $stage in
-      mask) limit=300 ;; mask8) limit=120 ;; kv_small) limit=200 ;; kv_graphs) limit=120 ;; kv_base) limit=400 ;;
+      mask) limit=300 ;; mask8) limit=120 ;; decode) limit=180 ;; kv_small) limit=200 ;; kv_graphs) limit=120 ;; kv_base) limit=400 ;;
       packed) limit=300 ;; train) limit=420 ;; env) limit=150 ;; eval) limit=300 ;;
       data) limit=120 ;; paper) limit=540 ;; *) limit=120 ;;
     esac
@@ -55,6 +57,7 @@ for spec in "$@"; do
   case $stage in
     mask) cmd="python3 benchmarks/mask_kernels.py --ks 1,2,4,8,16 --head-dims 128,256 --no-tune --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
     mask8) cmd="python3 benchmarks/mask_kernels.py --ks 8 --head-dims 128 --no-tune --kv-heads 0 --json $OUT/mask_kernels.json --results benchmarks/RESULTS.md" ;;
+    decode) cmd="python3 benchmarks/decode_kernel.py --model base --ks 1 8 --best $OUT/decode_tiles.txt" ;;
     kv_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --modes fast exact full --parts --write --plot benchmarks/kv_cache_latency.png" ;;
     kv_graphs) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes fast 'fast, split' --cuda-graphs --plot $OUT/kv_graphs.png" ;;
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
