@@ -388,8 +388,25 @@ def test_train_throughput_blocks_from_a_tuner_json(tmp_path):
     block_sparse.BlockSizes.parse("BlockSizes(block_q=1.5)")
 
 
+@pytest.fixture
+def without_persistent_cache():
+  """Compiles afresh, neither reading nor writing the persistent compilation cache, and
+  restores it after. On jaxlib 0.10 with 8 fake CPU devices, the sharded train step
+  reloaded from that cache can deadlock in its collectives (device threads wait in an
+  all-gather and an all-reduce at once) until XLA's rendezvous aborts the process; the
+  same step compiled in the process runs."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from jax.experimental.compilation_cache import compilation_cache  # pylint: disable=import-outside-toplevel
+  enabled = jax.config.jax_enable_compilation_cache
+  jax.config.update("jax_enable_compilation_cache", False)
+  compilation_cache.reset_cache()
+  yield
+  jax.config.update("jax_enable_compilation_cache", enabled)
+  compilation_cache.reset_cache()
+
+
 @pytest.mark.slow
-def test_train_throughput_smoke_row_has_every_figure(capsys):
+def test_train_throughput_smoke_row_has_every_figure(capsys, without_persistent_cache):
   """A row that ran carries its FLOP accounting, timings and memory, not a failure."""
   script = _load_script("train_throughput")
   script.main(["--smoke", "--experiments", "reflective_k8", "--batch-sizes", "8", "--steps", "1",
