@@ -55,12 +55,11 @@ def default_candidates() -> list[decode.DecodeBlocks]:
 
 def parse_candidate(text: str) -> decode.DecodeBlocks:
   """``BLOCK_K,SPLIT,ROWS,WARPS`` -> DecodeBlocks."""
-  try:
-    bk, split, rows, warps = (int(x) for x in text.split(","))
-  except ValueError as e:
+  values = text.split(",")
+  if len(values) != len(decode.DecodeBlocks.TILE_FIELDS) or not all(v.strip().isdigit() for v in values):
     raise argparse.ArgumentTypeError(
-        f"candidate {text!r} is not BLOCK_K,SPLIT,ROWS,WARPS (four integers)") from e
-  return decode.DecodeBlocks(block_k=bk, keys_per_split=split, rows_per_tile=rows, num_warps=warps)
+        f"candidate {text!r} is not BLOCK_K,SPLIT,ROWS,WARPS (four integers)")
+  return decode.DEFAULT_BLOCKS.with_tiles(*(int(v) for v in values))
 
 
 def shapes(cfg) -> dict[str, tuple]:
@@ -94,18 +93,15 @@ def timed(cfg, q_lay, k_lay, backend, blocks, iters, reps, seed=0):
   q = jax.random.normal(ks[0], (1, lq, cfg.num_heads, cfg.head_dim), jnp.bfloat16)
   k = jax.random.normal(ks[1], (1, lk, cfg.num_kv_heads, cfg.head_dim), jnp.bfloat16)
   v = jax.random.normal(ks[2], (1, lk, cfg.num_kv_heads, cfg.head_dim), jnp.bfloat16)
-  if backend == "decode":
-    fn = repeated(lambda q_, k_, v_: decode.attend(q_, k_, v_, q_lay, k_lay, blocks=blocks), reps)
-    return common.timeit_ms(fn, q, k, v, iters=iters) / reps
   prepared = attention.prepare(backend, q_lay, k_lay, cfg.blocks())   # as the model: once per step
-  static = {"block_sizes": cfg.blocks()} if backend == "pallas" else {}
+  static = {"pallas": {"block_sizes": cfg.blocks()}, "decode": {"blocks": blocks}}.get(backend, {})
   fn = repeated(lambda q_, k_, v_, p: attention.attend(q_, k_, v_, q_lay, k_lay, backend=backend,
                                                        **p, **static), reps)
   return common.timeit_ms(fn, q, k, v, prepared, iters=iters) / reps
 
 
 def name(c: decode.DecodeBlocks) -> str:
-  return f"decode {c.block_k},{c.keys_per_split},{c.rows_per_tile},{c.num_warps}"
+  return "decode " + ",".join(map(str, c.tiles()))
 
 
 def main(argv=None):
@@ -142,11 +138,13 @@ def main(argv=None):
           best[(k, call)] = (ms, blocks)
   for (k, call), (ms, blocks) in best.items():
     print(f"fastest decode tiles, K={k} {call}: {name(blocks)} ({ms * 1e3:.1f} us)")
-  if args.best and best:
-    k_max = max(args.ks)
-    c = best[(k_max, "advance")][1]
-    with open(args.best, "w") as f:
-      f.write(f"{c.block_k} {c.keys_per_split} {c.rows_per_tile} {c.num_warps}\n")
+  if args.best:
+    fastest = best.get((max(args.ks), "advance"))
+    if fastest is None:
+      print(f"--best: no decode candidate ran for the advance at K={max(args.ks)}; {args.best} not written")
+    else:
+      with open(args.best, "w") as f:
+        f.write(" ".join(map(str, fastest[1].tiles())) + "\n")
   cmd = "python benchmarks/decode_kernel.py " + shlex.join(argv if argv is not None else sys.argv[1:])
   text = ("## Cache attention calls alone (`benchmarks/decode_kernel.py`)\n\n" + common.header(cmd)
           + f"- {args.model}: one layer's call, batch 1, bf16, median of {args.iters} samples of "

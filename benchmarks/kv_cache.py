@@ -300,9 +300,7 @@ def main(argv=None):
   if args.decode_blocks:
     if not 2 <= len(args.decode_blocks) <= 4:
       ap.error("--decode-blocks takes BLOCK_K KEYS_PER_SPLIT [ROWS_PER_TILE [NUM_WARPS]]")
-    fields = ("block_k", "keys_per_split", "rows_per_tile", "num_warps")
-    decode.DEFAULT_BLOCKS = dataclasses.replace(decode.DEFAULT_BLOCKS,
-                                                **dict(zip(fields, args.decode_blocks)))
+    decode.DEFAULT_BLOCKS = decode.DEFAULT_BLOCKS.with_tiles(*args.decode_blocks)
   results, errors, parts, profiles = {}, {}, {}, {}
   for model in args.models:
     base = configs.get_config(model)

@@ -273,6 +273,11 @@ def test_decode_kernel_tiles_many_queries():
   v = jax.random.normal(ks[2], (b, length, hkv, e))
   blocks = decode.DecodeBlocks(block_k=16, keys_per_split=32, rows_per_tile=16)
   assert blocks.queries_per_tile(100, hq // hkv) == 8
+  assert blocks.tiles() == (16, 32, 16, 4)
+  assert blocks.with_tiles(64, 512).tiles() == (64, 512, 16, 4)   # the rest kept
+  assert blocks.with_tiles(64, 512).num_stages == blocks.num_stages
+  with pytest.raises(ValueError, match=r"with_tiles takes 1 to 4 values \(block_k, .*got 5"):
+    blocks.with_tiles(1, 2, 3, 4, 5)
   ours = jax.jit(lambda *a: decode.attend(*a, qlay, lay, blocks=blocks))(q, k, v)
   ref = reference.attend_reference(q, k, v, qlay, lay)
   np.testing.assert_allclose(ours, ref, atol=2e-5, rtol=2e-5)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -56,6 +57,21 @@ class DecodeBlocks:
   num_warps: int = 4
   num_stages: int = 2
   rows_per_tile: int = 128
+
+  # The tile fields in the order benchmarks read and write them (``kv_cache.py
+  # --decode-blocks``, ``decode_kernel.py --candidates``).
+  TILE_FIELDS: ClassVar[tuple[str, ...]] = ("block_k", "keys_per_split", "rows_per_tile", "num_warps")
+
+  def tiles(self) -> tuple[int, ...]:
+    """The ``TILE_FIELDS`` values."""
+    return tuple(getattr(self, f) for f in self.TILE_FIELDS)
+
+  def with_tiles(self, *values: int) -> "DecodeBlocks":
+    """A copy with the first ``len(values)`` ``TILE_FIELDS`` set to ``values``."""
+    if not 1 <= len(values) <= len(self.TILE_FIELDS):
+      raise ValueError(f"DecodeBlocks.with_tiles takes 1 to {len(self.TILE_FIELDS)} values "
+                       f"({', '.join(self.TILE_FIELDS)}), got {len(values)}")
+    return dataclasses.replace(self, **dict(zip(self.TILE_FIELDS, values)))
 
   def queries_per_tile(self, lq: int, g: int) -> int:
     """T: query tokens per tile for ``lq`` queries in groups of ``g`` heads."""
