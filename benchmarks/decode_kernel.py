@@ -43,11 +43,12 @@ from reflective_jax.model import layout as layout_lib  # noqa: E402
 
 
 def default_candidates() -> list[decode.DecodeBlocks]:
-  """The default tiles, then (block_k, split) x rows x warps."""
+  """The kernel's default tiles, then (block_k 64, split) x rows at 4 warps, and the
+  large tiles at 8 warps that suit a whole frame of queries at head dim 256."""
   out = [decode.DEFAULT_BLOCKS]
-  for (bk, split), rows, warps in itertools.product(((64, 256), (64, 1024)),
-                                                    (32, 64, 128), (4, 8)):
-    c = decode.DecodeBlocks(block_k=bk, keys_per_split=split, rows_per_tile=rows, num_warps=warps)
+  grid = [(64, split, rows, 4) for split, rows in itertools.product((64, 128, 256, 1024), (16, 32, 64, 128))]
+  for tiles in grid + [(64, 1024, 64, 8), (64, 1024, 128, 8)]:
+    c = decode.DecodeBlocks().with_tiles(*tiles)
     if c not in out:
       out.append(c)
   return out
@@ -110,6 +111,8 @@ def main(argv=None):
   ap.add_argument("--ks", type=int, nargs="+", default=[1, 8])
   ap.add_argument("--candidates", type=parse_candidate, nargs="+", default=None,
                   help="decode tiles as BLOCK_K,SPLIT,ROWS,WARPS (default: a sweep)")
+  ap.add_argument("--calls", nargs="+", choices=("advance", "act"), default=["advance", "act"],
+                  help="which of the cache's attention calls to time")
   ap.add_argument("--iters", type=int, default=5)
   ap.add_argument("--reps", type=int, default=20, help="calls per compiled loop (one sample)")
   ap.add_argument("--best", default="", help="write the advance's fastest tiles at the largest K here")
@@ -121,6 +124,8 @@ def main(argv=None):
   for k in args.ks:
     cfg = dataclasses.replace(base, context_frames=k, context="none" if k == 1 else base.context)
     for call, (q_lay, k_lay, per_step) in shapes(cfg).items():
+      if call not in args.calls:
+        continue
       backends = [("xla", None), *([("pallas", None)] if call == "advance" else []),
                   *(("decode", c) for c in candidates)]
       for backend, blocks in backends:

@@ -19,9 +19,15 @@ cache) as one cuDNN fused kernel with the dense mask instead of XLA's ~8 small o
 "fast, decode advance" runs advance's attention (one frame's tokens against the window)
 through the split-key kernel, tiled over the queries (act stays on XLA), and
 "fast, ring, decode advance" on the ring, which the block-sparse kernel cannot serve;
+"fast, decode, pallas advance" and "fast, decode, decode advance" run act through the
+split-key kernel and advance through the block-sparse or split-key one (each call site
+with its own tiles, ``ModelConfig.act_decode_tiles`` / ``advance_decode_tiles``);
 "..., layers unrolled" runs the layers as straight-line code inside the Euler-step loop
 (``scan_layers=False``), so each layer's weights and cached keys/values are static slices
-that do not change between Euler steps, instead of a dynamic slice per loop iteration.
+that do not change between Euler steps, instead of a dynamic slice per loop iteration;
+"..., serving weights" (any cached mode) runs on ``cache.serving_params``: each layer's
+weights their own buffers and kv / gate_up already the GEMM's matrices, so no loop
+iteration copies or transposes a weight (the layers then run one by one).
 No cache: "prefix per chunk" re-encodes the whole K-frame window (images included)
 once per chunk and then denoises against it; "full" recomputes the whole packed
 sequence at every denoising step.
@@ -68,8 +74,8 @@ MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
          "fast, ring", "fast, ring, split", "fast, cudnn act", "fast, ring, cudnn act", "fast, cudnn",
          "fast, layers unrolled", "fast, ring, layers unrolled", "fast, pallas advance, layers unrolled",
          "fast, decode advance", "fast, decode advance, layers unrolled", "fast, ring, decode advance",
-         "fast, ring, decode advance, layers unrolled",
-         "prefix per chunk", "full")
+         "fast, ring, decode advance, layers unrolled", "fast, decode, pallas advance",
+         "fast, decode, decode advance", "prefix per chunk", "full")
 
 
 # XLA:GPU command buffers for all op kinds, WHILE and CONDITIONAL included (on-device loops via
@@ -103,6 +109,8 @@ class CachedMode(NamedTuple):
   ring: bool = False              # ModelConfig.ring_cache: eviction moves an index, no copy
   layers_unrolled: bool = False   # scan_layers=False, Euler steps still a loop: each layer's
                                   # weights and cache a static slice, the same every step
+  serving: bool = False           # cache.serving_params: per-layer weight buffers, kv and
+                                  # gate_up as GEMM matrices (layers run one by one)
 
 
 _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
@@ -128,7 +136,13 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
                "fast", advance_attention="decode", layers_unrolled=True),
            "fast, ring, decode advance": CachedMode("fast", ring=True, advance_attention="decode"),
            "fast, ring, decode advance, layers unrolled": CachedMode(
-               "fast", ring=True, advance_attention="decode", layers_unrolled=True)}
+               "fast", ring=True, advance_attention="decode", layers_unrolled=True),
+           "fast, decode, pallas advance": CachedMode("fast", attention="pallas", act_attention="decode"),
+           "fast, decode, decode advance": CachedMode("fast", act_attention="decode",
+                                                      advance_attention="decode")}
+# Every cached mode on cache.serving_params' weights (not in the default run).
+SERVING = ", serving weights"
+_CACHED.update({name + SERVING: m._replace(serving=True) for name, m in list(_CACHED.items())})
 
 
 
@@ -153,10 +167,13 @@ def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
 
 
 def _steady_state(cfg, params, m: CachedMode, num_steps, ex, noise):
-  """The jitted cached step of mode ``m`` (on ``cfg`` changed as ``m`` says), a cache with
-  its window full (so every further step evicts) and the step's inputs after the cache:
-  (step, kv, args), batch 1."""
+  """The jitted cached step of mode ``m`` (on ``cfg`` changed as ``m`` says), the params it
+  takes (``cache.serving_params``' form for ``m.serving``), a cache with its window full
+  (so every further step evicts) and the step's inputs after the cache:
+  (step, params, kv, args), batch 1."""
   cfg = _mode_config(cfg, m)
+  if m.serving:
+    params = jax.jit(lambda p: cache.serving_params(cfg, p))(params)
   step = cached_step(cfg, m.eviction, num_steps, m.fused, m.unroll)
   args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
           np.zeros((ex.tokens.shape[0],), np.int32), noise)
@@ -164,7 +181,7 @@ def _steady_state(cfg, params, m: CachedMode, num_steps, ex, noise):
   for _ in range(cfg.context_frames + 1):
     kv, out = step(params, kv, *args)
   jax.block_until_ready(out)
-  return step, kv, args
+  return step, params, kv, args
 
 
 def _mode_config(cfg, m: CachedMode):
@@ -186,7 +203,7 @@ def measure(cfg, params, mode, num_steps, iters):
   if mode == "full":
     fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
     return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  step, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
+  step, params, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
   times = []
   for _ in range(iters):
     t0 = time.perf_counter()
@@ -203,7 +220,7 @@ def measure_parts(cfg, params, eviction, num_steps, iters) -> dict[str, float]:
   """Steady-state ms of each part of a cached step, each jitted alone (window full)."""
   ex = batch_lib.fake_batch(cfg, 1)
   noise = jnp.zeros((1, cfg.chunk, cfg.action_dim), jnp.float32)
-  _, kv, args = _steady_state(cfg, params, CachedMode(eviction), num_steps, ex, noise)
+  _, _, kv, args = _steady_state(cfg, params, CachedMode(eviction), num_steps, ex, noise)
   encode = jax.jit(lambda p, im, pr: policy.encode_observation(cfg, p, im, pr))
   obs = encode(params, args[1], args[2])
   fns = {
@@ -227,7 +244,7 @@ def profile_step(cfg, params, num_steps, iters, out_dir, mode: str = "fast", hlo
   ex = batch_lib.fake_batch(cfg, 1)
   noise = jnp.zeros((1, cfg.chunk, cfg.action_dim), jnp.float32)
   dumped_before = profile_summary.hlo_dumps(hlo_dir)
-  step, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
+  step, params, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
   with jax.profiler.trace(out_dir, create_perfetto_trace=True):
     for _ in range(iters):
       kv, out = step(params, kv, *args)
@@ -270,7 +287,9 @@ def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__)
   ap.add_argument("--models", nargs="+", default=["small"])
   ap.add_argument("--ks", type=int, nargs="+", default=[1, 2, 4, 8])
-  ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+  ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES + tuple(
+      name for name in _CACHED if name.endswith(SERVING)),
+                  help=f"default: every mode without '{SERVING[2:]}' (any cached mode takes it)")
   ap.add_argument("--num-steps", type=int, default=10)
   ap.add_argument("--iters", type=int, default=10)
   ap.add_argument("--plot", default=os.path.join(os.path.dirname(__file__), "kv_cache_latency.png"))
@@ -281,10 +300,9 @@ def main(argv=None):
   ap.add_argument("--profile-modes", nargs="+", default=["fast"], choices=tuple(_CACHED),
                   help="the cached modes --profile-dir traces")
   ap.add_argument("--decode-blocks", type=int, nargs="+", metavar="N",
-                  help="tiles of the decode kernel (modes '...decode...'): BLOCK_K KEYS_PER_SPLIT "
-                  "[ROWS_PER_TILE [NUM_WARPS]]; default "
-                  f"{decode.DEFAULT_BLOCKS.block_k} {decode.DEFAULT_BLOCKS.keys_per_split} "
-                  f"{decode.DEFAULT_BLOCKS.rows_per_tile} {decode.DEFAULT_BLOCKS.num_warps}")
+                  help="tiles of the decode kernel (modes '...decode...') at both call sites: "
+                  "BLOCK_K KEYS_PER_SPLIT [ROWS_PER_TILE [NUM_WARPS]]; default each model's "
+                  "ModelConfig.act_decode_tiles and advance_decode_tiles")
   ap.add_argument("--hlo-dir", default="",
                   help="with --profile-dir: XLA dumps each traced step's optimized HLO here, and "
                        "the top ops list their HLO instructions")
@@ -297,13 +315,15 @@ def main(argv=None):
     add_xla_flags(profile_summary.hlo_dump_flags(args.hlo_dir), "--hlo-dir")
   if args.cuda_graphs:
     use_cuda_graphs()
-  if args.decode_blocks:
-    if not 2 <= len(args.decode_blocks) <= 4:
-      ap.error("--decode-blocks takes BLOCK_K KEYS_PER_SPLIT [ROWS_PER_TILE [NUM_WARPS]]")
-    decode.DEFAULT_BLOCKS = decode.DEFAULT_BLOCKS.with_tiles(*args.decode_blocks)
-  results, errors, parts, profiles = {}, {}, {}, {}
+  if args.decode_blocks and not 2 <= len(args.decode_blocks) <= 4:
+    ap.error("--decode-blocks takes BLOCK_K KEYS_PER_SPLIT [ROWS_PER_TILE [NUM_WARPS]]")
+  tiles = ",".join(map(str, args.decode_blocks or ()))
+  results, errors, parts, profiles, decode_tiles = {}, {}, {}, {}, {}
   for model in args.models:
     base = configs.get_config(model)
+    if tiles:
+      base = base.replace(act_decode_tiles=tiles, advance_decode_tiles=tiles)
+    decode_tiles[model] = (base.act_decode_tiles, base.advance_decode_tiles)
     params = jax.jit(lambda k, c=base: policy.init(c, k))(jax.random.key(0))
     if base.dtype == "bfloat16":  # inference weights in bf16
       params = jax.tree.map(lambda x: x.astype(jnp.bfloat16), params)
@@ -342,10 +362,8 @@ def main(argv=None):
           f"- batch 1, {args.num_steps} denoising steps, median of {args.iters} steady-state steps "
           "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`"
           + (f"; XLA_FLAGS += `{CUDA_GRAPH_FLAGS}`" if args.cuda_graphs else "")
-          + (f"; decode kernel tiles: block_k {decode.DEFAULT_BLOCKS.block_k}, "
-             f"{decode.DEFAULT_BLOCKS.keys_per_split} keys per split, at most "
-             f"{decode.DEFAULT_BLOCKS.rows_per_tile} rows per tile, "
-             f"{decode.DEFAULT_BLOCKS.num_warps} warps"
+          + ("; decode kernel tiles (" + ",".join(decode.DecodeBlocks.TILE_FIELDS) + "): " + "; ".join(
+              f"{m} act {a}, advance {d}" for m, (a, d) in decode_tiles.items())
              if any("decode" in m for m in args.modes) else "") + "\n\n"
           "| model | mode | " + " | ".join(f"K={k} (ms)" for k in args.ks) + " | K=8 / K=1 |\n"
           "|---|---|" + "---:|" * (len(args.ks) + 1) + "\n" + "\n".join(rows))

@@ -181,7 +181,7 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   script = _load_script("kv_cache")
   modes = ("fast", "fast, unrolled", "fast, pallas", "fast, pallas advance", "fast, decode",
            "fast, unrolled, decode", "fast, split", "fast, ring", "fast, ring, split",
-           "fast, layers unrolled", "fast, ring, decode advance, layers unrolled")
+           "fast, layers unrolled", "fast, ring, decode advance, layers unrolled", "fast, serving weights")
   gpu_only = "fast, cudnn advance"    # on the CPU: a failed row, and the other rows still run
   script.main(["--models", "tiny", "--ks", "1", "--modes", gpu_only, *modes,
                "--iters", "1", "--plot", str(tmp_path / "kv.png")])

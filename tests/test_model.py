@@ -430,6 +430,100 @@ def test_decode_kernel_writes_the_cache_xla_writes(params, cache_fns):
   assert CFG.advance_backend == "xla" and cfgs["decode"].advance_backend == "decode"
 
 
+def test_decode_kernel_takes_each_call_sites_tiles(params, monkeypatch):
+  """With the decode backend at both call sites, the cache-writing pass runs the kernel
+  with ``advance_decode_tiles`` and the denoising steps with ``act_decode_tiles``; a bad
+  tile string is refused when the config is made."""
+  from reflective_jax.kernels import decode as decode_kernel  # pylint: disable=import-outside-toplevel
+  cfg = CFG.replace(act_attention="decode", advance_attention="decode",
+                    act_decode_tiles="16,32,16,4", advance_decode_tiles="32,64")
+  seen = []
+  real = decode_kernel.attend
+
+  def record(*a, blocks=None, **kw):
+    seen.append((a[0].shape[1], blocks.tiles()))
+    return real(*a, blocks=blocks, **kw)
+
+  monkeypatch.setattr(decode_kernel, "attend", record)
+  ep = _episode(cfg, 1)
+  tok = policy.encode_observation(cfg, params, ep["images"][0], ep["proprio"][0])
+  c = cache_lib.reset(cfg, 2)
+  jax.make_jaxpr(lambda p, c_: cache_lib.advance(cfg, p, c_, ep["actions"][0], np.zeros((2,), bool), tok,
+                                                 ep["tokens"], ep["token_mask"], np.zeros((2,), np.int32),
+                                                 "fast"))(params, c)
+  advance_calls, seen[:] = list(seen), []
+  jax.make_jaxpr(lambda p, c_: cache_lib.act(cfg, p, c_, ep["noise"], num_steps=2))(params, c)
+  default = decode_kernel.DecodeBlocks()
+  assert {t for _, t in advance_calls} == {(32, 64, default.rows_per_tile, default.num_warps)}
+  assert {t for _, t in seen} == {(16, 32, 16, 4)} and {n for n, _ in seen} == {CFG.chunk}
+  with pytest.raises(ValueError, match=r"act_decode_tiles='64,x'.*1 to 4 positive integers"):
+    CFG.replace(act_decode_tiles="64,x")
+
+
+def test_serving_params_give_the_cache_and_actions_of_the_stacked_params(params, cache_fns):
+  """``cache.serving_params`` (a tuple of per-layer weights, kv and gate_up as GEMM
+  matrices) writes, through two evictions, the cache the stacked params write and gives
+  the same actions: run by ``scan_layers`` True (serving runs its layers one by one
+  regardless) and False."""
+  serving = cache_lib.serving_params(CFG, params)
+  layers = serving["decoder"]["layers"]
+  assert isinstance(layers, tuple) and len(layers) == CFG.depth
+  assert layers[0]["expert"]["kv"].ndim == 2 and layers[0]["vlm"]["gate_up"].ndim == 2
+  assert cache_lib.serving_params(CFG, serving)["decoder"]["layers"] is layers
+  enc = cache_fns[0]
+  cfgs = {"scan": CFG, "flat": CFG.replace(scan_layers=False)}
+  adv = jax.jit(lambda p, c, a, h, o, tk, tm, st: cache_lib.advance(CFG, p, c, a, h, o, tk, tm, st, "fast"))
+  act = {n: jax.jit(lambda p, c, n_, cfg=cfg: cache_lib.act(cfg, p, c, n_, num_steps=2)) for n, cfg in cfgs.items()}
+  ep = _episode(CFG, K + 2)
+  stacked, flat = cache_lib.reset(CFG, 2), cache_lib.reset(CFG, 2)
+  for i in range(K + 2):
+    tok = enc(params, ep["images"][i], ep["proprio"][i])
+    args = (ep["actions"][max(i - 1, 0)], np.full((2,), i > 0), tok, ep["tokens"], ep["token_mask"],
+            np.full((2,), i * CFG.chunk, np.int32))
+    stacked, flat = adv(params, stacked, *args), adv(serving, flat, *args)
+    for name in ("k", "v"):
+      np.testing.assert_allclose(np.asarray(getattr(flat, name), np.float32),
+                                 np.asarray(getattr(stacked, name), np.float32), atol=1e-5,
+                                 err_msg=f"step {i}: {name}")
+  want = np.asarray(act["scan"](params, stacked, ep["noise"]))
+  for n in cfgs:
+    np.testing.assert_allclose(np.asarray(act[n](serving, flat, ep["noise"])), want, atol=1e-5, err_msg=n)
+
+
+def test_act_computes_every_steps_modulation_once(params, monkeypatch):
+  """``act`` computes the adaRMSNorm modulations of all its Euler steps before the loop
+  (one ``transformer.modulations`` call, none per layer), and each step's equal what the
+  per-layer path computes from that step's time condition."""
+  calls = {"all": 0, "one": 0}
+  real_all, real_one = transformer.modulations, transformer.ada_modulation
+
+  def count_all(*a, **kw):
+    calls["all"] += 1
+    return real_all(*a, **kw)
+
+  def count_one(*a, **kw):
+    calls["one"] += 1
+    return real_one(*a, **kw)
+
+  monkeypatch.setattr(transformer, "modulations", count_all)
+  monkeypatch.setattr(transformer, "ada_modulation", count_one)
+  c = cache_lib.reset(CFG, 1)
+  jax.make_jaxpr(lambda p, c_, n: cache_lib.act(CFG, p, c_, n, num_steps=3))(
+      params, c, jnp.zeros((1, CFG.chunk, CFG.action_dim)))
+  assert calls["all"] == 1 and calls["one"] == 1   # the one: the final norm's, inside modulations
+  monkeypatch.undo()
+  t = jnp.asarray([0.3, 0.9], jnp.float32)
+  cond = policy.time_condition(CFG, params, t)[:, None, :]
+  mods = transformer.modulations(params["decoder"], cond)
+  dec = params["decoder"]["layers"]["expert"]
+  for i in (0, CFG.depth - 1):
+    for name in ("attn", "mlp"):
+      b = dec.get(f"ada_{name}_b")
+      one = transformer.ada_modulation(cond, dec[f"ada_{name}"][i], None if b is None else b[i])
+      np.testing.assert_allclose(np.asarray(mods["layers"][name][i]), np.asarray(one),
+                                 rtol=1e-6, atol=1e-6, err_msg=f"layer {i} {name}")
+
+
 # ----------------------------------------------------------------------------- backends, training
 
 
@@ -472,6 +566,12 @@ def test_stacked_matmul_equals_its_einsum():
   np.testing.assert_allclose(np.stack(out), np.asarray(ref), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match=r"x \(2, 5, 7\) ends in 7 features .* D=8"):
     P.stacked_matmul(x[..., :7], w, jnp.float32)
+  gemm = P.as_gemm(w, jnp.float32)            # the serving form: [D, S * prod(N)]
+  assert gemm.shape == (8, 3 * 4 * 6)
+  for a, b in zip(P.stacked_matmul(x, gemm, jnp.float32, parts=(3, 4, 6)), out):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  with pytest.raises(ValueError, match=r"GEMM-form weight \(8, 72\) needs parts"):
+    P.stacked_matmul(x, gemm, jnp.float32)
 
 
 def test_loss_supervises_targets_and_reads_actions_as_context(params):

@@ -292,15 +292,15 @@ class _QueryContext:
     tokens = _query_tokens(cfg, cache)
     s = cache.k.shape[2]
     return cls(tokens, transformer.rotate_cache_keys(cache.k, tokens.pos[:, :s]), cache.v,
-               transformer.prepare(cfg, tokens, s, cfg.act_backend))
+               transformer.prepare(cfg, tokens, s, cfg.act_backend, site="act"))
 
 
-def _query_velocity(cfg: ModelConfig, params, ctx: _QueryContext, x, t):
+def _query_velocity(cfg: ModelConfig, params, ctx: _QueryContext, x, t, modulation=None):
   xq, cond = policy.query_stream(cfg, params, x, t)
   _, yq, _ = transformer.decode(cfg, params["decoder"], None, xq, cond, ctx.tokens,
                                 ext_kv=(ctx.k_rotated, ctx.v), static=_query_layout(cfg),
                                 ext_rotated=True, backend=cfg.act_backend,
-                                prepared=ctx.prepared)
+                                prepared=ctx.prepared, modulation=modulation)
   return policy.velocity_head(params, yq)
 
 
@@ -308,17 +308,32 @@ def act(cfg: ModelConfig, params, cache: KVCache, noise: at.Float[at.Array, "B C
         num_steps: int | None = None, unroll: bool = False) -> at.Float[at.Array, "B C A"]:
   """Denoises the current frame's chunk from ``noise`` (t=1) to actions (t=0) in
   ``num_steps`` Euler steps (default ``cfg.num_denoise_steps``); normalised actions.
-  The query layout, the rotated cache keys and the attention mask (or plan) are computed
-  once, outside the steps.
+  What does not change between the steps is computed once, before them: the query
+  layout, the rotated cache keys, the attention mask (or plan), and every step's
+  adaRMSNorm modulations (``transformer.modulations``: they depend on the step's time
+  alone, and computed inside the loop XLA re-reads, even re-converts, all of the expert's
+  modulation weights at every step).
   ``unroll``: the Euler steps as straight-line code instead of a loop (same values; a
   longer compile, no loop control between steps; with ``cfg.scan_layers`` False there
   is no loop left in the step)."""
   num_steps = num_steps or cfg.num_denoise_steps
   b = noise.shape[0]
   ctx = _QueryContext.of(cfg, cache)
+  times = jnp.broadcast_to((1.0 - jnp.arange(num_steps) / num_steps)[:, None], (num_steps, b))
+  cond = policy.time_condition(cfg, params, times.astype(jnp.float32))           # [S, B, Dq]
+  mods = transformer.modulations(params["decoder"], cond[:, :, None, :])
 
   def step(i, x):
-    t = jnp.full((b,), 1.0 - i / num_steps, jnp.float32)
-    return x - _query_velocity(cfg, params, ctx, x, t) / num_steps
+    mod_i = {"layers": jax.tree.map(lambda a: a[:, i], mods["layers"]), "final": mods["final"][i]}
+    return x - _query_velocity(cfg, params, ctx, x, times[i], mod_i) / num_steps
 
   return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32), unroll=bool(unroll))
+
+
+def serving_params(cfg: ModelConfig, params):
+  """``params`` with the decoder in ``transformer.serving_layers``' form: the same values,
+  laid out so that the cached step (``advance``, ``act``) copies no weight inside its
+  layer and denoising loops. Run once, outside the jitted step; the result serves every
+  function here, runs its layers one by one whatever ``cfg.scan_layers`` says, and is
+  not for training (``policy.loss`` reads stacked layers)."""
+  return {**params, "decoder": transformer.serving_layers(cfg, params["decoder"])}

@@ -108,6 +108,13 @@ class ModelConfig:
   # class defaults; ``benchmarks/mask_kernels.py --tune`` prints one); "" =
   # ``BlockSizes.for_head_dim(head_dim)``, the measured defaults.
   attention_blocks: str = ""
+  # Tiles of the split-key kernel (``kernels/decode.py``) where ``act_attention`` or
+  # ``advance_attention`` is "decode", as "BLOCK_K,KEYS_PER_SPLIT,ROWS_PER_TILE,NUM_WARPS"
+  # (``DecodeBlocks.TILE_FIELDS``; trailing fields may be left out). act's 10-odd queries
+  # want many small programs (16 rows, 64 keys each); a frame's ~1k queries in advance
+  # fewer, larger ones (benchmarks/decode_kernel.py; RESULTS.md, KV cache).
+  act_decode_tiles: str = "64,64,16,4"
+  advance_decode_tiles: str = "64,256,32,4"
 
   def __post_init__(self):
     if self.context not in CONTEXTS:
@@ -145,6 +152,8 @@ class ModelConfig:
                        f"{self.pad_prefix_to}")
     if self.attention_blocks:
       self.blocks()   # raises a ValueError naming the bad field
+    for field in ("act_decode_tiles", "advance_decode_tiles"):
+      self.decode_tiles(field.split("_")[0])
     if self.remat_policy not in REMAT_POLICIES:
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r}; valid: {REMAT_POLICIES}")
     if self.remat_policy in _NAMED_POLICIES and self.attention != "pallas":
@@ -158,6 +167,17 @@ class ModelConfig:
     if self.attention_blocks:
       return BlockSizes.parse(self.attention_blocks)
     return BlockSizes.for_head_dim(self.head_dim)
+
+  def decode_tiles(self, site: str) -> tuple[int, ...]:
+    """``act_decode_tiles`` (``site`` "act") or ``advance_decode_tiles`` ("advance") as ints,
+    for ``DecodeBlocks.with_tiles``."""
+    field = f"{site}_decode_tiles"
+    text = getattr(self, field)
+    parts = [p.strip() for p in text.split(",")]
+    if not 1 <= len(parts) <= 4 or not all(p.isdigit() and int(p) > 0 for p in parts):
+      raise ValueError(f"ModelConfig.{field}={text!r}: give 1 to 4 positive integers "
+                       "BLOCK_K,KEYS_PER_SPLIT,ROWS_PER_TILE,NUM_WARPS, e.g. '64,64,16,4'")
+    return tuple(int(p) for p in parts)
 
   def checkpointed(self, fn):
     """``fn`` under ``jax.checkpoint`` with ``remat_policy`` if ``remat``, else ``fn``.

@@ -87,9 +87,18 @@ def count(spec_tree) -> int:
   return int(sum(np.prod(s.shape) for s in jax.tree.leaves(spec_tree, is_leaf=_is_spec)))
 
 
-def stacked_matmul(x: jax.Array, w: jax.Array, dtype) -> tuple[jax.Array, ...]:
+def as_gemm(w: jax.Array, dtype) -> jax.Array:
+  """A stacked weight ``w [S, D, *N]`` as the GEMM matrix ``[D, S * prod(N)]`` in ``dtype``
+  that ``stacked_matmul`` multiplies by (it takes either form)."""
+  s, d, *n = w.shape
+  return jnp.moveaxis(w.astype(dtype), 0, 1).reshape(d, s * math.prod(n))
+
+
+def stacked_matmul(x: jax.Array, w: jax.Array, dtype, parts: tuple[int, ...] | None = None
+                   ) -> tuple[jax.Array, ...]:
   """``x [..., D]`` times each of the ``S`` matrices of a stacked weight ``w [S, D, *N]``,
   as one GEMM ``[..., D] x [D, S * prod(N)]``; returns ``S`` arrays ``[..., *N]`` in ``dtype``.
+  ``w`` may also be that GEMM matrix already (``as_gemm``, 2-D), with ``parts = (S, *N)``.
 
   Equals ``jnp.einsum("...D,SD...->S...", x, w)``. That einsum leaves ``S`` and ``N``
   apart around the contracted ``D`` in ``w``'s memory, so XLA cannot hand it to one
@@ -97,10 +106,19 @@ def stacked_matmul(x: jax.Array, w: jax.Array, dtype) -> tuple[jax.Array, ...]:
   into the cast of ``w`` to ``dtype``. The outputs are slices of the GEMM's [..., S, *N]
   result (not a transpose of it), so the backward's cotangent is their concatenation,
   which XLA fuses into the ops that produce them instead of a separate transpose pass."""
-  s, d, *n = w.shape
+  if w.ndim == 2:
+    if parts is None or w.shape[1] != math.prod(parts):
+      raise ValueError(f"stacked_matmul: a GEMM-form weight {w.shape} needs parts (S, *N) "
+                       f"with S * prod(N) = {w.shape[1]}, got {parts}")
+    s, d, n = parts[0], w.shape[0], parts[1:]
+    w2 = w.astype(dtype)
+  else:
+    s, d, *n = w.shape
+    w2 = None
   if x.shape[-1] != d:
     raise ValueError(f"stacked_matmul: x {x.shape} ends in {x.shape[-1]} features but the "
                      f"stacked weight {w.shape} is [S, D, ...] with D={d}; pass x [..., {d}]")
-  w2 = jnp.moveaxis(w.astype(dtype), 0, 1).reshape(d, s * math.prod(n))
+  if w2 is None:
+    w2 = as_gemm(w, dtype)
   y = (x.astype(dtype) @ w2).reshape(*x.shape[:-1], s, *n)
   return tuple(lax.index_in_dim(y, i, axis=x.ndim - 1, keepdims=False) for i in range(s))

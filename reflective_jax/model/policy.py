@@ -140,13 +140,9 @@ def triplet_parts(cfg: ModelConfig, params, actions, conseq_tokens: ObsTokens | 
   return parts
 
 
-def query_stream(cfg: ModelConfig, params, noisy_actions, t):
-  """Query-slot inputs and time condition: noisy_actions f32[..., C, A], t f32[...]
-  -> x [..., C, Dq], cond [..., C, Dq]."""
+def time_condition(cfg: ModelConfig, params, t: at.Float[at.Array, "*B"]) -> at.Float[at.Array, "*B Dq"]:
+  """The action expert's time condition (adaRMSNorm's input) for flow time ``t``."""
   dtype = jnp.dtype(cfg.dtype)
-  x = noisy_actions.astype(dtype) @ params["action_in"].astype(dtype) + params["query_pos"].astype(dtype)
-  if "action_in_b" in params:
-    x = x + params["action_in_b"].astype(dtype)
   if cfg.openpi_time:   # openpi pi0.5: swish(Linear(swish(Linear(sincos(t, periods 4e-3..4)))))
     f = params["flow_time"]
     h = jax.nn.silu(openpi_sincos(t, cfg.expert_width).astype(dtype) @ f["w1"].astype(dtype)
@@ -154,7 +150,17 @@ def query_stream(cfg: ModelConfig, params, noisy_actions, t):
     cond = h @ f["w2"].astype(dtype) + f["b2"].astype(dtype)
   else:
     cond = vision.mlp(params["flow_time"], sinusoidal(t * 1000.0, cfg.expert_width).astype(dtype))
-  cond = jax.nn.silu(cond)
+  return jax.nn.silu(cond)
+
+
+def query_stream(cfg: ModelConfig, params, noisy_actions, t):
+  """Query-slot inputs and time condition: noisy_actions f32[..., C, A], t f32[...]
+  -> x [..., C, Dq], cond [..., C, Dq]."""
+  dtype = jnp.dtype(cfg.dtype)
+  x = noisy_actions.astype(dtype) @ params["action_in"].astype(dtype) + params["query_pos"].astype(dtype)
+  if "action_in_b" in params:
+    x = x + params["action_in_b"].astype(dtype)
+  cond = time_condition(cfg, params, t)
   return x, jnp.broadcast_to(cond[..., None, :], x.shape)
 
 

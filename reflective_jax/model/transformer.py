@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from reflective_jax import array_typing as at
+from reflective_jax.kernels import decode as decode_kernel
 from reflective_jax.model import attention
 from reflective_jax.model import params as P
 from reflective_jax.model.configs import ModelConfig
@@ -85,6 +86,25 @@ def rms_norm(x, scale, eps: float = 1e-6):
   return (y * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
 
 
+def ada_modulation(cond: at.Float[at.Array, "*B Dc"], w: at.Float[at.Array, "Dc S D"], b=None
+                   ) -> at.Float[at.Array, "*B S D"]:
+  """adaRMSNorm's modulation float32[..., S, D] (S=3: scale, shift, gate; S=2 for the final
+  norm) of ``cond [..., Dc]`` through ``w [Dc, S, D]`` (+ bias ``b [S, D]``): the products of
+  ``cond``'s and ``w``'s values summed in float32."""
+  mod = jnp.einsum("...D,DSE->...SE", cond, w, preferred_element_type=jnp.float32)
+  return mod if b is None else mod + b.astype(jnp.float32)
+
+
+def ada_apply(x: at.Float[at.Array, "*B L D"], mod: at.Float[at.Array, "*B L S D"], gain=None):
+  """RMSNorm of ``x`` (with ``rms_norm``'s ``gain``, none by default), scaled and shifted by
+  ``mod`` (``ada_modulation``, S >= 2, broadcast over ``x``'s leading axes); returns (y in
+  ``x``'s dtype, residual gate float32 = 1 + mod[..., 2, :], or None for S=2)."""
+  gain = jnp.zeros(x.shape[-1], jnp.float32) if gain is None else gain
+  y = rms_norm(x, gain).astype(jnp.float32)
+  y = (y * (1.0 + mod[..., 0, :]) + mod[..., 1, :]).astype(x.dtype)
+  return y, (1.0 + mod[..., 2, :] if mod.shape[-2] > 2 else None)
+
+
 def ada_rms_norm(x, cond, w, b=None):
   """adaRMSNorm: RMSNorm without gain, modulated by ``cond`` [B, L, Dc] through ``w``
   [Dc, 3, D] (+ bias ``b`` [3, D]); returns (y, residual gate), gate = 1 + modulation.
@@ -92,46 +112,95 @@ def ada_rms_norm(x, cond, w, b=None):
   The modulation is zero-initialised, so at init y is a plain RMSNorm and the gate is 1.
   (openpi's gate is the modulation itself, x + gate * f(x); its bias maps here minus 1.)
   """
-  mod = jnp.einsum("BLD,DSE->BLSE", cond.astype(jnp.float32), w.astype(jnp.float32))
-  if b is not None:
-    mod = mod + b.astype(jnp.float32)
-  scale, shift, gate = mod[..., 0, :], mod[..., 1, :], mod[..., 2, :]
-  y = rms_norm(x, jnp.zeros(x.shape[-1], jnp.float32)).astype(jnp.float32)
-  return (y * (1.0 + scale) + shift).astype(x.dtype), 1.0 + gate
+  return ada_apply(x, ada_modulation(cond, w, b))
 
 
-def _qkv(p, x, dtype):
+def _qkv(cfg: ModelConfig, p, x, dtype):
   q = jnp.einsum("BLD,DHE->BLHE", x, p["q"].astype(dtype))
-  k, v = P.stacked_matmul(x, p["kv"], dtype)
+  k, v = P.stacked_matmul(x, p["kv"], dtype, parts=(2, cfg.num_kv_heads, cfg.head_dim))
   return q, k, v
 
 
 def _geglu(p, x, dtype):
-  gate, up = P.stacked_matmul(x, p["gate_up"], dtype)
+  gate, up = P.stacked_matmul(x, p["gate_up"], dtype, parts=(2, p["down"].shape[0]))
   return jnp.einsum("BLM,MD->BLD", jax.nn.gelu(gate, approximate=True) * up,
                     p["down"].astype(dtype))
+
+
+def modulations(params, cond: at.Float[at.Array, "*B Dq"]) -> dict:
+  """Every adaRMSNorm modulation of the action expert for the time condition ``cond``:
+  {"layers": {"attn", "mlp": float32[X, ..., 3, Dq]}, "final": float32[..., 2, Dq]}, what
+  ``decode(..., modulation=)`` takes instead of computing them from ``cond`` per layer.
+  They depend on ``cond`` and the weights alone: a caller that runs ``decode`` several
+  times for conditions known in advance (the Euler steps of ``cache.act``) computes them
+  all at once, outside its loop. ``params``: the decoder's, stacked or ``serving_layers``."""
+  layers = params["layers"]
+  per_layer = layers if isinstance(layers, tuple) else None
+
+  def of(name):
+    if per_layer is None:
+      e = layers["expert"]
+      mod = jnp.einsum("...D,XDSE->X...SE", cond, e[f"ada_{name}"],
+                       preferred_element_type=jnp.float32)
+      b = e.get(f"ada_{name}_b")
+      if b is not None:
+        mod = mod + b.astype(jnp.float32).reshape(b.shape[:1] + (1,) * (cond.ndim - 1) + b.shape[1:])
+      return mod
+    return jnp.stack([ada_modulation(cond, l["expert"][f"ada_{name}"], l["expert"].get(f"ada_{name}_b"))
+                      for l in per_layer])
+
+  return {"layers": {"attn": of("attn"), "mlp": of("mlp")},
+          "final": ada_modulation(cond, params["expert_final_ada"], params.get("expert_final_ada_b"))}
+
+
+def serving_layers(cfg: ModelConfig, params) -> dict:
+  """The decoder's ``params`` in the form inference reads without copying a weight per
+  layer or per denoising step: ``layers`` a tuple of ``cfg.depth`` per-layer trees (each
+  layer's weights their own buffers, where slicing the stacked ones inside a loop makes
+  XLA copy them at every iteration), the projections in ``cfg.dtype`` and the stacked
+  ones (``kv``, ``gate_up``) as the GEMM matrices ``params.as_gemm`` makes. ``decode``
+  runs this form layer by layer, as with ``scan_layers`` False, with the same values.
+  Built once, outside the jitted step (``cache.serving_params``)."""
+  dtype = jnp.dtype(cfg.dtype)
+
+  def expert(p):
+    p = dict(p)
+    for name in ("q", "o", "down"):
+      p[name] = p[name].astype(dtype)
+    for name in ("kv", "gate_up"):
+      p[name] = P.as_gemm(p[name], dtype)
+    return p
+
+  layers = params["layers"]
+  if isinstance(layers, tuple):
+    return params
+  per_layer = tuple({name: expert(jax.tree.map(lambda a: a[i], sub)) for name, sub in layers.items()}
+                    for i in range(cfg.depth))
+  return {**params, "layers": per_layer}
 
 
 # ----------------------------------------------------------------------------- layer
 
 
 def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int, static=None,
-           prepared=None, ext_rotated: bool = False, backend: str = "xla"):
+           prepared=None, ext_rotated: bool = False, backend: str = "xla", mod=None):
   """One MoT layer. ``tokens`` lays out [ext (n_ext) | prefix | query]; returns the new
   streams and the prefix stream's (pre-RoPE keys, values) for writing into a cache.
   ``static``: numpy (frame ids, roles) of the same tokens with nothing PAD (``splash``);
   ``prepared``: ``attention.prepare``'s keyword arguments, built once per ``decode``;
   ``ext_rotated``: the external keys already carry RoPE (``rotate_cache_keys``);
-  ``backend``: the attention backend (``transformer.decode`` resolves it from the config)."""
+  ``backend``: the attention backend (``transformer.decode`` resolves it from the config);
+  ``mod``: this layer's {"attn", "mlp"} modulations (``modulations``), or None to compute
+  them from ``cond``."""
   dtype = jnp.dtype(cfg.dtype)
   qs, ks, vs, gates = [], [], [], {}
   if xp is not None:
     hp = rms_norm(xp, p["vlm"]["attn_norm"])
-    q, k, v = _qkv(p["vlm"], hp, dtype)
+    q, k, v = _qkv(cfg, p["vlm"], hp, dtype)
     qs.append(q), ks.append(k), vs.append(v)
   if xq is not None:
-    hq, gates["attn"] = ada_rms_norm(xq, cond, p["expert"]["ada_attn"], p["expert"].get("ada_attn_b"))
-    q, k, v = _qkv(p["expert"], hq, dtype)
+    hq, gates["attn"] = ada_apply(xq, _layer_modulation(p, cond, mod, "attn"))
+    q, k, v = _qkv(cfg, p["expert"], hq, dtype)
     qs.append(q), ks.append(k), vs.append(v)
   new_prefix_kv = (ks[0], vs[0]) if xp is not None else None
   q_tok = Tokens(*(a[:, n_ext:] for a in tokens))
@@ -165,9 +234,15 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   if xq is not None:
     attn_q = jnp.einsum("BLHE,HED->BLD", out[:, lp:], p["expert"]["o"].astype(dtype))
     xq = xq + (gates["attn"] * attn_q).astype(xq.dtype)
-    hq, gate = ada_rms_norm(xq, cond, p["expert"]["ada_mlp"], p["expert"].get("ada_mlp_b"))
+    hq, gate = ada_apply(xq, _layer_modulation(p, cond, mod, "mlp"))
     xq = xq + (gate * _geglu(p["expert"], hq, dtype)).astype(xq.dtype)
   return xp, xq, new_prefix_kv
+
+
+def _layer_modulation(p, cond, mod, name: str):
+  if mod is not None:
+    return mod[name]
+  return ada_modulation(cond, p["expert"][f"ada_{name}"], p["expert"].get(f"ada_{name}_b"))
 
 
 def decode(
@@ -182,6 +257,7 @@ def decode(
     ext_rotated: bool = False,
     backend: str | None = None,
     prepared: dict | None = None,
+    modulation: dict | None = None,
 ):
   """Runs all layers. ``tokens`` covers [ext cache (S) | prefix (Lp) | query (Lq)];
   ``static`` is their numpy (frame ids, roles) before PAD is applied (read by ``splash``);
@@ -191,7 +267,10 @@ def decode(
   denoising step, where ``decode`` is valid too). What the backend derives from the
   layouts alone (the dense mask of ``xla`` and ``cudnn``, the ``pallas`` kernel's plan) is
   built once here, not once per layer (``attention.prepare``), unless the caller passes it
-  as ``prepared`` (built once for several calls over the same layouts).
+  as ``prepared`` (built once for several calls over the same layouts). ``modulation``:
+  the query stream's adaRMSNorm modulations (``modulations``), used instead of ``cond``.
+  ``params``: stacked (``cfg.scan_layers`` says whether a loop runs them) or
+  ``serving_layers`` (always run layer by layer).
 
   Returns (final-normed prefix stream or None, final-normed query stream or None,
   prefix keys/values per layer [X, B, Lp, Hkv, E] (pre-RoPE) or None).
@@ -207,38 +286,42 @@ def decode(
 
   def body(carry, layer_in):
     xp_, xq_ = carry
-    p, ext = layer_in
+    p, ext, mod = layer_in
     xp_, xq_, kv = _layer(cfg, p, xp_, xq_, cond, tokens, ext, n_ext, static, prepared,
-                          ext_rotated, backend)
+                          ext_rotated, backend, mod)
     return (xp_, xq_), kv
 
   body = cfg.checkpointed(body)
-  if cfg.scan_layers:
-    (xp, xq), kv = jax.lax.scan(body, (xp, xq), (params["layers"], ext_kv))
+  layers = params["layers"]
+  layer_mods = None if modulation is None else modulation["layers"]
+  if cfg.scan_layers and not isinstance(layers, tuple):
+    (xp, xq), kv = jax.lax.scan(body, (xp, xq), (layers, ext_kv, layer_mods))
   else:
     kvs = []
     for i in range(cfg.depth):
-      layer_in = jax.tree.map(lambda a: a[i], (params["layers"], ext_kv))
-      (xp, xq), kv_i = body((xp, xq), layer_in)
+      p_i = layers[i] if isinstance(layers, tuple) else jax.tree.map(lambda a: a[i], layers)
+      (xp, xq), kv_i = body((xp, xq), (p_i, *jax.tree.map(lambda a: a[i], (ext_kv, layer_mods))))
       kvs.append(kv_i)
     kv = None if xp is None else jax.tree.map(lambda *a: jnp.stack(a), *kvs)
   if xp is not None:
     xp = rms_norm(xp, params["vlm_final_norm"])
   if xq is not None:
-    mod = jnp.einsum("BLD,DSE->BLSE", cond.astype(jnp.float32),
-                     params["expert_final_ada"].astype(jnp.float32))
-    if "expert_final_ada_b" in params:
-      mod = mod + params["expert_final_ada_b"].astype(jnp.float32)
-    y = rms_norm(xq, params["expert_final_norm"]).astype(jnp.float32)
-    xq = (y * (1.0 + mod[..., 0, :]) + mod[..., 1, :]).astype(xq.dtype)
+    final = (modulation["final"] if modulation is not None else
+             ada_modulation(cond, params["expert_final_ada"], params.get("expert_final_ada_b")))
+    xq, _ = ada_apply(xq, final, params["expert_final_norm"])
   return xp, xq, kv
 
 
-def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str) -> dict:
+def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str, site: str = "advance") -> dict:
   """``attention.prepare`` for ``decode``'s layouts: queries are ``tokens`` after the first
-  ``n_ext`` (the external cache), keys all of them."""
-  return attention.prepare(backend, (tokens.frame[:, n_ext:], tokens.role[:, n_ext:]),
-                           (tokens.frame, tokens.role), cfg.blocks())
+  ``n_ext`` (the external cache), keys all of them. For the ``decode`` backend, the tiles
+  of ``site`` ("act": the denoising steps; "advance": the passes that write the cache;
+  ``ModelConfig.decode_tiles``)."""
+  kw = attention.prepare(backend, (tokens.frame[:, n_ext:], tokens.role[:, n_ext:]),
+                         (tokens.frame, tokens.role), cfg.blocks())
+  if backend == "decode":
+    kw["blocks"] = decode_kernel.DecodeBlocks().with_tiles(*cfg.decode_tiles(site))
+  return kw
 
 
 def rotate_cache_keys(k: at.Float[at.Array, "X B S Hkv E"], pos: at.Int[at.Array, "B S"]
