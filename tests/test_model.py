@@ -461,16 +461,21 @@ def test_decode_kernel_takes_each_call_sites_tiles(params, monkeypatch):
 
 
 def test_serving_params_give_the_cache_and_actions_of_the_stacked_params(params, cache_fns):
-  """``cache.serving_params`` (a tuple of per-layer weights, kv and gate_up as GEMM
-  matrices) writes, through two evictions, the cache the stacked params write and gives
+  """``cache.serving_params`` (a tuple of per-layer weights, kv, gate_up and the image
+  encoder's qkv as GEMM matrices) encodes the same observation tokens, writes, through two evictions, the cache the stacked params write and gives
   the same actions: run by ``scan_layers`` True (serving runs its layers one by one
   regardless) and False."""
   serving = cache_lib.serving_params(CFG, params)
   layers = serving["decoder"]["layers"]
   assert isinstance(layers, tuple) and len(layers) == CFG.depth
   assert layers[0]["expert"]["kv"].ndim == 2 and layers[0]["vlm"]["gate_up"].ndim == 2
+  assert isinstance(serving["vit"]["layers"], tuple) and serving["vit"]["layers"][0]["qkv"].ndim == 2
   assert cache_lib.serving_params(CFG, serving)["decoder"]["layers"] is layers
   enc = cache_fns[0]
+  ep0 = _episode(CFG, 1)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5),
+               enc(serving, ep0["images"][0], ep0["proprio"][0]),
+               enc(params, ep0["images"][0], ep0["proprio"][0]))
   cfgs = {"scan": CFG, "flat": CFG.replace(scan_layers=False)}
   adv = jax.jit(lambda p, c, a, h, o, tk, tm, st: cache_lib.advance(CFG, p, c, a, h, o, tk, tm, st, "fast"))
   act = {n: jax.jit(lambda p, c, n_, cfg=cfg: cache_lib.act(cfg, p, c, n_, num_steps=2)) for n, cfg in cfgs.items()}

@@ -32,7 +32,7 @@ from flax import struct
 
 from reflective_jax import array_typing as at
 from reflective_jax.model import layout as layout_lib
-from reflective_jax.model import masks, policy, transformer
+from reflective_jax.model import masks, policy, transformer, vision
 from reflective_jax.model.configs import EVICTION_MODES, ModelConfig
 from reflective_jax.model.masks import Role
 
@@ -331,9 +331,11 @@ def act(cfg: ModelConfig, params, cache: KVCache, noise: at.Float[at.Array, "B C
 
 
 def serving_params(cfg: ModelConfig, params):
-  """``params`` with the decoder in ``transformer.serving_layers``' form: the same values,
+  """``params`` with the image encoder and the decoder in their ``serving_layers`` form
+  (``vision``, ``transformer``): the same values,
   laid out so that the cached step (``advance``, ``act``) copies no weight inside its
   layer and denoising loops. Run once, outside the jitted step; the result serves every
   function here, runs its layers one by one whatever ``cfg.scan_layers`` says, and is
   not for training (``policy.loss`` reads stacked layers)."""
-  return {**params, "decoder": transformer.serving_layers(cfg, params["decoder"])}
+  return {**params, "vit": vision.serving_layers(cfg, params["vit"]),
+          "decoder": transformer.serving_layers(cfg, params["decoder"])}

@@ -64,7 +64,7 @@ def _layer_norm(x, scale, bias, eps=1e-6):
 def _vit_layer(cfg: ModelConfig, x, p):
   dtype = x.dtype
   h = _layer_norm(x, p["ln1"], p["ln1_b"])
-  q, k, v = P.stacked_matmul(h, p["qkv"], dtype)
+  q, k, v = P.stacked_matmul(h, p["qkv"], dtype, parts=(3, p["o"].shape[0]))
   if cfg.vit_bias:
     q, k, v = (t + b.astype(dtype) for t, b in zip((q, k, v), p["qkv_b"]))
   nh = cfg.vit_heads
@@ -79,6 +79,24 @@ def _vit_layer(cfg: ModelConfig, x, p):
   h = _layer_norm(x, p["ln2"], p["ln2_b"])
   h = jax.nn.gelu(h @ p["fc1"].astype(dtype) + p["fc1_b"].astype(dtype), approximate=True)
   return x + h @ p["fc2"].astype(dtype) + p["fc2_b"].astype(dtype)
+
+
+def serving_layers(cfg: ModelConfig, p) -> dict:
+  """The encoder's ``p`` with ``layers`` a tuple of per-layer trees, the matmul weights in
+  ``cfg.dtype`` and ``qkv`` as its GEMM matrix (``params.as_gemm``): what ``encode_images``
+  reads without slicing a layer's weights out of the stack at every call (the decoder's
+  counterpart: ``transformer.serving_layers``)."""
+  if isinstance(p["layers"], tuple):
+    return p
+  dtype = jnp.dtype(cfg.dtype)
+
+  def layer(i):
+    lp = jax.tree.map(lambda a: a[i], p["layers"])
+    lp.update({name: lp[name].astype(dtype) for name in ("o", "fc1", "fc2")})
+    lp["qkv"] = P.as_gemm(lp["qkv"], dtype)
+    return lp
+
+  return {**p, "layers": tuple(layer(i) for i in range(p["layers"]["qkv"].shape[0]))}
 
 
 def encode_images(cfg: ModelConfig, p, images: at.UInt8[at.Array, "*b N H W 3"]
@@ -101,7 +119,11 @@ def encode_images(cfg: ModelConfig, p, images: at.UInt8[at.Array, "*b N H W 3"]
     return _vit_layer(cfg, x, layer_p), None
 
   body = cfg.checkpointed(body)
-  x, _ = jax.lax.scan(body, x, p["layers"])
+  if isinstance(p["layers"], tuple):   # serving_layers: one by one, no weight sliced
+    for layer_p in p["layers"]:
+      x, _ = body(x, layer_p)
+  else:
+    x, _ = jax.lax.scan(body, x, p["layers"])
   x = _layer_norm(x, p["ln"], p["ln_b"]) @ p["proj"].astype(dtype)
   if cfg.vit_bias:
     x = x + p["proj_b"].astype(dtype)
