@@ -495,6 +495,62 @@ def test_serving_params_give_the_cache_and_actions_of_the_stacked_params(params,
     np.testing.assert_allclose(np.asarray(act[n](serving, flat, ep["noise"])), want, atol=1e-5, err_msg=n)
 
 
+_RELAYOUT = {"slice", "dynamic_slice", "squeeze", "transpose", "concatenate", "convert_element_type",
+             "reshape", "gather"}
+
+
+def _sub_jaxprs(eqn):
+  from jax.extend import core  # pylint: disable=import-outside-toplevel
+  for v in eqn.params.values():
+    for x in v if isinstance(v, (list, tuple)) else [v]:
+      if isinstance(x, core.ClosedJaxpr):
+        yield x.jaxpr
+      elif isinstance(x, core.Jaxpr):
+        yield x
+
+
+def _ops_on(jaxpr, shapes, prims, out):
+  """(primitive, operand shape) of every equation (sub-jaxprs included) in ``prims`` with
+  an operand of one of ``shapes``."""
+  for eqn in jaxpr.eqns:
+    if eqn.primitive.name in prims:
+      out += [(eqn.primitive.name, tuple(v.aval.shape)) for v in eqn.invars
+              if hasattr(v, "aval") and tuple(v.aval.shape) in shapes]
+    for sub in _sub_jaxprs(eqn):
+      _ops_on(sub, shapes, prims, out)
+  return out
+
+
+def test_serving_params_leave_no_weight_to_re_lay_out_in_the_cached_step(params):
+  """The cached step (encode, advance, act) on ``serving_params`` slices, transposes,
+  converts or concatenates no weight anywhere, and its denoising loop multiplies by no
+  adaRMSNorm weight (the modulations come from before the loop). On the stacked params,
+  with the layers unrolled or scanned, the same checks find such ops."""
+  serving = cache_lib.serving_params(CFG, params)
+  weights = {tuple(a.shape) for t in (params, serving) for name in ("vit", "decoder")
+             for a in jax.tree.leaves(t[name]) if a.ndim >= 2 and a.shape[0] > 1}  # batch 1 below
+  ada = {tuple(a.shape) for l in serving["decoder"]["layers"] for n, a in l["expert"].items()
+         if n.startswith("ada_") and a.ndim >= 2}
+  ep = _episode(CFG, 1, batch_size=1)
+
+  def found(cfg, p):
+    def step(p_, c_):
+      obs = policy.encode_observation(cfg, p_, ep["images"][0], ep["proprio"][0])
+      c_ = cache_lib.advance(cfg, p_, c_, ep["actions"][0], np.ones((1,), bool), obs,
+                             ep["tokens"], ep["token_mask"], np.zeros((1,), np.int32), "fast")
+      return cache_lib.act(cfg, p_, c_, ep["noise"], num_steps=3)
+    jaxpr = jax.make_jaxpr(step)(p, cache_lib.reset(cfg, 1)).jaxpr
+    euler = [e for e in jaxpr.eqns if e.primitive.name in ("scan", "while")][-1]
+    body = next(_sub_jaxprs(euler))
+    return _ops_on(jaxpr, weights, _RELAYOUT, []), _ops_on(body, ada, {"dot_general"}, [])
+
+  relaid, ada_dots = found(CFG, serving)
+  assert relaid == [] and ada_dots == [], (relaid, ada_dots)
+  for cfg in (CFG, CFG.replace(scan_layers=False)):
+    relaid, _ = found(cfg, params)
+    assert relaid, cfg.scan_layers
+
+
 def test_act_computes_every_steps_modulation_once(params, monkeypatch):
   """``act`` computes the adaRMSNorm modulations of all its Euler steps before the loop
   (one ``transformer.modulations`` call, none per layer), and each step's equal what the

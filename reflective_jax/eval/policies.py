@@ -153,7 +153,11 @@ class VLAPolicy:
              normalization: str = "quantile", tokenizer: str = "builtin",
              eviction: str = "fast", num_steps: int | None = None,
              blind_context: bool = False,
-             relative_action_dims: Sequence[int] = ()) -> "VLAPolicy":
+             relative_action_dims: Sequence[int] = (),
+             serving_weights: bool = False) -> "VLAPolicy":
+    """``serving_weights``: hold ``params`` in ``cache.serving_params``' layout (the same
+    values; no weight copied inside the cached step's loops, which the latency of one
+    robot's step is dominated by at batch 1; benchmarks/RESULTS.md, KV cache)."""
     if eviction not in EVICTION_MODES:
       raise ValueError(f"unknown eviction mode {eviction!r}; valid: {EVICTION_MODES}")
     if normalization not in stats_lib.MODES:
@@ -164,6 +168,8 @@ class VLAPolicy:
         raise ValueError(f"normalisation statistics of {name} have {s.dim} dims, the model "
                          f"config {cfg.name!r} has {dim}")
     relative.check_dims(relative_action_dims, cfg.proprio_dim, cfg.action_dim, "VLAPolicy")
+    if serving_weights:
+      params = jax.jit(lambda p: cache_lib.serving_params(cfg, p))(params)
     return cls(params=params, proprio_stats=NormArrays.from_stats(norm.proprio),
                action_stats=NormArrays.from_stats(norm.actions), cfg=cfg,
                normalization=normalization, tokenizer=tokenizer, eviction=eviction,
@@ -173,7 +179,7 @@ class VLAPolicy:
   @classmethod
   def from_train_config(cls, tcfg, params, norm: stats_lib.NormStats, **kw) -> "VLAPolicy":
     """``create`` with the normalisation, tokenizer and action space of the run whose
-    ``TrainConfig`` is ``tcfg``; ``kw``: eviction, num_steps, blind_context."""
+    ``TrainConfig`` is ``tcfg``; ``kw``: eviction, num_steps, blind_context, serving_weights."""
     return cls.create(tcfg.model, params, norm, normalization=tcfg.data.normalization,
                       tokenizer=tcfg.data.tokenizer,
                       relative_action_dims=tcfg.data.relative_action_dims, **kw)

@@ -73,13 +73,14 @@ class ServeArgs:
 
 def load_policy(run_dir: str, step: int | None = None, eviction: str = "fast",
                 num_denoise_steps: int | None = None) -> policies.VLAPolicy:
-  """The checkpoint's policy, loaded as ``reflective-jax eval`` loads it."""
+  """The checkpoint's policy, loaded as ``reflective-jax eval`` loads it, its weights laid
+  out for inference (``VLAPolicy.create(serving_weights=True)``)."""
   if not run_dir:
     raise ValueError("--run-dir is required: the training run directory to serve")
   from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
   tcfg, params, norm = checkpoint.load_for_inference(run_dir, step)
   return policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction=eviction,
-                                              num_steps=num_denoise_steps)
+                                              num_steps=num_denoise_steps, serving_weights=True)
 
 
 @dataclasses.dataclass
