@@ -335,7 +335,8 @@ def serving_params(cfg: ModelConfig, params):
   (``vision``, ``transformer``): the same values,
   laid out so that the cached step (``advance``, ``act``) copies no weight inside its
   layer and denoising loops. Run once, outside the jitted step; the result serves every
-  function here, runs its layers one by one whatever ``cfg.scan_layers`` says, and is
-  not for training (``policy.loss`` reads stacked layers)."""
+  function here and runs its layers one by one whatever ``cfg.scan_layers`` says. It is
+  for inference only: the trainer's sharding rules and optimizer state follow the stacked
+  spec (``params.logical_axes``)."""
   return {**params, "vit": vision.serving_layers(cfg, params["vit"]),
           "decoder": transformer.serving_layers(cfg, params["decoder"])}
