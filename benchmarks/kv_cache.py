@@ -41,6 +41,10 @@ sequence at every denoising step.
 op, loops and conditionals included (``CUDA_GRAPH_FLAGS``): the host launches one graph per
 step instead of each kernel and each loop iteration's predicate round trip.
 
+Every row of a model is timed in the same rounds, one step of each per round (the order
+rotated each round), after all of them are compiled and warm: the ratios compare steps
+run side by side, so a drift of the machine during the run moves every row alike.
+
 ``--profile-dir`` traces ``--iters`` steady-state fast cached steps per (model, K) and adds
 device time per kind of op for every K, and each K's top ops (``profile_summary.py``):
 where the K-dependent part of the step goes.
@@ -166,14 +170,17 @@ def cached_step(cfg, eviction, num_steps, fused=True, unroll=False):
   return jax.jit(step, donate_argnums=(1,))
 
 
-def _steady_state(cfg, params, m: CachedMode, num_steps, ex, noise):
+def _steady_state(cfg, params, m: CachedMode, num_steps, ex, noise, serving=None):
   """The jitted cached step of mode ``m`` (on ``cfg`` changed as ``m`` says), the params it
-  takes (``cache.serving_params``' form for ``m.serving``), a cache with its window full
-  (so every further step evicts) and the step's inputs after the cache:
-  (step, params, kv, args), batch 1."""
+  takes (``cache.serving_params``' form for ``m.serving``, built once per ``serving`` memo
+  dict), a cache with its window full (so every further step evicts) and the step's inputs
+  after the cache: (step, params, kv, args), batch 1."""
   cfg = _mode_config(cfg, m)
   if m.serving:
-    params = jax.jit(lambda p: cache.serving_params(cfg, p))(params)
+    memo = {} if serving is None else serving
+    if "params" not in memo:   # the layout depends on the weights and dtype, not on K or mode
+      memo["params"] = jax.jit(lambda p: cache.serving_params(cfg, p))(params)
+    params = memo["params"]
   step = cached_step(cfg, m.eviction, num_steps, m.fused, m.unroll)
   args = (ex.actions[:, 0], ex.images[:, 0], ex.proprio[:, 0], ex.tokens, ex.token_mask,
           np.zeros((ex.tokens.shape[0],), np.int32), noise)
@@ -193,24 +200,46 @@ def _mode_config(cfg, m: CachedMode):
                              scan_layers=cfg.scan_layers and not m.layers_unrolled)
 
 
-def measure(cfg, params, mode, num_steps, iters):
+def step_timer(cfg, params, mode, num_steps, serving=None):
+  """A function that runs one more steady-state step of ``mode`` (compiled and warmed up
+  here) and returns its wall time in ms; the cached modes carry their cache from call to
+  call. ``serving``: a memo dict shared by the timers of one model's weights."""
   b = 1
   ex = batch_lib.fake_batch(cfg, b)
   noise = jnp.asarray(np.random.default_rng(0).normal(size=(b, cfg.chunk, cfg.action_dim)), jnp.float32)
-  if mode == "prefix per chunk":
-    fn = jax.jit(lambda p, bt, n: cache.act(cfg, p, cache.prefill(cfg, p, bt), n, num_steps))
-    return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  if mode == "full":
-    fn = jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps))
-    return common.timeit_ms(fn, params, ex, noise, iters=iters)
-  step, params, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise)
-  times = []
-  for _ in range(iters):
+  if mode in ("prefix per chunk", "full"):
+    fn = (jax.jit(lambda p, bt, n: cache.act(cfg, p, cache.prefill(cfg, p, bt), n, num_steps))
+          if mode == "prefix per chunk" else
+          jax.jit(lambda p, bt, n: policy.sample_actions_uncached(cfg, p, bt, n, num_steps)))
+    for _ in range(2):
+      jax.block_until_ready(fn(params, ex, noise))
+
+    def sample():
+      t0 = time.perf_counter()
+      jax.block_until_ready(fn(params, ex, noise))
+      return (time.perf_counter() - t0) * 1e3
+    return sample
+  step, params, kv, args = _steady_state(cfg, params, _CACHED[mode], num_steps, ex, noise, serving)
+  state = {"kv": kv}
+
+  def sample():
     t0 = time.perf_counter()
-    kv, out = step(params, kv, *args)
+    state["kv"], out = step(params, state["kv"], *args)
     jax.block_until_ready(out)
-    times.append((time.perf_counter() - t0) * 1e3)
-  return float(np.median(times))
+    return (time.perf_counter() - t0) * 1e3
+  return sample
+
+
+def interleaved_medians(timers: dict, iters: int) -> dict[object, float]:
+  """Median ms of ``iters`` samples of every timer, taken in rounds (one sample of each
+  per round, the order rotated each round), so that every row sees the same drift of the
+  machine: the K=8 / K=1 ratio compares steps timed side by side, not minutes apart."""
+  keys = list(timers)
+  samples = {key: [] for key in keys}
+  for i in range(iters):
+    for key in keys[i % len(keys):] + keys[:i % len(keys)]:
+      samples[key].append(timers[key]())
+  return {key: float(np.median(v)) for key, v in samples.items()}
 
 
 PARTS = ("encode", "commit", "observe", "advance", "act")
@@ -327,16 +356,22 @@ def main(argv=None):
     params = jax.jit(lambda k, c=base: policy.init(c, k))(jax.random.key(0))
     if base.dtype == "bfloat16":  # inference weights in bf16
       params = jax.tree.map(lambda x: x.astype(jnp.bfloat16), params)
+    timers, serving = {}, {}
     for k in args.ks:
       cfg = dataclasses.replace(base, context_frames=k, context="none" if k == 1 else base.context)
       for mode in args.modes:
         try:
-          results[(model, mode, k)] = measure(cfg, params, mode, args.num_steps, args.iters)
+          timers[(model, mode, k)] = step_timer(cfg, params, mode, args.num_steps, serving)
+          print(f"{model} K={k} {mode}: compiled and warm", flush=True)
         except Exception as e:  # pylint: disable=broad-except  # one failing mode keeps the rest
           errors[(model, mode, k)] = f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"
           print(f"{model} K={k} {mode}: FAILED {errors[(model, mode, k)]}", flush=True)
-          continue
-        print(f"{model} K={k} {mode}: {results[(model, mode, k)]:.2f} ms", flush=True)
+    for key, ms in interleaved_medians(timers, args.iters).items():
+      results[key] = ms
+      print(f"{key[0]} K={key[2]} {key[1]}: {ms:.2f} ms", flush=True)
+    del timers, serving
+    for k in args.ks:
+      cfg = dataclasses.replace(base, context_frames=k, context="none" if k == 1 else base.context)
       if args.parts:
         parts[(model, k)] = measure_parts(cfg, params, "fast", args.num_steps, args.iters)
         print(f"{model} K={k} parts (ms): " + ", ".join(
@@ -360,7 +395,8 @@ def main(argv=None):
   cmd = "python benchmarks/kv_cache.py " + shlex.join(argv if argv is not None else sys.argv[1:])
   text = ("## KV-cache policy latency (`benchmarks/kv_cache.py`)\n\n" + common.header(cmd) +
           f"- batch 1, {args.num_steps} denoising steps, median of {args.iters} steady-state steps "
-          "(window full: every step evicts); plot: `" + os.path.relpath(args.plot) + "`"
+          "(window full: every step evicts), every row of a model timed in the same rounds "
+          "(one step of each per round); plot: `" + os.path.relpath(args.plot) + "`"
           + (f"; XLA_FLAGS += `{CUDA_GRAPH_FLAGS}`" if args.cuda_graphs else "")
           + ("; decode kernel tiles (" + ",".join(decode.DecodeBlocks.TILE_FIELDS) + "): " + "; ".join(
               f"{m} act {a}, advance {d}" for m, (a, d) in decode_tiles.items())

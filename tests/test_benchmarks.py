@@ -200,6 +200,23 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   assert "--hlo-dir annotates the profile: pass --profile-dir as well" in capsys.readouterr().err
 
 
+def test_kv_cache_times_every_row_in_the_same_rounds():
+  """``interleaved_medians`` takes one sample of every timer per round, rotating the
+  order, and returns each timer's median: a drift over the run reaches every row alike."""
+  script = _load_script("kv_cache")
+  order, clock = [], iter(range(100))
+
+  def timer(name):
+    def sample():
+      order.append(name)
+      return float(next(clock))
+    return sample
+
+  out = script.interleaved_medians({n: timer(n) for n in "abc"}, iters=3)
+  assert order == list("abc" "bca" "cab")
+  assert out == {"a": 5.0, "b": 3.0, "c": 4.0}   # a: 0, 5, 7; b: 1, 3, 8; c: 2, 4, 6
+
+
 @pytest.mark.slow
 def test_kv_cache_profile_names_the_top_ops_hlo_instructions(tmp_path):
   """``--profile-dir`` with ``--hlo-dir`` (a fresh process: XLA reads the dump flag when jax
