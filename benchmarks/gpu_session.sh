@@ -3,7 +3,7 @@
 # mujoco, grain and tyro: carry a .whl/ folder of wheels for them and for
 # docstring-parser, typeguard, shtab and tokamax). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
-# Stages: checks mask mask8 decode kv_small kv_graphs kv_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
+# Stages: checks mask mask8 decode kv_small kv_graphs kv_base kv_serving_small kv_serving_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
 # $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
 #   to a stage's command; each stage's full command is the first line of $OUT/STAGE.log.
 # A stage may carry a tag, STAGE.TAG (e.g. train.cublas), to run it again in another process:
@@ -29,6 +29,8 @@
 # a base_pi05 `train` row with a profile ~100 s (compile 57-83 s), `train.small` ~70 s.
 # H100, 2026-12-23: `decode` (base, K=1/8, 12 tile candidates, one call per dispatch) 142 s;
 #   `base` in kv_cache.py compiles each (mode, K) in ~25-35 s.
+# H200, 2026-12-24: kv_cache.py `base` with 2 serving-weights modes at K=1/8 took 59 s,
+#   `small` with 3 modes 27 s (`kv_serving_*` run those rows, the goal's same-run ratios).
 # GPU memory: jax takes $XLA_PYTHON_CLIENT_MEM_FRACTION of the card, 0.95 unless set: a
 #   base_pi05 step (72.0 GiB peak) does not fit an H100 at 0.9 (2026-12-23).
 # A stage cut by its limit keeps only what it printed: every script prints each row as it
@@ -49,6 +51,7 @@ for spec in "$@"; do
   if [ "$limit" = "$spec" ]; then   # default limits, from H100 runs on 2026-12-12 (see header)
     case $stage in
       mask) limit=300 ;; mask8) limit=120 ;; decode) limit=180 ;; kv_small) limit=200 ;; kv_graphs) limit=120 ;; kv_base) limit=400 ;;
+      kv_serving_small) limit=120 ;; kv_serving_base) limit=300 ;;
       packed) limit=300 ;; train) limit=420 ;; env) limit=150 ;; eval) limit=300 ;;
       data) limit=120 ;; paper) limit=540 ;; *) limit=120 ;;
     esac
@@ -61,6 +64,8 @@ for spec in "$@"; do
     kv_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --modes fast exact full --parts --write --plot benchmarks/kv_cache_latency.png" ;;
     kv_graphs) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes fast 'fast, split' --cuda-graphs --plot $OUT/kv_graphs.png" ;;
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
+    kv_serving_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes fast 'fast, serving weights' 'fast, decode, serving weights' --iters 20" ;;
+    kv_serving_base) cmd="python3 benchmarks/kv_cache.py --models base --ks 1 8 --modes 'fast, pallas advance, layers unrolled' 'fast, pallas advance, serving weights' 'fast, decode, pallas advance, serving weights' --iters 10" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
     train) cmd="python3 benchmarks/train_throughput.py" ;;
     checks) cmd="env JAX_PLATFORMS= python3 -m pytest -m gpu tests/test_kernels.py -q" ;;
