@@ -633,6 +633,11 @@ def test_stacked_matmul_equals_its_einsum():
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   with pytest.raises(ValueError, match=r"GEMM-form weight \(8, 72\) needs parts"):
     P.stacked_matmul(x, gemm, jnp.float32)
+  kept = x[1]
+  layer = P.inference_layer({"w": w, "m": x[0], "n": kept}, jnp.bfloat16, cast=("m",), gemm=("w",))
+  assert layer["w"].shape == (8, 72) and layer["w"].dtype == jnp.bfloat16
+  np.testing.assert_array_equal(np.asarray(layer["w"]), np.asarray(P.as_gemm(w, jnp.bfloat16)))
+  assert layer["m"].dtype == jnp.bfloat16 and layer["n"] is kept
 
 
 def test_loss_supervises_targets_and_reads_actions_as_context(params):

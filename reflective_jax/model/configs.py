@@ -152,8 +152,8 @@ class ModelConfig:
                        f"{self.pad_prefix_to}")
     if self.attention_blocks:
       self.blocks()   # raises a ValueError naming the bad field
-    for field in ("act_decode_tiles", "advance_decode_tiles"):
-      self.decode_tiles(field.split("_")[0])
+    for site in ("act", "advance"):
+      self.decode_tiles(site)   # raises a ValueError naming the bad field
     if self.remat_policy not in REMAT_POLICIES:
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r}; valid: {REMAT_POLICIES}")
     if self.remat_policy in _NAMED_POLICIES and self.attention != "pallas":

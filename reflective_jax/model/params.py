@@ -94,6 +94,13 @@ def as_gemm(w: jax.Array, dtype) -> jax.Array:
   return jnp.moveaxis(w.astype(dtype), 0, 1).reshape(d, s * math.prod(n))
 
 
+def inference_layer(p: dict, dtype, cast: tuple[str, ...], gemm: tuple[str, ...]) -> dict:
+  """One layer's weights ``p`` (a dict) for inference: ``cast`` in ``dtype``, the stacked
+  weights ``gemm`` as their GEMM matrices (``as_gemm``); the rest unchanged."""
+  return {**p, **{name: p[name].astype(dtype) for name in cast},
+          **{name: as_gemm(p[name], dtype) for name in gemm}}
+
+
 def stacked_matmul(x: jax.Array, w: jax.Array, dtype, parts: tuple[int, ...] | None = None
                    ) -> tuple[jax.Array, ...]:
   """``x [..., D]`` times each of the ``S`` matrices of a stacked weight ``w [S, D, *N]``,
@@ -110,15 +117,11 @@ def stacked_matmul(x: jax.Array, w: jax.Array, dtype, parts: tuple[int, ...] | N
     if parts is None or w.shape[1] != math.prod(parts):
       raise ValueError(f"stacked_matmul: a GEMM-form weight {w.shape} needs parts (S, *N) "
                        f"with S * prod(N) = {w.shape[1]}, got {parts}")
-    s, d, n = parts[0], w.shape[0], parts[1:]
-    w2 = w.astype(dtype)
+    (s, *n), d, w2 = parts, w.shape[0], w.astype(dtype)
   else:
-    s, d, *n = w.shape
-    w2 = None
+    (s, d, *n), w2 = w.shape, as_gemm(w, dtype)
   if x.shape[-1] != d:
     raise ValueError(f"stacked_matmul: x {x.shape} ends in {x.shape[-1]} features but the "
                      f"stacked weight {w.shape} is [S, D, ...] with D={d}; pass x [..., {d}]")
-  if w2 is None:
-    w2 = as_gemm(w, dtype)
   y = (x.astype(dtype) @ w2).reshape(*x.shape[:-1], s, *n)
   return tuple(lax.index_in_dim(y, i, axis=x.ndim - 1, keepdims=False) for i in range(s))

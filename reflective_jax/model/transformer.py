@@ -135,19 +135,17 @@ def modulations(params, cond: at.Float[at.Array, "*B Dq"]) -> dict:
   times for conditions known in advance (the Euler steps of ``cache.act``) computes them
   all at once, outside its loop. ``params``: the decoder's, stacked or ``serving_layers``."""
   layers = params["layers"]
-  per_layer = layers if isinstance(layers, tuple) else None
 
   def of(name):
-    if per_layer is None:
-      e = layers["expert"]
-      mod = jnp.einsum("...D,XDSE->X...SE", cond, e[f"ada_{name}"],
-                       preferred_element_type=jnp.float32)
-      b = e.get(f"ada_{name}_b")
-      if b is not None:
-        mod = mod + b.astype(jnp.float32).reshape(b.shape[:1] + (1,) * (cond.ndim - 1) + b.shape[1:])
-      return mod
-    return jnp.stack([ada_modulation(cond, l["expert"][f"ada_{name}"], l["expert"].get(f"ada_{name}_b"))
-                      for l in per_layer])
+    if isinstance(layers, tuple):
+      return jnp.stack([ada_modulation(cond, l["expert"][f"ada_{name}"], l["expert"].get(f"ada_{name}_b"))
+                        for l in layers])
+    e = layers["expert"]
+    mod = jnp.einsum("...D,XDSE->X...SE", cond, e[f"ada_{name}"], preferred_element_type=jnp.float32)
+    b = e.get(f"ada_{name}_b")
+    if b is not None:   # [X, S, E] against mod [X, ..., S, E]
+      mod = mod + b.astype(jnp.float32).reshape(b.shape[:1] + (1,) * (cond.ndim - 1) + b.shape[1:])
+    return mod
 
   return {"layers": {"attn": of("attn"), "mlp": of("mlp")},
           "final": ada_modulation(cond, params["expert_final_ada"], params.get("expert_final_ada_b"))}
@@ -161,21 +159,13 @@ def serving_layers(cfg: ModelConfig, params) -> dict:
   ones (``kv``, ``gate_up``) as the GEMM matrices ``params.as_gemm`` makes. ``decode``
   runs this form layer by layer, as with ``scan_layers`` False, with the same values.
   Built once, outside the jitted step (``cache.serving_params``)."""
-  dtype = jnp.dtype(cfg.dtype)
-
-  def expert(p):
-    p = dict(p)
-    for name in ("q", "o", "down"):
-      p[name] = p[name].astype(dtype)
-    for name in ("kv", "gate_up"):
-      p[name] = P.as_gemm(p[name], dtype)
-    return p
-
   layers = params["layers"]
   if isinstance(layers, tuple):
     return params
-  per_layer = tuple({name: expert(jax.tree.map(lambda a: a[i], sub)) for name, sub in layers.items()}
-                    for i in range(cfg.depth))
+  dtype = jnp.dtype(cfg.dtype)
+  per_layer = tuple({name: P.inference_layer(jax.tree.map(lambda a: a[i], sub), dtype,
+                                             cast=("q", "o", "down"), gemm=("kv", "gate_up"))
+                     for name, sub in layers.items()} for i in range(cfg.depth))
   return {**params, "layers": per_layer}
 
 

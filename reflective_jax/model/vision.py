@@ -89,14 +89,9 @@ def serving_layers(cfg: ModelConfig, p) -> dict:
   if isinstance(p["layers"], tuple):
     return p
   dtype = jnp.dtype(cfg.dtype)
-
-  def layer(i):
-    lp = jax.tree.map(lambda a: a[i], p["layers"])
-    lp.update({name: lp[name].astype(dtype) for name in ("o", "fc1", "fc2")})
-    lp["qkv"] = P.as_gemm(lp["qkv"], dtype)
-    return lp
-
-  return {**p, "layers": tuple(layer(i) for i in range(p["layers"]["qkv"].shape[0]))}
+  return {**p, "layers": tuple(P.inference_layer(jax.tree.map(lambda a: a[i], p["layers"]), dtype,
+                                                 cast=("o", "fc1", "fc2"), gemm=("qkv",))
+                               for i in range(cfg.vit_depth))}
 
 
 def encode_images(cfg: ModelConfig, p, images: at.UInt8[at.Array, "*b N H W 3"]
