@@ -3,8 +3,9 @@ block-sparse kernel and the split-key decode kernel over a sweep of its tiles.
 
 Two calls per K, each one layer's attention of the fast cached step (batch 1, bf16):
   advance  one frame's new tokens (the previous frame's tail and the current frame's
-           head, logical positions [(K-2) F + F0, K F); for K=1 the frame) against the
-           window's keys and their own;
+           head, logical positions [(K-2) F + F0, (K-1) F + F0); for K=1 the frame's
+           head) against the window's keys (those positions still PAD there, as
+           ``cache.advance`` sees them) and their own;
   act      the C query tokens of one Euler step against the window and themselves.
 Layouts are the model's (``layout.make_layout``), the window full. A step runs the
 advance ``depth`` times and act ``depth * num_denoise_steps`` times: the "per step"
@@ -14,7 +15,11 @@ can be hoisted or skipped): device time per call plus one elementwise add, witho
 host's dispatch of every call, which alone exceeds a small call's device time (a
 2026-12-23 H100 run that dispatched each call: act at base, 73 us per call).
 Each decode candidate is ``DecodeBlocks``
-(block_k, keys_per_split, rows_per_tile, num_warps). ``--best`` writes the fastest
+(block_k, keys_per_split, rows_per_tile, num_warps); the advance also runs the
+block-sparse kernel with each ``--pallas-blocks`` value as the model's
+``advance_attention_blocks`` (fields over the model's ``attention_blocks``; default a
+sweep of ``fwd_key_splits``, which gives each (query tile, head) several programs over
+shares of its keys: one frame's queries fill few programs). ``--best`` writes the fastest
 candidate of the advance at the largest K as ``BLOCK_K SPLIT ROWS WARPS`` (the form
 ``kv_cache.py --decode-blocks`` takes).
 
@@ -67,9 +72,10 @@ def shapes(cfg) -> dict[str, tuple]:
   """name -> (query layout, key layout) [1, L] int32, and the calls per step."""
   lay = layout_lib.make_layout(cfg)
   frame, role = (np.asarray(a, np.int32) for a in lay.cache[:2])
-  start = (lay.K - 2) * lay.F + lay.F0 if lay.K > 1 else 0
-  adv_q = (frame[start:], role[start:])
-  adv_k = (np.concatenate([frame, frame[start:]]), np.concatenate([role, role[start:]]))
+  start, n = ((lay.K - 2) * lay.F + lay.F0, lay.F) if lay.K > 1 else (0, lay.F0)
+  adv_q = (frame[start:start + n], role[start:start + n])
+  window_roles = np.where(np.arange(len(role)) >= start, int(masks.Role.PAD), role)
+  adv_k = (np.concatenate([frame, adv_q[0]]), np.concatenate([window_roles, adv_q[1]]))
   act_q = (np.full(cfg.chunk, lay.K - 1, np.int32), np.full(cfg.chunk, int(masks.Role.QUERY), np.int32))
   act_k = tuple(np.concatenate([a, b]) for a, b in zip((frame, role), act_q))
   as_batch = lambda t: tuple(jnp.asarray(a[None]) for a in t)
@@ -88,14 +94,17 @@ def repeated(call, reps: int):
 
 
 def timed(cfg, q_lay, k_lay, backend, blocks, iters, reps, seed=0):
-  """ms per attention call (``reps`` per compiled loop; inputs random bf16)."""
+  """ms per attention call (``reps`` per compiled loop; inputs random bf16); ``blocks``:
+  the decode kernel's ``DecodeBlocks``, or the block-sparse kernel's ``BlockSizes``
+  (None: ``cfg.blocks()``)."""
   ks = jax.random.split(jax.random.key(seed), 3)
   lq, lk = q_lay[0].shape[1], k_lay[0].shape[1]
   q = jax.random.normal(ks[0], (1, lq, cfg.num_heads, cfg.head_dim), jnp.bfloat16)
   k = jax.random.normal(ks[1], (1, lk, cfg.num_kv_heads, cfg.head_dim), jnp.bfloat16)
   v = jax.random.normal(ks[2], (1, lk, cfg.num_kv_heads, cfg.head_dim), jnp.bfloat16)
-  prepared = attention.prepare(backend, q_lay, k_lay, cfg.blocks())   # as the model: once per step
-  static = {"pallas": {"block_sizes": cfg.blocks()}, "decode": {"blocks": blocks}}.get(backend, {})
+  tiles = blocks if backend == "pallas" and blocks is not None else cfg.blocks()
+  prepared = attention.prepare(backend, q_lay, k_lay, tiles)   # as the model: once per step
+  static = {"pallas": {"block_sizes": tiles}, "decode": {"blocks": blocks}}.get(backend, {})
   fn = repeated(lambda q_, k_, v_, p: attention.attend(q_, k_, v_, q_lay, k_lay, backend=backend,
                                                        **p, **static), reps)
   return common.timeit_ms(fn, q, k, v, prepared, iters=iters) / reps
@@ -105,31 +114,41 @@ def name(c: decode.DecodeBlocks) -> str:
   return "decode " + ",".join(map(str, c.tiles()))
 
 
+DEFAULT_PALLAS_BLOCKS = ("", "fwd_key_splits=2", "fwd_key_splits=3", "fwd_key_splits=4",
+                         "fwd_key_splits=5", "fwd_key_splits=6", "fwd_key_splits=8")
+
+
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("--model", default="base")
   ap.add_argument("--ks", type=int, nargs="+", default=[1, 8])
   ap.add_argument("--candidates", type=parse_candidate, nargs="+", default=None,
                   help="decode tiles as BLOCK_K,SPLIT,ROWS,WARPS (default: a sweep)")
+  ap.add_argument("--pallas-blocks", nargs="+", default=list(DEFAULT_PALLAS_BLOCKS), metavar="FIELDS",
+                  help="the advance's block-sparse rows: ModelConfig.advance_attention_blocks "
+                  "values ('' = the model's attention_blocks)")
   ap.add_argument("--calls", nargs="+", choices=("advance", "act"), default=["advance", "act"],
                   help="which of the cache's attention calls to time")
   ap.add_argument("--iters", type=int, default=5)
   ap.add_argument("--reps", type=int, default=20, help="calls per compiled loop (one sample)")
   ap.add_argument("--best", default="", help="write the advance's fastest tiles at the largest K here")
+  ap.add_argument("--best-pallas", default="",
+                  help="write the advance's fastest --pallas-blocks value at the largest K here")
   ap.add_argument("--results", default="", help="update this RESULTS.md's section")
   args = ap.parse_args(argv)
   candidates = args.candidates or default_candidates()
   base = configs.get_config(args.model)
-  rows, best = [], {}
+  rows, best, best_pallas = [], {}, {}
   for k in args.ks:
     cfg = dataclasses.replace(base, context_frames=k, context="none" if k == 1 else base.context)
     for call, (q_lay, k_lay, per_step) in shapes(cfg).items():
       if call not in args.calls:
         continue
-      backends = [("xla", None), *([("pallas", None)] if call == "advance" else []),
-                  *(("decode", c) for c in candidates)]
-      for backend, blocks in backends:
-        label = name(blocks) if blocks else backend
+      pallas = [(("pallas " + fields).strip(), "pallas",
+                 cfg.replace(advance_attention_blocks=fields).blocks("advance"), fields)
+                for fields in (args.pallas_blocks if call == "advance" else ())]
+      backends = [("xla", "xla", None, ""), *pallas, *((name(c), "decode", c, "") for c in candidates)]
+      for label, backend, blocks, fields in backends:
         try:
           ms = timed(cfg, q_lay, k_lay, backend, blocks, args.iters, args.reps)
         except Exception as e:  # pylint: disable=broad-except  # a candidate that fails keeps the rest
@@ -139,10 +158,21 @@ def main(argv=None):
         print(f"{args.model} K={k} {call} {label}: {ms * 1e3:.1f} us/call, "
               f"{ms * per_step:.2f} ms/step", flush=True)
         rows.append((k, call, label, ms, ms * per_step))
-        if blocks and (best.get((k, call)) is None or ms < best[(k, call)][0]):
+        if backend == "decode" and (best.get((k, call)) is None or ms < best[(k, call)][0]):
           best[(k, call)] = (ms, blocks)
+        if backend == "pallas" and (best_pallas.get(k) is None or ms < best_pallas[k][0]):
+          best_pallas[k] = (ms, label, fields)
   for (k, call), (ms, blocks) in best.items():
     print(f"fastest decode tiles, K={k} {call}: {name(blocks)} ({ms * 1e3:.1f} us)")
+  for k, (ms, label, _) in best_pallas.items():
+    print(f"fastest block-sparse row, K={k} advance: {label} ({ms * 1e3:.1f} us)")
+  if args.best_pallas:
+    fastest = best_pallas.get(max(args.ks))
+    if fastest is None:
+      print(f"--best-pallas: no block-sparse row ran at K={max(args.ks)}; {args.best_pallas} not written")
+    else:
+      with open(args.best_pallas, "w") as f:
+        f.write(fastest[2] + "\n")
   if args.best:
     fastest = best.get((max(args.ks), "advance"))
     if fastest is None:

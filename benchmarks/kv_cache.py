@@ -200,6 +200,18 @@ def _mode_config(cfg, m: CachedMode):
                              scan_layers=cfg.scan_layers and not m.layers_unrolled)
 
 
+def mode_rows(cfg, modes, advance_blocks) -> list[tuple[str, str, str]]:
+  """(row label, mode, ``advance_attention_blocks``) per row: each mode as the config has
+  it, then each ``advance_blocks`` value for the cached modes whose advance runs the
+  block-sparse kernel, labelled "MODE [FIELDS]"."""
+  rows = []
+  for mode in modes:
+    rows.append((mode, mode, ""))
+    if mode in _CACHED and _mode_config(cfg, _CACHED[mode]).advance_backend == "pallas":
+      rows += [(f"{mode} [{blocks}]", mode, blocks) for blocks in advance_blocks]
+  return rows
+
+
 def step_timer(cfg, params, mode, num_steps, serving=None):
   """A function that runs one more steady-state step of ``mode`` (compiled and warmed up
   here) and returns its wall time in ms; the cached modes carry their cache from call to
@@ -306,7 +318,7 @@ def plot(results, path):
   panels = []
   for model in sorted({m for m, _, _ in results}):
     series = {mode: sorted((k, v) for (m, md, k), v in results.items() if m == model and md == mode)
-              for mode in MODES}
+              for mode in dict.fromkeys(md for m, md, _ in results if m == model)}
     ks = sorted({k for m, _, k in results if m == model})
     panels.append(Panel(f"{model}: per-step latency (ms) vs K", series, x_ticks=ks, log_x=True))
   line_panels(panels, path)
@@ -332,6 +344,10 @@ def main(argv=None):
                   help="tiles of the decode kernel (modes '...decode...') at both call sites: "
                   "BLOCK_K KEYS_PER_SPLIT [ROWS_PER_TILE [NUM_WARPS]]; default each model's "
                   "ModelConfig.act_decode_tiles and advance_decode_tiles")
+  ap.add_argument("--advance-blocks", nargs="+", default=[], metavar="FIELDS",
+                  help="also run every mode whose advance runs the block-sparse kernel with "
+                  "ModelConfig.advance_attention_blocks set to each of these (e.g. "
+                  "'fwd_key_splits=4'), as rows 'MODE [FIELDS]' timed in the same rounds")
   ap.add_argument("--hlo-dir", default="",
                   help="with --profile-dir: XLA dumps each traced step's optimized HLO here, and "
                        "the top ops list their HLO instructions")
@@ -359,13 +375,14 @@ def main(argv=None):
     timers, serving = {}, {}
     for k in args.ks:
       cfg = dataclasses.replace(base, context_frames=k, context="none" if k == 1 else base.context)
-      for mode in args.modes:
+      for label, mode, blocks in mode_rows(cfg, args.modes, args.advance_blocks):
         try:
-          timers[(model, mode, k)] = step_timer(cfg, params, mode, args.num_steps, serving)
-          print(f"{model} K={k} {mode}: compiled and warm", flush=True)
+          run_cfg = cfg.replace(advance_attention_blocks=blocks) if blocks else cfg
+          timers[(model, label, k)] = step_timer(run_cfg, params, mode, args.num_steps, serving)
+          print(f"{model} K={k} {label}: compiled and warm", flush=True)
         except Exception as e:  # pylint: disable=broad-except  # one failing mode keeps the rest
-          errors[(model, mode, k)] = f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"
-          print(f"{model} K={k} {mode}: FAILED {errors[(model, mode, k)]}", flush=True)
+          errors[(model, label, k)] = f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"
+          print(f"{model} K={k} {label}: FAILED {errors[(model, label, k)]}", flush=True)
     for key, ms in interleaved_medians(timers, args.iters).items():
       results[key] = ms
       print(f"{key[0]} K={key[2]} {key[1]}: {ms:.2f} ms", flush=True)
@@ -385,7 +402,8 @@ def main(argv=None):
     del params
   rows = []
   for model in args.models:
-    for mode in args.modes:
+    labels = dict.fromkeys(md for m, md, _ in (*results, *errors) if m == model)
+    for mode in labels:
       vals = [results.get((model, mode, k)) for k in args.ks]
       ratio = (f"{vals[args.ks.index(8)] / vals[args.ks.index(1)]:.2f}x"
                if 1 in args.ks and 8 in args.ks and None not in vals else "n/a")

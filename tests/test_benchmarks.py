@@ -184,8 +184,12 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
            "fast, layers unrolled", "fast, ring, decode advance, layers unrolled", "fast, serving weights")
   gpu_only = "fast, cudnn advance"    # on the CPU: a failed row, and the other rows still run
   script.main(["--models", "tiny", "--ks", "1", "--modes", gpu_only, *modes,
-               "--iters", "1", "--plot", str(tmp_path / "kv.png")])
+               "--advance-blocks", "fwd_key_splits=2", "--iters", "1", "--plot", str(tmp_path / "kv.png")])
   printed = capsys.readouterr().out
+  # --advance-blocks adds a row to each mode whose advance runs the block-sparse kernel.
+  assert "| tiny | fast, pallas advance [fwd_key_splits=2] | " in printed
+  assert "| tiny | fast, pallas [fwd_key_splits=2] | " in printed
+  assert printed.count("[fwd_key_splits=2] | ") == 2
   assert f"tiny K=1 {gpu_only}: FAILED ValueError: attention backend 'cudnn' needs a GPU" in printed
   assert f"| tiny | {gpu_only} | failed |" in printed
   assert printed.count("FAILED") == 1
@@ -198,6 +202,21 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   with pytest.raises(SystemExit):
     script.main(["--models", "tiny", "--hlo-dir", str(tmp_path / "hlo")])
   assert "--hlo-dir annotates the profile: pass --profile-dir as well" in capsys.readouterr().err
+
+
+def test_kv_cache_advance_blocks_rows_only_for_the_block_sparse_advance():
+  script = _load_script("kv_cache")
+  cfg = script.configs.get_config("tiny")
+  rows = script.mode_rows(cfg, ["fast", "fast, decode, pallas advance, serving weights", "full"],
+                          ["fwd_key_splits=2", "fwd_key_splits=4"])
+  assert rows == [("fast", "fast", ""),
+                  ("fast, decode, pallas advance, serving weights",
+                   "fast, decode, pallas advance, serving weights", ""),
+                  ("fast, decode, pallas advance, serving weights [fwd_key_splits=2]",
+                   "fast, decode, pallas advance, serving weights", "fwd_key_splits=2"),
+                  ("fast, decode, pallas advance, serving weights [fwd_key_splits=4]",
+                   "fast, decode, pallas advance, serving weights", "fwd_key_splits=4"),
+                  ("full", "full", "")]
 
 
 def test_kv_cache_times_every_row_in_the_same_rounds():
@@ -439,9 +458,11 @@ def test_decode_kernel_times_each_call_and_writes_the_fastest_advance_tiles(tmp_
   script = _load_script("decode_kernel")
   best = tmp_path / "best"
   script.main(["--model", "tiny", "--ks", "2", "--candidates", "16,32,16,4", "32,64,32,4",
-               "--iters", "1", "--reps", "2", "--best", str(best)])
+               "--pallas-blocks", "", "fwd_key_splits=2", "--iters", "1", "--reps", "2", "--best", str(best),
+               "--best-pallas", str(tmp_path / "best_pallas")])
   printed = capsys.readouterr().out
   for row in ("| 2 | advance | xla |", "| 2 | advance | pallas |", "| 2 | act | xla |",
+              "| 2 | advance | pallas fwd_key_splits=2 |",
               "| 2 | advance | decode 16,32,16,4 |", "| 2 | act | decode 32,64,32,4 |"):
     assert row in printed
   assert "| 2 | act | pallas |" not in printed           # act runs xla or the decode kernel
@@ -449,6 +470,9 @@ def test_decode_kernel_times_each_call_and_writes_the_fastest_advance_tiles(tmp_
   bk, split, rows, warps = (int(x) for x in best.read_text().split())
   assert (bk, split, rows, warps) in ((16, 32, 16, 4), (32, 64, 32, 4))
   assert f"fastest decode tiles, K=2 advance: decode {bk},{split},{rows},{warps}" in printed
+  fields = (tmp_path / "best_pallas").read_text().strip()
+  assert fields in ("", "fwd_key_splits=2")
+  assert f"fastest block-sparse row, K=2 advance: {('pallas ' + fields).strip()} (" in printed
   with pytest.raises(SystemExit):
     script.main(["--model", "tiny", "--candidates", "16,32,16"])
   assert "candidate '16,32,16' is not BLOCK_K,SPLIT,ROWS,WARPS" in capsys.readouterr().err

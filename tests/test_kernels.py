@@ -164,6 +164,37 @@ def test_cache_attention_bf16():
   np.testing.assert_array_equal(np.asarray(f32(ours[0]))[:, -2:], 0.0)
 
 
+@pytest.mark.parametrize("key_splits", [2, 3, 7])
+def test_forward_key_splits_match_reference(key_splits):
+  """``fwd_key_splits``: the parts of each query tile's k-tile list merged by one softmax
+  equal one pass over the list, as a cache write calls the kernel (the window's keys and
+  the new tokens' own, GQA 4:1), in f32 and for the gradients (the backward reads the
+  merged log-sum-exp). 7 parts exceed some tiles' lists, so some parts see no key; the
+  second example's queries are all PAD (zeros out); the queries' last rows are PAD."""
+  b, length, hq, hkv, e = 2, 128, 4, 1, 32
+  lay = batch_layout(6, b, 4, length, "range", BIG)
+  idx = np.tile(np.concatenate([np.arange(60, 112), [length - 1] * 4])[None], (b, 1))
+  qlay = tuple(jnp.take_along_axis(x, jnp.asarray(idx), 1) for x in lay)
+  qlay = (qlay[0], qlay[1].at[:, -4:].set(R.PAD).at[1].set(R.PAD))
+  ks = jax.random.split(jax.random.PRNGKey(2), 4)
+  q = jax.random.normal(ks[0], (b, idx.shape[1], hq, e))
+  k = jax.random.normal(ks[1], (b, length, hkv, e))
+  v = jax.random.normal(ks[2], (b, length, hkv, e))
+  ct = jax.random.normal(ks[3], q.shape)
+  split = dataclasses.replace(TILES, fwd_key_splits=key_splits)
+  ours = jax.jit(lambda *a: _loss_and_grads(
+      lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, qlay, lay, block_sizes=split), *a))(q, k, v, ct)
+  ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, qlay, lay), q, k, v, ct)
+  for got, want in zip((ours[0], *ours[1]), (ref[0], *ref[1])):
+    np.testing.assert_allclose(got, want, atol=2e-5, rtol=2e-5)
+  np.testing.assert_array_equal(np.asarray(ours[0])[np.asarray(qlay[1] == R.PAD)], 0.0)
+  # With 7 parts some query tile's list really is shorter than the parts (lists of 5-8).
+  counts = np.asarray(plan.make_plan(qlay, lay, split).fwd_rows)[0, :, 0]
+  assert (counts.min() < key_splits) == (key_splits == 7), counts
+  one = block_sparse.attend(q, k, v, qlay, lay, block_sizes=TILES)
+  np.testing.assert_allclose(ours[0], one, atol=2e-5, rtol=2e-5)
+
+
 def test_errors_name_the_values():
   lay = batch_layout(0, 1, 1, 16, "range")
   q = jnp.zeros((1, 16, 3, 32))
@@ -178,6 +209,8 @@ def test_errors_name_the_values():
                         block_sizes=block_sparse.BlockSizes(block_q=24))
   with pytest.raises(ValueError, match="dkv_splits=4 .* head dim 32"):
     block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(dkv_splits=4))
+  with pytest.raises(ValueError, match="fwd_key_splits=0 must be >= 1"):
+    block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(fwd_key_splits=0))
 
 
 @pytest.mark.slow

@@ -430,6 +430,37 @@ def test_decode_kernel_writes_the_cache_xla_writes(params, cache_fns):
   assert CFG.advance_backend == "xla" and cfgs["decode"].advance_backend == "decode"
 
 
+def test_block_sparse_kernel_takes_each_call_sites_tiles(params, monkeypatch):
+  """With the pallas backend, the cache-writing pass runs the kernel with
+  ``advance_attention_blocks`` over ``attention_blocks`` (fields left out kept) and the
+  packed training pass with ``attention_blocks`` alone; a bad field is refused when the
+  config is made."""
+  from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
+  cfg = CFG.replace(attention="pallas", attention_blocks="BlockSizes(block_q=32, block_k=16)",
+                    advance_attention_blocks="fwd_key_splits=3, block_k=32")
+  seen = []
+  real = block_sparse.attend
+
+  def record(*a, block_sizes=None, **kw):
+    seen.append(block_sizes)
+    return real(*a, block_sizes=block_sizes, **kw)
+
+  monkeypatch.setattr(block_sparse, "attend", record)
+  ep = _episode(cfg, 1)
+  tok = policy.encode_observation(cfg, params, ep["images"][0], ep["proprio"][0])
+  jax.make_jaxpr(lambda p, c_: cache_lib.advance(cfg, p, c_, ep["actions"][0], np.zeros((2,), bool), tok,
+                                                 ep["tokens"], ep["token_mask"], np.zeros((2,), np.int32),
+                                                 "fast"))(params, cache_lib.reset(cfg, 2))
+  assert set(seen) == {BlockSizes(block_q=32, block_k=32, fwd_key_splits=3)}
+  seen.clear()
+  jax.make_jaxpr(lambda p: policy.loss(cfg, p, batch_lib.fake_batch(cfg, 2), jax.random.key(0)))(params)
+  assert set(seen) == {BlockSizes(block_q=32, block_k=16)}
+  with pytest.raises(ValueError, match="advance_attention_blocks: .*unknown field 'splits'"):
+    CFG.replace(advance_attention_blocks="splits=2")
+  with pytest.raises(ValueError, match="unknown site 'prefix'"):
+    CFG.blocks("prefix")
+
+
 def test_decode_kernel_takes_each_call_sites_tiles(params, monkeypatch):
   """With the decode backend at both call sites, the cache-writing pass runs the kernel
   with ``advance_decode_tiles`` and the denoising steps with ``act_decode_tiles``; a bad

@@ -34,6 +34,10 @@ class BlockSizes:
   ``dkv_group_loop`` (GQA only): one dK/dV program per KV head loops over its query
   heads and sums their contributions in registers, instead of one program per query
   head writing a float32 partial that XLA sums (Hq / Hkv times fewer programs, no partials).
+  ``fwd_key_splits`` = S > 1 gives each (q tile, head) of the forward S programs, each
+  over an even share of its active k tiles, whose float32 outputs and log-sum-exps one
+  softmax merges (flash-decoding's split over keys): for calls with fewer (q tile, head)
+  pairs than the GPU has SMs, such as one frame's queries against the cache.
   """
   block_q: int = 128
   block_k: int = 64
@@ -50,6 +54,7 @@ class BlockSizes:
   dkv_splits: int = 1
   dkv_key_major: bool = False
   dkv_group_loop: bool = False
+  fwd_key_splits: int = 1
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
@@ -67,10 +72,10 @@ class BlockSizes:
                num_warps_dkv=8, num_stages_dkv=3, dkv_key_major=True)
 
   @classmethod
-  def parse(cls, text: str) -> "BlockSizes":
+  def parse(cls, text: str, defaults: "BlockSizes | None" = None) -> "BlockSizes":
     """The inverse of ``repr``: ``BlockSizes(block_q=128, ..., dkv_key_major=True)`` (as
     the tuner logs and benchmarks/mask_kernels.py's JSON store it); fields left out keep
-    their class defaults."""
+    ``defaults``' values, or the class defaults."""
     names = [f.name for f in dataclasses.fields(cls)]
     body = text.strip()
     if body.startswith(f"{cls.__name__}(") and body.endswith(")"):
@@ -88,7 +93,7 @@ class BlockSizes:
       else:
         raise ValueError(f"BlockSizes.parse: {name}={value!r} in {text!r} is not an int "
                          "or True/False")
-    return cls(**kwargs)
+    return dataclasses.replace(defaults, **kwargs) if defaults is not None else cls(**kwargs)
 
   @property
   def dkv_launch(self) -> tuple[int, int]:

@@ -9,7 +9,8 @@ Any memory order and any Lq, Lk: ``kernels.plan`` sorts the tokens into range or
 **Kernels** (Triton via ``pl.pallas_call``; ``interpret=True`` on CPU), FlashAttention-2
 style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
 ``block_sparse_fwd`` grid (q tiles, B, Hq) loops over active k tiles and writes o and
-the log-sum-exp; the backward runs ``block_sparse_dq`` (grid over q tiles, same lists)
+the log-sum-exp (with ``BlockSizes.fwd_key_splits`` = S, grid (q tiles, B, Hq * S): each
+program a share of the k tiles, merged by one softmax in XLA); the backward runs ``block_sparse_dq`` (grid over q tiles, same lists)
 and ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
 GQA partials are summed by XLA). Inside a tile the exact mask is recomputed from the
 ranges (``bq + 2*bk`` ints), never read from a dense L x L array. Tile shapes:
@@ -77,8 +78,11 @@ def _dot(a, b, contract):
 
 
 def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
-                o_ref, lse_ref, *, scale: float, bq: int, bk: int):
+                o_ref, lse_ref, *, scale: float, bq: int, bk: int, splits: int):
   # q/o tiles [bq, E]; k/v the whole [Lk, E] of this (batch, kv head); lse [bq].
+  # ``splits`` > 1: this program takes part ``program_id(2) % splits`` of the q tile's list
+  # (an even share of its active k tiles) and writes that part's normalised output and
+  # log-sum-exp, _NEG where the part saw no allowed key (``_combine_parts`` merges them).
   i = pl.program_id(0)
   q = q_ref[...]
   k_end = k_end_ref[...]
@@ -104,15 +108,22 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
 
   init = (jnp.zeros(q.shape, jnp.float32), jnp.full((bq,), -jnp.inf, jnp.float32),
           jnp.zeros((bq,), jnp.float32))
-  n_partial = list_ref[1]
-  carry = lax.fori_loop(0, n_partial, functools.partial(body, masked=True), init)
-  o, m, l = lax.fori_loop(n_partial, list_ref[0], functools.partial(body, masked=False),
+  n_partial, count = list_ref[1], list_ref[0]
+  lo, hi = 0, count
+  if splits > 1:
+    part = lax.rem(pl.program_id(2), splits)
+    lo, hi = lax.div(count * part, splits), lax.div(count * (part + 1), splits)
+  # The list holds the masked tiles first: [lo, hi) meets them, then the full ones.
+  carry = lax.fori_loop(lo, jnp.minimum(hi, n_partial), functools.partial(body, masked=True),
+                        init)
+  o, m, l = lax.fori_loop(jnp.maximum(lo, n_partial), hi, functools.partial(body, masked=False),
                           carry)
-  # A row that saw no allowed key keeps m <= _NEG: zero output, lse 0 (so p = 0 in bwd).
+  # A row that saw no allowed key keeps m <= _NEG: zero output, lse 0 (so p = 0 in bwd);
+  # in a part of a split list, lse _NEG (no weight when the parts are merged).
   empty = m <= 0.5 * _NEG
   l = jnp.where(empty, 1.0, l)
   o_ref[...] = jnp.where(empty[:, None], 0.0, o / l[:, None]).astype(o_ref.dtype)
-  lse_ref[...] = jnp.where(empty, 0.0, m + jnp.log2(l))
+  lse_ref[...] = jnp.where(empty, 0.0 if splits == 1 else _NEG, m + jnp.log2(l))
 
 
 def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
@@ -206,33 +217,59 @@ def _params(num_warps, num_stages):
 
 
 def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, rows):
+  """(o [B, Lq, Hq, E] in q's dtype, lse [B, Hq, Lq] float32, base 2). With
+  ``fwd_key_splits`` = S > 1, S programs share each (q tile, head)'s k tiles and
+  ``_combine_parts`` merges their outputs."""
   bs = cfg.blocks
   b, lq, hq, e = q.shape
   lk = k.shape[1]
-  bq, bk, g = bs.block_q, bs.block_k, cfg.groups
+  bq, bk, g, ns = bs.block_q, bs.block_k, cfg.groups, bs.fwd_key_splits
   nk1 = rows.shape[-1]
-  return pl.pallas_call(
-      functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk),
-      grid=(lq // bq, b, hq),
+  # Grid axis 2 counts (head, part) pairs: head = h // ns, part = h % ns.
+  head = lambda h: lax.div(h, ns)
+  if ns == 1:
+    out_specs = [pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+                 pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i))]
+    out_shape = [jax.ShapeDtypeStruct(q.shape, q.dtype),
+                 jax.ShapeDtypeStruct((b, hq, lq), jnp.float32)]
+  else:
+    out_specs = [pl.BlockSpec((None, None, bq, None, e),
+                              lambda i, z, h: (z, lax.rem(h, ns), i, head(h), 0)),
+                 pl.BlockSpec((None, None, None, bq),
+                              lambda i, z, h: (z, lax.rem(h, ns), head(h), i))]
+    out_shape = [jax.ShapeDtypeStruct((b, ns, lq, hq, e), jnp.float32),
+                 jax.ShapeDtypeStruct((b, ns, hq, lq), jnp.float32)]
+  o, lse = pl.pallas_call(
+      functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk, splits=ns),
+      grid=(lq // bq, b, hq * ns),
       in_specs=[
           pl.BlockSpec((None, None, nk1), lambda i, z, h: (z, i, 0)),
           pl.BlockSpec((None, bq), lambda i, z, h: (z, i)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
-          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
-          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
-          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
+          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, head(h), 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(head(h), g), 0)),
+          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(head(h), g), 0)),
       ],
-      out_specs=[
-          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
-          pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i)),
-      ],
-      out_shape=[jax.ShapeDtypeStruct(q.shape, q.dtype),
-                 jax.ShapeDtypeStruct((b, hq, lq), jnp.float32)],
+      out_specs=out_specs,
+      out_shape=out_shape,
       compiler_params=_params(bs.num_warps, bs.num_stages),
       interpret=cfg.interpret,
       name="block_sparse_fwd",
   )(rows, k_end, q_start, q_end, q, k, v)
+  return (o, lse) if ns == 1 else _combine_parts(o, lse, q.dtype)
+
+
+def _combine_parts(o_parts: at.Float[at.Array, "B S Lq Hq E"], lse_parts: at.Float[at.Array, "B S Hq Lq"],
+                   dtype) -> tuple[at.Float[at.Array, "B Lq Hq E"], at.Float[at.Array, "B Hq Lq"]]:
+  """One softmax from S parts over disjoint key sets: each part's output weighted by
+  2^(lse_part - lse), lse = log2 sum_parts 2^lse_part. Rows no part saw: zeros, lse 0."""
+  m = lse_parts.max(axis=1)                                          # [B, Hq, Lq]
+  empty = m <= 0.5 * _NEG
+  w = jnp.exp2(lse_parts - m[:, None])
+  total = w.sum(axis=1)
+  o = jnp.einsum("BSHQ,BSQHE->BQHE", w / total[:, None], o_parts)
+  return o.astype(dtype), jnp.where(empty, 0.0, m + jnp.log2(total))
 
 
 def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o, lse, do):
@@ -380,6 +417,9 @@ def _check_inputs(q, k, v, q_layout, k_layout, blocks):
   if ns < 1 or ns & (ns - 1) or e_p // ns < 16:
     raise ValueError(f"block_sparse.attend: dkv_splits={ns} must be a power of two that "
                      f"leaves parts of >= 16 of the padded head dim {e_p}")
+  if blocks.fwd_key_splits < 1:
+    raise ValueError(f"block_sparse.attend: fwd_key_splits={blocks.fwd_key_splits} must be >= 1 "
+                     "(1 = one program per query tile and head)")
 
 
 def attend(

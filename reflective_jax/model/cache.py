@@ -113,7 +113,7 @@ def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCach
   static = None if cfg.ring_cache else tuple(np.concatenate([a, a[start:start + n]]) for a in lay.cache[:2])
   _, _, kv = transformer.decode(cfg, params["decoder"], embeds, None, None, tokens,
                                 ext_kv=(cache.k, cache.v), static=static,
-                                backend=cfg.advance_backend)
+                                backend=cfg.advance_backend, site="advance")
   return cache.replace(k=put(cache.k, kv[0].astype(cache.k.dtype), 2),
                        v=put(cache.v, kv[1].astype(cache.v.dtype), 2), roles=roles_after,
                        embeds=put(cache.embeds, embeds.astype(cache.embeds.dtype), 1))
@@ -124,7 +124,7 @@ def recompute(cfg: ModelConfig, params, cache: KVCache) -> KVCache:
   tokens = _cache_tokens(cfg, cache)
   static = None if cfg.ring_cache else layout_lib.make_layout(cfg).cache[:2]
   _, _, kv = transformer.decode(cfg, params["decoder"], cache.embeds, None, None, tokens,
-                                static=static, backend=cfg.advance_backend)
+                                static=static, backend=cfg.advance_backend, site="advance")
   return cache.replace(k=kv[0].astype(cache.k.dtype), v=kv[1].astype(cache.v.dtype))
 
 

@@ -21,6 +21,9 @@ ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas", "spl
 # The cache's inference passes (forward only) may also use the split-key kernel.
 ACT_ATTENTION_BACKENDS: tuple[str, ...] = ATTENTION_BACKENDS + ("decode",)
 EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
+# Where the decoder attends: over a whole packed sequence (training, the uncached
+# policy), in the passes that write the KV cache, or in act's denoising steps.
+ATTENTION_SITES: tuple[str, ...] = ("packed", "advance", "act")
 # jax.checkpoint_policies by name: from least memory (recompute all) to most, and
 # "attention_saveable": keep only the block-sparse kernel's forward residuals (its k, v,
 # output and logsumexp, ``ATTENTION_RESIDUAL``), so the backward recomputes the layer's
@@ -108,6 +111,11 @@ class ModelConfig:
   # class defaults; ``benchmarks/mask_kernels.py --tune`` prints one); "" =
   # ``BlockSizes.for_head_dim(head_dim)``, the measured defaults.
   attention_blocks: str = ""
+  # The pallas tiles of the passes that write the cache (advance, commit, observe,
+  # recompute) as ``repr(BlockSizes)`` fields; those left out keep ``attention_blocks``'
+  # (e.g. "fwd_key_splits=4": one frame's queries fill few (q tile, head) programs, and
+  # splitting their keys fills the GPU). "" = ``attention_blocks``.
+  advance_attention_blocks: str = ""
   # Tiles of the split-key kernel (``kernels/decode.py``) where ``act_attention`` or
   # ``advance_attention`` is "decode", as "BLOCK_K,KEYS_PER_SPLIT,ROWS_PER_TILE,NUM_WARPS"
   # (``DecodeBlocks.TILE_FIELDS``; trailing fields may be left out). act's 10-odd queries
@@ -150,8 +158,8 @@ class ModelConfig:
     if self.pad_prefix_to < 1:
       raise ValueError(f"ModelConfig.pad_prefix_to must be >= 1 (1 = no padding), got "
                        f"{self.pad_prefix_to}")
-    if self.attention_blocks:
-      self.blocks()   # raises a ValueError naming the bad field
+    for site in ("packed", "advance"):
+      self.blocks(site)   # raises a ValueError naming the bad field
     for site in ("act", "advance"):
       self.decode_tiles(site)   # raises a ValueError naming the bad field
     if self.remat_policy not in REMAT_POLICIES:
@@ -161,12 +169,21 @@ class ModelConfig:
                        f"block-sparse kernel, which attention={self.attention!r} does not run; "
                        "set attention='pallas' or choose another remat_policy")
 
-  def blocks(self) -> BlockSizes:
-    """The pallas kernels' tile shapes: ``attention_blocks`` parsed, or the defaults for
-    ``head_dim``."""
-    if self.attention_blocks:
-      return BlockSizes.parse(self.attention_blocks)
-    return BlockSizes.for_head_dim(self.head_dim)
+  def blocks(self, site: str = "packed") -> BlockSizes:
+    """The pallas kernels' tile shapes at ``site``: "packed" (training and every pass over
+    a whole packed sequence) ``attention_blocks`` parsed, or the defaults for
+    ``head_dim``; "advance" (the cache-writing passes) those with
+    ``advance_attention_blocks``' fields; "act" as "packed"."""
+    if site not in ATTENTION_SITES:
+      raise ValueError(f"ModelConfig.blocks: unknown site {site!r}; valid: {ATTENTION_SITES}")
+    packed = (BlockSizes.parse(self.attention_blocks) if self.attention_blocks
+              else BlockSizes.for_head_dim(self.head_dim))
+    if site == "advance" and self.advance_attention_blocks:
+      try:
+        return BlockSizes.parse(self.advance_attention_blocks, defaults=packed)
+      except ValueError as e:
+        raise ValueError(f"ModelConfig.advance_attention_blocks: {e}") from None
+    return packed
 
   def decode_tiles(self, site: str) -> tuple[int, ...]:
     """``act_decode_tiles`` (``site`` "act") or ``advance_decode_tiles`` ("advance") as ints,

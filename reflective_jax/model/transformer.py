@@ -198,8 +198,6 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   k = attention.apply_rope(jnp.concatenate(ks, axis=1), q_tok.pos)   # RoPE is per position
   v = jnp.concatenate(vs, axis=1)
   kw = dict(prepared or {})
-  if backend == "pallas":   # the tiles the plan was made with (``prepare``)
-    kw["block_sizes"] = cfg.blocks()
   split = ext_kv is not None and cfg.split_cache_attention and backend == "xla"
   if ext_kv is not None:
     ext_k = ext_kv[0].astype(dtype)
@@ -248,6 +246,7 @@ def decode(
     backend: str | None = None,
     prepared: dict | None = None,
     modulation: dict | None = None,
+    site: str = "packed",
 ):
   """Runs all layers. ``tokens`` covers [ext cache (S) | prefix (Lp) | query (Lq)];
   ``static`` is their numpy (frame ids, roles) before PAD is applied (read by ``splash``);
@@ -257,7 +256,8 @@ def decode(
   denoising step, where ``decode`` is valid too). What the backend derives from the
   layouts alone (the dense mask of ``xla`` and ``cudnn``, the ``pallas`` kernel's plan) is
   built once here, not once per layer (``attention.prepare``), unless the caller passes it
-  as ``prepared`` (built once for several calls over the same layouts). ``modulation``:
+  as ``prepared`` (built once for several calls over the same layouts); ``site``: which
+  call this is (``configs.ATTENTION_SITES``), for the kernels' tiles. ``modulation``:
   the query stream's adaRMSNorm modulations (``modulations``), used instead of ``cond``.
   ``params``: stacked (``cfg.scan_layers`` says whether a loop runs them) or
   ``serving_layers`` (always run layer by layer).
@@ -272,7 +272,7 @@ def decode(
 
   backend = backend or cfg.attention
   if prepared is None:
-    prepared = prepare(cfg, tokens, n_ext, backend)
+    prepared = prepare(cfg, tokens, n_ext, backend, site)
 
   def body(carry, layer_in):
     xp_, xq_ = carry
@@ -302,14 +302,20 @@ def decode(
   return xp, xq, kv
 
 
-def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str, site: str = "advance") -> dict:
+def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str, site: str = "packed") -> dict:
   """``attention.prepare`` for ``decode``'s layouts: queries are ``tokens`` after the first
-  ``n_ext`` (the external cache), keys all of them. For the ``decode`` backend, the tiles
-  of ``site`` ("act": the denoising steps; "advance": the passes that write the cache;
-  ``ModelConfig.decode_tiles``)."""
+  ``n_ext`` (the external cache), keys all of them; with the tiles of ``site``
+  (``configs.ATTENTION_SITES``): for ``pallas`` ``cfg.blocks(site)`` (the plan is made
+  for them, and they go with it), for ``decode`` ``cfg.decode_tiles(site)`` ("act" or
+  "advance" only)."""
   kw = attention.prepare(backend, (tokens.frame[:, n_ext:], tokens.role[:, n_ext:]),
-                         (tokens.frame, tokens.role), cfg.blocks())
+                         (tokens.frame, tokens.role), cfg.blocks(site))
+  if backend == "pallas":
+    kw["block_sizes"] = cfg.blocks(site)
   if backend == "decode":
+    if site == "packed":
+      raise ValueError("attention backend 'decode' serves the cache's calls only (site 'act' or "
+                       "'advance'), not a packed sequence; use another backend there")
     kw["blocks"] = decode_kernel.DecodeBlocks().with_tiles(*cfg.decode_tiles(site))
   return kw
 
