@@ -195,6 +195,21 @@ def test_forward_key_splits_match_reference(key_splits):
   np.testing.assert_allclose(ours[0], one, atol=2e-5, rtol=2e-5)
 
 
+@pytest.mark.parametrize("key_splits", [1, 3])
+def test_forward_lowers_to_triton_for_cuda(key_splits):
+  """The forward's Pallas-to-Triton lowering runs here too (jax lowers for CUDA without a
+  GPU): one Triton call whose grid holds (q tiles, B, Hq x key splits) programs."""
+  lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
+  q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
+  k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
+  blocks = dataclasses.replace(TILES, fwd_key_splits=key_splits)
+  fwd = jax.jit(lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
+                                                       interpret=False))
+  text = fwd.trace(q, k, k).lower(lowering_platforms=("cuda",)).as_text()
+  assert text.count("__gpu$xla.gpu.triton") == 1
+  assert f"grid_x = 4 : i32, grid_y = 1 : i32, grid_z = {4 * key_splits} : i32" in text
+
+
 def test_errors_name_the_values():
   lay = batch_layout(0, 1, 1, 16, "range")
   q = jnp.zeros((1, 16, 3, 32))
