@@ -3,7 +3,11 @@
 # mujoco, grain and tyro: carry a .whl/ folder of wheels for them and for
 # docstring-parser, typeguard, shtab and tokamax). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
-# Stages: checks mask mask8 decode kv_small kv_graphs kv_base kv_serving_small kv_serving_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
+# Stages: checks mask mask8 decode advance kv_small kv_graphs kv_base kv_serving_small kv_serving_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
+# advance: base's cache-writing attention call alone, the block-sparse kernel over a sweep of
+#   fwd_key_splits; it writes the fastest as $OUT/advance_blocks.txt, which the kv_serving_*
+#   stages then run as --advance-blocks rows beside fwd_key_splits=4 (base) and =3 (small);
+#   its 150 s limit is not yet measured.
 # $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
 #   to a stage's command; each stage's full command is the first line of $OUT/STAGE.log.
 # A stage may carry a tag, STAGE.TAG (e.g. train.cublas), to run it again in another process:
@@ -45,13 +49,18 @@ mkdir -p "$S/xprof/cli"; touch "$S/xprof/__init__.py" "$S/xprof/cli/__init__.py"
 echo 'get_kernel_stats_tool = None' > "$S/xprof/cli/tools.py"
 export PYTHONPATH="$S:$PWD" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.95}
 nvidia-smi -L | tee "$OUT/device.txt"
+# DEFAULT, and the advance stage's fastest block-sparse fields if it ran and they differ.
+advance_blocks() {
+  local best; best=$(tr -d '\n' 2>/dev/null < "$OUT/advance_blocks.txt")
+  echo "$1"; [ -n "$best" ] && [ "$best" != "$1" ] && echo "$best"; return 0
+}
 for spec in "$@"; do
   stage=${spec%%:*}; limit=${spec#*:}; tag=""
   case $stage in *.*) tag=${stage#*.}; stage=${stage%%.*} ;; esac
   if [ "$limit" = "$spec" ]; then   # default limits, from H100 runs on 2026-12-12 (see header)
     case $stage in
       mask) limit=300 ;; mask8) limit=120 ;; decode) limit=180 ;; kv_small) limit=200 ;; kv_graphs) limit=120 ;; kv_base) limit=400 ;;
-      kv_serving_small) limit=120 ;; kv_serving_base) limit=300 ;;
+      kv_serving_small) limit=120 ;; kv_serving_base) limit=300 ;; advance) limit=150 ;;
       packed) limit=300 ;; train) limit=420 ;; env) limit=150 ;; eval) limit=300 ;;
       data) limit=120 ;; paper) limit=540 ;; *) limit=120 ;;
     esac
@@ -64,8 +73,9 @@ for spec in "$@"; do
     kv_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 2 4 8 --modes fast exact full --parts --write --plot benchmarks/kv_cache_latency.png" ;;
     kv_graphs) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes fast 'fast, split' --cuda-graphs --plot $OUT/kv_graphs.png" ;;
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
-    kv_serving_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes fast 'fast, serving weights' 'fast, decode, serving weights' --iters 20" ;;
-    kv_serving_base) cmd="python3 benchmarks/kv_cache.py --models base --ks 1 8 --modes 'fast, pallas advance, layers unrolled' 'fast, pallas advance, serving weights' 'fast, decode, pallas advance, serving weights' --iters 10" ;;
+    advance) cmd="python3 benchmarks/decode_kernel.py --model base --ks 1 8 --calls advance --candidates 64,256,32,4 --best-pallas $OUT/advance_blocks.txt" ;;
+    kv_serving_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes 'fast, decode, serving weights' 'fast, decode, decode advance, serving weights' 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=3) --iters 20" ;;
+    kv_serving_base) cmd="python3 benchmarks/kv_cache.py --models base --ks 1 8 --modes 'fast, pallas advance, serving weights' 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=4) --iters 10" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
     train) cmd="python3 benchmarks/train_throughput.py" ;;
     checks) cmd="env JAX_PLATFORMS= python3 -m pytest -m gpu tests/test_kernels.py -q" ;;
