@@ -5,7 +5,7 @@
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
 # Stages: checks mask mask8 decode advance kv_small kv_graphs kv_base kv_serving_small kv_serving_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
 # advance: base's cache-writing attention call alone, the block-sparse kernel over a sweep of
-#   fwd_key_splits; it writes the fastest as $OUT/advance_blocks.txt, which the kv_serving_*
+#   fwd_key_splits; it writes base's fastest as $OUT/advance_blocks.txt, which both kv_serving_*
 #   stages then run as --advance-blocks rows beside fwd_key_splits=4 (base) and =3 (small);
 #   its 150 s limit is not yet measured.
 # $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
