@@ -75,7 +75,7 @@ for spec in "$@"; do
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
     advance) cmd="python3 benchmarks/decode_kernel.py --model base --ks 1 8 --calls advance --candidates 64,256,32,4 --best-pallas $OUT/advance_blocks.txt" ;;
     kv_serving_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes 'fast, decode, serving weights' 'fast, decode, decode advance, serving weights' 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=3) --iters 20" ;;
-    kv_serving_base) cmd="python3 benchmarks/kv_cache.py --models base --ks 1 8 --modes 'fast, pallas advance, serving weights' 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=4) --iters 10" ;;
+    kv_serving_base) cmd="python3 benchmarks/kv_cache.py --models base --ks 1 8 --modes 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=4) --iters 10" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
     train) cmd="python3 benchmarks/train_throughput.py" ;;
     checks) cmd="env JAX_PLATFORMS= python3 -m pytest -m gpu tests/test_kernels.py -q" ;;
