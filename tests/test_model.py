@@ -397,11 +397,14 @@ def test_decode_kernel_writes_the_cache_xla_writes(params, cache_fns):
   that write the cache gives, through two evictions of either mode, the keys and values
   the xla backend gives where live, and the same actions; so does a ring cache with the
   kernel in every cache pass (the training backend left at 'pallas', which the ring
-  alone would refuse)."""
+  alone would refuse); so does the block-sparse kernel with its keys split over 3 programs
+  per query tile (``advance_attention_blocks``)."""
   enc = cache_fns[0]
   cfgs = {"xla": CFG, "decode": CFG.replace(advance_attention="decode"),
           "ring": CFG.replace(ring_cache=True, attention="pallas", advance_attention="decode",
-                              act_attention="decode")}
+                              act_attention="decode"),
+          "split keys": CFG.replace(attention="pallas", act_attention="xla",
+                                    advance_attention_blocks="fwd_key_splits=3")}
   adv = {n: jax.jit(lambda p, c, a, h, o, tk, tm, st, m, cfg=cfg: cache_lib.advance(cfg, p, c, a, h, o, tk, tm, st, m),
                     static_argnums=8) for n, cfg in cfgs.items()}
   act = {n: jax.jit(lambda p, c, n_, cfg=cfg: cache_lib.act(cfg, p, c, n_, num_steps=2)) for n, cfg in cfgs.items()}
@@ -414,13 +417,14 @@ def test_decode_kernel_writes_the_cache_xla_writes(params, cache_fns):
               np.full((2,), i * CFG.chunk, np.int32))
       caches = {n: adv[n](params, c, *args, m) for n, c in caches.items()}
       live = (np.asarray(caches["xla"].roles) != Role.PAD)[None, :, :, None, None]
-      np.testing.assert_array_equal(np.asarray(caches["decode"].roles), np.asarray(caches["xla"].roles))
-      for name in ("k", "v"):
-        np.testing.assert_allclose(np.where(live, np.asarray(getattr(caches["decode"], name), np.float32), 0),
-                                   np.where(live, np.asarray(getattr(caches["xla"], name), np.float32), 0),
-                                   atol=1e-5, err_msg=f"{m}, step {i}: {name}")
+      for n in ("decode", "split keys"):
+        np.testing.assert_array_equal(np.asarray(caches[n].roles), np.asarray(caches["xla"].roles))
+        for name in ("k", "v"):
+          np.testing.assert_allclose(np.where(live, np.asarray(getattr(caches[n], name), np.float32), 0),
+                                     np.where(live, np.asarray(getattr(caches["xla"], name), np.float32), 0),
+                                     atol=1e-5, err_msg=f"{m}, step {i}: {name}, {n}")
     want = np.asarray(act["xla"](params, caches["xla"], ep["noise"]))
-    for n in ("decode", "ring"):
+    for n in ("decode", "ring", "split keys"):
       np.testing.assert_allclose(np.asarray(act[n](params, caches[n], ep["noise"])), want,
                                  atol=1e-5, err_msg=f"{m}: act, {n}")
   with pytest.raises(ValueError, match="ring_cache.*advance_attention='pallas'"):
