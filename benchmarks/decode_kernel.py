@@ -114,6 +114,18 @@ def name(c: decode.DecodeBlocks) -> str:
   return "decode " + ",".join(map(str, c.tiles()))
 
 
+def write_fastest(path: str, flag: str, missing: str, line: str | None) -> None:
+  """Writes ``line`` to ``path`` (the ``flag`` option's file; "" = not asked for), or says
+  why not when no row ran (``line`` None)."""
+  if not path:
+    return
+  if line is None:
+    print(f"{flag}: {missing}; {path} not written")
+    return
+  with open(path, "w") as f:
+    f.write(line + "\n")
+
+
 DEFAULT_PALLAS_BLOCKS = ("", "fwd_key_splits=2", "fwd_key_splits=3", "fwd_key_splits=4",
                          "fwd_key_splits=5", "fwd_key_splits=6", "fwd_key_splits=8")
 
@@ -166,20 +178,12 @@ def main(argv=None):
     print(f"fastest decode tiles, K={k} {call}: {name(blocks)} ({ms * 1e3:.1f} us)")
   for k, (ms, label, _) in best_pallas.items():
     print(f"fastest block-sparse row, K={k} advance: {label} ({ms * 1e3:.1f} us)")
-  if args.best_pallas:
-    fastest = best_pallas.get(max(args.ks))
-    if fastest is None:
-      print(f"--best-pallas: no block-sparse row ran at K={max(args.ks)}; {args.best_pallas} not written")
-    else:
-      with open(args.best_pallas, "w") as f:
-        f.write(fastest[2] + "\n")
-  if args.best:
-    fastest = best.get((max(args.ks), "advance"))
-    if fastest is None:
-      print(f"--best: no decode candidate ran for the advance at K={max(args.ks)}; {args.best} not written")
-    else:
-      with open(args.best, "w") as f:
-        f.write(" ".join(map(str, fastest[1].tiles())) + "\n")
+  kmax = max(args.ks)
+  fastest_pallas, fastest_decode = best_pallas.get(kmax), best.get((kmax, "advance"))
+  write_fastest(args.best_pallas, "--best-pallas", f"no block-sparse row ran at K={kmax}",
+                fastest_pallas and fastest_pallas[2])
+  write_fastest(args.best, "--best", f"no decode candidate ran for the advance at K={kmax}",
+                fastest_decode and " ".join(map(str, fastest_decode[1].tiles())))
   cmd = "python benchmarks/decode_kernel.py " + shlex.join(argv if argv is not None else sys.argv[1:])
   text = ("## Cache attention calls alone (`benchmarks/decode_kernel.py`)\n\n" + common.header(cmd)
           + f"- {args.model}: one layer's call, batch 1, bf16, median of {args.iters} samples of "

@@ -493,6 +493,9 @@ def test_decode_kernel_takes_each_call_sites_tiles(params, monkeypatch):
   assert {t for _, t in seen} == {(16, 32, 16, 4)} and {n for n, _ in seen} == {CFG.chunk}
   with pytest.raises(ValueError, match=r"act_decode_tiles='64,x'.*1 to 4 positive integers"):
     CFG.replace(act_decode_tiles="64,x")
+  ids = jnp.zeros((1, 8), jnp.int32)   # a packed pass has no cache for the kernel to split
+  with pytest.raises(ValueError, match="backend 'decode' serves the cache's calls only"):
+    transformer.prepare(cfg, transformer.Tokens(ids, ids, ids), 0, "decode")
 
 
 def test_serving_params_give_the_cache_and_actions_of_the_stacked_params(params, cache_fns):

@@ -308,10 +308,11 @@ def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str, site: st
   (``configs.ATTENTION_SITES``): for ``pallas`` ``cfg.blocks(site)`` (the plan is made
   for them, and they go with it), for ``decode`` ``cfg.decode_tiles(site)`` ("act" or
   "advance" only)."""
+  blocks = cfg.blocks(site)
   kw = attention.prepare(backend, (tokens.frame[:, n_ext:], tokens.role[:, n_ext:]),
-                         (tokens.frame, tokens.role), cfg.blocks(site))
+                         (tokens.frame, tokens.role), blocks)
   if backend == "pallas":
-    kw["block_sizes"] = cfg.blocks(site)
+    kw["block_sizes"] = blocks
   if backend == "decode":
     if site == "packed":
       raise ValueError("attention backend 'decode' serves the cache's calls only (site 'act' or "
