@@ -232,14 +232,17 @@ _PRESETS: dict[str, ModelConfig] = {
     "small": ModelConfig(
         name="small", image_size=64, patch_size=8, vit_width=256, vit_depth=4, vit_heads=4,
         vit_mlp_dim=1024, width=512, depth=6, num_heads=8, num_kv_heads=1, head_dim=64,
-        mlp_dim=2048, expert_width=256, expert_mlp_dim=1024, dtype="bfloat16"),
+        mlp_dim=2048, expert_width=256, expert_mlp_dim=1024, dtype="bfloat16",
+        advance_attention_blocks="fwd_key_splits=3"),
     # Gemma-2B VLM + SigLIP So400m/14 @224 + a width-1024 action expert (~300M).
+    # advance_attention_blocks of both: the fastest key split of the cache step's
+    # block-sparse advance on an H200 (2026-12-24, benchmarks/RESULTS.md, KV cache).
     "base": ModelConfig(
         name="base", image_size=224, patch_size=14, vit_width=1152, vit_depth=27, vit_heads=16,
         vit_mlp_dim=4304, width=2048, depth=18, num_heads=8, num_kv_heads=1, head_dim=256,
         mlp_dim=16384, expert_width=1024, expert_mlp_dim=4096, vocab_size=257152,
         max_lang_tokens=48, dtype="bfloat16", remat=True, vit_bias=True, ada_bias=True,
-        openpi_time=True),
+        openpi_time=True, advance_attention_blocks="fwd_key_splits=5"),
 }
 
 
