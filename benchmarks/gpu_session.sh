@@ -6,8 +6,8 @@
 # Stages: checks mask mask8 decode advance kv_small kv_graphs kv_base kv_serving_small kv_serving_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
 # advance: base's cache-writing attention call alone, the block-sparse kernel over a sweep of
 #   fwd_key_splits; it writes base's fastest as $OUT/advance_blocks.txt, which both kv_serving_*
-#   stages then run as --advance-blocks rows beside fwd_key_splits=4 (base) and =3 (small);
-#   its 150 s limit is not yet measured.
+#   stages then run as --advance-blocks rows beside the unsplit kernel (fwd_key_splits=1; the
+#   presets' own advance_attention_blocks are the plain rows). H200 and H100, 2026-12-24: 64-82 s.
 # $STAGE_ARGS (upper case, e.g. TRAIN_ARGS="--experiments base_pi05 --batch-sizes 4") is appended
 #   to a stage's command; each stage's full command is the first line of $OUT/STAGE.log.
 # A stage may carry a tag, STAGE.TAG (e.g. train.cublas), to run it again in another process:
@@ -35,6 +35,8 @@
 #   `base` in kv_cache.py compiles each (mode, K) in ~25-35 s.
 # H200, 2026-12-24: kv_cache.py `base` with 2 serving-weights modes at K=1/8 took 59 s,
 #   `small` with 3 modes 27 s (`kv_serving_*` run those rows, the goal's same-run ratios).
+#   With --advance-blocks rows: kv_serving_base (3 rows) 98 s on an H200 and 160 s on an H100,
+#   kv_serving_small (5 rows, H200) about 40 s, (4 rows and a profile of one mode, H100) about 70 s.
 # GPU memory: jax takes $XLA_PYTHON_CLIENT_MEM_FRACTION of the card, 0.95 unless set: a
 #   base_pi05 step (72.0 GiB peak) does not fit an H100 at 0.9 (2026-12-23).
 # A stage cut by its limit keeps only what it printed: every script prints each row as it
@@ -52,7 +54,7 @@ nvidia-smi -L | tee "$OUT/device.txt"
 # DEFAULT, and the advance stage's fastest block-sparse fields if it ran and they differ.
 advance_blocks() {
   local best; best=$(tr -d '\n' 2>/dev/null < "$OUT/advance_blocks.txt")
-  echo "$1"; [ -n "$best" ] && [ "$best" != "$1" ] && echo "$best"; return 0
+  printf '%s' "$1"; [ -n "$best" ] && [ "$best" != "$1" ] && printf ' %s' "$best"; echo; return 0
 }
 for spec in "$@"; do
   stage=${spec%%:*}; limit=${spec#*:}; tag=""
@@ -74,8 +76,8 @@ for spec in "$@"; do
     kv_graphs) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes fast 'fast, split' --cuda-graphs --plot $OUT/kv_graphs.png" ;;
     kv_base) cmd="python3 benchmarks/kv_cache.py --models small base --ks 1 2 4 8 --modes fast exact --iters 5 --write --plot benchmarks/kv_cache_latency.png" ;;
     advance) cmd="python3 benchmarks/decode_kernel.py --model base --ks 1 8 --calls advance --candidates 64,256,32,4 --best-pallas $OUT/advance_blocks.txt" ;;
-    kv_serving_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes 'fast, decode, serving weights' 'fast, decode, decode advance, serving weights' 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=3) --iters 20" ;;
-    kv_serving_base) cmd="python3 benchmarks/kv_cache.py --models base --ks 1 8 --modes 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=4) --iters 10" ;;
+    kv_serving_small) cmd="python3 benchmarks/kv_cache.py --models small --ks 1 8 --modes 'fast, decode, serving weights' 'fast, decode, decode advance, serving weights' 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=1) --iters 20" ;;
+    kv_serving_base) cmd="python3 benchmarks/kv_cache.py --models base --ks 1 8 --modes 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=1) --iters 10" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
     train) cmd="python3 benchmarks/train_throughput.py" ;;
     checks) cmd="env JAX_PLATFORMS= python3 -m pytest -m gpu tests/test_kernels.py -q" ;;

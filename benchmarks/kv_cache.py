@@ -45,6 +45,11 @@ Every row of a model is timed in the same rounds, one step of each per round (th
 rotated each round), after all of them are compiled and warm: the ratios compare steps
 run side by side, so a drift of the machine during the run moves every row alike.
 
+``--advance-blocks FIELDS...``, ``--act-decode-tiles TILES...`` and
+``--advance-decode-tiles TILES...`` add rows "MODE [FIELDS]", "MODE [act TILES]" and
+"MODE [advance TILES]": a mode whose call site runs that kernel, with that
+``ModelConfig`` field changed, timed in the same rounds as the mode itself.
+
 ``--profile-dir`` traces ``--iters`` steady-state fast cached steps per (model, K) and adds
 device time per kind of op for every K, and each K's top ops (``profile_summary.py``):
 where the K-dependent part of the step goes.
@@ -200,15 +205,26 @@ def _mode_config(cfg, m: CachedMode):
                              scan_layers=cfg.scan_layers and not m.layers_unrolled)
 
 
-def mode_rows(cfg, modes, advance_blocks) -> list[tuple[str, str, str]]:
-  """(row label, mode, ``advance_attention_blocks``) per row: each mode as the config has
-  it, then each ``advance_blocks`` value for the cached modes whose advance runs the
-  block-sparse kernel, labelled "MODE [FIELDS]"."""
+def mode_rows(cfg, modes, advance_blocks=(), act_tiles=(), advance_tiles=()
+              ) -> list[tuple[str, str, dict[str, str]]]:
+  """(row label, mode, ``ModelConfig`` overrides) per row: each mode as the config has it,
+  then, for the cached modes whose call site runs the kernel, one row per value of
+  ``advance_blocks`` (``advance_attention_blocks``, advance on the block-sparse kernel;
+  "MODE [FIELDS]"), ``act_tiles`` (``act_decode_tiles``, act on the decode kernel;
+  "MODE [act TILES]") and ``advance_tiles`` (``advance_decode_tiles``, advance on the
+  decode kernel; "MODE [advance TILES]")."""
   rows = []
   for mode in modes:
-    rows.append((mode, mode, ""))
-    if mode in _CACHED and _mode_config(cfg, _CACHED[mode]).advance_backend == "pallas":
-      rows += [(f"{mode} [{blocks}]", mode, blocks) for blocks in advance_blocks]
+    rows.append((mode, mode, {}))
+    if mode not in _CACHED:
+      continue
+    run = _mode_config(cfg, _CACHED[mode])
+    if run.advance_backend == "pallas":
+      rows += [(f"{mode} [{v}]", mode, {"advance_attention_blocks": v}) for v in advance_blocks]
+    if run.act_backend == "decode":
+      rows += [(f"{mode} [act {v}]", mode, {"act_decode_tiles": v}) for v in act_tiles]
+    if run.advance_backend == "decode":
+      rows += [(f"{mode} [advance {v}]", mode, {"advance_decode_tiles": v}) for v in advance_tiles]
   return rows
 
 
@@ -348,6 +364,11 @@ def main(argv=None):
                   help="also run every mode whose advance runs the block-sparse kernel with "
                   "ModelConfig.advance_attention_blocks set to each of these (e.g. "
                   "'fwd_key_splits=4'), as rows 'MODE [FIELDS]' timed in the same rounds")
+  for site in ("act", "advance"):
+    ap.add_argument(f"--{site}-decode-tiles", nargs="+", default=[], metavar="TILES",
+                    help=f"also run every mode whose {site} runs the decode kernel with "
+                    f"ModelConfig.{site}_decode_tiles set to each of these (e.g. '64,128,16,4'), "
+                    f"as rows 'MODE [{site} TILES]' timed in the same rounds")
   ap.add_argument("--hlo-dir", default="",
                   help="with --profile-dir: XLA dumps each traced step's optimized HLO here, and "
                        "the top ops list their HLO instructions")
@@ -360,6 +381,14 @@ def main(argv=None):
     add_xla_flags(profile_summary.hlo_dump_flags(args.hlo_dir), "--hlo-dir")
   if args.cuda_graphs:
     use_cuda_graphs()
+  for field, values in (("advance_attention_blocks", args.advance_blocks),
+                        ("act_decode_tiles", args.act_decode_tiles),
+                        ("advance_decode_tiles", args.advance_decode_tiles)):
+    for value in values:
+      try:
+        configs.get_config("tiny", **{field: value})
+      except ValueError as e:
+        ap.error(str(e))
   if args.decode_blocks and not 2 <= len(args.decode_blocks) <= 4:
     ap.error("--decode-blocks takes BLOCK_K KEYS_PER_SPLIT [ROWS_PER_TILE [NUM_WARPS]]")
   tiles = ",".join(map(str, args.decode_blocks or ()))
@@ -375,10 +404,11 @@ def main(argv=None):
     timers, serving = {}, {}
     for k in args.ks:
       cfg = dataclasses.replace(base, context_frames=k, context="none" if k == 1 else base.context)
-      for label, mode, blocks in mode_rows(cfg, args.modes, args.advance_blocks):
+      for label, mode, overrides in mode_rows(cfg, args.modes, args.advance_blocks,
+                                              args.act_decode_tiles, args.advance_decode_tiles):
         try:
-          run_cfg = cfg.replace(advance_attention_blocks=blocks) if blocks else cfg
-          timers[(model, label, k)] = step_timer(run_cfg, params, mode, args.num_steps, serving)
+          timers[(model, label, k)] = step_timer(cfg.replace(**overrides), params, mode,
+                                                 args.num_steps, serving)
           print(f"{model} K={k} {label}: compiled and warm", flush=True)
         except Exception as e:  # pylint: disable=broad-except  # one failing mode keeps the rest
           errors[(model, label, k)] = f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"

@@ -204,19 +204,31 @@ def test_kv_cache_times_every_cached_mode(tmp_path, capsys):
   assert "--hlo-dir annotates the profile: pass --profile-dir as well" in capsys.readouterr().err
 
 
-def test_kv_cache_advance_blocks_rows_only_for_the_block_sparse_advance():
+def test_kv_cache_override_rows_only_where_the_call_site_runs_the_kernel():
   script = _load_script("kv_cache")
   cfg = script.configs.get_config("tiny")
-  rows = script.mode_rows(cfg, ["fast", "fast, decode, pallas advance, serving weights", "full"],
-                          ["fwd_key_splits=2", "fwd_key_splits=4"])
-  assert rows == [("fast", "fast", ""),
-                  ("fast, decode, pallas advance, serving weights",
-                   "fast, decode, pallas advance, serving weights", ""),
-                  ("fast, decode, pallas advance, serving weights [fwd_key_splits=2]",
-                   "fast, decode, pallas advance, serving weights", "fwd_key_splits=2"),
-                  ("fast, decode, pallas advance, serving weights [fwd_key_splits=4]",
-                   "fast, decode, pallas advance, serving weights", "fwd_key_splits=4"),
-                  ("full", "full", "")]
+  pallas, decode = ("fast, decode, pallas advance, serving weights",
+                    "fast, decode, decode advance, serving weights")
+  rows = script.mode_rows(cfg, ["fast", pallas, decode, "full"],
+                          ["fwd_key_splits=2", "fwd_key_splits=4"], ["64,128,16,4"], ["64,512"])
+  assert rows == [("fast", "fast", {}),
+                  (pallas, pallas, {}),
+                  (f"{pallas} [fwd_key_splits=2]", pallas, {"advance_attention_blocks": "fwd_key_splits=2"}),
+                  (f"{pallas} [fwd_key_splits=4]", pallas, {"advance_attention_blocks": "fwd_key_splits=4"}),
+                  (f"{pallas} [act 64,128,16,4]", pallas, {"act_decode_tiles": "64,128,16,4"}),
+                  (decode, decode, {}),
+                  (f"{decode} [act 64,128,16,4]", decode, {"act_decode_tiles": "64,128,16,4"}),
+                  (f"{decode} [advance 64,512]", decode, {"advance_decode_tiles": "64,512"}),
+                  ("full", "full", {})]
+
+
+def test_kv_cache_refuses_bad_override_values(tmp_path, capsys):
+  script = _load_script("kv_cache")
+  for flag, value, message in (("--act-decode-tiles", "64,x", "act_decode_tiles='64,x': give 1 to 4"),
+                               ("--advance-blocks", "splits=2", "unknown field 'splits'")):
+    with pytest.raises(SystemExit):
+      script.main(["--models", "tiny", "--ks", "1", flag, value, "--plot", str(tmp_path / "kv.png")])
+    assert message in capsys.readouterr().err
 
 
 def test_kv_cache_times_every_row_in_the_same_rounds():
