@@ -260,7 +260,7 @@ def test_resume_in_fresh_process_is_bit_exact(tmp_path):
 
 
 # ---------------------------------------------------------------------------- multi-host
-_PROCESS = """
+_PROCESS = r"""
 import os, re, sys, json
 os.environ["XLA_FLAGS"] = re.sub(r"--xla_force_host_platform_device_count=\d+",
                                  "--xla_force_host_platform_device_count=1", os.environ["XLA_FLAGS"])
