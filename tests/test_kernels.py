@@ -428,7 +428,27 @@ def test_gpu_grouped_dkv_matches_xla(e):
 
 
 @pytest.mark.gpu
-def test_gpu_cache_attention_matches_xla():
+@pytest.mark.parametrize("splits", [3, 5])
+def test_gpu_split_key_forward_matches_xla(splits):
+  """The forward with each (query tile, head)'s keys split over ``splits`` programs
+  (``fwd_key_splits``, the presets' cache passes), and the backward from its merged
+  log-sum-exp, in bf16 with GQA 4:1, against XLA."""
+  lay = _bench_layout(3, 2)
+  length = lay[0].shape[1]
+  q, k, v, do = _gpu_inputs((2, length, 8, 128), (2, length, 2, 128), jnp.bfloat16, 11)
+  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(128), fwd_key_splits=splits)
+  outs = {}
+  for backend, kw in (("xla", {}), ("pallas", {"block_sizes": blocks})):
+    fn = lambda a, b_, c, backend=backend, kw=kw: attention.attend(a, b_, c, lay, lay, backend=backend, **kw)
+    out, vjp = jax.vjp(jax.jit(fn), q, k, v)
+    outs[backend] = (out, *vjp(do))
+  for got, want in zip(outs["pallas"], outs["xla"]):
+    assert _rel(got, want) < 2e-2 and bool(jnp.all(jnp.isfinite(got)))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("splits", [1, 5])
+def test_gpu_cache_attention_matches_xla(splits):
   """Lq != Lk: the last frame's query slot (and some PAD) against the whole sequence."""
   lay = _bench_layout(3, 2)
   sel = np.nonzero((np.asarray(lay[1][0]) == R.QUERY) & (np.asarray(lay[0][0]) == 2))[0]
@@ -437,7 +457,9 @@ def test_gpu_cache_attention_matches_xla():
   length = lay[0].shape[1]
   q, k, v, _ = _gpu_inputs((2, length, 8, 128), (2, length, 2, 128), jnp.bfloat16, 5)
   q = q[:, sel]
-  o1 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="pallas"))(q, k, v)
+  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(128), fwd_key_splits=splits)
+  o1 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="pallas",
+                                           block_sizes=blocks))(q, k, v)
   o2 = jax.jit(lambda *a: attention.attend(*a, qlay, lay, backend="xla"))(q, k, v)
   assert _rel(o1, o2) < 2e-2 and bool(jnp.all(jnp.isfinite(o1)))
 
