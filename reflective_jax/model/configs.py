@@ -236,7 +236,8 @@ _PRESETS: dict[str, ModelConfig] = {
         advance_attention_blocks="fwd_key_splits=3"),
     # Gemma-2B VLM + SigLIP So400m/14 @224 + a width-1024 action expert (~300M).
     # advance_attention_blocks of both: the fastest key split of the cache step's
-    # block-sparse advance on an H200 (2026-12-24, benchmarks/RESULTS.md, KV cache).
+    # block-sparse advance (base: on an H200 and an H100; small: of 1, 3 and 5 in the step on
+    # an H200; 2026-12-24, benchmarks/RESULTS.md, KV cache).
     "base": ModelConfig(
         name="base", image_size=224, patch_size=14, vit_width=1152, vit_depth=27, vit_heads=16,
         vit_mlp_dim=4304, width=2048, depth=18, num_heads=8, num_kv_heads=1, head_dim=256,
