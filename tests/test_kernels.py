@@ -386,6 +386,13 @@ def _rel(a, b):
                / (jnp.linalg.norm(b.astype(jnp.float32)) + 1e-30))
 
 
+def _out_and_grads(lay, q, k, v, do, backend, **kw):
+  """(out, dq, dk, dv) of jitted ``attention.attend`` over ``lay`` on ``backend``."""
+  fn = lambda a, b_, c: attention.attend(a, b_, c, lay, lay, backend=backend, **kw)
+  out, vjp = jax.vjp(jax.jit(fn), q, k, v)
+  return (out, *vjp(do))
+
+
 def _gpu_inputs(shape_q, shape_kv, dtype, seed):
   ks = jax.random.split(jax.random.key(seed), 4)
   return (jax.random.normal(ks[0], shape_q, dtype), jax.random.normal(ks[1], shape_kv, dtype),
@@ -399,12 +406,7 @@ def test_gpu_kernels_match_xla(case):
   lay = _bench_layout(num_frames, 2, model_order)
   length = lay[0].shape[1]
   q, k, v, do = _gpu_inputs((2, length, hq, e), (2, length, hkv, e), dtype, 3)
-  outs = {}
-  for backend in ("xla", "pallas"):
-    fn = lambda a, b_, c, backend=backend: attention.attend(a, b_, c, lay, lay, backend=backend)
-    out, vjp = jax.vjp(jax.jit(fn), q, k, v)
-    outs[backend] = (out, vjp(do))
-  (o1, g1), (o2, g2) = outs["pallas"], outs["xla"]
+  (o1, *g1), (o2, *g2) = (_out_and_grads(lay, q, k, v, do, name) for name in ("pallas", "xla"))
   errs = [_rel(o1, o2)] + [_rel(a, b_) for a, b_ in zip(g1, g2)]
   assert max(errs) < tol, errs
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
@@ -419,11 +421,8 @@ def test_gpu_grouped_dkv_matches_xla(e):
   length = lay[0].shape[1]
   q, k, v, do = _gpu_inputs((2, length, 8, e), (2, length, 1, e), jnp.bfloat16, 7)
   blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(e), dkv_group_loop=True)
-  grads = {}
-  for backend, kw in (("xla", {}), ("pallas", {"block_sizes": blocks})):
-    fn = lambda a, b_, c, backend=backend, kw=kw: attention.attend(a, b_, c, lay, lay, backend=backend, **kw)
-    grads[backend] = jax.vjp(jax.jit(fn), q, k, v)[1](do)
-  for got, want in zip(grads["pallas"], grads["xla"]):
+  got_all = _out_and_grads(lay, q, k, v, do, "pallas", block_sizes=blocks)[1:]
+  for got, want in zip(got_all, _out_and_grads(lay, q, k, v, do, "xla")[1:]):
     assert _rel(got, want) < 2e-2 and bool(jnp.all(jnp.isfinite(got)))
 
 
@@ -437,12 +436,8 @@ def test_gpu_split_key_forward_matches_xla(splits):
   length = lay[0].shape[1]
   q, k, v, do = _gpu_inputs((2, length, 8, 128), (2, length, 2, 128), jnp.bfloat16, 11)
   blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(128), fwd_key_splits=splits)
-  outs = {}
-  for backend, kw in (("xla", {}), ("pallas", {"block_sizes": blocks})):
-    fn = lambda a, b_, c, backend=backend, kw=kw: attention.attend(a, b_, c, lay, lay, backend=backend, **kw)
-    out, vjp = jax.vjp(jax.jit(fn), q, k, v)
-    outs[backend] = (out, *vjp(do))
-  for got, want in zip(outs["pallas"], outs["xla"]):
+  got_all = _out_and_grads(lay, q, k, v, do, "pallas", block_sizes=blocks)
+  for got, want in zip(got_all, _out_and_grads(lay, q, k, v, do, "xla")):
     assert _rel(got, want) < 2e-2 and bool(jnp.all(jnp.isfinite(got)))
 
 
