@@ -465,6 +465,17 @@ def test_train_throughput_smoke_row_has_every_figure(capsys, without_persistent_
   assert len(cells) == 15 and all(cells[7:12]), row
 
 
+def test_decode_kernel_write_fastest_says_why_it_wrote_nothing(tmp_path, capsys):
+  script = _load_script("decode_kernel")
+  path = tmp_path / "best"
+  script.write_fastest("", "--best", "no row", "64 256")              # not asked for
+  script.write_fastest(str(path), "--best", "no row ran at K=8", None)
+  assert not path.exists()
+  assert capsys.readouterr().out == f"--best: no row ran at K=8; {path} not written\n"
+  script.write_fastest(str(path), "--best-pallas", "no row", "")      # the unsplit kernel won
+  assert path.read_text() == "\n"
+
+
 @pytest.mark.slow
 def test_decode_kernel_times_each_call_and_writes_the_fastest_advance_tiles(tmp_path, capsys):
   script = _load_script("decode_kernel")
