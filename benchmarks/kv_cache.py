@@ -84,7 +84,8 @@ MODES = ("fast", "exact", "fast, two passes", "fast, unrolled", "fast, pallas",
          "fast, layers unrolled", "fast, ring, layers unrolled", "fast, pallas advance, layers unrolled",
          "fast, decode advance", "fast, decode advance, layers unrolled", "fast, ring, decode advance",
          "fast, ring, decode advance, layers unrolled", "fast, decode, pallas advance",
-         "fast, decode, decode advance", "prefix per chunk", "full")
+         "fast, decode, decode advance", "fast, ring, decode, decode advance", "prefix per chunk",
+         "full")
 
 
 # XLA:GPU command buffers for all op kinds, WHILE and CONDITIONAL included (on-device loops via
@@ -148,7 +149,9 @@ _CACHED = {"fast": CachedMode("fast"), "exact": CachedMode("exact"),
                "fast", ring=True, advance_attention="decode", layers_unrolled=True),
            "fast, decode, pallas advance": CachedMode("fast", attention="pallas", act_attention="decode"),
            "fast, decode, decode advance": CachedMode("fast", act_attention="decode",
-                                                      advance_attention="decode")}
+                                                      advance_attention="decode"),
+           "fast, ring, decode, decode advance": CachedMode("fast", act_attention="decode",
+                                                            advance_attention="decode", ring=True)}
 # Every cached mode on cache.serving_params' weights (not in the default run).
 SERVING = ", serving weights"
 _CACHED.update({name + SERVING: m._replace(serving=True) for name, m in list(_CACHED.items())})
@@ -313,8 +316,8 @@ def profile_step(cfg, params, num_steps, iters, out_dir, mode: str = "fast", hlo
   return (*profile_summary.trace_ops(out_dir), hlo)
 
 
-def profile_text(profiles: dict, iters: int) -> str:
-  """Markdown: ms per step of each kind of op for every (model, K), then each one's top ops."""
+def profile_text(profiles: dict, iters: int, top: int = 12) -> str:
+  """Markdown: ms per step of each kind of op for every (model, K), then each one's ``top`` ops."""
   kinds = sorted({kd for ops, *_ in profiles.values() for kd in profile_summary.kind_ms(ops)} - {"total"})
   lines = ["Device self time per cached step (fast eviction unless the model names a mode), by kind of op (ms; "
            f"`--profile-dir`, {iters} steps traced):", "",
@@ -324,7 +327,7 @@ def profile_text(profiles: dict, iters: int) -> str:
     lines.append(f"| {m} | {k} | {ms['total']:.3f} | " + " | ".join(f"{ms.get(kd, 0.0):.3f}" for kd in kinds) + " |")
   for (m, k), (ops, label, hlo) in profiles.items():
     lines += ["", f"Top ops, {m} K={k}:", "",
-              profile_summary.markdown(ops, iters, top=12, lanes_label=label, hlo=hlo)]
+              profile_summary.markdown(ops, iters, top=top, lanes_label=label, hlo=hlo)]
   return "\n".join(lines)
 
 
@@ -354,6 +357,7 @@ def main(argv=None):
                   help="also time encode / commit / observe / advance / act alone (fast eviction) per K")
   ap.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
   ap.add_argument("--profile-dir", default="", help="also trace a cached step per K here")
+  ap.add_argument("--profile-top", type=int, default=12, help="ops listed per traced (model, K)")
   ap.add_argument("--profile-modes", nargs="+", default=["fast"], choices=tuple(_CACHED),
                   help="the cached modes --profile-dir traces")
   ap.add_argument("--decode-blocks", type=int, nargs="+", metavar="N",
@@ -459,7 +463,7 @@ def main(argv=None):
              "\n".join(f"| {m} | {k} | " + " | ".join(f"{v[n]:.2f}" for n in PARTS) + " |"
                        for (m, k), v in parts.items()))
   if profiles:
-    text += "\n\n" + profile_text(profiles, args.iters)
+    text += "\n\n" + profile_text(profiles, args.iters, args.profile_top)
   print(text)
   if args.write:
     common.update_results("kv_cache", text)

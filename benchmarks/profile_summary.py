@@ -290,7 +290,8 @@ def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str 
     by_kind[o.kind] += o.total_us
   lines = [f"Busy time on the {lanes_label} lanes (self time, summed over lanes): "
            f"{busy / steps / 1e3:.2f} ms per step ({steps} step(s) traced; work on parallel "
-           "streams or threads, or overlapping on one stream, adds up).", "",
+           "streams or threads, or overlapping on one stream, adds up); "
+           f"{sum(o.count for o in ops) / steps:.1f} kernels per step.", "",
            "| kind | ms / step | share |", "|---|---:|---:|"]
   lines += [f"| {k} | {t / steps / 1e3:.3f} | {100 * t / busy:.1f}% |" for k, t in by_kind.most_common()]
   lines += ["", f"| op (top {top}) | kind | ms / step | calls / step | share |", "|---|---|---:|---:|---:|"]

@@ -74,6 +74,7 @@ def test_profile_summary_counts_self_time_on_device_lanes_once(tmp_path):
                                 "ncclKernel_AllGather")] == ["matmul", "attention", "fusion", "collective"]
   md = ps.summarize(str(tmp_path), steps=2)
   assert "0.40 ms per step" in md                   # 800 us of stream time over 2 steps
+  assert "2.5 kernels per step" in md               # 5 kernels on the device lane
   assert "| matmul | 0.300 | 75.0% |" in md
   idle = ps.idle_gaps(ps.load_events(str(tmp_path)), lanes)
   assert (idle.span_us, idle.busy_us) == (850, 800)   # one 50 us gap, after the second GEMM

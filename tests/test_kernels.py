@@ -301,6 +301,12 @@ def test_decode_kernel_matches_reference():
   np.testing.assert_array_equal(np.asarray(ours[2]), 0.0)
   via_entry = attention.attend(q, k, v, qlay, lay, backend="decode")
   np.testing.assert_allclose(via_entry, ref, atol=2e-5, rtol=2e-5)
+  one_split = decode.DecodeBlocks(block_k=16, keys_per_split=160)   # the kernel normalises
+  np.testing.assert_allclose(decode.attend(q, k, v, qlay, lay, blocks=one_split), ref,
+                             atol=2e-5, rtol=2e-5)
+  kernels = lambda bl: str(jax.make_jaxpr(lambda *a: decode.attend(*a, qlay, lay, blocks=bl))(
+      q, k, v)).count("pallas_call")
+  assert (kernels(blocks), kernels(one_split)) == (2, 1)   # splits + merge; one split alone
   with pytest.raises(ValueError, match=r"decode.attend: k_layout arrays \(3, 149\).*\(3, 150\)"):
     decode.attend(q, k, v, qlay, (lay[0][:, 1:], lay[1][:, 1:]))
   with pytest.raises(ValueError, match="rows_per_tile=24 must be a power of two"):

@@ -8,10 +8,10 @@ cache). There the block-sparse kernel runs one program per (query tile, batch, q
 head), each walking every key tile in turn: few programs for few queries, so the
 latency grows with K. Here (shapes: q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E], G = Hq/Hkv):
 
-1. **Rows.** The G query heads sharing a key head are stacked into tiles of
-   ``R = G * T`` rows, T query tokens each (a power of two: Lq rounded up, at most
-   ``rows_per_tile / G``, and R >= 16), so one program serves a whole GQA group and
-   the matmuls are R x E by E x bk.
+1. **Rows.** A tile is T query tokens (a power of two: Lq rounded up, at most
+   ``rows_per_tile / G``, and G * T >= 16) times the G query heads sharing a key head,
+   ``R = T * G`` rows read straight from q as [T, G, E] (token-major rows), so one
+   program serves a whole GQA group and the matmuls are R x E by E x bk.
 2. **Splits.** Keys are cut into splits of ``keys_per_split`` (a multiple of
    ``block_k``); the grid is (B, Hkv, query tiles, splits), so the programs of one step
    run side by side on the SMs and the time per program does not grow with K.
@@ -19,7 +19,11 @@ latency grows with K. Here (shapes: q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E], G = Hq/Hkv)
    gather-free) on the rows' and keys' (frame id, role): exact for any layout, never a
    dense Lq x Lk array, PAD keys and rows masked.
 4. **Merge.** Every split writes its unnormalised output, row max and row sum (base 2,
-   float32); XLA merges the splits in one fusion. Rows that see no key give zeros.
+   float32); a second kernel, one program per (token, query head), merges them into
+   the output in q's layout and dtype. With a single split the first kernel writes the
+   output itself. Two launches at most, whatever the number of splits (the step that
+   runs this is launch-bound: an XLA merge took two to three). Rows that see no key
+   give zeros.
 
 Forward only (inference): differentiating it raises. On GPU the Triton lowering needs E
 and G to be powers of two; off GPU it runs in Pallas interpret mode.
@@ -51,12 +55,14 @@ _LOG2E = math.log2(math.e)
 class DecodeBlocks:
   """block_k: keys per tile (a power of two >= 16); keys_per_split: keys per program (a
   multiple of block_k); rows_per_tile: the most query rows (query tokens x G heads) one
-  program holds (a power of two >= 16); Triton launch parameters."""
+  program holds (a power of two >= 16); Triton launch parameters of the split kernel, and
+  merge_warps of the merge kernel (one [splits, E] block per program)."""
   block_k: int = 64
   keys_per_split: int = 256
   num_warps: int = 4
   num_stages: int = 2
   rows_per_tile: int = 128
+  merge_warps: int = 1
 
   # The tile fields in the order benchmarks read and write them (``kv_cache.py
   # --decode-blocks``, ``decode_kernel.py --candidates``).
@@ -86,17 +92,25 @@ def _pow2(n: int, floor: int = 16) -> int:
   return max(floor, 1 << (n - 1).bit_length())
 
 
-def _kernel(qf_ref, qr_ref, kf_ref, kr_ref, q_ref, k_ref, v_ref, o_ref, m_ref, l_ref, *,
-            scale: float, bk: int, tiles: int):
-  # q [R, E], k/v [tiles*bk, E] of this split; rows' and keys' layouts [R], [tiles*bk].
-  q = q_ref[...]
-  qf, qr = qf_ref[...], qr_ref[...]
+def _rows(x, g: int):
+  """[T, ...] per query token -> [T * G, ...], token i's values in rows i*G .. i*G+G-1 (a
+  query tile's rows: token-major, the G heads of a key head side by side)."""
+  return jnp.broadcast_to(x[:, None], (x.shape[0], g, *x.shape[1:])).reshape(-1, *x.shape[1:])
+
+
+def _split_kernel(qf_ref, qr_ref, kf_ref, kr_ref, q_ref, k_ref, v_ref, *out_refs,
+                  scale: float, bk: int, tiles: int):
+  # q [T, G, E] (one query tile, the G heads of one key head), k/v [tiles*bk, E] of this
+  # split; the tokens' and keys' layouts [T], [tiles*bk]. Rows r = i * G + g. Out: with
+  # one split the normalised output [T, G, E]; else (o [T, G, E], m [T, G], l [T, G]).
+  t, g, e = q_ref.shape
+  q = q_ref[...].reshape(t * g, e)
+  qf, qr = _rows(qf_ref[...], g), _rows(qr_ref[...], g)
   qk_scale = scale * _LOG2E
 
-  def body(t, carry):
+  def body(i, carry):
     o, m, l = carry
-    start = pl.multiple_of(t * bk, bk)
-    cols = pl.ds(start, bk)
+    cols = pl.ds(pl.multiple_of(i * bk, bk), bk)
     s = lax.dot_general(q, k_ref[cols, :], (((1,), (1,)), ((), ())),
                         preferred_element_type=jnp.float32) * qk_scale      # [R, bk]
     allowed = masks.block_causal_mask(qf, qr, kf_ref[cols], kr_ref[cols])
@@ -110,13 +124,30 @@ def _kernel(qf_ref, qr_ref, kf_ref, kr_ref, q_ref, k_ref, v_ref, o_ref, m_ref, l
                                              preferred_element_type=jnp.float32)
     return o, m_new, l
 
-  rows = q.shape[0]
-  init = (jnp.zeros(q.shape, jnp.float32), jnp.full((rows,), _NEG, jnp.float32),
-          jnp.zeros((rows,), jnp.float32))
+  init = (jnp.zeros((t * g, e), jnp.float32), jnp.full((t * g,), _NEG, jnp.float32),
+          jnp.zeros((t * g,), jnp.float32))
   o, m, l = lax.fori_loop(0, tiles, body, init)
-  o_ref[...] = o
-  m_ref[...] = m
-  l_ref[...] = l
+  if len(out_refs) == 1:           # the only split: normalise here, nothing left to merge
+    (out_ref,) = out_refs
+    out = o / jnp.where(l > 0, l, 1.0)[:, None]
+    out_ref[...] = out.astype(out_ref.dtype).reshape(t, g, e)
+    return
+  o_ref, m_ref, l_ref = out_refs
+  o_ref[...] = o.reshape(t, g, e)
+  m_ref[...] = m.reshape(t, g)
+  l_ref[...] = l.reshape(t, g)
+
+
+def _merge_kernel(o_ref, m_ref, l_ref, out_ref, *, n_splits: int):
+  # One query head of one token: its splits' o [S2, E], m, l [S2] (S2 = n_splits rounded
+  # up to a power of two; the rows past n_splits were never written and are masked out).
+  # Weights 2^(m_s - max_s m_s); a row with no allowed key has l = 0 everywhere: zeros.
+  valid = lax.broadcasted_iota(jnp.int32, m_ref.shape, 0) < n_splits
+  m = jnp.where(valid, m_ref[...], _NEG)
+  w = jnp.where(valid, jnp.exp2(m - m.max()), 0.0)
+  total = jnp.sum(w * jnp.where(valid, l_ref[...], 0.0))
+  acc = jnp.sum(w[:, None] * jnp.where(valid[:, None], o_ref[...], 0.0), axis=0)
+  out_ref[...] = (acc / jnp.where(total > 0, total, 1.0)).astype(out_ref.dtype)
 
 
 def _check_inputs(q, k, v, q_layout, k_layout, blocks: DecodeBlocks, on_gpu: bool):
@@ -161,52 +192,62 @@ def attend(
   per_tile = blocks.queries_per_tile(lq, g)
   n_tiles = -(-lq // per_tile)
   lq_p = n_tiles * per_tile
-  rows = g * per_tile
   split = min(blocks.keys_per_split, -(-lk // blocks.block_k) * blocks.block_k)
   n_splits = -(-lk // split)
   lk_p = n_splits * split
 
-  # Row r = g * T + i of query tile t, key head h holds query head h * G + g, token t * T + i.
-  qg = common.pad_to(q, 1, lq_p).reshape(b, n_tiles, per_tile, hkv, g, e)
-  qg = qg.transpose(0, 3, 1, 4, 2, 5).reshape(b, hkv, n_tiles, rows, e)
-  row_layout = [jnp.tile(common.pad_to(a, 1, lq_p, int(masks.Role.PAD) if i else 0)
-                         .reshape(b, n_tiles, 1, per_tile), (1, 1, g, 1)).reshape(b, n_tiles, rows)
-                for i, a in enumerate(q_layout)]                                # [B, tiles, R]
+  # q [B, Lq, Hq, E] read in place as [B, Lq, Hkv, G, E]: a tile is T tokens x G heads.
+  qg = common.pad_to(q, 1, lq_p).reshape(b, lq_p, hkv, g, e)
+  qf, qr = (common.pad_to(a, 1, lq_p, int(masks.Role.PAD) if i else 0)
+            for i, a in enumerate(q_layout))                                  # [B, Lq_p]
   kp, vp = common.pad_to(k, 1, lk_p), common.pad_to(v, 1, lk_p)
   kf, kr = (common.pad_to(a, 1, lk_p, int(masks.Role.PAD) if i else 0)
             for i, a in enumerate(k_layout))
   scale = float(e ** -0.5 if scale is None else scale)
-
-  part = jax.ShapeDtypeStruct((b, hkv, n_tiles, n_splits, rows), jnp.float32)
   cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams")
-  o, m, l = pl.pallas_call(
-      functools.partial(_kernel, scale=scale, bk=blocks.block_k, tiles=split // blocks.block_k),
+  merged = n_splits == 1
+  s2 = _pow2(n_splits, 1)
+  tile_spec = lambda *block: pl.BlockSpec((None, None, per_tile, None, *block),
+                                          lambda z, h, t, s: (z, s, t, h, *(0,) * len(block)))
+  if merged:
+    out_specs = [pl.BlockSpec((None, per_tile, None, g, e), lambda z, h, t, s: (z, t, h, 0, 0))]
+    out_shape = [jax.ShapeDtypeStruct((b, lq_p, hkv, g, e), q.dtype)]
+  else:   # the split axis padded to S2 for the merge's power-of-two blocks
+    out_specs = [tile_spec(g, e), tile_spec(g), tile_spec(g)]
+    out_shape = [jax.ShapeDtypeStruct((b, s2, lq_p, hkv, g, e), jnp.float32),
+                 *[jax.ShapeDtypeStruct((b, s2, lq_p, hkv, g), jnp.float32)] * 2]
+  parts = pl.pallas_call(
+      functools.partial(_split_kernel, scale=scale, bk=blocks.block_k, tiles=split // blocks.block_k),
       grid=(b, hkv, n_tiles, n_splits),
       in_specs=[
-          pl.BlockSpec((None, None, rows), lambda z, h, t, s: (z, t, 0)),
-          pl.BlockSpec((None, None, rows), lambda z, h, t, s: (z, t, 0)),
+          pl.BlockSpec((None, per_tile), lambda z, h, t, s: (z, t)),
+          pl.BlockSpec((None, per_tile), lambda z, h, t, s: (z, t)),
           pl.BlockSpec((None, split), lambda z, h, t, s: (z, s)),
           pl.BlockSpec((None, split), lambda z, h, t, s: (z, s)),
-          pl.BlockSpec((None, None, None, rows, e), lambda z, h, t, s: (z, h, t, 0, 0)),
+          pl.BlockSpec((None, per_tile, None, g, e), lambda z, h, t, s: (z, t, h, 0, 0)),
           pl.BlockSpec((None, split, None, e), lambda z, h, t, s: (z, s, h, 0)),
           pl.BlockSpec((None, split, None, e), lambda z, h, t, s: (z, s, h, 0)),
       ],
-      out_specs=[
-          pl.BlockSpec((None, None, None, None, rows, e), lambda z, h, t, s: (z, h, t, s, 0, 0)),
-          pl.BlockSpec((None, None, None, None, rows), lambda z, h, t, s: (z, h, t, s, 0)),
-          pl.BlockSpec((None, None, None, None, rows), lambda z, h, t, s: (z, h, t, s, 0)),
-      ],
-      out_shape=[jax.ShapeDtypeStruct((b, hkv, n_tiles, n_splits, rows, e), jnp.float32),
-                 part, part],
+      out_specs=out_specs,
+      out_shape=out_shape,
       compiler_params=cls(num_warps=blocks.num_warps, num_stages=blocks.num_stages),
       interpret=bool(interpret),
       name="decode_split_attention",
-  )(*row_layout, kf, kr, qg, kp, vp)
-
-  # Merge the splits: weights 2^(m_s - max_s m_s); a row with no allowed key has l = 0.
-  w = jnp.exp2(m - m.max(axis=3, keepdims=True))
-  total = jnp.sum(w * l, axis=3)
-  out = jnp.sum(w[..., None] * o, axis=3) / jnp.where(total > 0, total, 1.0)[..., None]
-  out = out.reshape(b, hkv, n_tiles, g, per_tile, e).transpose(0, 2, 4, 1, 3, 5)
-  out = out.reshape(b, lq_p, hq, e)
-  return out[:, :lq].astype(q.dtype)
+  )(qf, qr, kf, kr, qg, kp, vp)
+  if merged:
+    out = parts[0]
+  else:    # one program per (token, query head) merges its splits
+    o, m, l = (x.reshape(b, s2, lq_p, hq, *x.shape[5:]) for x in parts)
+    out = pl.pallas_call(
+        functools.partial(_merge_kernel, n_splits=n_splits),
+        grid=(b, lq_p, hq),
+        in_specs=[pl.BlockSpec((None, s2, None, None, e), lambda z, i, h: (z, 0, i, h, 0)),
+                  pl.BlockSpec((None, s2, None, None), lambda z, i, h: (z, 0, i, h)),
+                  pl.BlockSpec((None, s2, None, None), lambda z, i, h: (z, 0, i, h))],
+        out_specs=pl.BlockSpec((None, None, None, e), lambda z, i, h: (z, i, h, 0)),
+        out_shape=jax.ShapeDtypeStruct((b, lq_p, hq, e), q.dtype),
+        compiler_params=cls(num_warps=blocks.merge_warps, num_stages=1),
+        interpret=bool(interpret),
+        name="decode_merge_splits",
+    )(o, m, l)
+  return out.reshape(b, lq_p, hq, e)[:, :lq]
