@@ -304,6 +304,9 @@ def test_decode_kernel_matches_reference():
   one_split = decode.DecodeBlocks(block_k=16, keys_per_split=160)   # the kernel normalises
   np.testing.assert_allclose(decode.attend(q, k, v, qlay, lay, blocks=one_split), ref,
                              atol=2e-5, rtol=2e-5)
+  e_slices = dataclasses.replace(blocks, merge_elements=64)   # merge blocks [8 splits, 8 of E]
+  np.testing.assert_allclose(decode.attend(q, k, v, qlay, lay, blocks=e_slices), ref,
+                             atol=2e-5, rtol=2e-5)
   kernels = lambda bl: str(jax.make_jaxpr(lambda *a: decode.attend(*a, qlay, lay, blocks=bl))(
       q, k, v)).count("pallas_call")
   assert (kernels(blocks), kernels(one_split)) == (2, 1)   # splits + merge; one split alone
@@ -311,6 +314,8 @@ def test_decode_kernel_matches_reference():
     decode.attend(q, k, v, qlay, (lay[0][:, 1:], lay[1][:, 1:]))
   with pytest.raises(ValueError, match="rows_per_tile=24 must be a power of two"):
     decode.attend(q, k, v, qlay, lay, blocks=decode.DecodeBlocks(rows_per_tile=24))
+  with pytest.raises(ValueError, match="merge_elements=100 must be a power of two"):
+    decode.attend(q, k, v, qlay, lay, blocks=decode.DecodeBlocks(merge_elements=100))
 
 
 def test_decode_kernel_tiles_many_queries():

@@ -19,8 +19,8 @@ latency grows with K. Here (shapes: q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E], G = Hq/Hkv)
    gather-free) on the rows' and keys' (frame id, role): exact for any layout, never a
    dense Lq x Lk array, PAD keys and rows masked.
 4. **Merge.** Every split writes its unnormalised output, row max and row sum (base 2,
-   float32); a second kernel, one program per (token, query head), merges them into
-   the output in q's layout and dtype. With a single split the first kernel writes the
+   float32); a second kernel, one program per (token, query head, slice of E), merges
+   them into the output in q's layout and dtype. With a single split the first kernel writes the
    output itself. Two launches at most, whatever the number of splits (the step that
    runs this is launch-bound: an XLA merge took two to three). Rows that see no key
    give zeros.
@@ -56,13 +56,15 @@ class DecodeBlocks:
   """block_k: keys per tile (a power of two >= 16); keys_per_split: keys per program (a
   multiple of block_k); rows_per_tile: the most query rows (query tokens x G heads) one
   program holds (a power of two >= 16); Triton launch parameters of the split kernel, and
-  merge_warps of the merge kernel (one [splits, E] block per program)."""
+  merge_warps of the merge kernel, whose programs each hold at most merge_elements
+  float32 values of the splits' outputs (a power of two: [splits, E / n] blocks)."""
   block_k: int = 64
   keys_per_split: int = 256
   num_warps: int = 4
   num_stages: int = 2
   rows_per_tile: int = 128
-  merge_warps: int = 1
+  merge_warps: int = 4
+  merge_elements: int = 4096
 
   # The tile fields in the order benchmarks read and write them (``kv_cache.py
   # --decode-blocks``, ``decode_kernel.py --candidates``).
@@ -159,6 +161,8 @@ def _check_inputs(q, k, v, q_layout, k_layout, blocks: DecodeBlocks, on_gpu: boo
                      f"keys_per_split={split} a multiple of it")
   if rows < 16 or rows & (rows - 1):
     raise ValueError(f"decode.attend: rows_per_tile={rows} must be a power of two >= 16")
+  if blocks.merge_elements < 1 or blocks.merge_elements & (blocks.merge_elements - 1):
+    raise ValueError(f"decode.attend: merge_elements={blocks.merge_elements} must be a power of two")
   g = hq // k.shape[2]
   if on_gpu and (e & (e - 1) or e < 16 or g & (g - 1)):
     raise ValueError(f"decode.attend on GPU needs head dim E={e} and query heads per key "
@@ -236,15 +240,16 @@ def attend(
   )(qf, qr, kf, kr, qg, kp, vp)
   if merged:
     out = parts[0]
-  else:    # one program per (token, query head) merges its splits
+  else:    # one program per (token, query head, slice of E) merges its splits
     o, m, l = (x.reshape(b, s2, lq_p, hq, *x.shape[5:]) for x in parts)
+    eb = min(e, max(1, blocks.merge_elements // s2))       # [S2, eb] f32 per program
     out = pl.pallas_call(
         functools.partial(_merge_kernel, n_splits=n_splits),
-        grid=(b, lq_p, hq),
-        in_specs=[pl.BlockSpec((None, s2, None, None, e), lambda z, i, h: (z, 0, i, h, 0)),
-                  pl.BlockSpec((None, s2, None, None), lambda z, i, h: (z, 0, i, h)),
-                  pl.BlockSpec((None, s2, None, None), lambda z, i, h: (z, 0, i, h))],
-        out_specs=pl.BlockSpec((None, None, None, e), lambda z, i, h: (z, i, h, 0)),
+        grid=(b, lq_p, hq, e // eb),
+        in_specs=[pl.BlockSpec((None, s2, None, None, eb), lambda z, i, h, c: (z, 0, i, h, c)),
+                  pl.BlockSpec((None, s2, None, None), lambda z, i, h, c: (z, 0, i, h)),
+                  pl.BlockSpec((None, s2, None, None), lambda z, i, h, c: (z, 0, i, h))],
+        out_specs=pl.BlockSpec((None, None, None, eb), lambda z, i, h, c: (z, i, h, c)),
         out_shape=jax.ShapeDtypeStruct((b, lq_p, hq, e), q.dtype),
         compiler_params=cls(num_warps=blocks.merge_warps, num_stages=1),
         interpret=bool(interpret),
