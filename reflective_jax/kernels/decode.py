@@ -20,10 +20,9 @@ latency grows with K. Here (shapes: q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E], G = Hq/Hkv)
    dense Lq x Lk array, PAD keys and rows masked.
 4. **Merge.** Every split writes its unnormalised output, row max and row sum (base 2,
    float32); a second kernel, one program per (token, query head, slice of E), merges
-   them into the output in q's layout and dtype. With a single split the first kernel writes the
-   output itself. Two launches at most, whatever the number of splits (the step that
-   runs this is launch-bound: an XLA merge took two to three). Rows that see no key
-   give zeros.
+   them into the output in q's layout and dtype. With a single split the first kernel
+   writes the output itself: two kernels per call at most, whatever the number of
+   splits, and no transpose around them. Rows that see no key give zeros.
 
 Forward only (inference): differentiating it raises. On GPU the Triton lowering needs E
 and G to be powers of two; off GPU it runs in Pallas interpret mode.
