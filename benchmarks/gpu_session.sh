@@ -37,6 +37,11 @@
 #   `small` with 3 modes 27 s (`kv_serving_*` run those rows, the goal's same-run ratios).
 #   With --advance-blocks rows: kv_serving_base (3 rows) 98 s on an H200 and 160 s on an H100,
 #   kv_serving_small (5 rows, H200) about 40 s, (4 rows and a profile of one mode, H100) about 70 s.
+# To time a stage at an older commit beside the current code on one machine, unpack that
+#   commit's package into an untracked folder with today's benchmarks beside it
+#   (`mkdir old && git archive COMMIT reflective_jax | tar x -C old && cp -r benchmarks old/`),
+#   and in the same command: `ln -s ../.whl old/.whl; (cd old && OUT=$OUT/old bash benchmarks/gpu_session.sh STAGE)`.
+#   Tar $OUT's folders before the command ends: files more than two folders down do not come back.
 # GPU memory: jax takes $XLA_PYTHON_CLIENT_MEM_FRACTION of the card, 0.95 unless set: a
 #   base_pi05 step (72.0 GiB peak) does not fit an H100 at 0.9 (2026-12-23).
 # A stage cut by its limit keeps only what it printed: every script prints each row as it
