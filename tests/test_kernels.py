@@ -318,6 +318,29 @@ def test_decode_kernel_matches_reference():
     decode.attend(q, k, v, qlay, lay, blocks=decode.DecodeBlocks(merge_elements=100))
 
 
+@pytest.mark.parametrize("shape, tiles", [((3, 2, 2, 16, 40), (16, 16, 16, 4)),   # G=1, 3 splits
+                                          ((5, 4, 2, 16, 33), (16, 64, 16, 4))])   # one split
+def test_decode_kernel_on_random_layouts(shape, tiles):
+  """Frame ids and roles drawn at random (PAD, QUERY and every level among them), query
+  heads one per key head (G=1, T=16 tokens per tile) or two, in float32 and bfloat16:
+  the reference's values, in the inputs' dtype."""
+  from reflective_jax.kernels import decode
+  lq, hq, hkv, e, lk = shape
+  rng = np.random.default_rng(lk)
+  lay = (jnp.asarray(rng.integers(0, 4, (1, lk))), jnp.asarray(rng.integers(0, len(R), (1, lk))))
+  idx = jnp.asarray(rng.integers(0, lk, (1, lq)))
+  qlay = tuple(jnp.take_along_axis(x, idx, 1) for x in lay)
+  q, k, v = (jnp.asarray(rng.normal(size=(1, n, h, e)), jnp.float32)
+             for n, h in ((lq, hq), (lk, hkv), (lk, hkv)))
+  blocks = decode.DecodeBlocks().with_tiles(*tiles)
+  ref = reference.attend_reference(q, k, v, qlay, lay)
+  assert np.asarray(jnp.abs(ref).sum(axis=(2, 3)) > 0).any()
+  np.testing.assert_allclose(decode.attend(q, k, v, qlay, lay, blocks=blocks), ref, atol=2e-5, rtol=2e-5)
+  low = decode.attend(*(x.astype(jnp.bfloat16) for x in (q, k, v)), qlay, lay, blocks=blocks)
+  assert low.dtype == jnp.bfloat16
+  np.testing.assert_allclose(low.astype(jnp.float32), ref, atol=3e-2, rtol=3e-2)
+
+
 def test_decode_kernel_tiles_many_queries():
   """The advance's shape: a whole frame of queries (more than one tile, the last one
   partly padding) against the cache and themselves, in model order; tiles of 16 rows
