@@ -93,6 +93,12 @@ def _pow2(n: int, floor: int = 16) -> int:
   return max(floor, 1 << (n - 1).bit_length())
 
 
+def _pad_layout(layout: Layout, n: int) -> Layout:
+  """(frame ids, roles) [B, L] padded to [B, n]: frame 0, role PAD (seen by no rule)."""
+  frame, role = layout
+  return common.pad_to(frame, 1, n), common.pad_to(role, 1, n, int(masks.Role.PAD))
+
+
 def _rows(x, g: int):
   """[T, ...] per query token -> [T * G, ...], token i's values in rows i*G .. i*G+G-1 (a
   query tile's rows: token-major, the G heads of a key head side by side)."""
@@ -145,7 +151,7 @@ def _merge_kernel(o_ref, m_ref, l_ref, out_ref, *, n_splits: int):
   # Weights 2^(m_s - max_s m_s); a row with no allowed key has l = 0 everywhere: zeros.
   valid = lax.broadcasted_iota(jnp.int32, m_ref.shape, 0) < n_splits
   m = jnp.where(valid, m_ref[...], _NEG)
-  w = jnp.where(valid, jnp.exp2(m - m.max()), 0.0)
+  w = jnp.exp2(m - m.max())              # past n_splits it meets masked l and o only
   total = jnp.sum(w * jnp.where(valid, l_ref[...], 0.0))
   acc = jnp.sum(w[:, None] * jnp.where(valid[:, None], o_ref[...], 0.0), axis=0)
   out_ref[...] = (acc / jnp.where(total > 0, total, 1.0)).astype(out_ref.dtype)
@@ -201,11 +207,9 @@ def attend(
 
   # q [B, Lq, Hq, E] read in place as [B, Lq, Hkv, G, E]: a tile is T tokens x G heads.
   qg = common.pad_to(q, 1, lq_p).reshape(b, lq_p, hkv, g, e)
-  qf, qr = (common.pad_to(a, 1, lq_p, int(masks.Role.PAD) if i else 0)
-            for i, a in enumerate(q_layout))                                  # [B, Lq_p]
+  qf, qr = _pad_layout(q_layout, lq_p)                                       # [B, Lq_p]
   kp, vp = common.pad_to(k, 1, lk_p), common.pad_to(v, 1, lk_p)
-  kf, kr = (common.pad_to(a, 1, lk_p, int(masks.Role.PAD) if i else 0)
-            for i, a in enumerate(k_layout))
+  kf, kr = _pad_layout(k_layout, lk_p)
   scale = float(e ** -0.5 if scale is None else scale)
   cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams")
   merged = n_splits == 1
