@@ -392,6 +392,55 @@ def test_ring_cache_computes_what_the_fifo_cache_does(params, cache_fns):
     dataclasses.replace(CFG, ring_cache=True, attention="splash")
 
 
+def test_ring_cache_rows_at_different_points_of_their_episodes(params, cache_fns):
+  """A ring cache of two rows whose episodes started two steps apart (so their heads
+  differ, as in the server's pool), each row's cache reset when its episode starts: every
+  ``advance``, velocity and ``act`` of each row equals its episode run alone at batch 1,
+  with the ring (one dynamic slice per write) and with the FIFO cache."""
+  enc = cache_fns[0]
+  ring_cfg = CFG.replace(ring_cache=True)
+  fns = {n: (jax.jit(lambda p, c, a, h, o, tk, tm, st, cfg=cfg: cache_lib.advance(cfg, p, c, a, h, o, tk, tm, st, "fast")),
+             jax.jit(lambda p, c, x, t, cfg=cfg: cache_lib.velocity(cfg, p, c, x, t)),
+             jax.jit(lambda p, c, n_, cfg=cfg: cache_lib.act(cfg, p, c, n_, num_steps=2)))
+         for n, cfg in (("ring", ring_cfg), ("fifo", CFG))}
+  n_steps, late = K + 3, 2
+  ep = _episode(CFG, n_steps)
+  rows = lambda a, idx: np.stack([a[j][r] for r, j in enumerate(idx)])
+
+  def inputs(idx, has_prev, steps, sl=slice(None)):
+    tok = enc(params, rows(ep["images"], idx)[sl], rows(ep["proprio"], idx)[sl])
+    return (rows(ep["actions"], [max(j - 1, 0) for j in idx])[sl], np.asarray(has_prev)[sl], tok,
+            ep["tokens"][sl], ep["token_mask"][sl], np.asarray(steps, np.int32)[sl])
+
+  def fresh_row(cache, r):
+    new = cache_lib.reset(ring_cfg, 1)
+    return cache.replace(k=cache.k.at[:, r].set(new.k[:, 0]), v=cache.v.at[:, r].set(new.v[:, 0]),
+                         roles=cache.roles.at[r].set(new.roles[0]), embeds=cache.embeds.at[r].set(new.embeds[0]),
+                         head=cache.head.at[r].set(new.head[0]))
+
+  batched = cache_lib.reset(ring_cfg, 2)
+  alone = {(n, r): cache_lib.reset(CFG, 1) for n in fns for r in range(2)}
+  for i in range(n_steps):
+    if i == late:
+      batched = fresh_row(batched, 1)
+    local = [i, i - late if i >= late else i]           # row 1 runs other frames before its episode
+    batched = fns["ring"][0](params, batched, *inputs(local, [i > 0, local[1] > 0],
+                                                       [j * CFG.chunk for j in local]))
+    got_v = np.asarray(fns["ring"][1](params, batched, ep["noise"], ep["t"]))
+    got_a = np.asarray(fns["ring"][2](params, batched, ep["noise"]))
+    for r in (0, 1) if i >= late else (0,):
+      j = local[r]
+      for n in fns:
+        alone[n, r] = fns[n][0](params, alone[n, r], *inputs([j, j], [j > 0] * 2, [j * CFG.chunk] * 2, slice(r, r + 1)))
+        msg = f"step {i}, row {r}, {n} alone"
+        np.testing.assert_allclose(got_v[r:r + 1], np.asarray(fns[n][1](params, alone[n, r], ep["noise"][r:r + 1],
+                                                                         ep["t"][r:r + 1])), atol=1e-5, err_msg=msg)
+        np.testing.assert_allclose(got_a[r:r + 1], np.asarray(fns[n][2](params, alone[n, r], ep["noise"][r:r + 1])),
+                                   atol=1e-5, err_msg=msg)
+    if i >= late:
+      assert int(batched.head[0]) != int(batched.head[1])   # the rows' rings are out of phase
+
+
 def test_decode_kernel_writes_the_cache_xla_writes(params, cache_fns):
   """``advance_attention='decode'``: the split-key kernel (interpret mode) in the passes
   that write the cache gives, through two evictions of either mode, the keys and values

@@ -15,6 +15,9 @@ oldest frame, the shift moves it by one and frees the slot it leaves (roles PAD)
 of copying the window, and every frame id the mask and RoPE see is the logical one,
 (physical slot - head) mod K. Attention does not depend on where a token is stored,
 only on its frame id, role and position, so the ring computes what the FIFO computes.
+Each row has its own head, so the rows of one batch may be at different points of
+their episodes (the server's pool gathers sessions that started at different times);
+a batch of one writes with one dynamic slice, larger batches with one per row.
 
 Attention backends: the passes that write the cache (``advance``, ``commit``,
 ``observe``, ``recompute``) run ``cfg.advance_backend``, ``act``'s denoising steps
@@ -40,8 +43,8 @@ from reflective_jax.model.masks import Role
 @struct.dataclass
 class KVCache:
   """k, v: [X, B, K*F, Hkv, E] (keys before RoPE); roles int32[B, K*F] (PAD = empty);
-  embeds [B, K*F, D]: the layer-0 inputs, kept for exact eviction; head int32[B]: the
-  physical slot of logical slot 0 (0 unless ``cfg.ring_cache``; equal over the batch)."""
+  embeds [B, K*F, D]: the layer-0 inputs, kept for exact eviction; head int32[B]: each
+  row's physical slot of logical slot 0 (0 unless ``cfg.ring_cache``)."""
   k: at.Float[at.Array, "X B S Hkv E"]
   v: at.Float[at.Array, "X B S Hkv E"]
   roles: at.Int[at.Array, "B S"]
@@ -78,16 +81,41 @@ def _cache_tokens(cfg: ModelConfig, cache: KVCache, roles=None) -> transformer.T
 def _pieces(cfg: ModelConfig, cache: KVCache, start: int, n: int) -> list[tuple[int, int, jax.Array | int]]:
   """(offset in the written tokens, length, physical start) of logical positions
   [start, start + n): one piece, or with ``ring_cache`` one per logical slot the range
-  touches (the slots of a ring need not be adjacent)."""
+  touches (the slots of a ring need not be adjacent), its physical start int32[B], one
+  per row."""
   if not cfg.ring_cache:
     return [(0, n, start)]
   f, k = layout_lib.make_layout(cfg).F, cfg.context_frames
   out, pos = [], start
   while pos < start + n:
     length = min(start + n, (pos // f + 1) * f) - pos
-    out.append((pos - start, length, ((pos // f + cache.head[0]) % k) * f + pos % f))
+    out.append((pos - start, length, ((pos // f + cache.head) % k) * f + pos % f))
     pos += length
   return out
+
+
+def _update_rows(a, new, at_, axis: int, batch_axis: int):
+  """``a`` with ``new`` written from position ``at_`` along ``axis``: an int (every row)
+  or int32[B] (one per row along ``batch_axis``)."""
+  if isinstance(at_, int):
+    return jax.lax.dynamic_update_slice_in_dim(a, new, at_, axis=axis)
+  if a.shape[batch_axis] == 1:
+    return jax.lax.dynamic_update_slice_in_dim(a, new, at_[0], axis=axis)
+  row_axis = axis - (batch_axis < axis)
+  return jax.vmap(lambda a_, n_, i: jax.lax.dynamic_update_slice_in_dim(a_, n_, i, axis=row_axis),
+                  in_axes=(batch_axis, batch_axis, 0), out_axes=batch_axis)(a, new, at_)
+
+
+def _slice_rows(a, at_, length: int, axis: int, batch_axis: int):
+  """``length`` positions of ``a`` from ``at_`` along ``axis`` (an int, or int32[B] one
+  per row along ``batch_axis``)."""
+  if isinstance(at_, int):
+    return jax.lax.dynamic_slice_in_dim(a, at_, length, axis=axis)
+  if a.shape[batch_axis] == 1:
+    return jax.lax.dynamic_slice_in_dim(a, at_[0], length, axis=axis)
+  row_axis = axis - (batch_axis < axis)
+  return jax.vmap(lambda a_, i: jax.lax.dynamic_slice_in_dim(a_, i, length, axis=row_axis),
+                  in_axes=(batch_axis, 0), out_axes=batch_axis)(a, at_)
 
 
 def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCache:
@@ -95,14 +123,12 @@ def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCach
   n = embeds.shape[1]
   pieces = _pieces(cfg, cache, start, n)
 
-  def put(a, new, axis):          # the written tokens' values into their physical positions
+  def put(a, new, axis, batch_axis=0):   # the written tokens' values into their physical positions
     for offset, length, at_ in pieces:
-      a = jax.lax.dynamic_update_slice_in_dim(a, jax.lax.slice_in_dim(new, offset, offset + length, axis=axis),
-                                              at_, axis=axis)
+      a = _update_rows(a, jax.lax.slice_in_dim(new, offset, offset + length, axis=axis), at_, axis, batch_axis)
     return a
 
-  take = lambda a: jnp.concatenate([jax.lax.dynamic_slice_in_dim(a, at_, length, axis=1)
-                                    for _, length, at_ in pieces], axis=1)
+  take = lambda a: jnp.concatenate([_slice_rows(a, at_, length, 1, 0) for _, length, at_ in pieces], axis=1)
   roles_after = put(cache.roles, roles_new, 1)
   full = _cache_tokens(cfg, cache, roles_after)
   # The cache part still shows the new positions as PAD, so nothing is seen twice.
@@ -114,8 +140,8 @@ def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCach
   _, _, kv = transformer.decode(cfg, params["decoder"], embeds, None, None, tokens,
                                 ext_kv=(cache.k, cache.v), static=static,
                                 backend=cfg.advance_backend, site="advance")
-  return cache.replace(k=put(cache.k, kv[0].astype(cache.k.dtype), 2),
-                       v=put(cache.v, kv[1].astype(cache.v.dtype), 2), roles=roles_after,
+  return cache.replace(k=put(cache.k, kv[0].astype(cache.k.dtype), 2, 1),
+                       v=put(cache.v, kv[1].astype(cache.v.dtype), 2, 1), roles=roles_after,
                        embeds=put(cache.embeds, embeds.astype(cache.embeds.dtype), 1))
 
 
@@ -152,13 +178,11 @@ def _shift(cfg: ModelConfig, params, cache: KVCache, eviction: str) -> KVCache:
   if eviction not in EVICTION_MODES:
     raise ValueError(f"unknown eviction mode {eviction!r}; valid: {EVICTION_MODES}")
   f = layout_lib.make_layout(cfg).F
-  if cfg.ring_cache:        # the oldest slot becomes the newest: free its roles, move head
-    oldest = cache.head[0] * f
-    evicted = jnp.any(jax.lax.dynamic_slice_in_dim(cache.roles, oldest, f, axis=1) != Role.PAD)
-    shifted = cache.replace(
-        roles=jax.lax.dynamic_update_slice_in_dim(
-            cache.roles, jnp.full((cache.roles.shape[0], f), int(Role.PAD), cache.roles.dtype), oldest, axis=1),
-        head=(cache.head + 1) % cfg.context_frames)
+  if cfg.ring_cache:        # each row's oldest slot becomes its newest: free its roles, move head
+    oldest = jnp.asarray(layout_lib.make_layout(cfg).cache[0])[None, :] == cache.head[:, None]   # [B, S]
+    evicted = jnp.any(oldest & (cache.roles != Role.PAD))
+    shifted = cache.replace(roles=jnp.where(oldest, int(Role.PAD), cache.roles),
+                            head=(cache.head + 1) % cfg.context_frames)
   else:
     evicted = jnp.any(cache.roles[:, :f] != Role.PAD)
     roll = lambda a, axis: jnp.concatenate(
