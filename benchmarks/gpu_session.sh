@@ -3,7 +3,7 @@
 # mujoco, grain and tyro: carry a .whl/ folder of wheels for them and for
 # docstring-parser, typeguard, shtab and tokamax). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
-# Stages: checks mask mask8 decode advance kv_small kv_graphs kv_base kv_serving_small kv_serving_base packed train gemm env eval data paper. Logs and RESULTS.md go to $OUT.
+# Stages: checks mask mask8 decode advance kv_small kv_graphs kv_base kv_serving_small kv_serving_base packed train gemm env eval data serve paper. Logs and RESULTS.md go to $OUT.
 # advance: base's cache-writing attention call alone, the block-sparse kernel over a sweep of
 #   fwd_key_splits; it writes base's fastest as $OUT/advance_blocks.txt, which both kv_serving_*
 #   stages then run as --advance-blocks rows beside the unsplit kernel (fwd_key_splits=1; the
@@ -16,6 +16,10 @@
 # The GPU host returns only a few files (8 of 12 in one 2026-12-13 H200 run; the rest were dropped
 #   for their count), so $OUT holds only device.txt, the stage logs, RESULTS.md and what the
 #   stages write there themselves; profiler traces stay on the machine unless KEEP_TRACES=1.
+# serve: benchmarks/serve_load.py (`small`, random weights, 1 and 8 clients, batched), which imports
+#   the environments: carry the mujoco, mujoco-core, mujoco-mjx and trimesh wheels too (mujoco-studio,
+#   the viewer, is not needed). serve.checkpoint with SERVE_CHECKPOINT_ARGS="--cache-backends
+#   checkpoint" times the cache's backends as trained beside the default (fastest).
 # paper: experiments/paper_tables.py (plus $PAPER_ARGS) into /tmp/paper;
 #   its report, logs, curves and evaluation files (not data or checkpoints) come back
 #   as $OUT/paper.tar.gz.
@@ -90,6 +94,7 @@ for spec in "$@"; do
     env) cmd="python3 benchmarks/env_throughput.py --batches 1 64 1024 4096 --out benchmarks/RESULTS.md" ;;
     eval) cmd="python3 benchmarks/eval_throughput.py --batches 64 256 1024 2048" ;;
     data) cmd="python3 benchmarks/data_throughput.py" ;;
+    serve) cmd="python3 benchmarks/serve_load.py --model small --clients 1 8 --chunks 20 --modes batched" ;;
     paper) cmd="python3 -m experiments.paper_tables --out /tmp/paper" ;;
     *) echo "unknown stage $stage"; continue ;;
   esac

@@ -55,18 +55,24 @@ def parse(argv):
   p.add_argument("--modes", nargs="+", default=["batched", "unbatched"], choices=["batched", "unbatched"])
   p.add_argument("--batch-window-ms", type=float, default=5.0)
   p.add_argument("--faults", action="store_true", help="add the fault clients' run")
+  p.add_argument("--cache-backends", default="fastest", choices=configs.CACHE_BACKEND_CHOICES,
+                 help="the KV cache's attention backends, as `reflective-jax serve --cache-backends`")
   return p.parse_args(argv)
 
 
 def make_policy(args) -> policies.VLAPolicy:
+  """The policy ``reflective-jax serve`` would serve: weights laid out for inference and
+  the cache's backends chosen by ``--cache-backends``."""
   if args.run_dir:
-    return server.load_policy(args.run_dir, num_denoise_steps=args.num_denoise_steps)
+    return server.load_policy(args.run_dir, num_denoise_steps=args.num_denoise_steps,
+                              cache_backends=args.cache_backends)
   over = {k: v for k, v in (("context_frames", args.context_frames),
                             ("num_denoise_steps", args.num_denoise_steps)) if v is not None}
-  cfg = configs.get_config(args.model, **over)
+  cfg = configs.with_cache_backends(configs.get_config(args.model, **over), args.cache_backends,
+                                    jax.default_backend())
   from reflective_jax.train import inputs  # pylint: disable=import-outside-toplevel
   params = jax.jit(lambda k: policy_lib.init(cfg, k))(jax.random.key(0))
-  return policies.VLAPolicy.create(cfg, params, inputs.identity_stats(cfg))
+  return policies.VLAPolicy.create(cfg, params, inputs.identity_stats(cfg), serving_weights=True)
 
 
 def _frames(spec: protocol.ObservationSpec, n: int, seed: int) -> list[bytes]:
@@ -193,6 +199,8 @@ def main(argv=None):
   print(f"\n### Serving load: {cfg.name} (K={cfg.context_frames}, H={cfg.chunk}, "
         f"{cfg.num_denoise_steps} denoising steps, {cfg.image_size}px, {len(cfg.cameras)} cameras)\n")
   print(common.header(cmd, "websockets", "msgpack"))
+  print(f"- cache attention: act {cfg.act_backend}, advance {cfg.advance_backend}, ring cache "
+        f"{cfg.ring_cache} (--cache-backends {args.cache_backends})")
   print(f"- {args.chunks} round trips per client; batch window {args.batch_window_ms:g} ms; "
         "latency = client-side round trip\n")
   print("| mode | clients | p50 ms | p99 ms | policy steps/s | mean batch | server step ms (median) "

@@ -392,6 +392,24 @@ def test_ring_cache_computes_what_the_fifo_cache_does(params, cache_fns):
     dataclasses.replace(CFG, ring_cache=True, attention="splash")
 
 
+def test_fastest_cache_backends_by_preset_and_platform():
+  """``with_cache_backends``: on a GPU, "fastest" gives a measured preset its table's
+  backends (every one a valid config) and leaves the rest of the config alone; other
+  presets, other platforms and "checkpoint" keep the config; a bad choice is refused."""
+  for name, fields in configs.FASTEST_CACHE_BACKENDS.items():
+    cfg = configs.get_config(name, context_frames=4)
+    fast = configs.with_cache_backends(cfg, "fastest", "gpu")
+    assert {f: getattr(fast, f) for f in fields} == fields
+    assert fast.replace(**{f: getattr(cfg, f) for f in fields}) == cfg
+    assert configs.with_cache_backends(cfg, "fastest", "cpu") == cfg
+    assert configs.with_cache_backends(cfg, "checkpoint", "gpu") == cfg
+  small = configs.with_cache_backends(configs.get_config("small"), "fastest", "gpu")
+  assert (small.act_backend, small.advance_backend, small.ring_cache) == ("decode", "decode", True)
+  assert configs.with_cache_backends(CFG, "fastest", "gpu") == CFG           # tiny: not measured
+  with pytest.raises(ValueError, match="unknown cache backends 'gpu'; valid: .*'checkpoint'"):
+    configs.with_cache_backends(CFG, "gpu", "gpu")
+
+
 def test_ring_cache_rows_at_different_points_of_their_episodes(params, cache_fns):
   """A ring cache of two rows whose episodes started two steps apart (so their heads
   differ, as in the server's pool), each row's cache reset when its episode starts: every

@@ -352,6 +352,8 @@ def test_bad_server_arguments(policy):
     server.PolicyServer(policy, batch_window_ms=-1)
   with pytest.raises(ValueError, match="--run-dir is required"):
     server.load_policy("")
+  with pytest.raises(ValueError, match="--cache-backends 'nope'; valid: .*'fastest'"):
+    server.load_policy("/nonexistent/run", cache_backends="nope")
   with pytest.raises(FileNotFoundError, match="no checkpoints"):
     server.load_policy("/nonexistent/run")
   with pytest.raises(SystemExit, match="reflective-jax serve: error: no checkpoints in"):

@@ -265,3 +265,29 @@ def with_context(cfg: ModelConfig, context: str, context_frames: int | None = No
     raise ValueError(f"unknown context ablation {context!r}; valid: {CONTEXTS}")
   k = 1 if context == "none" else (context_frames or cfg.context_frames)
   return dataclasses.replace(cfg, context=context, context_frames=k)
+
+
+# The KV cache's attention backends measured fastest on one GPU at batch 1, by preset
+# (benchmarks/RESULTS.md, KV cache, 2026-12-24): `small` with the ring cache and the
+# decode kernel at both call sites (K=8 3.92 ms, 1.07x K=1, on an H100), `base` with the
+# decode kernel for act and the block-sparse kernel for the cache-writing passes (K=8
+# 33.2 ms on an H100; the decode kernel there is slower at base's 1,088 queries x E=256).
+FASTEST_CACHE_BACKENDS: dict[str, dict] = {
+    "small": dict(act_attention="decode", advance_attention="decode", ring_cache=True),
+    "base": dict(act_attention="decode", advance_attention="pallas", ring_cache=False),
+}
+CACHE_BACKEND_CHOICES: tuple[str, ...] = ("fastest", "checkpoint")
+
+
+def with_cache_backends(cfg: ModelConfig, choice: str, platform: str) -> ModelConfig:
+  """The config to run the KV cache's inference passes with. ``choice`` "fastest": on a
+  GPU (``platform`` "gpu"), ``cfg`` with ``FASTEST_CACHE_BACKENDS[cfg.name]``, and ``cfg``
+  unchanged for presets without a measurement and on other platforms (where the Pallas
+  kernels would run in interpret mode); "checkpoint": ``cfg``. The fields replaced choose
+  kernels and the cache's storage order only: the weights, and the values the policy
+  computes up to float rounding, are the same (cached = recompute holds for each)."""
+  if choice not in CACHE_BACKEND_CHOICES:
+    raise ValueError(f"unknown cache backends {choice!r}; valid: {CACHE_BACKEND_CHOICES}")
+  if choice == "checkpoint" or platform != "gpu" or cfg.name not in FASTEST_CACHE_BACKENDS:
+    return cfg
+  return dataclasses.replace(cfg, **FASTEST_CACHE_BACKENDS[cfg.name])

@@ -36,6 +36,7 @@ from websockets.asyncio import server as ws_server
 from websockets.frames import CloseCode
 
 from reflective_jax.eval import policies
+from reflective_jax.model import configs
 from reflective_jax.serve import protocol, sessions
 
 log = logging.getLogger(__name__)
@@ -61,6 +62,10 @@ class ServeArgs:
   """how long the first waiting observation waits for others to share its step"""
   eviction: str = "fast"
   """KV-cache eviction: fast or exact"""
+  cache_backends: str = "fastest"
+  """the KV cache's attention backends: fastest (on a GPU, those measured fastest for the
+  checkpoint's model preset, ``configs.FASTEST_CACHE_BACKENDS``; elsewhere the
+  checkpoint's) or checkpoint (the run config's)"""
   num_denoise_steps: int | None = None
   """Euler steps (default: the model config's)"""
   seed: int = 0
@@ -72,15 +77,23 @@ class ServeArgs:
 
 
 def load_policy(run_dir: str, step: int | None = None, eviction: str = "fast",
-                num_denoise_steps: int | None = None) -> policies.VLAPolicy:
+                num_denoise_steps: int | None = None,
+                cache_backends: str = "fastest") -> policies.VLAPolicy:
   """The checkpoint's policy, loaded as ``reflective-jax eval`` loads it, its weights laid
-  out for inference (``VLAPolicy.create(serving_weights=True)``)."""
+  out for inference (``VLAPolicy.create(serving_weights=True)``) and its cache's attention
+  backends chosen by ``configs.with_cache_backends(cfg, cache_backends, platform)``."""
   if not run_dir:
     raise ValueError("--run-dir is required: the training run directory to serve")
+  if cache_backends not in configs.CACHE_BACKEND_CHOICES:
+    raise ValueError(f"--cache-backends {cache_backends!r}; valid: {configs.CACHE_BACKEND_CHOICES}")
   from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
   tcfg, params, norm = checkpoint.load_for_inference(run_dir, step)
-  return policies.VLAPolicy.from_train_config(tcfg, params, norm, eviction=eviction,
-                                              num_steps=num_denoise_steps, serving_weights=True)
+  model = configs.with_cache_backends(tcfg.model, cache_backends, jax.default_backend())
+  log.info("cache attention: act %s, advance %s, ring cache %s (--cache-backends %s)",
+           model.act_backend, model.advance_backend, model.ring_cache, cache_backends)
+  return policies.VLAPolicy.from_train_config(dataclasses.replace(tcfg, model=model), params, norm,
+                                              eviction=eviction, num_steps=num_denoise_steps,
+                                              serving_weights=True)
 
 
 @dataclasses.dataclass
@@ -341,11 +354,11 @@ def main(argv: list[str] | None = None) -> None:
   args = tyro.cli(ServeArgs, args=sys.argv[1:] if argv is None else argv,
                   prog="reflective-jax serve", description=__doc__)
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-  policy = load_policy(args.run_dir, args.step, args.eviction, args.num_denoise_steps)
+  policy = load_policy(args.run_dir, args.step, args.eviction, args.num_denoise_steps, args.cache_backends)
   server = PolicyServer(policy, max_sessions=args.max_sessions, max_batch=args.max_batch,
                         batch_sizes=args.batch_sizes, batch_window_ms=args.batch_window_ms, seed=args.seed,
                         max_frame_mb=args.max_frame_mb, idle_timeout_s=args.idle_timeout_s,
-                        metadata={"run_dir": args.run_dir,
+                        metadata={"run_dir": args.run_dir, "cache_backends": args.cache_backends,
                                   "checkpoint_step": checkpoint.loaded_step(args.run_dir, args.step)})
   t0 = time.perf_counter()
   times = server.warmup()
