@@ -343,6 +343,15 @@ def test_bad_input_refused_others_keep_their_context(running, reference):
     assert d.infer({**frames_a[0], "prompt": "pick"})["actions"].shape == (MODEL.chunk, 7)
 
 
+def test_run_metadata_names_the_cache_backends(policy):
+  """On this CPU "fastest" keeps the checkpoint's backends; the metadata says which run."""
+  meta = server.run_metadata(policy, "runs/x", "fastest", 1)
+  assert meta["cache_attention"] == {"act": MODEL.act_backend, "advance": MODEL.advance_backend,
+                                     "ring_cache": False}
+  frame = protocol.unpackb(protocol.packb(SPEC.metadata(**meta)))     # as the server sends it
+  assert frame["cache_backends"] == "fastest" and frame["checkpoint_step"] == 1
+
+
 def test_bad_server_arguments(policy):
   with pytest.raises(ValueError, match="--max-batch must be in"):
     sessions.SlotPool(policy, 2, 3)

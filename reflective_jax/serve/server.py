@@ -348,6 +348,16 @@ class Running:
     self.stop()
 
 
+def run_metadata(policy: policies.VLAPolicy, run_dir: str, cache_backends: str,
+                 checkpoint_step: int | None) -> dict:
+  """What the served run adds to the metadata frame: where it came from, and the
+  attention backends its cache runs (``cache_attention``: act, advance, ring_cache)."""
+  cfg = policy.cfg
+  return {"run_dir": run_dir, "checkpoint_step": checkpoint_step, "cache_backends": cache_backends,
+          "cache_attention": {"act": cfg.act_backend, "advance": cfg.advance_backend,
+                              "ring_cache": cfg.ring_cache}}
+
+
 def main(argv: list[str] | None = None) -> None:
   import tyro  # pylint: disable=import-outside-toplevel
   from reflective_jax.train import checkpoint  # pylint: disable=import-outside-toplevel
@@ -358,8 +368,8 @@ def main(argv: list[str] | None = None) -> None:
   server = PolicyServer(policy, max_sessions=args.max_sessions, max_batch=args.max_batch,
                         batch_sizes=args.batch_sizes, batch_window_ms=args.batch_window_ms, seed=args.seed,
                         max_frame_mb=args.max_frame_mb, idle_timeout_s=args.idle_timeout_s,
-                        metadata={"run_dir": args.run_dir, "cache_backends": args.cache_backends,
-                                  "checkpoint_step": checkpoint.loaded_step(args.run_dir, args.step)})
+                        metadata=run_metadata(policy, args.run_dir, args.cache_backends,
+                                              checkpoint.loaded_step(args.run_dir, args.step)))
   t0 = time.perf_counter()
   times = server.warmup()
   log.info("compiled and warmed up batch sizes %s in %.1f s", list(times), time.perf_counter() - t0)
