@@ -318,12 +318,15 @@ def test_decode_kernel_matches_reference():
     decode.attend(q, k, v, qlay, lay, blocks=decode.DecodeBlocks(merge_elements=100))
 
 
-@pytest.mark.parametrize("shape, tiles", [((3, 2, 2, 16, 40), (16, 16, 16, 4)),   # G=1, 3 splits
-                                          ((5, 4, 2, 16, 33), (16, 64, 16, 4))])   # one split
-def test_decode_kernel_on_random_layouts(shape, tiles):
+@pytest.mark.parametrize("shape, tiles, merge_elements", [
+    ((3, 2, 2, 16, 40), (16, 16, 16, 4), 4096),   # G=1, 3 splits
+    ((5, 4, 2, 16, 33), (16, 64, 16, 4), 4096),   # one split
+    ((4, 2, 2, 48, 200), (16, 16, 16, 4), 512)])  # E=48 merged in slices of 16 (not 32)
+def test_decode_kernel_on_random_layouts(shape, tiles, merge_elements):
   """Frame ids and roles drawn at random (PAD, QUERY and every level among them), query
   heads one per key head (G=1, T=16 tokens per tile) or two, in float32 and bfloat16:
-  the reference's values, in the inputs' dtype."""
+  the reference's values, in the inputs' dtype; also where E is not a power of two
+  (interpret mode) and the merge's slices of E must divide it."""
   from reflective_jax.kernels import decode
   lq, hq, hkv, e, lk = shape
   rng = np.random.default_rng(lk)
@@ -332,7 +335,7 @@ def test_decode_kernel_on_random_layouts(shape, tiles):
   qlay = tuple(jnp.take_along_axis(x, idx, 1) for x in lay)
   q, k, v = (jnp.asarray(rng.normal(size=(1, n, h, e)), jnp.float32)
              for n, h in ((lq, hq), (lk, hkv), (lk, hkv)))
-  blocks = decode.DecodeBlocks().with_tiles(*tiles)
+  blocks = dataclasses.replace(decode.DecodeBlocks().with_tiles(*tiles), merge_elements=merge_elements)
   ref = reference.attend_reference(q, k, v, qlay, lay)
   assert np.asarray(jnp.abs(ref).sum(axis=(2, 3)) > 0).any()
   np.testing.assert_allclose(decode.attend(q, k, v, qlay, lay, blocks=blocks), ref, atol=2e-5, rtol=2e-5)

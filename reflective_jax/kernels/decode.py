@@ -245,7 +245,8 @@ def attend(
     out = parts[0]
   else:    # one program per (token, query head, slice of E) merges its splits
     o, m, l = (x.reshape(b, s2, lq_p, hq, *x.shape[5:]) for x in parts)
-    eb = min(e, max(1, blocks.merge_elements // s2))       # [S2, eb] f32 per program
+    # [S2, eb] f32 per program; eb a power of two dividing E (any E in interpret mode)
+    eb = math.gcd(e, blocks.merge_elements // s2 or 1)
     out = pl.pallas_call(
         functools.partial(_merge_kernel, n_splits=n_splits),
         grid=(b, lq_p, hq, e // eb),
