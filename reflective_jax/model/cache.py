@@ -94,28 +94,17 @@ def _pieces(cfg: ModelConfig, cache: KVCache, start: int, n: int) -> list[tuple[
   return out
 
 
-def _update_rows(a, new, at_, axis: int, batch_axis: int):
-  """``a`` with ``new`` written from position ``at_`` along ``axis``: an int (every row)
-  or int32[B] (one per row along ``batch_axis``)."""
+def _at_rows(op, at_, axis: int, batch_axis: int, *arrays):
+  """``op(*arrays, start, axis)`` from position ``at_`` along ``axis``: an int (every
+  row), or int32[B], one start per row along ``batch_axis`` (one op at B = 1, one per
+  row, vmapped, otherwise)."""
   if isinstance(at_, int):
-    return jax.lax.dynamic_update_slice_in_dim(a, new, at_, axis=axis)
-  if a.shape[batch_axis] == 1:
-    return jax.lax.dynamic_update_slice_in_dim(a, new, at_[0], axis=axis)
+    return op(*arrays, at_, axis)
+  if arrays[0].shape[batch_axis] == 1:
+    return op(*arrays, at_[0], axis)
   row_axis = axis - (batch_axis < axis)
-  return jax.vmap(lambda a_, n_, i: jax.lax.dynamic_update_slice_in_dim(a_, n_, i, axis=row_axis),
-                  in_axes=(batch_axis, batch_axis, 0), out_axes=batch_axis)(a, new, at_)
-
-
-def _slice_rows(a, at_, length: int, axis: int, batch_axis: int):
-  """``length`` positions of ``a`` from ``at_`` along ``axis`` (an int, or int32[B] one
-  per row along ``batch_axis``)."""
-  if isinstance(at_, int):
-    return jax.lax.dynamic_slice_in_dim(a, at_, length, axis=axis)
-  if a.shape[batch_axis] == 1:
-    return jax.lax.dynamic_slice_in_dim(a, at_[0], length, axis=axis)
-  row_axis = axis - (batch_axis < axis)
-  return jax.vmap(lambda a_, i: jax.lax.dynamic_slice_in_dim(a_, i, length, axis=row_axis),
-                  in_axes=(batch_axis, 0), out_axes=batch_axis)(a, at_)
+  return jax.vmap(lambda *a: op(*a[:-1], a[-1], row_axis), in_axes=(batch_axis,) * len(arrays) + (0,),
+                  out_axes=batch_axis)(*arrays, at_)
 
 
 def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCache:
@@ -125,10 +114,13 @@ def _write(cfg, params, cache: KVCache, embeds, roles_new, start: int) -> KVCach
 
   def put(a, new, axis, batch_axis=0):   # the written tokens' values into their physical positions
     for offset, length, at_ in pieces:
-      a = _update_rows(a, jax.lax.slice_in_dim(new, offset, offset + length, axis=axis), at_, axis, batch_axis)
+      a = _at_rows(lambda a_, n_, i, ax: jax.lax.dynamic_update_slice_in_dim(a_, n_, i, axis=ax), at_,
+                   axis, batch_axis, a, jax.lax.slice_in_dim(new, offset, offset + length, axis=axis))
     return a
 
-  take = lambda a: jnp.concatenate([_slice_rows(a, at_, length, 1, 0) for _, length, at_ in pieces], axis=1)
+  take = lambda a: jnp.concatenate(
+      [_at_rows(lambda a_, i, ax, n=length: jax.lax.dynamic_slice_in_dim(a_, i, n, axis=ax), at_, 1, 0, a)
+       for _, length, at_ in pieces], axis=1)
   roles_after = put(cache.roles, roles_new, 1)
   full = _cache_tokens(cfg, cache, roles_after)
   # The cache part still shows the new positions as PAD, so nothing is seen twice.
@@ -177,9 +169,10 @@ def _shift(cfg: ModelConfig, params, cache: KVCache, eviction: str) -> KVCache:
   triplet was evicted."""
   if eviction not in EVICTION_MODES:
     raise ValueError(f"unknown eviction mode {eviction!r}; valid: {EVICTION_MODES}")
-  f = layout_lib.make_layout(cfg).F
+  lay = layout_lib.make_layout(cfg)
+  f = lay.F
   if cfg.ring_cache:        # each row's oldest slot becomes its newest: free its roles, move head
-    oldest = jnp.asarray(layout_lib.make_layout(cfg).cache[0])[None, :] == cache.head[:, None]   # [B, S]
+    oldest = jnp.asarray(lay.cache[0])[None, :] == cache.head[:, None]   # [B, S]
     evicted = jnp.any(oldest & (cache.roles != Role.PAD))
     shifted = cache.replace(roles=jnp.where(oldest, int(Role.PAD), cache.roles),
                             head=(cache.head + 1) % cfg.context_frames)
