@@ -21,6 +21,10 @@ Layout per frame (range order): 16 LANG, 1 TIME, 130 OBS, 10 QUERY, 10 ACTION, 1
   python benchmarks/mask_kernels.py --model base --backends pallas,cudnn   # a model's own
       # training shape (its layout in memory order, heads, KV heads, head dim; --batch
       # examples), tuned there: the shape the train step runs
+  python benchmarks/mask_kernels.py --ks 8 --prepared  # + 'BACKEND (prepared)' rows: what
+      # a backend derives from the layouts alone (our plan, cuDNN's dense mask, tokamax's
+      # ranges) built once outside the timed call, as a model's layers share it; the
+      # plain rows build it in every call
 """
 
 from __future__ import annotations
@@ -114,11 +118,16 @@ def matmul_tflops(n: int = 8192) -> float:
   return 2 * n ** 3 / (ms * 1e-3) / 1e12
 
 
-def _tokamax(q, k, v, q_layout, k_layout, num_frames):
-  from tokamax._src.ops.attention import base as tk_base  # pylint: disable=import-outside-toplevel
-  from tokamax._src.ops.attention import pallas_mosaic_gpu as tk_mgpu  # pylint: disable=import-outside-toplevel
+def _tokamax_ranges(q_layout, k_layout):
   del k_layout  # self-attention in range order: one range form serves both sides
   _, _, k_end, q_start, q_end = masks.range_form(q_layout, q_layout)
+  return {"ranges": (k_end, q_start, q_end)}
+
+
+def _tokamax(q, k, v, q_layout, k_layout, num_frames, ranges=None):
+  from tokamax._src.ops.attention import base as tk_base  # pylint: disable=import-outside-toplevel
+  from tokamax._src.ops.attention import pallas_mosaic_gpu as tk_mgpu  # pylint: disable=import-outside-toplevel
+  k_end, q_start, q_end = ranges or _tokamax_ranges(q_layout, k_layout)["ranges"]
   mask = tk_base.Mask(q_start=q_start[:, None], q_end=q_end[:, None],
                       k_end=k_end[:, None])
   return tk_mgpu.PallasMosaicGpuFlashAttention()(q, k, v, mask=mask)
@@ -132,7 +141,34 @@ def backend_fn(name: str, num_frames: int, blocks=None):
   return functools.partial(attention.attend, backend=name)
 
 
-def make_fns(fn, q_layout, k_layout):
+def prepare(name: str, q_layout, k_layout, blocks, head_dim: int) -> dict:
+  """What backend ``name`` derives from the layouts alone (keyword arguments of its
+  ``backend_fn``): ``attention.prepare``'s plan or dense mask, tokamax's range form."""
+  if name == "tokamax":
+    return _tokamax_ranges(q_layout, k_layout)
+  backend = "pallas" if name == DEFAULT_BLOCKS else name
+  return attention.prepare(backend, q_layout, k_layout,
+                           blocks or block_sparse.BlockSizes.for_head_dim(head_dim))
+
+
+def _last_arg(fn, last, *args):
+  return fn(*args, last)
+
+
+def make_fns(fn, q_layout, k_layout, prepared: dict | None = None):
+  """Jitted (fwd(q, k, v), fwdbwd(q, k, v, do)) over the layouts; with ``prepared`` (the
+  backend's layout-only inputs, ``prepare``), both take it as a last argument, so the
+  timed call runs the attention alone."""
+  if prepared is not None:
+    fwd = jax.jit(lambda q, k, v, extra: fn(q, k, v, q_layout, k_layout, **extra))
+
+    @jax.jit
+    def fwdbwd_prepared(q, k, v, do, extra):
+      out, vjp = jax.vjp(lambda a, b, c: fn(a, b, c, q_layout, k_layout, **extra), q, k, v)
+      return out, vjp(do)
+
+    return (functools.partial(_last_arg, fwd, prepared),
+            functools.partial(_last_arg, fwdbwd_prepared, prepared))
   fwd = jax.jit(lambda q, k, v: fn(q, k, v, q_layout, k_layout))
 
   @jax.jit
@@ -164,22 +200,26 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 # varies stages and tile shapes around those winners, and the forward's tiles (its winner,
 # 3 dK/dV stages, is now the default and left the sweep). Round 3 (2026-12-22): the dK/dV
 # program per KV head that loops over its query heads (``dkv_group_loop``; base has 8 per KV head).
-_FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
+_FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages", "fwd_single_loop")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
                "dkv_key_major", "dkv_group_loop")
-_fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, stages)))
+_fwd = lambda bq, bk, warps, stages=2, single_loop=False: dict(zip(
+    _FWD_FIELDS, (bq, bk, warps, stages, single_loop)))
 _dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages)))
 _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=False: dict(zip(
     _DKV_FIELDS, (bq, bk, warps, stages, splits, key_major, group_loop)))
 # E=128 (2026-12-22): the default is the all-64x64, 4-warp candidate of 2026-12-12's three
 # (forward 0.69 ms at K=8 against tokamax's 0.39, the whole of our fwd+bwd gap to it):
 # larger forward tiles with 8 warps, and the key-major dK/dV kernel, which won at E=256 but was
-# never timed at E=128.
+# never timed at E=128. The single-loop forward (``fwd_single_loop``) is swept at three of
+# those tiles.
 SWEEPS = {
     128: {"fwd": [_fwd(128, 64, 8, stages=3), _fwd(128, 128, 8), _fwd(128, 64, 4, stages=3),
                   _fwd(64, 128, 4, stages=3), _fwd(128, 32, 4, stages=3), _fwd(64, 64, 4, stages=4),
-                  _fwd(128, 128, 8, stages=3)],
+                  _fwd(128, 128, 8, stages=3), _fwd(64, 64, 4, stages=3, single_loop=True),
+                  _fwd(128, 128, 8, stages=3, single_loop=True),
+                  _fwd(128, 64, 8, stages=3, single_loop=True)],
           "dq": [_dq(128, 64, 8), _dq(128, 64, 8, stages=3), _dq(64, 128, 4), _dq(128, 32, 4, stages=3),
                  _dq(64, 64, 8, stages=3), _dq(64, 32, 4, stages=3)],
           "dkv": [_dkv(64, 64, 4, stages=3), _dkv(64, 64, 8, stages=3), _dkv(32, 64, 4, stages=3),
@@ -311,17 +351,21 @@ def run(args, log):
       tuned_off_default = blocks.get(e) is not None and blocks[e] != candidates(e)[0][1]
       if tuned_off_default and "pallas" in names and not model_order:
         names += (DEFAULT_BLOCKS,)   # the tuned set was chosen at K=8: the defaults beside it
-      for name in names:
+      runs = [(name, False) for name in names]
+      if getattr(args, "prepared", False):
+        runs = [(name, prep) for name in names for prep in (False, True)]
+      for name, prep in runs:
         if name == "tokamax" and hkv != args.heads:
           continue
         row = dict(K=kf, L=length, E=e, Hq=args.heads, Hkv=hkv, backend=name
+                   + (" (prepared)" if prep else "")
                    + (" (model order)" if model_order else "")
                    + (f" ({args.model} layout)" if args.model else ""), pairs=pairs,
                    density=pairs / (args.batch * args.heads * length ** 2))
         try:
-          fn = (backend_fn("pallas", kf) if name == DEFAULT_BLOCKS
-                else backend_fn(name, kf, blocks.get(e)))
-          fwd, fb = make_fns(fn, lay, lay)
+          tiles = None if name == DEFAULT_BLOCKS else blocks.get(e)
+          fn = backend_fn("pallas" if name == DEFAULT_BLOCKS else name, kf, tiles)
+          fwd, fb = make_fns(fn, lay, lay, prepare(name, lay, lay, tiles, e) if prep else None)
           row["fwd_ms"] = timeit(fwd, q, k, v)
           row["fwdbwd_ms"] = timeit(fb, q, k, v, do)
           if getattr(args, "profile_dir", "") and not model_order:
@@ -362,7 +406,9 @@ def section(data) -> str:
          "TFLOP/s over allowed pairs: fwd 4·pairs·E, fwd+bwd ×3.5. "
          "'×limit' = time ÷ (allowed-pair FLOPs ÷ measured matmul rate). "
          "'(model order)': the model's [prefix | query] memory order, which our wrapper "
-         "permutes into range order and back. 'pallas' rows use the block sizes below "
+         "permutes into range order and back. '(prepared)': what the backend derives from "
+         "the layouts alone (our plan, the dense mask, tokamax's ranges) is built outside "
+         "the timed call, as a model's layers share it. 'pallas' rows use the block sizes below "
          f"(with --tune, chosen at K=8); '{DEFAULT_BLOCKS}', there when those differ from "
          "the defaults, uses BlockSizes.for_head_dim(E).",
          "",
@@ -389,12 +435,14 @@ def section(data) -> str:
   by = {(r["K"], r["E"], r["Hkv"], r["backend"].removesuffix(f" ({data.get('model')} layout)")): r
         for r in data["rows"]}
   for (kf, e, hkv, name), r in sorted(by.items()):
-    if name != "pallas" or "fwdbwd_ms" not in r or (hkv != data["heads"] and not data.get("model")):
+    if (name not in ("pallas", "pallas (prepared)") or "fwdbwd_ms" not in r
+        or (hkv != data["heads"] and not data.get("model"))):
       continue
-    parts = [f"{other} {by[(kf, e, hkv, other)]['fwdbwd_ms'] / r['fwdbwd_ms']:.2f}×"
+    suffix = name.removeprefix("pallas")
+    parts = [f"{other} {by[(kf, e, hkv, other + suffix)]['fwdbwd_ms'] / r['fwdbwd_ms']:.2f}×"
              for other in ("xla", "cudnn", "tokamax")
-             if "fwdbwd_ms" in by.get((kf, e, hkv, other), {})]
-    out.append(f"- K={kf}, E={e}: vs " + ", ".join(parts))
+             if "fwdbwd_ms" in by.get((kf, e, hkv, other + suffix), {})]
+    out.append(f"- K={kf}, E={e}{', each' + suffix if suffix else ''}: vs " + ", ".join(parts))
   out += ["", f"Block sizes used: {data['blocks']}"]
   for title, text in data.get("profiles", ()):
     out += ["", f"Where fwd+bwd goes, {title} (self time per call, {PROFILE_CALLS} calls "
@@ -419,6 +467,9 @@ def main(argv=None):
   p.add_argument("--json", default=None, help="write rows here")
   p.add_argument("--results", default=None, help="update this RESULTS.md section")
   p.add_argument("--from-json", default=None, help="render --results from a saved run")
+  p.add_argument("--prepared", action="store_true",
+                 help="also time each backend with its layout-only inputs built "
+                      "outside the timed call: rows 'BACKEND (prepared)'")
   p.add_argument("--profile-dir", default="",
                  help="also trace each row's fwd+bwd here and tabulate its ops")
   p.add_argument("--model", default="",

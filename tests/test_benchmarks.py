@@ -295,6 +295,36 @@ def test_mask_kernels_model_shape_times_that_models_training_layout(tmp_path, ca
   assert f"Where fwd+bwd goes, {title}" in printed
 
 
+def test_mask_kernels_prepared_rows_time_the_same_attention(monkeypatch, capsys):
+  """--prepared: each backend again with its layout-only inputs (plan, dense mask) built
+  outside the timed call; the prepared functions compute what the plain ones do, and the
+  speed-ups compare prepared rows with prepared rows."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  script = _load_script("mask_kernels")
+  lay = script.layout(1, 1, multiple=64)
+  q, k, v, do = script.inputs(1, lay[0].shape[1], 2, 2, 32)
+  tiles = script.block_sparse.BlockSizes(32, 32, 32, 32, 32, 32)
+  for name in ("pallas", "xla"):
+    fn = script.backend_fn(name, 1, tiles)
+    extra = script.prepare(name, lay, lay, tiles, 32)
+    assert set(extra) == ({"plan"} if name == "pallas" else {"mask"})
+    plain, prepared = script.make_fns(fn, lay, lay), script.make_fns(fn, lay, lay, extra)
+    np.testing.assert_allclose(prepared[0](q, k, v), plain[0](q, k, v), atol=1e-6)
+    for got, want in zip(jax.tree.leaves(prepared[1](q, k, v, do)),
+                         jax.tree.leaves(plain[1](q, k, v, do))):
+      np.testing.assert_allclose(got, want, atol=1e-5)
+  calls = []
+  monkeypatch.setattr(script, "timeit", lambda fn, *a, **kw: calls.append(fn) or 1.0 + len(calls))
+  assert script.main(["--ks", "1", "--head-dims", "32", "--heads", "2", "--kv-heads", "0",
+                      "--batch", "1", "--backends", "pallas,xla", "--no-tune", "--prepared",
+                      "--matmul-n", "64"]) == 0
+  printed = capsys.readouterr().out
+  for name in ("pallas", "pallas (prepared)", "xla", "xla (prepared)"):
+    assert f"| 1 | 256 | 32 | 2 | {name} |" in printed, printed
+  assert "- K=1, E=32: vs xla" in printed and "- K=1, E=32, each (prepared): vs xla" in printed
+
+
 def test_gemm_shapes_counts_each_stream_of_a_training_example():
   from reflective_jax.model.configs import get_config
   gs = _load_script("gemm_shapes")

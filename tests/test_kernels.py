@@ -96,17 +96,19 @@ def _loss_and_grads(fn, q, k, v, ct):
   return out, vjp(ct)
 
 
-@pytest.mark.parametrize("order,hkv,e,sizes,length,splits,key_major,group_loop",
-                         [("range", 4, 32, BIG, 128, 1, False, False),
-                          ("model", 2, 24, SMALL, 72, 2, True, False),
-                          ("range", 2, 32, BIG, 128, 1, True, False),
-                          ("model", 2, 24, SMALL, 72, 2, True, True),
-                          ("range", 1, 32, BIG, 128, 1, False, True)])
-def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, group_loop):
+@pytest.mark.parametrize("order,hkv,e,sizes,length,splits,key_major,group_loop,single_loop",
+                         [("range", 4, 32, BIG, 128, 1, False, False, False),
+                          ("model", 2, 24, SMALL, 72, 2, True, False, False),
+                          ("range", 2, 32, BIG, 128, 1, True, False, True),
+                          ("model", 2, 24, SMALL, 72, 2, True, True, True),
+                          ("range", 1, 32, BIG, 128, 1, False, True, False)])
+def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, group_loop,
+                               single_loop):
   """Forward and gradients in f32; the second case is GQA, non-range order, E=24 (padded
   to 32), with the dK/dV kernel's head dim split over two programs; the third runs that
   kernel key-major (``BlockSizes.dkv_key_major``); the last two loop over each KV head's
-  query heads in one dK/dV program (``dkv_group_loop``; 2 and 4 query heads per KV head)."""
+  query heads in one dK/dV program (``dkv_group_loop``; 2 and 4 query heads per KV head).
+  The third and fourth run the forward as one loop (``fwd_single_loop``)."""
   b, hq = 3, 4
   lay = batch_layout(4, b, 3, length, order, sizes)
   # Example 2 is all PAD: every row attends to nothing.
@@ -119,7 +121,8 @@ def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, 
   ours = jax.jit(lambda *a: _loss_and_grads(
       lambda q_, k_, v_: block_sparse.attend(
           q_, k_, v_, lay, lay, block_sizes=dataclasses.replace(
-              TILES, dkv_splits=splits, dkv_key_major=key_major, dkv_group_loop=group_loop)),
+              TILES, dkv_splits=splits, dkv_key_major=key_major, dkv_group_loop=group_loop,
+              fwd_single_loop=single_loop)),
       *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay),
                         q, k, v, ct)
@@ -164,8 +167,8 @@ def test_cache_attention_bf16():
   np.testing.assert_array_equal(np.asarray(f32(ours[0]))[:, -2:], 0.0)
 
 
-@pytest.mark.parametrize("key_splits", [2, 3, 7])
-def test_forward_key_splits_match_reference(key_splits):
+@pytest.mark.parametrize("key_splits,single_loop", [(2, False), (3, True), (7, False)])
+def test_forward_key_splits_match_reference(key_splits, single_loop):
   """``fwd_key_splits``: the parts of each query tile's k-tile list merged by one softmax
   equal one pass over the list, as a cache write calls the kernel (the window's keys and
   the new tokens' own, GQA 4:1), in f32 and for the gradients (the backward reads the
@@ -181,7 +184,7 @@ def test_forward_key_splits_match_reference(key_splits):
   k = jax.random.normal(ks[1], (b, length, hkv, e))
   v = jax.random.normal(ks[2], (b, length, hkv, e))
   ct = jax.random.normal(ks[3], q.shape)
-  split = dataclasses.replace(TILES, fwd_key_splits=key_splits)
+  split = dataclasses.replace(TILES, fwd_key_splits=key_splits, fwd_single_loop=single_loop)
   ours = jax.jit(lambda *a: _loss_and_grads(
       lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, qlay, lay, block_sizes=split), *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, qlay, lay), q, k, v, ct)
@@ -195,14 +198,15 @@ def test_forward_key_splits_match_reference(key_splits):
   np.testing.assert_allclose(ours[0], one, atol=2e-5, rtol=2e-5)
 
 
-@pytest.mark.parametrize("key_splits", [1, 3])
-def test_forward_lowers_to_triton_for_cuda(key_splits):
+@pytest.mark.parametrize("key_splits,single_loop", [(1, False), (3, False), (1, True)])
+def test_forward_lowers_to_triton_for_cuda(key_splits, single_loop):
   """The forward's Pallas-to-Triton lowering runs here too (jax lowers for CUDA without a
-  GPU): one Triton call whose grid holds (q tiles, B, Hq x key splits) programs."""
+  GPU): one Triton call whose grid holds (q tiles, B, Hq x key splits) programs, also with
+  the single loop's branch (``fwd_single_loop``)."""
   lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
   q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
   k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
-  blocks = dataclasses.replace(TILES, fwd_key_splits=key_splits)
+  blocks = dataclasses.replace(TILES, fwd_key_splits=key_splits, fwd_single_loop=single_loop)
   fwd = jax.jit(lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
                                                        interpret=False))
   text = fwd.trace(q, k, k).lower(lowering_platforms=("cuda",)).as_text()
@@ -224,6 +228,8 @@ def test_errors_name_the_values():
                         block_sizes=block_sparse.BlockSizes(block_q=24))
   with pytest.raises(ValueError, match="dkv_splits=4 .* head dim 32"):
     block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(dkv_splits=4))
+  with pytest.raises(ValueError, match="scale=-0.5 must be > 0"):
+    block_sparse.attend(z, z, z, lay, lay, scale=-0.5)
   with pytest.raises(ValueError, match="fwd_key_splits=0 must be >= 1"):
     block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(fwd_key_splits=0))
 
@@ -448,6 +454,19 @@ def test_gpu_kernels_match_xla(case):
   assert max(errs) < tol, errs
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
   assert bool(jnp.all(jnp.where((lay[1] == R.PAD)[..., None, None], o1, 0) == 0))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("e", [128, 256])
+def test_gpu_single_loop_forward_matches_xla(e):
+  """The forward as one loop with the mask under a branch (``fwd_single_loop``), GQA 2:1."""
+  lay = _bench_layout(3, 2)
+  length = lay[0].shape[1]
+  q, k, v, do = _gpu_inputs((2, length, 4, e), (2, length, 2, e), jnp.bfloat16, 9)
+  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(e), fwd_single_loop=True)
+  got_all = _out_and_grads(lay, q, k, v, do, "pallas", block_sizes=blocks)
+  for got, want in zip(got_all, _out_and_grads(lay, q, k, v, do, "xla")):
+    assert _rel(got, want) < 2e-2 and bool(jnp.all(jnp.isfinite(got)))
 
 
 @pytest.mark.gpu

@@ -78,30 +78,39 @@ def _dot(a, b, contract):
 
 
 def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
-                o_ref, lse_ref, *, scale: float, bq: int, bk: int, splits: int):
+                o_ref, lse_ref, *, scale: float, bq: int, bk: int, splits: int,
+                single_loop: bool):
   # q/o tiles [bq, E]; k/v the whole [Lk, E] of this (batch, kv head); lse [bq].
   # ``splits`` > 1: this program takes part ``program_id(2) % splits`` of the q tile's list
   # (an even share of its active k tiles) and writes that part's normalised output and
   # log-sum-exp, _NEG where the part saw no allowed key (``_combine_parts`` merges them).
+  # Scores stay unscaled (masked ones _NEG); the scale enters the exponent as one FMA per
+  # score, exp2(s * c - m), with the running max m in scaled units (c > 0, so the max of
+  # the unscaled scores times c is the max of the scaled ones).
+  # ``single_loop``: one loop over the list, the mask applied under a branch on
+  # ``t < n_partial``; else a loop over the masked tiles, then one over the full ones.
   i = pl.program_id(0)
   q = q_ref[...]
   k_end = k_end_ref[...]
   rows = i * bq + jnp.arange(bq)
   qk_scale = scale * _LOG2E
 
-  def body(t, carry, masked: bool):
+  def body(t, carry, masked):
     o, m, l = carry
     j = list_ref[t + 2]
     start = pl.multiple_of(j * bk, bk)
     cols = pl.ds(start, bk)
-    s = _dot(q, k_ref[cols, :], "nt") * qk_scale                  # [bq, bk]
-    if masked:
-      mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
-                        q_end_ref[cols])
-      s = jnp.where(mask, s, _NEG)
-    m_new = jnp.maximum(m, s.max(axis=1))
+    s = _dot(q, k_ref[cols, :], "nt")                             # [bq, bk]
+    apply_mask = lambda x: jnp.where(
+        _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols], q_end_ref[cols]),
+        x, _NEG)
+    if masked is True:
+      s = apply_mask(s)
+    elif masked is not False:                     # single loop: a traced flag per tile
+      s = lax.cond(masked(t), apply_mask, lambda x: x, s)
+    m_new = jnp.maximum(m, s.max(axis=1) * qk_scale)
     alpha = jnp.exp2(m - m_new)
-    p = jnp.exp2(s - m_new[:, None])
+    p = jnp.exp2(s * qk_scale - m_new[:, None])
     l = alpha * l + p.sum(axis=1)
     o = alpha[:, None] * o + _dot(p.astype(v_ref.dtype), v_ref[cols, :], "nn")
     return o, m_new, l
@@ -113,14 +122,18 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   if splits > 1:
     part = lax.rem(pl.program_id(2), splits)
     lo, hi = lax.div(count * part, splits), lax.div(count * (part + 1), splits)
-  # The list holds the masked tiles first: [lo, hi) meets them, then the full ones.
-  carry = lax.fori_loop(lo, jnp.minimum(hi, n_partial), functools.partial(body, masked=True),
-                        init)
-  o, m, l = lax.fori_loop(jnp.maximum(lo, n_partial), hi, functools.partial(body, masked=False),
-                          carry)
-  # A row that saw no allowed key keeps m <= _NEG: zero output, lse 0 (so p = 0 in bwd);
-  # in a part of a split list, lse _NEG (no weight when the parts are merged).
-  empty = m <= 0.5 * _NEG
+  if single_loop:
+    o, m, l = lax.fori_loop(lo, hi, functools.partial(body, masked=lambda t: t < n_partial),
+                            init)
+  else:
+    # The list holds the masked tiles first: [lo, hi) meets them, then the full ones.
+    carry = lax.fori_loop(lo, jnp.minimum(hi, n_partial), functools.partial(body, masked=True),
+                          init)
+    o, m, l = lax.fori_loop(jnp.maximum(lo, n_partial), hi,
+                            functools.partial(body, masked=False), carry)
+  # A row that saw no allowed key keeps m <= _NEG * c: zero output, lse 0 (so p = 0 in
+  # bwd); in a part of a split list, lse _NEG (no weight when the parts are merged).
+  empty = m <= 0.5 * _NEG * qk_scale
   l = jnp.where(empty, 1.0, l)
   o_ref[...] = jnp.where(empty[:, None], 0.0, o / l[:, None]).astype(o_ref.dtype)
   lse_ref[...] = jnp.where(empty, 0.0 if splits == 1 else _NEG, m + jnp.log2(l))
@@ -139,12 +152,12 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
     start = pl.multiple_of(j * bk, bk)
     cols = pl.ds(start, bk)
     k = k_ref[cols, :]
-    s = _dot(q, k, "nt") * qk_scale
+    s = _dot(q, k, "nt")
     if masked:
       mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
                         q_end_ref[cols])
       s = jnp.where(mask, s, _NEG)
-    p = jnp.exp2(s - lse[:, None])
+    p = jnp.exp2(s * qk_scale - lse[:, None])          # the scale as one FMA per score
     ds = p * (_dot(do, v_ref[cols, :], "nt") - delta[:, None])
     return dq + _dot(ds.astype(k.dtype), k, "nn")
 
@@ -185,12 +198,12 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     q, do = rows_of(q_ref, h, rows), rows_of(do_ref, h, rows)
     qp, dop = (rows_of(qp_ref, h, rows), rows_of(dop_ref, h, rows)) if split else (q, do)
     lse, delta = vec_of(lse_ref, h, rows), vec_of(delta_ref, h, rows)
-    s = (_dot(k, q, "nt") if key_major else _dot(q, k, "nt")) * qk_scale
+    s = _dot(k, q, "nt") if key_major else _dot(q, k, "nt")
     if masked:
       mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end,
                         transposed=key_major)
       s = jnp.where(mask, s, _NEG)
-    p = jnp.exp2(s - per_query(lse))
+    p = jnp.exp2(s * qk_scale - per_query(lse))
     dv = dv + _dot(p.astype(do.dtype), dop, acc)
     dp = _dot(v, do, "nt") if key_major else _dot(do, v, "nt")
     ds = p * (dp - per_query(delta))
@@ -240,7 +253,8 @@ def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, rows):
     out_shape = [jax.ShapeDtypeStruct((b, ns, lq, hq, e), jnp.float32),
                  jax.ShapeDtypeStruct((b, ns, hq, lq), jnp.float32)]
   o, lse = pl.pallas_call(
-      functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk, splits=ns),
+      functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk, splits=ns,
+                        single_loop=bs.fwd_single_loop),
       grid=(lq // bq, b, hq * ns),
       in_specs=[
           pl.BlockSpec((None, None, nk1), lambda i, z, h: (z, i, 0)),
@@ -403,7 +417,7 @@ def _permute(x, perm, inv, identity):
   return lax.cond(identity, lambda a: a, lambda a: _gather_rows(a, perm, inv), x)
 
 
-def _check_inputs(q, k, v, q_layout, k_layout, blocks):
+def _check_inputs(q, k, v, q_layout, k_layout, blocks, scale):
   common.check_shapes("block_sparse.attend", q, k, v, q_layout, k_layout)
   if not q.dtype == k.dtype == v.dtype or q.dtype not in (jnp.bfloat16, jnp.float16,
                                                           jnp.float32):
@@ -417,6 +431,9 @@ def _check_inputs(q, k, v, q_layout, k_layout, blocks):
   if ns < 1 or ns & (ns - 1) or e_p // ns < 16:
     raise ValueError(f"block_sparse.attend: dkv_splits={ns} must be a power of two that "
                      f"leaves parts of >= 16 of the padded head dim {e_p}")
+  if not scale > 0:
+    raise ValueError(f"block_sparse.attend: scale={scale} must be > 0 (the kernels take the "
+                     "row max of unscaled scores)")
   if blocks.fwd_key_splits < 1:
     raise ValueError(f"block_sparse.attend: fwd_key_splits={blocks.fwd_key_splits} must be >= 1 "
                      "(1 = one program per query tile and head)")
@@ -454,11 +471,12 @@ def attend(
   k_layout = tuple(jnp.asarray(a) for a in k_layout)
   e = q.shape[-1]
   blocks = block_sizes or BlockSizes.for_head_dim(e)
-  _check_inputs(q, k, v, q_layout, k_layout, blocks)
+  scale = float(e ** -0.5 if scale is None else scale)
+  _check_inputs(q, k, v, q_layout, k_layout, blocks, scale)
   interpret = platform != "gpu" if interpret is None else interpret
   b, lq, hq, _ = q.shape
   lk, hkv = k.shape[1], k.shape[2]
-  cfg = _Config(blocks=blocks, scale=float(e ** -0.5 if scale is None else scale),
+  cfg = _Config(blocks=blocks, scale=scale,
                 groups=hq // hkv, interpret=bool(interpret), backward=backward)
   plan = make_plan(q_layout, k_layout, blocks) if plan is None else plan
   if plan.fwd_rows.shape[1] * blocks.block_q != plan.k_end.shape[1]:
