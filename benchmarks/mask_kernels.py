@@ -200,26 +200,24 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 # varies stages and tile shapes around those winners, and the forward's tiles (its winner,
 # 3 dK/dV stages, is now the default and left the sweep). Round 3 (2026-12-22): the dK/dV
 # program per KV head that loops over its query heads (``dkv_group_loop``; base has 8 per KV head).
-_FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages", "fwd_single_loop")
+_FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
                "dkv_key_major", "dkv_group_loop")
-_fwd = lambda bq, bk, warps, stages=2, single_loop=False: dict(zip(
-    _FWD_FIELDS, (bq, bk, warps, stages, single_loop)))
+_fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, stages)))
 _dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages)))
 _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=False: dict(zip(
     _DKV_FIELDS, (bq, bk, warps, stages, splits, key_major, group_loop)))
 # E=128 (2026-12-22): the default is the all-64x64, 4-warp candidate of 2026-12-12's three
 # (forward 0.69 ms at K=8 against tokamax's 0.39, the whole of our fwd+bwd gap to it):
 # larger forward tiles with 8 warps, and the key-major dK/dV kernel, which won at E=256 but was
-# never timed at E=128. The single-loop forward (``fwd_single_loop``) is swept at three of
-# those tiles.
+# never timed at E=128. A forward that ran its whole tile list as one loop, masking a tile
+# under a branch, was slower at all three tiles it was timed at (H100, 2026-12-24: 0.439
+# against 0.414 ms at the default 64x64), and is gone.
 SWEEPS = {
     128: {"fwd": [_fwd(128, 64, 8, stages=3), _fwd(128, 128, 8), _fwd(128, 64, 4, stages=3),
                   _fwd(64, 128, 4, stages=3), _fwd(128, 32, 4, stages=3), _fwd(64, 64, 4, stages=4),
-                  _fwd(128, 128, 8, stages=3), _fwd(64, 64, 4, stages=3, single_loop=True),
-                  _fwd(128, 128, 8, stages=3, single_loop=True),
-                  _fwd(128, 64, 8, stages=3, single_loop=True)],
+                  _fwd(128, 128, 8, stages=3)],
           "dq": [_dq(128, 64, 8), _dq(128, 64, 8, stages=3), _dq(64, 128, 4), _dq(128, 32, 4, stages=3),
                  _dq(64, 64, 8, stages=3), _dq(64, 32, 4, stages=3)],
           "dkv": [_dkv(64, 64, 4, stages=3), _dkv(64, 64, 8, stages=3), _dkv(32, 64, 4, stages=3),

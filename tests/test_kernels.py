@@ -91,24 +91,73 @@ def test_tile_lists_cover_every_allowed_pair():
   assert int((rows[..., 0] - rows[..., 1]).sum()) > 0  # and some need no mask
 
 
+def test_range_order_known_at_trace_time_is_the_run_time_order():
+  """``masks.is_range_ordered`` says whether ``range_form``'s sort leaves a layout as it is
+  (random layouts with PAD, in range and shuffled order); a layout made from an ordered
+  one by turning tokens into PAD stays ordered; and ``make_plan`` marks a side as known to
+  be in range order (no permutation) only when its layout is concrete and ordered, or a
+  traced layout comes with ordered ``static`` layouts."""
+  rng = np.random.default_rng(11)
+  seen = set()
+  for seed in range(12):
+    lay = batch_layout(seed, 1, 3, 64, "range" if seed % 2 else "shuffled")
+    q_perm = np.asarray(masks.range_form(lay, lay)[0])
+    seen.add(masks.is_range_ordered(*map(np.asarray, lay)))
+    assert masks.is_range_ordered(*map(np.asarray, lay)) == bool((q_perm == np.arange(64)).all())
+  assert seen == {True, False}
+  static = tuple(np.asarray(a)[0] for a in batch_layout(3, 1, 3, 64, "range", BIG))
+  static = (static[0], np.where(static[1] == R.PAD, int(R.OBS), static[1]))   # nothing PAD
+  assert masks.is_range_ordered(*static)
+  for _ in range(5):
+    roles = np.where(rng.random(64) < 0.3, int(R.PAD), static[1])
+    assert (np.asarray(masks.range_form((static[0][None], roles[None]),
+                                        (static[0][None], roles[None]))[0]) == np.arange(64)).all()
+  shuffled = batch_layout(0, 1, 3, 64, "shuffled")
+  lay = tuple(jnp.asarray(a[None]) for a in static)
+  assert plan.make_plan(lay, shuffled, TILES).q_id and not plan.make_plan(lay, shuffled, TILES).k_id
+
+  got = []
+
+  def record(frames, roles):                      # traced: the flags come from static only
+    traced = (frames, roles)
+    got.append(plan.make_plan(traced, traced, TILES).q_id)
+    got.append(plan.make_plan(traced, traced, TILES, static, static).k_id)
+    return frames
+  jax.eval_shape(record, *lay)
+  assert got == [False, True]
+
+
+def test_attend_gathers_a_traced_layout_of_unknown_order():
+  """Layouts passed into a jitted call (their order known only at run time) take the
+  gather path, in range order and out of it, and give what closed-over layouts give."""
+  for order in ("range", "model"):
+    lay = batch_layout(8, 2, 3, 64, order, BIG)
+    ks = jax.random.split(jax.random.PRNGKey(4), 3)
+    q, k, v = (jax.random.normal(kk, (2, 64, 2, 16)) for kk in ks)
+    traced = jax.jit(lambda q_, k_, v_, f, r: block_sparse.attend(
+        q_, k_, v_, (f, r), (f, r), block_sizes=TILES))(q, k, v, *lay)
+    np.testing.assert_allclose(traced, block_sparse.attend(q, k, v, lay, lay, block_sizes=TILES),
+                               atol=1e-6)
+    np.testing.assert_allclose(traced, reference.attend_reference(q, k, v, lay, lay),
+                               atol=2e-5, rtol=2e-5)
+
+
 def _loss_and_grads(fn, q, k, v, ct):
   out, vjp = jax.vjp(fn, q, k, v)
   return out, vjp(ct)
 
 
-@pytest.mark.parametrize("order,hkv,e,sizes,length,splits,key_major,group_loop,single_loop",
-                         [("range", 4, 32, BIG, 128, 1, False, False, False),
-                          ("model", 2, 24, SMALL, 72, 2, True, False, False),
-                          ("range", 2, 32, BIG, 128, 1, True, False, True),
-                          ("model", 2, 24, SMALL, 72, 2, True, True, True),
-                          ("range", 1, 32, BIG, 128, 1, False, True, False)])
-def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, group_loop,
-                               single_loop):
+@pytest.mark.parametrize("order,hkv,e,sizes,length,splits,key_major,group_loop",
+                         [("range", 4, 32, BIG, 128, 1, False, False),
+                          ("model", 2, 24, SMALL, 72, 2, True, False),
+                          ("range", 2, 32, BIG, 128, 1, True, False),
+                          ("model", 2, 24, SMALL, 72, 2, True, True),
+                          ("range", 1, 32, BIG, 128, 1, False, True)])
+def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, group_loop):
   """Forward and gradients in f32; the second case is GQA, non-range order, E=24 (padded
   to 32), with the dK/dV kernel's head dim split over two programs; the third runs that
   kernel key-major (``BlockSizes.dkv_key_major``); the last two loop over each KV head's
-  query heads in one dK/dV program (``dkv_group_loop``; 2 and 4 query heads per KV head).
-  The third and fourth run the forward as one loop (``fwd_single_loop``)."""
+  query heads in one dK/dV program (``dkv_group_loop``; 2 and 4 query heads per KV head)."""
   b, hq = 3, 4
   lay = batch_layout(4, b, 3, length, order, sizes)
   # Example 2 is all PAD: every row attends to nothing.
@@ -121,8 +170,7 @@ def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, 
   ours = jax.jit(lambda *a: _loss_and_grads(
       lambda q_, k_, v_: block_sparse.attend(
           q_, k_, v_, lay, lay, block_sizes=dataclasses.replace(
-              TILES, dkv_splits=splits, dkv_key_major=key_major, dkv_group_loop=group_loop,
-              fwd_single_loop=single_loop)),
+              TILES, dkv_splits=splits, dkv_key_major=key_major, dkv_group_loop=group_loop)),
       *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay),
                         q, k, v, ct)
@@ -167,8 +215,8 @@ def test_cache_attention_bf16():
   np.testing.assert_array_equal(np.asarray(f32(ours[0]))[:, -2:], 0.0)
 
 
-@pytest.mark.parametrize("key_splits,single_loop", [(2, False), (3, True), (7, False)])
-def test_forward_key_splits_match_reference(key_splits, single_loop):
+@pytest.mark.parametrize("key_splits", [2, 3, 7])
+def test_forward_key_splits_match_reference(key_splits):
   """``fwd_key_splits``: the parts of each query tile's k-tile list merged by one softmax
   equal one pass over the list, as a cache write calls the kernel (the window's keys and
   the new tokens' own, GQA 4:1), in f32 and for the gradients (the backward reads the
@@ -184,7 +232,7 @@ def test_forward_key_splits_match_reference(key_splits, single_loop):
   k = jax.random.normal(ks[1], (b, length, hkv, e))
   v = jax.random.normal(ks[2], (b, length, hkv, e))
   ct = jax.random.normal(ks[3], q.shape)
-  split = dataclasses.replace(TILES, fwd_key_splits=key_splits, fwd_single_loop=single_loop)
+  split = dataclasses.replace(TILES, fwd_key_splits=key_splits)
   ours = jax.jit(lambda *a: _loss_and_grads(
       lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, qlay, lay, block_sizes=split), *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, qlay, lay), q, k, v, ct)
@@ -198,15 +246,14 @@ def test_forward_key_splits_match_reference(key_splits, single_loop):
   np.testing.assert_allclose(ours[0], one, atol=2e-5, rtol=2e-5)
 
 
-@pytest.mark.parametrize("key_splits,single_loop", [(1, False), (3, False), (1, True)])
-def test_forward_lowers_to_triton_for_cuda(key_splits, single_loop):
+@pytest.mark.parametrize("key_splits", [1, 3])
+def test_forward_lowers_to_triton_for_cuda(key_splits):
   """The forward's Pallas-to-Triton lowering runs here too (jax lowers for CUDA without a
-  GPU): one Triton call whose grid holds (q tiles, B, Hq x key splits) programs, also with
-  the single loop's branch (``fwd_single_loop``)."""
+  GPU): one Triton call whose grid holds (q tiles, B, Hq x key splits) programs."""
   lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
   q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
   k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
-  blocks = dataclasses.replace(TILES, fwd_key_splits=key_splits, fwd_single_loop=single_loop)
+  blocks = dataclasses.replace(TILES, fwd_key_splits=key_splits)
   fwd = jax.jit(lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
                                                        interpret=False))
   text = fwd.trace(q, k, k).lower(lowering_platforms=("cuda",)).as_text()
@@ -454,19 +501,6 @@ def test_gpu_kernels_match_xla(case):
   assert max(errs) < tol, errs
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
   assert bool(jnp.all(jnp.where((lay[1] == R.PAD)[..., None, None], o1, 0) == 0))
-
-
-@pytest.mark.gpu
-@pytest.mark.parametrize("e", [128, 256])
-def test_gpu_single_loop_forward_matches_xla(e):
-  """The forward as one loop with the mask under a branch (``fwd_single_loop``), GQA 2:1."""
-  lay = _bench_layout(3, 2)
-  length = lay[0].shape[1]
-  q, k, v, do = _gpu_inputs((2, length, 4, e), (2, length, 2, e), jnp.bfloat16, 9)
-  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(e), fwd_single_loop=True)
-  got_all = _out_and_grads(lay, q, k, v, do, "pallas", block_sizes=blocks)
-  for got, want in zip(got_all, _out_and_grads(lay, q, k, v, do, "xla")):
-    assert _rel(got, want) < 2e-2 and bool(jnp.all(jnp.isfinite(got)))
 
 
 @pytest.mark.gpu

@@ -38,9 +38,6 @@ class BlockSizes:
   over an even share of its active k tiles, whose float32 outputs and log-sum-exps one
   softmax merges (flash-decoding's split over keys): for calls with fewer (q tile, head)
   pairs than the GPU has SMs, such as one frame's queries against the cache.
-  ``fwd_single_loop`` runs the forward's active k tiles in one loop that masks a tile
-  under a branch (one software pipeline over the whole list) instead of one loop over
-  the masked tiles and another over the full ones.
   """
   block_q: int = 128
   block_k: int = 64
@@ -58,7 +55,6 @@ class BlockSizes:
   dkv_key_major: bool = False
   dkv_group_loop: bool = False
   fwd_key_splits: int = 1
-  fwd_single_loop: bool = False
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":

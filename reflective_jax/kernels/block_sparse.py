@@ -3,7 +3,8 @@
 ``attend(q, k, v, q_layout, k_layout)`` is the ``pallas`` backend of
 ``reflective_jax.model.attention.attend`` (shapes: q [B,Lq,Hq,E], k/v [B,Lk,Hkv,E]).
 Any memory order and any Lq, Lk: ``kernels.plan`` sorts the tokens into range order
-(skipped by a ``lax.cond`` when a layout already is), builds the range form
+(skipped where a layout is known at trace time to be in that order already:
+``plan.known_range_order``), builds the range form
 (``masks.range_form``) and the per-tile work lists; this module holds the kernels.
 
 **Kernels** (Triton via ``pl.pallas_call``; ``interpret=True`` on CPU), FlashAttention-2
@@ -78,8 +79,7 @@ def _dot(a, b, contract):
 
 
 def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
-                o_ref, lse_ref, *, scale: float, bq: int, bk: int, splits: int,
-                single_loop: bool):
+                o_ref, lse_ref, *, scale: float, bq: int, bk: int, splits: int):
   # q/o tiles [bq, E]; k/v the whole [Lk, E] of this (batch, kv head); lse [bq].
   # ``splits`` > 1: this program takes part ``program_id(2) % splits`` of the q tile's list
   # (an even share of its active k tiles) and writes that part's normalised output and
@@ -87,27 +87,22 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   # Scores stay unscaled (masked ones _NEG); the scale enters the exponent as one FMA per
   # score, exp2(s * c - m), with the running max m in scaled units (c > 0, so the max of
   # the unscaled scores times c is the max of the scaled ones).
-  # ``single_loop``: one loop over the list, the mask applied under a branch on
-  # ``t < n_partial``; else a loop over the masked tiles, then one over the full ones.
   i = pl.program_id(0)
   q = q_ref[...]
   k_end = k_end_ref[...]
   rows = i * bq + jnp.arange(bq)
   qk_scale = scale * _LOG2E
 
-  def body(t, carry, masked):
+  def body(t, carry, masked: bool):
     o, m, l = carry
     j = list_ref[t + 2]
     start = pl.multiple_of(j * bk, bk)
     cols = pl.ds(start, bk)
-    s = _dot(q, k_ref[cols, :], "nt")                             # [bq, bk]
-    apply_mask = lambda x: jnp.where(
-        _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols], q_end_ref[cols]),
-        x, _NEG)
-    if masked is True:
-      s = apply_mask(s)
-    elif masked is not False:                     # single loop: a traced flag per tile
-      s = lax.cond(masked(t), apply_mask, lambda x: x, s)
+    s = _dot(q, k_ref[cols, :], "nt")                             # [bq, bk], unscaled
+    if masked:
+      mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
+                        q_end_ref[cols])
+      s = jnp.where(mask, s, _NEG)
     m_new = jnp.maximum(m, s.max(axis=1) * qk_scale)
     alpha = jnp.exp2(m - m_new)
     p = jnp.exp2(s * qk_scale - m_new[:, None])
@@ -122,15 +117,11 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   if splits > 1:
     part = lax.rem(pl.program_id(2), splits)
     lo, hi = lax.div(count * part, splits), lax.div(count * (part + 1), splits)
-  if single_loop:
-    o, m, l = lax.fori_loop(lo, hi, functools.partial(body, masked=lambda t: t < n_partial),
-                            init)
-  else:
-    # The list holds the masked tiles first: [lo, hi) meets them, then the full ones.
-    carry = lax.fori_loop(lo, jnp.minimum(hi, n_partial), functools.partial(body, masked=True),
-                          init)
-    o, m, l = lax.fori_loop(jnp.maximum(lo, n_partial), hi,
-                            functools.partial(body, masked=False), carry)
+  # The list holds the masked tiles first: [lo, hi) meets them, then the full ones.
+  carry = lax.fori_loop(lo, jnp.minimum(hi, n_partial), functools.partial(body, masked=True),
+                        init)
+  o, m, l = lax.fori_loop(jnp.maximum(lo, n_partial), hi, functools.partial(body, masked=False),
+                          carry)
   # A row that saw no allowed key keeps m <= _NEG * c: zero output, lse 0 (so p = 0 in
   # bwd); in a part of a split list, lse _NEG (no weight when the parts are merged).
   empty = m <= 0.5 * _NEG * qk_scale
@@ -253,8 +244,7 @@ def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, rows):
     out_shape = [jax.ShapeDtypeStruct((b, ns, lq, hq, e), jnp.float32),
                  jax.ShapeDtypeStruct((b, ns, hq, lq), jnp.float32)]
   o, lse = pl.pallas_call(
-      functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk, splits=ns,
-                        single_loop=bs.fwd_single_loop),
+      functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk, splits=ns),
       grid=(lq // bq, b, hq * ns),
       in_specs=[
           pl.BlockSpec((None, None, nk1), lambda i, z, h: (z, i, 0)),
@@ -413,8 +403,10 @@ def _gather_rows_bwd(res, g):
 _gather_rows.defvjp(_gather_rows_fwd, _gather_rows_bwd)
 
 
-def _permute(x, perm, inv, identity):
-  return lax.cond(identity, lambda a: a, lambda a: _gather_rows(a, perm, inv), x)
+def _permute(x, perm, inv, identity: bool):
+  # No lax.cond on a run-time flag: on a GPU its identity branch copies x whole and each
+  # cond adds a predicate kernel and a gap (2026-12-24, RESULTS.md).
+  return x if identity else _gather_rows(x, perm, inv)
 
 
 def _check_inputs(q, k, v, q_layout, k_layout, blocks, scale):

@@ -12,9 +12,12 @@ padded range form and the per-tile work lists (``Plan``, built once per model ca
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+import functools
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from reflective_jax import array_typing as at
 from reflective_jax.kernels import common
@@ -58,17 +61,24 @@ def _tile_lists(k_end, q_start, q_end, bq: int, bk: int):
   return compact(active, full), compact(t(active), t(full))
 
 
-class Plan(NamedTuple):
+@functools.partial(jax.tree_util.register_dataclass, meta_fields=("q_id", "k_id"),
+                   data_fields=("q_perm", "q_inv", "k_perm", "k_inv", "k_end", "q_start",
+                                "q_end", "fwd_rows", "dq_rows", "dkv_cols"))
+@dataclasses.dataclass(frozen=True)
+class Plan:
   """What ``attend`` derives from the layouts alone, for one block-size choice: the
-  permutations into range order and back (``*_id``: the permutation is the identity),
-  the padded ranges, and the tile lists of the forward, dQ and dK/dV kernels. The same
-  for every layer of a model call: ``transformer.decode`` builds it once (``make_plan``)."""
+  permutations into range order and back, the padded ranges, and the tile lists of the
+  forward, dQ and dK/dV kernels. The same for every layer of a model call:
+  ``transformer.decode`` builds it once (``make_plan``). ``q_id`` / ``k_id`` (static, part
+  of the pytree's structure): the layout is known at trace time to be in range order
+  already, so ``attend`` skips that side's permutations; False: it gathers (the identity
+  permutation too, when only the run tells)."""
   q_perm: at.Int[at.Array, "B Lq"]
   q_inv: at.Int[at.Array, "B Lq"]
-  q_id: at.Bool[at.Array, ""]
+  q_id: bool
   k_perm: at.Int[at.Array, "B Lk"]
   k_inv: at.Int[at.Array, "B Lk"]
-  k_id: at.Bool[at.Array, ""]
+  k_id: bool
   k_end: at.Int[at.Array, "B Lqp"]
   q_start: at.Int[at.Array, "B Lkp"]
   q_end: at.Int[at.Array, "B Lkp"]
@@ -77,21 +87,35 @@ class Plan(NamedTuple):
   dkv_cols: at.Int[at.Array, "B nk3 n3"]
 
 
-def make_plan(q_layout: Layout, k_layout: Layout, blocks: BlockSizes) -> Plan:
-  """``Plan`` of ``attend`` for these layouts (int arrays [B, Lq], [B, Lk]) and blocks."""
+def known_range_order(layout: Layout, static: Layout | None = None) -> bool:
+  """True when ``layout`` is in range order for certain at trace time: its arrays are
+  concrete and are, or ``static`` (numpy frame ids and roles of the same tokens before
+  PAD is applied, which is all that may differ at run time) is; False otherwise."""
+  if not any(isinstance(a, jax.core.Tracer) for a in layout):
+    return masks.is_range_ordered(*(np.asarray(a) for a in layout))
+  return static is not None and masks.is_range_ordered(*static)
+
+
+def make_plan(q_layout: Layout, k_layout: Layout, blocks: BlockSizes,
+              static_q_layout: Layout | None = None,
+              static_k_layout: Layout | None = None) -> Plan:
+  """``Plan`` of ``attend`` for these layouts (int arrays [B, Lq], [B, Lk]) and blocks.
+  ``static_*_layout``: numpy (frame ids, roles) [Lq] / [Lk] of the same tokens before PAD
+  (the layouts differ from them only by PAD), which let a traced layout's range order be
+  known here (``known_range_order``)."""
+  q_id = known_range_order(q_layout, static_q_layout)
+  k_id = known_range_order(k_layout, static_k_layout)
   q_layout = tuple(jnp.asarray(a) for a in q_layout)
   k_layout = tuple(jnp.asarray(a) for a in k_layout)
-  lq, lk = q_layout[1].shape[1], k_layout[1].shape[1]
   q_perm, k_perm, k_end, q_start, q_end = masks.range_form(q_layout, k_layout)
-  iota = lambda n: jnp.arange(n, dtype=jnp.int32)[None]
   # Pad lengths to whole tiles; padded tokens have empty ranges.
   m = blocks.multiple
-  lq_p, lk_p = -(-lq // m) * m, -(-lk // m) * m
+  lq_p, lk_p = -(-q_layout[1].shape[1] // m) * m, -(-k_layout[1].shape[1] // m) * m
   k_end = common.pad_to(k_end, 1, lq_p)
   q_start, q_end = common.pad_to(q_start, 1, lk_p), common.pad_to(q_end, 1, lk_p)
   fwd_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q, blocks.block_k)
   dq_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q_dq, blocks.block_k_dq)
   _, dkv_cols = _tile_lists(k_end, q_start, q_end, blocks.block_q_dkv, blocks.block_k_dkv)
-  return Plan(q_perm, jnp.argsort(q_perm, axis=1).astype(jnp.int32), jnp.all(q_perm == iota(lq)),
-              k_perm, jnp.argsort(k_perm, axis=1).astype(jnp.int32), jnp.all(k_perm == iota(lk)),
+  inverse = lambda p: jnp.argsort(p, axis=1).astype(jnp.int32)
+  return Plan(q_perm, inverse(q_perm), q_id, k_perm, inverse(k_perm), k_id,
               k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols)

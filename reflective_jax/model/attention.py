@@ -125,16 +125,19 @@ BACKENDS = {"xla": _xla, "cudnn": _cudnn, "chunked": _chunked, "pallas": _pallas
 
 
 def prepare(backend: str, q_layout: Layout, k_layout: Layout,
-            blocks: block_sparse.BlockSizes) -> dict:
+            blocks: block_sparse.BlockSizes, static_q_layout=None, static_k_layout=None) -> dict:
   """Backend keyword arguments that depend on the layouts only, built once and passed to
   every ``attend`` call over the same layouts (all layers of a model call): the dense
   mask for ``DENSE_MASK_BACKENDS``, the block-sparse kernel's ``plan`` for ``pallas``
   (range order, ranges and tile lists over ``blocks``' tiles: sorts that would otherwise
-  run in every layer)."""
+  run in every layer). ``static_*_layout``: numpy (frame ids, roles) of the same tokens
+  before PAD, from which the plan knows at trace time whether a side is in range order
+  already (``kernels.plan.known_range_order``)."""
   if backend in DENSE_MASK_BACKENDS:
     return {"mask": masks.block_causal_mask(*q_layout, *k_layout)}
   if backend == "pallas":
-    return {"plan": block_sparse.make_plan(q_layout, k_layout, blocks)}
+    return {"plan": block_sparse.make_plan(q_layout, k_layout, blocks, static_q_layout,
+                                           static_k_layout)}
   return {}
 
 

@@ -94,6 +94,19 @@ def _range_keys(frame_ids, roles):
   return jnp.where(pad, inherited, key), pad
 
 
+def is_range_ordered(frame_ids: np.ndarray, roles: np.ndarray) -> bool:
+  """Whether every row of these numpy layouts [..., L] is already in range order
+  (``range_form``'s stable sort leaves it as it is: its keys never decrease). If a
+  layout with no PAD is, so is every layout made from it by turning tokens into PAD
+  (a PAD token takes the key of the token before it)."""
+  frame_ids, roles = np.asarray(frame_ids), np.asarray(roles)
+  key = frame_ids.astype(np.int64) * 4 + RANGE_GROUP[roles]
+  pad = roles == Role.PAD
+  key = np.where(pad, np.maximum.accumulate(np.where(pad, np.iinfo(np.int64).min, key), axis=-1),
+                 key)
+  return bool(np.all(np.diff(key, axis=-1) >= 0))
+
+
 def range_form(
     q_layout: tuple[at.Int[at.ArrayLike, "B Lq"], at.Int[at.ArrayLike, "B Lq"]],
     k_layout: tuple[at.Int[at.ArrayLike, "B Lk"], at.Int[at.ArrayLike, "B Lk"]],

@@ -272,7 +272,7 @@ def decode(
 
   backend = backend or cfg.attention
   if prepared is None:
-    prepared = prepare(cfg, tokens, n_ext, backend, site)
+    prepared = prepare(cfg, tokens, n_ext, backend, site, static)
 
   def body(carry, layer_in):
     xp_, xq_ = carry
@@ -302,15 +302,18 @@ def decode(
   return xp, xq, kv
 
 
-def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str, site: str = "packed") -> dict:
+def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str, site: str = "packed",
+            static: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
   """``attention.prepare`` for ``decode``'s layouts: queries are ``tokens`` after the first
   ``n_ext`` (the external cache), keys all of them; with the tiles of ``site``
   (``configs.ATTENTION_SITES``): for ``pallas`` ``cfg.blocks(site)`` (the plan is made
   for them, and they go with it), for ``decode`` ``cfg.decode_tiles(site)`` ("act" or
-  "advance" only)."""
+  "advance" only). ``static``: as ``decode``'s, numpy (frame ids, roles) of ``tokens``
+  before PAD (the plan skips the permutations of a side known to be in range order)."""
   blocks = cfg.blocks(site)
+  static_q = None if static is None else (static[0][n_ext:], static[1][n_ext:])
   kw = attention.prepare(backend, (tokens.frame[:, n_ext:], tokens.role[:, n_ext:]),
-                         (tokens.frame, tokens.role), blocks)
+                         (tokens.frame, tokens.role), blocks, static_q, static)
   if backend == "pallas":
     kw["block_sizes"] = blocks
   if backend == "decode":
