@@ -106,7 +106,14 @@ def profile_fwdbwd(fb, args, out_dir: str) -> str:
   return profile_summary.summarize(out_dir, steps=PROFILE_CALLS, top=12)
 
 
-def timeit(fn, *args, samples: int = 5, inner: int = 3) -> float:
+# Back-to-back calls per timed sample: the first call's launch latency (0.1-0.3 ms from
+# Python to the GPU) is spread over them. With 3 (before 2026-12-24) it added ~0.14 ms to
+# each of our K=8 fwd+bwd calls (1.454 ms wall against 1.31 ms of kernels in the profile,
+# H100) and 0.26 ms to cuDNN's; as a model's layers queue their calls, 20.
+INNER_CALLS = 20
+
+
+def timeit(fn, *args, samples: int = 5, inner: int = INNER_CALLS) -> float:
   """Median ms per call over ``samples`` batches of ``inner`` back-to-back calls."""
   return common.timeit_ms(fn, *args, warmup=2, iters=samples, inner=inner)
 
@@ -385,6 +392,7 @@ def run(args, log):
           with open(args.json + "l", "a") as f:
             f.write(json.dumps(row) + "\n")
   return dict(rows=rows, matmul_tflops=rate, batch=args.batch, heads=args.heads,
+              inner_calls=INNER_CALLS,
               blocks={str(e): str(b) for e, b in blocks.items()}, model=args.model,
               profiles=profiles)
 
@@ -400,7 +408,8 @@ def section(data) -> str:
          f"{meta['date']} · {meta['device']} · jax {meta['jax']} · tokamax "
          f"{meta['tokamax']} · bf16 matmul measured {data['matmul_tflops']:.0f} TFLOP/s",
          f"Command: `{meta['command']}`", "",
-         f"B={data['batch']}, Hq={data['heads']}, bf16, {shape}. "
+         f"B={data['batch']}, Hq={data['heads']}, bf16, {shape}. Each time: the median of 5 "
+         f"samples of {data.get('inner_calls', 3)} back-to-back calls. "
          "TFLOP/s over allowed pairs: fwd 4·pairs·E, fwd+bwd ×3.5. "
          "'×limit' = time ÷ (allowed-pair FLOPs ÷ measured matmul rate). "
          "'(model order)': the model's [prefix | query] memory order, which our wrapper "
