@@ -220,14 +220,17 @@ _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=Fals
 # larger forward tiles with 8 warps, and the key-major dK/dV kernel, which won at E=256 but was
 # never timed at E=128. A forward that ran its whole tile list as one loop, masking a tile
 # under a branch, was slower at all three tiles it was timed at (H100, 2026-12-24: 0.439
-# against 0.414 ms at the default 64x64), and is gone.
+# against 0.414 ms at the default 64x64), and is gone. The key-major dK/dV kernel at 64x64,
+# 4.5% ahead in both rounds on an H100 that day, became the default; the sweep times the
+# query-major one in its place.
 SWEEPS = {
     128: {"fwd": [_fwd(128, 64, 8, stages=3), _fwd(128, 128, 8), _fwd(128, 64, 4, stages=3),
                   _fwd(64, 128, 4, stages=3), _fwd(128, 32, 4, stages=3), _fwd(64, 64, 4, stages=4),
                   _fwd(128, 128, 8, stages=3)],
           "dq": [_dq(128, 64, 8), _dq(128, 64, 8, stages=3), _dq(64, 128, 4), _dq(128, 32, 4, stages=3),
                  _dq(64, 64, 8, stages=3), _dq(64, 32, 4, stages=3)],
-          "dkv": [_dkv(64, 64, 4, stages=3), _dkv(64, 64, 8, stages=3), _dkv(32, 64, 4, stages=3),
+          "dkv": [_dkv(64, 64, 4, stages=3, key_major=False), _dkv(64, 64, 8, stages=3),
+                  _dkv(32, 64, 4, stages=3),
                   _dkv(64, 128, 8), _dkv(32, 128, 8, stages=3), _dkv(128, 64, 8),
                   _dkv(64, 128, 8, key_major=False), _dkv(32, 128, 4, stages=3, key_major=False)]},
     256: {"dkv": [_dkv(64, 64, 8, stages=3, group_loop=True), _dkv(64, 128, 8, group_loop=True),

@@ -60,10 +60,13 @@ class BlockSizes:
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
     """Defaults per head dim, the fastest of the tuner's candidates on an H100 at K=8,
     L=2304 (benchmarks/RESULTS.md).
-    E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the class defaults."""
+    E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the class defaults (2026-12-12); the
+    key-major dK/dV kernel at the same 64x64 tiles took 1.278-1.288 ms against 1.340-1.342
+    ms query-major in both rounds of one tuner run (H100, 2026-12-24)."""
     if head_dim <= 128:
       return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
-                 block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3)
+                 block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3,
+                 dkv_key_major=True)
     # E = 256 (the base model's head dim): the tuner's two sweep rounds at base's own
     # training shape (H100s, 2026-12-13; L=8259, Hq=8, Hkv=1): fwd+bwd 17.1-17.2 ms against
     # 23.4 ms for the earlier default (query-major 32x32 dK/dV tiles, 4 warps; dq 32x64).
