@@ -122,14 +122,27 @@ def test_range_order_known_at_trace_time_is_the_run_time_order():
     traced = (frames, roles)
     got.append(plan.make_plan(traced, traced, TILES).q_id)
     got.append(plan.make_plan(traced, traced, TILES, static, static).k_id)
+    numpy_lay = tuple(a[None] for a in static)                 # numpy, closed over
+    got.append(plan.make_plan(numpy_lay, numpy_lay, TILES).q_id)
     return frames
   jax.eval_shape(record, *lay)
-  assert got == [False, True]
+  assert got == [False, True, True]
 
 
-def test_attend_gathers_a_traced_layout_of_unknown_order():
+def test_attend_gathers_a_traced_layout_of_unknown_order(monkeypatch):
   """Layouts passed into a jitted call (their order known only at run time) take the
-  gather path, in range order and out of it, and give what closed-over layouts give."""
+  gather path, in range order and out of it, and give what closed-over layouts give;
+  numpy layouts closed over by a jitted call keep their order known (no permutation)."""
+  flags = []
+  make_plan = block_sparse.make_plan
+  monkeypatch.setattr(block_sparse, "make_plan",
+                      lambda *a, **kw: flags.append((p := make_plan(*a, **kw)).q_id) or p)
+  lay = tuple(np.asarray(a) for a in batch_layout(8, 2, 3, 64, "range", BIG))
+  q = jnp.zeros((2, 64, 2, 16))
+  jax.jit(lambda q_, f, r: block_sparse.attend(q_, q_, q_, (f, r), (f, r), block_sizes=TILES)
+          ).lower(q, *lay)
+  jax.jit(lambda q_: block_sparse.attend(q_, q_, q_, lay, lay, block_sizes=TILES)).lower(q)
+  assert flags == [False, True]
   for order in ("range", "model"):
     lay = batch_layout(8, 2, 3, 64, order, BIG)
     ks = jax.random.split(jax.random.PRNGKey(4), 3)

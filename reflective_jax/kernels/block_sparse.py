@@ -459,6 +459,7 @@ def attend(
         "'splash', 'xla' or 'chunked' there")
   if backward not in ("pallas", "xla"):
     raise ValueError(f"block_sparse.attend: backward={backward!r}, valid: 'pallas', 'xla'")
+  layouts = q_layout, k_layout      # as given: numpy ones tell make_plan their order
   q_layout = tuple(jnp.asarray(a) for a in q_layout)
   k_layout = tuple(jnp.asarray(a) for a in k_layout)
   e = q.shape[-1]
@@ -470,7 +471,7 @@ def attend(
   lk, hkv = k.shape[1], k.shape[2]
   cfg = _Config(blocks=blocks, scale=scale,
                 groups=hq // hkv, interpret=bool(interpret), backward=backward)
-  plan = make_plan(q_layout, k_layout, blocks) if plan is None else plan
+  plan = make_plan(*layouts, blocks) if plan is None else plan
   if plan.fwd_rows.shape[1] * blocks.block_q != plan.k_end.shape[1]:
     raise ValueError(f"block_sparse.attend: the plan's {plan.fwd_rows.shape[1]} query tiles over "
                      f"{plan.k_end.shape[1]} padded queries were made for other blocks than "
