@@ -149,12 +149,11 @@ def backend_fn(name: str, num_frames: int, blocks=None):
 
 
 def prepare(name: str, q_layout, k_layout, blocks, head_dim: int) -> dict:
-  """What backend ``name`` derives from the layouts alone (keyword arguments of its
+  """What backend ``name`` (of ``backend_fn``) derives from the layouts alone (keyword arguments of its
   ``backend_fn``): ``attention.prepare``'s plan or dense mask, tokamax's range form."""
   if name == "tokamax":
     return _tokamax_ranges(q_layout, k_layout)
-  backend = "pallas" if name == DEFAULT_BLOCKS else name
-  return attention.prepare(backend, q_layout, k_layout,
+  return attention.prepare(name, q_layout, k_layout,
                            blocks or block_sparse.BlockSizes.for_head_dim(head_dim))
 
 
@@ -164,26 +163,17 @@ def _last_arg(fn, last, *args):
 
 def make_fns(fn, q_layout, k_layout, prepared: dict | None = None):
   """Jitted (fwd(q, k, v), fwdbwd(q, k, v, do)) over the layouts; with ``prepared`` (the
-  backend's layout-only inputs, ``prepare``), both take it as a last argument, so the
-  timed call runs the attention alone."""
-  if prepared is not None:
-    fwd = jax.jit(lambda q, k, v, extra: fn(q, k, v, q_layout, k_layout, **extra))
-
-    @jax.jit
-    def fwdbwd_prepared(q, k, v, do, extra):
-      out, vjp = jax.vjp(lambda a, b, c: fn(a, b, c, q_layout, k_layout, **extra), q, k, v)
-      return out, vjp(do)
-
-    return (functools.partial(_last_arg, fwd, prepared),
-            functools.partial(_last_arg, fwdbwd_prepared, prepared))
-  fwd = jax.jit(lambda q, k, v: fn(q, k, v, q_layout, k_layout))
+  backend's layout-only inputs, ``prepare``) passed into the jitted call as arguments, so
+  the timed call runs the attention alone (else the backend builds them in the call)."""
+  fwd = jax.jit(lambda q, k, v, extra: fn(q, k, v, q_layout, k_layout, **extra))
 
   @jax.jit
-  def fwdbwd(q, k, v, do):
-    out, vjp = jax.vjp(lambda a, b, c: fn(a, b, c, q_layout, k_layout), q, k, v)
+  def fwdbwd(q, k, v, do, extra):
+    out, vjp = jax.vjp(lambda a, b, c: fn(a, b, c, q_layout, k_layout, **extra), q, k, v)
     return out, vjp(do)
 
-  return fwd, fwdbwd
+  extra = prepared or {}
+  return functools.partial(_last_arg, fwd, extra), functools.partial(_last_arg, fwdbwd, extra)
 
 
 def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
@@ -371,9 +361,9 @@ def run(args, log):
                    + (f" ({args.model} layout)" if args.model else ""), pairs=pairs,
                    density=pairs / (args.batch * args.heads * length ** 2))
         try:
-          tiles = None if name == DEFAULT_BLOCKS else blocks.get(e)
-          fn = backend_fn("pallas" if name == DEFAULT_BLOCKS else name, kf, tiles)
-          fwd, fb = make_fns(fn, lay, lay, prepare(name, lay, lay, tiles, e) if prep else None)
+          backend, tiles = ("pallas", None) if name == DEFAULT_BLOCKS else (name, blocks.get(e))
+          fn = backend_fn(backend, kf, tiles)
+          fwd, fb = make_fns(fn, lay, lay, prepare(backend, lay, lay, tiles, e) if prep else None)
           row["fwd_ms"] = timeit(fwd, q, k, v)
           row["fwdbwd_ms"] = timeit(fb, q, k, v, do)
           if getattr(args, "profile_dir", "") and not model_order:

@@ -13,7 +13,6 @@ padded range form and the per-tile work lists (``Plan``, built once per model ca
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -61,9 +60,7 @@ def _tile_lists(k_end, q_start, q_end, bq: int, bk: int):
   return compact(active, full), compact(t(active), t(full))
 
 
-@functools.partial(jax.tree_util.register_dataclass, meta_fields=("q_id", "k_id"),
-                   data_fields=("q_perm", "q_inv", "k_perm", "k_inv", "k_end", "q_start",
-                                "q_end", "fwd_rows", "dq_rows", "dkv_cols"))
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Plan:
   """What ``attend`` derives from the layouts alone, for one block-size choice: the
@@ -75,10 +72,10 @@ class Plan:
   permutation too, when only the run tells)."""
   q_perm: at.Int[at.Array, "B Lq"]
   q_inv: at.Int[at.Array, "B Lq"]
-  q_id: bool
+  q_id: bool = dataclasses.field(metadata=dict(static=True))
   k_perm: at.Int[at.Array, "B Lk"]
   k_inv: at.Int[at.Array, "B Lk"]
-  k_id: bool
+  k_id: bool = dataclasses.field(metadata=dict(static=True))
   k_end: at.Int[at.Array, "B Lqp"]
   q_start: at.Int[at.Array, "B Lkp"]
   q_end: at.Int[at.Array, "B Lkp"]

@@ -85,13 +85,16 @@ def block_causal_mask(
   return prefix_row | query_row
 
 
-def _range_keys(frame_ids, roles):
-  """int32 [B, L] range-order key ``4 * frame + RANGE_GROUP[role]``; a PAD token inherits
-  the key of the token before it (so it never breaks a run of equal keys)."""
-  key = frame_ids.astype(jnp.int32) * 4 + jnp.asarray(RANGE_GROUP)[roles]
+def _range_keys(frame_ids, roles, xp=jnp):
+  """int32 [..., L] range-order key ``4 * frame + RANGE_GROUP[role]``; a PAD token inherits
+  the key of the token before it (so it never breaks a run of equal keys). ``xp``: jnp
+  (traced) or np (numpy layouts, at trace time)."""
+  key = frame_ids.astype(xp.int32) * 4 + xp.asarray(RANGE_GROUP)[roles]
   pad = roles == Role.PAD
-  inherited = jax.lax.cummax(jnp.where(pad, jnp.iinfo(jnp.int32).min, key), axis=1)
-  return jnp.where(pad, inherited, key), pad
+  masked = xp.where(pad, xp.iinfo(xp.int32).min, key)
+  inherited = (jax.lax.cummax(masked, axis=masked.ndim - 1) if xp is jnp
+               else np.maximum.accumulate(masked, axis=-1))
+  return xp.where(pad, inherited, key), pad
 
 
 def is_range_ordered(frame_ids: np.ndarray, roles: np.ndarray) -> bool:
@@ -99,11 +102,7 @@ def is_range_ordered(frame_ids: np.ndarray, roles: np.ndarray) -> bool:
   (``range_form``'s stable sort leaves it as it is: its keys never decrease). If a
   layout with no PAD is, so is every layout made from it by turning tokens into PAD
   (a PAD token takes the key of the token before it)."""
-  frame_ids, roles = np.asarray(frame_ids), np.asarray(roles)
-  key = frame_ids.astype(np.int64) * 4 + RANGE_GROUP[roles]
-  pad = roles == Role.PAD
-  key = np.where(pad, np.maximum.accumulate(np.where(pad, np.iinfo(np.int64).min, key), axis=-1),
-                 key)
+  key, _ = _range_keys(np.asarray(frame_ids), np.asarray(roles), np)
   return bool(np.all(np.diff(key, axis=-1) >= 0))
 
 
