@@ -201,6 +201,34 @@ def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, 
   assert all(np.isfinite(np.asarray(x)).all() for x in (ours[0], *ours[1]))
 
 
+def test_each_side_padded_to_its_own_tiles():
+  """Queries pad to the largest query tile of the three kernels, keys to the largest key
+  tile (``BlockSizes.q_multiple`` / ``k_multiple``), not both to the largest of all six;
+  with tiles of different shapes per kernel and side, forward and gradients still match
+  the reference (Lq=40 against Lk=72: queries pad to 64 for the 64-row dq tiles, keys to
+  96 for the 32-key dK/dV tiles)."""
+  blocks = block_sparse.BlockSizes(block_q=16, block_k=16, block_q_dq=64, block_k_dq=16,
+                                   block_q_dkv=16, block_k_dkv=32)
+  b, length, hq, hkv, e = 2, 72, 2, 1, 32
+  lay = batch_layout(6, b, 3, length, "model", BIG)
+  qlay = tuple(x[:, 20:60] for x in lay)
+  the_plan = plan.make_plan(qlay, lay, blocks)
+  assert the_plan.k_end.shape == (b, 64) and the_plan.q_start.shape == (b, 96)
+  assert the_plan.fwd_rows.shape[1] == 4 and the_plan.dq_rows.shape[1] == 1
+  assert the_plan.dkv_cols.shape[1] == 3
+  ks = jax.random.split(jax.random.PRNGKey(2), 4)
+  q = jax.random.normal(ks[0], (b, 40, hq, e))
+  k = jax.random.normal(ks[1], (b, length, hkv, e))
+  v = jax.random.normal(ks[2], (b, length, hkv, e))
+  ct = jax.random.normal(ks[3], q.shape)
+  ours = jax.jit(lambda *a: _loss_and_grads(
+      lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, qlay, lay, block_sizes=blocks),
+      *a))(q, k, v, ct)
+  ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, qlay, lay), q, k, v, ct)
+  for got, want in zip((ours[0], *ours[1]), (ref[0], *ref[1])):
+    np.testing.assert_allclose(got, want, atol=2e-5, rtol=2e-5)
+
+
 def test_cache_attention_bf16():
   """Lq != Lk (new query tokens against a cache), bf16, against the f32 reference."""
   b, length, hq, hkv, e = 2, 96, 4, 1, 64

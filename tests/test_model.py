@@ -1063,10 +1063,12 @@ def test_attention_saveable_remat_runs_the_kernel_forward_once(params):
   XLA's dead-code elimination the gradient runs the forward kernel once per layer
   (nothing_saveable: twice, the recomputation), with the same gradients;
   'attention_q_saveable' keeps the kernel's queries too, so the gradient has fewer
-  matmuls (no query projection recomputed); other backends refuse both policies."""
+  matmuls (no query projection recomputed), and 'attention_mlp_saveable' the MLPs' gate
+  and up projections as well (fewer still); other backends refuse all three policies."""
   batch = _packed_batch(CFG, _episode(CFG, K + 1), 1)
   grads, fwd_loops, dots = {}, {}, {}
-  for pol in ("nothing_saveable", "attention_saveable", "attention_q_saveable"):
+  named = ("attention_saveable", "attention_q_saveable", "attention_mlp_saveable")
+  for pol in ("nothing_saveable", *named):
     cfg = CFG.replace(remat=True, attention="pallas", remat_policy=pol)
     fn = jax.jit(jax.grad(lambda p, c=cfg: policy.loss(c, p, batch, jax.random.key(4))[0]))
     compiled = fn.lower(params).compile()
@@ -1077,10 +1079,11 @@ def test_attention_saveable_remat_runs_the_kernel_forward_once(params):
     grads[pol] = compiled(params)
   assert fwd_loops["nothing_saveable"] == 2 * fwd_loops["attention_saveable"] > 0, fwd_loops
   assert fwd_loops["attention_q_saveable"] == fwd_loops["attention_saveable"], fwd_loops
-  assert dots["attention_q_saveable"] < dots["attention_saveable"], dots
-  for pol in ("attention_saveable", "attention_q_saveable"):
+  assert fwd_loops["attention_mlp_saveable"] == fwd_loops["attention_saveable"], fwd_loops
+  assert dots["attention_mlp_saveable"] < dots["attention_q_saveable"] < dots["attention_saveable"], dots
+  for pol in named:
     for g, r in zip(jax.tree.leaves(grads[pol]), jax.tree.leaves(grads["nothing_saveable"])):
       np.testing.assert_allclose(g, r, atol=1e-6, rtol=1e-5)
-  for pol in ("attention_saveable", "attention_q_saveable"):
+  for pol in named:
     with pytest.raises(ValueError, match=f"{pol}.*set attention='pallas'"):
       CFG.replace(remat=True, remat_policy=pol)

@@ -21,7 +21,8 @@ class BlockSizes:
   """Tile shapes (powers of two, >= 16) and Triton launch parameters per kernel.
 
   fwd: (block_q x block_k) tiles; dq: (block_q_dq x block_k_dq); dkv: (block_q_dkv x
-  block_k_dkv). Sequences are padded to a multiple of the largest block. The backward
+  block_k_dkv). Queries are padded to a multiple of the largest query-side tile
+  (``q_multiple``), keys to one of the largest key-side tile (``k_multiple``). The backward
   kernels launch with ``num_warps_bwd`` / ``num_stages_bwd``; ``num_warps_dkv`` /
   ``num_stages_dkv`` (0 = the same) give the dK/dV kernel its own. ``dkv_splits`` = S > 1
   splits the head dim of dK/dV over S programs per key tile: each holds two
@@ -104,6 +105,12 @@ class BlockSizes:
     return self.num_warps_dkv or self.num_warps_bwd, self.num_stages_dkv or self.num_stages_bwd
 
   @property
-  def multiple(self) -> int:
-    return max(dataclasses.astuple(self)[:6])
+  def q_multiple(self) -> int:
+    """What the query length is padded to a multiple of: every kernel's query tile."""
+    return max(self.block_q, self.block_q_dq, self.block_q_dkv)
+
+  @property
+  def k_multiple(self) -> int:
+    """What the key length is padded to a multiple of: every kernel's key tile."""
+    return max(self.block_k, self.block_k_dq, self.block_k_dkv)
 

@@ -105,9 +105,10 @@ def make_plan(q_layout: Layout, k_layout: Layout, blocks: BlockSizes,
   q_layout = tuple(jnp.asarray(a) for a in q_layout)
   k_layout = tuple(jnp.asarray(a) for a in k_layout)
   q_perm, k_perm, k_end, q_start, q_end = masks.range_form(q_layout, k_layout)
-  # Pad lengths to whole tiles; padded tokens have empty ranges.
-  m = blocks.multiple
-  lq_p, lk_p = -(-q_layout[1].shape[1] // m) * m, -(-k_layout[1].shape[1] // m) * m
+  # Pad each side to whole tiles of every kernel; padded tokens have empty ranges, so a
+  # tile of PAD alone is on no list (its programs only write zeros).
+  mq, mk = blocks.q_multiple, blocks.k_multiple
+  lq_p, lk_p = -(-q_layout[1].shape[1] // mq) * mq, -(-k_layout[1].shape[1] // mk) * mk
   k_end = common.pad_to(k_end, 1, lq_p)
   q_start, q_end = common.pad_to(q_start, 1, lk_p), common.pad_to(q_end, 1, lk_p)
   fwd_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q, blocks.block_k)

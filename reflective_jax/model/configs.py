@@ -29,14 +29,20 @@ ATTENTION_SITES: tuple[str, ...] = ("packed", "advance", "act")
 # output and logsumexp, ``ATTENTION_RESIDUAL``), so the backward recomputes the layer's
 # matmuls but never the attention forward; "attention_q_saveable": those and the kernel's
 # queries (``ATTENTION_QUERY``; with grouped KV heads the largest of them), so the
-# backward does not recompute the query projection either (``attention="pallas"`` only).
+# backward does not recompute the query projection either (``attention="pallas"`` only);
+# "attention_mlp_saveable": those and each decoder MLP's gate and up projections
+# (``MLP_GATE_UP``), so the backward recomputes no GEMM of the MLP (at base's training
+# shape 2.2 GB a layer: more memory than one 80 GB card has beside the train state).
 REMAT_POLICIES: tuple[str, ...] = ("nothing_saveable", "attention_saveable",
-                                   "attention_q_saveable", "dots_with_no_batch_dims_saveable",
-                                   "dots_saveable", "everything_saveable")
+                                   "attention_q_saveable", "attention_mlp_saveable",
+                                   "dots_with_no_batch_dims_saveable", "dots_saveable",
+                                   "everything_saveable")
 ATTENTION_RESIDUAL = "attention_residual"   # checkpoint_name of the kernel's residuals
 ATTENTION_QUERY = "attention_query"         # checkpoint_name of the kernel's queries
+MLP_GATE_UP = "mlp_gate_up"                 # checkpoint_name of a decoder MLP's gate, up
 _NAMED_POLICIES = {"attention_saveable": (ATTENTION_RESIDUAL,),
-                   "attention_q_saveable": (ATTENTION_RESIDUAL, ATTENTION_QUERY)}
+                   "attention_q_saveable": (ATTENTION_RESIDUAL, ATTENTION_QUERY),
+                   "attention_mlp_saveable": (ATTENTION_RESIDUAL, ATTENTION_QUERY, MLP_GATE_UP)}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,12 +20,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 
 from reflective_jax import array_typing as at
 from reflective_jax.kernels import decode as decode_kernel
 from reflective_jax.model import attention
 from reflective_jax.model import params as P
-from reflective_jax.model.configs import ModelConfig
+from reflective_jax.model.configs import MLP_GATE_UP, ModelConfig
 
 
 class Tokens(NamedTuple):
@@ -122,7 +123,8 @@ def _qkv(cfg: ModelConfig, p, x, dtype):
 
 
 def _geglu(p, x, dtype):
-  gate, up = P.stacked_matmul(x, p["gate_up"], dtype, parts=(2, p["down"].shape[0]))
+  gate, up = (checkpoint_name(a, MLP_GATE_UP)   # kept by remat "attention_mlp_saveable"
+              for a in P.stacked_matmul(x, p["gate_up"], dtype, parts=(2, p["down"].shape[0])))
   return jnp.einsum("BLM,MD->BLD", jax.nn.gelu(gate, approximate=True) * up,
                     p["down"].astype(dtype))
 
