@@ -66,6 +66,7 @@ class Args:
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
   profile_steps: int = 3
+  profile_top: int = 20                   # ops listed in each profile summary
   hlo_dir: str = ""                       # with profile_dir: dump the optimized HLO here ("" = no)
   blocks_from: str = ""                   # a mask_kernels.py --json file: its tuned blocks for pallas
   write: bool = True
@@ -164,7 +165,8 @@ def _profile(train_step, state, device_batch, args: Args, tag: str, hlo: str | N
     for _ in range(args.profile_steps):
       state, m = train_step(state, device_batch)
     jax.block_until_ready(m)
-  return profile_summary.summarize(out, steps=args.profile_steps, hlo_path=hlo)
+  return profile_summary.summarize(out, steps=args.profile_steps, top=args.profile_top,
+                                   hlo_path=hlo)
 
 
 def _fmt(x, spec):

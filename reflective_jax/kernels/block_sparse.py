@@ -9,7 +9,7 @@ Any memory order and any Lq, Lk: ``kernels.plan`` sorts the tokens into range or
 
 **Kernels** (Triton via ``pl.pallas_call``; ``interpret=True`` on CPU), FlashAttention-2
 style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
-``block_sparse_fwd`` grid (q tiles, B, Hq) loops over active k tiles and writes o and
+``block_sparse_fwd`` grid (q tiles, last first, B, Hq) loops over active k tiles and writes o and
 the log-sum-exp (with ``BlockSizes.fwd_key_splits`` = S, grid (q tiles, B, Hq * S): each
 program a share of the k tiles, merged by one softmax in XLA); the backward runs ``block_sparse_dq`` (grid over q tiles, same lists)
 and ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
@@ -87,7 +87,7 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   # Scores stay unscaled (masked ones _NEG); the scale enters the exponent as one FMA per
   # score, exp2(s * c - m), with the running max m in scaled units (c > 0, so the max of
   # the unscaled scores times c is the max of the scaled ones).
-  i = pl.program_id(0)
+  i = _heavy_first(pl.program_id(0), pl.num_programs(0))
   q = q_ref[...]
   k_end = k_end_ref[...]
   rows = i * bq + jnp.arange(bq)
@@ -132,7 +132,7 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
 
 def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
                lse_ref, delta_ref, dq_ref, *, scale: float, bq: int, bk: int):
-  i = pl.program_id(0)
+  i = _heavy_first(pl.program_id(0), pl.num_programs(0))
   q, do = q_ref[...], do_ref[...]
   lse, delta, k_end = lse_ref[...], delta_ref[...], k_end_ref[...]
   rows = i * bq + jnp.arange(bq)
@@ -215,6 +215,15 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   dv_ref[...] = dv.astype(dv_ref.dtype)
 
 
+def _heavy_first(program: int, count: int) -> int:
+  """The query tile that program ``program`` of ``count`` along grid axis 0 computes: the
+  last tile first. In range order later tiles see more keys (a frame sees every earlier
+  one), and GPUs launch programs in grid order, so the longest ones start first and the
+  short ones fill the last wave (the forward and dQ grids; the dK/dV grid's first key
+  tiles are its longest already)."""
+  return count - 1 - program
+
+
 def _params(num_warps, num_stages):
   cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams")
   return cls(num_warps=num_warps, num_stages=num_stages)
@@ -229,29 +238,32 @@ def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, rows):
   lk = k.shape[1]
   bq, bk, g, ns = bs.block_q, bs.block_k, cfg.groups, bs.fwd_key_splits
   nk1 = rows.shape[-1]
-  # Grid axis 2 counts (head, part) pairs: head = h // ns, part = h % ns.
+  # Grid axis 2 counts (head, part) pairs: head = h // ns, part = h % ns. Axis 0 runs the
+  # query tiles last first (``_heavy_first``): tile(i) is program i's.
   head = lambda h: lax.div(h, ns)
+  nq = lq // bq
+  tile = lambda i: _heavy_first(i, nq)
   if ns == 1:
-    out_specs = [pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
-                 pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i))]
+    out_specs = [pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, tile(i), h, 0)),
+                 pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, tile(i)))]
     out_shape = [jax.ShapeDtypeStruct(q.shape, q.dtype),
                  jax.ShapeDtypeStruct((b, hq, lq), jnp.float32)]
   else:
     out_specs = [pl.BlockSpec((None, None, bq, None, e),
-                              lambda i, z, h: (z, lax.rem(h, ns), i, head(h), 0)),
+                              lambda i, z, h: (z, lax.rem(h, ns), tile(i), head(h), 0)),
                  pl.BlockSpec((None, None, None, bq),
-                              lambda i, z, h: (z, lax.rem(h, ns), head(h), i))]
+                              lambda i, z, h: (z, lax.rem(h, ns), head(h), tile(i)))]
     out_shape = [jax.ShapeDtypeStruct((b, ns, lq, hq, e), jnp.float32),
                  jax.ShapeDtypeStruct((b, ns, hq, lq), jnp.float32)]
   o, lse = pl.pallas_call(
       functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk, splits=ns),
-      grid=(lq // bq, b, hq * ns),
+      grid=(nq, b, hq * ns),
       in_specs=[
-          pl.BlockSpec((None, None, nk1), lambda i, z, h: (z, i, 0)),
-          pl.BlockSpec((None, bq), lambda i, z, h: (z, i)),
+          pl.BlockSpec((None, None, nk1), lambda i, z, h: (z, tile(i), 0)),
+          pl.BlockSpec((None, bq), lambda i, z, h: (z, tile(i))),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
-          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, head(h), 0)),
+          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, tile(i), head(h), 0)),
           pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(head(h), g), 0)),
           pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(head(h), g), 0)),
       ],
@@ -287,22 +299,24 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
 
   bq, bk = bs.block_q_dq, bs.block_k_dq
   rows = dq_rows
+  nq = lq // bq
+  tile = lambda i: _heavy_first(i, nq)               # as in the forward
+  q_rows = pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, tile(i), h, 0))
+  q_vec = pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, tile(i)))
   dq = pl.pallas_call(
       functools.partial(_dq_kernel, scale=cfg.scale, bq=bq, bk=bk),
-      grid=(lq // bq, b, hq),
+      grid=(nq, b, hq),
       in_specs=[
-          pl.BlockSpec((None, None, rows.shape[-1]), lambda i, z, h: (z, i, 0)),
-          pl.BlockSpec((None, bq), lambda i, z, h: (z, i)),
+          pl.BlockSpec((None, None, rows.shape[-1]), lambda i, z, h: (z, tile(i), 0)),
+          pl.BlockSpec((None, bq), lambda i, z, h: (z, tile(i))),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
-          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+          q_rows,
           pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
           pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
-          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
-          pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i)),
-          pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i)),
+          q_rows, q_vec, q_vec,
       ],
-      out_specs=pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+      out_specs=q_rows,
       out_shape=jax.ShapeDtypeStruct(q.shape, q.dtype),
       name="block_sparse_dq",
       compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd),
