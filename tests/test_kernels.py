@@ -302,6 +302,24 @@ def test_forward_lowers_to_triton_for_cuda(key_splits):
   assert f"grid_x = 4 : i32, grid_y = 1 : i32, grid_z = {4 * key_splits} : i32" in text
 
 
+def test_backward_lowers_to_triton_for_cuda():
+  """The whole fwd+bwd lowers to three Triton calls for CUDA (forward, dQ with its delta,
+  dK/dV) and the dQ call returns delta beside dq, so no XLA pass over o and dO
+  computes it."""
+  lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
+  q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
+  k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
+  loss = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=TILES,
+                                                interpret=False).astype(jnp.float32).sum()
+  grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+  text = grad.trace(q, k, k).lower(lowering_platforms=("cuda",)).as_text()
+  assert text.count("__gpu$xla.gpu.triton") == 3
+  assert "block_sparse_dq" in text and "block_sparse_dkv" in text
+  dq_call = next(line for line in text.splitlines()
+                 if "__gpu$xla.gpu.triton" in line and "block_sparse_dq" in line)
+  assert "tensor<1x4x64xf32>" in dq_call.split("->")[-1]     # delta [B, Hq, Lq]
+
+
 def test_errors_name_the_values():
   lay = batch_layout(0, 1, 1, 16, "range")
   q = jnp.zeros((1, 16, 3, 32))

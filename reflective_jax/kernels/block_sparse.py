@@ -11,8 +11,9 @@ Any memory order and any Lq, Lk: ``kernels.plan`` sorts the tokens into range or
 style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
 ``block_sparse_fwd`` grid (q tiles, last first, B, Hq) loops over active k tiles and writes o and
 the log-sum-exp (with ``BlockSizes.fwd_key_splits`` = S, grid (q tiles, B, Hq * S): each
-program a share of the k tiles, merged by one softmax in XLA); the backward runs ``block_sparse_dq`` (grid over q tiles, same lists)
-and ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
+program a share of the k tiles, merged by one softmax in XLA); the backward runs
+``block_sparse_dq`` (grid over q tiles as the forward's, same lists; it also writes the
+rows' delta = rowsum(o * dO)) and then ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
 GQA partials are summed by XLA). Inside a tile the exact mask is recomputed from the
 ranges (``bq + 2*bk`` ints), never read from a dense L x L array. Tile shapes:
 ``kernels.block_sizes.BlockSizes``.
@@ -131,10 +132,14 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
 
 
 def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
-               lse_ref, delta_ref, dq_ref, *, scale: float, bq: int, bk: int):
+               lse_ref, o_ref, dq_ref, delta_ref, *, scale: float, bq: int, bk: int):
+  # Also writes delta = rowsum(o * dO) of its tile (FlashAttention-2, Alg. 2 line 4),
+  # which the dK/dV kernel reads for every query tile.
   i = _heavy_first(pl.program_id(0), pl.num_programs(0))
   q, do = q_ref[...], do_ref[...]
-  lse, delta, k_end = lse_ref[...], delta_ref[...], k_end_ref[...]
+  delta = jnp.sum(o_ref[...].astype(jnp.float32) * do.astype(jnp.float32), axis=1)
+  delta_ref[...] = delta
+  lse, k_end = lse_ref[...], k_end_ref[...]
   rows = i * bq + jnp.arange(bq)
   qk_scale = scale * _LOG2E
 
@@ -293,8 +298,6 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   b, lq, hq, e = q.shape
   lk, hkv = k.shape[1], k.shape[2]
   g = cfg.groups
-  # delta_i = sum_e o_ie do_ie (FlashAttention-2, Alg. 2 line 4), as [B, Hq, Lq] like lse.
-  delta = jnp.einsum("BQHE,BQHE->BHQ", o.astype(jnp.float32), do.astype(jnp.float32))
   launch = dict(interpret=cfg.interpret)
 
   bq, bk = bs.block_q_dq, bs.block_k_dq
@@ -303,7 +306,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   tile = lambda i: _heavy_first(i, nq)               # as in the forward
   q_rows = pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, tile(i), h, 0))
   q_vec = pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, tile(i)))
-  dq = pl.pallas_call(
+  # dq, and delta [B, Hq, Lq] (float32, like lse) for the dK/dV kernel.
+  dq, delta = pl.pallas_call(
       functools.partial(_dq_kernel, scale=cfg.scale, bq=bq, bk=bk),
       grid=(nq, b, hq),
       in_specs=[
@@ -314,14 +318,15 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
           q_rows,
           pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
           pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
-          q_rows, q_vec, q_vec,
+          q_rows, q_vec, q_rows,
       ],
-      out_specs=q_rows,
-      out_shape=jax.ShapeDtypeStruct(q.shape, q.dtype),
+      out_specs=[q_rows, q_vec],
+      out_shape=[jax.ShapeDtypeStruct(q.shape, q.dtype),
+                 jax.ShapeDtypeStruct((b, hq, lq), jnp.float32)],
       name="block_sparse_dq",
       compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd),
       **launch,
-  )(rows, k_end, q_start, q_end, q, k, v, do, lse, delta)
+  )(rows, k_end, q_start, q_end, q, k, v, do, lse, o)
 
   bq, bk, ns = bs.block_q_dkv, bs.block_k_dkv, bs.dkv_splits
   cols = dkv_cols
