@@ -241,15 +241,21 @@ def _fields(blocks, names) -> dict:
   return {f: getattr(blocks, f) for f in names}
 
 
+def pinned_default(head_dim: int) -> "block_sparse.BlockSizes":
+  """``BlockSizes.for_head_dim`` with its dK/dV launch written out (``num_warps_dkv``,
+  ``num_stages_dkv``), so changing the dQ kernel's warps or stages leaves that kernel's."""
+  base = block_sparse.BlockSizes.for_head_dim(head_dim)
+  warps, stages = base.dkv_launch
+  return dataclasses.replace(base, num_warps_dkv=warps, num_stages_dkv=stages)
+
+
 def candidates(head_dim: int) -> list[tuple[str, "block_sparse.BlockSizes"]]:
   """[(kind, BlockSizes)] to time: the default ('default', its dK/dV launch pinned so a dq
   sweep leaves that kernel alone) and each sweep's members ('fwd', 'dq', 'dkv'); none for
   a head dim without sweeps."""
   if head_dim not in SWEEPS:
     return []
-  base = block_sparse.BlockSizes.for_head_dim(head_dim)
-  warps, stages = base.dkv_launch
-  base = dataclasses.replace(base, num_warps_dkv=warps, num_stages_dkv=stages)
+  base = pinned_default(head_dim)
   return [("default", base)] + [(kind, dataclasses.replace(base, **fields))
                                 for kind, sweep in SWEEPS[head_dim].items() for fields in sweep]
 
@@ -319,6 +325,14 @@ def tune(head_dim, args, log):
 
 # --------------------------------------------------------------------------- main
 
+def given_blocks(fields: str, head_dim: int) -> "block_sparse.BlockSizes | None":
+  """``--blocks``' fields (``BlockSizes`` repr fields, e.g. "block_q_dq=128,num_warps_bwd=8")
+  over ``pinned_default(head_dim)``, or None without them."""
+  if not fields:
+    return None
+  return block_sparse.BlockSizes.parse(fields, defaults=pinned_default(head_dim))
+
+
 def run(args, log):
   rows, profiles = [], []
   rate = matmul_tflops(args.matmul_n)
@@ -338,7 +352,7 @@ def run(args, log):
   configs.sort(key=priority)
   for kf, e, hkv in configs:
     if e not in blocks:  # tune just before the first row that needs it
-      blocks[e] = tune(e, args, log) if args.tune else None
+      blocks[e] = tune(e, args, log) if args.tune else given_blocks(args.blocks, e)
     both = (kf, e, hkv) == (8, 128, args.heads) and not args.model
     for model_order in ((False, True) if both else (False,)):
       lay = shape_layout(args, kf, model_order)
@@ -346,7 +360,7 @@ def run(args, log):
       pairs = int(masks.allowed_pairs(lay[0][:1], lay[1][:1])[0]) * args.batch * args.heads
       q, k, v, do = inputs(args.batch, length, args.heads, hkv, e)
       names = ("pallas",) if model_order else tuple(args.backends)
-      tuned_off_default = blocks.get(e) is not None and blocks[e] != candidates(e)[0][1]
+      tuned_off_default = blocks.get(e) is not None and blocks[e] != pinned_default(e)
       if tuned_off_default and "pallas" in names and not model_order:
         names += (DEFAULT_BLOCKS,)   # the tuned set was chosen at K=8: the defaults beside it
       runs = [(name, False) for name in names]
@@ -463,6 +477,10 @@ def main(argv=None):
   p.add_argument("--tune", action=argparse.BooleanOptionalAction, default=True)
   p.add_argument("--sweeps", type=lambda s: s.split(","), default=None,
                  help="tune only these kernels' sweeps (of fwd,dq,dkv; default all)")
+  p.add_argument("--blocks", default="",
+                 help="with --no-tune: time the pallas rows at these BlockSizes fields over the "
+                      "defaults (e.g. 'block_q_dq=128,num_warps_bwd=8'), with rows at the "
+                      "defaults beside them")
   p.add_argument("--matmul-n", type=int, default=8192, help="size of the rate probe")
   p.add_argument("--json", default=None, help="write rows here")
   p.add_argument("--results", default=None, help="update this RESULTS.md section")
@@ -478,6 +496,13 @@ def main(argv=None):
   args = p.parse_args(argv)
   if set(args.sweeps or ()) - {"fwd", "dq", "dkv"}:
     p.error(f"--sweeps {','.join(args.sweeps)}: valid names are fwd, dq, dkv")
+  if args.blocks and args.tune:
+    p.error("--blocks times given block sizes instead of tuning: add --no-tune")
+  try:
+    for e in args.head_dims:
+      given_blocks(args.blocks, e)
+  except ValueError as ex:
+    p.error(f"--blocks: {ex}")
   if args.model:
     try:
       _, kf, hq, hkv, e = model_shape(args.model, 1)

@@ -325,6 +325,32 @@ def test_mask_kernels_prepared_rows_time_the_same_attention(monkeypatch, capsys)
   assert "- K=1, E=32: vs xla" in printed and "- K=1, E=32, each (prepared): vs xla" in printed
 
 
+def test_mask_kernels_given_blocks_time_beside_the_defaults(monkeypatch, capsys):
+  """--blocks FIELDS --no-tune: the pallas rows run those fields over the head dim's
+  defaults (the dK/dV launch kept), a default-tiles row beside them; a bad field or
+  --blocks with tuning is refused in one line."""
+  script = _load_script("mask_kernels")
+  given = script.given_blocks("block_q_dq=32,num_warps_bwd=8", 32)
+  default = script.block_sparse.BlockSizes.for_head_dim(32)
+  assert (given.block_q_dq, given.num_warps_bwd) == (32, 8)
+  assert given.dkv_launch == default.dkv_launch and given.block_q == default.block_q
+  used = []
+  real = script.backend_fn
+  monkeypatch.setattr(script, "backend_fn", lambda name, kf, tiles: used.append(tiles) or real(name, kf, tiles))
+  monkeypatch.setattr(script, "timeit", lambda fn, *a, **kw: 1.0)
+  assert script.main(["--ks", "1", "--head-dims", "32", "--heads", "2", "--kv-heads", "0",
+                      "--batch", "1", "--backends", "pallas", "--no-tune", "--matmul-n", "64",
+                      "--blocks", "block_q_dq=32,num_warps_bwd=8"]) == 0
+  printed = capsys.readouterr().out
+  assert "| pallas |" in printed and f"| {script.DEFAULT_BLOCKS} |" in printed
+  assert given in used and None in used
+  for argv, message in ((["--blocks", "block_q_dq=32"], "add --no-tune"),
+                        (["--no-tune", "--blocks", "nope=1"], "unknown field 'nope'")):
+    with pytest.raises(SystemExit):
+      script.main(["--head-dims", "32", *argv])
+    assert message in capsys.readouterr().err
+
+
 def test_gemm_shapes_counts_each_stream_of_a_training_example():
   from reflective_jax.model.configs import get_config
   gs = _load_script("gemm_shapes")
