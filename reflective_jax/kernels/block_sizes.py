@@ -35,6 +35,9 @@ class BlockSizes:
   ``dkv_group_loop`` (GQA only): one dK/dV program per KV head loops over its query
   heads and sums their contributions in registers, instead of one program per query
   head writing a float32 partial that XLA sums (Hq / Hkv times fewer programs, no partials).
+  ``dkv_separate``: dK and dV from two kernels, each holding one [block_k_dkv, E]
+  accumulator instead of two (registers, at E=256); the dV kernel skips dP and dS, so the
+  pair does 5/4 of the matmul work of one dK/dV kernel.
   ``fwd_key_splits`` = S > 1 gives each (q tile, head) of the forward S programs, each
   over an even share of its active k tiles, whose float32 outputs and log-sum-exps one
   softmax merges (flash-decoding's split over keys): for calls with fewer (q tile, head)
@@ -56,6 +59,7 @@ class BlockSizes:
   dkv_key_major: bool = False
   dkv_group_loop: bool = False
   fwd_key_splits: int = 1
+  dkv_separate: bool = False
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":

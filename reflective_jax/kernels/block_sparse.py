@@ -166,14 +166,17 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
 
 def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
                 lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool,
-                key_major: bool, group: int):
-  # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
+                key_major: bool, group: int, outputs: tuple[str, ...] = ("dk", "dv")):
+  # refs = the output refs named by ``outputs`` (dK and dV, or one of them: a dV-only
+  # program skips dP and dS), after (q part, dO part) with ``split``: this program's
+  # slice of E.
   # ``key_major``: scores and dP as [bk, bq] (k q^T, v dO^T), so every matmul has the key
   # tile as its M dimension and P^T, dS^T need no transpose; else [bq, bk] (q k^T).
   # ``group`` > 1: the query-side refs hold the ``group`` query heads of this program's KV
   # head (q/dO [Lq, group, E], lse/delta [group, Lq]), looped over here, so dK/dV are
   # summed over the group in registers; 1: one query head (q/dO [Lq, E], lse/delta [Lq]).
-  qp_ref, dop_ref, dk_ref, dv_ref = refs if split else (q_ref, do_ref, *refs)
+  qp_ref, dop_ref = refs[:2] if split else (q_ref, do_ref)
+  out_refs = dict(zip(outputs, refs[2:] if split else refs))
   j = pl.program_id(0)
   k, v = k_ref[...], v_ref[...]
   q_start, q_end = q_start_ref[...], q_end_ref[...]
@@ -187,7 +190,6 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   vec_of = (lambda ref, h, r: ref[h, r]) if group > 1 else (lambda ref, h, r: ref[r])
 
   def body(t, carry, h, masked: bool):
-    dk, dv = carry
     i = list_ref[t + 2]
     start = pl.multiple_of(i * bq, bq)
     rows = pl.ds(start, bq)
@@ -200,11 +202,14 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
                         transposed=key_major)
       s = jnp.where(mask, s, _NEG)
     p = jnp.exp2(s * qk_scale - per_query(lse))
-    dv = dv + _dot(p.astype(do.dtype), dop, acc)
-    dp = _dot(v, do, "nt") if key_major else _dot(do, v, "nt")
-    ds = p * (dp - per_query(delta))
-    dk = dk + _dot(ds.astype(q.dtype), qp, acc)
-    return dk, dv
+    new = {}
+    if "dv" in carry:
+      new["dv"] = carry["dv"] + _dot(p.astype(do.dtype), dop, acc)
+    if "dk" in carry:
+      dp = _dot(v, do, "nt") if key_major else _dot(do, v, "nt")
+      ds = p * (dp - per_query(delta))
+      new["dk"] = carry["dk"] + _dot(ds.astype(q.dtype), qp, acc)
+    return new
 
   n_partial = list_ref[1]
 
@@ -213,11 +218,10 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     return lax.fori_loop(n_partial, list_ref[0], functools.partial(body, h=h, masked=False),
                          carry)
 
-  zeros = jnp.zeros(dk_ref.shape, jnp.float32)                      # [bk, E / splits]
-  dk, dv = (lax.fori_loop(0, group, head, (zeros, zeros)) if group > 1
-            else head(0, (zeros, zeros)))
-  dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
-  dv_ref[...] = dv.astype(dv_ref.dtype)
+  zeros = {name: jnp.zeros(ref.shape, jnp.float32) for name, ref in out_refs.items()}
+  sums = lax.fori_loop(0, group, head, zeros) if group > 1 else head(0, zeros)  # [bk, E / splits]
+  for name, ref in out_refs.items():
+    ref[...] = (sums[name] * scale if name == "dk" else sums[name]).astype(ref.dtype)
 
 
 def _heavy_first(program: int, count: int) -> int:
@@ -346,24 +350,29 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   kv_spec = pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, kv_head(h), 0))
   out_heads = hkv if grouped else hq
   part = jnp.float32 if g > 1 and not grouped else k.dtype
-  dk, dv = pl.pallas_call(
-      functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
-                        key_major=bs.dkv_key_major, group=g if grouped else 1),
-      grid=(lk // bk, b, out_heads * ns),
-      in_specs=[
-          pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
-          pl.BlockSpec((None, lq), lambda j, z, h: (z, 0)),
-          pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
-          pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
-          q_spec(e), kv_spec, kv_spec, q_spec(e), vec_spec, vec_spec,
-      ] + ([q_spec(ep)] * 2 if ns > 1 else []),
-      out_specs=[pl.BlockSpec((None, bk, None, ep),
-                              lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))] * 2,
-      out_shape=[jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * 2,
-      name="block_sparse_dkv",
-      compiler_params=_params(*bs.dkv_launch),
-      **launch,
-  )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))
+  out_spec = pl.BlockSpec((None, bk, None, ep), lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))
+  grads = {}
+  # ``dkv_separate``: a dK kernel and a dV kernel, each with one accumulator.
+  for outputs in ((("dk",), ("dv",)) if bs.dkv_separate else (("dk", "dv"),)):
+    grads.update(zip(outputs, pl.pallas_call(
+        functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
+                          key_major=bs.dkv_key_major, group=g if grouped else 1,
+                          outputs=outputs),
+        grid=(lk // bk, b, out_heads * ns),
+        in_specs=[
+            pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
+            pl.BlockSpec((None, lq), lambda j, z, h: (z, 0)),
+            pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
+            pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
+            q_spec(e), kv_spec, kv_spec, q_spec(e), vec_spec, vec_spec,
+        ] + ([q_spec(ep)] * 2 if ns > 1 else []),
+        out_specs=[out_spec] * len(outputs),
+        out_shape=[jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * len(outputs),
+        name="block_sparse_" + ("dkv" if len(outputs) == 2 else outputs[0]),
+        compiler_params=_params(*bs.dkv_launch),
+        **launch,
+    )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))))
+  dk, dv = grads["dk"], grads["dv"]
   if g > 1 and not grouped:
     dk = dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
     dv = dv.reshape(b, lk, hkv, g, e).sum(3).astype(v.dtype)
