@@ -212,12 +212,13 @@ _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=Fals
 # under a branch, was slower at all three tiles it was timed at (H100, 2026-12-24: 0.439
 # against 0.414 ms at the default 64x64), and is gone. The key-major dK/dV kernel at 64x64,
 # 4.5% ahead in both rounds on an H100 that day, became the default; the sweep times the
-# query-major one in its place.
+# query-major one in its place. Likewise the 128x64, 8-warp dQ tiles (3-5% ahead on two
+# H200s) replaced the 64x64, 4-warp ones, which the dQ sweep now times.
 SWEEPS = {
     128: {"fwd": [_fwd(128, 64, 8, stages=3), _fwd(128, 128, 8), _fwd(128, 64, 4, stages=3),
                   _fwd(64, 128, 4, stages=3), _fwd(128, 32, 4, stages=3), _fwd(64, 64, 4, stages=4),
                   _fwd(128, 128, 8, stages=3)],
-          "dq": [_dq(128, 64, 8), _dq(128, 64, 8, stages=3), _dq(64, 128, 4), _dq(128, 32, 4, stages=3),
+          "dq": [_dq(128, 64, 8), _dq(64, 64, 4, stages=3), _dq(64, 128, 4), _dq(128, 32, 4, stages=3),
                  _dq(64, 64, 8, stages=3), _dq(64, 32, 4, stages=3)],
           "dkv": [_dkv(64, 64, 4, stages=3, key_major=False), _dkv(64, 64, 8, stages=3),
                   _dkv(32, 64, 4, stages=3),

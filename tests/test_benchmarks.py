@@ -330,9 +330,9 @@ def test_mask_kernels_given_blocks_time_beside_the_defaults(monkeypatch, capsys)
   defaults (the dK/dV launch kept), a default-tiles row beside them; a bad field or
   --blocks with tuning is refused in one line."""
   script = _load_script("mask_kernels")
-  given = script.given_blocks("block_q_dq=32,num_warps_bwd=8", 32)
+  given = script.given_blocks("block_q_dq=32,num_warps_bwd=2", 32)
   default = script.block_sparse.BlockSizes.for_head_dim(32)
-  assert (given.block_q_dq, given.num_warps_bwd) == (32, 8)
+  assert (given.block_q_dq, given.num_warps_bwd) == (32, 2)
   assert given.dkv_launch == default.dkv_launch and given.block_q == default.block_q
   used = []
   real = script.backend_fn
@@ -340,7 +340,7 @@ def test_mask_kernels_given_blocks_time_beside_the_defaults(monkeypatch, capsys)
   monkeypatch.setattr(script, "timeit", lambda fn, *a, **kw: 1.0)
   assert script.main(["--ks", "1", "--head-dims", "32", "--heads", "2", "--kv-heads", "0",
                       "--batch", "1", "--backends", "pallas", "--no-tune", "--matmul-n", "64",
-                      "--blocks", "block_q_dq=32,num_warps_bwd=8"]) == 0
+                      "--blocks", "block_q_dq=32,num_warps_bwd=2"]) == 0
   printed = capsys.readouterr().out
   assert "| pallas |" in printed and f"| {script.DEFAULT_BLOCKS} |" in printed
   assert given in used and None in used

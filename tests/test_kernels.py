@@ -160,22 +160,17 @@ def _loss_and_grads(fn, q, k, v, ct):
   return out, vjp(ct)
 
 
-@pytest.mark.parametrize("order,hkv,e,sizes,length,splits,key_major,group_loop,separate",
-                         [("range", 4, 32, BIG, 128, 1, False, False, False),
-                          ("model", 2, 24, SMALL, 72, 2, True, False, False),
-                          ("range", 2, 32, BIG, 128, 1, True, False, False),
-                          ("model", 2, 24, SMALL, 72, 2, True, True, False),
-                          ("range", 1, 32, BIG, 128, 1, False, True, False),
-                          ("model", 2, 32, BIG, 128, 1, True, False, True),
-                          ("range", 1, 24, SMALL, 72, 2, False, True, True)])
-def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, group_loop,
-                               separate):
+@pytest.mark.parametrize("order,hkv,e,sizes,length,splits,key_major,group_loop",
+                         [("range", 4, 32, BIG, 128, 1, False, False),
+                          ("model", 2, 24, SMALL, 72, 2, True, False),
+                          ("range", 2, 32, BIG, 128, 1, True, False),
+                          ("model", 2, 24, SMALL, 72, 2, True, True),
+                          ("range", 1, 32, BIG, 128, 1, False, True)])
+def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, group_loop):
   """Forward and gradients in f32; the second case is GQA, non-range order, E=24 (padded
   to 32), with the dK/dV kernel's head dim split over two programs; the third runs that
-  kernel key-major (``BlockSizes.dkv_key_major``); the fourth and fifth loop over each KV
-  head's query heads in one dK/dV program (``dkv_group_loop``; 2 and 4 query heads per KV
-  head); the last two compute dK and dV in two kernels (``dkv_separate``), key-major and
-  with the group loop and split head dim."""
+  kernel key-major (``BlockSizes.dkv_key_major``); the last two loop over each KV head's
+  query heads in one dK/dV program (``dkv_group_loop``; 2 and 4 query heads per KV head)."""
   b, hq = 3, 4
   lay = batch_layout(4, b, 3, length, order, sizes)
   # Example 2 is all PAD: every row attends to nothing.
@@ -188,8 +183,7 @@ def test_matches_reference_f32(order, hkv, e, sizes, length, splits, key_major, 
   ours = jax.jit(lambda *a: _loss_and_grads(
       lambda q_, k_, v_: block_sparse.attend(
           q_, k_, v_, lay, lay, block_sizes=dataclasses.replace(
-              TILES, dkv_splits=splits, dkv_key_major=key_major, dkv_group_loop=group_loop,
-              dkv_separate=separate)),
+              TILES, dkv_splits=splits, dkv_key_major=key_major, dkv_group_loop=group_loop)),
       *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay),
                         q, k, v, ct)
@@ -308,23 +302,19 @@ def test_forward_lowers_to_triton_for_cuda(key_splits):
   assert f"grid_x = 4 : i32, grid_y = 1 : i32, grid_z = {4 * key_splits} : i32" in text
 
 
-@pytest.mark.parametrize("separate", [False, True])
-def test_backward_lowers_to_triton_for_cuda(separate):
+def test_backward_lowers_to_triton_for_cuda():
   """The whole fwd+bwd lowers to three Triton calls for CUDA (forward, dQ with its delta,
-  dK/dV; four with ``dkv_separate``: dK and dV apart) and the dQ call returns delta beside
-  dq, so no XLA pass over o and dO computes it."""
+  dK/dV) and the dQ call returns delta beside dq, so no XLA pass over o and dO
+  computes it."""
   lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
   q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
   k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
-  blocks = dataclasses.replace(TILES, dkv_separate=separate)
-  loss = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
+  loss = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=TILES,
                                                 interpret=False).astype(jnp.float32).sum()
   grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
   text = grad.trace(q, k, k).lower(lowering_platforms=("cuda",)).as_text()
-  assert text.count("__gpu$xla.gpu.triton") == 3 + separate
-  assert "block_sparse_dq" in text
-  names = ("block_sparse_dk\"", "block_sparse_dv\"") if separate else ("block_sparse_dkv",)
-  assert all(name in text for name in names), [l for l in text.splitlines() if "name" in l][:3]
+  assert text.count("__gpu$xla.gpu.triton") == 3
+  assert "block_sparse_dq" in text and "block_sparse_dkv" in text
   dq_call = next(line for line in text.splitlines()
                  if "__gpu$xla.gpu.triton" in line and "block_sparse_dq" in line)
   assert "tensor<1x4x64xf32>" in dq_call.split("->")[-1]     # delta [B, Hq, Lq]
@@ -574,14 +564,12 @@ def test_gpu_kernels_match_xla(case):
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("e", [128, 256])
-@pytest.mark.parametrize("variant", ["dkv_group_loop", "dkv_separate"])
-def test_gpu_grouped_dkv_matches_xla(e, variant):
-  """The dK/dV program per KV head (``dkv_group_loop``) and dK, dV from two kernels
-  (``dkv_separate``), 8 query heads per KV head as base."""
+def test_gpu_grouped_dkv_matches_xla(e):
+  """The dK/dV program per KV head (``dkv_group_loop``), 8 query heads per KV head as base."""
   lay = _bench_layout(3, 2)
   length = lay[0].shape[1]
   q, k, v, do = _gpu_inputs((2, length, 8, e), (2, length, 1, e), jnp.bfloat16, 7)
-  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(e), **{variant: True})
+  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(e), dkv_group_loop=True)
   got_all = _out_and_grads(lay, q, k, v, do, "pallas", block_sizes=blocks)[1:]
   for got, want in zip(got_all, _out_and_grads(lay, q, k, v, do, "xla")[1:]):
     assert _rel(got, want) < 2e-2 and bool(jnp.all(jnp.isfinite(got)))

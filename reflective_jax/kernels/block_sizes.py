@@ -35,9 +35,6 @@ class BlockSizes:
   ``dkv_group_loop`` (GQA only): one dK/dV program per KV head loops over its query
   heads and sums their contributions in registers, instead of one program per query
   head writing a float32 partial that XLA sums (Hq / Hkv times fewer programs, no partials).
-  ``dkv_separate``: dK and dV from two kernels, each holding one [block_k_dkv, E]
-  accumulator instead of two (registers, at E=256); the dV kernel skips dP and dS, so the
-  pair does 5/4 of the matmul work of one dK/dV kernel.
   ``fwd_key_splits`` = S > 1 gives each (q tile, head) of the forward S programs, each
   over an even share of its active k tiles, whose float32 outputs and log-sum-exps one
   softmax merges (flash-decoding's split over keys): for calls with fewer (q tile, head)
@@ -59,7 +56,6 @@ class BlockSizes:
   dkv_key_major: bool = False
   dkv_group_loop: bool = False
   fwd_key_splits: int = 1
-  dkv_separate: bool = False
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
@@ -67,11 +63,14 @@ class BlockSizes:
     L=2304 (benchmarks/RESULTS.md).
     E <= 128: fwd+bwd 1.78 ms against 2.46 ms for the class defaults (2026-12-12); the
     key-major dK/dV kernel at the same 64x64 tiles took 1.278-1.288 ms against 1.340-1.342
-    ms query-major in both rounds of one tuner run (H100, 2026-12-24)."""
+    ms query-major in both rounds of one tuner run (H100, 2026-12-24); 128x64 dQ tiles with
+    8 warps (the dK/dV kernel keeps 4), 1.234 against 1.278 ms with 64x64 dQ tiles, 1.185
+    against 1.247 ms with the layout-derived inputs prepared (H200, 2026-12-24; 1.271
+    against 1.321 ms in an earlier tuner run on another H200)."""
     if head_dim <= 128:
-      return cls(block_q=64, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
-                 block_k_dkv=64, num_warps=4, num_warps_bwd=4, num_stages=3, num_stages_bwd=3,
-                 dkv_key_major=True)
+      return cls(block_q=64, block_k=64, block_q_dq=128, block_k_dq=64, block_q_dkv=64,
+                 block_k_dkv=64, num_warps=4, num_warps_bwd=8, num_stages=3, num_stages_bwd=3,
+                 num_warps_dkv=4, num_stages_dkv=3, dkv_key_major=True)
     # E = 256 (the base model's head dim): the tuner's two sweep rounds at base's own
     # training shape (H100s, 2026-12-13; L=8259, Hq=8, Hkv=1): fwd+bwd 17.1-17.2 ms against
     # 23.4 ms for the earlier default (query-major 32x32 dK/dV tiles, 4 warps; dq 32x64).

@@ -9,11 +9,11 @@ Any memory order and any Lq, Lk: ``kernels.plan`` sorts the tokens into range or
 
 **Kernels** (Triton via ``pl.pallas_call``; ``interpret=True`` on CPU), FlashAttention-2
 style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
-``block_sparse_fwd`` grid (q tiles, last first, B, Hq) loops over active k tiles and writes o and
+``block_sparse_fwd`` grid (q tiles, B, Hq) loops over active k tiles and writes o and
 the log-sum-exp (with ``BlockSizes.fwd_key_splits`` = S, grid (q tiles, B, Hq * S): each
 program a share of the k tiles, merged by one softmax in XLA); the backward runs
-``block_sparse_dq`` (grid over q tiles as the forward's, same lists; it also writes the
-rows' delta = rowsum(o * dO)) and then ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
+``block_sparse_dq`` (grid over q tiles, same lists; it also writes the rows'
+delta = rowsum(o * dO)) and then ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
 GQA partials are summed by XLA). Inside a tile the exact mask is recomputed from the
 ranges (``bq + 2*bk`` ints), never read from a dense L x L array. Tile shapes:
 ``kernels.block_sizes.BlockSizes``.
@@ -88,7 +88,7 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   # Scores stay unscaled (masked ones _NEG); the scale enters the exponent as one FMA per
   # score, exp2(s * c - m), with the running max m in scaled units (c > 0, so the max of
   # the unscaled scores times c is the max of the scaled ones).
-  i = _heavy_first(pl.program_id(0), pl.num_programs(0))
+  i = pl.program_id(0)
   q = q_ref[...]
   k_end = k_end_ref[...]
   rows = i * bq + jnp.arange(bq)
@@ -135,7 +135,7 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
                lse_ref, o_ref, dq_ref, delta_ref, *, scale: float, bq: int, bk: int):
   # Also writes delta = rowsum(o * dO) of its tile (FlashAttention-2, Alg. 2 line 4),
   # which the dK/dV kernel reads for every query tile.
-  i = _heavy_first(pl.program_id(0), pl.num_programs(0))
+  i = pl.program_id(0)
   q, do = q_ref[...], do_ref[...]
   delta = jnp.sum(o_ref[...].astype(jnp.float32) * do.astype(jnp.float32), axis=1)
   delta_ref[...] = delta
@@ -166,17 +166,14 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
 
 def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
                 lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool,
-                key_major: bool, group: int, outputs: tuple[str, ...] = ("dk", "dv")):
-  # refs = the output refs named by ``outputs`` (dK and dV, or one of them: a dV-only
-  # program skips dP and dS), after (q part, dO part) with ``split``: this program's
-  # slice of E.
+                key_major: bool, group: int):
+  # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
   # ``key_major``: scores and dP as [bk, bq] (k q^T, v dO^T), so every matmul has the key
   # tile as its M dimension and P^T, dS^T need no transpose; else [bq, bk] (q k^T).
   # ``group`` > 1: the query-side refs hold the ``group`` query heads of this program's KV
   # head (q/dO [Lq, group, E], lse/delta [group, Lq]), looped over here, so dK/dV are
   # summed over the group in registers; 1: one query head (q/dO [Lq, E], lse/delta [Lq]).
-  qp_ref, dop_ref = refs[:2] if split else (q_ref, do_ref)
-  out_refs = dict(zip(outputs, refs[2:] if split else refs))
+  qp_ref, dop_ref, dk_ref, dv_ref = refs if split else (q_ref, do_ref, *refs)
   j = pl.program_id(0)
   k, v = k_ref[...], v_ref[...]
   q_start, q_end = q_start_ref[...], q_end_ref[...]
@@ -190,6 +187,7 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   vec_of = (lambda ref, h, r: ref[h, r]) if group > 1 else (lambda ref, h, r: ref[r])
 
   def body(t, carry, h, masked: bool):
+    dk, dv = carry
     i = list_ref[t + 2]
     start = pl.multiple_of(i * bq, bq)
     rows = pl.ds(start, bq)
@@ -202,14 +200,11 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
                         transposed=key_major)
       s = jnp.where(mask, s, _NEG)
     p = jnp.exp2(s * qk_scale - per_query(lse))
-    new = {}
-    if "dv" in carry:
-      new["dv"] = carry["dv"] + _dot(p.astype(do.dtype), dop, acc)
-    if "dk" in carry:
-      dp = _dot(v, do, "nt") if key_major else _dot(do, v, "nt")
-      ds = p * (dp - per_query(delta))
-      new["dk"] = carry["dk"] + _dot(ds.astype(q.dtype), qp, acc)
-    return new
+    dv = dv + _dot(p.astype(do.dtype), dop, acc)
+    dp = _dot(v, do, "nt") if key_major else _dot(do, v, "nt")
+    ds = p * (dp - per_query(delta))
+    dk = dk + _dot(ds.astype(q.dtype), qp, acc)
+    return dk, dv
 
   n_partial = list_ref[1]
 
@@ -218,19 +213,11 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     return lax.fori_loop(n_partial, list_ref[0], functools.partial(body, h=h, masked=False),
                          carry)
 
-  zeros = {name: jnp.zeros(ref.shape, jnp.float32) for name, ref in out_refs.items()}
-  sums = lax.fori_loop(0, group, head, zeros) if group > 1 else head(0, zeros)  # [bk, E / splits]
-  for name, ref in out_refs.items():
-    ref[...] = (sums[name] * scale if name == "dk" else sums[name]).astype(ref.dtype)
-
-
-def _heavy_first(program: int, count: int) -> int:
-  """The query tile that program ``program`` of ``count`` along grid axis 0 computes: the
-  last tile first. In range order later tiles see more keys (a frame sees every earlier
-  one), and GPUs launch programs in grid order, so the longest ones start first and the
-  short ones fill the last wave (the forward and dQ grids; the dK/dV grid's first key
-  tiles are its longest already)."""
-  return count - 1 - program
+  zeros = jnp.zeros(dk_ref.shape, jnp.float32)                      # [bk, E / splits]
+  dk, dv = (lax.fori_loop(0, group, head, (zeros, zeros)) if group > 1
+            else head(0, (zeros, zeros)))
+  dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
+  dv_ref[...] = dv.astype(dv_ref.dtype)
 
 
 def _params(num_warps, num_stages):
@@ -247,32 +234,29 @@ def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, rows):
   lk = k.shape[1]
   bq, bk, g, ns = bs.block_q, bs.block_k, cfg.groups, bs.fwd_key_splits
   nk1 = rows.shape[-1]
-  # Grid axis 2 counts (head, part) pairs: head = h // ns, part = h % ns. Axis 0 runs the
-  # query tiles last first (``_heavy_first``): tile(i) is program i's.
+  # Grid axis 2 counts (head, part) pairs: head = h // ns, part = h % ns.
   head = lambda h: lax.div(h, ns)
-  nq = lq // bq
-  tile = lambda i: _heavy_first(i, nq)
   if ns == 1:
-    out_specs = [pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, tile(i), h, 0)),
-                 pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, tile(i)))]
+    out_specs = [pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+                 pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i))]
     out_shape = [jax.ShapeDtypeStruct(q.shape, q.dtype),
                  jax.ShapeDtypeStruct((b, hq, lq), jnp.float32)]
   else:
     out_specs = [pl.BlockSpec((None, None, bq, None, e),
-                              lambda i, z, h: (z, lax.rem(h, ns), tile(i), head(h), 0)),
+                              lambda i, z, h: (z, lax.rem(h, ns), i, head(h), 0)),
                  pl.BlockSpec((None, None, None, bq),
-                              lambda i, z, h: (z, lax.rem(h, ns), head(h), tile(i)))]
+                              lambda i, z, h: (z, lax.rem(h, ns), head(h), i))]
     out_shape = [jax.ShapeDtypeStruct((b, ns, lq, hq, e), jnp.float32),
                  jax.ShapeDtypeStruct((b, ns, hq, lq), jnp.float32)]
   o, lse = pl.pallas_call(
       functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk, splits=ns),
-      grid=(nq, b, hq * ns),
+      grid=(lq // bq, b, hq * ns),
       in_specs=[
-          pl.BlockSpec((None, None, nk1), lambda i, z, h: (z, tile(i), 0)),
-          pl.BlockSpec((None, bq), lambda i, z, h: (z, tile(i))),
+          pl.BlockSpec((None, None, nk1), lambda i, z, h: (z, i, 0)),
+          pl.BlockSpec((None, bq), lambda i, z, h: (z, i)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
-          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, tile(i), head(h), 0)),
+          pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, head(h), 0)),
           pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(head(h), g), 0)),
           pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(head(h), g), 0)),
       ],
@@ -306,17 +290,15 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
 
   bq, bk = bs.block_q_dq, bs.block_k_dq
   rows = dq_rows
-  nq = lq // bq
-  tile = lambda i: _heavy_first(i, nq)               # as in the forward
-  q_rows = pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, tile(i), h, 0))
-  q_vec = pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, tile(i)))
+  q_rows = pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0))
+  q_vec = pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i))
   # dq, and delta [B, Hq, Lq] (float32, like lse) for the dK/dV kernel.
   dq, delta = pl.pallas_call(
       functools.partial(_dq_kernel, scale=cfg.scale, bq=bq, bk=bk),
-      grid=(nq, b, hq),
+      grid=(lq // bq, b, hq),
       in_specs=[
-          pl.BlockSpec((None, None, rows.shape[-1]), lambda i, z, h: (z, tile(i), 0)),
-          pl.BlockSpec((None, bq), lambda i, z, h: (z, tile(i))),
+          pl.BlockSpec((None, None, rows.shape[-1]), lambda i, z, h: (z, i, 0)),
+          pl.BlockSpec((None, bq), lambda i, z, h: (z, i)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
           q_rows,
@@ -350,29 +332,24 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   kv_spec = pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, kv_head(h), 0))
   out_heads = hkv if grouped else hq
   part = jnp.float32 if g > 1 and not grouped else k.dtype
-  out_spec = pl.BlockSpec((None, bk, None, ep), lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))
-  grads = {}
-  # ``dkv_separate``: a dK kernel and a dV kernel, each with one accumulator.
-  for outputs in ((("dk",), ("dv",)) if bs.dkv_separate else (("dk", "dv"),)):
-    grads.update(zip(outputs, pl.pallas_call(
-        functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
-                          key_major=bs.dkv_key_major, group=g if grouped else 1,
-                          outputs=outputs),
-        grid=(lk // bk, b, out_heads * ns),
-        in_specs=[
-            pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
-            pl.BlockSpec((None, lq), lambda j, z, h: (z, 0)),
-            pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
-            pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
-            q_spec(e), kv_spec, kv_spec, q_spec(e), vec_spec, vec_spec,
-        ] + ([q_spec(ep)] * 2 if ns > 1 else []),
-        out_specs=[out_spec] * len(outputs),
-        out_shape=[jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * len(outputs),
-        name="block_sparse_" + ("dkv" if len(outputs) == 2 else outputs[0]),
-        compiler_params=_params(*bs.dkv_launch),
-        **launch,
-    )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))))
-  dk, dv = grads["dk"], grads["dv"]
+  dk, dv = pl.pallas_call(
+      functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
+                        key_major=bs.dkv_key_major, group=g if grouped else 1),
+      grid=(lk // bk, b, out_heads * ns),
+      in_specs=[
+          pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
+          pl.BlockSpec((None, lq), lambda j, z, h: (z, 0)),
+          pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
+          pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
+          q_spec(e), kv_spec, kv_spec, q_spec(e), vec_spec, vec_spec,
+      ] + ([q_spec(ep)] * 2 if ns > 1 else []),
+      out_specs=[pl.BlockSpec((None, bk, None, ep),
+                              lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))] * 2,
+      out_shape=[jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * 2,
+      name="block_sparse_dkv",
+      compiler_params=_params(*bs.dkv_launch),
+      **launch,
+  )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))
   if g > 1 and not grouped:
     dk = dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
     dv = dv.reshape(b, lk, hkv, g, e).sum(3).astype(v.dtype)
