@@ -149,8 +149,9 @@ def backend_fn(name: str, num_frames: int, blocks=None):
 
 
 def prepare(name: str, q_layout, k_layout, blocks, head_dim: int) -> dict:
-  """What backend ``name`` (of ``backend_fn``) derives from the layouts alone (keyword arguments of its
-  ``backend_fn``): ``attention.prepare``'s plan or dense mask, tokamax's range form."""
+  """What backend ``name`` (of ``backend_fn``) derives from the layouts alone (keyword
+  arguments of its ``backend_fn``): ``attention.prepare``'s plan or dense mask, tokamax's
+  range form."""
   if name == "tokamax":
     return _tokamax_ranges(q_layout, k_layout)
   return attention.prepare(name, q_layout, k_layout,

@@ -13,8 +13,8 @@ style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
 the log-sum-exp (with ``BlockSizes.fwd_key_splits`` = S, grid (q tiles, B, Hq * S): each
 program a share of the k tiles, merged by one softmax in XLA); the backward runs
 ``block_sparse_dq`` (grid over q tiles, same lists; it also writes the rows'
-delta = rowsum(o * dO)) and then ``block_sparse_dkv`` (grid over k tiles, transposed lists, one q head per program;
-GQA partials are summed by XLA). Inside a tile the exact mask is recomputed from the
+delta = rowsum(o * dO)) and then ``block_sparse_dkv`` (grid over k tiles, transposed
+lists, one q head per program; GQA partials are summed by XLA). Inside a tile the exact mask is recomputed from the
 ranges (``bq + 2*bk`` ints), never read from a dense L x L array. Tile shapes:
 ``kernels.block_sizes.BlockSizes``.
 
