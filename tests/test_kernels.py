@@ -302,6 +302,21 @@ def test_forward_key_splits_match_reference(key_splits):
   np.testing.assert_allclose(ours[0], one, atol=2e-5, rtol=2e-5)
 
 
+def test_plan_of_layouts_known_at_trace_time_is_a_constant():
+  """Layouts closed over by a jitted call (numpy) give a plan computed while tracing:
+  the compiled call holds no sort (range form, tile lists), and its result equals the
+  call's whose layouts are traced arguments, which does sort."""
+  lay = tuple(np.asarray(a) for a in batch_layout(8, 2, 3, 64, "model", BIG))
+  ks = jax.random.split(jax.random.PRNGKey(4), 3)
+  q, k, v = (jax.random.normal(kk, (2, 64, 2, 16)) for kk in ks)
+  closed = jax.jit(lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=TILES))
+  traced = jax.jit(lambda q_, k_, v_, f, r: block_sparse.attend(q_, k_, v_, (f, r), (f, r),
+                                                                block_sizes=TILES))
+  assert "stablehlo.sort" not in closed.lower(q, k, v).as_text()
+  assert "stablehlo.sort" in traced.lower(q, k, v, *lay).as_text()
+  np.testing.assert_allclose(closed(q, k, v), traced(q, k, v, *lay), atol=1e-6)
+
+
 @pytest.mark.parametrize("order,key_major,key_splits,group_loop",
                          [("range", True, 1, False), ("model", False, 1, False),
                           ("range", True, 3, True)])

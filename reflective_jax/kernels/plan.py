@@ -15,6 +15,7 @@ padded range form and the per-tile work lists (``Plan``, built once per model ca
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import jax
@@ -117,7 +118,15 @@ def make_plan(q_layout: Layout, k_layout: Layout, blocks: BlockSizes,
   """``Plan`` of ``attend`` for these layouts (int arrays [B, Lq], [B, Lk]) and blocks.
   ``static_*_layout``: numpy (frame ids, roles) [Lq] / [Lk] of the same tokens before PAD
   (the layouts differ from them only by PAD), which let a traced layout's range order be
-  known here (``known_range_order``)."""
+  known here (``known_range_order``). Layouts known at trace time (no tracer among them,
+  e.g. numpy arrays closed over by a jitted function) give a plan computed then, which
+  enters the compiled call as constants: the call runs no sort and no tile-list pass."""
+  concrete = not any(isinstance(a, jax.core.Tracer) for a in (*q_layout, *k_layout))
+  with jax.ensure_compile_time_eval() if concrete else contextlib.nullcontext():
+    return _make_plan(q_layout, k_layout, blocks, static_q_layout, static_k_layout)
+
+
+def _make_plan(q_layout, k_layout, blocks, static_q_layout, static_k_layout) -> Plan:
   q_id = known_range_order(q_layout, static_q_layout)
   k_id = known_range_order(k_layout, static_k_layout)
   q_layout = tuple(jnp.asarray(a) for a in q_layout)
