@@ -349,7 +349,9 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
       out_shape=[jax.ShapeDtypeStruct(q.shape, q.dtype),
                  jax.ShapeDtypeStruct((b, hq, lq), jnp.float32)],
       name="block_sparse_dq",
-      compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd),
+      # 4-byte inputs: one stage (3 stages of 128x64 tiles at E=128 in float32 asked for
+      # 289 KB of shared memory against an H100's 227 KB).
+      compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd if q.dtype.itemsize < 4 else 1),
       **launch,
   )(rows, k_end, q_start, q_end, q, k, v, do, lse, o)
 
