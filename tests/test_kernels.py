@@ -73,37 +73,22 @@ def test_range_form_is_the_rule_table(order):
   np.testing.assert_array_equal(masks.ranges_to_mask(k_end, q_start, q_end), sorted_dense)
 
 
-@pytest.mark.parametrize("separable", [False, True])
-def test_tile_lists_cover_every_allowed_pair(separable):
-  """Every needed tile is listed, listed full tiles are all allowed, and (``separable``)
-  a tile listed as separable has exactly the mask the kernels build from two vectors:
-  (k_end[row] >= tile's end) x (key's range covers the q tile)."""
+def test_tile_lists_cover_every_allowed_pair():
   lay = batch_layout(3, 4, 4, 96, "range", BIG)
   _, _, k_end, q_start, q_end = masks.range_form(lay, lay)
-  rows, cols = plan._tile_lists(k_end, q_start, q_end, 16, 32, separable)  # pylint: disable=protected-access
-  dense = np.asarray(masks.ranges_to_mask(k_end, q_start, q_end))
-  tiles = dense.reshape(4, 6, 16, 3, 32)
-  needed, full = tiles.any(axis=(2, 4)), tiles.all(axis=(2, 4))          # [B, nq, nk]
-  ke, qs, qe = (np.asarray(a) for a in (k_end, q_start, q_end))
-  n_sep = 0
-  for key_side, (lists, need, is_full) in enumerate(
-      ((rows, needed, full), (cols, needed.transpose(0, 2, 1), full.transpose(0, 2, 1)))):
+  rows, cols = plan._tile_lists(k_end, q_start, q_end, 16, 32)  # pylint: disable=protected-access
+  dense = np.asarray(masks.ranges_to_mask(k_end, q_start, q_end)).reshape(4, 6, 16, 3, 32)
+  needed, full = dense.any(axis=(2, 4)), dense.all(axis=(2, 4))          # [B, nq, nk]
+  for lists, need, is_full in ((rows, needed, full),
+                               (cols, needed.transpose(0, 2, 1), full.transpose(0, 2, 1))):
     lists = np.asarray(lists)
     for b in range(4):
       for i in range(lists.shape[1]):
-        n, n_partial, n_separable = lists[b, i, :3]
-        assert set(np.nonzero(need[b, i])[0]) <= set(lists[b, i, 3:3 + n])
-        assert is_full[b, i, lists[b, i, 3 + n_partial + n_separable:3 + n]].all()
-        n_sep += n_separable
-        for j in lists[b, i, 3 + n_partial:3 + n_partial + n_separable]:
-          qi, kj = (j, i) if key_side else (i, j)
-          r, c = slice(16 * qi, 16 * qi + 16), slice(32 * kj, 32 * kj + 32)
-          outer = ((ke[b, r] >= 32 * kj + 32)[:, None]
-                   & ((qs[b, c] <= 16 * qi) & (qe[b, c] >= 16 * qi + 16))[None, :])
-          np.testing.assert_array_equal(dense[b, r, c], outer)
-  assert (n_sep > 0) == separable                # the layout has separable tiles
+        n, n_partial = lists[b, i, :2]
+        assert set(np.nonzero(need[b, i])[0]) <= set(lists[b, i, 2:2 + n])
+        assert is_full[b, i, lists[b, i, 2 + n_partial:2 + n]].all()
   assert int(rows[..., 0].sum()) < 4 * 6 * 3  # some tiles really are skipped
-  assert int((rows[..., 0] - rows[..., 1] - rows[..., 2]).sum()) > 0  # and some need no mask
+  assert int((rows[..., 0] - rows[..., 1]).sum()) > 0  # and some need no mask
 
 
 def test_range_order_known_at_trace_time_is_the_run_time_order():
@@ -315,57 +300,6 @@ def test_plan_of_layouts_known_at_trace_time_is_a_constant():
   assert "stablehlo.sort" not in closed.lower(q, k, v).as_text()
   assert "stablehlo.sort" in traced.lower(q, k, v, *lay).as_text()
   np.testing.assert_allclose(closed(q, k, v), traced(q, k, v, *lay), atol=1e-6)
-
-
-@pytest.mark.parametrize("order,key_major,key_splits,group_loop",
-                         [("range", True, 1, False), ("model", False, 1, False),
-                          ("range", True, 3, True)])
-def test_separable_masks_match_reference(order, key_major, key_splits, group_loop):
-  """``separable_masks``: tiles whose mask is an outer product of a row and a key vector
-  masked from those vectors give the same output and gradients (f32) as without; with
-  the forward's k-tile lists split over programs (``fwd_key_splits``) and the dK/dV
-  kernel in both orientations and looping over GQA groups."""
-  b, length, hq, hkv, e = 2, 128, 4, 2, 32
-  lay = batch_layout(12, b, 4, length, order, BIG)
-  ks = jax.random.split(jax.random.PRNGKey(7), 4)
-  q = jax.random.normal(ks[0], (b, length, hq, e))
-  k, v = (jax.random.normal(kk, (b, length, hkv, e)) for kk in ks[1:3])
-  ct = jax.random.normal(ks[3], q.shape)
-  blocks = dataclasses.replace(TILES, separable_masks=True, dkv_key_major=key_major,
-                               fwd_key_splits=key_splits, dkv_group_loop=group_loop)
-  the_plan = plan.make_plan(lay, lay, blocks)
-  for lists in (the_plan.fwd_rows, the_plan.dq_rows, the_plan.dkv_cols):
-    assert int(np.asarray(lists)[..., 2].sum()) > 0     # separable tiles are listed
-  ours = jax.jit(lambda *a: _loss_and_grads(
-      lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks), *a))(q, k, v, ct)
-  ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay), q, k, v, ct)
-  for got, want in zip((ours[0], *ours[1]), (ref[0], *ref[1])):
-    np.testing.assert_allclose(got, want, atol=2e-5, rtol=2e-5)
-  np.testing.assert_array_equal(np.asarray(ours[0])[np.asarray(lay[1] == R.PAD)], 0.0)
-
-
-@pytest.mark.parametrize("threshold", [1, 8])
-@pytest.mark.parametrize("growth", ["rising", "falling"])
-def test_lazy_rescale_forward_matches_reference(threshold, growth):
-  """``fwd_rescale_threshold``: keeping each row's running max until a tile raises some
-  row's by more than T changes no result, in f32 and for the gradients. Keys scaled up
-  (or down) along the sequence make the row maxima rise tile after tile (or stay), so both
-  the rescaling and the skipping branch run; scores span about 2^5 to 2^10 in base 2."""
-  b, length, hq, hkv, e = 2, 128, 4, 2, 32
-  lay = batch_layout(9, b, 4, length, "range", BIG)
-  ks = jax.random.split(jax.random.PRNGKey(5), 4)
-  ramp = jnp.linspace(0.2, 4.0, length) if growth == "rising" else jnp.linspace(4.0, 0.2, length)
-  q = jax.random.normal(ks[0], (b, length, hq, e))
-  k = jax.random.normal(ks[1], (b, length, hkv, e)) * ramp[None, :, None, None]
-  v = jax.random.normal(ks[2], (b, length, hkv, e))
-  ct = jax.random.normal(ks[3], q.shape)
-  lazy = dataclasses.replace(TILES, fwd_rescale_threshold=threshold)
-  ours = jax.jit(lambda *a: _loss_and_grads(
-      lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=lazy), *a))(q, k, v, ct)
-  ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay), q, k, v, ct)
-  for got, want in zip((ours[0], *ours[1]), (ref[0], *ref[1])):
-    np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-4)
-  np.testing.assert_array_equal(np.asarray(ours[0])[np.asarray(lay[1] == R.PAD)], 0.0)
 
 
 @pytest.mark.parametrize("key_splits", [1, 3])
@@ -643,26 +577,6 @@ def test_gpu_kernels_match_xla(case):
   assert max(errs) < tol, errs
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
   assert bool(jnp.all(jnp.where((lay[1] == R.PAD)[..., None, None], o1, 0) == 0))
-
-
-VARIANTS = {"lazy_rescale": dict(fwd_rescale_threshold=8), "separable": dict(separable_masks=True),
-            "both": dict(fwd_rescale_threshold=8, separable_masks=True)}
-
-
-@pytest.mark.gpu
-@pytest.mark.parametrize("e", [128, 256])
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_gpu_variants_match_xla(variant, e):
-  """The kernels with ``fwd_rescale_threshold`` = 8 and/or ``separable_masks`` (bf16, K=3
-  frames) against XLA's dense attention, outputs and gradients."""
-  lay = _bench_layout(3, 2)
-  length = lay[0].shape[1]
-  q, k, v, do = _gpu_inputs((2, length, 8, e), (2, length, 8 if e == 128 else 1, e),
-                            jnp.bfloat16, 11)
-  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(e), **VARIANTS[variant])
-  got = _out_and_grads(lay, q, k, v, do, "pallas", block_sizes=blocks)
-  for a, b_ in zip(got, _out_and_grads(lay, q, k, v, do, "xla")):
-    assert _rel(a, b_) < 2e-2 and bool(jnp.all(jnp.isfinite(a)))
 
 
 @pytest.mark.gpu

@@ -39,14 +39,6 @@ class BlockSizes:
   over an even share of its active k tiles, whose float32 outputs and log-sum-exps one
   softmax merges (flash-decoding's split over keys): for calls with fewer (q tile, head)
   pairs than the GPU has SMs, such as one frame's queries against the cache.
-  ``fwd_rescale_threshold`` = T > 0: the forward keeps each row's running max until some
-  row of the tile would raise its max by more than T (base 2), and only then rescales the
-  [block_q, E] output accumulator, so most k tiles skip that multiply; unnormalised
-  probabilities then stay below 2^T. 0: rescale on every tile (FlashAttention-2).
-  ``separable_masks``: the tile lists (``kernels.plan``) mark partially masked tiles
-  whose mask is an outer product of a per-row and a per-key vector (most tiles at frame
-  boundaries), and the kernels build those masks from the two vectors (one AND and one
-  select per score) instead of three comparisons per score.
   """
   block_q: int = 128
   block_k: int = 64
@@ -64,8 +56,6 @@ class BlockSizes:
   dkv_key_major: bool = False
   dkv_group_loop: bool = False
   fwd_key_splits: int = 1
-  fwd_rescale_threshold: int = 0
-  separable_masks: bool = False
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":

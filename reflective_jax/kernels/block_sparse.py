@@ -64,38 +64,14 @@ class _Config:
 
 # ----------------------------------------------------------------------------- kernels
 
-def _tile_mask(rows, cols, k_end, q_start, q_end, transposed: bool = False,
-               separable: tuple | None = None):
+def _tile_mask(rows, cols, k_end, q_start, q_end, transposed: bool = False):
   """[len(rows), len(cols)] allowed pairs of a tile (``transposed``: [len(cols), len(rows)],
-  built as such rather than transposed in registers). ``separable`` = (first row, rows,
-  first col, cols) of a tile listed as separable (``plan._tile_lists``): its mask is the
-  outer product of (row sees the whole k tile) and (key's range covers the whole q tile),
-  vectors of len(rows) and len(cols)."""
-  if separable is not None:
-    r0, nr, c0, nc = separable
-    row_ok = k_end >= c0 + nc
-    col_ok = (q_start <= r0) & (q_end >= r0 + nr)
-    return col_ok[:, None] & row_ok[None, :] if transposed else row_ok[:, None] & col_ok[None, :]
+  built as such rather than transposed in registers)."""
   if transposed:
     return ((cols[:, None] < k_end[None, :]) & (q_start[:, None] <= rows[None, :])
             & (rows[None, :] < q_end[:, None]))
   return ((cols[None, :] < k_end[:, None]) & (q_start[None, :] <= rows[:, None])
           & (rows[:, None] < q_end[None, :]))
-
-
-def _segments(list_ref, separable: bool, lo=None, hi=None):
-  """[(start, stop, mask kind)] of a tile list's runs, clipped to [lo, hi) if given:
-  partially masked tiles ("partial"), separable ones ("separable", only with
-  ``separable``: else that run is empty), fully allowed ones (None)."""
-  count, n_partial, n_sep = list_ref[0], list_ref[1], list_ref[2]
-  bounds = (0, n_partial, n_partial + n_sep, count)
-  runs = [(bounds[0], bounds[1], "partial"), (bounds[1], bounds[2], "separable"),
-          (bounds[2], bounds[3], None)]
-  if not separable:
-    runs = [runs[0], (bounds[1], bounds[3], None)]
-  if lo is None:
-    return runs
-  return [(jnp.maximum(lo, a), jnp.minimum(hi, b), kind) for a, b, kind in runs]
 
 
 def _dot(a, b, contract):
@@ -104,8 +80,7 @@ def _dot(a, b, contract):
 
 
 def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
-                o_ref, lse_ref, *, scale: float, bq: int, bk: int, splits: int,
-                rescale_threshold: int, separable: bool):
+                o_ref, lse_ref, *, scale: float, bq: int, bk: int, splits: int):
   # q/o tiles [bq, E]; k/v the whole [Lk, E] of this (batch, kv head); lse [bq].
   # ``splits`` > 1: this program takes part ``program_id(2) % splits`` of the q tile's list
   # (an even share of its active k tiles) and writes that part's normalised output and
@@ -113,52 +88,41 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   # Scores stay unscaled (masked ones _NEG); the scale enters the exponent as one FMA per
   # score, exp2(s * c - m), with the running max m in scaled units (c > 0, so the max of
   # the unscaled scores times c is the max of the scaled ones).
-  # ``rescale_threshold`` T > 0: the running max m moves only on a tile where some row's
-  # would rise by more than T; otherwise m stays, p = exp2(s * c - m) <= 2^T, and the
-  # [bq, E] accumulator skips its rescale (alpha = 1), so the result is the same sum.
   i = pl.program_id(0)
   q = q_ref[...]
   k_end = k_end_ref[...]
   rows = i * bq + jnp.arange(bq)
   qk_scale = scale * _LOG2E
 
-  def body(t, carry, masked: str | None):
+  def body(t, carry, masked: bool):
     o, m, l = carry
-    j = list_ref[t + 3]
+    j = list_ref[t + 2]
     start = pl.multiple_of(j * bk, bk)
     cols = pl.ds(start, bk)
     s = _dot(q, k_ref[cols, :], "nt")                             # [bq, bk], unscaled
     if masked:
       mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
-                        q_end_ref[cols],
-                        separable=(i * bq, bq, start, bk) if masked == "separable" else None)
+                        q_end_ref[cols])
       s = jnp.where(mask, s, _NEG)
     m_new = jnp.maximum(m, s.max(axis=1) * qk_scale)
-    if rescale_threshold:
-      grow = jnp.max(m_new - m) > rescale_threshold       # one flag for the whole tile
-      m_new = jnp.where(grow, m_new, m)
-      alpha = jnp.exp2(m - m_new)
-      o = lax.cond(grow, lambda a: alpha[:, None] * a, lambda a: a, o)
-    else:
-      alpha = jnp.exp2(m - m_new)
-      o = alpha[:, None] * o
+    alpha = jnp.exp2(m - m_new)
     p = jnp.exp2(s * qk_scale - m_new[:, None])
     l = alpha * l + p.sum(axis=1)
-    o = o + _dot(p.astype(v_ref.dtype), v_ref[cols, :], "nn")
+    o = alpha[:, None] * o + _dot(p.astype(v_ref.dtype), v_ref[cols, :], "nn")
     return o, m_new, l
 
   init = (jnp.zeros(q.shape, jnp.float32), jnp.full((bq,), -jnp.inf, jnp.float32),
           jnp.zeros((bq,), jnp.float32))
-  lo = hi = None
+  n_partial, count = list_ref[1], list_ref[0]
+  lo, hi = 0, count
   if splits > 1:
-    count, part = list_ref[0], lax.rem(pl.program_id(2), splits)
+    part = lax.rem(pl.program_id(2), splits)
     lo, hi = lax.div(count * part, splits), lax.div(count * (part + 1), splits)
-  # The list holds the masked tiles first, then the separable and the full ones: [lo, hi)
-  # meets each run in turn.
-  carry = init
-  for a, b_, kind in _segments(list_ref, separable, lo, hi):
-    carry = lax.fori_loop(a, b_, functools.partial(body, masked=kind), carry)
-  o, m, l = carry
+  # The list holds the masked tiles first: [lo, hi) meets them, then the full ones.
+  carry = lax.fori_loop(lo, jnp.minimum(hi, n_partial), functools.partial(body, masked=True),
+                        init)
+  o, m, l = lax.fori_loop(jnp.maximum(lo, n_partial), hi, functools.partial(body, masked=False),
+                          carry)
   # A row that saw no allowed key keeps m <= _NEG * c: zero output, lse 0 (so p = 0 in
   # bwd); in a part of a split list, lse _NEG (no weight when the parts are merged).
   empty = m <= 0.5 * _NEG * qk_scale
@@ -168,8 +132,7 @@ def _fwd_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
 
 
 def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
-               lse_ref, o_ref, dq_ref, delta_ref, *, scale: float, bq: int, bk: int,
-               separable: bool):
+               lse_ref, o_ref, dq_ref, delta_ref, *, scale: float, bq: int, bk: int):
   # Also writes delta = rowsum(o * dO) of its tile (FlashAttention-2, Alg. 2 line 4),
   # which the dK/dV kernel reads for every query tile.
   i = pl.program_id(0)
@@ -180,30 +143,30 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
   rows = i * bq + jnp.arange(bq)
   qk_scale = scale * _LOG2E
 
-  def body(t, dq, masked: str | None):
-    j = list_ref[t + 3]
+  def body(t, dq, masked: bool):
+    j = list_ref[t + 2]
     start = pl.multiple_of(j * bk, bk)
     cols = pl.ds(start, bk)
     k = k_ref[cols, :]
     s = _dot(q, k, "nt")
     if masked:
       mask = _tile_mask(rows, start + jnp.arange(bk), k_end, q_start_ref[cols],
-                        q_end_ref[cols],
-                        separable=(i * bq, bq, start, bk) if masked == "separable" else None)
+                        q_end_ref[cols])
       s = jnp.where(mask, s, _NEG)
     p = jnp.exp2(s * qk_scale - lse[:, None])          # the scale as one FMA per score
     ds = p * (_dot(do, v_ref[cols, :], "nt") - delta[:, None])
     return dq + _dot(ds.astype(k.dtype), k, "nn")
 
-  dq = jnp.zeros(q.shape, jnp.float32)
-  for a, b_, kind in _segments(list_ref, separable):
-    dq = lax.fori_loop(a, b_, functools.partial(body, masked=kind), dq)
+  n_partial = list_ref[1]
+  dq = lax.fori_loop(0, n_partial, functools.partial(body, masked=True),
+                     jnp.zeros(q.shape, jnp.float32))
+  dq = lax.fori_loop(n_partial, list_ref[0], functools.partial(body, masked=False), dq)
   dq_ref[...] = (dq * scale).astype(dq_ref.dtype)
 
 
 def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
                 lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool,
-                key_major: bool, group: int, separable: bool):
+                key_major: bool, group: int):
   # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
   # ``key_major``: scores and dP as [bk, bq] (k q^T, v dO^T), so every matmul has the key
   # tile as its M dimension and P^T, dS^T need no transpose; else [bq, bk] (q k^T).
@@ -223,9 +186,9 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   rows_of = (lambda ref, h, r: ref[r, h, :]) if group > 1 else (lambda ref, h, r: ref[r, :])
   vec_of = (lambda ref, h, r: ref[h, r]) if group > 1 else (lambda ref, h, r: ref[r])
 
-  def body(t, carry, h, masked: str | None):
+  def body(t, carry, h, masked: bool):
     dk, dv = carry
-    i = list_ref[t + 3]
+    i = list_ref[t + 2]
     start = pl.multiple_of(i * bq, bq)
     rows = pl.ds(start, bq)
     q, do = rows_of(q_ref, h, rows), rows_of(do_ref, h, rows)
@@ -234,8 +197,7 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     s = _dot(k, q, "nt") if key_major else _dot(q, k, "nt")
     if masked:
       mask = _tile_mask(start + jnp.arange(bq), cols, k_end_ref[rows], q_start, q_end,
-                        transposed=key_major,
-                        separable=(start, bq, j * bk, bk) if masked == "separable" else None)
+                        transposed=key_major)
       s = jnp.where(mask, s, _NEG)
     p = jnp.exp2(s * qk_scale - per_query(lse))
     dv = dv + _dot(p.astype(do.dtype), dop, acc)
@@ -244,10 +206,12 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     dk = dk + _dot(ds.astype(q.dtype), qp, acc)
     return dk, dv
 
+  n_partial = list_ref[1]
+
   def head(h, carry):
-    for a, b_, kind in _segments(list_ref, separable):
-      carry = lax.fori_loop(a, b_, functools.partial(body, h=h, masked=kind), carry)
-    return carry
+    carry = lax.fori_loop(0, n_partial, functools.partial(body, h=h, masked=True), carry)
+    return lax.fori_loop(n_partial, list_ref[0], functools.partial(body, h=h, masked=False),
+                         carry)
 
   zeros = jnp.zeros(dk_ref.shape, jnp.float32)                      # [bk, E / splits]
   dk, dv = (lax.fori_loop(0, group, head, (zeros, zeros)) if group > 1
@@ -285,9 +249,7 @@ def _fwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, rows):
     out_shape = [jax.ShapeDtypeStruct((b, ns, lq, hq, e), jnp.float32),
                  jax.ShapeDtypeStruct((b, ns, hq, lq), jnp.float32)]
   o, lse = pl.pallas_call(
-      functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk, splits=ns,
-                        rescale_threshold=bs.fwd_rescale_threshold,
-                        separable=bs.separable_masks),
+      functools.partial(_fwd_kernel, scale=cfg.scale, bq=bq, bk=bk, splits=ns),
       grid=(lq // bq, b, hq * ns),
       in_specs=[
           pl.BlockSpec((None, None, nk1), lambda i, z, h: (z, i, 0)),
@@ -332,8 +294,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   q_vec = pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i))
   # dq, and delta [B, Hq, Lq] (float32, like lse) for the dK/dV kernel.
   dq, delta = pl.pallas_call(
-      functools.partial(_dq_kernel, scale=cfg.scale, bq=bq, bk=bk,
-                        separable=bs.separable_masks),
+      functools.partial(_dq_kernel, scale=cfg.scale, bq=bq, bk=bk),
       grid=(lq // bq, b, hq),
       in_specs=[
           pl.BlockSpec((None, None, rows.shape[-1]), lambda i, z, h: (z, i, 0)),
@@ -375,8 +336,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   part = jnp.float32 if g > 1 and not grouped else k.dtype
   dk, dv = pl.pallas_call(
       functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
-                        key_major=bs.dkv_key_major, group=g if grouped else 1,
-                        separable=bs.separable_masks),
+                        key_major=bs.dkv_key_major, group=g if grouped else 1),
       grid=(lk // bk, b, out_heads * ns),
       in_specs=[
           pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),

@@ -4,13 +4,10 @@ padded range form and the per-tile work lists (``Plan``, built once per model ca
 1. **Range order and ranges** (``masks.range_form``): tokens sorted by (frame, group);
    in sorted order the mask is ``k < k_end[q] and q_start[k] <= q < q_end[k]``.
 2. **Tile lists.** The ranges reduced per tile to a small ``[B, n_row_tiles,
-   3 + n_col_tiles]`` int32 table: counts, then the active tile indices, partially
+   2 + n_col_tiles]`` int32 table: counts, then the active tile indices, partially
    masked tiles first (a conservative test: a listed partial tile may still be empty, an
-   unlisted one surely is), then the separable ones (``BlockSizes.separable_masks``: the
-   tile's mask is (row sees the whole k tile) x (key's query range covers the whole q
-   tile), an outer product of two vectors), then fully allowed ones. Kernels loop over
-   their list only, compute the mask only on the partial tiles, and on separable tiles
-   from its two vectors.
+   unlisted one surely is), then fully allowed ones. Kernels loop over their list only,
+   and compute the mask only on the partial tiles.
 """
 
 from __future__ import annotations
@@ -30,18 +27,14 @@ from reflective_jax.model import masks
 Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]
 
 
-def _tile_lists(k_end, q_start, q_end, bq: int, bk: int, separable: bool = False):
-  """Active tiles of a (bq x bk) tiling: ``(rows [B, nq, 3+nk], cols [B, nk, 3+nq])``.
+def _tile_lists(k_end, q_start, q_end, bq: int, bk: int):
+  """Active tiles of a (bq x bk) tiling: ``(rows [B, nq, 2+nk], cols [B, nk, 2+nq])``.
 
-  ``rows[b, i] = [n_active, n_partial, n_separable, j_0, j_1, ...]`` lists the k tiles
-  that q tile i must visit: partially masked ones first (ascending), then (``separable``)
-  those whose mask is ``(k_end[r] >= tile's end) & (q_start[c] <= q tile's start and
-  q_end[c] >= its end)`` exactly (every row sees the whole k tile or none of it, every
-  key's query range covers the whole q tile or misses it), then fully allowed ones, which
-  the kernels process without a mask; ``cols`` is the same for k tiles (the dK/dV loop).
-  Conservative: a pair of tiles is listed if some row of the q tile may see past the k
-  tile's start and the union of the k tile's query ranges meets the q tile. Without
-  ``separable``, n_separable is 0.
+  ``rows[b, i] = [n_active, n_partial, j_0, j_1, ...]`` lists the k tiles that q tile i
+  must visit, partially masked ones first (ascending), then fully allowed ones, which
+  the kernels process without computing a mask; ``cols`` is the same for k tiles (the
+  dK/dV loop). Conservative: a pair of tiles is listed if some row of the q tile may see
+  past the k tile's start and the union of the k tile's query ranges meets the q tile.
   """
   b, lq = k_end.shape
   lk = q_start.shape[1]
@@ -57,26 +50,15 @@ def _tile_lists(k_end, q_start, q_end, bq: int, bk: int, separable: bool = False
   j0 = (jnp.arange(nk) * bk)[None, :]
   active = (kmax > j0) & (qmin < i0 + bq) & (qmax > i0)                    # [B, nq, nk]
   full = (kmin >= j0 + bk) & (start_max <= i0) & (end_min >= i0 + bq)       # all allowed
-  sep = jnp.zeros_like(full)
-  if separable:
-    # Rows: each sees the whole k tile or none of it ([B, Lq, nk], reduced over q tiles).
-    row_ok = (k_end[:, :, None] >= j0 + bk) | (k_end[:, :, None] <= j0)
-    rows_sep = row_ok.reshape(b, nq, bq, nk).all(2)                          # [B, nq, nk]
-    # Keys: each range covers the whole q tile or misses it ([B, nq, Lk], over k tiles).
-    qs, qe = q_start[:, None, :], q_end[:, None, :]
-    key_ok = (((qs <= i0) & (qe >= i0 + bq)) | (qe <= i0) | (qs >= i0 + bq) | (qe <= qs))
-    keys_sep = key_ok.reshape(b, nq, nk, bk).all(3)                          # [B, nq, nk]
-    sep = active & ~full & rows_sep & keys_sep
 
-  def compact(a, f, sp):
-    rank = jnp.where(a, jnp.where(f, 2, jnp.where(sp, 1, 0)), 3)  # partial, sep, full, off
+  def compact(a, f):
+    rank = jnp.where(a, jnp.where(f, 1, 0), 2)       # partial, then full, then inactive
     order = jnp.argsort(rank, axis=-1, stable=True)
-    counts = [a.sum(-1, keepdims=True), (a & ~f & ~sp).sum(-1, keepdims=True),
-              (a & sp).sum(-1, keepdims=True)]
+    counts = [a.sum(-1, keepdims=True), (a & ~f).sum(-1, keepdims=True)]
     return jnp.concatenate(counts + [order], -1).astype(jnp.int32)
 
   t = lambda x: jnp.swapaxes(x, 1, 2)
-  return compact(active, full, sep), compact(t(active), t(full), t(sep))
+  return compact(active, full), compact(t(active), t(full))
 
 
 @jax.tree_util.register_dataclass
@@ -138,10 +120,9 @@ def _make_plan(q_layout, k_layout, blocks, static_q_layout, static_k_layout) -> 
   lq_p, lk_p = -(-q_layout[1].shape[1] // mq) * mq, -(-k_layout[1].shape[1] // mk) * mk
   k_end = common.pad_to(k_end, 1, lq_p)
   q_start, q_end = common.pad_to(q_start, 1, lk_p), common.pad_to(q_end, 1, lk_p)
-  sep = blocks.separable_masks
-  fwd_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q, blocks.block_k, sep)
-  dq_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q_dq, blocks.block_k_dq, sep)
-  _, dkv_cols = _tile_lists(k_end, q_start, q_end, blocks.block_q_dkv, blocks.block_k_dkv, sep)
+  fwd_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q, blocks.block_k)
+  dq_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q_dq, blocks.block_k_dq)
+  _, dkv_cols = _tile_lists(k_end, q_start, q_end, blocks.block_q_dkv, blocks.block_k_dkv)
   inverse = lambda p: jnp.argsort(p, axis=1).astype(jnp.int32)
   return Plan(q_perm, inverse(q_perm), q_id, k_perm, inverse(k_perm), k_id,
               k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols)
