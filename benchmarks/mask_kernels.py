@@ -24,7 +24,8 @@ Layout per frame (range order): 16 LANG, 1 TIME, 130 OBS, 10 QUERY, 10 ACTION, 1
   python benchmarks/mask_kernels.py --ks 8 --prepared  # + 'BACKEND (prepared)' rows: what
       # a backend derives from the layouts alone (our plan, cuDNN's dense mask, tokamax's
       # ranges) built once outside the timed call, as a model's layers share it; the
-      # plain rows build it in every call
+      # plain rows close over constant layouts (ours builds its plan while tracing them,
+      # the others build theirs in the call)
 """
 
 from __future__ import annotations
