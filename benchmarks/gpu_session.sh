@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs benchmark stages on a GPU machine in one go (a bare GPU image lacks
 # mujoco, grain and tyro: carry a .whl/ folder of wheels for them and for
-# docstring-parser, typeguard, shtab and tokamax). Usage:
+# docstring-parser, typeguard, shtab, dacite (train.config imports it) and tokamax). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
 # Stages: checks mask mask8 decode advance kv_small kv_graphs kv_base kv_serving_small kv_serving_base packed train gemm env eval data serve paper. Logs and RESULTS.md go to $OUT.
 # advance: base's cache-writing attention call alone, the block-sparse kernel over a sweep of
@@ -46,6 +46,9 @@
 #   (`mkdir old && git archive COMMIT reflective_jax | tar x -C old && cp -r benchmarks old/`),
 #   and in the same command: `ln -s ../.whl old/.whl; (cd old && OUT=$OUT/old bash benchmarks/gpu_session.sh STAGE)`.
 #   Tar $OUT's folders before the command ends: files more than two folders down do not come back.
+# H100, 2026-12-24: `checks` with CHECKS_ARGS="-k 'gpu_kernels_match or grouped_dkv'" (six tests)
+#   took ~70 s; `mask8` with `--backends pallas,cudnn,tokamax --prepared` ~80 s, a
+#   `--backends pallas --prepared --blocks ...` run ~50 s, `--ks 1,2` with three backends ~55 s.
 # GPU memory: jax takes $XLA_PYTHON_CLIENT_MEM_FRACTION of the card, 0.95 unless set: a
 #   base_pi05 step (72.0 GiB peak) does not fit an H100 at 0.9 (2026-12-23).
 # A stage cut by its limit keeps only what it printed: every script prints each row as it
