@@ -302,6 +302,44 @@ def test_plan_of_layouts_known_at_trace_time_is_a_constant():
   np.testing.assert_allclose(closed(q, k, v), traced(q, k, v, *lay), atol=1e-6)
 
 
+def test_ds_slots_number_each_active_pair_once():
+  """``plan._with_ds_slots``: the active pairs of a tiling get distinct slots below nq * nk,
+  and a pair's slot in its q tile's row list is the one in its k tile's column list."""
+  lay = batch_layout(3, 4, 4, 96, "range", BIG)
+  _, _, k_end, q_start, q_end = masks.range_form(lay, lay)
+  rows, cols = (np.asarray(a) for a in plan._with_ds_slots(  # pylint: disable=protected-access
+      *plan._tile_lists(k_end, q_start, q_end, 16, 32)))      # pylint: disable=protected-access
+  nq, nk = rows.shape[1], cols.shape[1]
+  for b in range(4):
+    by_cols = {(int(cols[b, j, 2 + t]), j): int(cols[b, j, 2 + nq + t])
+               for j in range(nk) for t in range(cols[b, j, 0])}
+    by_rows = {(i, int(rows[b, i, 2 + t])): int(rows[b, i, 2 + nk + t])
+               for i in range(nq) for t in range(rows[b, i, 0])}
+    assert by_rows == by_cols and len(by_cols) > 0
+    slots = sorted(by_cols.values())
+    assert len(set(slots)) == len(slots) and 0 <= slots[0] and slots[-1] < nq * nk
+
+
+@pytest.mark.parametrize("order,hkv", [("range", 4), ("model", 2), ("range", 1)])
+def test_dq_from_ds_matches_reference(order, hkv):
+  """``dq_from_ds``: dQ as one matmul per tile over the dS tiles the dK/dV kernel stored
+  equals the reference, like dK and dV (f32; MHA, GQA 2:1 in model order, MQA); PAD
+  queries get zero gradients."""
+  b, length, hq, e = 2, 128, 4, 32
+  lay = batch_layout(12, b, 4, length, order, BIG)
+  ks = jax.random.split(jax.random.PRNGKey(7), 4)
+  q = jax.random.normal(ks[0], (b, length, hq, e))
+  k, v = (jax.random.normal(kk, (b, length, hkv, e)) for kk in ks[1:3])
+  ct = jax.random.normal(ks[3], q.shape)
+  blocks = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True)
+  ours = jax.jit(lambda *a: _loss_and_grads(
+      lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks), *a))(q, k, v, ct)
+  ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay), q, k, v, ct)
+  for got, want in zip((ours[0], *ours[1]), (ref[0], *ref[1])):
+    np.testing.assert_allclose(got, want, atol=2e-5, rtol=2e-5)
+  np.testing.assert_array_equal(np.asarray(ours[1][0])[np.asarray(lay[1] == R.PAD)], 0.0)
+
+
 @pytest.mark.parametrize("key_splits", [1, 3])
 def test_forward_lowers_to_triton_for_cuda(key_splits):
   """The forward's Pallas-to-Triton lowering runs here too (jax lowers for CUDA without a
@@ -335,6 +373,21 @@ def test_backward_lowers_to_triton_for_cuda():
   assert "tensor<1x4x64xf32>" in dq_call.split("->")[-1]     # delta [B, Hq, Lq]
 
 
+def test_backward_from_ds_lowers_to_triton_for_cuda():
+  """With ``dq_from_ds`` the fwd+bwd lowers to three Triton calls for CUDA: the forward,
+  dK/dV (which also returns the dS slots) and the dQ kernel that reads them."""
+  lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
+  q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
+  k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
+  blocks = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True)
+  loss = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
+                                                interpret=False).astype(jnp.float32).sum()
+  text = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).trace(q, k, k).lower(
+      lowering_platforms=("cuda",)).as_text()
+  assert text.count("__gpu$xla.gpu.triton") == 3
+  assert "block_sparse_dq_from_ds" in text and "block_sparse_dkv" in text
+
+
 def test_errors_name_the_values():
   lay = batch_layout(0, 1, 1, 16, "range")
   q = jnp.zeros((1, 16, 3, 32))
@@ -353,6 +406,8 @@ def test_errors_name_the_values():
     block_sparse.attend(z, z, z, lay, lay, scale=-0.5)
   with pytest.raises(ValueError, match="fwd_key_splits=0 must be >= 1"):
     block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(fwd_key_splits=0))
+  with pytest.raises(ValueError, match="dq_from_ds needs dkv_key_major=True"):
+    block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(dq_from_ds=True))
 
 
 @pytest.mark.slow
@@ -577,6 +632,20 @@ def test_gpu_kernels_match_xla(case):
   assert max(errs) < tol, errs
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in (o1, *g1))
   assert bool(jnp.all(jnp.where((lay[1] == R.PAD)[..., None, None], o1, 0) == 0))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("hkv", [16, 4])
+def test_gpu_dq_from_ds_matches_xla(hkv):
+  """``dq_from_ds`` at E=128 (bf16, K=3 frames; MHA and GQA 4:1) against XLA's dense
+  attention, outputs and gradients."""
+  lay = _bench_layout(3, 2)
+  length = lay[0].shape[1]
+  q, k, v, do = _gpu_inputs((2, length, 16, 128), (2, length, hkv, 128), jnp.bfloat16, 13)
+  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(128), dq_from_ds=True)
+  got = _out_and_grads(lay, q, k, v, do, "pallas", block_sizes=blocks)
+  for a, b_ in zip(got, _out_and_grads(lay, q, k, v, do, "xla")):
+    assert _rel(a, b_) < 2e-2 and bool(jnp.all(jnp.isfinite(a)))
 
 
 @pytest.mark.gpu

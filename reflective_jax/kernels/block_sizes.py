@@ -39,6 +39,14 @@ class BlockSizes:
   over an even share of its active k tiles, whose float32 outputs and log-sum-exps one
   softmax merges (flash-decoding's split over keys): for calls with fewer (q tile, head)
   pairs than the GPU has SMs, such as one frame's queries against the cache.
+  ``dq_from_ds``: the dK/dV kernel also stores each tile's dS^T (in the inputs' dtype, one
+  slot per pair of tiles), and dQ is then one matmul per tile over those (dS K), instead of
+  a dQ kernel that recomputes the scores and dP: two matmuls and the exponentials less per
+  tile for the traffic of writing and reading dS. The dQ kernel then takes the dK/dV
+  kernel's tiling and launch (``block_*_dq``, ``num_*_bwd`` unused) and delta = rowsum(o *
+  dO) comes from XLA. Needs ``dkv_key_major``, ``dkv_splits`` = 1 and no ``dkv_group_loop``
+  with GQA; memory: B x Hq x (Lq / block_q_dkv) x (Lk / block_k_dkv) slots of
+  block_k_dkv x block_q_dkv values, during the backward.
   """
   block_q: int = 128
   block_k: int = 64
@@ -56,6 +64,7 @@ class BlockSizes:
   dkv_key_major: bool = False
   dkv_group_loop: bool = False
   fwd_key_splits: int = 1
+  dq_from_ds: bool = False
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":

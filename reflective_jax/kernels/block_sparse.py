@@ -164,16 +164,38 @@ def _dq_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref,
   dq_ref[...] = (dq * scale).astype(dq_ref.dtype)
 
 
+def _dq_from_ds_kernel(list_ref, k_ref, ds_ref, dq_ref, *, scale: float, bk: int):
+  # dQ of a [bq] query tile as the sum over its list of dS_ij K_j, with each dS^T tile
+  # [bk, bq] read from the slot the dK/dV kernel stored it in (the list's second half):
+  # one matmul per tile, no recomputed scores.
+  n_tiles = (list_ref.shape[0] - 2) // 2
+
+  def body(t, dq):
+    start = pl.multiple_of(list_ref[t + 2] * bk, bk)
+    ds_t = ds_ref[list_ref[t + 2 + n_tiles]]                              # [bk, bq]
+    k = k_ref[pl.ds(start, bk), :]
+    return dq + _dot(ds_t.astype(k.dtype), k, "tn")
+
+  dq = lax.fori_loop(0, list_ref[0], body, jnp.zeros(dq_ref.shape, jnp.float32))
+  dq_ref[...] = (dq * scale).astype(dq_ref.dtype)
+
+
 def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
                 lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool,
-                key_major: bool, group: int):
+                key_major: bool, group: int, store_ds: bool):
   # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
+  # ``store_ds`` (key-major, one query head, no split): refs end with ds_ref [n_slots, bk,
+  # bq], and each tile's dS^T goes to the slot the list holds after its tiles
+  # (``plan._with_ds_slots``), for ``_dq_from_ds_kernel``.
   # ``key_major``: scores and dP as [bk, bq] (k q^T, v dO^T), so every matmul has the key
   # tile as its M dimension and P^T, dS^T need no transpose; else [bq, bk] (q k^T).
   # ``group`` > 1: the query-side refs hold the ``group`` query heads of this program's KV
   # head (q/dO [Lq, group, E], lse/delta [group, Lq]), looped over here, so dK/dV are
   # summed over the group in registers; 1: one query head (q/dO [Lq, E], lse/delta [Lq]).
+  ds_ref = refs[-1] if store_ds else None
+  refs = refs[:-1] if store_ds else refs
   qp_ref, dop_ref, dk_ref, dv_ref = refs if split else (q_ref, do_ref, *refs)
+  n_tiles = (list_ref.shape[0] - 2) // 2 if store_ds else 0       # list, then its slots
   j = pl.program_id(0)
   k, v = k_ref[...], v_ref[...]
   q_start, q_end = q_start_ref[...], q_end_ref[...]
@@ -202,8 +224,10 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     p = jnp.exp2(s * qk_scale - per_query(lse))
     dv = dv + _dot(p.astype(do.dtype), dop, acc)
     dp = _dot(v, do, "nt") if key_major else _dot(do, v, "nt")
-    ds = p * (dp - per_query(delta))
-    dk = dk + _dot(ds.astype(q.dtype), qp, acc)
+    ds = (p * (dp - per_query(delta))).astype(q.dtype)
+    if store_ds:
+      ds_ref[list_ref[t + 2 + n_tiles]] = ds.astype(ds_ref.dtype)
+    dk = dk + _dot(ds, qp, acc)
     return dk, dv
 
   n_partial = list_ref[1]
@@ -288,33 +312,36 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   g = cfg.groups
   launch = dict(interpret=cfg.interpret)
 
-  bq, bk = bs.block_q_dq, bs.block_k_dq
-  rows = dq_rows
-  q_rows = pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0))
-  q_vec = pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i))
-  # dq, and delta [B, Hq, Lq] (float32, like lse) for the dK/dV kernel.
-  dq, delta = pl.pallas_call(
-      functools.partial(_dq_kernel, scale=cfg.scale, bq=bq, bk=bk),
-      grid=(lq // bq, b, hq),
-      in_specs=[
-          pl.BlockSpec((None, None, rows.shape[-1]), lambda i, z, h: (z, i, 0)),
-          pl.BlockSpec((None, bq), lambda i, z, h: (z, i)),
-          pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
-          pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
-          q_rows,
-          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
-          pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
-          q_rows, q_vec, q_rows,
-      ],
-      out_specs=[q_rows, q_vec],
-      out_shape=[jax.ShapeDtypeStruct(q.shape, q.dtype),
-                 jax.ShapeDtypeStruct((b, hq, lq), jnp.float32)],
-      name="block_sparse_dq",
-      # 4-byte inputs: one stage (3 stages of 128x64 tiles at E=128 in float32 asked for
-      # 289 KB of shared memory against an H100's 227 KB).
-      compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd if q.dtype.itemsize < 4 else 1),
-      **launch,
-  )(rows, k_end, q_start, q_end, q, k, v, do, lse, o)
+  if bs.dq_from_ds:     # dq comes after dK/dV, from its dS tiles; delta first, in XLA
+    delta = jnp.einsum("blhe,blhe->bhl", o.astype(jnp.float32), do.astype(jnp.float32))
+  else:
+    bq, bk = bs.block_q_dq, bs.block_k_dq
+    rows = dq_rows
+    q_rows = pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0))
+    q_vec = pl.BlockSpec((None, None, bq), lambda i, z, h: (z, h, i))
+    # dq, and delta [B, Hq, Lq] (float32, like lse) for the dK/dV kernel.
+    dq, delta = pl.pallas_call(
+        functools.partial(_dq_kernel, scale=cfg.scale, bq=bq, bk=bk),
+        grid=(lq // bq, b, hq),
+        in_specs=[
+            pl.BlockSpec((None, None, rows.shape[-1]), lambda i, z, h: (z, i, 0)),
+            pl.BlockSpec((None, bq), lambda i, z, h: (z, i)),
+            pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
+            pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
+            q_rows,
+            pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
+            pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
+            q_rows, q_vec, q_rows,
+        ],
+        out_specs=[q_rows, q_vec],
+        out_shape=[jax.ShapeDtypeStruct(q.shape, q.dtype),
+                   jax.ShapeDtypeStruct((b, hq, lq), jnp.float32)],
+        name="block_sparse_dq",
+        # 4-byte inputs: one stage (3 stages of 128x64 tiles at E=128 in float32 asked for
+        # 289 KB of shared memory against an H100's 227 KB).
+        compiler_params=_params(bs.num_warps_bwd, bs.num_stages_bwd if q.dtype.itemsize < 4 else 1),
+        **launch,
+    )(rows, k_end, q_start, q_end, q, k, v, do, lse, o)
 
   bq, bk, ns = bs.block_q_dkv, bs.block_k_dkv, bs.dkv_splits
   cols = dkv_cols
@@ -334,9 +361,13 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   kv_spec = pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, kv_head(h), 0))
   out_heads = hkv if grouped else hq
   part = jnp.float32 if g > 1 and not grouped else k.dtype
-  dk, dv = pl.pallas_call(
+  n_slots = (lq // bq) * (lk // bk)            # one per tile pair: a bound on the active ones
+  ds_out = ([pl.BlockSpec((None, None, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0))],
+            [jax.ShapeDtypeStruct((b, hq, n_slots, bk, bq), q.dtype)]) if bs.dq_from_ds else ([], [])
+  dk, dv, *ds = pl.pallas_call(
       functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
-                        key_major=bs.dkv_key_major, group=g if grouped else 1),
+                        key_major=bs.dkv_key_major, group=g if grouped else 1,
+                        store_ds=bs.dq_from_ds),
       grid=(lk // bk, b, out_heads * ns),
       in_specs=[
           pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
@@ -346,8 +377,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
           q_spec(e), kv_spec, kv_spec, q_spec(e), vec_spec, vec_spec,
       ] + ([q_spec(ep)] * 2 if ns > 1 else []),
       out_specs=[pl.BlockSpec((None, bk, None, ep),
-                              lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))] * 2,
-      out_shape=[jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * 2,
+                              lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))] * 2 + ds_out[0],
+      out_shape=[jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * 2 + ds_out[1],
       name="block_sparse_dkv",
       compiler_params=_params(*bs.dkv_launch),
       **launch,
@@ -355,6 +386,22 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   if g > 1 and not grouped:
     dk = dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
     dv = dv.reshape(b, lk, hkv, g, e).sum(3).astype(v.dtype)
+  if bs.dq_from_ds:
+    # The dK/dV tiling's rows, each with its tiles' dS slots (``plan._with_ds_slots``).
+    dq = pl.pallas_call(
+        functools.partial(_dq_from_ds_kernel, scale=cfg.scale, bk=bk),
+        grid=(lq // bq, b, hq),
+        in_specs=[
+            pl.BlockSpec((None, None, dq_rows.shape[-1]), lambda i, z, h: (z, i, 0)),
+            pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
+            pl.BlockSpec((None, None, n_slots, bk, bq), lambda i, z, h: (z, h, 0, 0, 0)),
+        ],
+        out_specs=pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
+        out_shape=jax.ShapeDtypeStruct(q.shape, q.dtype),
+        name="block_sparse_dq_from_ds",
+        compiler_params=_params(*bs.dkv_launch),
+        **launch,
+    )(dq_rows, k, ds[0])
   return dq, dk, dv
 
 
@@ -433,6 +480,10 @@ def _check_inputs(q, k, v, q_layout, k_layout, blocks, scale):
   if not scale > 0:
     raise ValueError(f"block_sparse.attend: scale={scale} must be > 0 (the kernels take the "
                      "row max of unscaled scores)")
+  if blocks.dq_from_ds and (not blocks.dkv_key_major or ns != 1
+                            or (blocks.dkv_group_loop and q.shape[2] != k.shape[2])):
+    raise ValueError(f"block_sparse.attend: dq_from_ds needs dkv_key_major=True, dkv_splits=1 "
+                     f"and, with grouped KV heads, dkv_group_loop=False; got {blocks}")
   if blocks.fwd_key_splits < 1:
     raise ValueError(f"block_sparse.attend: fwd_key_splits={blocks.fwd_key_splits} must be >= 1 "
                      "(1 = one program per query tile and head)")

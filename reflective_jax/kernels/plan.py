@@ -61,6 +61,24 @@ def _tile_lists(k_end, q_start, q_end, bq: int, bk: int):
   return compact(active, full), compact(t(active), t(full))
 
 
+def _with_ds_slots(rows, cols):
+  """``(rows, cols)`` of one tiling (``_tile_lists``), each list followed by the dS slot of
+  every entry: ``cols[b, j, 2 + nq + t]`` = the t-th tile pair of k tile j, numbered k tile
+  by k tile (the dK/dV kernel stores that pair's dS there), and ``rows[b, i, 2 + nk + t]``
+  = the slot of the pair (i, ``rows[b, i, 2 + t]``) (where the dQ kernel reads it). Slots
+  are < nq * nk; entries past a list's count hold unused slots."""
+  b, nk, width = cols.shape
+  nq = width - 2
+  counts = cols[:, :, 0]
+  col_slots = (jnp.cumsum(counts, axis=1) - counts)[:, :, None] + jnp.arange(nq)  # [B, nk, nq]
+  # table[b, j, i]: slot of pair (i, j); each list row is a permutation of the q tiles.
+  bi, ji = jnp.arange(b)[:, None, None], jnp.arange(nk)[None, :, None]
+  table = jnp.zeros((b, nk, nq), jnp.int32).at[bi, ji, cols[:, :, 2:]].set(col_slots)
+  row_slots = table[bi, rows[:, :, 2:], jnp.arange(rows.shape[1])[None, :, None]]
+  cat = lambda lists, slots: jnp.concatenate([lists, slots.astype(jnp.int32)], -1)
+  return cat(rows, row_slots), cat(cols, col_slots)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Plan:
@@ -121,8 +139,12 @@ def _make_plan(q_layout, k_layout, blocks, static_q_layout, static_k_layout) -> 
   k_end = common.pad_to(k_end, 1, lq_p)
   q_start, q_end = common.pad_to(q_start, 1, lk_p), common.pad_to(q_end, 1, lk_p)
   fwd_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q, blocks.block_k)
-  dq_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q_dq, blocks.block_k_dq)
-  _, dkv_cols = _tile_lists(k_end, q_start, q_end, blocks.block_q_dkv, blocks.block_k_dkv)
+  if blocks.dq_from_ds:       # dQ reads the dK/dV kernel's dS tiles: its tiling, with slots
+    dq_rows, dkv_cols = _with_ds_slots(*_tile_lists(k_end, q_start, q_end, blocks.block_q_dkv,
+                                                    blocks.block_k_dkv))
+  else:
+    dq_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q_dq, blocks.block_k_dq)
+    _, dkv_cols = _tile_lists(k_end, q_start, q_end, blocks.block_q_dkv, blocks.block_k_dkv)
   inverse = lambda p: jnp.argsort(p, axis=1).astype(jnp.int32)
   return Plan(q_perm, inverse(q_perm), q_id, k_perm, inverse(k_perm), k_id,
               k_end, q_start, q_end, fwd_rows, dq_rows, dkv_cols)
