@@ -200,7 +200,7 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 # 3 dK/dV stages, is now the default and left the sweep). Round 3 (2026-12-22): the dK/dV
 # program per KV head that loops over its query heads (``dkv_group_loop``; base has 8 per KV head).
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
-_DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd")
+_DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd", "dq_from_ds")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
                "dkv_key_major", "dkv_group_loop")
 _fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, stages)))
@@ -215,13 +215,14 @@ _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=Fals
 # against 0.414 ms at the default 64x64), and is gone. The key-major dK/dV kernel at 64x64,
 # 4.5% ahead in both rounds on an H100 that day, became the default; the sweep times the
 # query-major one in its place. Likewise the 128x64, 8-warp dQ tiles (3-5% ahead on two
-# H200s) replaced the 64x64, 4-warp ones, which the dQ sweep now times.
+# H200s) replaced the 64x64, 4-warp ones, which the dQ sweep now times. The sweep's last
+# member takes dQ from the dS tiles the dK/dV kernel stores (``dq_from_ds``).
 SWEEPS = {
     128: {"fwd": [_fwd(128, 64, 8, stages=3), _fwd(128, 128, 8), _fwd(128, 64, 4, stages=3),
                   _fwd(64, 128, 4, stages=3), _fwd(128, 32, 4, stages=3), _fwd(64, 64, 4, stages=4),
                   _fwd(128, 128, 8, stages=3)],
           "dq": [_dq(128, 64, 8), _dq(64, 64, 4, stages=3), _dq(64, 128, 4), _dq(128, 32, 4, stages=3),
-                 _dq(64, 64, 8, stages=3), _dq(64, 32, 4, stages=3)],
+                 _dq(64, 64, 8, stages=3), _dq(64, 32, 4, stages=3), dict(dq_from_ds=True)],
           "dkv": [_dkv(64, 64, 4, stages=3, key_major=False), _dkv(64, 64, 8, stages=3),
                   _dkv(32, 64, 4, stages=3),
                   _dkv(64, 128, 8), _dkv(32, 128, 8, stages=3), _dkv(128, 64, 8),

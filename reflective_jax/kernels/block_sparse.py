@@ -362,8 +362,10 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   out_heads = hkv if grouped else hq
   part = jnp.float32 if g > 1 and not grouped else k.dtype
   n_slots = (lq // bq) * (lk // bk)            # one per tile pair: a bound on the active ones
-  ds_out = ([pl.BlockSpec((None, None, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0))],
-            [jax.ShapeDtypeStruct((b, hq, n_slots, bk, bq), q.dtype)]) if bs.dq_from_ds else ([], [])
+  ds_out = ([], [])
+  if bs.dq_from_ds:                            # dS^T slots of each query head
+    ds_out = ([pl.BlockSpec((None, None, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0))],
+              [jax.ShapeDtypeStruct((b, hq, n_slots, bk, bq), q.dtype)])
   dk, dv, *ds = pl.pallas_call(
       functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
                         key_major=bs.dkv_key_major, group=g if grouped else 1,
