@@ -75,7 +75,8 @@ class BlockSizes:
     ms query-major in both rounds of one tuner run (H100, 2026-12-24); 128x64 dQ tiles with
     8 warps (the dK/dV kernel keeps 4), 1.234 against 1.278 ms with 64x64 dQ tiles, 1.185
     against 1.247 ms with the layout-derived inputs prepared (H200, 2026-12-24; 1.271
-    against 1.321 ms in an earlier tuner run on another H200)."""
+    against 1.321 ms in an earlier tuner run on another H200); 1.200 ms on an H100 (same
+    day)."""
     if head_dim <= 128:
       return cls(block_q=64, block_k=64, block_q_dq=128, block_k_dq=64, block_q_dkv=64,
                  block_k_dkv=64, num_warps=4, num_warps_bwd=8, num_stages=3, num_stages_bwd=3,
