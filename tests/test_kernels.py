@@ -408,6 +408,14 @@ def test_errors_name_the_values():
     block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(fwd_key_splits=0))
   with pytest.raises(ValueError, match="dq_from_ds needs dkv_key_major=True"):
     block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(dq_from_ds=True))
+  # A plan made for other blocks: other query tiles, or dK/dV lists with(out) dS slots.
+  ds = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True)
+  for made, used in ((TILES, dataclasses.replace(TILES, block_q=32)), (TILES, ds), (ds, TILES)):
+    assert plan.plan_fits(plan.make_plan(lay, lay, made), made)
+    assert not plan.plan_fits(plan.make_plan(lay, lay, made), used)
+    with pytest.raises(ValueError, match="made for other blocks than"):
+      block_sparse.attend(z, z, z, lay, lay, block_sizes=used,
+                          plan=plan.make_plan(lay, lay, made))
 
 
 @pytest.mark.slow

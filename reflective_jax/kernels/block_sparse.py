@@ -41,7 +41,7 @@ from jax.experimental.pallas import triton as plgpu
 from reflective_jax import array_typing as at
 from reflective_jax.kernels import common, reference
 from reflective_jax.kernels.block_sizes import BlockSizes, padded_head_dim  # noqa: F401
-from reflective_jax.kernels.plan import Layout, Plan, make_plan
+from reflective_jax.kernels.plan import Layout, Plan, make_plan, plan_fits
 from reflective_jax.model.masks import range_form  # noqa: F401  (re-exported)
 
 __all__ = ["ATTENTION_QUERY", "ATTENTION_RESIDUAL", "BlockSizes", "Plan", "attend",
@@ -226,7 +226,7 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     dp = _dot(v, do, "nt") if key_major else _dot(do, v, "nt")
     ds = (p * (dp - per_query(delta))).astype(q.dtype)
     if store_ds:
-      ds_ref[list_ref[t + 2 + n_tiles]] = ds.astype(ds_ref.dtype)
+      ds_ref[list_ref[t + 2 + n_tiles]] = ds
     dk = dk + _dot(ds, qp, acc)
     return dk, dv
 
@@ -532,10 +532,11 @@ def attend(
   cfg = _Config(blocks=blocks, scale=scale,
                 groups=hq // hkv, interpret=bool(interpret), backward=backward)
   plan = make_plan(*layouts, blocks) if plan is None else plan
-  if plan.fwd_rows.shape[1] * blocks.block_q != plan.k_end.shape[1]:
-    raise ValueError(f"block_sparse.attend: the plan's {plan.fwd_rows.shape[1]} query tiles over "
-                     f"{plan.k_end.shape[1]} padded queries were made for other blocks than "
-                     f"{blocks}; pass the block_sizes the plan was made with")
+  if not plan_fits(plan, blocks):
+    raise ValueError(f"block_sparse.attend: the plan (tile lists {plan.fwd_rows.shape}, "
+                     f"{plan.dkv_cols.shape} over {plan.k_end.shape[1]} padded queries) was "
+                     f"made for other blocks than {blocks}; pass the block_sizes the plan "
+                     "was made with")
   qs = _permute(q, plan.q_perm, plan.q_inv, plan.q_id)
   ks = _permute(k, plan.k_perm, plan.k_inv, plan.k_id)
   vs = _permute(v, plan.k_perm, plan.k_inv, plan.k_id)

@@ -103,11 +103,25 @@ class Plan:
   dkv_cols: at.Int[at.Array, "B nk3 n3"]
 
 
+def _known_at_trace_time(arrays) -> bool:
+  """No tracer among ``arrays``: their values are known while tracing."""
+  return not any(isinstance(a, jax.core.Tracer) for a in arrays)
+
+
+def plan_fits(plan: Plan, blocks: BlockSizes) -> bool:
+  """Whether ``plan`` was made for ``blocks``' tiling: the forward's query tiles cover the
+  padded queries, and the dK/dV lists have the width ``blocks.dq_from_ds`` gives them
+  (their dS slots appended, or not)."""
+  nq_dkv = plan.k_end.shape[1] // blocks.block_q_dkv
+  return (plan.fwd_rows.shape[1] * blocks.block_q == plan.k_end.shape[1]
+          and plan.dkv_cols.shape[-1] == 2 + (2 if blocks.dq_from_ds else 1) * nq_dkv)
+
+
 def known_range_order(layout: Layout, static: Layout | None = None) -> bool:
   """True when ``layout`` is in range order for certain at trace time: its arrays are
   concrete and are, or ``static`` (numpy frame ids and roles of the same tokens before
   PAD is applied, which is all that may differ at run time) is; False otherwise."""
-  if not any(isinstance(a, jax.core.Tracer) for a in layout):
+  if _known_at_trace_time(layout):
     return masks.is_range_ordered(*(np.asarray(a) for a in layout))
   return static is not None and masks.is_range_ordered(*static)
 
@@ -121,7 +135,7 @@ def make_plan(q_layout: Layout, k_layout: Layout, blocks: BlockSizes,
   known here (``known_range_order``). Layouts known at trace time (no tracer among them,
   e.g. numpy arrays closed over by a jitted function) give a plan computed then, which
   enters the compiled call as constants: the call runs no sort and no tile-list pass."""
-  concrete = not any(isinstance(a, jax.core.Tracer) for a in (*q_layout, *k_layout))
+  concrete = _known_at_trace_time((*q_layout, *k_layout))
   with jax.ensure_compile_time_eval() if concrete else contextlib.nullcontext():
     return _make_plan(q_layout, k_layout, blocks, static_q_layout, static_k_layout)
 
