@@ -204,7 +204,7 @@ _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd", "dq
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
                "dkv_key_major", "dkv_group_loop")
 _fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, stages)))
-_dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages)))
+_dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages, False)))
 _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=False: dict(zip(
     _DKV_FIELDS, (bq, bk, warps, stages, splits, key_major, group_loop)))
 # E=128 (2026-12-22): the default is the all-64x64, 4-warp candidate of 2026-12-12's three
@@ -215,14 +215,19 @@ _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=Fals
 # against 0.414 ms at the default 64x64), and is gone. The key-major dK/dV kernel at 64x64,
 # 4.5% ahead in both rounds on an H100 that day, became the default; the sweep times the
 # query-major one in its place. Likewise the 128x64, 8-warp dQ tiles (3-5% ahead on two
-# H200s) replaced the 64x64, 4-warp ones, which the dQ sweep now times. The sweep's last
-# member takes dQ from the dS tiles the dK/dV kernel stores (``dq_from_ds``).
+# H200s) replaced the 64x64, 4-warp ones, which the dQ sweep now times. Taking dQ from the
+# dS tiles the dK/dV kernel stores (``dq_from_ds``) then won at both head dims (H100,
+# 2026-12-24: 1.07 against 1.19 ms at E=128, 14.97 against 16.75 ms at base's E=256 shape)
+# and became the default: every dQ member (``_dq``) is the recomputing dQ kernel at its
+# tiles (the first at E=128 is that kernel's former default), and dK/dV members that cannot
+# store dS (query-major, split, group loop) run with it at the default's dQ tiles.
 SWEEPS = {
     128: {"fwd": [_fwd(128, 64, 8, stages=3), _fwd(128, 128, 8), _fwd(128, 64, 4, stages=3),
                   _fwd(64, 128, 4, stages=3), _fwd(128, 32, 4, stages=3), _fwd(64, 64, 4, stages=4),
                   _fwd(128, 128, 8, stages=3)],
-          "dq": [_dq(128, 64, 8), _dq(64, 64, 4, stages=3), _dq(64, 128, 4), _dq(128, 32, 4, stages=3),
-                 _dq(64, 64, 8, stages=3), _dq(64, 32, 4, stages=3), dict(dq_from_ds=True)],
+          "dq": [_dq(128, 64, 8, stages=3), _dq(128, 64, 8), _dq(64, 64, 4, stages=3),
+                 _dq(64, 128, 4), _dq(128, 32, 4, stages=3), _dq(64, 64, 8, stages=3),
+                 _dq(64, 32, 4, stages=3)],
           "dkv": [_dkv(64, 64, 4, stages=3, key_major=False), _dkv(64, 64, 8, stages=3),
                   _dkv(32, 64, 4, stages=3),
                   _dkv(64, 128, 8), _dkv(32, 128, 8, stages=3), _dkv(128, 64, 8),

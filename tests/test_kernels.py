@@ -388,6 +388,27 @@ def test_backward_from_ds_lowers_to_triton_for_cuda():
   assert "block_sparse_dq_from_ds" in text and "block_sparse_dkv" in text
 
 
+@pytest.mark.parametrize("change", [dict(dkv_key_major=False), dict(dkv_splits=2),
+                                    dict(dkv_group_loop=True)])
+def test_dq_from_ds_applies_only_where_the_dkv_kernel_stores_ds(change):
+  """``dq_from_ds`` with a dK/dV kernel that cannot store dS (query-major, split, group
+  loop) lowers to the recomputing dQ kernel, and its plan has no dS slots."""
+  lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
+  q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
+  k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
+  stores = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True)
+  blocks = dataclasses.replace(stores, **change)
+  assert stores.takes_dq_from_ds and not blocks.takes_dq_from_ds
+  made = plan.make_plan(lay, lay, blocks)
+  assert plan.plan_fits(made, dataclasses.replace(blocks, dq_from_ds=False))
+  assert not plan.plan_fits(made, stores)
+  loss = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
+                                                interpret=False).astype(jnp.float32).sum()
+  text = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).trace(q, k, k).lower(
+      lowering_platforms=("cuda",)).as_text()
+  assert "block_sparse_dq" in text and "block_sparse_dq_from_ds" not in text
+
+
 def test_errors_name_the_values():
   lay = batch_layout(0, 1, 1, 16, "range")
   q = jnp.zeros((1, 16, 3, 32))
@@ -406,8 +427,6 @@ def test_errors_name_the_values():
     block_sparse.attend(z, z, z, lay, lay, scale=-0.5)
   with pytest.raises(ValueError, match="fwd_key_splits=0 must be >= 1"):
     block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(fwd_key_splits=0))
-  with pytest.raises(ValueError, match="dq_from_ds needs dkv_key_major=True"):
-    block_sparse.attend(z, z, z, lay, lay, block_sizes=block_sparse.BlockSizes(dq_from_ds=True))
   # A plan made for other blocks: other query tiles, or dK/dV lists with(out) dS slots.
   ds = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True)
   for made, used in ((TILES, dataclasses.replace(TILES, block_q=32)), (TILES, ds), (ds, TILES)):
@@ -644,13 +663,14 @@ def test_gpu_kernels_match_xla(case):
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("hkv", [16, 4])
-def test_gpu_dq_from_ds_matches_xla(hkv):
-  """``dq_from_ds`` at E=128 (bf16, K=3 frames; MHA and GQA 4:1) against XLA's dense
+def test_gpu_recomputed_dq_matches_xla(hkv):
+  """The dQ kernel that recomputes scores and dP (``dq_from_ds=False``; the defaults take
+  dQ from the stored dS) at E=128 (bf16, K=3 frames; MHA and GQA 4:1) against XLA's dense
   attention, outputs and gradients."""
   lay = _bench_layout(3, 2)
   length = lay[0].shape[1]
   q, k, v, do = _gpu_inputs((2, length, 16, 128), (2, length, hkv, 128), jnp.bfloat16, 13)
-  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(128), dq_from_ds=True)
+  blocks = dataclasses.replace(block_sparse.BlockSizes.for_head_dim(128), dq_from_ds=False)
   got = _out_and_grads(lay, q, k, v, do, "pallas", block_sizes=blocks)
   for a, b_ in zip(got, _out_and_grads(lay, q, k, v, do, "xla")):
     assert _rel(a, b_) < 2e-2 and bool(jnp.all(jnp.isfinite(a)))

@@ -44,8 +44,9 @@ class BlockSizes:
   a dQ kernel that recomputes the scores and dP: two matmuls and the exponentials less per
   tile for the traffic of writing and reading dS. The dQ kernel then takes the dK/dV
   kernel's tiling and launch (``block_*_dq``, ``num_*_bwd`` unused) and delta = rowsum(o *
-  dO) comes from XLA. Needs ``dkv_key_major``, ``dkv_splits`` = 1 and no ``dkv_group_loop``
-  with GQA; memory: B x Hq x (Lq / block_q_dkv) x (Lk / block_k_dkv) slots of
+  dO) comes from XLA. It applies where that kernel can store dS: key-major, ``dkv_splits``
+  = 1, no ``dkv_group_loop`` (``takes_dq_from_ds``); elsewhere the dQ kernel recomputes, as
+  with False. Memory: B x Hq x (Lq / block_q_dkv) x (Lk / block_k_dkv) slots of
   block_k_dkv x block_q_dkv values, during the backward.
   """
   block_q: int = 128
@@ -66,6 +67,13 @@ class BlockSizes:
   fwd_key_splits: int = 1
   dq_from_ds: bool = False
 
+  @property
+  def takes_dq_from_ds(self) -> bool:
+    """Whether the backward takes dQ from the dK/dV kernel's stored dS tiles: ``dq_from_ds``
+    with a dK/dV kernel that can store them (key-major, unsplit, no group loop)."""
+    return (self.dq_from_ds and self.dkv_key_major and self.dkv_splits == 1
+            and not self.dkv_group_loop)
+
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
     """Defaults per head dim, the fastest of the tuner's candidates on an H100 at K=8,
@@ -76,17 +84,19 @@ class BlockSizes:
     8 warps (the dK/dV kernel keeps 4), 1.234 against 1.278 ms with 64x64 dQ tiles, 1.185
     against 1.247 ms with the layout-derived inputs prepared (H200, 2026-12-24; 1.271
     against 1.321 ms in an earlier tuner run on another H200); 1.200 ms on an H100 (same
-    day)."""
+    day). Both head dims take dQ from the dK/dV kernel's dS tiles (``dq_from_ds``): 1.072
+    against 1.191 ms at E=128, 14.97 against 16.75 ms at base's E=256 shape (one H100,
+    2026-12-24)."""
     if head_dim <= 128:
       return cls(block_q=64, block_k=64, block_q_dq=128, block_k_dq=64, block_q_dkv=64,
                  block_k_dkv=64, num_warps=4, num_warps_bwd=8, num_stages=3, num_stages_bwd=3,
-                 num_warps_dkv=4, num_stages_dkv=3, dkv_key_major=True)
+                 num_warps_dkv=4, num_stages_dkv=3, dkv_key_major=True, dq_from_ds=True)
     # E = 256 (the base model's head dim): the tuner's two sweep rounds at base's own
     # training shape (H100s, 2026-12-13; L=8259, Hq=8, Hkv=1): fwd+bwd 17.1-17.2 ms against
     # 23.4 ms for the earlier default (query-major 32x32 dK/dV tiles, 4 warps; dq 32x64).
     return cls(block_q=128, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                block_k_dkv=64, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2,
-               num_warps_dkv=8, num_stages_dkv=3, dkv_key_major=True)
+               num_warps_dkv=8, num_stages_dkv=3, dkv_key_major=True, dq_from_ds=True)
 
   @classmethod
   def parse(cls, text: str, defaults: "BlockSizes | None" = None) -> "BlockSizes":

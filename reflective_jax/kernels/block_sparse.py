@@ -312,7 +312,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   g = cfg.groups
   launch = dict(interpret=cfg.interpret)
 
-  if bs.dq_from_ds:     # dq comes after dK/dV, from its dS tiles; delta first, in XLA
+  if bs.takes_dq_from_ds:   # dq comes after dK/dV, from its dS tiles; delta first, in XLA
     delta = jnp.einsum("blhe,blhe->bhl", o.astype(jnp.float32), do.astype(jnp.float32))
   else:
     bq, bk = bs.block_q_dq, bs.block_k_dq
@@ -363,13 +363,13 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   part = jnp.float32 if g > 1 and not grouped else k.dtype
   n_slots = (lq // bq) * (lk // bk)            # one per tile pair: a bound on the active ones
   ds_out = ([], [])
-  if bs.dq_from_ds:                            # dS^T slots of each query head
+  if bs.takes_dq_from_ds:                      # dS^T slots of each query head
     ds_out = ([pl.BlockSpec((None, None, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0))],
               [jax.ShapeDtypeStruct((b, hq, n_slots, bk, bq), q.dtype)])
   dk, dv, *ds = pl.pallas_call(
       functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
                         key_major=bs.dkv_key_major, group=g if grouped else 1,
-                        store_ds=bs.dq_from_ds),
+                        store_ds=bs.takes_dq_from_ds),
       grid=(lk // bk, b, out_heads * ns),
       in_specs=[
           pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
@@ -388,7 +388,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   if g > 1 and not grouped:
     dk = dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
     dv = dv.reshape(b, lk, hkv, g, e).sum(3).astype(v.dtype)
-  if bs.dq_from_ds:
+  if bs.takes_dq_from_ds:
     # The dK/dV tiling's rows, each with its tiles' dS slots (``plan._with_ds_slots``).
     dq = pl.pallas_call(
         functools.partial(_dq_from_ds_kernel, scale=cfg.scale, bk=bk),
@@ -482,10 +482,6 @@ def _check_inputs(q, k, v, q_layout, k_layout, blocks, scale):
   if not scale > 0:
     raise ValueError(f"block_sparse.attend: scale={scale} must be > 0 (the kernels take the "
                      "row max of unscaled scores)")
-  if blocks.dq_from_ds and (not blocks.dkv_key_major or ns != 1
-                            or (blocks.dkv_group_loop and q.shape[2] != k.shape[2])):
-    raise ValueError(f"block_sparse.attend: dq_from_ds needs dkv_key_major=True, dkv_splits=1 "
-                     f"and, with grouped KV heads, dkv_group_loop=False; got {blocks}")
   if blocks.fwd_key_splits < 1:
     raise ValueError(f"block_sparse.attend: fwd_key_splits={blocks.fwd_key_splits} must be >= 1 "
                      "(1 = one program per query tile and head)")

@@ -110,11 +110,12 @@ def _known_at_trace_time(arrays) -> bool:
 
 def plan_fits(plan: Plan, blocks: BlockSizes) -> bool:
   """Whether ``plan`` was made for ``blocks``' tiling: the forward's query tiles cover the
-  padded queries, and the dK/dV lists have the width ``blocks.dq_from_ds`` gives them
-  (their dS slots appended, or not)."""
+  padded queries, and the dK/dV lists have the width ``blocks.takes_dq_from_ds`` gives
+  them (their dS slots appended, or not)."""
   nq_dkv = plan.k_end.shape[1] // blocks.block_q_dkv
+  dkv_width = 2 + (2 if blocks.takes_dq_from_ds else 1) * nq_dkv
   return (plan.fwd_rows.shape[1] * blocks.block_q == plan.k_end.shape[1]
-          and plan.dkv_cols.shape[-1] == 2 + (2 if blocks.dq_from_ds else 1) * nq_dkv)
+          and plan.dkv_cols.shape[-1] == dkv_width)
 
 
 def known_range_order(layout: Layout, static: Layout | None = None) -> bool:
@@ -153,7 +154,7 @@ def _make_plan(q_layout, k_layout, blocks, static_q_layout, static_k_layout) -> 
   k_end = common.pad_to(k_end, 1, lq_p)
   q_start, q_end = common.pad_to(q_start, 1, lk_p), common.pad_to(q_end, 1, lk_p)
   fwd_rows, _ = _tile_lists(k_end, q_start, q_end, blocks.block_q, blocks.block_k)
-  if blocks.dq_from_ds:       # dQ reads the dK/dV kernel's dS tiles: its tiling, with slots
+  if blocks.takes_dq_from_ds:   # dQ reads the dK/dV kernel's dS tiles: its tiling, with slots
     dq_rows, dkv_cols = _with_ds_slots(*_tile_lists(k_end, q_start, q_end, blocks.block_q_dkv,
                                                     blocks.block_k_dkv))
   else:
