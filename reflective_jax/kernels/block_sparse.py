@@ -11,11 +11,14 @@ Any memory order and any Lq, Lk: ``kernels.plan`` sorts the tokens into range or
 style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
 ``block_sparse_fwd`` grid (q tiles, B, Hq) loops over active k tiles and writes o and
 the log-sum-exp (with ``BlockSizes.fwd_key_splits`` = S, grid (q tiles, B, Hq * S): each
-program a share of the k tiles, merged by one softmax in XLA); the backward runs
-``block_sparse_dq`` (grid over q tiles, same lists; it also writes the rows'
-delta = rowsum(o * dO)) and then ``block_sparse_dkv`` (grid over k tiles, transposed
-lists, one q head per program; GQA partials are summed by XLA). Inside a tile the exact mask is recomputed from the
-ranges (``bq + 2*bk`` ints), never read from a dense L x L array. Tile shapes:
+program a share of the k tiles, merged by one softmax in XLA). The backward, by default
+(``BlockSizes.dq_from_ds``): delta = rowsum(o * dO) in XLA, ``block_sparse_dkv`` (grid
+over k tiles, transposed lists, one q head per program; GQA partials are summed by XLA),
+which also stores each tile pair's dS^T, then ``block_sparse_dq_from_ds`` (grid over q
+tiles; dQ = dS K, one matmul per tile). Otherwise ``block_sparse_dq`` (grid over q tiles,
+same lists as the forward; it recomputes scores and dP and also writes delta) runs
+before ``block_sparse_dkv``. Inside a tile the exact mask is recomputed from the ranges
+(``bq + 2*bk`` ints), never read from a dense L x L array. Tile shapes:
 ``kernels.block_sizes.BlockSizes``.
 
 Rows with no allowed key (PAD) get exact zeros and zero gradients. Not for TPU: the
