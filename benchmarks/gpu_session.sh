@@ -49,6 +49,8 @@
 # H100, 2026-12-24: `checks` with CHECKS_ARGS="-k 'gpu_kernels_match or grouped_dkv'" (six tests)
 #   took ~70 s; `mask8` with `--backends pallas,cudnn,tokamax --prepared` ~80 s, a
 #   `--backends pallas --prepared --blocks ...` run ~50 s, `--ks 1,2` with three backends ~55 s.
+#   `checks` with no CHECKS_ARGS (all 14 GPU tests) about 200 s on an H200; `mask8 --model base
+#   --backends pallas,cudnn` ~60 s; a base_pi05 `train` row (3 steps) 83-100 s.
 # GPU memory: jax takes $XLA_PYTHON_CLIENT_MEM_FRACTION of the card, 0.95 unless set: a
 #   base_pi05 step (72.0 GiB peak) does not fit an H100 at 0.9 (2026-12-23).
 # A stage cut by its limit keeps only what it printed: every script prints each row as it

@@ -340,17 +340,35 @@ def test_dq_from_ds_matches_reference(order, hkv):
   np.testing.assert_array_equal(np.asarray(ours[1][0])[np.asarray(lay[1] == R.PAD)], 0.0)
 
 
+def _one_frame_layout():
+  """(frame ids, roles) [1, 64]: one frame of 64 OBS tokens."""
+  return jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32)
+
+
+def _lowered_for_cuda(fn) -> str:
+  """StableHLO text of jitted ``fn(q, k, v)`` lowered for CUDA (no GPU needed) at
+  ``_one_frame_layout``'s length: q [1, 64, 4, 32], k = v [1, 64, 1, 32], bf16."""
+  q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
+  k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
+  return jax.jit(fn).trace(q, k, k).lower(lowering_platforms=("cuda",)).as_text()
+
+
+def _backward_lowered_for_cuda(blocks) -> str:
+  """``_lowered_for_cuda`` of the fwd+bwd (grads of q, k, v) of ``attend`` at ``blocks``."""
+  lay = _one_frame_layout()
+  loss = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
+                                                interpret=False).astype(jnp.float32).sum()
+  return _lowered_for_cuda(jax.grad(loss, argnums=(0, 1, 2)))
+
+
 @pytest.mark.parametrize("key_splits", [1, 3])
 def test_forward_lowers_to_triton_for_cuda(key_splits):
   """The forward's Pallas-to-Triton lowering runs here too (jax lowers for CUDA without a
   GPU): one Triton call whose grid holds (q tiles, B, Hq x key splits) programs."""
-  lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
-  q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
-  k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
+  lay = _one_frame_layout()
   blocks = dataclasses.replace(TILES, fwd_key_splits=key_splits)
-  fwd = jax.jit(lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
-                                                       interpret=False))
-  text = fwd.trace(q, k, k).lower(lowering_platforms=("cuda",)).as_text()
+  text = _lowered_for_cuda(lambda q_, k_, v_: block_sparse.attend(
+      q_, k_, v_, lay, lay, block_sizes=blocks, interpret=False))
   assert text.count("__gpu$xla.gpu.triton") == 1
   assert f"grid_x = 4 : i32, grid_y = 1 : i32, grid_z = {4 * key_splits} : i32" in text
 
@@ -359,13 +377,7 @@ def test_backward_lowers_to_triton_for_cuda():
   """The whole fwd+bwd lowers to three Triton calls for CUDA (forward, dQ with its delta,
   dK/dV) and the dQ call returns delta beside dq, so no XLA pass over o and dO
   computes it."""
-  lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
-  q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
-  k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
-  loss = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=TILES,
-                                                interpret=False).astype(jnp.float32).sum()
-  grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
-  text = grad.trace(q, k, k).lower(lowering_platforms=("cuda",)).as_text()
+  text = _backward_lowered_for_cuda(TILES)
   assert text.count("__gpu$xla.gpu.triton") == 3
   assert "block_sparse_dq" in text and "block_sparse_dkv" in text
   dq_call = next(line for line in text.splitlines()
@@ -376,14 +388,8 @@ def test_backward_lowers_to_triton_for_cuda():
 def test_backward_from_ds_lowers_to_triton_for_cuda():
   """With ``dq_from_ds`` the fwd+bwd lowers to three Triton calls for CUDA: the forward,
   dK/dV (which also returns the dS slots) and the dQ kernel that reads them."""
-  lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
-  q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
-  k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
-  blocks = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True)
-  loss = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
-                                                interpret=False).astype(jnp.float32).sum()
-  text = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).trace(q, k, k).lower(
-      lowering_platforms=("cuda",)).as_text()
+  text = _backward_lowered_for_cuda(dataclasses.replace(TILES, dq_from_ds=True,
+                                                        dkv_key_major=True))
   assert text.count("__gpu$xla.gpu.triton") == 3
   assert "block_sparse_dq_from_ds" in text and "block_sparse_dkv" in text
 
@@ -393,19 +399,14 @@ def test_backward_from_ds_lowers_to_triton_for_cuda():
 def test_dq_from_ds_applies_only_where_the_dkv_kernel_stores_ds(change):
   """``dq_from_ds`` with a dK/dV kernel that cannot store dS (query-major, split, group
   loop) lowers to the recomputing dQ kernel, and its plan has no dS slots."""
-  lay = (jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32))
-  q = jax.ShapeDtypeStruct((1, 64, 4, 32), jnp.bfloat16)
-  k = jax.ShapeDtypeStruct((1, 64, 1, 32), jnp.bfloat16)
+  lay = _one_frame_layout()
   stores = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True)
   blocks = dataclasses.replace(stores, **change)
   assert stores.takes_dq_from_ds and not blocks.takes_dq_from_ds
   made = plan.make_plan(lay, lay, blocks)
   assert plan.plan_fits(made, dataclasses.replace(blocks, dq_from_ds=False))
   assert not plan.plan_fits(made, stores)
-  loss = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks,
-                                                interpret=False).astype(jnp.float32).sum()
-  text = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).trace(q, k, k).lower(
-      lowering_platforms=("cuda",)).as_text()
+  text = _backward_lowered_for_cuda(blocks)
   assert "block_sparse_dq" in text and "block_sparse_dq_from_ds" not in text
 
 

@@ -314,6 +314,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   lk, hkv = k.shape[1], k.shape[2]
   g = cfg.groups
   launch = dict(interpret=cfg.interpret)
+  # A dQ program's whole K (and V) sequence of its query head's KV head.
+  kv_whole = pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0))
 
   if bs.takes_dq_from_ds:   # dq comes after dK/dV, from its dS tiles; delta first, in XLA
     delta = jnp.einsum("blhe,blhe->bhl", o.astype(jnp.float32), do.astype(jnp.float32))
@@ -332,8 +334,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
             pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
             pl.BlockSpec((None, lk), lambda i, z, h: (z, 0)),
             q_rows,
-            pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
-            pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
+            kv_whole, kv_whole,
             q_rows, q_vec, q_rows,
         ],
         out_specs=[q_rows, q_vec],
@@ -398,7 +399,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
         grid=(lq // bq, b, hq),
         in_specs=[
             pl.BlockSpec((None, None, dq_rows.shape[-1]), lambda i, z, h: (z, i, 0)),
-            pl.BlockSpec((None, lk, None, e), lambda i, z, h: (z, 0, lax.div(h, g), 0)),
+            kv_whole,
             pl.BlockSpec((None, None, n_slots, bk, bq), lambda i, z, h: (z, h, 0, 0, 0)),
         ],
         out_specs=pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
