@@ -62,6 +62,7 @@ class Args:
   remat: bool = True
   remat_policies: tuple[str, ...] = ()    # one per experiment (model.configs.REMAT_POLICIES); () = config's
   attention: str = ""                     # "" = the experiment's ModelConfig.attention
+  vit_attention: str = ""                 # "" = the experiment's ModelConfig.vit_attention
   pad_prefix_to: int = 0                  # ModelConfig.pad_prefix_to (0 = the experiment's)
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
@@ -75,6 +76,8 @@ class Args:
 def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
   cfg = get_experiment(name)()
   overrides = {"attention": args.attention} if args.attention else {}  # with the policy: it may need it
+  if args.vit_attention:
+    overrides["vit_attention"] = args.vit_attention
   if args.pad_prefix_to:
     overrides["pad_prefix_to"] = args.pad_prefix_to
   model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy or cfg.model.remat_policy,
@@ -108,9 +111,12 @@ def tuned_blocks(path: str) -> dict[int, "block_sparse.BlockSizes"]:
 
 
 def _label(name: str, cfg) -> str:
-  """The row's experiment cell: its name, and the prefix padding where there is one."""
-  m = cfg.model.pad_prefix_to
-  return f"{name} (prefix to x{m})" if m > 1 else name
+  """The row's experiment cell: its name, the prefix padding where there is one and the
+  ViT's attention where it is not "xla"."""
+  notes = [f"prefix to x{cfg.model.pad_prefix_to}"] if cfg.model.pad_prefix_to > 1 else []
+  if cfg.model.vit_attention != "xla":
+    notes.append(f"ViT attention {cfg.model.vit_attention}")
+  return f"{name} ({', '.join(notes)})" if notes else name
 
 
 def _remat(cfg) -> str:

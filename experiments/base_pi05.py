@@ -26,7 +26,8 @@ from experiments import common
 def get_config(**overrides):
   cfg = TrainConfig(
       name="base_pi05", model=model_config("base", context_frames=8, remat=True, attention="pallas",
-                                             remat_policy="attention_q_saveable"),
+                                             remat_policy="attention_q_saveable",
+                                             vit_attention="cudnn"),
       data=DataConfig(path="data/libero224", batch_size=32, max_gap=15, num_workers=4),
       optim=OptimConfig(lr=1e-4, vlm_lr_mult=0.1, freeze_vlm_steps=5000, warmup_steps=1000),
       steps=90_000, mesh=(1, -1), log_every=50, ckpt_every=5_000, keep=2)

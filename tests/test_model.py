@@ -1087,3 +1087,52 @@ def test_attention_saveable_remat_runs_the_kernel_forward_once(params):
   for pol in named:
     with pytest.raises(ValueError, match=f"{pol}.*set attention='pallas'"):
       CFG.replace(remat=True, remat_policy=pol)
+
+
+# ----------------------------------------------------------------------------- ViT attention
+
+
+def _vit_cfg(vit_attention: str, dtype: str = "float32"):
+  # Two heads of 72 dims (So400m's head width), 16 patches per image.
+  return configs.get_config("tiny", image_size=32, patch_size=8, vit_width=144, vit_heads=2,
+                            vit_mlp_dim=96, vit_depth=2, dtype=dtype, vit_attention=vit_attention)
+
+
+def _vit_out_and_grads(cfg, images, cot):
+  """The encoded tokens of ``images`` and the weights' gradient of <tokens, cot>."""
+  from reflective_jax.model import params as P, vision
+  p = P.init_params(vision.vit_spec(cfg), jax.random.key(0))
+  out, vjp = jax.vjp(jax.jit(lambda p_: vision.encode_images(cfg, p_, images)), p)
+  return out, vjp(cot.astype(out.dtype))[0]
+
+
+def test_vit_full_attention_is_unmasked_dense_attention_and_cudnn_refuses_cpu():
+  """``full_attention``'s "xla" form equals dense attention with every key allowed; a bad
+  ``vit_attention`` name fails at config time, and "cudnn" off a GPU with the field named."""
+  ks = jax.random.split(jax.random.key(1), 3)
+  q, k, v = (jax.random.normal(key, (2, 6, 2, 8)) for key in ks)
+  want = attention.dense_attention(q, k, v, jnp.ones((2, 6, 6), bool))
+  np.testing.assert_allclose(attention.full_attention(q, k, v), want, rtol=1e-5, atol=1e-6)
+  with pytest.raises(ValueError, match="vit_attention='flash'"):
+    _vit_cfg("flash")
+  if jax.default_backend() != "gpu":
+    images = jnp.zeros((1, len(CFG.cameras), 32, 32, 3), jnp.uint8)
+    with pytest.raises(ValueError, match="vit_attention='cudnn' needs a GPU"):
+      _vit_out_and_grads(_vit_cfg("cudnn", "bfloat16"), images, jnp.zeros((1, 1, 1)))
+
+
+@pytest.mark.gpu
+def test_gpu_vit_cudnn_attention_matches_xla():
+  """The ViT with cuDNN's fused attention against its XLA attention (bf16, head dim 72):
+  the encoded tokens and every weight's gradient."""
+  images = jax.random.randint(jax.random.key(2), (3, len(CFG.cameras), 32, 32, 3), 0, 256
+                              ).astype(jnp.uint8)
+  n_tokens = len(CFG.cameras) * 16
+  cot = jax.random.normal(jax.random.key(3), (3, n_tokens, CFG.width))
+  (out_c, g_c), (out_x, g_x) = (_vit_out_and_grads(_vit_cfg(b, "bfloat16"), images, cot)
+                                for b in ("cudnn", "xla"))
+  for a, b in zip([out_c, *jax.tree.leaves(g_c)], [out_x, *jax.tree.leaves(g_x)]):
+    a, b = a.astype(jnp.float32), b.astype(jnp.float32)
+    err = float(jnp.linalg.norm(a - b) / (jnp.linalg.norm(b) + 1e-30))
+    assert err < 3e-2 and bool(jnp.all(jnp.isfinite(a))), err
+

@@ -35,7 +35,8 @@ from reflective_jax.kernels.reference import dense_attention, dense_attention_pa
 from reflective_jax.model import masks
 
 __all__ = ["BACKENDS", "DENSE_MASK_BACKENDS", "Layout", "apply_rope", "attend",
-           "dense_attention", "dense_attention_parts", "pad_to_even", "prepare"]
+           "dense_attention", "dense_attention_parts", "full_attention", "pad_to_even",
+           "prepare"]
 
 Layout = tuple[at.Int[at.Array, "B L"], at.Int[at.Array, "B L"]]  # (frame ids, roles)
 
@@ -59,18 +60,40 @@ def _xla(q, k, v, q_layout, k_layout, *, mask=None, **_):
   return dense_attention(q, k, v, _dense_mask(q_layout, k_layout, mask))
 
 
-def _cudnn(q, k, v, q_layout, k_layout, *, mask=None, **_):
+def _check_cudnn(q, what: str = "attention backend 'cudnn'", instead: str = "'xla' or 'chunked'"):
   if jax.default_backend() != "gpu":
-    raise ValueError("attention backend 'cudnn' needs a GPU; use 'xla' or 'chunked' on "
-                     f"{jax.default_backend()!r}")
+    raise ValueError(f"{what} needs a GPU; use {instead} on {jax.default_backend()!r}")
   if q.dtype not in (jnp.bfloat16, jnp.float16):
-    raise ValueError(f"attention backend 'cudnn' needs bf16/fp16 inputs, got {q.dtype}; "
+    raise ValueError(f"{what} needs bf16/fp16 inputs, got {q.dtype}; "
                      "set ModelConfig.dtype='bfloat16'")
+
+
+def _cudnn(q, k, v, q_layout, k_layout, *, mask=None, **_):
+  _check_cudnn(q)
   mask = _dense_mask(q_layout, k_layout, mask)
   lq = q.shape[1]
   q, k, v, mask = pad_to_even(q, k, v, mask)
   out = jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], implementation="cudnn")
   return jnp.where(jnp.any(mask, -1)[..., None, None], out, 0)[:, :lq].astype(q.dtype)
+
+
+def full_attention(q: at.Float[at.Array, "B L H E"], k: at.Float[at.Array, "B L H E"],
+                   v: at.Float[at.Array, "B L H E"], backend: str = "xla"
+                   ) -> at.Float[at.Array, "B L H E"]:
+  """Unmasked multi-head attention (the ViT's: every patch of an image attends to every
+  patch), scaled by E^-0.5; returns [B, L, H, E] in q's dtype. ``backend`` (one of
+  ``configs.VIT_ATTENTION_BACKENDS``): "xla" computes the float32 scores [B, H, L, L]
+  and their softmax, then casts the probabilities to q's dtype for the second matmul;
+  "cudnn" is cuDNN's fused kernel (GPU, bf16/fp16), the same values up to its rounding
+  (float32 softmax inside, never the scores in memory)."""
+  if backend == "cudnn":
+    _check_cudnn(q, "ModelConfig.vit_attention='cudnn'", "'xla'")
+    return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+  if backend != "xla":
+    raise ValueError(f"full_attention: unknown backend {backend!r}; valid: ('xla', 'cudnn')")
+  logits = jnp.einsum("BQHE,BKHE->BHQK", q, k, preferred_element_type=jnp.float32)
+  probs = jax.nn.softmax(logits * (q.shape[-1] ** -0.5), axis=-1).astype(q.dtype)
+  return jnp.einsum("BHQK,BKHE->BQHE", probs, v)
 
 
 def pad_to_even(q: at.Array, k: at.Array, v: at.Array, mask: at.Bool[at.Array, "B Lq Lk"]):

@@ -18,6 +18,10 @@ from reflective_jax.kernels.block_sizes import BlockSizes
 Context = Literal["none", "O", "OA", "OAO'"]
 CONTEXTS: tuple[str, ...] = ("none", "O", "OA", "OAO'")
 ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn", "chunked", "pallas", "splash")
+# The ViT's attention (every patch of an image attends to every other, no mask): "xla"
+# materialises the float32 scores [B, heads, P, P]; "cudnn" is cuDNN's fused attention
+# (GPU only, bfloat16).
+VIT_ATTENTION_BACKENDS: tuple[str, ...] = ("xla", "cudnn")
 # The cache's inference passes (forward only) may also use the split-key kernel.
 ACT_ATTENTION_BACKENDS: tuple[str, ...] = ATTENTION_BACKENDS + ("decode",)
 EVICTION_MODES: tuple[str, ...] = ("exact", "fast")
@@ -95,6 +99,7 @@ class ModelConfig:
   openpi_time: bool = False
   # Performance knobs.
   attention: str = "xla"
+  vit_attention: str = "xla"        # VIT_ATTENTION_BACKENDS
   act_attention: str | None = None  # backend of the cached denoising steps; None: attention
   # Backend of the passes that write the KV cache at inference (advance, commit, observe,
   # recompute: one frame's tokens against the window); None: attention.
@@ -144,6 +149,9 @@ class ModelConfig:
       raise ValueError(f"ModelConfig.context_frames must be >= 1, got {self.context_frames}")
     if self.attention not in ATTENTION_BACKENDS:
       raise ValueError(f"ModelConfig.attention={self.attention!r}; valid: {ATTENTION_BACKENDS}")
+    if self.vit_attention not in VIT_ATTENTION_BACKENDS:
+      raise ValueError(f"ModelConfig.vit_attention={self.vit_attention!r}; valid: "
+                       f"{VIT_ATTENTION_BACKENDS}")
     for field in ("act_attention", "advance_attention"):
       if getattr(self, field) not in (None, *ACT_ATTENTION_BACKENDS):
         raise ValueError(f"ModelConfig.{field}={getattr(self, field)!r}; valid: None or "

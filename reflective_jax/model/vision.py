@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from reflective_jax import array_typing as at
+from reflective_jax.model import attention
 from reflective_jax.model import params as P
 from reflective_jax.model.configs import ModelConfig
 
@@ -69,10 +70,7 @@ def _vit_layer(cfg: ModelConfig, x, p):
     q, k, v = (t + b.astype(dtype) for t, b in zip((q, k, v), p["qkv_b"]))
   nh = cfg.vit_heads
   split = lambda t: t.reshape(*t.shape[:2], nh, -1)
-  q, k, v = split(q), split(k), split(v)
-  logits = jnp.einsum("BQHE,BKHE->BHQK", q, k, preferred_element_type=jnp.float32)
-  probs = jax.nn.softmax(logits * (q.shape[-1] ** -0.5), axis=-1).astype(dtype)
-  att = jnp.einsum("BHQK,BKHE->BQHE", probs, v).reshape(x.shape)
+  att = attention.full_attention(split(q), split(k), split(v), cfg.vit_attention).reshape(x.shape)
   x = x + att @ p["o"].astype(dtype)
   if cfg.vit_bias:
     x = x + p["o_b"].astype(dtype)
