@@ -179,16 +179,19 @@ def prefix_embeddings(cfg: ModelConfig, params, batch: Batch):
   and the last frame's level 0 (L, tau, O) [B, F0, D]."""
   lay = layout_lib.make_layout(cfg)
   k = batch.frame_valid.shape[1]
-  obs = encode_observation(cfg, params, batch.images, batch.proprio)
+  conseq = None
+  if k > 1 and cfg.context == "OAO'":   # one ViT pass over the K frames' and K-1 consequences' images
+    both = encode_observation(cfg, params,
+                              jnp.concatenate([batch.images, batch.conseq_images[:, :k - 1]], 1),
+                              jnp.concatenate([batch.proprio, batch.conseq_proprio[:, :k - 1]], 1))
+    obs, conseq = (jax.tree.map(lambda a, s=s: a[:, s], both) for s in (slice(k), slice(k, None)))
+  else:
+    obs = encode_observation(cfg, params, batch.images, batch.proprio)
   parts = level0_parts(cfg, params, obs, batch.tokens, batch.frame_step)
   current = layout_lib.assemble(lay, jax.tree.map(lambda a: a[:, -1], parts), past=False)
   if k == 1:
     return None, current
   past = jax.tree.map(lambda a: a[:, :k - 1], parts)
-  conseq = None
-  if cfg.context == "OAO'":
-    conseq = encode_observation(cfg, params, batch.conseq_images[:, :k - 1],
-                                batch.conseq_proprio[:, :k - 1])
   past.update(triplet_parts(cfg, params, batch.actions[:, :k - 1], conseq))
   return layout_lib.assemble(lay, past, past=True), current
 
