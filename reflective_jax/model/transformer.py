@@ -123,8 +123,17 @@ def _qkv(cfg: ModelConfig, p, x, dtype):
 
 
 def _geglu(p, x, dtype):
-  gate, up = (checkpoint_name(a, MLP_GATE_UP)   # kept by remat "attention_mlp_saveable"
-              for a in P.stacked_matmul(x, p["gate_up"], dtype, parts=(2, p["down"].shape[0])))
+  """The gated MLP of one expert. A stacked ``gate_up`` [2, D, M] (training) runs as two
+  GEMMs over its contiguous halves: their cotangents are then two arrays that the GELU's
+  backward writes in one pass, where one [D, 2M] GEMM's cotangent is their interleaved
+  concatenation, which XLA builds in a pass of its own with the GELU recomputed for each
+  half. The GEMM form of ``serving_layers`` ([D, 2M]) runs as one GEMM."""
+  w = p["gate_up"]
+  if w.ndim == 3:
+    halves = (x.astype(dtype) @ w[0].astype(dtype), x.astype(dtype) @ w[1].astype(dtype))
+  else:
+    halves = P.stacked_matmul(x, w, dtype, parts=(2, p["down"].shape[0]))
+  gate, up = (checkpoint_name(a, MLP_GATE_UP) for a in halves)   # kept by "attention_mlp_saveable"
   return jnp.einsum("BLM,MD->BLD", jax.nn.gelu(gate, approximate=True) * up,
                     p["down"].astype(dtype))
 
