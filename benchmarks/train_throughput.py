@@ -64,6 +64,7 @@ class Args:
   attention: str = ""                     # "" = the experiment's ModelConfig.attention
   vit_attention: str = ""                 # "" = the experiment's ModelConfig.vit_attention
   pad_prefix_to: int = 0                  # ModelConfig.pad_prefix_to (0 = the experiment's)
+  unroll_layers: bool = False             # the decoder's layers unrolled (ModelConfig.scan_layers=False)
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
   profile_steps: int = 3
@@ -78,6 +79,8 @@ def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
   overrides = {"attention": args.attention} if args.attention else {}  # with the policy: it may need it
   if args.vit_attention:
     overrides["vit_attention"] = args.vit_attention
+  if args.unroll_layers:
+    overrides["scan_layers"] = False
   if args.pad_prefix_to:
     overrides["pad_prefix_to"] = args.pad_prefix_to
   model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy or cfg.model.remat_policy,
@@ -116,6 +119,8 @@ def _label(name: str, cfg) -> str:
   notes = [f"prefix to x{cfg.model.pad_prefix_to}"] if cfg.model.pad_prefix_to > 1 else []
   if cfg.model.vit_attention != "xla":
     notes.append(f"ViT attention {cfg.model.vit_attention}")
+  if not cfg.model.scan_layers:
+    notes.append("layers unrolled")
   return f"{name} ({', '.join(notes)})" if notes else name
 
 

@@ -468,6 +468,19 @@ def test_mask_kernels_sweeps_option_times_only_the_named_kernels(monkeypatch, ca
   assert "--sweeps dkv,bwd: valid names are fwd, dq, dkv" in capsys.readouterr().err
 
 
+def test_train_throughput_model_overrides_and_labels():
+  """base_pi05 runs the ViT's attention through cuDNN unless --vit-attention says
+  otherwise; --unroll-layers turns the layer scan off; the row's label names both."""
+  script = _load_script("train_throughput")
+  plain = script._config("base_pi05", 4, script.Args())
+  assert plain.model.vit_attention == "cudnn" and plain.model.scan_layers
+  assert script._label("base_pi05", plain) == "base_pi05 (ViT attention cudnn)"
+  args = script.Args(vit_attention="xla", unroll_layers=True)
+  cfg = script._config("base_pi05", 4, args)
+  assert cfg.model.vit_attention == "xla" and not cfg.model.scan_layers
+  assert script._label("base_pi05", cfg) == "base_pi05 (layers unrolled)"
+
+
 def test_train_throughput_blocks_from_a_tuner_json(tmp_path):
   from reflective_jax.kernels import block_sparse  # pylint: disable=import-outside-toplevel
   script = _load_script("train_throughput")
