@@ -16,6 +16,7 @@ import sys
 
 import reflective_jax  # noqa: F401  (XLA flags before jax)
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
@@ -202,6 +203,36 @@ loop.train(cfg.replace(resume=True, run_dir=sys.argv[1]))
 
 
 @pytest.mark.slow
+def test_freeze_with_clip_equals_freeze_then_optax_clip():
+  """``freeze_groups(..., clip_norm=)`` against the chain it replaces, freeze then
+  ``optax.clip_by_global_norm``: the same updates while frozen (a NaN in a frozen gradient
+  stays out of the norm) and after, clipping or not, and the same state tree as the
+  optimizer with the clip as its own stage."""
+  rng = np.random.default_rng(0)
+  labels = {"a": "vlm", "b": "expert", "c": {"d": "vlm", "e": "expert"}}
+  grads = {"a": rng.normal(size=(5, 7)), "b": rng.normal(size=(3,)),
+           "c": {"d": rng.normal(size=(4, 2)), "e": rng.normal(size=(6,))}}
+  grads = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), grads)
+  nan_in_vlm = dict(grads, a=grads["a"].at[0, 0].set(jnp.nan))
+  for clip in (0.5, 100.0):                        # clipping, and a norm below the limit
+    fused = optim.freeze_groups(labels, ("vlm",), 2, clip_norm=clip)
+    chain = optax.chain(optim.freeze_groups(labels, ("vlm",), 2), optax.clip_by_global_norm(clip))
+    s_fused, s_chain = fused.init(grads), chain.init(grads)
+    for step, g in enumerate((nan_in_vlm, grads, grads)):   # frozen, frozen, then not
+      (u1, s_fused), (u2, s_chain) = fused.update(g, s_fused), chain.update(g, s_chain)
+      for x, y in zip(jax.tree.leaves(u1), jax.tree.leaves(u2)):
+        assert bool(jnp.all(jnp.isfinite(x))), (clip, step)
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=0, err_msg=f"clip {clip}, step {step}")
+      frozen_out = [u1["a"], u1["c"]["d"]]
+      assert all(bool(jnp.all(x == 0)) for x in frozen_out) == (step < 2)
+  shapes = step_lib.policy_shapes(CFG)
+  with_freeze = jax.eval_shape(step_lib.make_optimizer(CFG).init, shapes)
+  no_freeze = jax.eval_shape(step_lib.make_optimizer(
+      CFG.replace(optim=CFG.optim.replace(freeze_vlm_steps=0))).init, shapes)
+  assert CFG.optim.freeze_vlm_steps > 0 and CFG.optim.clip_norm > 0
+  assert jax.tree.structure(with_freeze[1:]) == jax.tree.structure(no_freeze)
+
+
 def test_resume_in_fresh_process_is_bit_exact(tmp_path):
   data = str(tmp_path / "data")
   _write_dataset(data)
@@ -265,6 +296,7 @@ import os, re, sys, json
 os.environ["XLA_FLAGS"] = re.sub(r"--xla_force_host_platform_device_count=\d+",
                                  "--xla_force_host_platform_device_count=1", os.environ["XLA_FLAGS"])
 import jax
+import jax.numpy as jnp
 jax.config.update("jax_compilation_cache_dir", sys.argv[3])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 from reflective_jax.train import config, loop

@@ -14,11 +14,12 @@ end of training): the paper says the VLM "follows the same linear warm-up and co
 decay schedule" after the freeze, and re-warming avoids a jump from 0 to full LR.
 
 The optimizer is ``chain(freeze VLM grads, clip_by_global_norm, multi_transform({vlm:
-AdamW(sched_vlm), expert: AdamW(sched_expert)}))``: frozen gradients are zeroed *before*
-clipping, so they neither move the VLM (its update is exactly 0, the parameters stay
-bit-identical) nor shrink the expert's updates through the global norm (as with
-``requires_grad=False`` under DeepSpeed). Adam's bias correction counts from step 0 in
-both groups; the VLM's moments start from zero when the freeze ends and its warm-up
+AdamW(sched_vlm), expert: AdamW(sched_expert)}))`` (with a freeze, ``freeze_groups`` does
+the clipping and an identity keeps the clip's place in the state): frozen gradients are
+zeroed *before* clipping, so they neither move the VLM (its update is exactly 0, the
+parameters stay bit-identical) nor shrink the expert's updates through the global norm
+(as with ``requires_grad=False`` under DeepSpeed). Adam's bias correction counts from step
+0 in both groups; the VLM's moments start from zero when the freeze ends and its warm-up
 absorbs the small first steps. Weight decay (decoupled, 0.01) applies to matrices and
 embeddings (ndim >= 2), not to norm gains or biases.
 """
@@ -107,8 +108,15 @@ class FreezeState(NamedTuple):
   count: jax.Array  # int32[]: updates seen so far
 
 
-def freeze_groups(labels, groups: tuple[str, ...], steps: int) -> optax.GradientTransformation:
-  """Zeroes the updates of leaves whose label is in ``groups`` for the first ``steps`` updates."""
+def freeze_groups(labels, groups: tuple[str, ...], steps: int, clip_norm: float = 0.0
+                  ) -> optax.GradientTransformation:
+  """Zeroes the updates of leaves whose label is in ``groups`` for the first ``steps``
+  updates; with ``clip_norm`` > 0, then clips what is left to that global norm, as
+  ``optax.clip_by_global_norm`` after it would (frozen leaves count 0 in the norm).
+
+  The norm sums each leaf's own sum of squares, a frozen leaf's replaced by 0, so the
+  zeroed updates feed only the next transformation's elementwise pass: a norm over them
+  as a separate tree would have XLA write a copy of every frozen gradient to memory."""
 
   def init(params):
     del params
@@ -117,10 +125,20 @@ def freeze_groups(labels, groups: tuple[str, ...], steps: int) -> optax.Gradient
   def update(updates, state, params=None):
     del params
     frozen = state.count < steps
-    updates = jax.tree.map(
-        lambda u, lab: jnp.where(frozen, jnp.zeros_like(u), u) if lab in groups else u,
-        updates, labels)
-    return updates, FreezeState(optax.safe_int32_increment(state.count))
+    is_frozen = lambda lab: lab in groups
+    if clip_norm > 0:
+      sums = jax.tree.map(lambda u, lab: jnp.where(frozen, 0.0, jnp.sum(jnp.square(u)))
+                          if is_frozen(lab) else jnp.sum(jnp.square(u)), updates, labels)
+      norm_squared = sum(jax.tree.leaves(sums))
+      trigger = jnp.sqrt(norm_squared) < clip_norm
+      norm = jnp.sqrt(jnp.where(trigger, 1.0, norm_squared))
+    def one(u, lab):
+      if is_frozen(lab):
+        u = jnp.where(frozen, jnp.zeros_like(u), u)
+      if clip_norm > 0:
+        u = jax.lax.select(trigger, u, (u / norm.astype(u.dtype)) * clip_norm)
+      return u
+    return jax.tree.map(one, updates, labels), FreezeState(optax.safe_int32_increment(state.count))
 
   return optax.GradientTransformation(init, update)
 
@@ -139,10 +157,13 @@ def make_optimizer(cfg: OptimConfig, total_steps: int, params) -> optax.Gradient
                        weight_decay=cfg.weight_decay, mask=_decay_mask)
 
   parts = []
-  if cfg.freeze_vlm_steps > 0:
-    parts.append(freeze_groups(labels, ("vlm",), cfg.freeze_vlm_steps))
-  if cfg.clip_norm > 0:
-    parts.append(optax.clip_by_global_norm(cfg.clip_norm))
+  clip = max(cfg.clip_norm, 0.0)
+  if cfg.freeze_vlm_steps > 0:   # the freeze clips too; identity holds the clip's empty state
+    parts.append(freeze_groups(labels, ("vlm",), cfg.freeze_vlm_steps, clip_norm=clip))
+    if clip > 0:                 # (so checkpoints keep the optimizer state's structure)
+      parts.append(optax.identity())
+  elif clip > 0:
+    parts.append(optax.clip_by_global_norm(clip))
   parts.append(optax.multi_transform({g: adamw(g) for g in GROUPS}, labels))
   return optax.chain(*parts)
 
