@@ -64,7 +64,7 @@ class Args:
   attention: str = ""                     # "" = the experiment's ModelConfig.attention
   vit_attention: str = ""                 # "" = the experiment's ModelConfig.vit_attention
   pad_prefix_to: int = 0                  # ModelConfig.pad_prefix_to (0 = the experiment's)
-  unroll_layers: bool = False             # the decoder's layers unrolled (ModelConfig.scan_layers=False)
+  unroll_layers: bool = False             # decoder layers unrolled (ModelConfig.scan_layers=False)
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
   profile_steps: int = 3

@@ -180,7 +180,7 @@ def prefix_embeddings(cfg: ModelConfig, params, batch: Batch):
   lay = layout_lib.make_layout(cfg)
   k = batch.frame_valid.shape[1]
   conseq = None
-  if k > 1 and cfg.context == "OAO'":   # one ViT pass over the K frames' and K-1 consequences' images
+  if k > 1 and cfg.context == "OAO'":   # one ViT pass: the K frames' and K-1 consequences' images
     both = encode_observation(cfg, params,
                               jnp.concatenate([batch.images, batch.conseq_images[:, :k - 1]], 1),
                               jnp.concatenate([batch.proprio, batch.conseq_proprio[:, :k - 1]], 1))

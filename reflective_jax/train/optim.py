@@ -132,6 +132,7 @@ def freeze_groups(labels, groups: tuple[str, ...], steps: int, clip_norm: float 
       norm_squared = sum(jax.tree.leaves(sums))
       trigger = jnp.sqrt(norm_squared) < clip_norm
       norm = jnp.sqrt(jnp.where(trigger, 1.0, norm_squared))
+
     def one(u, lab):
       if is_frozen(lab):
         u = jnp.where(frozen, jnp.zeros_like(u), u)
