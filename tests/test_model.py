@@ -11,7 +11,7 @@ from reflective_jax.model import attention, batch as batch_lib, cache as cache_l
 from reflective_jax.model import configs, layout as layout_lib, masks, policy
 from reflective_jax.model.masks import Role
 from reflective_jax.kernels.block_sizes import BlockSizes
-from reflective_jax.model import transformer
+from reflective_jax.model import params as params_lib, transformer, vision
 
 K = 3
 CFG = configs.get_config("tiny", context_frames=K, max_lang_tokens=6, image_size=32, patch_size=16)
@@ -1100,8 +1100,7 @@ def _vit_cfg(vit_attention: str, dtype: str = "float32"):
 
 def _vit_out_and_grads(cfg, images, cot):
   """The encoded tokens of ``images`` and the weights' gradient of <tokens, cot>."""
-  from reflective_jax.model import params as P, vision
-  p = P.init_params(vision.vit_spec(cfg), jax.random.key(0))
+  p = params_lib.init_params(vision.vit_spec(cfg), jax.random.key(0))
   out, vjp = jax.vjp(jax.jit(lambda p_: vision.encode_images(cfg, p_, images)), p)
   return out, vjp(cot.astype(out.dtype))[0]
 
@@ -1115,6 +1114,8 @@ def test_vit_full_attention_is_unmasked_dense_attention_and_cudnn_refuses_cpu():
   np.testing.assert_allclose(attention.full_attention(q, k, v), want, rtol=1e-5, atol=1e-6)
   with pytest.raises(ValueError, match="vit_attention='flash'"):
     _vit_cfg("flash")
+  with pytest.raises(ValueError, match="unknown backend 'flash'; valid: \\('xla', 'cudnn'\\)"):
+    attention.full_attention(q, k, v, "flash")
   if jax.default_backend() != "gpu":
     images = jnp.zeros((1, len(CFG.cameras), 32, 32, 3), jnp.uint8)
     with pytest.raises(ValueError, match="vit_attention='cudnn' needs a GPU"):

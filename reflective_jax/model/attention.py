@@ -33,6 +33,7 @@ from reflective_jax.kernels import block_sparse, decode, splash
 from reflective_jax.kernels import common as kernel_common
 from reflective_jax.kernels.reference import dense_attention, dense_attention_parts
 from reflective_jax.model import masks
+from reflective_jax.model.configs import VIT_ATTENTION_BACKENDS
 
 __all__ = ["BACKENDS", "DENSE_MASK_BACKENDS", "Layout", "apply_rope", "attend",
            "dense_attention", "dense_attention_parts", "full_attention", "pad_to_even",
@@ -90,7 +91,8 @@ def full_attention(q: at.Float[at.Array, "B L H E"], k: at.Float[at.Array, "B L 
     _check_cudnn(q, "ModelConfig.vit_attention='cudnn'", "'xla'")
     return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
   if backend != "xla":
-    raise ValueError(f"full_attention: unknown backend {backend!r}; valid: ('xla', 'cudnn')")
+    raise ValueError(f"full_attention: unknown backend {backend!r}; "
+                     f"valid: {VIT_ATTENTION_BACKENDS}")
   logits = jnp.einsum("BQHE,BKHE->BHQK", q, k, preferred_element_type=jnp.float32)
   probs = jax.nn.softmax(logits * (q.shape[-1] ** -0.5), axis=-1).astype(q.dtype)
   return jnp.einsum("BHQK,BKHE->BQHE", probs, v)

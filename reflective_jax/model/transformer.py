@@ -130,7 +130,8 @@ def _geglu(p, x, dtype):
   half. The GEMM form of ``serving_layers`` ([D, 2M]) runs as one GEMM."""
   w = p["gate_up"]
   if w.ndim == 3:
-    halves = (x.astype(dtype) @ w[0].astype(dtype), x.astype(dtype) @ w[1].astype(dtype))
+    x = x.astype(dtype)
+    halves = (x @ w[0].astype(dtype), x @ w[1].astype(dtype))
   else:
     halves = P.stacked_matmul(x, w, dtype, parts=(2, p["down"].shape[0]))
   gate, up = (checkpoint_name(a, MLP_GATE_UP) for a in halves)   # kept by "attention_mlp_saveable"

@@ -125,16 +125,16 @@ def freeze_groups(labels, groups: tuple[str, ...], steps: int, clip_norm: float 
   def update(updates, state, params=None):
     del params
     frozen = state.count < steps
-    is_frozen = lambda lab: lab in groups
+    in_groups = lambda lab: lab in groups
     if clip_norm > 0:
       sums = jax.tree.map(lambda u, lab: jnp.where(frozen, 0.0, jnp.sum(jnp.square(u)))
-                          if is_frozen(lab) else jnp.sum(jnp.square(u)), updates, labels)
+                          if in_groups(lab) else jnp.sum(jnp.square(u)), updates, labels)
       norm_squared = sum(jax.tree.leaves(sums))
       trigger = jnp.sqrt(norm_squared) < clip_norm
       norm = jnp.sqrt(jnp.where(trigger, 1.0, norm_squared))
 
     def one(u, lab):
-      if is_frozen(lab):
+      if in_groups(lab):
         u = jnp.where(frozen, jnp.zeros_like(u), u)
       if clip_norm > 0:
         u = jax.lax.select(trigger, u, (u / norm.astype(u.dtype)) * clip_norm)
