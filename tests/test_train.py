@@ -233,6 +233,36 @@ def test_freeze_with_clip_equals_freeze_then_optax_clip():
   assert jax.tree.structure(with_freeze[1:]) == jax.tree.structure(no_freeze)
 
 
+def _train_step_temp_bytes(cfg: TrainConfig) -> int:
+  """Device temp memory of ``cfg``'s compiled train step (XLA's buffer assignment)."""
+  mesh = mesh_lib.make_mesh(cfg.mesh)
+  tx = step_lib.make_optimizer(cfg)
+  state = jax.eval_shape(lambda: step_lib.init_state(cfg, mesh, tx))
+  step = step_lib.make_train_step(cfg, mesh, tx)
+  compiled = step.lower(state, fake_batch(cfg.model, cfg.data.batch_size, seed=0)).compile()
+  return compiled.memory_analysis().temp_size_in_bytes
+
+
+@pytest.mark.gpu
+def test_gpu_freeze_keeps_no_zero_copy_of_the_frozen_layers():
+  """With the VLM frozen, the train step needs about the temp memory it needs without a
+  freeze: the zeros the freeze selects are not one value with the zero buffers the layer
+  scan's stacked gradients start from, which XLA on a GPU then kept as a second,
+  untouched copy through the backward (on an H100, 2026-12-25: 51.8 MB more than without
+  a freeze at this shape, whose VLM layers hold 102 MB; with the opaque zeros 33.6 MB
+  less)."""
+  model = get_config("tiny", width=512, mlp_dim=4096, depth=4, remat=True, image_size=32,
+                     patch_size=16, context_frames=2, max_lang_tokens=6)
+  cfg = TrainConfig(name="freeze_memory", model=model, data=DataConfig(path="", batch_size=2),
+                    optim=optim.OptimConfig(freeze_vlm_steps=10), steps=10, mesh=(1, 1),
+                    grad_accum=1, ema_decay=0.0, progress=False)
+  frozen = _train_step_temp_bytes(cfg)
+  free = _train_step_temp_bytes(cfg.replace(optim=cfg.optim.replace(freeze_vlm_steps=0)))
+  layers = step_lib.policy_shapes(cfg)["decoder"]["layers"]["vlm"]
+  layer_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(layers))
+  assert frozen - free < layer_bytes / 4, (frozen, free, layer_bytes)
+
+
 def test_resume_in_fresh_process_is_bit_exact(tmp_path):
   data = str(tmp_path / "data")
   _write_dataset(data)

@@ -108,6 +108,19 @@ class FreezeState(NamedTuple):
   count: jax.Array  # int32[]: updates seen so far
 
 
+def _opaque_zeros(u):
+  """Zeros like ``u`` that XLA cannot merge with other all-zero arrays of that shape.
+
+  A constant zero array is the same value as the zeros the backward's layer scan starts
+  its stacked gradients from; the scan overwrites those in place, so XLA kept a second,
+  untouched zero buffer of every frozen stacked leaf alive through the whole backward for
+  this select (base_pi05 on one H100: 7.4 GiB of the step's 71.6 GiB peak). A scalar
+  zero behind an optimization barrier is not a constant, so its broadcast stays inside
+  the select's fusion."""
+  zero = jax.lax.optimization_barrier(jnp.zeros([], u.dtype))
+  return jnp.broadcast_to(zero, u.shape)
+
+
 def freeze_groups(labels, groups: tuple[str, ...], steps: int, clip_norm: float = 0.0
                   ) -> optax.GradientTransformation:
   """Zeroes the updates of leaves whose label is in ``groups`` for the first ``steps``
@@ -135,7 +148,7 @@ def freeze_groups(labels, groups: tuple[str, ...], steps: int, clip_norm: float 
 
     def one(u, lab):
       if in_groups(lab):
-        u = jnp.where(frozen, jnp.zeros_like(u), u)
+        u = jax.lax.select(jnp.broadcast_to(frozen, u.shape), _opaque_zeros(u), u)
       if clip_norm > 0:
         u = jax.lax.select(trigger, u, (u / norm.astype(u.dtype)) * clip_norm)
       return u
