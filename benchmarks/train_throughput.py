@@ -136,7 +136,7 @@ def run_one(name: str, batch: int, cfg, args: Args) -> dict:
   dumped_before = profile_summary.hlo_dumps(args.hlo_dir)
   t = time.perf_counter()
   state = step_lib.init_state(cfg, mesh, tx)
-  train_step = step_lib.make_train_step(cfg, mesh, tx)
+  train_step = step_lib.make_train_step(cfg, mesh, tx, norms=False)   # as between logged steps
   local = fake_batch(cfg.model, batch // jax.process_count(), seed=0)
   device_batch = inputs.to_device(local, mesh)
   state, m = train_step(state, device_batch)

@@ -233,6 +233,36 @@ def test_freeze_with_clip_equals_freeze_then_optax_clip():
   assert jax.tree.structure(with_freeze[1:]) == jax.tree.structure(no_freeze)
 
 
+@pytest.mark.slow
+def test_norms_program_equals_the_other_and_runs_on_logged_steps(tmp_path):
+  """``make_train_step(norms=False)`` updates the state as the program with the norms
+  (to float32 rounding: XLA may fuse the update differently) and reports the same
+  metrics less ``param_norm`` and ``update_norm``; ``loop.train`` runs it between logged
+  steps, so every logged step (each ``log_every``-th and the last) carries both norms."""
+  mesh = mesh_lib.make_mesh(CFG.mesh)
+  tx = step_lib.make_optimizer(CFG)
+  batch = inputs.to_device(fake_batch(MODEL, CFG.data.batch_size, seed=0), mesh)
+  out = {}
+  for norms in (True, False):
+    state = step_lib.init_state(CFG, mesh, tx)
+    out[norms] = _host(step_lib.make_train_step(CFG, mesh, tx, norms=norms)(state, batch))
+  (s_norms, m_norms), (s_plain, m_plain) = out[True], out[False]
+  assert set(m_norms) - set(m_plain) == {"param_norm", "update_norm"} and set(m_plain) <= set(m_norms)
+  for k in m_plain:
+    np.testing.assert_allclose(m_plain[k], m_norms[k], rtol=1e-6, err_msg=k)
+  for a, b in zip(jax.tree.leaves(s_plain.params), jax.tree.leaves(s_norms.params)):
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+  data = str(tmp_path / "data")
+  _write_dataset(data)
+  cfg = CFG.replace(data=CFG.data.replace(path=data), run_dir=str(tmp_path / "run"),
+                    steps=5, log_every=2, ckpt_every=5)
+  loop.train(cfg)
+  logged = _jsonl(os.path.join(cfg.run_dir, "metrics.jsonl"))
+  assert sorted(logged) == [2, 4, 5]
+  assert all(np.isfinite(logged[s][k]) for s in logged for k in ("param_norm", "update_norm"))
+
+
 def _train_step_temp_bytes(cfg: TrainConfig) -> int:
   """Device temp memory of ``cfg``'s compiled train step (XLA's buffer assignment)."""
   mesh = mesh_lib.make_mesh(cfg.mesh)

@@ -90,7 +90,10 @@ def train(cfg: TrainConfig) -> dict[str, float]:
   ckpt_lib.write_run_files(run_dir, cfg_dict, norm_stats)
 
   # ---------------------------------------------------------------- step
-  train_step = step_lib.make_train_step(cfg, mesh, tx)
+  # Logged steps run the program that also reports param_norm and update_norm; the others
+  # skip those two reductions (make_train_step: they cost ~1.5% of a base_pi05 step).
+  programs = {True: step_lib.make_train_step(cfg, mesh, tx, norms=True),
+              False: step_lib.make_train_step(cfg, mesh, tx, norms=False)}
   per_example = flops.train_flops_per_example(cfg.model)
   log.info("%s: %d parameters, %.3g train GFLOPs/example, mesh %s", cfg.name,
            sum(int(np.prod(s.shape)) for s in jax.tree.leaves(shapes)), per_example["total"] / 1e9,
@@ -106,19 +109,21 @@ def train(cfg: TrainConfig) -> dict[str, float]:
     for step in range(start + 1, cfg.steps + 1):
       out_of_time = (cfg.time_limit_s > 0 and t_loop is not None
                      and time.perf_counter() - t_loop > cfg.time_limit_s)
+      final = step == cfg.steps or out_of_time
+      log_now, save_now = step % cfg.log_every == 0 or final, step % cfg.ckpt_every == 0 or final
       batch = inputs.to_device(next(data_iter), mesh)
       with jax.transfer_guard("disallow"):
-        state, m = train_step(state, batch)
+        state, m = programs[log_now](state, batch)
       if pending is not None:              # checked one step late: no stall on dispatch
         metrics.check_finite(pending[0], _host_metrics(pending[1]), last_saved, run_dir)
       pending = (step, m)
       logger.advance()
       if step == start + 1:                # exclude compilation from the timings
         jax.block_until_ready(m)
+        if cfg.log_every > 1 and not final:   # the other program too, before the clock starts
+          programs[not log_now] = programs[not log_now].lower(state, batch).compile()
         t0, t0_step = time.perf_counter(), step
         t_loop = t0
-      final = step == cfg.steps or out_of_time
-      log_now, save_now = step % cfg.log_every == 0 or final, step % cfg.ckpt_every == 0 or final
       if log_now or save_now:
         host = _host_metrics(m)
         metrics.check_finite(step, host, last_saved, run_dir)

@@ -114,12 +114,17 @@ def _grads(cfg: TrainConfig, mesh, params, batch: Batch, rng):
   return jax.tree.map(lambda x: x / n, (grads, metrics))
 
 
-def make_train_step(cfg: TrainConfig, mesh: jax.sharding.Mesh, tx):
+def make_train_step(cfg: TrainConfig, mesh: jax.sharding.Mesh, tx, norms: bool = True):
   """The jitted ``step(state, batch) -> (state, metrics)``; ``state`` is donated.
 
   metrics (float32 scalars): ``loss``, ``loss_k{i}``, ``valid_frames``, ``grad_norm``
-  (before clipping, all groups), ``param_norm``, ``update_norm``, ``lr/vlm``, ``lr/expert``.
-  """
+  (before clipping, all groups), ``lr/vlm``, ``lr/expert``, and with ``norms``
+  ``param_norm`` and ``update_norm``. Those two reductions over the new parameters and the
+  updates keep XLA from computing the Adam moments and the parameter update in one pass
+  (base_pi05 on one H100, 2026-12-25: 1,358.9 ms a step with them, 1,337.9 ms without), so
+  ``loop.train`` runs the program with them on logged steps only. The two programs
+  compute the same update; XLA may fuse its arithmetic differently in each, so they can
+  round it differently in the last bits."""
   sh = state_shardings(cfg, mesh, tx)
   batch_sh = mesh_lib.batch_sharding(mesh)
 
@@ -133,8 +138,9 @@ def make_train_step(cfg: TrainConfig, mesh: jax.sharding.Mesh, tx):
     if ema is not None:
       ema = optim.ema_update(ema, params, cfg.ema_decay)
     metrics = dict(metrics, grad_norm=optax.tree.norm(grads),
-                   param_norm=optax.tree.norm(params), update_norm=optax.tree.norm(updates),
                    **optim.learning_rates(cfg.optim, cfg.steps, state.step))
+    if norms:
+      metrics.update(param_norm=optax.tree.norm(params), update_norm=optax.tree.norm(updates))
     new = TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema)
     return new, jax.tree.map(lambda x: x.astype(jnp.float32), metrics)
 
