@@ -199,6 +199,10 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 # varies stages and tile shapes around those winners, and the forward's tiles (its winner,
 # 3 dK/dV stages, is now the default and left the sweep). Round 3 (2026-12-22): the dK/dV
 # program per KV head that loops over its query heads (``dkv_group_loop``; base has 8 per KV head).
+# Round 4 (H100, 2026-12-25, not in the sweep): 16 warps, half the registers a thread for the
+# float32 accumulators, lost everywhere: dK/dV 64x64 29.5 ms and 32x128 46.1 ms fwd+bwd
+# against the default's 15.0; forward 128x64 5.28 against 3.14 ms; 64x128 and 128x128 dK/dV
+# and 256x64 and 128x128 forward tiles need more shared memory than the card has.
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd", "dq_from_ds")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
