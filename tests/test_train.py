@@ -356,7 +356,6 @@ import os, re, sys, json
 os.environ["XLA_FLAGS"] = re.sub(r"--xla_force_host_platform_device_count=\d+",
                                  "--xla_force_host_platform_device_count=1", os.environ["XLA_FLAGS"])
 import jax
-import jax.numpy as jnp
 jax.config.update("jax_compilation_cache_dir", sys.argv[3])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 from reflective_jax.train import config, loop
