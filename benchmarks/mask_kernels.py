@@ -203,14 +203,21 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 # float32 accumulators, lost everywhere: dK/dV 64x64 29.5 ms and 32x128 46.1 ms fwd+bwd
 # against the default's 15.0; forward 128x64 5.28 against 3.14 ms; 64x128 and 128x128 dK/dV
 # and 256x64 and 128x128 forward tiles need more shared memory than the card has.
+# Round 5 (H100, 2026-12-25, gpu_runs/2026-12-25/run9-mask8.log): dK from the stored dS tiles
+# (``dk_from_ds``), so the dK/dV kernel holds one accumulator; 64x64 tiles at 4 warps won,
+# 12.47 ms against 14.97 for the former default (8 warps, dK in that kernel), 14.57 for
+# ``dk_from_ds`` at 8 warps; 32x128 16.2, 64x128 with 1 stage 14.2 (2 stages: out of shared
+# memory), 32x64 at 4 warps 15.7, 16x128 21.3. Rounds 1-3's other dK/dV members (group loop,
+# 1 stage, 128x64, 64x32, 128x32, E split in two) lost to the default of their day and left
+# the sweep; the former default is its second member.
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd", "dq_from_ds")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
-               "dkv_key_major", "dkv_group_loop")
+               "dkv_key_major", "dkv_group_loop", "dk_from_ds")
 _fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, stages)))
 _dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages, False)))
-_dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=False: dict(zip(
-    _DKV_FIELDS, (bq, bk, warps, stages, splits, key_major, group_loop)))
+_dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=False, dk=False: dict(
+    zip(_DKV_FIELDS, (bq, bk, warps, stages, splits, key_major, group_loop, dk)))
 # E=128 (2026-12-22): the default is the all-64x64, 4-warp candidate of 2026-12-12's three
 # (forward 0.69 ms at K=8 against tokamax's 0.39, the whole of our fwd+bwd gap to it):
 # larger forward tiles with 8 warps, and the key-major dK/dV kernel, which won at E=256 but was
@@ -236,10 +243,10 @@ SWEEPS = {
                   _dkv(32, 64, 4, stages=3),
                   _dkv(64, 128, 8), _dkv(32, 128, 8, stages=3), _dkv(128, 64, 8),
                   _dkv(64, 128, 8, key_major=False), _dkv(32, 128, 4, stages=3, key_major=False)]},
-    256: {"dkv": [_dkv(64, 64, 8, stages=3, group_loop=True), _dkv(64, 128, 8, group_loop=True),
-                  _dkv(64, 64, 8, stages=1), _dkv(128, 64, 8),
-                  _dkv(64, 32, 8), _dkv(128, 32, 8), _dkv(64, 128, 8, splits=2, stages=1),
-                  _dkv(64, 64, 8, splits=2, stages=1), _dkv(128, 64, 8, stages=1)],
+    256: {"dkv": [_dkv(64, 64, 8, stages=3, dk=True), _dkv(64, 64, 8, stages=3),
+                  _dkv(32, 128, 8, dk=True), _dkv(32, 128, 8, stages=3, dk=True),
+                  _dkv(64, 128, 8, stages=1, dk=True), _dkv(64, 128, 8, dk=True),
+                  _dkv(32, 64, 4, stages=3, dk=True), _dkv(16, 128, 8, stages=3, dk=True)],
           "dq": [_dq(64, 64, 4, stages=3), _dq(64, 64, 4, stages=1), _dq(128, 64, 8),
                  _dq(64, 128, 4), _dq(128, 64, 4), _dq(64, 32, 4, stages=3)],
           "fwd": [_fwd(128, 128, 8), _fwd(128, 32, 8, stages=3), _fwd(64, 128, 4)]},

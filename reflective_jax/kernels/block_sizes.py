@@ -48,6 +48,10 @@ class BlockSizes:
   = 1, no ``dkv_group_loop`` (``takes_dq_from_ds``); elsewhere the dQ kernel recomputes, as
   with False. Memory: B x Hq x (Lq / block_q_dkv) x (Lk / block_k_dkv) slots of
   block_k_dkv x block_q_dkv values, during the backward.
+  ``dk_from_ds`` (where ``takes_dq_from_ds``): dK, too, comes from the stored dS tiles, in
+  its own kernel (grid over k tiles and KV heads: dK = sum of dS^T Q over the k tile's list
+  and the KV head's query heads, so no float32 partials for GQA), and the dK/dV kernel
+  keeps one float32 accumulator (dV) instead of two, for one matmul a tile pair less.
   """
   block_q: int = 128
   block_k: int = 64
@@ -66,6 +70,7 @@ class BlockSizes:
   dkv_group_loop: bool = False
   fwd_key_splits: int = 1
   dq_from_ds: bool = False
+  dk_from_ds: bool = False
 
   @property
   def takes_dq_from_ds(self) -> bool:
@@ -73,6 +78,12 @@ class BlockSizes:
     with a dK/dV kernel that can store them (key-major, unsplit, no group loop)."""
     return (self.dq_from_ds and self.dkv_key_major and self.dkv_splits == 1
             and not self.dkv_group_loop)
+
+  @property
+  def takes_dk_from_ds(self) -> bool:
+    """Whether dK, too, comes from the stored dS tiles: ``dk_from_ds`` where
+    ``takes_dq_from_ds``."""
+    return self.dk_from_ds and self.takes_dq_from_ds
 
   @classmethod
   def for_head_dim(cls, head_dim: int) -> "BlockSizes":
@@ -94,9 +105,13 @@ class BlockSizes:
     # E = 256 (the base model's head dim): the tuner's two sweep rounds at base's own
     # training shape (H100s, 2026-12-13; L=8259, Hq=8, Hkv=1): fwd+bwd 17.1-17.2 ms against
     # 23.4 ms for the earlier default (query-major 32x32 dK/dV tiles, 4 warps; dq 32x64).
+    # dK from the dS tiles too (``dk_from_ds``), with the dK/dV kernel's one accumulator at
+    # 4 warps: 12.47 against 14.97 ms for 8 warps and dK in that kernel (one H100,
+    # 2026-12-25; at E=128 ``dk_from_ds`` lost, 1.20 against 1.05 ms).
     return cls(block_q=128, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                block_k_dkv=64, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2,
-               num_warps_dkv=8, num_stages_dkv=3, dkv_key_major=True, dq_from_ds=True)
+               num_warps_dkv=4, num_stages_dkv=3, dkv_key_major=True, dq_from_ds=True,
+               dk_from_ds=True)
 
   @classmethod
   def parse(cls, text: str, defaults: "BlockSizes | None" = None) -> "BlockSizes":

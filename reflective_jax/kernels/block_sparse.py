@@ -15,7 +15,9 @@ program a share of the k tiles, merged by one softmax in XLA). The backward, by 
 (``BlockSizes.dq_from_ds``): delta = rowsum(o * dO) in XLA, ``block_sparse_dkv`` (grid
 over k tiles, transposed lists, one q head per program; GQA partials are summed by XLA),
 which also stores each tile pair's dS^T, then ``block_sparse_dq_from_ds`` (grid over q
-tiles; dQ = dS K, one matmul per tile). Otherwise ``block_sparse_dq`` (grid over q tiles,
+tiles; dQ = dS K, one matmul per tile); with ``BlockSizes.dk_from_ds`` (base's E=256) dK,
+too, comes from those tiles (``block_sparse_dk_from_ds``, grid over k tiles and KV heads,
+dK = sum of dS^T Q over its list and query heads) and the dK/dV kernel computes dV alone. Otherwise ``block_sparse_dq`` (grid over q tiles,
 same lists as the forward; it recomputes scores and dP and also writes delta) runs
 before ``block_sparse_dkv``. Inside a tile the exact mask is recomputed from the ranges
 (``bq + 2*bk`` ints), never read from a dense L x L array. Tile shapes:
@@ -185,7 +187,7 @@ def _dq_from_ds_kernel(list_ref, k_ref, ds_ref, dq_ref, *, scale: float, bk: int
 
 def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
                 lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool,
-                key_major: bool, group: int, store_ds: bool):
+                key_major: bool, group: int, store_ds: bool, dk_from_ds: bool = False):
   # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
   # ``store_ds`` (key-major, one query head, no split): refs end with ds_ref [n_slots, bk,
   # bq], and each tile's dS^T goes to the slot the list holds after its tiles
@@ -195,9 +197,16 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
   # ``group`` > 1: the query-side refs hold the ``group`` query heads of this program's KV
   # head (q/dO [Lq, group, E], lse/delta [group, Lq]), looped over here, so dK/dV are
   # summed over the group in registers; 1: one query head (q/dO [Lq, E], lse/delta [Lq]).
+  # ``dk_from_ds`` (with ``store_ds``): refs = (dV, dS slots); dK is left to
+  # ``_dk_from_ds_kernel``, which reads the stored dS tiles, so this program holds one
+  # float32 accumulator (dV) instead of two.
   ds_ref = refs[-1] if store_ds else None
   refs = refs[:-1] if store_ds else refs
-  qp_ref, dop_ref, dk_ref, dv_ref = refs if split else (q_ref, do_ref, *refs)
+  if dk_from_ds:
+    (dv_ref,), dk_ref = refs, None
+    qp_ref, dop_ref = q_ref, do_ref
+  else:
+    qp_ref, dop_ref, dk_ref, dv_ref = refs if split else (q_ref, do_ref, *refs)
   n_tiles = (list_ref.shape[0] - 2) // 2 if store_ds else 0       # list, then its slots
   j = pl.program_id(0)
   k, v = k_ref[...], v_ref[...]
@@ -230,7 +239,8 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     ds = (p * (dp - per_query(delta))).astype(q.dtype)
     if store_ds:
       ds_ref[list_ref[t + 2 + n_tiles]] = ds
-    dk = dk + _dot(ds, qp, acc)
+    if not dk_from_ds:
+      dk = dk + _dot(ds, qp, acc)
     return dk, dv
 
   n_partial = list_ref[1]
@@ -240,11 +250,33 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     return lax.fori_loop(n_partial, list_ref[0], functools.partial(body, h=h, masked=False),
                          carry)
 
-  zeros = jnp.zeros(dk_ref.shape, jnp.float32)                      # [bk, E / splits]
-  dk, dv = (lax.fori_loop(0, group, head, (zeros, zeros)) if group > 1
-            else head(0, (zeros, zeros)))
-  dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
+  zeros = jnp.zeros(dv_ref.shape, jnp.float32)                      # [bk, E / splits]
+  init = (None if dk_from_ds else zeros, zeros)
+  dk, dv = lax.fori_loop(0, group, head, init) if group > 1 else head(0, init)
+  if not dk_from_ds:
+    dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
   dv_ref[...] = dv.astype(dv_ref.dtype)
+
+
+def _dk_from_ds_kernel(list_ref, q_ref, ds_ref, dk_ref, *, scale: float, bq: int, group: int):
+  # dK of a [bk] key tile as the sum over its list (the dK/dV kernel's, with its dS slots)
+  # and over the ``group`` query heads of its KV head of dS^T_ij Q_i: one matmul per tile
+  # pair and head, the dS^T tile [bk, bq] read from the slot the dK/dV kernel stored it in.
+  # group > 1: q [Lq, group, E], dS slots [group, n_slots, bk, bq]; 1: [Lq, E], [n_slots, bk, bq].
+  n_tiles = (list_ref.shape[0] - 2) // 2
+  q_of = (lambda h, r: q_ref[r, h, :]) if group > 1 else (lambda h, r: q_ref[r, :])
+  ds_of = (lambda h, s: ds_ref[h, s]) if group > 1 else (lambda h, s: ds_ref[s])
+
+  def body(t, dk, h):
+    rows = pl.ds(pl.multiple_of(list_ref[t + 2] * bq, bq), bq)
+    return dk + _dot(ds_of(h, list_ref[t + 2 + n_tiles]), q_of(h, rows), "nn")
+
+  def head(h, dk):
+    return lax.fori_loop(0, list_ref[0], functools.partial(body, h=h), dk)
+
+  zeros = jnp.zeros(dk_ref.shape, jnp.float32)
+  dk = lax.fori_loop(0, group, head, zeros) if group > 1 else head(0, zeros)
+  dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
 
 
 def _params(num_warps, num_stages):
@@ -370,10 +402,14 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   if bs.takes_dq_from_ds:                      # dS^T slots of each query head
     ds_out = ([pl.BlockSpec((None, None, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0))],
               [jax.ShapeDtypeStruct((b, hq, n_slots, bk, bq), q.dtype)])
-  dk, dv, *ds = pl.pallas_call(
+  dk_from_ds = bs.takes_dk_from_ds
+  dkv_out = ([pl.BlockSpec((None, bk, None, ep), lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))]
+             * (1 if dk_from_ds else 2),
+             [jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * (1 if dk_from_ds else 2))
+  *dkv, ds = pl.pallas_call(
       functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
                         key_major=bs.dkv_key_major, group=g if grouped else 1,
-                        store_ds=bs.takes_dq_from_ds),
+                        store_ds=bs.takes_dq_from_ds, dk_from_ds=dk_from_ds),
       grid=(lk // bk, b, out_heads * ns),
       in_specs=[
           pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
@@ -382,15 +418,34 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
           pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
           q_spec(e), kv_spec, kv_spec, q_spec(e), vec_spec, vec_spec,
       ] + ([q_spec(ep)] * 2 if ns > 1 else []),
-      out_specs=[pl.BlockSpec((None, bk, None, ep),
-                              lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))] * 2 + ds_out[0],
-      out_shape=[jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * 2 + ds_out[1],
+      out_specs=dkv_out[0] + ds_out[0],
+      out_shape=dkv_out[1] + ds_out[1],
       name="block_sparse_dkv",
       compiler_params=_params(*bs.dkv_launch),
       **launch,
   )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))
+  if not bs.takes_dq_from_ds:                  # no dS slots came back: the last is dV
+    dkv, ds = [*dkv, ds], None
+  if dk_from_ds:
+    # One program per (k tile, batch, KV head), summing over its query heads' dS tiles.
+    gs = g if g > 1 else None
+    dkv = [pl.pallas_call(
+        functools.partial(_dk_from_ds_kernel, scale=cfg.scale, bq=bq, group=g),
+        grid=(lk // bk, b, hkv),
+        in_specs=[
+            pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
+            pl.BlockSpec((None, lq, gs, e), lambda j, z, h: (z, 0, h, 0)),
+            pl.BlockSpec((None, gs, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0)),
+        ],
+        out_specs=pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h, 0)),
+        out_shape=jax.ShapeDtypeStruct(k.shape, k.dtype),
+        name="block_sparse_dk_from_ds",
+        compiler_params=_params(*bs.dkv_launch),
+        **launch,
+    )(cols, q, ds)] + dkv
+  dk, dv = dkv
   if g > 1 and not grouped:
-    dk = dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
+    dk = dk if dk_from_ds else dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
     dv = dv.reshape(b, lk, hkv, g, e).sum(3).astype(v.dtype)
   if bs.takes_dq_from_ds:
     # The dK/dV tiling's rows, each with its tiles' dS slots (``plan._with_ds_slots``).
@@ -407,7 +462,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
         name="block_sparse_dq_from_ds",
         compiler_params=_params(*bs.dkv_launch),
         **launch,
-    )(dq_rows, k, ds[0])
+    )(dq_rows, k, ds)
   return dq, dk, dv
 
 
