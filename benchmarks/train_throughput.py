@@ -65,7 +65,6 @@ class Args:
   vit_attention: str = ""                 # "" = the experiment's ModelConfig.vit_attention
   pad_prefix_to: int = 0                  # ModelConfig.pad_prefix_to (0 = the experiment's)
   unroll_layers: bool = False             # decoder layers unrolled (ModelConfig.scan_layers=False)
-  mlp_saved_every: int = -1               # ModelConfig.mlp_saved_every (-1 = the experiment's)
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
   profile_steps: int = 3
@@ -84,8 +83,6 @@ def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
     overrides["scan_layers"] = False
   if args.pad_prefix_to:
     overrides["pad_prefix_to"] = args.pad_prefix_to
-  if args.mlp_saved_every >= 0:
-    overrides["mlp_saved_every"] = args.mlp_saved_every
   model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy or cfg.model.remat_policy,
                             **overrides)
   if args.smoke:
@@ -128,11 +125,7 @@ def _label(name: str, cfg) -> str:
 
 
 def _remat(cfg) -> str:
-  """The remat policy, with the layers that keep their MLPs (``mlp_saved_every``)."""
-  if not cfg.model.remat:
-    return "off"
-  every = cfg.model.mlp_saved_every
-  return cfg.model.remat_policy + (f" + MLP kept every {every} layers" if every else "")
+  return cfg.model.remat_policy if cfg.model.remat else "off"
 
 
 def run_one(name: str, batch: int, cfg, args: Args) -> dict:

@@ -829,56 +829,6 @@ def test_remat_policies_change_memory_not_values(params):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("scan", [True, False])
-def test_mlp_saved_every_keeps_every_nth_layers_gate_up_and_the_values(scan):
-  """``mlp_saved_every`` = n: remat saves the MLP gate and up activations ([B, L, M] of the
-  VLM, of the expert) of layers 0, n, 2n, ... only (with ``scan_layers``, one [X / n, B, L, M]
-  residual each from the scan over groups; unrolled, X / n of each), and, scanned, the
-  stacked gate/up weights once (no copy of each layer's); loss and gradients equal n = 0's."""
-  from jax._src.ad_checkpoint import saved_residuals  # pylint: disable=import-outside-toplevel
-  # MLP dims that no other width shares, so a residual [.., M] is an MLP activation.
-  base = CFG.replace(depth=4, remat=True, scan_layers=scan, mlp_dim=96, expert_mlp_dim=80)
-  p = policy.init(base, jax.random.key(0))
-  batch = batch_lib.fake_batch(base, 1, seed=3)
-  weight_dims = ((base.width, base.mlp_dim), (base.expert_width, base.expert_mlp_dim))
-  is_weight = lambda s: s[-2:] in weight_dims
-  is_act = lambda s: (len(s) >= 3 and s[-1] in (base.mlp_dim, base.expert_mlp_dim) and s[-2] >= 8
-                    and not is_weight(s))          # [.., B, L, M], L >= 8 tokens
-  got = {}
-  for every in (0, 2, 1):
-    fn = lambda p_, cfg=base.replace(mlp_saved_every=every): policy.loss(
-        cfg, p_, batch, jax.random.key(0))[0]
-    shapes = [tuple(r[0].shape) for r in saved_residuals(fn, p)]
-    acts = sorted(s for s in shapes if is_act(s))
-    if every == 0:
-      assert acts == [], acts
-    else:
-      per_layer = sorted({s[-3:] for s in acts})                 # [B, L, M]
-      assert len(per_layer) == 2, acts                            # the VLM's and the expert's
-      # Unrolled, the last layer's VLM MLP feeds nothing the loss reads (only the prefix's
-      # keys and values reach the expert), so it is not computed, let alone kept.
-      dead = [] if scan or every > 1 else [s for s in per_layer if s[-1] == base.mlp_dim] * 2
-      want = ([(4 // every, *s) for s in per_layer for _ in "gu"] if scan      # gate, up
-              else [s for s in per_layer for _ in range(2 * 4 // every)])
-      for s in dead:
-        want.remove(s)
-      assert acts == sorted(want), (every, acts)
-    if scan:
-      sizes = sorted(int(np.prod(s)) for s in shapes if is_weight(s))
-      assert sizes == sorted(4 * 2 * d * m for d, m in weight_dims), (every, sizes)
-    got[every] = jax.jit(jax.value_and_grad(fn))(p)
-  for every in (2, 1):     # the same values up to float32 reassociation, leaf by leaf
-    for a, b in zip(jax.tree.leaves(got[0]), jax.tree.leaves(got[every])):
-      a, b = np.asarray(a), np.asarray(b)
-      assert np.max(np.abs(a - b)) <= 1e-4 * np.max(np.abs(b)), (every, np.max(np.abs(a - b)))
-
-
-def test_mlp_saved_every_must_divide_depth():
-  with pytest.raises(ValueError, match="mlp_saved_every=3 must be 0 \\(none\\) or divide depth=2"):
-    CFG.replace(mlp_saved_every=3)
-
-
 # ----------------------------------------------------------------------------- configs
 
 

@@ -115,10 +115,6 @@ class ModelConfig:
   scan_layers: bool = True
   remat: bool = False
   remat_policy: str = "nothing_saveable"  # with remat: what each layer keeps (REMAT_POLICIES)
-  # With remat: every n-th decoder layer (0, n, 2n, ...) also keeps its MLPs' gate and up
-  # projections (``MLP_GATE_UP``), so its backward recomputes no MLP GEMM; with scan_layers
-  # the layers then run as a scan over depth / n groups of n (n divides depth). 0 = none.
-  mlp_saved_every: int = 0
   # Training prefix padded with PAD tokens (invisible to every mask rule) to a multiple of
   # this, so the VLM's GEMMs see a round token count (1 = no padding; values unchanged).
   pad_prefix_to: int = 1
@@ -182,9 +178,6 @@ class ModelConfig:
       self.decode_tiles(site)   # raises a ValueError naming the bad field
     if self.remat_policy not in REMAT_POLICIES:
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r}; valid: {REMAT_POLICIES}")
-    if self.mlp_saved_every < 0 or (self.mlp_saved_every and self.depth % self.mlp_saved_every):
-      raise ValueError(f"ModelConfig.mlp_saved_every={self.mlp_saved_every} must be 0 (none) or "
-                       f"divide depth={self.depth}")
     if self.remat_policy in _NAMED_POLICIES and self.attention != "pallas":
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r} names the residuals of the "
                        f"block-sparse kernel, which attention={self.attention!r} does not run; "
@@ -217,20 +210,16 @@ class ModelConfig:
                        "BLOCK_K,KEYS_PER_SPLIT,ROWS_PER_TILE,NUM_WARPS, e.g. '64,64,16,4'")
     return tuple(int(p) for p in parts)
 
-  def checkpointed(self, fn, keep_mlp: bool = False):
-    """``fn`` under ``jax.checkpoint`` with ``remat_policy`` if ``remat``, else ``fn``;
-    ``keep_mlp``: the policy keeps ``MLP_GATE_UP`` too (``mlp_saved_every``'s layers).
+  def checkpointed(self, fn):
+    """``fn`` under ``jax.checkpoint`` with ``remat_policy`` if ``remat``, else ``fn``.
     The policy changes what the backward pass recomputes, never the values."""
     if not self.remat:
       return fn
     import jax  # pylint: disable=import-outside-toplevel
-    names = jax.checkpoint_policies.save_only_these_names
     if self.remat_policy in _NAMED_POLICIES:
-      policy = names(*_NAMED_POLICIES[self.remat_policy], *((MLP_GATE_UP,) if keep_mlp else ()))
+      policy = jax.checkpoint_policies.save_only_these_names(*_NAMED_POLICIES[self.remat_policy])
     else:
       policy = getattr(jax.checkpoint_policies, self.remat_policy)
-      if keep_mlp:
-        policy = jax.checkpoint_policies.save_from_both_policies(policy, names(MLP_GATE_UP))
     return jax.checkpoint(fn, policy=policy)
 
   @property

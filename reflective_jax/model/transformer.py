@@ -293,22 +293,16 @@ def decode(
                           ext_rotated, backend, mod)
     return (xp_, xq_), kv
 
-  every = cfg.mlp_saved_every if cfg.remat else 0
-  keeps_mlp = lambda i: every > 0 and i % every == 0
+  body = cfg.checkpointed(body)
   layers = params["layers"]
   layer_mods = None if modulation is None else modulation["layers"]
   if cfg.scan_layers and not isinstance(layers, tuple):
-    xs = (layers, ext_kv, layer_mods)
-    if every > 1:
-      (xp, xq), kv = _scan_in_groups(cfg, body, (xp, xq), xs, every)
-    else:
-      (xp, xq), kv = jax.lax.scan(cfg.checkpointed(body, keep_mlp=every == 1), (xp, xq), xs)
+    (xp, xq), kv = jax.lax.scan(body, (xp, xq), (layers, ext_kv, layer_mods))
   else:
     kvs = []
     for i in range(cfg.depth):
       p_i = layers[i] if isinstance(layers, tuple) else jax.tree.map(lambda a: a[i], layers)
-      (xp, xq), kv_i = cfg.checkpointed(body, keep_mlp=keeps_mlp(i))(
-          (xp, xq), (p_i, *jax.tree.map(lambda a: a[i], (ext_kv, layer_mods))))
+      (xp, xq), kv_i = body((xp, xq), (p_i, *jax.tree.map(lambda a: a[i], (ext_kv, layer_mods))))
       kvs.append(kv_i)
     kv = None if xp is None else jax.tree.map(lambda *a: jnp.stack(a), *kvs)
   if xp is not None:
@@ -318,31 +312,6 @@ def decode(
              ada_modulation(cond, params["expert_final_ada"], params.get("expert_final_ada_b")))
     xq, _ = ada_apply(xq, final, params["expert_final_norm"])
   return xp, xq, kv
-
-
-def _scan_in_groups(cfg: ModelConfig, body, carry, xs, n: int):
-  """``lax.scan`` of the layer ``body`` over ``xs`` (leaves [X, ...]) as X / n groups of n
-  unrolled layers, the first of each group checkpointed with its MLPs' gate and up kept
-  (``mlp_saved_every``). Each layer's slice of its group's inputs is taken inside its
-  checkpoint, so what remat saves is the group's inputs (the scan's own slices), not a
-  copy of each layer's weights. Returns (carry, the layers' outputs stacked [X, ...])."""
-  grouped = jax.tree.map(lambda a: a.reshape(a.shape[0] // n, n, *a.shape[1:]), xs)
-
-  def position(j):
-    return cfg.checkpointed(lambda c, group: body(c, jax.tree.map(lambda a: a[j], group)),
-                            keep_mlp=j == 0)
-
-  steps = [position(j) for j in range(n)]
-
-  def group_body(c, group):
-    outs = []
-    for step in steps:
-      c, out = step(c, group)
-      outs.append(out)
-    return c, jax.tree.map(lambda *a: jnp.stack(a), *outs)
-
-  carry, out = jax.lax.scan(group_body, carry, grouped)
-  return carry, jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:]), out)
 
 
 def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str, site: str = "packed",
