@@ -207,9 +207,11 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 # (``dk_from_ds``), so the dK/dV kernel holds one accumulator; 64x64 tiles at 4 warps won,
 # 12.47 ms against 14.97 for the former default (8 warps, dK in that kernel), 14.57 for
 # ``dk_from_ds`` at 8 warps; 32x128 16.2, 64x128 with 1 stage 14.2 (2 stages: out of shared
-# memory), 32x64 at 4 warps 15.7, 16x128 21.3. Rounds 1-3's other dK/dV members (group loop,
-# 1 stage, 128x64, 64x32, 128x32, E split in two) lost to the default of their day and left
-# the sweep; the former default is its second member.
+# memory), 32x64 at 4 warps 15.7, 16x128 21.3 (these four left the sweep). Rounds 1-3's other
+# dK/dV members (group loop, 1 stage, 128x64, 64x32, 128x32, E split in two) lost to the
+# default of their day and left it too. Round 6: the group loop again, now that it stores
+# dS (each KV head's program sums dV over its 8 query heads: no float32 partials), and
+# 2 stages; the former default stays in the sweep.
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd", "dq_from_ds")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
@@ -243,10 +245,11 @@ SWEEPS = {
                   _dkv(32, 64, 4, stages=3),
                   _dkv(64, 128, 8), _dkv(32, 128, 8, stages=3), _dkv(128, 64, 8),
                   _dkv(64, 128, 8, key_major=False), _dkv(32, 128, 4, stages=3, key_major=False)]},
-    256: {"dkv": [_dkv(64, 64, 8, stages=3, dk=True), _dkv(64, 64, 8, stages=3),
-                  _dkv(32, 128, 8, dk=True), _dkv(32, 128, 8, stages=3, dk=True),
-                  _dkv(64, 128, 8, stages=1, dk=True), _dkv(64, 128, 8, dk=True),
-                  _dkv(32, 64, 4, stages=3, dk=True), _dkv(16, 128, 8, stages=3, dk=True)],
+    256: {"dkv": [_dkv(64, 64, 4, stages=3, group_loop=True, dk=True),
+                  _dkv(64, 64, 8, stages=3, group_loop=True, dk=True),
+                  _dkv(64, 64, 4, dk=True), _dkv(64, 64, 4, group_loop=True, dk=True),
+                  _dkv(64, 64, 8, stages=3, dk=True), _dkv(64, 64, 8, stages=3),
+                  _dkv(64, 128, 8, stages=1, dk=True)],
           "dq": [_dq(64, 64, 4, stages=3), _dq(64, 64, 4, stages=1), _dq(128, 64, 8),
                  _dq(64, 128, 4), _dq(128, 64, 4), _dq(64, 32, 4, stages=3)],
           "fwd": [_fwd(128, 128, 8), _fwd(128, 32, 8, stages=3), _fwd(64, 128, 4)]},

@@ -320,13 +320,15 @@ def test_ds_slots_number_each_active_pair_once():
     assert len(set(slots)) == len(slots) and 0 <= slots[0] and slots[-1] < nq * nk
 
 
+@pytest.mark.parametrize("group_loop", [False, True])
 @pytest.mark.parametrize("dk_from_ds", [False, True])
 @pytest.mark.parametrize("order,hkv", [("range", 4), ("model", 2), ("range", 1)])
-def test_dq_from_ds_matches_reference(order, hkv, dk_from_ds):
+def test_dq_from_ds_matches_reference(order, hkv, dk_from_ds, group_loop):
   """``dq_from_ds``: dQ as one matmul per tile over the dS tiles the dK/dV kernel stored
   equals the reference, like dK and dV (f32; MHA, GQA 2:1 in model order, MQA); PAD
   queries get zero gradients. With ``dk_from_ds`` dK comes from those tiles too, summed
-  over each KV head's query heads in its own kernel."""
+  over each KV head's query heads in its own kernel; with ``dkv_group_loop`` one dK/dV
+  program per KV head stores its query heads' tiles."""
   b, length, hq, e = 2, 128, 4, 32
   lay = batch_layout(12, b, 4, length, order, BIG)
   ks = jax.random.split(jax.random.PRNGKey(7), 4)
@@ -334,8 +336,8 @@ def test_dq_from_ds_matches_reference(order, hkv, dk_from_ds):
   k, v = (jax.random.normal(kk, (b, length, hkv, e)) for kk in ks[1:3])
   ct = jax.random.normal(ks[3], q.shape)
   blocks = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True,
-                               dk_from_ds=dk_from_ds)
-  assert blocks.takes_dk_from_ds == dk_from_ds
+                               dk_from_ds=dk_from_ds, dkv_group_loop=group_loop)
+  assert blocks.takes_dq_from_ds and blocks.takes_dk_from_ds == dk_from_ds
   ours = jax.jit(lambda *a: _loss_and_grads(
       lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks), *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay), q, k, v, ct)
@@ -389,14 +391,17 @@ def test_backward_lowers_to_triton_for_cuda():
   assert "tensor<1x4x64xf32>" in dq_call.split("->")[-1]     # delta [B, Hq, Lq]
 
 
+@pytest.mark.parametrize("group_loop", [False, True])
 @pytest.mark.parametrize("dk_from_ds", [False, True])
-def test_backward_from_ds_lowers_to_triton_for_cuda(dk_from_ds):
+def test_backward_from_ds_lowers_to_triton_for_cuda(dk_from_ds, group_loop):
   """With ``dq_from_ds`` the fwd+bwd lowers to three Triton calls for CUDA: the forward,
   dK/dV (which also returns the dS slots) and the dQ kernel that reads them; with
   ``dk_from_ds`` a fourth, the dK kernel over the same slots, and no float32 dK partials
-  (one call returns dK [B, Lk, Hkv, E] in bf16)."""
+  (one call returns dK [B, Lk, Hkv, E] in bf16); also with one dK/dV program per KV head
+  (``dkv_group_loop``, 4 query heads each)."""
   text = _backward_lowered_for_cuda(dataclasses.replace(
-      TILES, dq_from_ds=True, dkv_key_major=True, dk_from_ds=dk_from_ds))
+      TILES, dq_from_ds=True, dkv_key_major=True, dk_from_ds=dk_from_ds,
+      dkv_group_loop=group_loop))
   assert text.count("__gpu$xla.gpu.triton") == 3 + dk_from_ds
   assert "block_sparse_dq_from_ds" in text and "block_sparse_dkv" in text
   assert ("block_sparse_dk_from_ds" in text) == dk_from_ds
@@ -406,11 +411,10 @@ def test_backward_from_ds_lowers_to_triton_for_cuda(dk_from_ds):
     assert dk_call.split("->")[-1].strip().startswith("tensor<1x64x1x32xbf16>")
 
 
-@pytest.mark.parametrize("change", [dict(dkv_key_major=False), dict(dkv_splits=2),
-                                    dict(dkv_group_loop=True)])
+@pytest.mark.parametrize("change", [dict(dkv_key_major=False), dict(dkv_splits=2)])
 def test_dq_from_ds_applies_only_where_the_dkv_kernel_stores_ds(change):
-  """``dq_from_ds`` with a dK/dV kernel that cannot store dS (query-major, split, group
-  loop) lowers to the recomputing dQ kernel, and its plan has no dS slots."""
+  """``dq_from_ds`` with a dK/dV kernel that cannot store dS (query-major, split) lowers to
+  the recomputing dQ kernel, and its plan has no dS slots."""
   lay = _one_frame_layout()
   stores = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True)
   blocks = dataclasses.replace(stores, **change)

@@ -45,8 +45,8 @@ class BlockSizes:
   tile for the traffic of writing and reading dS. The dQ kernel then takes the dK/dV
   kernel's tiling and launch (``block_*_dq``, ``num_*_bwd`` unused) and delta = rowsum(o *
   dO) comes from XLA. It applies where that kernel can store dS: key-major, ``dkv_splits``
-  = 1, no ``dkv_group_loop`` (``takes_dq_from_ds``); elsewhere the dQ kernel recomputes, as
-  with False. Memory: B x Hq x (Lq / block_q_dkv) x (Lk / block_k_dkv) slots of
+  = 1 (``takes_dq_from_ds``; with ``dkv_group_loop`` each program stores its query heads'
+  tiles); elsewhere the dQ kernel recomputes, as with False. Memory: B x Hq x (Lq / block_q_dkv) x (Lk / block_k_dkv) slots of
   block_k_dkv x block_q_dkv values, during the backward.
   ``dk_from_ds`` (where ``takes_dq_from_ds``): dK, too, comes from the stored dS tiles, in
   its own kernel (grid over k tiles and KV heads: dK = sum of dS^T Q over the k tile's list
@@ -75,9 +75,8 @@ class BlockSizes:
   @property
   def takes_dq_from_ds(self) -> bool:
     """Whether the backward takes dQ from the dK/dV kernel's stored dS tiles: ``dq_from_ds``
-    with a dK/dV kernel that can store them (key-major, unsplit, no group loop)."""
-    return (self.dq_from_ds and self.dkv_key_major and self.dkv_splits == 1
-            and not self.dkv_group_loop)
+    with a dK/dV kernel that can store them (key-major, unsplit)."""
+    return self.dq_from_ds and self.dkv_key_major and self.dkv_splits == 1
 
   @property
   def takes_dk_from_ds(self) -> bool:

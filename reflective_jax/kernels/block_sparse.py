@@ -189,9 +189,9 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
                 lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool,
                 key_major: bool, group: int, store_ds: bool, dk_from_ds: bool = False):
   # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
-  # ``store_ds`` (key-major, one query head, no split): refs end with ds_ref [n_slots, bk,
-  # bq], and each tile's dS^T goes to the slot the list holds after its tiles
-  # (``plan._with_ds_slots``), for ``_dq_from_ds_kernel``.
+  # ``store_ds`` (key-major, no split): refs end with ds_ref [n_slots, bk, bq] ([group,
+  # n_slots, bk, bq] with ``group`` > 1), and each tile's dS^T goes to the slot the list
+  # holds after its tiles (``plan._with_ds_slots``), for ``_dq_from_ds_kernel``.
   # ``key_major``: scores and dP as [bk, bq] (k q^T, v dO^T), so every matmul has the key
   # tile as its M dimension and P^T, dS^T need no transpose; else [bq, bk] (q k^T).
   # ``group`` > 1: the query-side refs hold the ``group`` query heads of this program's KV
@@ -237,7 +237,9 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
     dv = dv + _dot(p.astype(do.dtype), dop, acc)
     dp = _dot(v, do, "nt") if key_major else _dot(do, v, "nt")
     ds = (p * (dp - per_query(delta))).astype(q.dtype)
-    if store_ds:
+    if store_ds and group > 1:
+      ds_ref[h, list_ref[t + 2 + n_tiles]] = ds
+    elif store_ds:
       ds_ref[list_ref[t + 2 + n_tiles]] = ds
     if not dk_from_ds:
       dk = dk + _dot(ds, qp, acc)
@@ -399,8 +401,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   part = jnp.float32 if g > 1 and not grouped else k.dtype
   n_slots = (lq // bq) * (lk // bk)            # one per tile pair: a bound on the active ones
   ds_out = ([], [])
-  if bs.takes_dq_from_ds:                      # dS^T slots of each query head
-    ds_out = ([pl.BlockSpec((None, None, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0))],
+  if bs.takes_dq_from_ds:                      # dS^T slots of each query head (of the group)
+    ds_out = ([pl.BlockSpec((None, qh, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0))],
               [jax.ShapeDtypeStruct((b, hq, n_slots, bk, bq), q.dtype)])
   dk_from_ds = bs.takes_dk_from_ds
   dkv_out = ([pl.BlockSpec((None, bk, None, ep), lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))]
