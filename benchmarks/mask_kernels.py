@@ -209,9 +209,9 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 # ``dk_from_ds`` at 8 warps; 32x128 16.2, 64x128 with 1 stage 14.2 (2 stages: out of shared
 # memory), 32x64 at 4 warps 15.7, 16x128 21.3 (these four left the sweep). Rounds 1-3's other
 # dK/dV members (group loop, 1 stage, 128x64, 64x32, 128x32, E split in two) lost to the
-# default of their day and left it too. Round 6: the group loop again, now that it stores
-# dS (each KV head's program sums dV over its 8 query heads: no float32 partials), and
-# 2 stages; the former default stays in the sweep.
+# default of their day and left it too. Round 6 (H100, 2026-12-25, run11-mask8.log): the group
+# loop again, now that it stores dS (each KV head's program sums dV over its 8 query heads:
+# no float32 partials), 14.5-15.7 ms, and 2 stages, 12.63 against 12.53 ms for the default.
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd", "dq_from_ds")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
