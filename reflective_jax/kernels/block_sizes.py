@@ -46,8 +46,9 @@ class BlockSizes:
   kernel's tiling and launch (``block_*_dq``, ``num_*_bwd`` unused) and delta = rowsum(o *
   dO) comes from XLA. It applies where that kernel can store dS: key-major, ``dkv_splits``
   = 1 (``takes_dq_from_ds``; with ``dkv_group_loop`` each program stores its query heads'
-  tiles); elsewhere the dQ kernel recomputes, as with False. Memory: B x Hq x (Lq / block_q_dkv) x (Lk / block_k_dkv) slots of
-  block_k_dkv x block_q_dkv values, during the backward.
+  tiles); elsewhere the dQ kernel recomputes, as with False. Memory: B x Hq x (Lq /
+  block_q_dkv) x (Lk / block_k_dkv) slots of block_k_dkv x block_q_dkv values, during the
+  backward.
   ``dk_from_ds`` (where ``takes_dq_from_ds``): dK, too, comes from the stored dS tiles, in
   its own kernel (grid over k tiles and KV heads: dK = sum of dS^T Q over the k tile's list
   and the KV head's query heads, so no float32 partials for GQA), and the dK/dV kernel

@@ -19,9 +19,9 @@ tiles; dQ = dS K, one matmul per tile); with ``BlockSizes.dk_from_ds`` (base's E
 too, comes from those tiles (``block_sparse_dk_from_ds``, grid over k tiles and KV heads,
 dK = sum of dS^T Q over its list and query heads) and the dK/dV kernel computes dV alone.
 Otherwise ``block_sparse_dq`` (grid over q tiles, same lists as the forward; it recomputes
-scores and dP and also writes delta) runs before ``block_sparse_dkv``. Inside a tile the exact mask is recomputed from the ranges
-(``bq + 2*bk`` ints), never read from a dense L x L array. Tile shapes:
-``kernels.block_sizes.BlockSizes``.
+scores and dP and also writes delta) runs before ``block_sparse_dkv``. Inside a tile the
+exact mask is recomputed from the ranges (``bq + 2*bk`` ints), never read from a dense
+L x L array. Tile shapes: ``kernels.block_sizes.BlockSizes``.
 
 Rows with no allowed key (PAD) get exact zeros and zero gradients. Not for TPU: the
 ``splash`` backend (``kernels.splash``) or ``xla``/``chunked`` run there.
@@ -187,7 +187,7 @@ def _dq_from_ds_kernel(list_ref, k_ref, ds_ref, dq_ref, *, scale: float, bk: int
 
 def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref, do_ref,
                 lse_ref, delta_ref, *refs, scale: float, bq: int, bk: int, split: bool,
-                key_major: bool, group: int, store_ds: bool, dk_from_ds: bool = False):
+                key_major: bool, group: int, store_ds: bool, dk_from_ds: bool):
   # With ``split``, refs = (q part, dO part, dK part, dV part): this program's slice of E.
   # ``store_ds`` (key-major, no split): refs end with ds_ref [n_slots, bk, bq] ([group,
   # n_slots, bk, bq] with ``group`` > 1), and each tile's dS^T goes to the slot the list
@@ -405,10 +405,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
     ds_out = ([pl.BlockSpec((None, qh, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0))],
               [jax.ShapeDtypeStruct((b, hq, n_slots, bk, bq), q.dtype)])
   dk_from_ds = bs.takes_dk_from_ds
-  dkv_out = ([pl.BlockSpec((None, bk, None, ep), lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))]
-             * (1 if dk_from_ds else 2),
-             [jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * (1 if dk_from_ds else 2))
-  *dkv, ds = pl.pallas_call(
+  n_grads = 1 if dk_from_ds else 2             # (dV) or (dK, dV)
+  outs = pl.pallas_call(
       functools.partial(_dkv_kernel, scale=cfg.scale, bq=bq, bk=bk, split=ns > 1,
                         key_major=bs.dkv_key_major, group=g if grouped else 1,
                         store_ds=bs.takes_dq_from_ds, dk_from_ds=dk_from_ds),
@@ -420,14 +418,15 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
           pl.BlockSpec((None, bk), lambda j, z, h: (z, j)),
           q_spec(e), kv_spec, kv_spec, q_spec(e), vec_spec, vec_spec,
       ] + ([q_spec(ep)] * 2 if ns > 1 else []),
-      out_specs=dkv_out[0] + ds_out[0],
-      out_shape=dkv_out[1] + ds_out[1],
+      out_specs=[pl.BlockSpec((None, bk, None, ep),
+                              lambda j, z, h: (z, j, head(h), lax.rem(h, ns)))] * n_grads
+                + ds_out[0],
+      out_shape=[jax.ShapeDtypeStruct((b, lk, out_heads, e), part)] * n_grads + ds_out[1],
       name="block_sparse_dkv",
       compiler_params=_params(*bs.dkv_launch),
       **launch,
   )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))
-  if not bs.takes_dq_from_ds:                  # no dS slots came back: the last is dV
-    dkv, ds = [*dkv, ds], None
+  dkv, ds = list(outs[:n_grads]), (outs[n_grads] if bs.takes_dq_from_ds else None)
   if dk_from_ds:
     # One program per (k tile, batch, KV head), summing over its query heads' dS tiles.
     gs = g if g > 1 else None
