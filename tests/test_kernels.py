@@ -413,17 +413,20 @@ def test_backward_from_ds_lowers_to_triton_for_cuda(dk_from_ds, group_loop):
 
 @pytest.mark.parametrize("change", [dict(dkv_key_major=False), dict(dkv_splits=2)])
 def test_dq_from_ds_applies_only_where_the_dkv_kernel_stores_ds(change):
-  """``dq_from_ds`` with a dK/dV kernel that cannot store dS (query-major, split) lowers to
-  the recomputing dQ kernel, and its plan has no dS slots."""
+  """``dq_from_ds`` (and ``dk_from_ds``) with a dK/dV kernel that cannot store dS
+  (query-major, split) lowers to the recomputing dQ kernel and dK in the dK/dV kernel,
+  and its plan has no dS slots."""
   lay = _one_frame_layout()
-  stores = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True)
+  stores = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True, dk_from_ds=True)
   blocks = dataclasses.replace(stores, **change)
   assert stores.takes_dq_from_ds and not blocks.takes_dq_from_ds
+  assert stores.takes_dk_from_ds and not blocks.takes_dk_from_ds
   made = plan.make_plan(lay, lay, blocks)
   assert plan.plan_fits(made, dataclasses.replace(blocks, dq_from_ds=False))
   assert not plan.plan_fits(made, stores)
   text = _backward_lowered_for_cuda(blocks)
   assert "block_sparse_dq" in text and "block_sparse_dq_from_ds" not in text
+  assert "block_sparse_dk_from_ds" not in text
 
 
 def test_errors_name_the_values():
