@@ -216,7 +216,15 @@ _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd", "dq_from_ds")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
                "dkv_key_major", "dkv_group_loop", "dk_from_ds")
+_DQ_DS_FIELDS = ("num_warps_dq_ds", "num_stages_dq_ds")
+_DK_DS_FIELDS = ("num_warps_dk_ds", "num_stages_dk_ds")
+# Each sweep's kernel and the fields it owns; the tuner's combination takes each kernel's
+# fields from its sweep's fastest.
+KERNEL_FIELDS = {"fwd": _FWD_FIELDS, "dq": _DQ_FIELDS, "dkv": _DKV_FIELDS,
+                 "dq_ds": _DQ_DS_FIELDS, "dk_ds": _DK_DS_FIELDS}
 _fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, stages)))
+_dq_ds = lambda warps, stages: dict(zip(_DQ_DS_FIELDS, (warps, stages)))
+_dk_ds = lambda warps, stages: dict(zip(_DK_DS_FIELDS, (warps, stages)))
 _dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages, False)))
 _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=False, dk=False: dict(
     zip(_DKV_FIELDS, (bq, bk, warps, stages, splits, key_major, group_loop, dk)))
@@ -252,7 +260,11 @@ SWEEPS = {
                   _dkv(64, 128, 8, stages=1, dk=True)],
           "dq": [_dq(64, 64, 4, stages=3), _dq(64, 64, 4, stages=1), _dq(128, 64, 8),
                  _dq(64, 128, 4), _dq(128, 64, 4), _dq(64, 32, 4, stages=3)],
-          "fwd": [_fwd(128, 128, 8), _fwd(128, 32, 8, stages=3), _fwd(64, 128, 4)]},
+          "fwd": [_fwd(128, 128, 8), _fwd(128, 32, 8, stages=3), _fwd(64, 128, 4)],
+          # The launches of the kernels that read the stored dS tiles (the default's: the
+          # dK/dV kernel's 4 warps, 3 stages).
+          "dq_ds": [_dq_ds(8, 3), _dq_ds(4, 4), _dq_ds(8, 4)],
+          "dk_ds": [_dk_ds(8, 3), _dk_ds(4, 4), _dk_ds(8, 4)]},
 }
 
 
@@ -265,11 +277,13 @@ def _fields(blocks, names) -> dict:
 
 
 def pinned_default(head_dim: int) -> "block_sparse.BlockSizes":
-  """``BlockSizes.for_head_dim`` with its dK/dV launch written out (``num_warps_dkv``,
-  ``num_stages_dkv``), so changing the dQ kernel's warps or stages leaves that kernel's."""
+  """``BlockSizes.for_head_dim`` with its launches that default to another kernel's written
+  out (dK/dV's ``num_warps_dkv``, ``num_stages_dkv``; the dS readers' ``*_dq_ds``,
+  ``*_dk_ds``), so changing one kernel's warps or stages leaves the others'."""
   base = block_sparse.BlockSizes.for_head_dim(head_dim)
-  warps, stages = base.dkv_launch
-  return dataclasses.replace(base, num_warps_dkv=warps, num_stages_dkv=stages)
+  (warps, stages), dq_ds, dk_ds = base.dkv_launch, base.dq_ds_launch, base.dk_ds_launch
+  return dataclasses.replace(base, num_warps_dkv=warps, num_stages_dkv=stages,
+                             **dict(zip(_DQ_DS_FIELDS, dq_ds)), **dict(zip(_DK_DS_FIELDS, dk_ds)))
 
 
 def candidates(head_dim: int) -> list[tuple[str, "block_sparse.BlockSizes"]]:
@@ -316,7 +330,9 @@ def tune(head_dim, args, log):
   fastest = lambda kinds, key: min((r for r in res if r[0] in kinds), key=key, default=None)
   best_f = min(res, key=lambda r: r[2])[1]
   best = cands[0][1]
-  for kind, names in (("dq", _DQ_FIELDS), ("dkv", _DKV_FIELDS)):
+  for kind, names in KERNEL_FIELDS.items():
+    if kind == "fwd":                  # the forward's fields: its own fastest, below
+      continue
     part = fastest({"default", kind}, lambda r: r[3])
     if part is not None:
       best = dataclasses.replace(best, **_fields(part[1], names))
@@ -499,7 +515,8 @@ def main(argv=None):
                  default=["pallas", "cudnn", "xla", "tokamax"])
   p.add_argument("--tune", action=argparse.BooleanOptionalAction, default=True)
   p.add_argument("--sweeps", type=lambda s: s.split(","), default=None,
-                 help="tune only these kernels' sweeps (of fwd,dq,dkv; default all)")
+                 help="tune only these kernels' sweeps (of fwd,dq,dkv,dq_ds,dk_ds; default "
+                      "all)")
   p.add_argument("--blocks", default="",
                  help="with --no-tune: time the pallas rows at these BlockSizes fields over the "
                       "defaults (e.g. 'block_q_dq=128,num_warps_bwd=8'), with rows at the "
@@ -517,8 +534,8 @@ def main(argv=None):
                  help="time (and tune at) this model config's training shape instead of the "
                       "synthetic frames; sets --ks, --head-dims, --heads, --kv-heads from it")
   args = p.parse_args(argv)
-  if set(args.sweeps or ()) - {"fwd", "dq", "dkv"}:
-    p.error(f"--sweeps {','.join(args.sweeps)}: valid names are fwd, dq, dkv")
+  if set(args.sweeps or ()) - set(KERNEL_FIELDS):
+    p.error(f"--sweeps {','.join(args.sweeps)}: valid names are {', '.join(KERNEL_FIELDS)}")
   if args.blocks and args.tune:
     p.error("--blocks times given block sizes instead of tuning: add --no-tune")
   try:

@@ -364,14 +364,15 @@ def test_gemm_shapes_counts_each_stream_of_a_training_example():
 
 
 def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
-  """With sweeps, the forward, dQ and dK/dV fields each come from their sweep's fastest
-  (the default competing in each), on top of the default; timings here are fakes keyed
-  by the fields."""
+  """With sweeps, the forward's, dQ's, dK/dV's and the dS readers' fields each come from
+  their sweep's fastest (the default competing in each), on top of the default; timings
+  here are fakes keyed by the fields."""
   import argparse  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   script = _load_script("mask_kernels")
   sweeps = script.SWEEPS[256]
-  best = {"fwd": sweeps["fwd"][-1], "dq": sweeps["dq"][2], "dkv": sweeps["dkv"][3]}
+  best = {"fwd": sweeps["fwd"][-1], "dq": sweeps["dq"][2], "dkv": sweeps["dkv"][3],
+          "dq_ds": sweeps["dq_ds"][1], "dk_ds": sweeps["dk_ds"][2]}
   matches = lambda c, fields: all(getattr(c, f) == v for f, v in fields.items())
   cost = lambda c, kind, fast, slow: fast if matches(c, best[kind]) else slow
 
@@ -379,7 +380,8 @@ def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
     del samples
     kind, c = fn
     fwd = cost(c, "fwd", 0.5, 1.0)
-    return fwd if kind == "fwd" else fwd + cost(c, "dq", 1.0, 3.0) + cost(c, "dkv", 1.0, 5.0)
+    return fwd if kind == "fwd" else (fwd + cost(c, "dq", 1.0, 3.0) + cost(c, "dkv", 1.0, 5.0)
+                                      + cost(c, "dq_ds", 0.1, 0.3) + cost(c, "dk_ds", 0.1, 0.2))
 
   monkeypatch.setattr(script, "make_fns", lambda fn, *_: (("fwd", fn.keywords["block_sizes"]),
                                                           ("fb", fn.keywords["block_sizes"])))
@@ -394,8 +396,7 @@ def test_mask_kernels_tune_takes_each_kernel_from_its_own_sweep(monkeypatch):
   for head_dim in script.SWEEPS:
     default = script.candidates(head_dim)[0][1]
     for kind, c in script.candidates(head_dim)[1:]:
-      others = [f for k, f in (("fwd", script._FWD_FIELDS), ("dq", script._DQ_FIELDS),
-                               ("dkv", script._DKV_FIELDS)) if k != kind]
+      others = [f for k, f in script.KERNEL_FIELDS.items() if k != kind]
       assert all(getattr(c, f) == getattr(default, f) for names in others for f in names)
       assert c != default, (head_dim, kind, c)       # every member changes something
   assert sum("E=256 [dkv]" in line for line in logged) == len(sweeps["dkv"])
@@ -412,7 +413,7 @@ def test_mask_kernels_tune_keeps_a_single_candidate_that_beats_the_combination(m
   # Every member is faster than the default in its own sweep, but any set of block sizes
   # that changes more than one kernel is slow: the combination loses.
   changed = lambda c: sum(any(getattr(c, f) != getattr(default, f) for f in names)
-                          for names in (script._FWD_FIELDS, script._DQ_FIELDS, script._DKV_FIELDS))
+                          for names in script.KERNEL_FIELDS.values())
   fake = lambda c: 9.0 if changed(c) > 1 else (1.0 if c == winner else 2.0 if changed(c) else 3.0)
   monkeypatch.setattr(script, "make_fns", lambda fn, *_: (fn.keywords["block_sizes"],) * 2)
   monkeypatch.setattr(script, "timeit", lambda c, *args, samples=5: fake(c))
@@ -465,7 +466,8 @@ def test_mask_kernels_sweeps_option_times_only_the_named_kernels(monkeypatch, ca
   assert timed == ["default"] + ["dkv"] * len(script.SWEEPS[256]["dkv"])
   with pytest.raises(SystemExit):
     script.main(["--sweeps", "dkv,bwd"])
-  assert "--sweeps dkv,bwd: valid names are fwd, dq, dkv" in capsys.readouterr().err
+  assert ("--sweeps dkv,bwd: valid names are fwd, dq, dkv, dq_ds, dk_ds"
+          in capsys.readouterr().err)
 
 
 def test_train_throughput_model_overrides_and_labels():

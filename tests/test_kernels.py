@@ -601,22 +601,31 @@ def test_decode_kernel_tiles_many_queries():
 def test_backward_kernels_launch_with_their_own_warps(monkeypatch):
   """dq launches with num_warps_bwd / num_stages_bwd, dK/dV with num_warps_dkv /
   num_stages_dkv where set; with float32 inputs dq runs one stage (its shared memory
-  would not fit otherwise). Traced only: the launch parameters are fixed at trace time."""
+  would not fit otherwise). The kernels that read the stored dS tiles take dK/dV's launch
+  unless their own fields are set. Traced only: the launch parameters are fixed at trace
+  time."""
   launched = []
   real = block_sparse._params
   monkeypatch.setattr(block_sparse, "_params", lambda w, s: launched.append((w, s)) or real(w, s))
   lay = batch_layout(4, 1, 2, 64, "range", SMALL)
   bf16 = dataclasses.replace(TILES, num_warps_bwd=4, num_stages_bwd=3)
+  ds = dataclasses.replace(bf16, dkv_key_major=True, dq_from_ds=True, dk_from_ds=True)
   for sizes, dtype, want in (
       (bf16, jnp.bfloat16, [(4, 3), (4, 3)]),
       (dataclasses.replace(bf16, num_warps_dkv=8, num_stages_dkv=1), jnp.bfloat16, [(4, 3), (8, 1)]),
-      (bf16, jnp.float32, [(4, 1), (4, 3)])):
+      (bf16, jnp.float32, [(4, 1), (4, 3)]),
+      # [fwd, dkv, dk from dS, dq from dS]
+      (dataclasses.replace(ds, num_warps_dkv=8), jnp.bfloat16, [(8, 3), (8, 3), (8, 3)]),
+      (dataclasses.replace(ds, num_warps_dk_ds=2, num_stages_dq_ds=4), jnp.bfloat16,
+       [(4, 3), (2, 3), (4, 4)]),
+      (dataclasses.replace(ds, num_stages_dk_ds=1, num_warps_dq_ds=8, dk_from_ds=False),
+       jnp.bfloat16, [(4, 3), (8, 3)])):
     q = jnp.ones((1, 64, 2, 16), dtype)
     kv = jnp.ones((1, 64, 1, 16), dtype)
     launched.clear()
     fn = lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=sizes).sum()
     jax.make_jaxpr(jax.grad(fn, argnums=(0, 1, 2)))(q, kv, kv)
-    assert launched[1:] == want          # [fwd, dq, dkv]
+    assert launched[1:] == want          # [fwd, dq, dkv], or as above with dS tiles
 
 
 def test_checkpoint_names_are_the_kernels():

@@ -53,6 +53,9 @@ class BlockSizes:
   its own kernel (grid over k tiles and KV heads: dK = sum of dS^T Q over the k tile's list
   and the KV head's query heads, so no float32 partials for GQA), and the dK/dV kernel
   keeps one float32 accumulator (dV) instead of two, for one matmul a tile pair less.
+  ``num_warps_dq_ds`` / ``num_stages_dq_ds`` and ``num_warps_dk_ds`` / ``num_stages_dk_ds``
+  (0 = the dK/dV kernel's launch) launch the two kernels that read the stored dS tiles
+  (dQ, and dK with ``dk_from_ds``).
   """
   block_q: int = 128
   block_k: int = 64
@@ -72,6 +75,10 @@ class BlockSizes:
   fwd_key_splits: int = 1
   dq_from_ds: bool = False
   dk_from_ds: bool = False
+  num_warps_dq_ds: int = 0
+  num_stages_dq_ds: int = 0
+  num_warps_dk_ds: int = 0
+  num_stages_dk_ds: int = 0
 
   @property
   def takes_dq_from_ds(self) -> bool:
@@ -141,6 +148,18 @@ class BlockSizes:
   def dkv_launch(self) -> tuple[int, int]:
     """(warps, stages) of the dK/dV kernel."""
     return self.num_warps_dkv or self.num_warps_bwd, self.num_stages_dkv or self.num_stages_bwd
+
+  @property
+  def dq_ds_launch(self) -> tuple[int, int]:
+    """(warps, stages) of the kernel that takes dQ from the stored dS tiles."""
+    warps, stages = self.dkv_launch
+    return self.num_warps_dq_ds or warps, self.num_stages_dq_ds or stages
+
+  @property
+  def dk_ds_launch(self) -> tuple[int, int]:
+    """(warps, stages) of the kernel that takes dK from the stored dS tiles."""
+    warps, stages = self.dkv_launch
+    return self.num_warps_dk_ds or warps, self.num_stages_dk_ds or stages
 
   @property
   def q_multiple(self) -> int:

@@ -441,7 +441,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
         out_specs=pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h, 0)),
         out_shape=jax.ShapeDtypeStruct(k.shape, k.dtype),
         name="block_sparse_dk_from_ds",
-        compiler_params=_params(*bs.dkv_launch),
+        compiler_params=_params(*bs.dk_ds_launch),
         **launch,
     )(cols, q, ds)] + dkv
   dk, dv = dkv
@@ -461,7 +461,7 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
         out_specs=pl.BlockSpec((None, bq, None, e), lambda i, z, h: (z, i, h, 0)),
         out_shape=jax.ShapeDtypeStruct(q.shape, q.dtype),
         name="block_sparse_dq_from_ds",
-        compiler_params=_params(*bs.dkv_launch),
+        compiler_params=_params(*bs.dq_ds_launch),
         **launch,
     )(dq_rows, k, ds)
   return dq, dk, dv
