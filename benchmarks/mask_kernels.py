@@ -217,14 +217,14 @@ _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd", "dq
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
                "dkv_key_major", "dkv_group_loop", "dk_from_ds")
 _DQ_DS_FIELDS = ("num_warps_dq_ds", "num_stages_dq_ds")
-_DK_DS_FIELDS = ("num_warps_dk_ds", "num_stages_dk_ds")
+_DK_DS_FIELDS = ("num_warps_dk_ds", "num_stages_dk_ds", "dk_ds_head_splits")
 # Each sweep's kernel and the fields it owns; the tuner's combination takes each kernel's
 # fields from its sweep's fastest.
 KERNEL_FIELDS = {"fwd": _FWD_FIELDS, "dq": _DQ_FIELDS, "dkv": _DKV_FIELDS,
                  "dq_ds": _DQ_DS_FIELDS, "dk_ds": _DK_DS_FIELDS}
 _fwd = lambda bq, bk, warps, stages=2: dict(zip(_FWD_FIELDS, (bq, bk, warps, stages)))
 _dq_ds = lambda warps, stages: dict(zip(_DQ_DS_FIELDS, (warps, stages)))
-_dk_ds = lambda warps, stages: dict(zip(_DK_DS_FIELDS, (warps, stages)))
+_dk_ds = lambda warps, stages, splits=1: dict(zip(_DK_DS_FIELDS, (warps, stages, splits)))
 _dq = lambda bq, bk, warps, stages=2: dict(zip(_DQ_FIELDS, (bq, bk, warps, stages, False)))
 _dkv = lambda bq, bk, warps, stages=2, splits=1, key_major=True, group_loop=False, dk=False: dict(
     zip(_DKV_FIELDS, (bq, bk, warps, stages, splits, key_major, group_loop, dk)))
@@ -262,9 +262,11 @@ SWEEPS = {
                  _dq(64, 128, 4), _dq(128, 64, 4), _dq(64, 32, 4, stages=3)],
           "fwd": [_fwd(128, 128, 8), _fwd(128, 32, 8, stages=3), _fwd(64, 128, 4)],
           # The launches of the kernels that read the stored dS tiles (the default's: the
-          # dK/dV kernel's 4 warps, 3 stages).
+          # dK/dV kernel's 4 warps, 3 stages), and the dK one's query heads split over 2
+          # or 4 programs (its grid at base: 130 k tiles x 4 examples x 1 KV head).
           "dq_ds": [_dq_ds(8, 3), _dq_ds(4, 4), _dq_ds(8, 4)],
-          "dk_ds": [_dk_ds(8, 3), _dk_ds(4, 4), _dk_ds(8, 4)]},
+          "dk_ds": [_dk_ds(8, 3), _dk_ds(4, 4), _dk_ds(8, 4), _dk_ds(4, 3, splits=2),
+                    _dk_ds(4, 3, splits=4)]},
 }
 
 

@@ -346,6 +346,28 @@ def test_dq_from_ds_matches_reference(order, hkv, dk_from_ds, group_loop):
   np.testing.assert_array_equal(np.asarray(ours[1][0])[np.asarray(lay[1] == R.PAD)], 0.0)
 
 
+@pytest.mark.parametrize("hkv,splits", [(1, 2), (1, 4), (2, 2), (4, 2)])
+def test_dk_from_ds_head_splits_match_reference(hkv, splits):
+  """``dk_ds_head_splits``: the dK-from-dS kernel's programs each over a share of a KV
+  head's query heads, their float32 partials summed, give the reference's dK (f32; MQA in
+  halves and quarters, GQA 2:1 in halves; MHA, where 2 does not divide its 1 query head
+  per KV head, one program as without)."""
+  b, length, hq, e = 2, 128, 4, 32
+  lay = batch_layout(12, b, 4, length, "model", BIG)
+  ks = jax.random.split(jax.random.PRNGKey(11), 4)
+  q = jax.random.normal(ks[0], (b, length, hq, e))
+  k, v = (jax.random.normal(kk, (b, length, hkv, e)) for kk in ks[1:3])
+  ct = jax.random.normal(ks[3], q.shape)
+  blocks = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True, dk_from_ds=True,
+                               dk_ds_head_splits=splits)
+  assert blocks.dk_ds_splits(hq // hkv) == (splits if hkv < hq else 1)
+  ours = jax.jit(lambda *a: _loss_and_grads(
+      lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks), *a))(q, k, v, ct)
+  ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay), q, k, v, ct)
+  for got, want in zip((ours[0], *ours[1]), (ref[0], *ref[1])):
+    np.testing.assert_allclose(got, want, atol=2e-5, rtol=2e-5)
+
+
 def _one_frame_layout():
   """(frame ids, roles) [1, 64]: one frame of 64 OBS tokens."""
   return jnp.zeros((1, 64), jnp.int32), jnp.full((1, 64), int(R.OBS), jnp.int32)
@@ -409,6 +431,17 @@ def test_backward_from_ds_lowers_to_triton_for_cuda(dk_from_ds, group_loop):
     dk_call = next(line for line in text.splitlines()
                    if "__gpu$xla.gpu.triton" in line and "block_sparse_dk_from_ds" in line)
     assert dk_call.split("->")[-1].strip().startswith("tensor<1x64x1x32xbf16>")
+
+
+def test_dk_from_ds_head_splits_lower_to_float32_partials():
+  """With ``dk_ds_head_splits`` = 2 the dK-from-dS call has twice the programs along its
+  head axis and returns float32 partials [B, Lk, Hkv x 2, E], summed after it."""
+  text = _backward_lowered_for_cuda(dataclasses.replace(
+      TILES, dq_from_ds=True, dkv_key_major=True, dk_from_ds=True, dk_ds_head_splits=2))
+  dk_call = next(line for line in text.splitlines()
+                 if "__gpu$xla.gpu.triton" in line and "block_sparse_dk_from_ds" in line)
+  assert dk_call.split("->")[-1].strip().startswith("tensor<1x64x2x32xf32>")
+  assert "grid_x = 4 : i32, grid_y = 1 : i32, grid_z = 2 : i32" in dk_call
 
 
 @pytest.mark.parametrize("change", [dict(dkv_key_major=False), dict(dkv_splits=2)])

@@ -55,7 +55,10 @@ class BlockSizes:
   keeps one float32 accumulator (dV) instead of two, for one matmul a tile pair less.
   ``num_warps_dq_ds`` / ``num_stages_dq_ds`` and ``num_warps_dk_ds`` / ``num_stages_dk_ds``
   (0 = the dK/dV kernel's launch) launch the two kernels that read the stored dS tiles
-  (dQ, and dK with ``dk_from_ds``).
+  (dQ, and dK with ``dk_from_ds``). ``dk_ds_head_splits`` = S > 1 gives each (k tile, KV
+  head) of that dK kernel S programs, each over an even share of the KV head's query heads,
+  whose float32 partials XLA sums (S times the programs, for a grid too small for the GPU),
+  where S divides the query heads per KV head; else 1 program.
   """
   block_q: int = 128
   block_k: int = 64
@@ -79,6 +82,7 @@ class BlockSizes:
   num_stages_dq_ds: int = 0
   num_warps_dk_ds: int = 0
   num_stages_dk_ds: int = 0
+  dk_ds_head_splits: int = 1
 
   @property
   def takes_dq_from_ds(self) -> bool:
@@ -160,6 +164,11 @@ class BlockSizes:
     """(warps, stages) of the kernel that takes dK from the stored dS tiles."""
     warps, stages = self.dkv_launch
     return self.num_warps_dk_ds or warps, self.num_stages_dk_ds or stages
+
+  def dk_ds_splits(self, groups: int) -> int:
+    """The programs per (k tile, KV head) of the dK-from-dS kernel for ``groups`` query
+    heads per KV head: ``dk_ds_head_splits`` where it divides ``groups``, else 1."""
+    return self.dk_ds_head_splits if groups % self.dk_ds_head_splits == 0 else 1
 
   @property
   def q_multiple(self) -> int:

@@ -262,8 +262,9 @@ def _dkv_kernel(list_ref, k_end_ref, q_start_ref, q_end_ref, q_ref, k_ref, v_ref
 
 def _dk_from_ds_kernel(list_ref, q_ref, ds_ref, dk_ref, *, scale: float, bq: int, group: int):
   # dK of a [bk] key tile as the sum over its list (the dK/dV kernel's, with its dS slots)
-  # and over the ``group`` query heads of its KV head of dS^T_ij Q_i: one matmul per tile
-  # pair and head, the dS^T tile [bk, bq] read from the slot the dK/dV kernel stored it in.
+  # and over the ``group`` query heads of its KV head (or of its share of them, with
+  # ``dk_ds_head_splits``) of dS^T_ij Q_i: one matmul per tile pair and head, the dS^T
+  # tile [bk, bq] read from the slot the dK/dV kernel stored it in.
   # group > 1: q [Lq, group, E], dS slots [group, n_slots, bk, bq]; 1: [Lq, E], [n_slots, bk, bq].
   n_tiles = (list_ref.shape[0] - 2) // 2
   q_of = (lambda h, r: q_ref[r, h, :]) if group > 1 else (lambda h, r: q_ref[r, :])
@@ -428,22 +429,30 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
   )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))
   dkv, ds = list(outs[:n_grads]), (outs[n_grads] if bs.takes_dq_from_ds else None)
   if dk_from_ds:
-    # One program per (k tile, batch, KV head), summing over its query heads' dS tiles.
-    gs = g if g > 1 else None
-    dkv = [pl.pallas_call(
-        functools.partial(_dk_from_ds_kernel, scale=cfg.scale, bq=bq, group=g),
-        grid=(lk // bk, b, hkv),
+    # One program per (k tile, batch, KV head, share of its query heads), summing over its
+    # query heads' dS tiles; grid axis 2 counts (KV head, share) pairs, h = kv * S + share,
+    # so share h's query heads are the h-th block of g / S along q's head axis.
+    splits = bs.dk_ds_splits(g)
+    gp = g // splits
+    gs = gp if gp > 1 else None
+    dk = pl.pallas_call(
+        functools.partial(_dk_from_ds_kernel, scale=cfg.scale, bq=bq, group=gp),
+        grid=(lk // bk, b, hkv * splits),
         in_specs=[
             pl.BlockSpec((None, None, cols.shape[-1]), lambda j, z, h: (z, j, 0)),
             pl.BlockSpec((None, lq, gs, e), lambda j, z, h: (z, 0, h, 0)),
             pl.BlockSpec((None, gs, n_slots, bk, bq), lambda j, z, h: (z, h, 0, 0, 0)),
         ],
         out_specs=pl.BlockSpec((None, bk, None, e), lambda j, z, h: (z, j, h, 0)),
-        out_shape=jax.ShapeDtypeStruct(k.shape, k.dtype),
+        out_shape=jax.ShapeDtypeStruct((b, lk, hkv * splits, e),
+                                       jnp.float32 if splits > 1 else k.dtype),
         name="block_sparse_dk_from_ds",
         compiler_params=_params(*bs.dk_ds_launch),
         **launch,
-    )(cols, q, ds)] + dkv
+    )(cols, q, ds)
+    if splits > 1:
+      dk = dk.reshape(b, lk, hkv, splits, e).sum(3).astype(k.dtype)
+    dkv = [dk] + dkv
   dk, dv = dkv
   if g > 1 and not grouped:
     dk = dk if dk_from_ds else dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
