@@ -212,6 +212,10 @@ def inputs(batch, length, heads, kv_heads, head_dim, seed=0):
 # default of their day and left it too. Round 6 (H100, 2026-12-25, run11-mask8.log): the group
 # loop again, now that it stores dS (each KV head's program sums dV over its 8 query heads:
 # no float32 partials), 14.5-15.7 ms, and 2 stages, 12.63 against 12.53 ms for the default.
+# Round 7 (H100, 2026-12-25, run12-mask8.log): the dS readers' own launches and the dK one's
+# query heads over S programs; S = 4 won the final round, 12.08 against 12.47 ms for S = 1
+# (S = 2: 12.20), and became the default; 8 warps or 4 stages for either reader (S = 1) took
+# 12.35-12.42 ms in the sweep, against 12.41 for the default there.
 _FWD_FIELDS = ("block_q", "block_k", "num_warps", "num_stages")
 _DQ_FIELDS = ("block_q_dq", "block_k_dq", "num_warps_bwd", "num_stages_bwd", "dq_from_ds")
 _DKV_FIELDS = ("block_q_dkv", "block_k_dkv", "num_warps_dkv", "num_stages_dkv", "dkv_splits",
@@ -262,11 +266,11 @@ SWEEPS = {
                  _dq(64, 128, 4), _dq(128, 64, 4), _dq(64, 32, 4, stages=3)],
           "fwd": [_fwd(128, 128, 8), _fwd(128, 32, 8, stages=3), _fwd(64, 128, 4)],
           # The launches of the kernels that read the stored dS tiles (the default's: the
-          # dK/dV kernel's 4 warps, 3 stages), and the dK one's query heads split over 2
-          # or 4 programs (its grid at base: 130 k tiles x 4 examples x 1 KV head).
+          # dK/dV kernel's 4 warps, 3 stages), and the dK one's query heads over S programs
+          # (its grid at base: 130 k tiles x 4 examples x S; the default's S = 4).
           "dq_ds": [_dq_ds(8, 3), _dq_ds(4, 4), _dq_ds(8, 4)],
-          "dk_ds": [_dk_ds(8, 3), _dk_ds(4, 4), _dk_ds(8, 4), _dk_ds(4, 3, splits=2),
-                    _dk_ds(4, 3, splits=4)]},
+          "dk_ds": [_dk_ds(4, 3, splits=1), _dk_ds(4, 3, splits=2), _dk_ds(4, 3, splits=8),
+                    _dk_ds(8, 3, splits=4), _dk_ds(4, 4, splits=4)]},
 }
 
 

@@ -118,11 +118,13 @@ class BlockSizes:
     # 23.4 ms for the earlier default (query-major 32x32 dK/dV tiles, 4 warps; dq 32x64).
     # dK from the dS tiles too (``dk_from_ds``), with the dK/dV kernel's one accumulator at
     # 4 warps: 12.47 against 14.97 ms for 8 warps and dK in that kernel (one H100,
-    # 2026-12-25; at E=128 ``dk_from_ds`` lost, 1.20 against 1.05 ms).
+    # 2026-12-25; at E=128 ``dk_from_ds`` lost, 1.20 against 1.05 ms). That dK kernel's
+    # 8 query heads over 4 programs (``dk_ds_head_splits``): 12.08 against 12.47 ms (one
+    # H100, 2026-12-25).
     return cls(block_q=128, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                block_k_dkv=64, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2,
                num_warps_dkv=4, num_stages_dkv=3, dkv_key_major=True, dq_from_ds=True,
-               dk_from_ds=True)
+               dk_from_ds=True, dk_ds_head_splits=4)
 
   @classmethod
   def parse(cls, text: str, defaults: "BlockSizes | None" = None) -> "BlockSizes":
