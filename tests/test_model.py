@@ -1063,14 +1063,11 @@ def test_attention_saveable_remat_runs_the_kernel_forward_once(params):
   XLA's dead-code elimination the gradient runs the forward kernel once per layer
   (nothing_saveable: twice, the recomputation), with the same gradients;
   'attention_q_saveable' keeps the kernel's queries too, so the gradient has fewer
-  matmuls (no query projection recomputed), 'attention_q_stream_saveable' the streams
-  after each attention too (no output projection recomputed) and 'attention_mlp_saveable'
-  the MLPs' gate and up projections as well (fewer than either); other backends refuse
-  these policies."""
+  matmuls (no query projection recomputed), and 'attention_mlp_saveable' the MLPs' gate
+  and up projections as well (fewer still); other backends refuse all three policies."""
   batch = _packed_batch(CFG, _episode(CFG, K + 1), 1)
   grads, fwd_loops, dots = {}, {}, {}
-  named = ("attention_saveable", "attention_q_saveable", "attention_q_stream_saveable",
-           "attention_mlp_saveable")
+  named = ("attention_saveable", "attention_q_saveable", "attention_mlp_saveable")
   for pol in ("nothing_saveable", *named):
     cfg = CFG.replace(remat=True, attention="pallas", remat_policy=pol)
     fn = jax.jit(jax.grad(lambda p, c=cfg: policy.loss(c, p, batch, jax.random.key(4))[0]))
@@ -1083,9 +1080,7 @@ def test_attention_saveable_remat_runs_the_kernel_forward_once(params):
   assert fwd_loops["nothing_saveable"] == 2 * fwd_loops["attention_saveable"] > 0, fwd_loops
   assert fwd_loops["attention_q_saveable"] == fwd_loops["attention_saveable"], fwd_loops
   assert fwd_loops["attention_mlp_saveable"] == fwd_loops["attention_saveable"], fwd_loops
-  assert fwd_loops["attention_q_stream_saveable"] == fwd_loops["attention_saveable"], fwd_loops
   assert dots["attention_mlp_saveable"] < dots["attention_q_saveable"] < dots["attention_saveable"], dots
-  assert dots["attention_q_stream_saveable"] < dots["attention_q_saveable"], dots
   for pol in named:
     for g, r in zip(jax.tree.leaves(grads[pol]), jax.tree.leaves(grads["nothing_saveable"])):
       np.testing.assert_allclose(g, r, atol=1e-6, rtol=1e-5)

@@ -36,23 +36,16 @@ ATTENTION_SITES: tuple[str, ...] = ("packed", "advance", "act")
 # backward does not recompute the query projection either (``attention="pallas"`` only);
 # "attention_mlp_saveable": those and each decoder MLP's gate and up projections
 # (``MLP_GATE_UP``), so the backward recomputes no GEMM of the MLP (at base's training
-# shape 2.2 GB a layer: more memory than one 80 GB card has beside the train state);
-# "attention_q_stream_saveable": attention_q_saveable's and each decoder layer's residual
-# streams after its attention (``ATTENTION_STREAM``), so the backward recomputes neither the
-# attention's output projection nor the add (at base's shape 65 MB a layer).
+# shape 2.2 GB a layer: more memory than one 80 GB card has beside the train state).
 REMAT_POLICIES: tuple[str, ...] = ("nothing_saveable", "attention_saveable",
-                                   "attention_q_saveable", "attention_q_stream_saveable",
-                                   "attention_mlp_saveable",
+                                   "attention_q_saveable", "attention_mlp_saveable",
                                    "dots_with_no_batch_dims_saveable", "dots_saveable",
                                    "everything_saveable")
 ATTENTION_RESIDUAL = "attention_residual"   # checkpoint_name of the kernel's residuals
 ATTENTION_QUERY = "attention_query"         # checkpoint_name of the kernel's queries
 MLP_GATE_UP = "mlp_gate_up"                 # checkpoint_name of a decoder MLP's gate, up
-ATTENTION_STREAM = "attention_stream"       # checkpoint_name of a layer's streams after attention
 _NAMED_POLICIES = {"attention_saveable": (ATTENTION_RESIDUAL,),
                    "attention_q_saveable": (ATTENTION_RESIDUAL, ATTENTION_QUERY),
-                   "attention_q_stream_saveable": (ATTENTION_RESIDUAL, ATTENTION_QUERY,
-                                                   ATTENTION_STREAM),
                    "attention_mlp_saveable": (ATTENTION_RESIDUAL, ATTENTION_QUERY, MLP_GATE_UP)}
 
 

@@ -26,7 +26,7 @@ from reflective_jax import array_typing as at
 from reflective_jax.kernels import decode as decode_kernel
 from reflective_jax.model import attention
 from reflective_jax.model import params as P
-from reflective_jax.model.configs import ATTENTION_STREAM, MLP_GATE_UP, ModelConfig
+from reflective_jax.model.configs import MLP_GATE_UP, ModelConfig
 
 
 class Tokens(NamedTuple):
@@ -230,11 +230,10 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   lp = 0 if xp is None else xp.shape[1]
   if xp is not None:
     xp = xp + jnp.einsum("BLHE,HED->BLD", out[:, :lp], p["vlm"]["o"].astype(dtype))
-    xp = checkpoint_name(xp, ATTENTION_STREAM)   # kept by "attention_q_stream_saveable"
     xp = xp + _geglu(p["vlm"], rms_norm(xp, p["vlm"]["mlp_norm"]), dtype)
   if xq is not None:
     attn_q = jnp.einsum("BLHE,HED->BLD", out[:, lp:], p["expert"]["o"].astype(dtype))
-    xq = checkpoint_name(xq + (gates["attn"] * attn_q).astype(xq.dtype), ATTENTION_STREAM)
+    xq = xq + (gates["attn"] * attn_q).astype(xq.dtype)
     hq, gate = ada_apply(xq, _layer_modulation(p, cond, mod, "mlp"))
     xq = xq + (gate * _geglu(p["expert"], hq, dtype)).astype(xq.dtype)
   return xp, xq, new_prefix_kv
