@@ -17,7 +17,12 @@ With ``--hlo`` (an XLA dump, ``XLA_FLAGS=--xla_dump_to=DIR``: the largest
 listed too: a kernel event names its HLO op (``args.hlo_op``), so a cuBLAS kernel is traced
 back to its shapes and to the JAX source line in the instruction's metadata.
 
-  python benchmarks/profile_summary.py TRACE_DIR [--steps N] [--top 20] [--hlo DUMP_DIR]
+With ``--copies N``, the N costliest places of the copy kernels (``kind_of`` "copy"): each
+by (kernel, the HLO op its event names, the kernel before it and after it on its lane), so
+a copy inside a command buffer (a CUDA graph, whose kernels all name the buffer) is still
+told apart by its neighbours; and, with ``--hlo``, the dump's ``copy`` instructions by shape.
+
+  python benchmarks/profile_summary.py TRACE_DIR [--steps N] [--top 20] [--hlo DUMP_DIR] [--copies N]
 """
 
 from __future__ import annotations
@@ -190,6 +195,57 @@ def idle_markdown(idle: Idle, steps: int = 1) -> str:
   return "\n".join(lines)
 
 
+@dataclasses.dataclass(frozen=True)
+class CopyPlace:
+  """Where copy kernels ran: kernel name, its event's HLO op, the kernels before and after it."""
+  name: str
+  hlo_op: str
+  before: str
+  after: str
+
+
+def copy_places(events: list[dict], lanes: set[tuple[int, int]]
+                ) -> list[tuple[CopyPlace, int, float]]:
+  """[(place, count, total us)] of the copy kernels on ``lanes``, costliest first."""
+  per_lane = collections.defaultdict(list)
+  for e in _lane_events(events, lanes):
+    per_lane[(e["pid"], e.get("tid"))].append(e)
+  count, total = collections.Counter(), collections.Counter()
+  for lane_events in per_lane.values():
+    lane_events.sort(key=lambda e: float(e["ts"]))
+    for i, e in enumerate(lane_events):
+      if kind_of(e["name"]) != "copy":
+        continue
+      place = CopyPlace(e["name"], (e.get("args") or {}).get("hlo_op", "-"),
+                        lane_events[i - 1]["name"] if i else "-",
+                        lane_events[i + 1]["name"] if i + 1 < len(lane_events) else "-")
+      count[place] += 1
+      total[place] += float(e.get("dur", 0.0))
+  return [(p, count[p], t) for p, t in total.most_common()]
+
+
+def hlo_copies(text: str) -> list[tuple[str, int]]:
+  """[(result shape, count)] of the ``copy`` instructions in an HLO dump, most first."""
+  shapes = collections.Counter(
+      m.group(1) for m in re.finditer(r"^\s*(?:ROOT )?%?\S+ = (\S+) copy\(", text, re.M))
+  return shapes.most_common()
+
+
+def copies_markdown(places: list[tuple[CopyPlace, int, float]], steps: int = 1, top: int = 20,
+                    copies: list[tuple[str, int]] | None = None) -> str:
+  """The ``top`` places of ``copy_places`` (times per step); with ``copies``
+  (``hlo_copies``), the dump's copy instructions too."""
+  cut = lambda n: f"`{n if len(n) <= 50 else n[:47] + '...'}`"
+  lines = [f"| copy kernel (top {top} places) | HLO op | before | after | calls / step | ms / step |",
+           "|---|---|---|---|---:|---:|"]
+  lines += [f"| {cut(p.name)} | {cut(p.hlo_op)} | {cut(p.before)} | {cut(p.after)} | "
+            f"{n / steps:.1f} | {t / steps / 1e3:.3f} |" for p, n, t in places[:top]]
+  if copies is not None:
+    lines += ["", "| `copy` instructions in the dump (result shape) | count |", "|---|---:|"]
+    lines += [f"| `{shape}` | {n} |" for shape, n in copies] or ["| (none) | 0 |"]
+  return "\n".join(lines)
+
+
 def hlo_dump_flags(path: str) -> str:
   """XLA_FLAGS that dump, under ``path``, the optimized HLO of every jitted function named
   ``step`` (XLA module ``jit_step``): the files ``--hlo`` and ``newest_hlo_dump`` read. XLA
@@ -311,16 +367,23 @@ def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str 
   return "\n".join(lines)
 
 
-def summarize(path: str, steps: int = 1, top: int = 20, hlo_path: str | None = None) -> str:
-  """``markdown`` of the trace under ``path``; with ``hlo_path``, of its HLO dump too."""
+def summarize(path: str, steps: int = 1, top: int = 20, hlo_path: str | None = None,
+              copies: int = 0) -> str:
+  """``markdown`` of the trace under ``path``; with ``hlo_path``, of its HLO dump too; with
+  ``copies`` > 0, ``copies_markdown`` of that many places after it."""
   events = load_events(path)
   ops, lanes, label = _lane_ops(events)
-  hlo = None
+  hlo = text = None
   if hlo_path:
     with open(find_hlo(hlo_path)) as f:
-      hlo = hlo_instructions(f.read())
+      text = f.read()
+    hlo = hlo_instructions(text)
   idle = idle_markdown(idle_gaps(events, lanes), steps) if label == "device" else ""
-  return markdown(ops, steps, top, label, hlo) + ("\n\n" + idle if idle else "")
+  out = markdown(ops, steps, top, label, hlo) + ("\n\n" + idle if idle else "")
+  if copies > 0:
+    out += "\n\n" + copies_markdown(copy_places(events, lanes), steps, copies,
+                                     None if text is None else hlo_copies(text))
+  return out
 
 
 def main(argv=None) -> None:
@@ -329,8 +392,10 @@ def main(argv=None) -> None:
   ap.add_argument("--steps", type=int, default=1, help="steps inside the trace (times are per step)")
   ap.add_argument("--top", type=int, default=20)
   ap.add_argument("--hlo", default="", help="an XLA dump directory (or after_optimizations file)")
+  ap.add_argument("--copies", type=int, default=0,
+                  help="also list this many places of the copy kernels (0: none)")
   args = ap.parse_args(argv)
-  print(summarize(args.trace, args.steps, args.top, args.hlo or None))
+  print(summarize(args.trace, args.steps, args.top, args.hlo or None, args.copies))
 
 
 if __name__ == "__main__":

@@ -121,6 +121,38 @@ def test_profile_summary_traces_a_kernel_back_to_its_hlo_shapes(tmp_path):
   assert "| `loop_fusion` | (not in the dump) |" in md
 
 
+def test_profile_summary_places_copy_kernels_by_their_neighbours(tmp_path):
+  """``--copies``: copy kernels inside one command buffer are told apart by the kernels
+  around them; the dump's copy instructions are counted by shape."""
+  import gzip
+  import json
+  ps = _load_script("profile_summary")
+  meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+          {"ph": "M", "name": "thread_name", "pid": 1, "tid": 7, "args": {"name": "Stream #7"}}]
+  x = lambda name, ts, dur, op="command_buffer_3": {"ph": "X", "pid": 1, "tid": 7, "name": name,
+                                                     "ts": ts, "dur": dur, "args": {"hlo_op": op}}
+  events = meta + [x("block_sparse_fwd", 0, 100), x("memcpy128", 100, 30), x("gemm_a", 130, 50),
+                   x("memcpy128", 180, 10), x("block_sparse_fwd", 190, 100),
+                   x("memcpy128", 290, 30), x("gemm_a", 320, 50)]
+  path = tmp_path / "perfetto_trace.json.gz"
+  with gzip.open(path, "wt") as f:
+    json.dump({"traceEvents": events}, f)
+  lanes, _ = ps.device_lanes(events)
+  places = ps.copy_places(events, lanes)
+  assert places[0] == (ps.CopyPlace("memcpy128", "command_buffer_3", "block_sparse_fwd", "gemm_a"), 2, 60.0)
+  assert places[1] == (ps.CopyPlace("memcpy128", "command_buffer_3", "gemm_a", "block_sparse_fwd"), 1, 10.0)
+  hlo = "\n".join(["ENTRY %main {", "  %p = bf16[18,4,8]{2,1,0} parameter(0)",
+                   "  %copy.1 = bf16[18,4,8]{2,1,0} copy(%p)",
+                   "  ROOT %copy.2 = bf16[18,4,8]{2,1,0} copy(%copy.1)", "}"])
+  (tmp_path / "m.jit_step.sm_9.0_gpu_after_optimizations.txt").write_text(hlo)
+  assert ps.hlo_copies(hlo) == [("bf16[18,4,8]{2,1,0}", 2)]
+  md = ps.summarize(str(path), steps=2, hlo_path=str(tmp_path), copies=5)
+  assert ("| `memcpy128` | `command_buffer_3` | `block_sparse_fwd` | `gemm_a` | 1.0 | 0.030 |"
+          in md)
+  assert "| `bf16[18,4,8]{2,1,0}` | 2 |" in md
+  assert "copy kernel" not in ps.summarize(str(path), steps=2)
+
+
 def test_peak_memory_gib_takes_the_largest_device_peak_and_none_without_statistics():
   class Dev:
     def __init__(self, stats):
