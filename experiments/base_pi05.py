@@ -5,7 +5,7 @@ Goal: the paper's model size, for throughput/MFU benchmarks and for users with r
 Expected figure: paper Table 1/2 (LIBERO, LIBERO-Plus) needs pretrained pi0.5 or PaliGemma
   weights (`reflective-jax import-weights`, README "Pretrained weights"); from scratch,
   treat it as a benchmark config.
-  Throughput: 42.0% MFU on one H100 at batch 4 with these defaults (attention "pallas",
+  Throughput: 42.0-42.2% MFU on one H100 at batch 4 with these defaults (attention "pallas",
   remat policy "attention_q_saveable", the fastest measured pair that fits 80 GB, and the
   ViT's attention through cuDNN), 65.2 GiB at peak (benchmarks/RESULTS.md, 2026-12-25).
 Hardware: 8 x H100 80GB with FSDP (the paper: 8 GPUs, batch 4 per GPU at K=8, ZeRO-2);
