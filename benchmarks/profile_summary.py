@@ -22,7 +22,8 @@ by (kernel, the HLO op its event names, the kernel before it and after it on its
 a copy inside a command buffer (a CUDA graph, whose kernels all name the buffer) is still
 told apart by its neighbours; and, with ``--hlo``, the dump's ``copy`` instructions by shape.
 
-  python benchmarks/profile_summary.py TRACE_DIR [--steps N] [--top 20] [--hlo DUMP_DIR] [--copies N]
+  python benchmarks/profile_summary.py TRACE_DIR [--steps N] [--top 20] [--hlo DUMP_DIR] \\
+      [--copies N]
 """
 
 from __future__ import annotations
@@ -236,8 +237,8 @@ def copies_markdown(places: list[tuple[CopyPlace, int, float]], steps: int = 1, 
   """The ``top`` places of ``copy_places`` (times per step); with ``copies``
   (``hlo_copies``), the dump's copy instructions too."""
   cut = lambda n: f"`{n if len(n) <= 50 else n[:47] + '...'}`"
-  lines = [f"| copy kernel (top {top} places) | HLO op | before | after | calls / step | ms / step |",
-           "|---|---|---|---|---:|---:|"]
+  lines = [f"| copy kernel (top {top} places) | HLO op | before | after | calls / step "
+           "| ms / step |", "|---|---|---|---|---:|---:|"]
   lines += [f"| {cut(p.name)} | {cut(p.hlo_op)} | {cut(p.before)} | {cut(p.after)} | "
             f"{n / steps:.1f} | {t / steps / 1e3:.3f} |" for p, n, t in places[:top]]
   if copies is not None:

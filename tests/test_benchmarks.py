@@ -139,8 +139,9 @@ def test_profile_summary_places_copy_kernels_by_their_neighbours(tmp_path):
     json.dump({"traceEvents": events}, f)
   lanes, _ = ps.device_lanes(events)
   places = ps.copy_places(events, lanes)
-  assert places[0] == (ps.CopyPlace("memcpy128", "command_buffer_3", "block_sparse_fwd", "gemm_a"), 2, 60.0)
-  assert places[1] == (ps.CopyPlace("memcpy128", "command_buffer_3", "gemm_a", "block_sparse_fwd"), 1, 10.0)
+  place = lambda before, after: ps.CopyPlace("memcpy128", "command_buffer_3", before, after)
+  assert places[0] == (place("block_sparse_fwd", "gemm_a"), 2, 60.0)
+  assert places[1] == (place("gemm_a", "block_sparse_fwd"), 1, 10.0)
   hlo = "\n".join(["ENTRY %main {", "  %p = bf16[18,4,8]{2,1,0} parameter(0)",
                    "  %copy.1 = bf16[18,4,8]{2,1,0} copy(%p)",
                    "  ROOT %copy.2 = bf16[18,4,8]{2,1,0} copy(%copy.1)", "}"])

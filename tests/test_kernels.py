@@ -361,6 +361,7 @@ def test_dk_from_ds_head_splits_match_reference(hkv, splits):
   blocks = dataclasses.replace(TILES, dq_from_ds=True, dkv_key_major=True, dk_from_ds=True,
                                dk_ds_head_splits=splits)
   assert blocks.dk_ds_splits(hq // hkv) == (splits if hkv < hq else 1)
+  assert dataclasses.replace(blocks, dk_ds_head_splits=0).dk_ds_splits(4) == 1
   ours = jax.jit(lambda *a: _loss_and_grads(
       lambda q_, k_, v_: block_sparse.attend(q_, k_, v_, lay, lay, block_sizes=blocks), *a))(q, k, v, ct)
   ref = _loss_and_grads(lambda *a: reference.attend_reference(*a, lay, lay), q, k, v, ct)

@@ -169,8 +169,10 @@ class BlockSizes:
 
   def dk_ds_splits(self, groups: int) -> int:
     """The programs per (k tile, KV head) of the dK-from-dS kernel for ``groups`` query
-    heads per KV head: ``dk_ds_head_splits`` where it divides ``groups``, else 1."""
-    return self.dk_ds_head_splits if groups % self.dk_ds_head_splits == 0 else 1
+    heads per KV head: ``dk_ds_head_splits`` where it is positive and divides ``groups``,
+    else 1."""
+    splits = self.dk_ds_head_splits
+    return splits if splits > 0 and groups % splits == 0 else 1
 
   @property
   def q_multiple(self) -> int:

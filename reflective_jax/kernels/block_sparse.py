@@ -17,7 +17,9 @@ over k tiles, transposed lists, one q head per program; GQA partials are summed 
 which also stores each tile pair's dS^T, then ``block_sparse_dq_from_ds`` (grid over q
 tiles; dQ = dS K, one matmul per tile); with ``BlockSizes.dk_from_ds`` (base's E=256) dK,
 too, comes from those tiles (``block_sparse_dk_from_ds``, grid over k tiles and KV heads,
-dK = sum of dS^T Q over its list and query heads) and the dK/dV kernel computes dV alone.
+dK = sum of dS^T Q over its list and query heads; with ``BlockSizes.dk_ds_head_splits`` = S,
+S programs a KV head, each over a share of its query heads, partials summed by XLA) and
+the dK/dV kernel computes dV alone.
 Otherwise ``block_sparse_dq`` (grid over q tiles, same lists as the forward; it recomputes
 scores and dP and also writes delta) runs before ``block_sparse_dkv``. Inside a tile the
 exact mask is recomputed from the ranges (``bq + 2*bk`` ints), never read from a dense
