@@ -289,7 +289,8 @@ def pinned_default(head_dim: int) -> "block_sparse.BlockSizes":
   base = block_sparse.BlockSizes.for_head_dim(head_dim)
   (warps, stages), dq_ds, dk_ds = base.dkv_launch, base.dq_ds_launch, base.dk_ds_launch
   return dataclasses.replace(base, num_warps_dkv=warps, num_stages_dkv=stages,
-                             **dict(zip(_DQ_DS_FIELDS, dq_ds)), **dict(zip(_DK_DS_FIELDS, dk_ds)))
+                             num_warps_dq_ds=dq_ds[0], num_stages_dq_ds=dq_ds[1],
+                             num_warps_dk_ds=dk_ds[0], num_stages_dk_ds=dk_ds[1])
 
 
 def candidates(head_dim: int) -> list[tuple[str, "block_sparse.BlockSizes"]]:

@@ -114,6 +114,17 @@ def _lane_events(events: list[dict], lanes: set[tuple[int, int]]):
           and not _skipped(e["name"]))
 
 
+def _by_lane(events: list[dict], lanes: set[tuple[int, int]]) -> list[list[dict]]:
+  """``_lane_events`` of each lane, in start order (the longer of two that start together
+  first, so a parent comes before its children)."""
+  per_lane = collections.defaultdict(list)
+  for e in _lane_events(events, lanes):
+    per_lane[(e["pid"], e.get("tid"))].append(e)
+  for lane_events in per_lane.values():
+    lane_events.sort(key=lambda e: (float(e["ts"]), -float(e.get("dur", 0.0))))
+  return list(per_lane.values())
+
+
 def op_times(events: list[dict], lanes: set[tuple[int, int]], nested: bool = True) -> list[OpTime]:
   """Self time (duration minus nested events on the same lane) and count per op name over
   ``lanes``, longest first. Nesting happens on CPU, where a ``while`` op's event holds
@@ -121,13 +132,9 @@ def op_times(events: list[dict], lanes: set[tuple[int, int]], nested: bool = Tru
   the previous one ends (programmatic dependent launch): pass ``nested=False`` for device
   lanes, so each kernel keeps its whole duration. Runtime bookkeeping events
   (``ThreadpoolListener``, ``end: ...``, waits) are left out."""
-  per_lane = collections.defaultdict(list)
-  for e in _lane_events(events, lanes):
-    per_lane[(e["pid"], e.get("tid"))].append(e)
   total, count = collections.Counter(), collections.Counter()
   hlo_ops = collections.defaultdict(dict)   # op name -> {hlo op: None}, an ordered set
-  for lane_events in per_lane.values():
-    lane_events.sort(key=lambda e: (float(e["ts"]), -float(e.get("dur", 0.0))))
+  for lane_events in _by_lane(events, lanes):
     self_time = [float(e.get("dur", 0.0)) for e in lane_events]
     stack: list[tuple[float, int]] = []          # (end time, index) of the open parents
     for i, e in enumerate(lane_events):
@@ -208,12 +215,8 @@ class CopyPlace:
 def copy_places(events: list[dict], lanes: set[tuple[int, int]]
                 ) -> list[tuple[CopyPlace, int, float]]:
   """[(place, count, total us)] of the copy kernels on ``lanes``, costliest first."""
-  per_lane = collections.defaultdict(list)
-  for e in _lane_events(events, lanes):
-    per_lane[(e["pid"], e.get("tid"))].append(e)
   count, total = collections.Counter(), collections.Counter()
-  for lane_events in per_lane.values():
-    lane_events.sort(key=lambda e: float(e["ts"]))
+  for lane_events in _by_lane(events, lanes):
     for i, e in enumerate(lane_events):
       if kind_of(e["name"]) != "copy":
         continue

@@ -284,6 +284,14 @@ def _dk_from_ds_kernel(list_ref, q_ref, ds_ref, dk_ref, *, scale: float, bq: int
   dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
 
 
+def _sum_head_partials(x: at.Float[at.Array, "B L H E"], kv_heads: int, dtype
+                       ) -> at.Float[at.Array, "B L Hkv E"]:
+  """Partials of ``kv_heads`` KV heads, H / kv_heads consecutive ones each, summed per KV
+  head (in float32) and cast to ``dtype``."""
+  b, length, h, e = x.shape
+  return x.reshape(b, length, kv_heads, h // kv_heads, e).sum(3).astype(dtype)
+
+
 def _params(num_warps, num_stages):
   cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams")
   return cls(num_warps=num_warps, num_stages=num_stages)
@@ -429,7 +437,8 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
       compiler_params=_params(*bs.dkv_launch),
       **launch,
   )(cols, k_end, q_start, q_end, q, k, v, do, lse, delta, *((q, do) if ns > 1 else ()))
-  dkv, ds = list(outs[:n_grads]), (outs[n_grads] if bs.takes_dq_from_ds else None)
+  dv, ds = outs[n_grads - 1], (outs[n_grads] if bs.takes_dq_from_ds else None)
+  partials = g > 1 and not grouped             # dK/dV: a float32 partial per query head
   if dk_from_ds:
     # One program per (k tile, batch, KV head, share of its query heads), summing over its
     # query heads' dS tiles; grid axis 2 counts (KV head, share) pairs, h = kv * S + share,
@@ -453,12 +462,11 @@ def _bwd_call(cfg: _Config, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols, o
         **launch,
     )(cols, q, ds)
     if splits > 1:
-      dk = dk.reshape(b, lk, hkv, splits, e).sum(3).astype(k.dtype)
-    dkv = [dk] + dkv
-  dk, dv = dkv
-  if g > 1 and not grouped:
-    dk = dk if dk_from_ds else dk.reshape(b, lk, hkv, g, e).sum(3).astype(k.dtype)
-    dv = dv.reshape(b, lk, hkv, g, e).sum(3).astype(v.dtype)
+      dk = _sum_head_partials(dk, hkv, k.dtype)
+  else:
+    dk = _sum_head_partials(outs[0], hkv, k.dtype) if partials else outs[0]
+  if partials:
+    dv = _sum_head_partials(dv, hkv, v.dtype)
   if bs.takes_dq_from_ds:
     # The dK/dV tiling's rows, each with its tiles' dS slots (``plan._with_ds_slots``).
     dq = pl.pallas_call(
