@@ -7,7 +7,9 @@ Expected figure: paper Table 1/2 (LIBERO, LIBERO-Plus) needs pretrained pi0.5 or
   treat it as a benchmark config.
   Throughput: 42.0-42.2% MFU on one H100 at batch 4 with these defaults (attention "pallas",
   remat policy "attention_q_saveable", the fastest measured pair that fits 80 GB, and the
-  ViT's attention through cuDNN), 65.2 GiB at peak (benchmarks/RESULTS.md, 2026-12-25).
+  ViT's attention through cuDNN), 65.2 GiB at peak; with the attention backward's delta from
+  its own kernel (now a default) a step is 0.6-0.7% shorter on another H100
+  (benchmarks/RESULTS.md, 2026-12-25).
 Hardware: 8 x H100 80GB with FSDP (the paper: 8 GPUs, batch 4 per GPU at K=8, ZeRO-2);
   ~3.4B parameters: f32 master weights + Adam moments are ~41 GB (+14 GB gradients), so shard them (--mesh 1 -1).
 Launch:

@@ -547,8 +547,11 @@ def test_train_throughput_model_overrides_and_labels():
   cfg = script._config("base_pi05", 4, args)
   assert cfg.model.vit_attention == "xla" and not cfg.model.scan_layers
   assert script._label("base_pi05", cfg) == "base_pi05 (layers unrolled)"
-  fields = script._config("base_pi05", 4, script.Args(blocks="delta_kernel=True"))
-  assert fields.model.blocks() == dataclasses.replace(plain.model.blocks(), delta_kernel=True)
+  assert plain.model.blocks().delta_kernel and plain.model.blocks().dk_ds_head_splits != 2
+  fields = script._config("base_pi05", 4,
+                          script.Args(blocks="delta_kernel=False, dk_ds_head_splits=2"))
+  assert fields.model.blocks() == dataclasses.replace(plain.model.blocks(), delta_kernel=False,
+                                                      dk_ds_head_splits=2)
   with pytest.raises(SystemExit, match="--blocks: BlockSizes.parse: unknown field 'delta'"):
     script._config("base_pi05", 4, script.Args(blocks="delta=True"))
 

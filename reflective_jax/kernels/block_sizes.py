@@ -63,7 +63,7 @@ class BlockSizes:
   kernel of its own (one program per q tile, batch and query head, written in the
   [B, Hq, Lq] order the dK/dV kernel reads) instead of XLA's reduction, which at base's
   shape on an H100 writes that transposed order at about a sixth of the card's bandwidth
-  (0.71 ms a layer). Off until timed on a GPU.
+  (0.71 ms a layer); on by default at E=256 (``for_head_dim``).
   """
   block_q: int = 128
   block_k: int = 64
@@ -126,11 +126,13 @@ class BlockSizes:
     # 4 warps: 12.47 against 14.97 ms for 8 warps and dK in that kernel (one H100,
     # 2026-12-25; at E=128 ``dk_from_ds`` lost, 1.20 against 1.05 ms). That dK kernel's
     # 8 query heads over 4 programs (``dk_ds_head_splits``): 12.08 against 12.47 ms (one
-    # H100, 2026-12-25).
+    # H100, 2026-12-25). delta = rowsum(o * dO) from its own kernel (``delta_kernel``):
+    # base_pi05's step 1,311.8 and 1,313.2 ms against 1,321.4 and 1,321.1 ms for XLA's
+    # reduction, in two calls on one H100 in either order (2026-12-25); not timed at E=128.
     return cls(block_q=128, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                block_k_dkv=64, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2,
                num_warps_dkv=4, num_stages_dkv=3, dkv_key_major=True, dq_from_ds=True,
-               dk_from_ds=True, dk_ds_head_splits=4)
+               dk_from_ds=True, dk_ds_head_splits=4, delta_kernel=True)
 
   @classmethod
   def parse(cls, text: str, defaults: "BlockSizes | None" = None) -> "BlockSizes":

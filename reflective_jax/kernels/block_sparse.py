@@ -12,8 +12,8 @@ style (https://arxiv.org/abs/2307.08691), softmax in float32 and base 2:
 ``block_sparse_fwd`` grid (q tiles, B, Hq) loops over active k tiles and writes o and
 the log-sum-exp (with ``BlockSizes.fwd_key_splits`` = S, grid (q tiles, B, Hq * S): each
 program a share of the k tiles, merged by one softmax in XLA). The backward, by default
-(``BlockSizes.dq_from_ds``): delta = rowsum(o * dO) in XLA (with ``BlockSizes.delta_kernel``
-``block_sparse_delta``, grid over q tiles), ``block_sparse_dkv`` (grid over k tiles,
+(``BlockSizes.dq_from_ds``): delta = rowsum(o * dO) in XLA (with ``BlockSizes.delta_kernel``,
+base's E=256, ``block_sparse_delta``, grid over q tiles), ``block_sparse_dkv`` (grid over k tiles,
 transposed lists, one q head per program; GQA partials are summed by XLA),
 which also stores each tile pair's dS^T, then ``block_sparse_dq_from_ds`` (grid over q
 tiles; dQ = dS K, one matmul per tile); with ``BlockSizes.dk_from_ds`` (base's E=256) dK,
