@@ -128,7 +128,8 @@ class BlockSizes:
     # 8 query heads over 4 programs (``dk_ds_head_splits``): 12.08 against 12.47 ms (one
     # H100, 2026-12-25). delta = rowsum(o * dO) from its own kernel (``delta_kernel``):
     # base_pi05's step 1,311.8 and 1,313.2 ms against 1,321.4 and 1,321.1 ms for XLA's
-    # reduction, in two calls on one H100 in either order (2026-12-25); not timed at E=128.
+    # reduction, in two calls on one H100 in either order (2026-12-25). At E=128 it changed
+    # nothing (small's K=8 step, one H200: 68.4 against 68.2 ms), so XLA's reduction stays.
     return cls(block_q=128, block_k=64, block_q_dq=64, block_k_dq=64, block_q_dkv=64,
                block_k_dkv=64, num_warps=8, num_warps_bwd=4, num_stages=2, num_stages_bwd=2,
                num_warps_dkv=4, num_stages_dkv=3, dkv_key_major=True, dq_from_ds=True,
