@@ -65,6 +65,8 @@ class Args:
   vit_attention: str = ""                 # "" = the experiment's ModelConfig.vit_attention
   pad_prefix_to: int = 0                  # ModelConfig.pad_prefix_to (0 = the experiment's)
   unroll_layers: bool = False             # decoder layers unrolled (ModelConfig.scan_layers=False)
+  layer_loop: str = ""                    # ModelConfig.layer_loop ("" = the experiment's)
+  keep_mlp_layers: int = -1               # ModelConfig.keep_mlp_layers (-1 = the experiment's)
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
   profile_steps: int = 3
@@ -84,6 +86,10 @@ def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
     overrides["scan_layers"] = False
   if args.pad_prefix_to:
     overrides["pad_prefix_to"] = args.pad_prefix_to
+  if args.layer_loop:
+    overrides["layer_loop"] = args.layer_loop
+  if args.keep_mlp_layers >= 0:
+    overrides["keep_mlp_layers"] = args.keep_mlp_layers
   model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy or cfg.model.remat_policy,
                             **overrides)
   if args.smoke:
@@ -128,6 +134,10 @@ def _label(name: str, cfg) -> str:
     notes.append(f"ViT attention {cfg.model.vit_attention}")
   if not cfg.model.scan_layers:
     notes.append("layers unrolled")
+  if cfg.model.layer_loop != "scan":
+    notes.append(f"{cfg.model.layer_loop} layer loop")
+  if cfg.model.keep_mlp_layers:
+    notes.append(f"{cfg.model.keep_mlp_layers} layers keep gate/up")
   return f"{name} ({', '.join(notes)})" if notes else name
 
 

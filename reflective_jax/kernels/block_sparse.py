@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,8 +53,8 @@ from reflective_jax.kernels.block_sizes import BlockSizes, padded_head_dim  # no
 from reflective_jax.kernels.plan import Layout, Plan, make_plan, plan_fits
 from reflective_jax.model.masks import range_form  # noqa: F401  (re-exported)
 
-__all__ = ["ATTENTION_QUERY", "ATTENTION_RESIDUAL", "BlockSizes", "Plan", "attend",
-           "make_plan", "range_form"]
+__all__ = ["ATTENTION_QUERY", "ATTENTION_RESIDUAL", "BlockSizes", "Plan", "Saved", "attend",
+           "attend_from_saved", "attend_saving", "make_plan", "range_form"]
 
 ATTENTION_RESIDUAL = "attention_residual"   # checkpoint_name of the kernel's residuals
 ATTENTION_QUERY = "attention_query"         # checkpoint_name of the kernel's queries
@@ -597,6 +598,67 @@ def _check_inputs(q, k, v, q_layout, k_layout, blocks, scale):
                      "(1 = one program per query tile and head)")
 
 
+class Saved(NamedTuple):
+  """What one ``attend`` call's backward reads, in the kernels' order (range order, lengths
+  padded to whole tiles, E to a power of two): q [B, Lq_p, Hq, E_p], k and v [B, Lk_p,
+  Hkv, E_p], the output o [B, Lq_p, Hq, E_p] and the log-sum-exp lse [B, Hq, Lq_p]
+  (float32, base 2). ``attend_saving`` returns it, ``attend_from_saved`` reads it."""
+  q: at.Float[at.Array, "B Lqp Hq Ep"]
+  k: at.Float[at.Array, "B Lkp Hkv Ep"]
+  v: at.Float[at.Array, "B Lkp Hkv Ep"]
+  o: at.Float[at.Array, "B Lqp Hq Ep"]
+  lse: at.Float[at.Array, "B Hq Lqp"]
+
+
+def _setup(q, k, v, q_layout, k_layout, block_sizes, scale, interpret, backward, plan
+           ) -> tuple[_Config, Plan]:
+  """The kernels' static configuration and the plan (made here unless given) of one call,
+  after checking the inputs."""
+  platform = jax.default_backend()
+  if platform == "tpu":
+    raise NotImplementedError(
+        "block_sparse.attend runs Triton kernels, not on TPU; use attention backend "
+        "'splash', 'xla' or 'chunked' there")
+  if backward not in ("pallas", "xla"):
+    raise ValueError(f"block_sparse.attend: backward={backward!r}, valid: 'pallas', 'xla'")
+  layouts = q_layout, k_layout      # as given: numpy ones tell make_plan their order
+  q_layout = tuple(jnp.asarray(a) for a in q_layout)
+  k_layout = tuple(jnp.asarray(a) for a in k_layout)
+  e = q.shape[-1]
+  blocks = block_sizes or BlockSizes.for_head_dim(e)
+  scale = float(e ** -0.5 if scale is None else scale)
+  _check_inputs(q, k, v, q_layout, k_layout, blocks, scale)
+  interpret = platform != "gpu" if interpret is None else interpret
+  cfg = _Config(blocks=blocks, scale=scale, groups=q.shape[2] // k.shape[2],
+                interpret=bool(interpret), backward=backward)
+  plan = make_plan(*layouts, blocks) if plan is None else plan
+  if not plan_fits(plan, blocks):
+    raise ValueError(f"block_sparse.attend: the plan (tile lists {plan.fwd_rows.shape}, "
+                     f"{plan.dkv_cols.shape} over {plan.k_end.shape[1]} padded queries) was "
+                     f"made for other blocks than {blocks}; pass the block_sizes the plan "
+                     "was made with")
+  return cfg, plan
+
+
+def _kernel_operands(q, k, v, plan: Plan):
+  """q, k, v sorted into range order and padded to the plan's whole tiles and E to a
+  power of two (the kernels' operands)."""
+  qs = _permute(q, plan.q_perm, plan.q_inv, plan.q_id)
+  ks = _permute(k, plan.k_perm, plan.k_inv, plan.k_id)
+  vs = _permute(v, plan.k_perm, plan.k_inv, plan.k_id)
+  lq_p, lk_p = plan.k_end.shape[1], plan.q_start.shape[1]
+  e_p = padded_head_dim(q.shape[-1])
+  qs = common.pad_to(common.pad_to(qs, 1, lq_p), 3, e_p)
+  ks = common.pad_to(common.pad_to(ks, 1, lk_p), 3, e_p)
+  vs = common.pad_to(common.pad_to(vs, 1, lk_p), 3, e_p)
+  return qs, ks, vs
+
+
+def _output(o, plan: Plan, lq: int, e: int):
+  """The kernels' padded, range-ordered output back in the queries' order and shape."""
+  return _permute(o[:, :lq, :, :e], plan.q_inv, plan.q_perm, plan.q_id)
+
+
 def attend(
     q: at.Float[at.Array, "B Lq Hq E"],
     k: at.Float[at.Array, "B Lk Hkv E"],
@@ -618,43 +680,77 @@ def attend(
   ``plan``: ``make_plan`` of the same layouts and blocks, when the caller reuses it
   across calls (built here otherwise).
   """
-  platform = jax.default_backend()
-  if platform == "tpu":
-    raise NotImplementedError(
-        "block_sparse.attend runs Triton kernels, not on TPU; use attention backend "
-        "'splash', 'xla' or 'chunked' there")
-  if backward not in ("pallas", "xla"):
-    raise ValueError(f"block_sparse.attend: backward={backward!r}, valid: 'pallas', 'xla'")
-  layouts = q_layout, k_layout      # as given: numpy ones tell make_plan their order
-  q_layout = tuple(jnp.asarray(a) for a in q_layout)
-  k_layout = tuple(jnp.asarray(a) for a in k_layout)
-  e = q.shape[-1]
-  blocks = block_sizes or BlockSizes.for_head_dim(e)
-  scale = float(e ** -0.5 if scale is None else scale)
-  _check_inputs(q, k, v, q_layout, k_layout, blocks, scale)
-  interpret = platform != "gpu" if interpret is None else interpret
-  b, lq, hq, _ = q.shape
-  lk, hkv = k.shape[1], k.shape[2]
-  cfg = _Config(blocks=blocks, scale=scale,
-                groups=hq // hkv, interpret=bool(interpret), backward=backward)
-  plan = make_plan(*layouts, blocks) if plan is None else plan
-  if not plan_fits(plan, blocks):
-    raise ValueError(f"block_sparse.attend: the plan (tile lists {plan.fwd_rows.shape}, "
-                     f"{plan.dkv_cols.shape} over {plan.k_end.shape[1]} padded queries) was "
-                     f"made for other blocks than {blocks}; pass the block_sizes the plan "
-                     "was made with")
-  qs = _permute(q, plan.q_perm, plan.q_inv, plan.q_id)
-  ks = _permute(k, plan.k_perm, plan.k_inv, plan.k_id)
-  vs = _permute(v, plan.k_perm, plan.k_inv, plan.k_id)
-
-  # Pad lengths to the plan's whole tiles and E to a power of two.
-  lq_p, lk_p = plan.k_end.shape[1], plan.q_start.shape[1]
-  e_p = padded_head_dim(e)
-  qs = common.pad_to(common.pad_to(qs, 1, lq_p), 3, e_p)
-  ks = common.pad_to(common.pad_to(ks, 1, lk_p), 3, e_p)
-  vs = common.pad_to(common.pad_to(vs, 1, lk_p), 3, e_p)
-
+  cfg, plan = _setup(q, k, v, q_layout, k_layout, block_sizes, scale, interpret, backward, plan)
+  qs, ks, vs = _kernel_operands(q, k, v, plan)
   o = _flash(cfg, qs, ks, vs, plan.k_end, plan.q_start, plan.q_end, plan.fwd_rows,
-             plan.dq_rows, plan.dkv_cols)[:, :lq, :, :e]
-  return _permute(o, plan.q_inv, plan.q_perm, plan.q_id)
+             plan.dq_rows, plan.dkv_cols)
+  return _output(o, plan, q.shape[1], q.shape[-1])
 
+
+def attend_saving(
+    q: at.Float[at.Array, "B Lq Hq E"],
+    k: at.Float[at.Array, "B Lk Hkv E"],
+    v: at.Float[at.Array, "B Lk Hkv E"],
+    q_layout: Layout,
+    k_layout: Layout,
+    *,
+    block_sizes: BlockSizes | None = None,
+    scale: float | None = None,
+    interpret: bool | None = None,
+    backward: str = "pallas",
+    plan: Plan | None = None,
+) -> tuple[at.Float[at.Array, "B Lq Hq E"], Saved]:
+  """``attend``'s output and the ``Saved`` arrays its backward reads, for a caller that
+  runs that backward later through ``attend_from_saved`` (a layer loop with a backward
+  of its own). A forward only: it is not differentiated. Arguments as ``attend``'s."""
+  cfg, plan = _setup(q, k, v, q_layout, k_layout, block_sizes, scale, interpret, backward, plan)
+  qs, ks, vs = _kernel_operands(q, k, v, plan)
+  o, lse = _fwd_call(cfg, qs, ks, vs, plan.k_end, plan.q_start, plan.q_end, plan.fwd_rows)
+  return _output(o, plan, q.shape[1], q.shape[-1]), Saved(qs, ks, vs, o, lse)
+
+
+def attend_from_saved(
+    q: at.Float[at.Array, "B Lq Hq E"],
+    k: at.Float[at.Array, "B Lk Hkv E"],
+    v: at.Float[at.Array, "B Lk Hkv E"],
+    saved: Saved,
+    q_layout: Layout,
+    k_layout: Layout,
+    *,
+    block_sizes: BlockSizes | None = None,
+    scale: float | None = None,
+    interpret: bool | None = None,
+    backward: str = "pallas",
+    plan: Plan | None = None,
+) -> at.Float[at.Array, "B Lq Hq E"]:
+  """``attend(q, k, v, ...)`` read from ``saved`` (``attend_saving`` of the same q, k, v,
+  layouts and blocks) without running the forward kernel: the output is ``saved``'s,
+  and the gradients with respect to q, k and v are the backward kernels' on ``saved``,
+  as ``attend``'s are. The values of q, k and v are not read, so whatever computes them
+  only for this call is dead code. ``saved`` gets no gradient."""
+  cfg, plan = _setup(q, k, v, q_layout, k_layout, block_sizes, scale, interpret, backward, plan)
+  qs, ks, vs = _kernel_operands(q, k, v, plan)
+  o = _replay(cfg, qs, ks, vs, saved, plan.k_end, plan.q_start, plan.q_end, plan.dq_rows,
+              plan.dkv_cols)
+  return _output(o, plan, q.shape[1], q.shape[-1])
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _replay(cfg: _Config, q, k, v, saved: Saved, k_end, q_start, q_end, dq_rows, dkv_cols):
+  del cfg, q, k, v, k_end, q_start, q_end, dq_rows, dkv_cols
+  return saved.o
+
+
+def _replay_fwd(cfg, q, k, v, saved, k_end, q_start, q_end, dq_rows, dkv_cols):
+  del cfg, q, k, v
+  return saved.o, (saved, k_end, q_start, q_end, dq_rows, dkv_cols)
+
+
+def _replay_bwd(cfg, res, do):
+  saved, k_end, q_start, q_end, dq_rows, dkv_cols = res
+  dq, dk, dv = _flash_bwd(cfg, (saved.q, saved.k, saved.v, k_end, q_start, q_end, dq_rows,
+                                dkv_cols, saved.o, saved.lse), do)[:3]
+  return dq, dk, dv, None, None, None, None, None, None
+
+
+_replay.defvjp(_replay_fwd, _replay_bwd)

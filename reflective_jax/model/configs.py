@@ -43,6 +43,7 @@ REMAT_POLICIES: tuple[str, ...] = ("nothing_saveable", "attention_saveable",
                                    "everything_saveable")
 ATTENTION_RESIDUAL = "attention_residual"   # checkpoint_name of the kernel's residuals
 ATTENTION_QUERY = "attention_query"         # checkpoint_name of the kernel's queries
+LAYER_LOOPS: tuple[str, ...] = ("scan", "explicit")   # ModelConfig.layer_loop
 MLP_GATE_UP = "mlp_gate_up"                 # checkpoint_name of a decoder MLP's gate, up
 _NAMED_POLICIES = {"attention_saveable": (ATTENTION_RESIDUAL,),
                    "attention_q_saveable": (ATTENTION_RESIDUAL, ATTENTION_QUERY),
@@ -115,6 +116,12 @@ class ModelConfig:
   scan_layers: bool = True
   remat: bool = False
   remat_policy: str = "nothing_saveable"  # with remat: what each layer keeps (REMAT_POLICIES)
+  # The training loss's decoder layers: "scan" (lax.scan under remat_policy) or
+  # "explicit" (``model.layer_loop``: a backward of its own that keeps what
+  # "attention_q_saveable" keeps, skips the last layer's unread prefix outputs and lets
+  # the last ``keep_mlp_layers`` scanned layers keep their prefix MLP's gate and up).
+  layer_loop: str = "scan"
+  keep_mlp_layers: int = 0
   # Training prefix padded with PAD tokens (invisible to every mask rule) to a multiple of
   # this, so the VLM's GEMMs see a round token count (1 = no padding; values unchanged).
   pad_prefix_to: int = 1
@@ -182,6 +189,23 @@ class ModelConfig:
       raise ValueError(f"ModelConfig.remat_policy={self.remat_policy!r} names the residuals of the "
                        f"block-sparse kernel, which attention={self.attention!r} does not run; "
                        "set attention='pallas' or choose another remat_policy")
+
+    if self.layer_loop not in LAYER_LOOPS:
+      raise ValueError(f"ModelConfig.layer_loop={self.layer_loop!r}; valid: {LAYER_LOOPS}")
+    if self.layer_loop == "explicit" and not (
+        self.remat and self.remat_policy == "attention_q_saveable" and self.attention == "pallas"
+        and self.scan_layers):
+      raise ValueError("ModelConfig.layer_loop='explicit' keeps what remat policy "
+                       "'attention_q_saveable' keeps around the pallas kernel: set remat=True, "
+                       "remat_policy='attention_q_saveable', attention='pallas' and "
+                       f"scan_layers=True (got remat={self.remat}, remat_policy="
+                       f"{self.remat_policy!r}, attention={self.attention!r}, scan_layers="
+                       f"{self.scan_layers}), or layer_loop='scan'")
+    if self.keep_mlp_layers and (self.layer_loop != "explicit"
+                                 or not 0 < self.keep_mlp_layers < self.depth):
+      raise ValueError(f"ModelConfig.keep_mlp_layers={self.keep_mlp_layers} needs "
+                       f"layer_loop='explicit' (got {self.layer_loop!r}) and a value in "
+                       f"[0, depth - 1 = {self.depth - 1}]")
 
   def blocks(self, site: str = "packed") -> BlockSizes:
     """The pallas kernels' tile shapes at ``site``: "packed" (training and every pass over

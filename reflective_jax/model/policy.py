@@ -215,7 +215,8 @@ def predict_velocity(cfg: ModelConfig, params, batch: Batch,
   frame = jnp.broadcast_to(jnp.asarray(static[0]), (b, static[0].size))
   role = jnp.concatenate([roles_p, roles_q.astype(jnp.int32)], axis=1)
   tokens = transformer.Tokens(frame, role, masks.positions(frame, role, k))
-  _, yq, _ = transformer.decode(cfg, params["decoder"], xp, xq, cond, tokens, static=static)
+  _, yq, _ = transformer.decode(cfg, params["decoder"], xp, xq, cond, tokens, static=static,
+                               prefix_output=False)
   return velocity_head(params, yq).reshape(b, k, cfg.chunk, cfg.action_dim)
 
 

@@ -24,7 +24,7 @@ from jax.ad_checkpoint import checkpoint_name
 
 from reflective_jax import array_typing as at
 from reflective_jax.kernels import decode as decode_kernel
-from reflective_jax.model import attention
+from reflective_jax.model import attention, layer_loop
 from reflective_jax.model import params as P
 from reflective_jax.model.configs import MLP_GATE_UP, ModelConfig
 
@@ -122,16 +122,19 @@ def _qkv(cfg: ModelConfig, p, x, dtype):
   return q, k, v
 
 
-def _geglu(p, x, dtype):
+def _geglu(p, x, dtype, gate_up=None):
   """The gated MLP of one expert. A stacked ``gate_up`` [2, D, M] (training) runs as two
   GEMMs over its contiguous halves: their cotangents are then two arrays that the GELU's
   backward writes in one pass, where one [D, 2M] GEMM's cotangent is their interleaved
   concatenation, which XLA builds in a pass of its own with the GELU recomputed for each
-  half. The GEMM form of ``serving_layers`` ([D, 2M]) runs as one GEMM."""
+  half. The GEMM form of ``serving_layers`` ([D, 2M]) runs as one GEMM. ``gate_up``:
+  ``(x, w_gate, w_up) -> (gate, up)`` in place of the two GEMMs (x and the halves in
+  ``dtype``; the stacked form only), for ``layer_loop``'s taps."""
   w = p["gate_up"]
   if w.ndim == 3:
     x = x.astype(dtype)
-    halves = (x @ w[0].astype(dtype), x @ w[1].astype(dtype))
+    w_gate, w_up = w[0].astype(dtype), w[1].astype(dtype)
+    halves = (x @ w_gate, x @ w_up) if gate_up is None else gate_up(x, w_gate, w_up)
   else:
     halves = P.stacked_matmul(x, w, dtype, parts=(2, p["down"].shape[0]))
   gate, up = (checkpoint_name(a, MLP_GATE_UP) for a in halves)   # kept by "attention_mlp_saveable"
@@ -185,7 +188,8 @@ def serving_layers(cfg: ModelConfig, params) -> dict:
 
 
 def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int, static=None,
-           prepared=None, ext_rotated: bool = False, backend: str = "xla", mod=None):
+           prepared=None, ext_rotated: bool = False, backend: str = "xla", mod=None,
+           taps=None, prefix_out: bool = True):
   """One MoT layer. ``tokens`` lays out [ext (n_ext) | prefix | query]; returns the new
   streams and the prefix stream's (pre-RoPE keys, values) for writing into a cache.
   ``static``: numpy (frame ids, roles) of the same tokens with nothing PAD (``splash``);
@@ -193,21 +197,30 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
   ``ext_rotated``: the external keys already carry RoPE (``rotate_cache_keys``);
   ``backend``: the attention backend (``transformer.decode`` resolves it from the config);
   ``mod``: this layer's {"attn", "mlp"} modulations (``modulations``), or None to compute
-  them from ``cond``."""
+  them from ``cond``; ``taps``: ``layer_loop``'s stand-ins for the pallas attention call
+  (``taps.attend``, ``block_sparse.attend``'s arguments) and the prefix stream's gate/up
+  GEMMs (``taps.gate_up``, as ``_geglu``'s), or None; ``prefix_out`` False: the prefix
+  stream's queries, outputs and MLP are not computed (its keys and values are) and the
+  prefix stream comes back unchanged, for a last layer whose prefix outputs nothing reads
+  (``prepared`` then made for the query stream's queries alone)."""
   dtype = jnp.dtype(cfg.dtype)
   qs, ks, vs, gates = [], [], [], {}
   if xp is not None:
     hp = rms_norm(xp, p["vlm"]["attn_norm"])
     q, k, v = _qkv(cfg, p["vlm"], hp, dtype)
-    qs.append(q), ks.append(k), vs.append(v)
+    if prefix_out:
+      qs.append(q)
+    ks.append(k), vs.append(v)
   if xq is not None:
     hq, gates["attn"] = ada_apply(xq, _layer_modulation(p, cond, mod, "attn"))
     q, k, v = _qkv(cfg, p["expert"], hq, dtype)
     qs.append(q), ks.append(k), vs.append(v)
   new_prefix_kv = (ks[0], vs[0]) if xp is not None else None
-  q_tok = Tokens(*(a[:, n_ext:] for a in tokens))
+  lp = 0 if xp is None else xp.shape[1]
+  q_first = n_ext if prefix_out else n_ext + lp     # the first token whose query is computed
+  q_tok = Tokens(*(a[:, q_first:] for a in tokens))
   q = attention.apply_rope(jnp.concatenate(qs, axis=1), q_tok.pos)
-  k = attention.apply_rope(jnp.concatenate(ks, axis=1), q_tok.pos)   # RoPE is per position
+  k = attention.apply_rope(jnp.concatenate(ks, axis=1), tokens.pos[:, n_ext:])
   v = jnp.concatenate(vs, axis=1)
   kw = dict(prepared or {})
   split = ext_kv is not None and cfg.split_cache_attention and backend == "xla"
@@ -224,15 +237,20 @@ def _layer(cfg: ModelConfig, p, xp, xq, cond, tokens: Tokens, ext_kv, n_ext: int
     mask = kw["mask"]
     out = attention.dense_attention_parts(
         q, [(ext_k, ext_v, mask[..., :n_ext]), (k, v, mask[..., n_ext:])])
+  elif taps is not None:
+    if backend != "pallas":
+      raise ValueError(f"layer taps stand in for the pallas attention call, not {backend!r}")
+    out = taps.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role), **kw)
   else:
     out = attention.attend(q, k, v, (q_tok.frame, q_tok.role), (tokens.frame, tokens.role),
                            backend=backend, **kw)
-  lp = 0 if xp is None else xp.shape[1]
-  if xp is not None:
+  lp_out = lp if prefix_out else 0                  # prefix rows in ``out``
+  if xp is not None and prefix_out:
     xp = xp + jnp.einsum("BLHE,HED->BLD", out[:, :lp], p["vlm"]["o"].astype(dtype))
-    xp = xp + _geglu(p["vlm"], rms_norm(xp, p["vlm"]["mlp_norm"]), dtype)
+    xp = xp + _geglu(p["vlm"], rms_norm(xp, p["vlm"]["mlp_norm"]), dtype,
+                     None if taps is None else taps.gate_up)
   if xq is not None:
-    attn_q = jnp.einsum("BLHE,HED->BLD", out[:, lp:], p["expert"]["o"].astype(dtype))
+    attn_q = jnp.einsum("BLHE,HED->BLD", out[:, lp_out:], p["expert"]["o"].astype(dtype))
     xq = xq + (gates["attn"] * attn_q).astype(xq.dtype)
     hq, gate = ada_apply(xq, _layer_modulation(p, cond, mod, "mlp"))
     xq = xq + (gate * _geglu(p["expert"], hq, dtype)).astype(xq.dtype)
@@ -259,6 +277,7 @@ def decode(
     prepared: dict | None = None,
     modulation: dict | None = None,
     site: str = "packed",
+    prefix_output: bool = True,
 ):
   """Runs all layers. ``tokens`` covers [ext cache (S) | prefix (Lp) | query (Lq)];
   ``static`` is their numpy (frame ids, roles) before PAD is applied (read by ``splash``);
@@ -272,7 +291,11 @@ def decode(
   call this is (``configs.ATTENTION_SITES``), for the kernels' tiles. ``modulation``:
   the query stream's adaRMSNorm modulations (``modulations``), used instead of ``cond``.
   ``params``: stacked (``cfg.scan_layers`` says whether a loop runs them) or
-  ``serving_layers`` (always run layer by layer).
+  ``serving_layers`` (always run layer by layer). ``prefix_output`` False: the caller
+  reads only the query stream (training's loss), so with ``cfg.layer_loop`` "explicit"
+  the layers run through ``layer_loop.run`` (no cache, both streams), whose last layer
+  skips the prefix stream's queries, outputs and MLP, and the first and third values
+  returned are None.
 
   Returns (final-normed prefix stream or None, final-normed query stream or None,
   prefix keys/values per layer [X, B, Lp, Hkv, E] (pre-RoPE) or None).
@@ -296,6 +319,12 @@ def decode(
   body = cfg.checkpointed(body)
   layers = params["layers"]
   layer_mods = None if modulation is None else modulation["layers"]
+  if (not prefix_output and cfg.layer_loop == "explicit" and backend == "pallas"
+      and ext_kv is None and modulation is None and xp is not None and xq is not None
+      and not isinstance(layers, tuple)):
+    xq = _explicit_loop(cfg, layers, xp, xq, cond, tokens, prepared, static, site)
+    final = ada_modulation(cond, params["expert_final_ada"], params.get("expert_final_ada_b"))
+    return None, ada_apply(xq, final, params["expert_final_norm"])[0], None
   if cfg.scan_layers and not isinstance(layers, tuple):
     (xp, xq), kv = jax.lax.scan(body, (xp, xq), (layers, ext_kv, layer_mods))
   else:
@@ -312,6 +341,29 @@ def decode(
              ada_modulation(cond, params["expert_final_ada"], params.get("expert_final_ada_b")))
     xq, _ = ada_apply(xq, final, params["expert_final_norm"])
   return xp, xq, kv
+
+
+def _explicit_loop(cfg: ModelConfig, layers, xp, xq, cond, tokens: Tokens, prepared: dict,
+                   static, site: str):
+  """The query stream after every layer, through ``layer_loop.run``: the scanned layers
+  with ``prepared``'s plan, the last with a plan for the query stream's queries alone
+  (its prefix outputs are not computed); the last ``cfg.keep_mlp_layers`` scanned layers
+  keep their prefix gate and up."""
+  lp = xp.shape[1]
+  last_plan = prepare(cfg, tokens, lp, "pallas", site, static)["plan"]
+  blocks = prepared["block_sizes"]
+
+  def one(prefix_out):
+    def layer(p, xp_, xq_, cond_, aux, taps):
+      tokens_, plan = aux[0], aux[1 + (not prefix_out)]
+      xp_, xq_, _ = _layer(cfg, p, xp_, xq_, cond_, tokens_, None, 0,
+                           prepared={"plan": plan, "block_sizes": blocks}, backend="pallas",
+                           taps=taps, prefix_out=prefix_out)
+      return xp_, xq_
+    return layer
+
+  aux = (tokens, prepared["plan"], last_plan)
+  return layer_loop.run(one(True), one(False), layers, xp, xq, cond, aux, cfg.keep_mlp_layers)[1]
 
 
 def prepare(cfg: ModelConfig, tokens: Tokens, n_ext: int, backend: str, site: str = "packed",
