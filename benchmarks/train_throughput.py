@@ -201,22 +201,26 @@ def _fmt(x, spec):
   return "n/a" if x is None else format(x, spec)
 
 
+def _percent(x) -> str:
+  return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
 def table(rows: list[dict]) -> str:
   head = ("| experiment | model | K | params (M) | batch | mesh | remat | tokens/ex | GFLOP/ex (attn %) | "
-          "step (ms, median / min) | examples/s | tokens/s | TFLOP/s/dev | MFU | peak mem (GiB) |")
-  lines = [head, "|" + "---|" * 15]
+          "step (ms, median / min) | examples/s | tokens/s | TFLOP/s/dev | MFU | MFU of read work | "
+          "peak mem (GiB) |")
+  lines = [head, "|" + "---|" * 16]
   for r in rows:
     if "error" in r:
       lines.append(f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "
-                   f"{r['mesh']} | {r['remat']} | {r['error']} |" + " |" * 7)   # 15 columns
+                   f"{r['mesh']} | {r['remat']} | {r['error']} |" + " |" * 8)   # 16 columns
       continue
     lines.append(
         f"| {r['experiment']} | {r['model']} | {r['K']} | {r['params_M']:.1f} | {r['batch']} | "
         f"{r['mesh']} | {r['remat']} | {r['tokens_per_example']} | {r['gflops_per_example']:.4g} "
         f"({100 * r['attn_share']:.0f}%) | {r['step_ms']:.1f} / {r['step_ms_min']:.1f} | "
         f"{r['examples_per_s']:.1f} | {r['tokens_per_s']:.0f} | {r['tflops_per_device']:.2f} | "
-        f"{_fmt(None if r['mfu'] is None else 100 * r['mfu'], '.1f')}{'' if r['mfu'] is None else '%'} | "
-        f"{_fmt(r['peak_mem_gib'], '.1f')} |")
+        f"{_percent(r['mfu'])} | {_percent(r['mfu_read'])} | {_fmt(r['peak_mem_gib'], '.1f')} |")
   return "\n".join(lines)
 
 
@@ -237,7 +241,9 @@ def section(rows: list[dict], args: Args, argv: list[str]) -> str:
       f"- setup: real train step (AdamW, bf16 compute per config, f32 master weights, remat="
       f"{args.remat}, policy per row), synthetic batches, {args.steps} timed steps after {args.warmup} warm-up; "
       "MFU = MaxText-style FLOPs (6 x matmul params x tokens + attention over allowed mask pairs, "
-      "no remat recompute) / (devices x dense bf16 peak: H100/H200 989 TFLOP/s); n/a on CPU",
+      "no remat recompute) / (devices x dense bf16 peak: H100/H200 989 TFLOP/s); n/a on CPU; "
+      "MFU of read work: the same without the last decoder layer's prefix outputs, which no "
+      "loss reads (`flops.unread_flops_per_example`)",
       *([f"- pallas attention blocks (`--blocks-from`): {tuned_blocks(args.blocks_from)}"]
         if args.blocks_from else []),
       *([f"- pallas attention block fields (`--blocks`): {args.blocks}"] if args.blocks else []),

@@ -607,7 +607,7 @@ def test_train_throughput_smoke_row_has_every_figure(capsys, without_persistent_
   row = next(line for line in printed.splitlines() if line.startswith("| reflective_k8"))
   assert "failed" not in printed and "Error" not in printed
   cells = [c.strip() for c in row.strip("|").split("|")]
-  assert len(cells) == 15 and all(cells[7:12]), row
+  assert len(cells) == 16 and all(cells[7:12]), row
 
 
 def test_decode_kernel_write_fastest_says_why_it_wrote_nothing(tmp_path, capsys):

@@ -338,6 +338,33 @@ def _ds_backward_matches_reference(blocks, order: str, hkv: int, seed: int):
   return lay, ours
 
 
+@pytest.mark.parametrize("order", ["range", "model"])
+def test_attend_from_saved_is_attend(order):
+  """``attend_saving`` returns ``attend``'s output, and ``attend_from_saved`` on what it
+  saved gives that output and ``attend``'s gradients (f32, GQA 2:1, over the queries of
+  part of the sequence) without a forward kernel in its gradient's program; the saved
+  arrays get no gradient."""
+  lay = batch_layout(3, 2, 3, 48, order)
+  q_lay = tuple(a[:, 20:] for a in lay)        # the last 28 tokens' queries, all keys
+  ks = jax.random.split(jax.random.key(5), 4)
+  q = jax.random.normal(ks[0], (2, 28, 4, 16))
+  k, v = (jax.random.normal(kk, (2, 48, 2, 16)) for kk in ks[1:3])
+  do = jax.random.normal(ks[3], q.shape)
+  kw = dict(block_sizes=TILES)
+  out, vjp = jax.vjp(lambda *a: block_sparse.attend(*a, q_lay, lay, **kw), q, k, v)
+  saved_out, saved = block_sparse.attend_saving(q, k, v, q_lay, lay, **kw)
+  np.testing.assert_array_equal(saved_out, out)
+  replay = lambda a, b_, c, s: block_sparse.attend_from_saved(a, b_, c, s, q_lay, lay, **kw)
+  got, vjp_saved = jax.vjp(replay, q, k, v, saved)
+  np.testing.assert_array_equal(got, out)
+  *grads, d_saved = vjp_saved(do)
+  for g, r in zip(grads, vjp(do)):
+    np.testing.assert_allclose(g, r, atol=1e-6)
+  assert all(not np.any(np.asarray(x)) for x in jax.tree.leaves(d_saved))
+  hlo = jax.jit(lambda *a: jax.vjp(replay, *a)[1](do)[:3]).lower(q, k, v, saved).compile().as_text()
+  assert "block_sparse_fwd" not in hlo and "block_sparse_dkv" in hlo
+
+
 @pytest.mark.parametrize("group_loop", [False, True])
 @pytest.mark.parametrize("dk_from_ds", [False, True])
 @pytest.mark.parametrize("order,hkv", [("range", 4), ("model", 2), ("range", 1)])

@@ -1089,6 +1089,67 @@ def test_attention_saveable_remat_runs_the_kernel_forward_once(params):
       CFG.replace(remat=True, remat_policy=pol)
 
 
+def _kernel_forwards(compiled) -> int:
+  """Forward-kernel loops in a compiled program (interpret mode lowers each kernel to
+  while loops named after it in their metadata)."""
+  return sum(" while(" in line and "block_sparse_fwd" in line
+             for line in compiled.as_text().splitlines())
+
+
+@pytest.mark.slow
+def test_explicit_layer_loop_is_the_remat_scan():
+  """``layer_loop='explicit'`` (``model.layer_loop``) gives the loss and gradients of the
+  scan under remat policy 'attention_q_saveable', with and without layers keeping their
+  prefix gate/up, on a 3-layer model (a plain scan, a kept scan and the last layer); its
+  backward runs no forward kernel for the scanned layers (the saved arrays are replayed;
+  only the last layer is recomputed), and a kept layer's backward two GEMMs fewer (its
+  gate and up are read, not recomputed)."""
+  cfg0 = CFG.replace(depth=3, remat=True, attention="pallas", remat_policy="attention_q_saveable")
+  p0 = policy.init(cfg0, jax.random.key(0))
+  batch = _packed_batch(cfg0, _episode(cfg0, K + 1), 1)
+  out, fwd_loops, dots = {}, {}, {}
+  for name, over in [("scan", {}), ("explicit", dict(layer_loop="explicit")),
+                     ("keep1", dict(layer_loop="explicit", keep_mlp_layers=1)),
+                     ("keep2", dict(layer_loop="explicit", keep_mlp_layers=2))]:
+    cfg = cfg0.replace(**over)
+    loss = lambda p, c=cfg: policy.loss(c, p, batch, jax.random.key(4))[0]
+    compiled = jax.jit(jax.value_and_grad(loss)).lower(p0).compile()
+    fwd_loops[name] = (_kernel_forwards(compiled), _kernel_forwards(jax.jit(loss).lower(p0).compile()))
+    dots[name] = sum(" dot(" in line for line in compiled.as_text().splitlines())
+    out[name] = compiled(p0)
+  for name in ("explicit", "keep1", "keep2"):
+    assert float(out[name][0]) == pytest.approx(float(out["scan"][0]), rel=1e-6)
+    for g, r in zip(jax.tree.leaves(out[name][1]), jax.tree.leaves(out["scan"][1])):
+      np.testing.assert_allclose(g, r, atol=1e-6, rtol=1e-5)
+  # The forward: one kernel per scan and the last layer's; the gradient adds one, the
+  # last layer's recomputation. (The scan's gradient reads its kernel's saved arrays.)
+  per_kernel = fwd_loops["scan"][1]
+  assert fwd_loops["scan"][0] == per_kernel > 0
+  assert fwd_loops["explicit"] == (3 * per_kernel, 2 * per_kernel), fwd_loops
+  assert fwd_loops["keep1"] == (4 * per_kernel, 3 * per_kernel), fwd_loops
+  assert fwd_loops["keep2"] == (3 * per_kernel, 2 * per_kernel), fwd_loops   # no plain scan
+  assert dots["keep2"] == dots["explicit"] - 2, dots   # the same loops; kept: no gate/up GEMMs
+
+
+def test_explicit_layer_loop_refuses_what_it_does_not_keep():
+  """``layer_loop='explicit'`` keeps what 'attention_q_saveable' keeps around the pallas
+  kernel, so other settings fail at config time naming the fix; ``keep_mlp_layers``
+  needs it and a value below ``depth``."""
+  with pytest.raises(ValueError, match="layer_loop='explicit'.*attention_q_saveable"):
+    CFG.replace(layer_loop="explicit", remat=True, attention="pallas")
+  with pytest.raises(ValueError, match="layer_loop='scan'"):
+    CFG.replace(layer_loop="explicit")
+  with pytest.raises(ValueError, match="keep_mlp_layers=1 needs layer_loop='explicit'"):
+    CFG.replace(keep_mlp_layers=1)
+  ok = dict(layer_loop="explicit", remat=True, attention="pallas",
+            remat_policy="attention_q_saveable")
+  with pytest.raises(ValueError, match=r"keep_mlp_layers=2 .*\[0, depth - 1 = 1\]"):
+    CFG.replace(keep_mlp_layers=2, **ok)
+  with pytest.raises(ValueError, match="layer_loop='fast'; valid"):
+    CFG.replace(layer_loop="fast")
+  assert CFG.replace(keep_mlp_layers=1, **ok).keep_mlp_layers == 1
+
+
 # ----------------------------------------------------------------------------- ViT attention
 
 

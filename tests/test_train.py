@@ -448,6 +448,11 @@ def test_bad_input_and_cli(capsys):
   assert flops.train_flops_per_example(padded) == flops.train_flops_per_example(MODEL)
   assert flops.tokens_per_example(padded) == flops.tokens_per_example(MODEL)
   assert flops.throughput(MODEL, 8, 1.0, jax.devices())["mfu"] is None
+  # The last layer's prefix outputs, which no loss reads: part of one decoder layer's count.
+  unread, total = flops.unread_flops_per_example(MODEL), flops.train_flops_per_example(MODEL)
+  vit = 6.0 * flops._matmul_params(flops.policy.policy_spec(MODEL)["vit"]) * lengths["image_tokens"]
+  assert 0 < unread < (total["total"] - vit) / MODEL.depth
+  assert flops.unread_flops_per_example(padded) == unread
 
 
 def test_loaded_step_is_the_asked_or_the_latest_checkpoint(tmp_path):

@@ -11,6 +11,13 @@ two backward matmuls); remat recomputation is not counted. Per example:
              ``masks.allowed_pairs``) x heads x head_dim per decoder layer (QK^T and PV),
              plus 3 x 4 x (image tokens)^2 x vit_width per ViT layer and image.
 
+``unread_flops_per_example``: the part of that count the loss never reads, the last
+decoder layer's prefix queries, attention rows, out-projection and MLP (the query stream
+reads that layer's prefix keys and values only). The count credits it, as a count of 6 x
+parameters x tokens does; ``ModelConfig.layer_loop`` "explicit" does not compute it, so
+``throughput`` reports MFU both ways: ``mfu`` over the whole count, ``mfu_read`` over the
+work the loss reads.
+
 The layout is the static training one with every frame and instruction token valid, so
 PAD tokens are not credited (nor the prefix's ``pad_prefix_to`` padding). ``tokens/s``
 counts decoder tokens (prefix + query slots).
@@ -88,17 +95,34 @@ def train_flops_per_example(cfg: ModelConfig) -> dict[str, float]:
   return {"dense": dense, "attention": attn, "total": dense + attn}
 
 
+def unread_flops_per_example(cfg: ModelConfig) -> float:
+  """Training FLOPs of one example that ``train_flops_per_example`` credits to the last
+  decoder layer's prefix outputs, which no loss reads: 6 x that layer's VLM query,
+  out-projection and MLP parameters x prefix tokens, plus its attention over the allowed
+  pairs of the prefix rows (see the module docstring)."""
+  vlm = policy.policy_spec(cfg)["decoder"]["layers"]["vlm"]
+  per_layer = sum(math.prod(vlm[name].shape[1:]) for name in ("q", "o", "gate_up", "down"))
+  frame, role = layout_lib.make_layout(cfg).training_sequence
+  prefix = sequence_lengths(cfg)["prefix"]
+  mask = masks.block_causal_mask(frame[None], role[None], frame[None], role[None])[0]
+  prefix_rows = int(mask[:prefix].sum())
+  return 6.0 * per_layer * prefix + 12.0 * prefix_rows * cfg.num_heads * cfg.head_dim
+
+
 def tokens_per_example(cfg: ModelConfig) -> int:
   n = sequence_lengths(cfg)
   return n["prefix"] + n["query"]
 
 
 def throughput(cfg: ModelConfig, batch_size: int, seconds_per_step: float, devices) -> dict:
-  """examples/s, tokens/s, achieved TFLOP/s per device and MFU (None where unknown)."""
+  """examples/s, tokens/s, achieved TFLOP/s per device, MFU and MFU of the work the loss
+  reads (``mfu_read``, without ``unread_flops_per_example``; None where unknown)."""
   flops = train_flops_per_example(cfg)["total"] * batch_size
+  read = flops - unread_flops_per_example(cfg) * batch_size
   peak = peak_flops(devices[0])
   per_dev = flops / seconds_per_step / len(devices)
   return {"examples_per_s": batch_size / seconds_per_step,
           "tokens_per_s": batch_size * tokens_per_example(cfg) / seconds_per_step,
           "tflops_per_device": per_dev / 1e12,
-          "mfu": None if peak is None else per_dev / peak}
+          "mfu": None if peak is None else per_dev / peak,
+          "mfu_read": None if peak is None else read / seconds_per_step / len(devices) / peak}
