@@ -53,7 +53,8 @@
 #   --backends pallas,cudnn` ~60 s; a base_pi05 `train` row (3 steps) 83-100 s.
 # H100, 2026-12-25: a base_pi05 `train` row (3 steps) 58-70 s, and 74 s with a profile and
 #   --hlo-dir; `checks` with CHECKS_ARGS="-k 'backward_options and delta'" (two tests) 40 s;
-#   H200: a reflective_k8 `train` row (batch 32, 6 steps) about 70 s.
+#   H200: a reflective_k8 `train` row (batch 32, 6 steps) about 70 s; a base_pi05 `train`
+#   row with --layer-loop explicit (and --keep-mlp-layers N) 75-82 s.
 # GPU memory: jax takes $XLA_PYTHON_CLIENT_MEM_FRACTION of the card, 0.95 unless set: a
 #   base_pi05 step (72.0 GiB peak) does not fit an H100 at 0.9 (2026-12-23).
 # A stage cut by its limit keeps only what it printed: every script prints each row as it

@@ -43,7 +43,7 @@ import common  # noqa: E402  (benchmarks/common.py)
 import profile_summary  # noqa: E402  (benchmarks/profile_summary.py)
 from experiments import get_experiment  # noqa: E402
 from reflective_jax.kernels import block_sizes, block_sparse  # noqa: E402
-from reflective_jax.model import policy  # noqa: E402
+from reflective_jax.model import configs, policy  # noqa: E402
 from reflective_jax.model.batch import fake_batch  # noqa: E402
 from reflective_jax.model.configs import get_config  # noqa: E402
 from reflective_jax.train import flops, inputs  # noqa: E402
@@ -65,7 +65,7 @@ class Args:
   vit_attention: str = ""                 # "" = the experiment's ModelConfig.vit_attention
   pad_prefix_to: int = 0                  # ModelConfig.pad_prefix_to (0 = the experiment's)
   unroll_layers: bool = False             # decoder layers unrolled (ModelConfig.scan_layers=False)
-  layer_loop: str = ""                    # ModelConfig.layer_loop ("" = the experiment's)
+  layer_loop: str = ""                    # ModelConfig.layer_loop ("" = the experiment's; "scan" where other flags rule it out)
   keep_mlp_layers: int = -1               # ModelConfig.keep_mlp_layers (-1 = the experiment's)
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
@@ -90,8 +90,12 @@ def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
     overrides["layer_loop"] = args.layer_loop
   if args.keep_mlp_layers >= 0:
     overrides["keep_mlp_layers"] = args.keep_mlp_layers
-  model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy or cfg.model.remat_policy,
-                            **overrides)
+  remat_policy = remat_policy or cfg.model.remat_policy
+  if not args.layer_loop and args.keep_mlp_layers <= 0 and not configs.explicit_layer_loop_runs(
+      remat=args.remat, remat_policy=remat_policy, attention=overrides.get("attention", cfg.model.attention),
+      scan_layers=overrides.get("scan_layers", cfg.model.scan_layers)):
+    overrides.update(layer_loop="scan", keep_mlp_layers=0)   # the experiment's explicit loop cannot run
+  model = cfg.model.replace(remat=args.remat, remat_policy=remat_policy, **overrides)
   if args.smoke:
     model = get_config("tiny", image_size=32, patch_size=16, context_frames=2, max_lang_tokens=6,
                        remat=args.remat, remat_policy=model.remat_policy, **overrides)

@@ -5,11 +5,14 @@ Goal: the paper's model size, for throughput/MFU benchmarks and for users with r
 Expected figure: paper Table 1/2 (LIBERO, LIBERO-Plus) needs pretrained pi0.5 or PaliGemma
   weights (`reflective-jax import-weights`, README "Pretrained weights"); from scratch,
   treat it as a benchmark config.
-  Throughput: 42.0-42.2% MFU on one H100 at batch 4 with these defaults (attention "pallas",
-  remat policy "attention_q_saveable", the fastest measured pair that fits 80 GB, and the
-  ViT's attention through cuDNN), 65.2 GiB at peak; with the attention backward's delta from
-  its own kernel (now a default) a step is 0.6-0.7% shorter on another H100
-  (benchmarks/RESULTS.md, 2026-12-25).
+  Throughput at batch 4 with these defaults (attention "pallas", remat policy
+  "attention_q_saveable", the training layers through the explicit layer loop with the
+  last 6 scanned layers keeping their MLP's gate and up, the ViT's attention through
+  cuDNN): 45.5% MFU (43.4% of the read work), 1,183 ms a step and 73.0 GiB at peak on one
+  H200, against 42.8% and 1,259 ms for the layer scan in the same call; the scan's best on
+  an H100 was 42.2% (benchmarks/RESULTS.md, 2026-12-25). Each kept layer costs ~2 GiB:
+  6 (73.0 GiB) stay under the 75.6 GiB that XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 gives on an
+  80 GB H100, 8 (77.0 GiB, 1,175 ms) do not; these defaults are not yet timed on an H100.
 Hardware: 8 x H100 80GB with FSDP (the paper: 8 GPUs, batch 4 per GPU at K=8, ZeRO-2);
   ~3.4B parameters: f32 master weights + Adam moments are ~41 GB (+14 GB gradients), so shard them (--mesh 1 -1).
 Launch:
@@ -29,6 +32,7 @@ def get_config(**overrides):
   cfg = TrainConfig(
       name="base_pi05", model=model_config("base", context_frames=8, remat=True, attention="pallas",
                                              remat_policy="attention_q_saveable",
+                                             layer_loop="explicit", keep_mlp_layers=6,
                                              vit_attention="cudnn"),
       data=DataConfig(path="data/libero224", batch_size=32, max_gap=15, num_workers=4),
       optim=OptimConfig(lr=1e-4, vlm_lr_mult=0.1, freeze_vlm_steps=5000, warmup_steps=1000),

@@ -537,16 +537,26 @@ def test_mask_kernels_sweeps_option_times_only_the_named_kernels(monkeypatch, ca
 
 def test_train_throughput_model_overrides_and_labels():
   """base_pi05 runs the ViT's attention through cuDNN unless --vit-attention says
-  otherwise; --unroll-layers turns the layer scan off; the row's label names both;
-  --blocks sets BlockSizes fields over the row's blocks, and a bad field is one line."""
+  otherwise, and its layers through the explicit loop unless another flag rules that out
+  (--unroll-layers, another remat policy) or --layer-loop says otherwise; the row's label
+  names each; --blocks sets BlockSizes fields over the row's blocks, and a bad field is
+  one line."""
   script = _load_script("train_throughput")
   plain = script._config("base_pi05", 4, script.Args())
   assert plain.model.vit_attention == "cudnn" and plain.model.scan_layers
-  assert script._label("base_pi05", plain) == "base_pi05 (ViT attention cudnn)"
+  assert plain.model.layer_loop == "explicit" and plain.model.keep_mlp_layers == 6
+  assert script._label("base_pi05", plain) == (
+      "base_pi05 (ViT attention cudnn, explicit layer loop, 6 layers keep gate/up)")
+  scan = script._config("base_pi05", 4, script.Args(layer_loop="scan", keep_mlp_layers=0))
+  assert script._label("base_pi05", scan) == "base_pi05 (ViT attention cudnn)"
   args = script.Args(vit_attention="xla", unroll_layers=True)
   cfg = script._config("base_pi05", 4, args)
   assert cfg.model.vit_attention == "xla" and not cfg.model.scan_layers
   assert script._label("base_pi05", cfg) == "base_pi05 (layers unrolled)"
+  other = script._config("base_pi05", 4, script.Args(), remat_policy="attention_saveable")
+  assert other.model.layer_loop == "scan" and other.model.keep_mlp_layers == 0
+  with pytest.raises(ValueError, match="layer_loop='explicit' keeps what remat policy"):
+    script._config("base_pi05", 4, script.Args(keep_mlp_layers=2), remat_policy="attention_saveable")
   assert plain.model.blocks().delta_kernel and plain.model.blocks().dk_ds_head_splits != 2
   fields = script._config("base_pi05", 4,
                           script.Args(blocks="delta_kernel=False, dk_ds_head_splits=2"))

@@ -158,6 +158,31 @@ def test_fsdp_step_equals_single_device_freeze_and_lr(fsdp):
   assert float(sched["vlm"](0)) == 0.0 and float(sched["expert"](0)) == pytest.approx(5e-4)
 
 
+@pytest.mark.slow
+def test_explicit_layer_loop_step_under_fsdp_equals_single_device_and_the_scan():
+  """base_pi05's training layers (``layer_loop='explicit'``, a layer keeping its gate and
+  up) sharded over a (data 2, fsdp 4) mesh: the step's loss and gradient norm are the
+  single device's and the layer scan's, and the updated parameters match."""
+  base = MODEL.replace(remat=True, attention="pallas", remat_policy="attention_q_saveable")
+  batch = fake_batch(MODEL, 8, seed=0)
+  out = {}
+  for loop_name, over in [("scan", {}), ("explicit", dict(layer_loop="explicit", keep_mlp_layers=1))]:
+    cfg = CFG.replace(model=base.replace(**over), data=CFG.data.replace(batch_size=8), grad_accum=1,
+                      ema_decay=0.0)
+    for shape in ((2, 4), (1, 1)):
+      mesh = mesh_lib.make_mesh(shape)
+      tx = step_lib.make_optimizer(cfg)
+      state, m = step_lib.make_train_step(cfg, mesh, tx)(
+          step_lib.init_state(cfg, mesh, tx), inputs.to_device(batch, mesh))
+      out[loop_name, shape] = _host(m), _leaves_with_paths(_host(state.params))
+  ref_m, ref_p = out["scan", (1, 1)]
+  for key, (m, params) in out.items():
+    for k in ("loss", "grad_norm"):
+      np.testing.assert_allclose(m[k], ref_m[k], rtol=2e-5, err_msg=f"{key} {k}")
+    for path, x in params.items():
+      np.testing.assert_allclose(x, ref_p[path], atol=2e-6, rtol=1e-5, err_msg=f"{key} {path}")
+
+
 # ---------------------------------------------------------------------------- resume
 def _write_dataset(root):
   rng = np.random.default_rng(0)

@@ -50,6 +50,13 @@ _NAMED_POLICIES = {"attention_saveable": (ATTENTION_RESIDUAL,),
                    "attention_mlp_saveable": (ATTENTION_RESIDUAL, ATTENTION_QUERY, MLP_GATE_UP)}
 
 
+def explicit_layer_loop_runs(*, remat: bool, remat_policy: str, attention: str,
+                             scan_layers: bool) -> bool:
+  """Whether ``ModelConfig.layer_loop="explicit"`` can run with these fields: it keeps what
+  remat policy "attention_q_saveable" keeps around the pallas kernel, over stacked layers."""
+  return remat and remat_policy == "attention_q_saveable" and attention == "pallas" and scan_layers
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
   name: str = "tiny"
@@ -192,9 +199,9 @@ class ModelConfig:
 
     if self.layer_loop not in LAYER_LOOPS:
       raise ValueError(f"ModelConfig.layer_loop={self.layer_loop!r}; valid: {LAYER_LOOPS}")
-    if self.layer_loop == "explicit" and not (
-        self.remat and self.remat_policy == "attention_q_saveable" and self.attention == "pallas"
-        and self.scan_layers):
+    if self.layer_loop == "explicit" and not explicit_layer_loop_runs(
+        remat=self.remat, remat_policy=self.remat_policy, attention=self.attention,
+        scan_layers=self.scan_layers):
       raise ValueError("ModelConfig.layer_loop='explicit' keeps what remat policy "
                        "'attention_q_saveable' keeps around the pallas kernel: set remat=True, "
                        "remat_policy='attention_q_saveable', attention='pallas' and "
