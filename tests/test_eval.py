@@ -59,8 +59,13 @@ def test_expert_reaches_its_own_success_rate(su):
   ref = np.asarray(ref)
   np.testing.assert_array_equal(np.asarray(res.success), ref.any(1))
   assert np.asarray(res.success).all(), "the expert should solve these tasks under a calibration bias"
-  # The episode stops at its first success.
-  np.testing.assert_array_equal(np.asarray(res.steps), ref.argmax(1) + 1)
+  # The episode stops at its first success. The reference is another program (the expert
+  # stepped directly, not through chunks): the two agree to float rounding, which can move
+  # a success threshold's crossing by one step (48 against 49 in one of these episodes on
+  # a 2-core CPU, jax 0.10.2), so a step either side is allowed; stopping late by a chunk
+  # or running to the horizon is not.
+  steps, first = np.asarray(res.steps), ref.argmax(1) + 1
+  assert (np.abs(steps - first) <= 1).all(), f"stopped at {steps}, first success at {first}"
   # The one-chunk-late expert (`--policy late_expert`) is the rollout's blind_steps=10.
   late, desc = eval_run.load_policy(eval_run.EvalArgs(policy="late_expert"), su)
   assert desc["kind"] == "late_expert" and int(late.blind_steps) == 10
