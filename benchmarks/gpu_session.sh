@@ -49,7 +49,7 @@
 # H100, 2026-12-24: `checks` with CHECKS_ARGS="-k 'gpu_kernels_match or grouped_dkv'" (six tests)
 #   took ~70 s; `mask8` with `--backends pallas,cudnn,tokamax --prepared` ~80 s, a
 #   `--backends pallas --prepared --blocks ...` run ~50 s, `--ks 1,2` with three backends ~55 s.
-#   `checks` with no CHECKS_ARGS (all 14 GPU tests) about 200 s on an H200; `mask8 --model base
+#   `checks` over tests/test_kernels.py alone (its 14 GPU tests) about 200 s on an H200; `mask8 --model base
 #   --backends pallas,cudnn` ~60 s; a base_pi05 `train` row (3 steps) 83-100 s.
 # H100, 2026-12-25: a base_pi05 `train` row (3 steps) 58-70 s, and 74 s with a profile and
 #   --hlo-dir; `checks` with CHECKS_ARGS="-k 'backward_options and delta'" (two tests) 40 s;
@@ -98,7 +98,7 @@ for spec in "$@"; do
     kv_serving_base) cmd="python3 benchmarks/kv_cache.py --models base --ks 1 8 --modes 'fast, decode, pallas advance, serving weights' --advance-blocks $(advance_blocks fwd_key_splits=1) --iters 10" ;;
     packed) cmd="python3 benchmarks/packed_vs_separate.py --model small --ks 2 4 8 --batch 8 --write" ;;
     train) cmd="python3 benchmarks/train_throughput.py" ;;
-    checks) cmd="env JAX_PLATFORMS= python3 -m pytest -m gpu tests/test_kernels.py -q" ;;
+    checks) cmd="env JAX_PLATFORMS= python3 -m pytest -m gpu tests/test_kernels.py tests/test_model.py tests/test_train.py -q" ;;
     gemm) cmd="python3 benchmarks/gemm_shapes.py --model base --batch 4" ;;
     env) cmd="python3 benchmarks/env_throughput.py --batches 1 64 1024 4096 --out benchmarks/RESULTS.md" ;;
     eval) cmd="python3 benchmarks/eval_throughput.py --batches 64 256 1024 2048" ;;

@@ -1131,6 +1131,29 @@ def test_explicit_layer_loop_is_the_remat_scan():
   assert dots["keep2"] == dots["explicit"] - 2, dots   # the same loops; kept: no gate/up GEMMs
 
 
+@pytest.mark.gpu
+def test_gpu_explicit_layer_loop_matches_the_scan():
+  """On the GPU, in bf16 at a ``small``-shaped model (E=64, 8 query heads over 1 KV head,
+  3 layers, the last keeping its gate and up): the explicit loop's loss and every
+  weight's gradient against the remat scan's, within bf16 rounding of two differently
+  fused programs."""
+  cfg0 = configs.get_config("small", depth=3, context_frames=K, max_lang_tokens=6, image_size=32,
+                            patch_size=16, remat=True, attention="pallas",
+                            remat_policy="attention_q_saveable")
+  p0 = policy.init(cfg0, jax.random.key(0))
+  batch = _packed_batch(cfg0, _episode(cfg0, K + 1), 1)
+  out = {}
+  for name, over in [("scan", {}), ("explicit", dict(layer_loop="explicit", keep_mlp_layers=1))]:
+    cfg = cfg0.replace(**over)
+    out[name] = jax.jit(jax.value_and_grad(
+        lambda p, c=cfg: policy.loss(c, p, batch, jax.random.key(4))[0]))(p0)
+  assert float(out["explicit"][0]) == pytest.approx(float(out["scan"][0]), rel=1e-2)
+  for g, r in zip(jax.tree.leaves(out["explicit"][1]), jax.tree.leaves(out["scan"][1])):
+    g, r = np.asarray(g, np.float32), np.asarray(r, np.float32)
+    err = float(np.linalg.norm(g - r) / (np.linalg.norm(r) + 1e-30))
+    assert err < 3e-2 and np.isfinite(g).all(), err
+
+
 def test_explicit_layer_loop_refuses_what_it_does_not_keep():
   """``layer_loop='explicit'`` keeps what 'attention_q_saveable' keeps around the pallas
   kernel, so other settings fail at config time naming the fix; ``keep_mlp_layers``
