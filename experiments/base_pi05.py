@@ -13,6 +13,9 @@ Expected figure: paper Table 1/2 (LIBERO, LIBERO-Plus) needs pretrained pi0.5 or
   an H100 was 42.2% (benchmarks/RESULTS.md, 2026-12-25). Each kept layer costs ~2 GiB:
   6 (73.0 GiB) stay under the 75.6 GiB that XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 gives on an
   80 GB H100, 8 (77.0 GiB, 1,175 ms) do not; these defaults are not yet timed on an H100.
+  With FSDP over 8 GPUs each card holds an eighth of the ~51 GiB of parameters, gradients
+  and Adam moments, which leaves room for more kept layers (--model.keep-mlp-layers, at
+  most depth - 1 = 17; not measured).
 Hardware: 8 x H100 80GB with FSDP (the paper: 8 GPUs, batch 4 per GPU at K=8, ZeRO-2);
   ~3.4B parameters: f32 master weights + Adam moments are ~41 GB (+14 GB gradients), so shard them (--mesh 1 -1).
 Launch:

@@ -125,9 +125,10 @@ class ModelConfig:
   remat_policy: str = "nothing_saveable"  # with remat: what each layer keeps (REMAT_POLICIES)
   # The training loss's decoder layers: "scan" (lax.scan under remat_policy) or
   # "explicit" (``model.layer_loop``: a backward of its own that keeps what
-  # "attention_q_saveable" keeps, skips the last layer's unread prefix outputs and lets
-  # the last ``keep_mlp_layers`` scanned layers keep their prefix MLP's gate and up).
+  # "attention_q_saveable" keeps and skips the last layer's unread prefix outputs).
   layer_loop: str = "scan"
+  # With layer_loop "explicit": how many of the last scanned layers keep their prefix
+  # MLP's gate and up instead of recomputing them (~2 GiB a layer for base at batch 4).
   keep_mlp_layers: int = 0
   # Training prefix padded with PAD tokens (invisible to every mask rule) to a multiple of
   # this, so the VLM's GEMMs see a round token count (1 = no padding; values unchanged).
