@@ -407,7 +407,10 @@ def markdown(ops: list[OpTime], steps: int = 1, top: int = 20, lanes_label: str 
       # HLO op; XLA's own fusion kernels are named like their instruction.
       names = dict.fromkeys((*o.hlo_ops[:3], o.name))
       found = [hlo[_hlo_key(n)] for n in names if _hlo_key(n) in hlo]
-      cell = "<br>".join(f.replace("|", "\\|") for f in found) or "(not in the dump)"
+      # A C++ scope of XLA:CPU's runtime (``Transpose::Execute`` on a worker thread) is
+      # no HLO instruction; an HLO name has no "::".
+      missing = "(runtime event, no HLO instruction)" if "::" in o.name else "(not in the dump)"
+      cell = "<br>".join(f.replace("|", "\\|") for f in found) or missing
       lines.append(f"| `{o.name[:60]}` | {cell} |")
   return "\n".join(lines)
 

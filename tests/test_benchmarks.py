@@ -116,10 +116,11 @@ def test_profile_summary_traces_a_kernel_back_to_its_hlo_shapes(tmp_path):
                               "bf16[2048,32768] %w.2)")
   assert "__cublas$gemm" in described and "transformer.py:100" in described
   ops = [ps.OpTime("sm80_gemm_kernel", "matmul", 10.0, 1, ("custom-call.7",)),
-         ps.OpTime("loop_fusion", "fusion", 5.0, 1)]
+         ps.OpTime("loop_fusion", "fusion", 5.0, 1), ps.OpTime("Transpose::Execute", "other", 4.0, 1)]
   md = ps.markdown(ops, hlo=ps.hlo_instructions(open(ps.find_hlo(str(tmp_path))).read()))
   assert "| `sm80_gemm_kernel` | (bf16[32716,32768], s8[4]) custom-call(" in md
   assert "| `loop_fusion` | (not in the dump) |" in md
+  assert "| `Transpose::Execute` | (runtime event, no HLO instruction) |" in md
 
 
 def test_profile_summary_places_copy_kernels_by_their_neighbours(tmp_path):
