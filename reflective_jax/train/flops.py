@@ -104,8 +104,7 @@ def unread_flops_per_example(cfg: ModelConfig) -> float:
   per_layer = sum(math.prod(vlm[name].shape[1:]) for name in ("q", "o", "gate_up", "down"))
   frame, role = layout_lib.make_layout(cfg).training_sequence
   prefix = sequence_lengths(cfg)["prefix"]
-  mask = masks.block_causal_mask(frame[None], role[None], frame[None], role[None])[0]
-  prefix_rows = int(mask[:prefix].sum())
+  prefix_rows = int(masks.block_causal_mask(frame, role)[:prefix].sum())
   return 6.0 * per_layer * prefix + 12.0 * prefix_rows * cfg.num_heads * cfg.head_dim
 
 
