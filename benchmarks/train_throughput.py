@@ -67,6 +67,7 @@ class Args:
   unroll_layers: bool = False             # decoder layers unrolled (ModelConfig.scan_layers=False)
   layer_loop: str = ""                    # ModelConfig.layer_loop ("" = the experiment's; "scan" where other flags rule it out)
   keep_mlp_layers: int = -1               # ModelConfig.keep_mlp_layers (-1 = the experiment's)
+  mu_dtype: str = ""                      # OptimConfig.mu_dtype ("" = the experiment's)
   smoke: bool = False                     # tiny shapes (CPU check of this script)
   profile_dir: str = ""                   # trace each row's step here and summarise it ("" = no)
   profile_steps: int = 3
@@ -109,7 +110,11 @@ def _config(name: str, batch: int, args: Args, remat_policy: str = ""):
           args.blocks, defaults=model.blocks())))
     except ValueError as e:
       raise SystemExit(f"--blocks: {e}") from None
-  return cfg.replace(model=model, data=cfg.data.replace(path="", batch_size=batch), mesh=args.mesh,
+  try:
+    optim = cfg.optim.replace(mu_dtype=args.mu_dtype) if args.mu_dtype else cfg.optim
+  except ValueError as e:
+    raise SystemExit(f"--mu-dtype: {e}") from None
+  return cfg.replace(model=model, optim=optim, data=cfg.data.replace(path="", batch_size=batch), mesh=args.mesh,
                      grad_accum=1, ema_decay=0.0, fsdp_min_bytes=0 if args.smoke else cfg.fsdp_min_bytes)
 
 
@@ -131,8 +136,9 @@ def tuned_blocks(path: str) -> dict[int, "block_sparse.BlockSizes"]:
 
 
 def _label(name: str, cfg) -> str:
-  """The row's experiment cell: its name, the prefix padding where there is one and the
-  ViT's attention where it is not "xla"."""
+  """The row's experiment cell: its name and what it sets apart from the plain model
+  (prefix padding, the ViT's attention where it is not "xla", the layer loop, kept layers,
+  Adam's first-moment dtype where it is not float32)."""
   notes = [f"prefix to x{cfg.model.pad_prefix_to}"] if cfg.model.pad_prefix_to > 1 else []
   if cfg.model.vit_attention != "xla":
     notes.append(f"ViT attention {cfg.model.vit_attention}")
@@ -142,6 +148,8 @@ def _label(name: str, cfg) -> str:
     notes.append(f"{cfg.model.layer_loop} layer loop")
   if cfg.model.keep_mlp_layers:
     notes.append(f"{cfg.model.keep_mlp_layers} layers keep gate/up")
+  if cfg.optim.mu_dtype != "float32":
+    notes.append(f"Adam mu {cfg.optim.mu_dtype}")
   return f"{name} ({', '.join(notes)})" if notes else name
 
 

@@ -227,6 +227,44 @@ loop.train(cfg.replace(resume=True, run_dir=sys.argv[1]))
 """
 
 
+def test_adam_first_moment_dtype():
+  """``OptimConfig.mu_dtype``: "bfloat16" stores only Adam's first moment in bfloat16 (the
+  second moment stays float32) and moves the parameters as float32's moment does to
+  bfloat16 rounding; "float32" is the optimizer as before, bit for bit; other names fail."""
+  rng = np.random.default_rng(0)
+  params = {"vit": {"w": jnp.asarray(rng.normal(size=(8, 4)), jnp.float32)},
+            "expert": {"w": jnp.asarray(rng.normal(size=(4, 4)), jnp.float32),
+                       "b": jnp.asarray(rng.normal(size=(4,)), jnp.float32)}}
+  cfg = optim.OptimConfig(lr=1e-2, warmup_steps=1, clip_norm=0.0)
+  labels = optim.param_labels(params)
+  sched = optim.schedules(cfg, 3)
+  plain = optax.multi_transform({g: optax.adamw(sched[g], b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
+                                                weight_decay=cfg.weight_decay, mask=optim._decay_mask)
+                                 for g in optim.GROUPS}, labels)
+  runs = {}
+  for name, tx in (("float32", optim.make_optimizer(cfg, 3, params)),
+                   ("bfloat16", optim.make_optimizer(cfg.replace(mu_dtype="bfloat16"), 3, params)),
+                   ("optax", plain)):
+    p, state = params, tx.init(params)
+    for step in range(3):
+      grads = jax.tree.map(lambda x, s=step: jnp.sin(x * (s + 1.0)), p)
+      updates, state = tx.update(grads, state, p)
+      p = optax.apply_updates(p, updates)
+    runs[name] = (p, state)
+  moments = {name: [s for s in jax.tree.leaves(runs[name][1], is_leaf=lambda x: hasattr(x, "mu"))
+                    if hasattr(s, "mu")] for name in ("float32", "bfloat16")}
+  assert moments["bfloat16"] and all(
+      x.dtype == jnp.bfloat16 for s in moments["bfloat16"] for x in jax.tree.leaves(s.mu))
+  assert all(x.dtype == jnp.float32 for s in moments["bfloat16"] for x in jax.tree.leaves(s.nu))
+  assert all(x.dtype == jnp.float32 for s in moments["float32"] for x in jax.tree.leaves(s.mu))
+  for a, b, c in zip(*(jax.tree.leaves(runs[n][0]) for n in ("float32", "bfloat16", "optax"))):
+    np.testing.assert_array_equal(a, c)
+    assert not np.array_equal(a, b)
+    np.testing.assert_allclose(b, a, rtol=0, atol=3 * 1e-2 * 2 ** -8)
+  with pytest.raises(ValueError, match="OptimConfig.mu_dtype='float16'; valid: "):
+    optim.OptimConfig(mu_dtype="float16")
+
+
 @pytest.mark.slow
 def test_freeze_with_clip_equals_freeze_then_optax_clip():
   """``freeze_groups(..., clip_norm=)`` against the chain it replaces, freeze then

@@ -21,7 +21,8 @@ parameters stay bit-identical) nor shrink the expert's updates through the globa
 (as with ``requires_grad=False`` under DeepSpeed). Adam's bias correction counts from step
 0 in both groups; the VLM's moments start from zero when the freeze ends and its warm-up
 absorbs the small first steps. Weight decay (decoupled, 0.01) applies to matrices and
-embeddings (ndim >= 2), not to norm gains or biases.
+embeddings (ndim >= 2), not to norm gains or biases. ``mu_dtype`` sets the first moment's
+storage dtype (the update itself is computed in float32).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import jax.numpy as jnp
 import optax
 
 GROUPS = ("vlm", "expert")
+MU_DTYPES = ("float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +50,13 @@ class OptimConfig:
   eps: float = 1e-8
   weight_decay: float = 0.01
   clip_norm: float = 1.0           # global-norm gradient clipping (<= 0: off)
+  # Adam's first moment is stored in this dtype (its second moment and the parameters stay
+  # float32): "bfloat16" halves the moment's memory, as big_vision's and MaxText's mu_dtype.
+  mu_dtype: str = "float32"
+
+  def __post_init__(self):
+    if self.mu_dtype not in MU_DTYPES:
+      raise ValueError(f"OptimConfig.mu_dtype={self.mu_dtype!r}; valid: {MU_DTYPES}")
 
   def replace(self, **kw) -> "OptimConfig":
     return dataclasses.replace(self, **kw)
@@ -168,7 +177,8 @@ def make_optimizer(cfg: OptimConfig, total_steps: int, params) -> optax.Gradient
 
   def adamw(group):
     return optax.adamw(sched[group], b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
-                       weight_decay=cfg.weight_decay, mask=_decay_mask)
+                       mu_dtype=jnp.dtype(cfg.mu_dtype), weight_decay=cfg.weight_decay,
+                       mask=_decay_mask)
 
   parts = []
   clip = max(cfg.clip_norm, 0.0)
