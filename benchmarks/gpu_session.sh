@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Runs benchmark stages on a GPU machine in one go (a bare GPU image lacks
 # mujoco, grain and tyro: carry a .whl/ folder of wheels for them and for
-# docstring-parser, typeguard, shtab, dacite (train.config imports it) and tokamax). Usage:
+# docstring-parser, typeguard, shtab, dacite (train.config imports it), tensorboardx (the
+# `checks` stage's tests/test_train.py imports train.loop) and tokamax). Usage:
 #   bash benchmarks/gpu_session.sh STAGE[:SECONDS] ...
 # Stages: checks mask mask8 decode advance kv_small kv_graphs kv_base kv_serving_small kv_serving_base packed train gemm env eval data serve paper. Logs and RESULTS.md go to $OUT.
 # advance: base's cache-writing attention call alone, the block-sparse kernel over a sweep of
@@ -55,6 +56,8 @@
 #   --hlo-dir; `checks` with CHECKS_ARGS="-k 'backward_options and delta'" (two tests) 40 s;
 #   H200: a reflective_k8 `train` row (batch 32, 6 steps) about 70 s; a base_pi05 `train`
 #   row with --layer-loop explicit (and --keep-mlp-layers N) 75-82 s.
+# H100, 2026-12-25 (late): a base_pi05 `train` row 60-80 s (explicit loop, kept layers or
+#   not, and the layer scan); `checks` with CHECKS_ARGS="-k explicit_layer_loop" ~50 s.
 # GPU memory: jax takes $XLA_PYTHON_CLIENT_MEM_FRACTION of the card, 0.95 unless set: a
 #   base_pi05 step (72.0 GiB peak) does not fit an H100 at 0.9 (2026-12-23).
 # A stage cut by its limit keeps only what it printed: every script prints each row as it

@@ -540,20 +540,21 @@ def test_train_throughput_model_overrides_and_labels():
   """base_pi05 runs the ViT's attention through cuDNN unless --vit-attention says
   otherwise, and its layers through the explicit loop unless another flag rules that out
   (--unroll-layers, another remat policy) or --layer-loop says otherwise; the row's label
-  names each; --blocks sets BlockSizes fields over the row's blocks, and a bad field is
-  one line."""
+  names each; --blocks sets BlockSizes fields over the row's blocks and --mu-dtype Adam's
+  first-moment dtype, and a bad field or dtype is one line."""
   script = _load_script("train_throughput")
   plain = script._config("base_pi05", 4, script.Args())
   assert plain.model.vit_attention == "cudnn" and plain.model.scan_layers
-  assert plain.model.layer_loop == "explicit" and plain.model.keep_mlp_layers == 6
-  assert script._label("base_pi05", plain) == (
-      "base_pi05 (ViT attention cudnn, explicit layer loop, 6 layers keep gate/up)")
-  scan = script._config("base_pi05", 4, script.Args(layer_loop="scan", keep_mlp_layers=0))
+  assert plain.model.layer_loop == "explicit" and plain.model.keep_mlp_layers == 9
+  assert script._label("base_pi05", plain) == ("base_pi05 (ViT attention cudnn, explicit layer "
+                                               "loop, 9 layers keep gate/up, Adam mu bfloat16)")
+  scan = script._config("base_pi05", 4, script.Args(layer_loop="scan", keep_mlp_layers=0,
+                                                     mu_dtype="float32"))
   assert script._label("base_pi05", scan) == "base_pi05 (ViT attention cudnn)"
   args = script.Args(vit_attention="xla", unroll_layers=True)
   cfg = script._config("base_pi05", 4, args)
   assert cfg.model.vit_attention == "xla" and not cfg.model.scan_layers
-  assert script._label("base_pi05", cfg) == "base_pi05 (layers unrolled)"
+  assert script._label("base_pi05", cfg) == "base_pi05 (layers unrolled, Adam mu bfloat16)"
   other = script._config("base_pi05", 4, script.Args(), remat_policy="attention_saveable")
   assert other.model.layer_loop == "scan" and other.model.keep_mlp_layers == 0
   with pytest.raises(ValueError, match="layer_loop='explicit' keeps what remat policy"):
@@ -565,6 +566,13 @@ def test_train_throughput_model_overrides_and_labels():
                                                       dk_ds_head_splits=2)
   with pytest.raises(SystemExit, match="--blocks: BlockSizes.parse: unknown field 'delta'"):
     script._config("base_pi05", 4, script.Args(blocks="delta=True"))
+  assert plain.optim.mu_dtype == "bfloat16"
+  mu = script._config("base_pi05", 4, script.Args(mu_dtype="float32", keep_mlp_layers=6))
+  assert mu.optim.mu_dtype == "float32" and mu.optim.replace(mu_dtype="bfloat16") == plain.optim
+  assert script._label("base_pi05", mu) == (
+      "base_pi05 (ViT attention cudnn, explicit layer loop, 6 layers keep gate/up)")
+  with pytest.raises(SystemExit, match="--mu-dtype: OptimConfig.mu_dtype='fp16'; valid"):
+    script._config("base_pi05", 4, script.Args(mu_dtype="fp16"))
 
 
 def test_train_throughput_blocks_from_a_tuner_json(tmp_path):
