@@ -251,12 +251,13 @@ def test_adam_first_moment_dtype():
       updates, state = tx.update(grads, state, p)
       p = optax.apply_updates(p, updates)
     runs[name] = (p, state)
-  moments = {name: [s for s in jax.tree.leaves(runs[name][1], is_leaf=lambda x: hasattr(x, "mu"))
-                    if hasattr(s, "mu")] for name in ("float32", "bfloat16")}
-  assert moments["bfloat16"] and all(
-      x.dtype == jnp.bfloat16 for s in moments["bfloat16"] for x in jax.tree.leaves(s.mu))
-  assert all(x.dtype == jnp.float32 for s in moments["bfloat16"] for x in jax.tree.leaves(s.nu))
-  assert all(x.dtype == jnp.float32 for s in moments["float32"] for x in jax.tree.leaves(s.mu))
+
+  def dtypes(name, moment):
+    found = optax.tree_utils.tree_get_all_with_path(runs[name][1], moment)
+    return {x.dtype for _, tree in found for x in jax.tree.leaves(tree)}
+
+  assert dtypes("bfloat16", "mu") == {jnp.dtype(jnp.bfloat16)}
+  assert dtypes("bfloat16", "nu") == dtypes("float32", "mu") == {jnp.dtype(jnp.float32)}
   for a, b, c in zip(*(jax.tree.leaves(runs[n][0]) for n in ("float32", "bfloat16", "optax"))):
     np.testing.assert_array_equal(a, c)
     assert not np.array_equal(a, b)

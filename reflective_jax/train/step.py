@@ -1,8 +1,9 @@
 """The train state, its sharded creation, and the jitted train step.
 
 Parameters are float32 master weights; the model casts them to ``ModelConfig.dtype``
-(bf16 for ``small``/``base``) inside its matmuls, so gradients and Adam moments stay
-float32. The state is born sharded: ``jax.eval_shape`` gives the shapes, and ``init``
+(bf16 for ``small``/``base``) inside its matmuls, so gradients and Adam's second moment
+stay float32, and its first moment too unless ``OptimConfig.mu_dtype`` says bfloat16
+(``base_pi05``). The state is born sharded: ``jax.eval_shape`` gives the shapes, and ``init``
 and ``tx.init`` are jitted with ``out_shardings``, so no device ever holds a full
 replica of an FSDP-split array. The step donates the state and folds the step number
 into the run's key for the flow-matching noise and times.
